@@ -1,0 +1,21 @@
+use thiserror::Error;
+
+/// Errors of the shared types: shape mismatches named by field.
+#[derive(Debug, Error)]
+pub enum CoreError {
+    /// A buffer had the wrong length for its declared shape.
+    #[error("{field}: expected {expected} values for shape {shape:?}, got {got}")]
+    Shape {
+        /// Which field.
+        field: String,
+        /// Declared shape.
+        shape: Vec<usize>,
+        /// Expected element count.
+        expected: usize,
+        /// Actual element count.
+        got: usize,
+    },
+    /// An unknown task name.
+    #[error("unknown task {0:?}; known tasks: plug, usb, button, erase, key")]
+    UnknownTask(String),
+}

@@ -1,0 +1,141 @@
+use serde::{Deserialize, Serialize};
+
+use crate::{CoreError, HISTORY_LEN, WINDOW_LEN, WRENCH_DIM};
+
+/// An RGB image, row-major `(height, width, 3)` bytes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Image {
+    /// Height in pixels.
+    pub height: usize,
+    /// Width in pixels.
+    pub width: usize,
+    /// `(height, width, 3)` bytes.
+    pub rgb: Vec<u8>,
+}
+
+impl Image {
+    /// An image from raw bytes; errors when the length does not match the shape.
+    pub fn new(height: usize, width: usize, rgb: Vec<u8>) -> Result<Self, CoreError> {
+        let expected = height * width * 3;
+        if rgb.len() != expected {
+            return Err(CoreError::Shape {
+                field: "image".into(),
+                shape: vec![height, width, 3],
+                expected,
+                got: rgb.len(),
+            });
+        }
+        Ok(Self { height, width, rgb })
+    }
+
+    /// A black image.
+    pub fn black(height: usize, width: usize) -> Self {
+        Self {
+            height,
+            width,
+            rgb: vec![0; height * width * 3],
+        }
+    }
+}
+
+/// One F/T window: [`WINDOW_LEN`] samples of `[fx, fy, fz, tx, ty, tz]`, row-major `(27, 6)`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ForceWindow(pub Vec<f32>);
+
+impl ForceWindow {
+    /// Number of values in a window.
+    pub const LEN: usize = WINDOW_LEN * WRENCH_DIM;
+
+    /// A window of zeros (free space, bias removed).
+    pub fn zeros() -> Self {
+        Self(vec![0.0; Self::LEN])
+    }
+
+    /// A window from `(27, 6)` row-major values.
+    pub fn new(values: Vec<f32>) -> Result<Self, CoreError> {
+        if values.len() != Self::LEN {
+            return Err(CoreError::Shape {
+                field: "wrench".into(),
+                shape: vec![WINDOW_LEN, WRENCH_DIM],
+                expected: Self::LEN,
+                got: values.len(),
+            });
+        }
+        Ok(Self(values))
+    }
+
+    /// Mean over the window's samples: `[fx, fy, fz, tx, ty, tz]`.
+    pub fn mean(&self) -> [f32; WRENCH_DIM] {
+        let mut m = [0.0f32; WRENCH_DIM];
+        for row in self.0.chunks_exact(WRENCH_DIM) {
+            for (a, b) in m.iter_mut().zip(row) {
+                *a += b;
+            }
+        }
+        m.map(|v| v / WINDOW_LEN as f32)
+    }
+}
+
+/// What the policy sees at one 15 Hz step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Observation {
+    /// Camera images, exterior first then wrist.
+    pub images: Vec<Image>,
+    /// Proprioceptive state (end-effector pose and joints).
+    pub state: Vec<f32>,
+    /// The current F/T window.
+    pub wrench: ForceWindow,
+    /// The [`HISTORY_LEN`] previous windows, oldest first.
+    pub history: Vec<ForceWindow>,
+    /// The language instruction.
+    pub instruction: String,
+}
+
+impl Observation {
+    /// An observation with black images, zero force and the given state, for tests and
+    /// shape checks.
+    pub fn blank(cameras: usize, image_size: usize, state_dim: usize, instruction: &str) -> Self {
+        Self {
+            images: vec![Image::black(image_size, image_size); cameras],
+            state: vec![0.0; state_dim],
+            wrench: ForceWindow::zeros(),
+            history: vec![ForceWindow::zeros(); HISTORY_LEN],
+            instruction: instruction.to_string(),
+        }
+    }
+}
+
+/// An action chunk, row-major `(horizon, action_dim)`, in physical units.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ActionChunk {
+    /// Steps in the chunk.
+    pub horizon: usize,
+    /// Values per step.
+    pub action_dim: usize,
+    /// `(horizon, action_dim)` values.
+    pub data: Vec<f32>,
+}
+
+impl ActionChunk {
+    /// A chunk from row-major values; errors when the length does not match.
+    pub fn new(horizon: usize, action_dim: usize, data: Vec<f32>) -> Result<Self, CoreError> {
+        if data.len() != horizon * action_dim {
+            return Err(CoreError::Shape {
+                field: "actions".into(),
+                shape: vec![horizon, action_dim],
+                expected: horizon * action_dim,
+                got: data.len(),
+            });
+        }
+        Ok(Self {
+            horizon,
+            action_dim,
+            data,
+        })
+    }
+
+    /// Step `i` of the chunk.
+    pub fn step(&self, i: usize) -> &[f32] {
+        &self.data[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+}

@@ -1,0 +1,54 @@
+use burn::tensor::activation::softmax;
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// Scaled dot-product attention with an additive bias.
+///
+/// `q`: `(batch, heads, len_q, head_dim)`, `k` and `v`: `(batch, heads, len_k, head_dim)`,
+/// `bias`: `(batch, 1, len_q, len_k)` of 0 (attend) or a large negative number (masked).
+/// Returns `(batch, heads, len_q, head_dim)`. Written from matmul and softmax so that it has
+/// exact gradients on every backend (checked by a finite-difference test).
+pub fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>) -> Tensor<4> {
+    let head_dim = q.dims()[3];
+    let scale = 1.0 / (head_dim as f64).sqrt();
+    let mut scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale);
+    if let Some(b) = bias {
+        scores = scores + b.clone();
+    }
+    softmax(scores, 3).matmul(v)
+}
+
+/// The additive attention bias from a per-sample "may attend" table.
+/// `allowed`: `batch * len_q * len_k` flags, row-major; returns `(batch, 1, len_q, len_k)`.
+pub fn attention_bias(
+    allowed: &[bool],
+    batch: usize,
+    len_q: usize,
+    len_k: usize,
+    device: &Device,
+) -> Tensor<4> {
+    debug_assert_eq!(allowed.len(), batch * len_q * len_k);
+    let v: Vec<f32> = allowed
+        .iter()
+        .map(|&a| if a { 0.0 } else { -1e9 })
+        .collect();
+    Tensor::from_data(TensorData::new(v, [batch, 1, len_q, len_k]), device)
+}
+
+/// Keys and values of one layer, `(batch, heads, len, head_dim)` each.
+#[derive(Debug, Clone)]
+pub struct LayerKv {
+    /// Keys.
+    pub k: Tensor<4>,
+    /// Values.
+    pub v: Tensor<4>,
+}
+
+/// The prefix's keys and values for every layer, computed once per observation and reused by
+/// every denoising step.
+#[derive(Debug, Clone)]
+pub struct KvCache {
+    /// One entry per layer.
+    pub layers: Vec<LayerKv>,
+    /// Prefix length.
+    pub len: usize,
+}

@@ -1,0 +1,39 @@
+//! Neural-network blocks of fact, on burn 0.22 (`Tensor<D>`, backend chosen by the device).
+//!
+//! One block, one place: every model of fact builds on these. Shapes are in each doc comment.
+//! Parameters are initialised from an explicit seeded [`Init`], never from a global RNG, so the
+//! same seed gives the same bytes.
+
+mod attention;
+mod device;
+mod error;
+mod gate;
+mod init;
+mod linear;
+mod mlp;
+mod norm;
+pub mod params;
+mod tcn;
+mod time;
+
+pub use attention::{KvCache, LayerKv, attention_bias, sdpa};
+pub use device::{DeviceKind, device};
+pub use error::NnError;
+pub use gate::contact_gate;
+pub use init::Init;
+pub use linear::Linear;
+pub use mlp::GatedMlp;
+pub use norm::{AdaRmsNorm, RmsNorm, rms_normalize};
+pub use tcn::{CausalTcn, TcnBlock};
+pub use time::sincos_time_embedding;
+
+/// A tensor's values on the host as `f32`, in row-major order.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("f32 data converts to f32")
+}
+
+/// Re-exported so downstream crates name one tensor type.
+pub use burn::tensor::{Bool, Device, Int, Tensor, TensorData};

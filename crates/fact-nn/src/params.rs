@@ -1,0 +1,329 @@
+//! Named access to a module's parameters: collection in a fixed visiting order, host-side
+//! updates (the optimizer works on plain `f32` buffers), gradients, and safetensors files
+//! whose errors name the file and the tensor.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::tensor::{Gradients, Tensor, TensorData};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+
+use crate::NnError;
+
+/// A parameter's name (dotted module path, e.g. `expert.layers.0.attn.q.weight`) and shape.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ParamInfo {
+    /// Dotted path.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Whether the parameter is trained (false when frozen).
+    pub trainable: bool,
+}
+
+#[derive(Default)]
+struct PathStack(Vec<String>);
+
+impl PathStack {
+    fn enter(&mut self, name: &str) {
+        self.0.push(name.to_string());
+    }
+    fn exit(&mut self) {
+        self.0.pop();
+    }
+    fn name(&self) -> String {
+        self.0.join(".")
+    }
+}
+
+struct InfoVisitor {
+    path: PathStack,
+    out: Vec<ParamInfo>,
+}
+
+impl ModuleVisitor for InfoVisitor {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.enter(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.exit();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.out.push(ParamInfo {
+            name: self.path.name(),
+            shape: param.lazy_shape().to_vec(),
+            trainable: param.is_require_grad(),
+        });
+    }
+}
+
+/// Every float parameter's name and shape, in visiting order.
+pub fn param_info<M: Module>(module: &M) -> Vec<ParamInfo> {
+    let mut v = InfoVisitor {
+        path: PathStack::default(),
+        out: Vec::new(),
+    };
+    module.visit(&mut v);
+    v.out
+}
+
+struct ValueVisitor {
+    out: Vec<Vec<f32>>,
+}
+
+impl ModuleVisitor for ValueVisitor {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.out.push(crate::to_vec(param.val()));
+    }
+}
+
+/// Every float parameter's values, in visiting order.
+pub fn param_values<M: Module>(module: &M) -> Vec<Vec<f32>> {
+    let mut v = ValueVisitor { out: Vec::new() };
+    module.visit(&mut v);
+    v.out
+}
+
+struct GradVisitor<'a> {
+    grads: &'a mut Gradients,
+    out: Vec<Option<Vec<f32>>>,
+}
+
+impl ModuleVisitor for GradVisitor<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let g = if param.is_require_grad() {
+            param
+                .val()
+                .grad_remove(self.grads)
+                .map(crate::to_vec)
+        } else {
+            None
+        };
+        self.out.push(g);
+    }
+}
+
+/// The gradient of every float parameter (None when frozen or not reached), in visiting order.
+/// Consumes the parameters' entries in `grads`.
+pub fn param_grads<M: Module>(module: &M, grads: &mut Gradients) -> Vec<Option<Vec<f32>>> {
+    let mut v = GradVisitor {
+        grads,
+        out: Vec::new(),
+    };
+    module.visit(&mut v);
+    v.out
+}
+
+struct SetMapper<'a> {
+    values: &'a [Vec<f32>],
+    index: usize,
+}
+
+impl ModuleMapper for SetMapper<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let values = &self.values[self.index];
+        self.index += 1;
+        param.map(|old| {
+            let shape = old.dims();
+            let trainable = old.is_require_grad();
+            let t = Tensor::<D>::from_data(TensorData::new(values.clone(), shape), &old.device());
+            if trainable { t.require_grad() } else { t }
+        })
+    }
+}
+
+/// Replace every float parameter's values, in visiting order (shapes must match; the caller
+/// got `values` from [`param_values`] or checked them against [`param_info`]).
+pub fn set_param_values<M: Module>(module: M, values: &[Vec<f32>]) -> M {
+    let mut m = SetMapper { values, index: 0 };
+    module.map(&mut m)
+}
+
+struct FreezeMapper<'a> {
+    path: PathStack,
+    keep_trainable: &'a dyn Fn(&str) -> bool,
+}
+
+impl ModuleMapper for FreezeMapper<'_> {
+    fn enter_module(&mut self, name: &str, _: &str) {
+        self.path.enter(name);
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.path.exit();
+    }
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let train = (self.keep_trainable)(&self.path.name());
+        param.set_require_grad(train)
+    }
+}
+
+/// Freeze every parameter whose name `keep_trainable` rejects.
+pub fn freeze_except<M: Module>(module: M, keep_trainable: &dyn Fn(&str) -> bool) -> M {
+    let mut m = FreezeMapper {
+        path: PathStack::default(),
+        keep_trainable,
+    };
+    module.map(&mut m)
+}
+
+/// One tensor to write: name, shape, values.
+pub struct TensorOut<'a> {
+    /// Name in the file.
+    pub name: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values.
+    pub values: &'a [f32],
+}
+
+/// A tensor read back.
+#[derive(Debug, Clone)]
+pub struct TensorIn {
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// Values.
+    pub values: Vec<f32>,
+}
+
+/// Write tensors and string metadata to `path` atomically (temp file, fsync, rename).
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &[TensorOut<'_>],
+    metadata: &BTreeMap<String, String>,
+) -> Result<(), NnError> {
+    let bytes: Vec<Vec<u8>> = tensors
+        .iter()
+        .map(|t| t.values.iter().flat_map(|v| v.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, TensorView<'_>)> = tensors
+        .iter()
+        .zip(&bytes)
+        .map(|(t, b)| {
+            TensorView::new(Dtype::F32, t.shape.clone(), b)
+                .map(|v| (t.name.clone(), v))
+                .map_err(|e| NnError::Format {
+                    path: path.display().to_string(),
+                    message: format!("tensor {}: {e}", t.name),
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    let meta: HashMap<String, String> = metadata.clone().into_iter().collect();
+    let data = safetensors::serialize(views, Some(meta)).map_err(|e| NnError::Format {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    atomic_write(path, &data)
+}
+
+/// Write `bytes` to `path` through a temporary file in the same folder and a rename, so a
+/// reader sees the old file or the new one, never half of one.
+pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), NnError> {
+    use std::io::Write;
+    let io = |e| NnError::Io {
+        path: path.display().to_string(),
+        source: e,
+    };
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(io)?;
+    }
+    let tmp = path.with_extension(format!(
+        "{}.tmp{}",
+        path.extension().and_then(|e| e.to_str()).unwrap_or(""),
+        std::process::id()
+    ));
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(io)?;
+        f.write_all(bytes).map_err(io)?;
+        f.sync_all().map_err(io)?;
+    }
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// Read every tensor and the metadata of a safetensors file.
+pub fn read_safetensors(
+    path: &Path,
+) -> Result<(BTreeMap<String, TensorIn>, BTreeMap<String, String>), NnError> {
+    let p = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|e| NnError::Io {
+        path: p.clone(),
+        source: e,
+    })?;
+    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| NnError::Format {
+        path: p.clone(),
+        message: e.to_string(),
+    })?;
+    let st = SafeTensors::deserialize(&bytes).map_err(|e| NnError::Format {
+        path: p.clone(),
+        message: e.to_string(),
+    })?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != Dtype::F32 {
+            return Err(NnError::Dtype {
+                path: p,
+                name,
+                dtype: format!("{:?}", view.dtype()),
+            });
+        }
+        let values = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        out.insert(
+            name,
+            TensorIn {
+                shape: view.shape().to_vec(),
+                values,
+            },
+        );
+    }
+    let meta = header
+        .metadata()
+        .clone()
+        .map(|m| m.into_iter().collect())
+        .unwrap_or_default();
+    Ok((out, meta))
+}
+
+/// Take the module's parameters out of `tensors` under `prefix` (e.g. `"model."`), checking
+/// that every parameter is there with its shape. Returns the values in visiting order.
+pub fn values_for<M: Module>(
+    module: &M,
+    tensors: &mut BTreeMap<String, TensorIn>,
+    prefix: &str,
+    path: &Path,
+) -> Result<Vec<Vec<f32>>, NnError> {
+    let p = path.display().to_string();
+    param_info(module)
+        .into_iter()
+        .map(|info| {
+            let key = format!("{prefix}{}", info.name);
+            let t = tensors.remove(&key).ok_or_else(|| NnError::Missing {
+                path: p.clone(),
+                name: key.clone(),
+            })?;
+            if t.shape != info.shape {
+                return Err(NnError::Shape {
+                    path: p.clone(),
+                    name: key,
+                    expected: info.shape,
+                    got: t.shape,
+                });
+            }
+            Ok(t.values)
+        })
+        .collect()
+}
+
+/// Load the module's parameters from `tensors` (under `prefix`) into `module`.
+pub fn load_into<M: Module>(
+    module: M,
+    tensors: &mut BTreeMap<String, TensorIn>,
+    prefix: &str,
+    path: &Path,
+) -> Result<M, NnError> {
+    let values = values_for(&module, tensors, prefix, path)?;
+    Ok(set_param_values(module, &values))
+}

@@ -1,0 +1,28 @@
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// openpi's sin-cos embedding of the flow time: periods geometric from `min_period` (4e-3) to
+/// `max_period` (4.0), `[sin(2 pi t / p), cos(2 pi t / p)]`.
+/// `tau`: `(batch)` values; returns `(batch, dim)`. `dim` must be even.
+pub fn sincos_time_embedding(tau: &[f32], dim: usize, device: &Device) -> Tensor<2> {
+    let half = dim / 2;
+    let (min_p, max_p) = (4e-3f64, 4.0f64);
+    let mut out = Vec::with_capacity(tau.len() * dim);
+    for &t in tau {
+        let mut sin = Vec::with_capacity(half);
+        let mut cos = Vec::with_capacity(half);
+        for i in 0..half {
+            let frac = if half > 1 {
+                i as f64 / (half - 1) as f64
+            } else {
+                0.0
+            };
+            let period = min_p * (max_p / min_p).powf(frac);
+            let arg = t as f64 / period * 2.0 * std::f64::consts::PI;
+            sin.push(arg.sin() as f32);
+            cos.push(arg.cos() as f32);
+        }
+        out.extend(sin);
+        out.extend(cos);
+    }
+    Tensor::from_data(TensorData::new(out, [tau.len(), dim]), device)
+}

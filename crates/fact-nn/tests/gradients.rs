@@ -1,0 +1,199 @@
+//! Finite-difference checks of every block's gradients on the flex autodiff device: the
+//! autodiff gradient of `L = sum(out * R)` must match central differences, for the inputs and
+//! the parameters. Catches backends whose backward passes are wrong (see REFERENCE.md: candle's
+//! conv1d and fused norms).
+
+use fact_nn::{
+    AdaRmsNorm, CausalTcn, Device, GatedMlp, Init, Linear, RmsNorm, Tensor, TensorData,
+    attention_bias, contact_gate, sdpa, to_vec,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn dev() -> Device {
+    Device::flex().autodiff()
+}
+
+fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-1.0f32..1.0)).collect()
+}
+
+/// Compare autodiff and central-difference gradients of `f` at `inputs`.
+/// `f` gets every input as a flat tensor and reshapes it itself.
+fn check(name: &str, inputs: Vec<Vec<f32>>, eps: f32, tol: f32, f: &dyn Fn(&[Tensor<1>]) -> Tensor<1>) {
+    let device = dev();
+    let tensors: Vec<Tensor<1>> = inputs
+        .iter()
+        .map(|v| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &device).require_grad())
+        .collect();
+    let loss = f(&tensors);
+    let grads = loss.backward();
+    let analytic: Vec<Vec<f32>> = tensors
+        .iter()
+        .map(|t| t.grad(&grads).map(to_vec).unwrap_or_else(|| vec![0.0; t.dims()[0]]))
+        .collect();
+    let eval = |vals: &[Vec<f32>]| -> f64 {
+        let ts: Vec<Tensor<1>> = vals
+            .iter()
+            .map(|v| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &Device::flex()))
+            .collect();
+        to_vec(f(&ts))[0] as f64
+    };
+    let mut worst = 0.0f32;
+    for (i, input) in inputs.iter().enumerate() {
+        // Up to 24 coordinates per input, spread over the tensor.
+        let stride = (input.len() / 24).max(1);
+        for j in (0..input.len()).step_by(stride) {
+            let mut plus = inputs.clone();
+            plus[i][j] += eps;
+            let mut minus = inputs.clone();
+            minus[i][j] -= eps;
+            let fd = ((eval(&plus) - eval(&minus)) / (2.0 * eps as f64)) as f32;
+            let ad = analytic[i][j];
+            let err = (fd - ad).abs() / fd.abs().max(ad.abs()).max(1.0);
+            worst = worst.max(err);
+            assert!(
+                err < tol,
+                "{name}: input {i} coordinate {j}: autodiff {ad} vs finite difference {fd}"
+            );
+        }
+    }
+    assert!(worst.is_finite(), "{name}");
+}
+
+/// `sum(out * r)` for a fixed random `r`.
+fn project<const D: usize>(out: Tensor<D>, seed: u64) -> Tensor<1> {
+    let dims = out.dims();
+    let n: usize = dims.iter().product();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let r: Tensor<D> = Tensor::from_data(TensorData::new(random(&mut rng, n), dims), &out.device());
+    (out * r).sum()
+}
+
+#[test]
+fn attention_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let (b, h, lq, lk, d) = (2, 2, 3, 5, 4);
+    // A block mask: query i sees keys 0..=i+2, per sample a different pattern.
+    let mut allowed = vec![false; b * lq * lk];
+    for s in 0..b {
+        for i in 0..lq {
+            for j in 0..lk {
+                allowed[(s * lq + i) * lk + j] = j <= i + 2 - s;
+            }
+        }
+    }
+    let inputs = vec![
+        random(&mut rng, b * h * lq * d),
+        random(&mut rng, b * h * lk * d),
+        random(&mut rng, b * h * lk * d),
+    ];
+    check("sdpa", inputs, 1e-2, 1e-2, &|t| {
+        let device = t[0].device();
+        let bias = attention_bias(&allowed, b, lq, lk, &device);
+        let q = t[0].clone().reshape([b, h, lq, d]);
+        let k = t[1].clone().reshape([b, h, lk, d]);
+        let v = t[2].clone().reshape([b, h, lk, d]);
+        project(sdpa(q, k, v, Some(&bias)), 2)
+    });
+}
+
+#[test]
+fn adarms_and_rmsnorm_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (b, l, d, c) = (2, 3, 6, 5);
+    let inputs = vec![
+        random(&mut rng, b * l * d),  // x
+        random(&mut rng, b * c),      // cond
+        random(&mut rng, b * d),      // delta gamma
+        random(&mut rng, c * 3 * d),  // modulation weight (non-zero so every path is live)
+        random(&mut rng, 3 * d),      // modulation bias
+        random(&mut rng, d),          // rmsnorm weight
+    ];
+    check("adarms", inputs, 1e-2, 1e-2, &|t| {
+        let device = t[0].device();
+        let mut init = Init::new(0, &device);
+        let mut norm = AdaRmsNorm::new(&mut init, d, c);
+        norm.modulation.weight = burn::module::Param::initialized(burn::module::ParamId::new(), t[3].clone().reshape([c, 3 * d]));
+        norm.modulation.bias = Some(burn::module::Param::initialized(burn::module::ParamId::new(), t[4].clone()));
+        let mut rms = RmsNorm::new(&mut init, d);
+        rms.weight = burn::module::Param::initialized(burn::module::ParamId::new(), t[5].clone());
+        let x = t[0].clone().reshape([b, l, d]);
+        let cond = t[1].clone().reshape([b, c]);
+        let dg = t[2].clone().reshape([b, d]);
+        let (y, gate) = norm.forward(x.clone(), &cond, Some(&dg));
+        let z = rms.forward(x, Some(&dg));
+        project(y * gate + z, 4)
+    });
+}
+
+#[test]
+fn mlp_and_linear_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (b, d, hid) = (3, 4, 8);
+    check("mlp", vec![random(&mut rng, b * d)], 1e-2, 1e-2, &|t| {
+        let device = t[0].device();
+        let mut init = Init::new(9, &device);
+        let mlp = GatedMlp::new(&mut init, d, hid);
+        let lin = Linear::new(&mut init, d, 2, true);
+        let x = t[0].clone().reshape([b, d]);
+        project(lin.forward(mlp.forward(x)), 6)
+    });
+}
+
+#[test]
+fn tcn_gradients_and_causality() {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (n, c, t_len, hidden) = (3, 6, 27, 8);
+    let x = random(&mut rng, n * c * t_len);
+    check("tcn", vec![x.clone()], 1e-3, 3e-2, &|t| {
+        let device = t[0].device();
+        let mut init = Init::new(11, &device);
+        let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
+        project(tcn.forward(t[0].clone().reshape([n, c, t_len])), 8)
+    });
+    // Causality: changing the last input step changes no earlier output step, and samples do
+    // not leak into each other.
+    let device = Device::flex();
+    let mut init = Init::new(11, &device);
+    let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
+    let run = |v: &Vec<f32>| to_vec(tcn.forward(Tensor::<3>::from_data(TensorData::new(v.clone(), [n, c, t_len]), &device)));
+    let base = run(&x);
+    let mut x2 = x.clone();
+    for ch in 0..c {
+        x2[(1 * c + ch) * t_len + t_len - 1] += 1.0; // sample 1, last step
+    }
+    let moved = run(&x2);
+    for s in 0..n {
+        for h in 0..hidden {
+            for step in 0..t_len {
+                let i = (s * hidden + h) * t_len + step;
+                if s != 1 || step < t_len - 1 {
+                    assert_eq!(base[i], moved[i], "sample {s} channel {h} step {step} changed");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn gate_passes_values_and_blocks_gradients() {
+    let device = dev();
+    let x = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2]), &device).require_grad();
+    let y = contact_gate(x.clone(), &[1.0, 0.0, 1.0]);
+    assert_eq!(to_vec(y.clone()), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    let g = to_vec(y.square().sum().backward().pipe(|g| x.grad(&g).unwrap()));
+    assert_eq!(g, vec![2.0, 4.0, 0.0, 0.0, 10.0, 12.0]);
+    // And through the finite-difference harness with an all-open gate.
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    check("gate", vec![random(&mut rng, 6)], 1e-2, 1e-2, &|t| {
+        project(contact_gate(t[0].clone().reshape([3, 2]), &[1.0, 1.0, 1.0]), 14)
+    });
+}
+
+trait Pipe: Sized {
+    fn pipe<R>(self, f: impl FnOnce(Self) -> R) -> R {
+        f(self)
+    }
+}
+impl<T> Pipe for T {}
