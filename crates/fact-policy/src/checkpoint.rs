@@ -1,0 +1,136 @@
+//! Checkpoints: one safetensors file holding the weights (`model.*`), optionally their EMA
+//! (`ema.*`) and any training state the trainer adds, with the policy config and the
+//! normalisation statistics as JSON metadata. Written atomically.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::tensor::Device;
+use fact_nn::params::{self, TensorIn, TensorOut};
+
+use crate::PolicyError;
+use crate::config::PolicyConfig;
+use crate::model::PolicyModel;
+use crate::normalize::NormStats;
+use crate::policy::Policy;
+
+/// Metadata key of the policy config (JSON).
+pub const META_POLICY: &str = "fact.policy";
+/// Metadata key of the normalisation statistics (JSON).
+pub const META_NORM: &str = "fact.norm";
+/// Metadata key of the format version.
+pub const META_FORMAT: &str = "fact.format";
+/// Current format version.
+pub const FORMAT: &str = "1";
+
+/// A checkpoint file read into memory.
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// The policy config it was trained with.
+    pub policy: PolicyConfig,
+    /// Normalisation statistics.
+    pub norm: NormStats,
+    /// Every tensor by name.
+    pub tensors: BTreeMap<String, TensorIn>,
+    /// Every metadata entry.
+    pub meta: BTreeMap<String, String>,
+}
+
+fn meta_json<T: serde::de::DeserializeOwned>(
+    meta: &BTreeMap<String, String>,
+    key: &str,
+    path: &Path,
+) -> Result<T, PolicyError> {
+    let err = |message: String| PolicyError::Checkpoint {
+        path: path.display().to_string(),
+        field: key.to_string(),
+        message,
+    };
+    let text = meta
+        .get(key)
+        .ok_or_else(|| err("missing: not a fact checkpoint".into()))?;
+    serde_json::from_str(text).map_err(|e| err(e.to_string()))
+}
+
+impl Checkpoint {
+    /// Read a checkpoint; errors name the file and the entry.
+    pub fn read(path: &Path) -> Result<Self, PolicyError> {
+        let (tensors, meta) = params::read_safetensors(path)?;
+        let policy: PolicyConfig = meta_json(&meta, META_POLICY, path)?;
+        policy.validate().map_err(|e| PolicyError::Checkpoint {
+            path: path.display().to_string(),
+            field: META_POLICY.into(),
+            message: e.to_string(),
+        })?;
+        let norm: NormStats = meta_json(&meta, META_NORM, path)?;
+        Ok(Self {
+            policy,
+            norm,
+            tensors,
+            meta,
+        })
+    }
+
+    /// Build the model and load `prefix` weights (`"model."` or `"ema."`) into it; every
+    /// parameter must be present with its shape and no stray tensor may remain under `prefix`.
+    pub fn model(&mut self, prefix: &str, device: &Device, path: &Path) -> Result<PolicyModel, PolicyError> {
+        let model = PolicyModel::new(&self.policy, 0, device);
+        let model = params::load_into(model, &mut self.tensors, prefix, path)?;
+        if let Some(name) = self.tensors.keys().find(|k| k.starts_with(prefix)) {
+            return Err(fact_nn::NnError::Unexpected {
+                path: path.display().to_string(),
+                name: name.clone(),
+            }
+            .into());
+        }
+        Ok(model)
+    }
+
+    /// Whether EMA weights are stored.
+    pub fn has_ema(&self) -> bool {
+        self.tensors.keys().any(|k| k.starts_with("ema."))
+    }
+}
+
+/// Write `model` (and extra tensors and metadata from the trainer) to `path` atomically.
+pub fn write_checkpoint(
+    path: &Path,
+    model: &PolicyModel,
+    norm: &NormStats,
+    extra_tensors: Vec<TensorOut<'_>>,
+    extra_meta: BTreeMap<String, String>,
+) -> Result<(), PolicyError> {
+    let info = params::param_info(model);
+    let values = params::param_values(model);
+    let mut tensors: Vec<TensorOut<'_>> = info
+        .iter()
+        .zip(&values)
+        .map(|(i, v)| TensorOut {
+            name: format!("model.{}", i.name),
+            shape: i.shape.clone(),
+            values: v,
+        })
+        .collect();
+    tensors.extend(extra_tensors);
+    let mut meta = extra_meta;
+    meta.insert(META_FORMAT.into(), FORMAT.into());
+    meta.insert(
+        META_POLICY.into(),
+        serde_json::to_string(&model.config).expect("config serialises"),
+    );
+    meta.insert(META_NORM.into(), serde_json::to_string(norm).expect("stats serialise"));
+    params::write_safetensors(path, &tensors, &meta)?;
+    Ok(())
+}
+
+/// Load a policy for inference: EMA weights when the checkpoint has them, else the weights.
+pub fn load_policy(path: &Path, device: &Device) -> Result<Policy, PolicyError> {
+    let mut ck = Checkpoint::read(path)?;
+    let prefix = if ck.has_ema() { "ema." } else { "model." };
+    let model = ck.model(prefix, device, path)?;
+    Ok(Policy {
+        model,
+        norm: ck.norm,
+        device: device.clone(),
+    })
+}

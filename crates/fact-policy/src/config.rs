@@ -1,0 +1,288 @@
+//! The policy's configuration: plain serde data with named presets, validated into the model.
+
+use serde::{Deserialize, Serialize};
+
+use crate::PolicyError;
+use crate::normalize::NormConfig;
+
+/// How the action expert learns the flow time, and where the state goes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// pi0.5: the state is a prefix token; the time drives adaptive RMSNorm in every expert
+    /// block (zero-initialised scale, shift, gate).
+    Pi05,
+    /// pi0: the state is the first suffix token; a sin-cos time embedding is concatenated with
+    /// every action token and mixed by Linear-swish-Linear; the expert's norms are plain.
+    Pi0,
+    /// The paper's modified pi0 (appendix "Baseline Architecture Comparison"): state in the
+    /// suffix as in pi0, time through adaptive RMSNorm as in pi0.5.
+    Pi0Adarms,
+}
+
+impl Variant {
+    /// Whether the expert's norms are adaptive (time-conditioned).
+    pub fn adarms(self) -> bool {
+        matches!(self, Variant::Pi05 | Variant::Pi0Adarms)
+    }
+    /// Whether the state is a prefix token (pi0.5) or a suffix token (pi0).
+    pub fn state_in_prefix(self) -> bool {
+        matches!(self, Variant::Pi05)
+    }
+}
+
+/// Every size and switch of the policy. Unknown fields in a file are errors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PolicyConfig {
+    /// Backbone / time-conditioning variant.
+    pub variant: Variant,
+    /// Action chunk length H.
+    pub horizon: usize,
+    /// Values per action step (dx 3, d-alpha 3, gripper 1).
+    pub action_dim: usize,
+    /// Proprioceptive state width.
+    pub state_dim: usize,
+    /// Number of cameras (exterior, wrist).
+    pub cameras: usize,
+    /// Square image side in pixels the CNN expects.
+    pub image_size: usize,
+    /// Channels of the CNN's stride-2 convolutions (one entry per layer).
+    pub cnn_channels: Vec<usize>,
+    /// Image tokens per side per camera (the CNN's map is average-pooled to this grid).
+    pub image_grid: usize,
+    /// Hashing tokenizer vocabulary size (ids 0 and 1 are padding and unknown).
+    pub vocab_size: usize,
+    /// Instruction tokens kept (padded or truncated).
+    pub max_text_tokens: usize,
+    /// Backbone (VLM stand-in) width.
+    pub d_backbone: usize,
+    /// Action-expert width.
+    pub d_expert: usize,
+    /// Transformer layers (backbone and expert have the same depth; attention is joint).
+    pub layers: usize,
+    /// Query heads.
+    pub heads: usize,
+    /// Key/value heads (grouped-query attention when fewer than `heads`).
+    pub kv_heads: usize,
+    /// Width of one head.
+    pub head_dim: usize,
+    /// Backbone MLP hidden width.
+    pub mlp_backbone: usize,
+    /// Expert MLP hidden width.
+    pub mlp_expert: usize,
+    /// Euler steps of the sampler.
+    pub sample_steps: usize,
+    /// Per-feature normalisation modes.
+    pub normalization: NormConfig,
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        Self::small()
+    }
+}
+
+impl PolicyConfig {
+    /// A few thousand parameters: for tests.
+    pub fn tiny() -> Self {
+        Self {
+            variant: Variant::Pi05,
+            horizon: 4,
+            action_dim: 7,
+            state_dim: 8,
+            cameras: 2,
+            image_size: 16,
+            cnn_channels: vec![4, 8],
+            image_grid: 2,
+            vocab_size: 64,
+            max_text_tokens: 6,
+            d_backbone: 16,
+            d_expert: 16,
+            layers: 2,
+            heads: 2,
+            kv_heads: 2,
+            head_dim: 8,
+            mlp_backbone: 32,
+            mlp_expert: 32,
+            sample_steps: 10,
+            normalization: NormConfig::default(),
+        }
+    }
+
+    /// The CPU default: about one million parameters (the size REFERENCE.md measured).
+    pub fn small() -> Self {
+        Self {
+            variant: Variant::Pi05,
+            horizon: fact_core::DEFAULT_HORIZON,
+            action_dim: fact_core::DEFAULT_ACTION_DIM,
+            state_dim: 14,
+            cameras: 2,
+            image_size: 64,
+            cnn_channels: vec![16, 32, 64],
+            image_grid: 4,
+            vocab_size: 512,
+            max_text_tokens: 8,
+            d_backbone: 128,
+            d_expert: 64,
+            layers: 4,
+            heads: 4,
+            kv_heads: 4,
+            head_dim: 32,
+            mlp_backbone: 512,
+            mlp_expert: 256,
+            sample_steps: 10,
+            normalization: NormConfig::default(),
+        }
+    }
+
+    /// openpi's widths (gemma 2B backbone, gemma 300M expert: 2048 / 1024, 18 layers,
+    /// 8 heads of 256, one KV head, MLP 16384 / 4096, vocabulary 257152, horizon 50, action
+    /// dim 32). Only for parameter counts: not trained here.
+    pub fn pi05_base() -> Self {
+        Self {
+            variant: Variant::Pi05,
+            horizon: 50,
+            action_dim: 32,
+            state_dim: 32,
+            cameras: 2,
+            image_size: 224,
+            cnn_channels: vec![64, 128, 256, 512],
+            image_grid: 16,
+            vocab_size: 257_152,
+            max_text_tokens: 48,
+            d_backbone: 2048,
+            d_expert: 1024,
+            layers: 18,
+            heads: 8,
+            kv_heads: 1,
+            head_dim: 256,
+            mlp_backbone: 16_384,
+            mlp_expert: 4096,
+            sample_steps: 10,
+            normalization: NormConfig::default(),
+        }
+    }
+
+    /// A preset by name: `tiny`, `small`, `pi05_base` (also `pi05-base`).
+    pub fn preset(name: &str) -> Result<Self, PolicyError> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "small" => Ok(Self::small()),
+            "pi05_base" | "pi05-base" => Ok(Self::pi05_base()),
+            _ => Err(PolicyError::Config {
+                field: "preset".into(),
+                message: format!("unknown preset {name:?}: use tiny, small or pi05_base"),
+            }),
+        }
+    }
+
+    /// The same config with another variant.
+    pub fn with_variant(mut self, variant: Variant) -> Self {
+        self.variant = variant;
+        self
+    }
+
+    /// Check every field; the error names the field and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let bad = |field: &str, message: String| {
+            Err(PolicyError::Config {
+                field: field.into(),
+                message,
+            })
+        };
+        let positive = [
+            ("horizon", self.horizon),
+            ("action_dim", self.action_dim),
+            ("state_dim", self.state_dim),
+            ("cameras", self.cameras),
+            ("image_size", self.image_size),
+            ("image_grid", self.image_grid),
+            ("max_text_tokens", self.max_text_tokens),
+            ("d_backbone", self.d_backbone),
+            ("d_expert", self.d_expert),
+            ("layers", self.layers),
+            ("heads", self.heads),
+            ("kv_heads", self.kv_heads),
+            ("head_dim", self.head_dim),
+            ("mlp_backbone", self.mlp_backbone),
+            ("mlp_expert", self.mlp_expert),
+            ("sample_steps", self.sample_steps),
+        ];
+        for (field, v) in positive {
+            if v == 0 {
+                return bad(field, "must be at least 1, got 0".into());
+            }
+        }
+        if self.vocab_size < 3 {
+            return bad("vocab_size", format!("must be at least 3, got {}", self.vocab_size));
+        }
+        if self.cnn_channels.is_empty() || self.cnn_channels.contains(&0) {
+            return bad(
+                "cnn_channels",
+                format!("needs at least one non-zero entry, got {:?}", self.cnn_channels),
+            );
+        }
+        let map = self.cnn_map_size();
+        if map == 0 || map % self.image_grid != 0 {
+            return bad(
+                "image_grid",
+                format!(
+                    "{} does not divide the CNN's {map} x {map} map (image_size {} halved {} times)",
+                    self.image_grid,
+                    self.image_size,
+                    self.cnn_channels.len()
+                ),
+            );
+        }
+        if self.heads % self.kv_heads != 0 {
+            return bad(
+                "kv_heads",
+                format!("{} does not divide heads = {}", self.kv_heads, self.heads),
+            );
+        }
+        if self.d_expert % 2 != 0 {
+            return bad(
+                "d_expert",
+                format!("must be even for the sin-cos time embedding, got {}", self.d_expert),
+            );
+        }
+        Ok(())
+    }
+
+    /// Side of the CNN's output map: the image halved once per conv layer (rounding up).
+    pub fn cnn_map_size(&self) -> usize {
+        let mut s = self.image_size;
+        for _ in &self.cnn_channels {
+            s = s.div_ceil(2);
+        }
+        s
+    }
+
+    /// Image tokens per camera.
+    pub fn image_tokens(&self) -> usize {
+        self.image_grid * self.image_grid
+    }
+
+    /// Prefix length: image tokens, text tokens, and the state token in pi0.5.
+    pub fn prefix_len(&self) -> usize {
+        self.cameras * self.image_tokens()
+            + self.max_text_tokens
+            + usize::from(self.variant.state_in_prefix())
+    }
+
+    /// Suffix length for `extra` extra tokens: extras, the state token in pi0, the actions.
+    pub fn suffix_len(&self, extra: usize) -> usize {
+        extra + usize::from(!self.variant.state_in_prefix()) + self.horizon
+    }
+
+    /// Parse a TOML policy config (unknown fields are errors naming the field).
+    pub fn from_toml(text: &str) -> Result<Self, PolicyError> {
+        let c: Self = toml::from_str(text).map_err(|e| PolicyError::Config {
+            field: "policy".into(),
+            message: e.to_string(),
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+}

@@ -1,0 +1,35 @@
+use thiserror::Error;
+
+/// Errors of the policy crate. Each names the file, field or value at fault.
+#[derive(Debug, Error)]
+pub enum PolicyError {
+    /// A config field is invalid.
+    #[error("config field {field}: {message}")]
+    Config {
+        /// Dotted field name.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// An observation does not fit the model.
+    #[error("observation field {field}: {message}")]
+    Observation {
+        /// Which field.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A checkpoint's metadata is missing or unreadable.
+    #[error("{path}: checkpoint metadata {field}: {message}")]
+    Checkpoint {
+        /// The file.
+        path: String,
+        /// Which metadata entry.
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// Weights file trouble (names file and tensor).
+    #[error(transparent)]
+    Weights(#[from] fact_nn::NnError),
+}

@@ -1,0 +1,28 @@
+//! The flow-matching policy of fact, in the style of pi0 / pi0.5.
+//!
+//! - [`config`]: `PolicyConfig` with presets `tiny`, `small`, `pi05_base`;
+//! - [`backbone`] and [`expert`]: prefix (images, text, state) and action-expert weights;
+//! - [`model`]: the joint transformer, its prefix KV cache and FACT's force extension point;
+//! - [`flow`]: the loss of the paper's eq. 1 and the Euler sampler (conventions stated there);
+//! - [`schedule`]: Beta, Logit-Normal and uniform noise schedules;
+//! - [`normalize`], [`checkpoint`], [`policy`]: statistics, files, and the user-facing policy.
+
+pub mod backbone;
+pub mod checkpoint;
+pub mod config;
+mod error;
+pub mod expert;
+pub mod flow;
+pub mod model;
+pub mod normalize;
+pub mod policy;
+pub mod schedule;
+pub mod tokenizer;
+
+pub use checkpoint::{Checkpoint, load_policy, write_checkpoint};
+pub use config::{PolicyConfig, Variant};
+pub use error::PolicyError;
+pub use model::{ForceConditioning, PolicyInput, PolicyModel};
+pub use normalize::{NormConfig, NormMode, NormStats};
+pub use policy::{Policy, prepare_input};
+pub use schedule::NoiseSchedule;

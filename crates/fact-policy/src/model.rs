@@ -1,0 +1,329 @@
+//! The joint pi0-style transformer: per layer, prefix tokens use the backbone's weights and
+//! suffix tokens the action expert's, and one attention runs over both under a block mask
+//! (prefix tokens see the prefix; extra suffix tokens see the prefix and each other; pi0's
+//! state token sees the prefix, the extras and itself; action tokens see everything).
+//!
+//! Papers: pi0 (arXiv 2410.24164), pi0.5 (arXiv 2504.16054); FACT (this repository's paper),
+//! whose force injection plugs in through [`ForceConditioning`].
+
+use burn::module::Module;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use fact_nn::{Init, KvCache, LayerKv, attention_bias, sdpa};
+
+use crate::backbone::{AttnWeights, Backbone};
+use crate::config::PolicyConfig;
+use crate::expert::{Expert, gated_residual};
+
+/// What a force encoder hands the policy (FACT's extension point). Without it the model is
+/// exactly the plain policy.
+#[derive(Debug, Clone, Default)]
+pub struct ForceConditioning {
+    /// `(batch, n, d_expert)` tokens placed before the action tokens.
+    pub extra_tokens: Option<Tensor<3>>,
+    /// `(batch, d_expert)` added to every expert norm's scale.
+    pub delta_gamma: Option<Tensor<2>>,
+}
+
+impl ForceConditioning {
+    /// Number of extra suffix tokens.
+    pub fn extra_len(&self) -> usize {
+        self.extra_tokens.as_ref().map_or(0, |t| t.dims()[1])
+    }
+}
+
+/// A batch of observations as tensors.
+#[derive(Debug, Clone)]
+pub struct PolicyInput {
+    /// Batch size.
+    pub batch: usize,
+    /// `(batch * cameras, 3, s, s)` in [-1, 1], sample-major.
+    pub images: Tensor<4>,
+    /// `(batch, max_text_tokens)` token ids.
+    pub text: Tensor<2, Int>,
+    /// `batch * max_text_tokens` flags: real token or padding.
+    pub text_valid: Vec<bool>,
+    /// `(batch, state_dim)`, normalised.
+    pub state: Tensor<2>,
+    /// Force conditioning (none for the plain policy).
+    pub force: ForceConditioning,
+}
+
+/// The policy network: backbone and action expert.
+#[derive(Module, Debug)]
+pub struct PolicyModel {
+    /// The configuration the model was built from.
+    #[module(skip)]
+    pub config: PolicyConfig,
+    /// Prefix side.
+    pub backbone: Backbone,
+    /// Suffix side.
+    pub expert: Expert,
+}
+
+/// Attention bookkeeping for one batch: which key each query may see.
+struct Masks {
+    /// `(batch, 1, L, L)` over prefix + suffix.
+    joint: Tensor<4>,
+}
+
+/// Split `(batch, len, heads * dh)` into `(batch, heads, len, dh)`.
+fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
+    let [b, l, _] = x.dims();
+    x.reshape([b, l, heads, dh]).swap_dims(1, 2)
+}
+
+/// Merge `(batch, heads, len, dh)` into `(batch, len, heads * dh)`.
+fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+    let [b, h, l, dh] = x.dims();
+    x.swap_dims(1, 2).reshape([b, l, h * dh])
+}
+
+/// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
+fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
+    let [b, kv, l, dh] = x.dims();
+    if kv == heads {
+        return x;
+    }
+    let rep = heads / kv;
+    let x: Tensor<5> = x.reshape([b, kv, 1, l, dh]).repeat_dim(2, rep);
+    x.reshape([b, heads, l, dh])
+}
+
+fn qkv(w: &AttnWeights, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+    let q = split_heads(w.q.forward(x.clone()), c.heads, c.head_dim);
+    let k = repeat_kv(split_heads(w.k.forward(x.clone()), c.kv_heads, c.head_dim), c.heads);
+    let v = repeat_kv(split_heads(w.v.forward(x), c.kv_heads, c.head_dim), c.heads);
+    (q, k, v)
+}
+
+impl PolicyModel {
+    /// Build a model from a config, every weight drawn from `seed`.
+    pub fn new(config: &PolicyConfig, seed: u64, device: &Device) -> Self {
+        let mut init = Init::new(seed, device);
+        let backbone = Backbone::new(&mut init, config);
+        let expert = Expert::new(&mut init, config);
+        Self {
+            config: config.clone(),
+            backbone,
+            expert,
+        }
+    }
+
+    /// Parameter counts per module, computed from the config alone (no weights allocated), so
+    /// it works for `pi05_base`'s billions.
+    pub fn param_counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+        let mut v = Backbone::counts(c);
+        v.extend(Expert::counts(c));
+        v
+    }
+
+    /// Block id of every position (prefix 0, extras 1, pi0 state 2, actions 3) and whether
+    /// it is a real token, for sample `s`.
+    fn blocks(&self, input: &PolicyInput, extra: usize) -> (Vec<u8>, Vec<bool>) {
+        let c = &self.config;
+        let lp = c.prefix_len();
+        let ls = c.suffix_len(extra);
+        let mut block = vec![0u8; lp + ls];
+        for (i, b) in block.iter_mut().enumerate().skip(lp) {
+            let j = i - lp;
+            *b = if j < extra {
+                1
+            } else if !c.variant.state_in_prefix() && j == extra {
+                2
+            } else {
+                3
+            };
+        }
+        let mut valid = Vec::with_capacity(input.batch * (lp + ls));
+        let t = c.max_text_tokens;
+        let img = c.cameras * c.image_tokens();
+        for s in 0..input.batch {
+            for i in 0..lp + ls {
+                let ok = if i >= img && i < img + t {
+                    input.text_valid[s * t + (i - img)]
+                } else {
+                    true
+                };
+                valid.push(ok);
+            }
+        }
+        (block, valid)
+    }
+
+    /// Attention bias for queries `q_range` over keys `0..k_len` of the joint sequence.
+    fn bias(
+        &self,
+        input: &PolicyInput,
+        extra: usize,
+        q_range: std::ops::Range<usize>,
+        k_len: usize,
+        device: &Device,
+    ) -> Tensor<4> {
+        let (block, valid) = self.blocks(input, extra);
+        let l = block.len();
+        let lq = q_range.len();
+        let mut allowed = Vec::with_capacity(input.batch * lq * k_len);
+        for s in 0..input.batch {
+            for i in q_range.clone() {
+                for j in 0..k_len {
+                    allowed.push(valid[s * l + j] && block[j] <= block[i]);
+                }
+            }
+        }
+        attention_bias(&allowed, input.batch, lq, k_len, device)
+    }
+
+    fn masks(&self, input: &PolicyInput, extra: usize, device: &Device) -> Masks {
+        let l = self.config.prefix_len() + self.config.suffix_len(extra);
+        Masks {
+            joint: self.bias(input, extra, 0..l, l, device),
+        }
+    }
+
+    /// The velocity field without a cache: one joint attention per layer over prefix and
+    /// suffix, as in training. `noisy`: `(batch, horizon, action_dim)`; `tau`: `batch` times.
+    /// Returns `(batch, horizon, action_dim)`.
+    pub fn forward(&self, input: &PolicyInput, noisy: Tensor<3>, tau: &[f32]) -> Tensor<3> {
+        let c = &self.config;
+        let device = noisy.device();
+        let extra = input.force.extra_len();
+        let dg = input.force.delta_gamma.as_ref();
+        let masks = self.masks(input, extra, &device);
+        let mut p = self
+            .backbone
+            .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let emb = self
+            .expert
+            .embed(c, noisy, tau, &input.state, input.force.extra_tokens.as_ref());
+        let mut s = emb.tokens;
+        let cond = emb.cond.as_ref();
+        let lp = c.prefix_len();
+        let ls = c.suffix_len(extra);
+        let last = c.layers - 1;
+        for (l, (bl, el)) in self
+            .backbone
+            .layers
+            .iter()
+            .zip(&self.expert.layers)
+            .enumerate()
+        {
+            let hp = bl.pre_norm.forward(p.clone(), None);
+            let (hs, gate_a) = el.pre_norm.forward(s.clone(), cond, dg);
+            let (qp, kp, vp) = qkv(&bl.attn, hp, c);
+            let (qs, ks, vs) = qkv(&el.attn, hs, c);
+            let q = Tensor::cat(vec![qp, qs], 2);
+            let k = Tensor::cat(vec![kp, ks], 2);
+            let v = Tensor::cat(vec![vp, vs], 2);
+            let att = sdpa(q, k, v, Some(&masks.joint));
+            let ap = merge_heads(att.clone().narrow(2, 0, lp));
+            let as_ = merge_heads(att.narrow(2, lp, ls));
+            s = gated_residual(s, el.attn.o.forward(as_), gate_a);
+            let (hs, gate_m) = el.post_norm.forward(s.clone(), cond, dg);
+            s = gated_residual(s, el.mlp.forward(hs), gate_m);
+            if l < last {
+                // The prefix output of the last layer feeds nothing: skip its MLP.
+                p = p + bl.attn.o.forward(ap);
+                p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
+            }
+        }
+        self.expert.head(c, s, cond, dg)
+    }
+
+    /// Run the prefix once and keep every layer's keys and values.
+    pub fn prefix_cache(&self, input: &PolicyInput) -> KvCache {
+        let c = &self.config;
+        let device = input.state.device();
+        let lp = c.prefix_len();
+        let bias = self.bias(input, 0, 0..lp, lp, &device);
+        let mut p = self
+            .backbone
+            .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let last = c.layers - 1;
+        let mut layers = Vec::with_capacity(c.layers);
+        for (l, bl) in self.backbone.layers.iter().enumerate() {
+            let hp = bl.pre_norm.forward(p.clone(), None);
+            let (q, k, v) = qkv(&bl.attn, hp, c);
+            layers.push(LayerKv {
+                k: k.clone(),
+                v: v.clone(),
+            });
+            if l < last {
+                let att = merge_heads(sdpa(q, k, v, Some(&bias)));
+                p = p + bl.attn.o.forward(att);
+                p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
+            }
+        }
+        KvCache { layers, len: lp }
+    }
+
+    /// The suffix-side attention bias against a cached prefix: `(batch, 1, suffix, prefix + suffix)`.
+    pub fn suffix_bias(&self, input: &PolicyInput) -> Tensor<4> {
+        let extra = input.force.extra_len();
+        let lp = self.config.prefix_len();
+        let ls = self.config.suffix_len(extra);
+        self.bias(input, extra, lp..lp + ls, lp + ls, &input.state.device())
+    }
+
+    /// The velocity field from a prefix cache: only the suffix runs.
+    pub fn forward_cached(
+        &self,
+        input: &PolicyInput,
+        cache: &KvCache,
+        bias: &Tensor<4>,
+        noisy: Tensor<3>,
+        tau: &[f32],
+    ) -> Tensor<3> {
+        let c = &self.config;
+        let dg = input.force.delta_gamma.as_ref();
+        let emb = self
+            .expert
+            .embed(c, noisy, tau, &input.state, input.force.extra_tokens.as_ref());
+        let mut s = emb.tokens;
+        let cond = emb.cond.as_ref();
+        for (el, kv) in self.expert.layers.iter().zip(&cache.layers) {
+            let (hs, gate_a) = el.pre_norm.forward(s.clone(), cond, dg);
+            let (q, k, v) = qkv(&el.attn, hs, c);
+            let k = Tensor::cat(vec![kv.k.clone(), k], 2);
+            let v = Tensor::cat(vec![kv.v.clone(), v], 2);
+            let att = merge_heads(sdpa(q, k, v, Some(bias)));
+            s = gated_residual(s, el.attn.o.forward(att), gate_a);
+            let (hs, gate_m) = el.post_norm.forward(s.clone(), cond, dg);
+            s = gated_residual(s, el.mlp.forward(hs), gate_m);
+        }
+        self.expert.head(c, s, cond, dg)
+    }
+
+    /// A dummy input of the right shapes, for shape tests and benchmarks: grey images, a
+    /// fixed instruction, zero state, and `extra` random extra suffix tokens.
+    pub fn fake_input(&self, batch: usize, extra: usize, device: &Device) -> PolicyInput {
+        let c = &self.config;
+        let s = c.image_size;
+        let images = Tensor::<4>::zeros([batch * c.cameras, 3, s, s], device);
+        let tok = crate::tokenizer::Tokenizer::new(c.vocab_size, c.max_text_tokens)
+            .encode("insert the plug into the socket");
+        let mut ids = Vec::new();
+        let mut valid = Vec::new();
+        for _ in 0..batch {
+            ids.extend(tok.ids.iter().map(|&i| i as i64));
+            valid.extend(tok.valid.iter().copied());
+        }
+        let text = Tensor::<2, Int>::from_data(TensorData::new(ids, [batch, c.max_text_tokens]), device);
+        let state = Tensor::<2>::zeros([batch, c.state_dim], device);
+        let extra_tokens = (extra > 0).then(|| {
+            let n = batch * extra * c.d_expert;
+            let v: Vec<f32> = (0..n).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect();
+            Tensor::<3>::from_data(TensorData::new(v, [batch, extra, c.d_expert]), device)
+        });
+        PolicyInput {
+            batch,
+            images,
+            text,
+            text_valid: valid,
+            state,
+            force: ForceConditioning {
+                extra_tokens,
+                delta_gamma: None,
+            },
+        }
+    }
+}

@@ -1,0 +1,241 @@
+//! Per-feature normalisation with statistics stored in the checkpoint, so inference uses the
+//! training statistics.
+
+use fact_core::{Sample, WRENCH_DIM};
+use serde::{Deserialize, Serialize};
+
+/// How one feature is normalised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormMode {
+    /// `(x - mean) / (std + 1e-6)`.
+    MeanStd,
+    /// `2 (x - q01) / (q99 - q01 + 1e-6) - 1` (openpi's quantile normalisation).
+    Quantile,
+    /// Left as is.
+    Identity,
+}
+
+/// The mode of each feature.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NormConfig {
+    /// Proprioceptive state.
+    pub state: NormMode,
+    /// Actions.
+    pub action: NormMode,
+    /// F/T values (per component, over windows and history).
+    pub wrench: NormMode,
+}
+
+impl Default for NormConfig {
+    fn default() -> Self {
+        Self {
+            state: NormMode::MeanStd,
+            action: NormMode::Quantile,
+            wrench: NormMode::MeanStd,
+        }
+    }
+}
+
+/// Statistics of one feature, per dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureStats {
+    /// Mean.
+    pub mean: Vec<f32>,
+    /// Standard deviation.
+    pub std: Vec<f32>,
+    /// 1 % quantile.
+    pub q01: Vec<f32>,
+    /// 99 % quantile.
+    pub q99: Vec<f32>,
+}
+
+impl FeatureStats {
+    /// Statistics of row-major rows of width `dim`.
+    pub fn from_rows(values: &[f32], dim: usize) -> Self {
+        let n = (values.len() / dim).max(1);
+        let mut mean = vec![0.0f64; dim];
+        for row in values.chunks_exact(dim) {
+            for (m, v) in mean.iter_mut().zip(row) {
+                *m += *v as f64;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n as f64);
+        let mut var = vec![0.0f64; dim];
+        for row in values.chunks_exact(dim) {
+            for ((s, v), m) in var.iter_mut().zip(row).zip(&mean) {
+                *s += (*v as f64 - m).powi(2);
+            }
+        }
+        let std: Vec<f32> = var.iter().map(|s| (s / n as f64).sqrt() as f32).collect();
+        let (mut q01, mut q99) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
+        for d in 0..dim {
+            let mut col: Vec<f32> = values.iter().skip(d).step_by(dim).copied().collect();
+            col.sort_by(f32::total_cmp);
+            q01.push(quantile(&col, 0.01));
+            q99.push(quantile(&col, 0.99));
+        }
+        Self {
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            std,
+            q01,
+            q99,
+        }
+    }
+
+    /// Identity statistics (mean 0, std 1, quantiles -1 and 1).
+    pub fn identity(dim: usize) -> Self {
+        Self {
+            mean: vec![0.0; dim],
+            std: vec![1.0; dim],
+            q01: vec![-1.0; dim],
+            q99: vec![1.0; dim],
+        }
+    }
+
+    /// Number of dimensions.
+    pub fn dim(&self) -> usize {
+        self.mean.len()
+    }
+
+    /// Normalise rows of width `dim()` in place.
+    pub fn normalize(&self, mode: NormMode, values: &mut [f32]) {
+        let d = self.dim();
+        for (i, v) in values.iter_mut().enumerate() {
+            let j = i % d;
+            *v = match mode {
+                NormMode::MeanStd => (*v - self.mean[j]) / (self.std[j] + 1e-6),
+                NormMode::Quantile => {
+                    2.0 * (*v - self.q01[j]) / (self.q99[j] - self.q01[j] + 1e-6) - 1.0
+                }
+                NormMode::Identity => *v,
+            };
+        }
+    }
+
+    /// Undo [`normalize`](Self::normalize) in place.
+    pub fn denormalize(&self, mode: NormMode, values: &mut [f32]) {
+        let d = self.dim();
+        for (i, v) in values.iter_mut().enumerate() {
+            let j = i % d;
+            *v = match mode {
+                NormMode::MeanStd => *v * (self.std[j] + 1e-6) + self.mean[j],
+                NormMode::Quantile => {
+                    (*v + 1.0) * 0.5 * (self.q99[j] - self.q01[j] + 1e-6) + self.q01[j]
+                }
+                NormMode::Identity => *v,
+            };
+        }
+    }
+}
+
+fn quantile(sorted: &[f32], q: f64) -> f32 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let hi = pos.ceil() as usize;
+    let w = (pos - lo as f64) as f32;
+    sorted[lo] * (1.0 - w) + sorted[hi] * w
+}
+
+/// The statistics a policy was trained with.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NormStats {
+    /// Modes used.
+    pub config: NormConfig,
+    /// State statistics.
+    pub state: FeatureStats,
+    /// Action statistics (valid chunk steps only).
+    pub action: FeatureStats,
+    /// F/T statistics per component.
+    pub wrench: FeatureStats,
+}
+
+impl NormStats {
+    /// Statistics of a set of samples.
+    pub fn from_samples(samples: &[Sample], config: NormConfig) -> Self {
+        let state: Vec<f32> = samples
+            .iter()
+            .flat_map(|s| s.observation.state.iter().copied())
+            .collect();
+        let state_dim = samples.first().map_or(1, |s| s.observation.state.len().max(1));
+        let action_dim = samples.first().map_or(1, |s| s.actions.action_dim.max(1));
+        let mut action = Vec::new();
+        for s in samples {
+            for (h, valid) in s.action_valid.iter().enumerate() {
+                if *valid {
+                    action.extend_from_slice(s.actions.step(h));
+                }
+            }
+        }
+        let wrench: Vec<f32> = samples
+            .iter()
+            .flat_map(|s| s.observation.wrench.0.iter().copied())
+            .collect();
+        Self {
+            config,
+            state: FeatureStats::from_rows(&state, state_dim),
+            action: FeatureStats::from_rows(&action, action_dim),
+            wrench: FeatureStats::from_rows(&wrench, WRENCH_DIM),
+        }
+    }
+
+    /// Identity statistics of the given widths.
+    pub fn identity(state_dim: usize, action_dim: usize) -> Self {
+        Self {
+            config: NormConfig {
+                state: NormMode::Identity,
+                action: NormMode::Identity,
+                wrench: NormMode::Identity,
+            },
+            state: FeatureStats::identity(state_dim),
+            action: FeatureStats::identity(action_dim),
+            wrench: FeatureStats::identity(WRENCH_DIM),
+        }
+    }
+
+    /// Normalise a state vector in place.
+    pub fn normalize_state(&self, v: &mut [f32]) {
+        self.state.normalize(self.config.state, v)
+    }
+    /// Normalise actions `(.., action_dim)` in place.
+    pub fn normalize_actions(&self, v: &mut [f32]) {
+        self.action.normalize(self.config.action, v)
+    }
+    /// Map normalised actions back to physical units in place.
+    pub fn denormalize_actions(&self, v: &mut [f32]) {
+        self.action.denormalize(self.config.action, v)
+    }
+    /// Normalise F/T values `(.., 6)` in place.
+    pub fn normalize_wrench(&self, v: &mut [f32]) {
+        self.wrench.normalize(self.config.wrench, v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_moments() {
+        let rows: Vec<f32> = (0..1000).flat_map(|i| [i as f32, (i % 7) as f32 * 2.0]).collect();
+        let s = FeatureStats::from_rows(&rows, 2);
+        assert!((s.mean[0] - 499.5).abs() < 1e-3);
+        assert!((s.q01[0] - 9.99).abs() < 1e-2 && (s.q99[0] - 989.01).abs() < 1e-2);
+        for mode in [NormMode::MeanStd, NormMode::Quantile, NormMode::Identity] {
+            let mut v = rows.clone();
+            s.normalize(mode, &mut v);
+            s.denormalize(mode, &mut v);
+            for (a, b) in v.iter().zip(&rows) {
+                assert!((a - b).abs() < 1e-3 * b.abs().max(1.0), "{mode:?}");
+            }
+        }
+        let mut v = rows.clone();
+        s.normalize(NormMode::MeanStd, &mut v);
+        let m: f32 = v.iter().step_by(2).sum::<f32>() / 1000.0;
+        assert!(m.abs() < 1e-4);
+    }
+}

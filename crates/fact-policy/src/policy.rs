@@ -1,0 +1,139 @@
+//! The policy as a user sees it: observations in physical units in, an action chunk in
+//! physical units out, with the training's normalisation statistics.
+
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use fact_core::{ActionChunk, Image, Observation};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::PolicyError;
+use crate::config::PolicyConfig;
+use crate::flow;
+use crate::model::{ForceConditioning, PolicyInput, PolicyModel};
+use crate::normalize::NormStats;
+use crate::tokenizer::Tokenizer;
+
+/// Resize an image to `size x size` (nearest neighbour) and map it to `(3, size, size)` floats
+/// in [-1, 1], appended to `out`.
+fn push_image(img: &Image, size: usize, out: &mut Vec<f32>) {
+    for ch in 0..3 {
+        for y in 0..size {
+            let sy = (y * img.height) / size;
+            for x in 0..size {
+                let sx = (x * img.width) / size;
+                let v = img.rgb[(sy * img.width + sx) * 3 + ch];
+                out.push(v as f32 / 127.5 - 1.0);
+            }
+        }
+    }
+}
+
+/// Turn observations into model tensors: images resized and scaled, the instruction
+/// tokenised, the state normalised with `norm`. Errors name the offending field.
+pub fn prepare_input(
+    config: &PolicyConfig,
+    norm: &NormStats,
+    observations: &[&Observation],
+    device: &Device,
+) -> Result<PolicyInput, PolicyError> {
+    let b = observations.len();
+    let s = config.image_size;
+    let tok = Tokenizer::new(config.vocab_size, config.max_text_tokens);
+    let mut images = Vec::with_capacity(b * config.cameras * 3 * s * s);
+    let mut ids = Vec::with_capacity(b * config.max_text_tokens);
+    let mut valid = Vec::with_capacity(b * config.max_text_tokens);
+    let mut state = Vec::with_capacity(b * config.state_dim);
+    for (i, o) in observations.iter().enumerate() {
+        if o.images.len() != config.cameras {
+            return Err(PolicyError::Observation {
+                field: format!("images (sample {i})"),
+                message: format!("the model expects {} cameras, got {}", config.cameras, o.images.len()),
+            });
+        }
+        for (k, img) in o.images.iter().enumerate() {
+            if img.rgb.len() != img.height * img.width * 3 || img.height == 0 || img.width == 0 {
+                return Err(PolicyError::Observation {
+                    field: format!("images[{k}] (sample {i})"),
+                    message: format!(
+                        "{} bytes do not make a {} x {} RGB image",
+                        img.rgb.len(),
+                        img.height,
+                        img.width
+                    ),
+                });
+            }
+            push_image(img, s, &mut images);
+        }
+        if o.state.len() != config.state_dim {
+            return Err(PolicyError::Observation {
+                field: format!("state (sample {i})"),
+                message: format!("the model expects {} values, got {}", config.state_dim, o.state.len()),
+            });
+        }
+        let mut st = o.state.clone();
+        norm.normalize_state(&mut st);
+        state.extend(st);
+        let t = tok.encode(&o.instruction);
+        ids.extend(t.ids.iter().map(|&v| v as i64));
+        valid.extend(t.valid);
+    }
+    Ok(PolicyInput {
+        batch: b,
+        images: Tensor::from_data(TensorData::new(images, [b * config.cameras, 3, s, s]), device),
+        text: Tensor::<2, Int>::from_data(TensorData::new(ids, [b, config.max_text_tokens]), device),
+        text_valid: valid,
+        state: Tensor::from_data(TensorData::new(state, [b, config.state_dim]), device),
+        force: ForceConditioning::default(),
+    })
+}
+
+/// A trained policy: network, normalisation statistics, device.
+#[derive(Debug)]
+pub struct Policy {
+    /// The network.
+    pub model: PolicyModel,
+    /// The statistics it was trained with.
+    pub norm: NormStats,
+    /// Where it runs.
+    pub device: Device,
+}
+
+impl Policy {
+    /// The policy's config.
+    pub fn config(&self) -> &PolicyConfig {
+        &self.model.config
+    }
+
+    /// Tensors for a batch of observations.
+    pub fn prepare(&self, observations: &[&Observation]) -> Result<PolicyInput, PolicyError> {
+        prepare_input(&self.model.config, &self.norm, observations, &self.device)
+    }
+
+    /// One action chunk in physical units for each observation, the sampler's noise drawn
+    /// from `seed`.
+    pub fn predict_batch(&self, observations: &[&Observation], seed: u64) -> Result<Vec<ActionChunk>, PolicyError> {
+        let input = self.prepare(observations)?;
+        Ok(self.predict_input(&input, seed))
+    }
+
+    /// Sample from prepared tensors (used by force-conditioned callers).
+    pub fn predict_input(&self, input: &PolicyInput, seed: u64) -> Vec<ActionChunk> {
+        let c = &self.model.config;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let noise = flow::draw_noise(&mut rng, input.batch, c.horizon, c.action_dim);
+        let mut out = flow::sample(&self.model, input, noise, c.sample_steps);
+        self.norm.denormalize_actions(&mut out);
+        out.chunks(c.horizon * c.action_dim)
+            .map(|chunk| ActionChunk {
+                horizon: c.horizon,
+                action_dim: c.action_dim,
+                data: chunk.to_vec(),
+            })
+            .collect()
+    }
+
+    /// One action chunk for one observation.
+    pub fn predict(&self, observation: &Observation, seed: u64) -> Result<ActionChunk, PolicyError> {
+        Ok(self.predict_batch(&[observation], seed)?.remove(0))
+    }
+}

@@ -1,0 +1,159 @@
+//! Contract tests of the policy model over every preset and conditioning variant.
+
+use std::collections::BTreeMap;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use fact_nn::params::{param_info, param_values, set_param_values};
+use fact_nn::to_vec;
+use fact_policy::flow::{draw_noise, sample, sample_uncached};
+use fact_policy::{PolicyConfig, PolicyModel, Variant};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+const VARIANTS: [Variant; 3] = [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms];
+
+fn dev() -> Device {
+    Device::flex()
+}
+
+/// The model with every weight replaced by U(-0.3, 0.3), so zero-initialised gates are live.
+fn randomized(config: &PolicyConfig, seed: u64) -> PolicyModel {
+    let m = PolicyModel::new(config, seed, &dev());
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let values: Vec<Vec<f32>> = param_values(&m)
+        .into_iter()
+        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
+        .collect();
+    set_param_values(m, &values)
+}
+
+fn with_delta_gamma(mut input: fact_policy::PolicyInput, d: usize, value: f32) -> fact_policy::PolicyInput {
+    let b = input.batch;
+    input.force.delta_gamma = Some(Tensor::from_data(TensorData::new(vec![value; b * d], [b, d]), &dev()));
+    input
+}
+
+#[test]
+fn shapes_for_every_preset_and_variant() {
+    for preset in ["tiny", "small"] {
+        for variant in VARIANTS {
+            let c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
+            c.validate().unwrap();
+            let m = PolicyModel::new(&c, 1, &dev());
+            for extra in [0, 3] {
+                let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.1);
+                let noisy = Tensor::<3>::zeros([2, c.horizon, c.action_dim], &dev());
+                let out = m.forward(&input, noisy, &[0.5, 0.25]);
+                assert_eq!(out.dims(), [2, c.horizon, c.action_dim], "{preset} {variant:?} extra {extra}");
+                assert!(to_vec(out).iter().all(|v| v.is_finite()));
+            }
+        }
+    }
+}
+
+#[test]
+fn parameter_counts_from_config_match_the_built_model() {
+    for preset in ["tiny", "small"] {
+        for variant in VARIANTS {
+            let c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
+            let m = PolicyModel::new(&c, 1, &dev());
+            let mut actual: BTreeMap<String, usize> = BTreeMap::new();
+            for p in param_info(&m) {
+                let mut parts = p.name.split('.');
+                let top = parts.next().unwrap();
+                let second = parts.next().unwrap();
+                let group = match (top, second) {
+                    ("backbone", "cnn" | "image_proj" | "camera_emb" | "image_pos") => "backbone.vision",
+                    ("backbone", "text_emb" | "text_pos") => "backbone.text",
+                    ("backbone", "state_proj") => "backbone.state",
+                    ("backbone", "layers") => "backbone.layers",
+                    ("expert", "layers") => "expert.layers",
+                    ("expert", "final_norm" | "action_out") => "expert.head",
+                    ("expert", _) => "expert.embed",
+                    _ => panic!("unexpected parameter {}", p.name),
+                };
+                *actual.entry(group.to_string()).or_default() += p.shape.iter().product::<usize>();
+            }
+            for (group, n) in PolicyModel::param_counts(&c) {
+                assert_eq!(actual.get(group).copied().unwrap_or(0), n, "{preset} {variant:?} {group}");
+            }
+        }
+    }
+    // pi05_base is counted, never built: about 2.3 B in the backbone layers (gemma 2B's
+    // 18 x (2 x 2048 x 2304 + 3 x 2048 x 16384)) and about 0.3 B in the expert.
+    let c = PolicyConfig::pi05_base();
+    let counts: BTreeMap<_, _> = PolicyModel::param_counts(&c).into_iter().collect();
+    assert_eq!(counts["backbone.layers"], 18 * (2 * 2048 * 2048 + 2 * 2048 * 256 + 3 * 2048 * 16384 + 2 * 2048));
+    let expert: usize = counts["expert.layers"];
+    assert!((250_000_000..450_000_000).contains(&expert), "expert layers {expert}");
+}
+
+#[test]
+fn cached_and_uncached_sampling_agree() {
+    for variant in VARIANTS {
+        let c = PolicyConfig::tiny().with_variant(variant);
+        let m = randomized(&c, 3);
+        for extra in [0, 2] {
+            let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.2);
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
+            let a = sample(&m, &input, noise.clone(), 10);
+            let b = sample_uncached(&m, &input, noise, 10);
+            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "{variant:?} extra {extra}: cached and uncached differ by {worst}");
+            // The prefix matters (the test is not vacuous): other images, other actions.
+            let mut other = input.clone();
+            other.images = other.images.add_scalar(0.5);
+            let mut rng = ChaCha8Rng::seed_from_u64(4);
+            let c2 = sample(&m, &other, draw_noise(&mut rng, 2, c.horizon, c.action_dim), 10);
+            let moved = a.iter().zip(&c2).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            assert!(moved > 1e-4, "{variant:?}: images do not reach the actions");
+        }
+    }
+}
+
+#[test]
+fn zero_initialised_adarms_makes_expert_blocks_identity() {
+    for variant in [Variant::Pi05, Variant::Pi0Adarms] {
+        let c = PolicyConfig::tiny().with_variant(variant);
+        let m = PolicyModel::new(&c, 5, &dev());
+        let input = m.fake_input(2, 2, &dev());
+        let noisy = Tensor::<3>::from_data(
+            TensorData::new((0..2 * c.horizon * c.action_dim).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(), [2, c.horizon, c.action_dim]),
+            &dev(),
+        );
+        let tau = [0.3, 0.8];
+        let out = to_vec(m.forward(&input, noisy.clone(), &tau));
+        // Identity blocks: the head applied straight to the embedded suffix gives the same.
+        let emb = m.expert.embed(&c, noisy, &tau, &input.state, input.force.extra_tokens.as_ref());
+        let direct = to_vec(m.expert.head(&c, emb.tokens, emb.cond.as_ref(), None));
+        for (a, b) in out.iter().zip(&direct) {
+            assert!((a - b).abs() < 1e-6, "{variant:?}: {a} vs {b}");
+        }
+    }
+}
+
+#[test]
+fn zero_delta_gamma_is_the_plain_policy_and_nonzero_changes_it() {
+    for variant in VARIANTS {
+        let c = PolicyConfig::tiny().with_variant(variant);
+        let m = randomized(&c, 6);
+        let plain = m.fake_input(1, 0, &dev());
+        let noisy = Tensor::<3>::ones([1, c.horizon, c.action_dim], &dev());
+        let a = to_vec(m.forward(&plain, noisy.clone(), &[0.4]));
+        let b = to_vec(m.forward(&with_delta_gamma(plain.clone(), c.d_expert, 0.0), noisy.clone(), &[0.4]));
+        let d = to_vec(m.forward(&with_delta_gamma(plain, c.d_expert, 0.5), noisy, &[0.4]));
+        assert_eq!(a, b, "{variant:?}");
+        assert!(a.iter().zip(&d).any(|(x, y)| (x - y).abs() > 1e-4), "{variant:?}");
+    }
+}
+
+#[test]
+fn same_seed_same_weights() {
+    let c = PolicyConfig::tiny();
+    let a = param_values(&PolicyModel::new(&c, 9, &dev()));
+    let b = param_values(&PolicyModel::new(&c, 9, &dev()));
+    let other = param_values(&PolicyModel::new(&c, 10, &dev()));
+    assert_eq!(a, b);
+    assert_ne!(a, other);
+}
