@@ -15,6 +15,14 @@ pub enum CoreError {
         /// Actual element count.
         got: usize,
     },
+    /// A sample source could not produce a sample.
+    #[error("{source_name}: {message}")]
+    Source {
+        /// Which source (file or description).
+        source_name: String,
+        /// What went wrong.
+        message: String,
+    },
     /// An unknown task name.
     #[error("unknown task {0:?}; known tasks: plug, usb, button, erase, key")]
     UnknownTask(String),

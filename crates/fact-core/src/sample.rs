@@ -1,4 +1,4 @@
-use crate::{ActionChunk, Observation};
+use crate::{ActionChunk, CoreError, Observation};
 
 /// One training sample: an observation and the action chunk that followed it.
 #[derive(Debug, Clone, PartialEq)]
@@ -22,7 +22,7 @@ pub trait SampleSource: Send + Sync {
         self.len() == 0
     }
     /// Sample `index` (0..len). Deterministic: the same index gives the same sample.
-    fn get(&self, index: usize) -> Result<Sample, String>;
+    fn get(&self, index: usize) -> Result<Sample, CoreError>;
     /// A short description for logs.
     fn describe(&self) -> String;
 }

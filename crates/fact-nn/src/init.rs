@@ -26,7 +26,11 @@ impl Init {
     }
 
     /// A parameter from explicit values.
-    pub fn from_values<const D: usize>(&self, values: Vec<f32>, shape: [usize; D]) -> Param<Tensor<D>> {
+    pub fn from_values<const D: usize>(
+        &self,
+        values: Vec<f32>,
+        shape: [usize; D],
+    ) -> Param<Tensor<D>> {
         Param::from_data(TensorData::new(values, shape), &self.device)
     }
 

@@ -2,12 +2,12 @@
 //! updates (the optimizer works on plain `f32` buffers), gradients, and safetensors files
 //! whose errors name the file and the tensor.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::{Gradients, Tensor, TensorData};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 
 use crate::NnError;
 
@@ -93,10 +93,7 @@ struct GradVisitor<'a> {
 impl ModuleVisitor for GradVisitor<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let g = if param.is_require_grad() {
-            param
-                .val()
-                .grad_remove(self.grads)
-                .map(crate::to_vec)
+            param.val().grad_remove(self.grads).map(crate::to_vec)
         } else {
             None
         };
@@ -187,33 +184,61 @@ pub struct TensorIn {
 }
 
 /// Write tensors and string metadata to `path` atomically (temp file, fsync, rename).
+///
+/// The safetensors layout is written here rather than by the `safetensors` crate because its
+/// serializer takes the metadata as a `HashMap`, whose order changes from run to run; this
+/// writer orders tensors and metadata by name, so the same content gives the same bytes.
 pub fn write_safetensors(
     path: &Path,
     tensors: &[TensorOut<'_>],
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), NnError> {
-    let bytes: Vec<Vec<u8>> = tensors
-        .iter()
-        .map(|t| t.values.iter().flat_map(|v| v.to_le_bytes()).collect())
-        .collect();
-    let views: Vec<(String, TensorView<'_>)> = tensors
-        .iter()
-        .zip(&bytes)
-        .map(|(t, b)| {
-            TensorView::new(Dtype::F32, t.shape.clone(), b)
-                .map(|v| (t.name.clone(), v))
-                .map_err(|e| NnError::Format {
-                    path: path.display().to_string(),
-                    message: format!("tensor {}: {e}", t.name),
-                })
-        })
-        .collect::<Result<_, _>>()?;
-    let meta: HashMap<String, String> = metadata.clone().into_iter().collect();
-    let data = safetensors::serialize(views, Some(meta)).map_err(|e| NnError::Format {
-        path: path.display().to_string(),
-        message: e.to_string(),
-    })?;
-    atomic_write(path, &data)
+    let mut order: Vec<&TensorOut<'_>> = tensors.iter().collect();
+    order.sort_by(|a, b| a.name.cmp(&b.name));
+    let mut header = serde_json::Map::new();
+    if !metadata.is_empty() {
+        let m: serde_json::Map<String, serde_json::Value> = metadata
+            .iter()
+            .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
+            .collect();
+        header.insert("__metadata__".into(), serde_json::Value::Object(m));
+    }
+    let mut offset = 0usize;
+    for t in &order {
+        let n: usize = t.shape.iter().product();
+        if n != t.values.len() {
+            return Err(NnError::Format {
+                path: path.display().to_string(),
+                message: format!(
+                    "tensor {}: {} values for shape {:?}",
+                    t.name,
+                    t.values.len(),
+                    t.shape
+                ),
+            });
+        }
+        let end = offset + 4 * n;
+        header.insert(
+            t.name.clone(),
+            serde_json::json!({"dtype": "F32", "shape": t.shape, "data_offsets": [offset, end]}),
+        );
+        offset = end;
+    }
+    // serde_json's Map is ordered by key (no preserve_order feature), so the header is stable.
+    let mut head =
+        serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
+    while head.len() % 8 != 0 {
+        head.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + head.len() + offset);
+    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
+    out.extend_from_slice(&head);
+    for t in &order {
+        for v in t.values {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    atomic_write(path, &out)
 }
 
 /// Write `bytes` to `path` through a temporary file in the same folder and a rename, so a

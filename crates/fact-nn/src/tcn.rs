@@ -37,7 +37,8 @@ impl TcnBlock {
             conv1_b: init.uniform([c_out], b1),
             conv2_w: init.uniform([c_out, c_out, kernel], b2),
             conv2_b: init.uniform([c_out], b2),
-            skip_w: (c_in != c_out).then(|| init.uniform([c_out, c_in, 1], 1.0 / (c_in as f32).sqrt())),
+            skip_w: (c_in != c_out)
+                .then(|| init.uniform([c_out, c_in, 1], 1.0 / (c_in as f32).sqrt())),
             dilation,
             kernel,
         }
@@ -45,7 +46,11 @@ impl TcnBlock {
 
     /// Parameter count, without building it.
     pub fn count(c_in: usize, c_out: usize, kernel: usize) -> usize {
-        c_out * c_in * kernel + c_out + c_out * c_out * kernel + c_out + if c_in != c_out { c_out * c_in } else { 0 }
+        c_out * c_in * kernel
+            + c_out
+            + c_out * c_out * kernel
+            + c_out
+            + if c_in != c_out { c_out * c_in } else { 0 }
     }
 
     fn causal(&self, x: Tensor<3>, w: Tensor<3>, b: Tensor<1>) -> Tensor<3> {
@@ -81,7 +86,15 @@ impl CausalTcn {
     /// `blocks` blocks from `c_in` channels to `hidden`.
     pub fn new(init: &mut Init, c_in: usize, hidden: usize, blocks: usize, kernel: usize) -> Self {
         let blocks = (0..blocks)
-            .map(|i| TcnBlock::new(init, if i == 0 { c_in } else { hidden }, hidden, kernel, 1 << i))
+            .map(|i| {
+                TcnBlock::new(
+                    init,
+                    if i == 0 { c_in } else { hidden },
+                    hidden,
+                    kernel,
+                    1 << i,
+                )
+            })
             .collect();
         Self { blocks }
     }

@@ -20,17 +20,29 @@ fn random(rng: &mut ChaCha8Rng, n: usize) -> Vec<f32> {
 
 /// Compare autodiff and central-difference gradients of `f` at `inputs`.
 /// `f` gets every input as a flat tensor and reshapes it itself.
-fn check(name: &str, inputs: Vec<Vec<f32>>, eps: f32, tol: f32, f: &dyn Fn(&[Tensor<1>]) -> Tensor<1>) {
+fn check(
+    name: &str,
+    inputs: Vec<Vec<f32>>,
+    eps: f32,
+    tol: f32,
+    f: &dyn Fn(&[Tensor<1>]) -> Tensor<1>,
+) {
     let device = dev();
     let tensors: Vec<Tensor<1>> = inputs
         .iter()
-        .map(|v| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &device).require_grad())
+        .map(|v| {
+            Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &device).require_grad()
+        })
         .collect();
     let loss = f(&tensors);
     let grads = loss.backward();
     let analytic: Vec<Vec<f32>> = tensors
         .iter()
-        .map(|t| t.grad(&grads).map(to_vec).unwrap_or_else(|| vec![0.0; t.dims()[0]]))
+        .map(|t| {
+            t.grad(&grads)
+                .map(to_vec)
+                .unwrap_or_else(|| vec![0.0; t.dims()[0]])
+        })
         .collect();
     let eval = |vals: &[Vec<f32>]| -> f64 {
         let ts: Vec<Tensor<1>> = vals
@@ -103,19 +115,25 @@ fn adarms_and_rmsnorm_gradients() {
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let (b, l, d, c) = (2, 3, 6, 5);
     let inputs = vec![
-        random(&mut rng, b * l * d),  // x
-        random(&mut rng, b * c),      // cond
-        random(&mut rng, b * d),      // delta gamma
-        random(&mut rng, c * 3 * d),  // modulation weight (non-zero so every path is live)
-        random(&mut rng, 3 * d),      // modulation bias
-        random(&mut rng, d),          // rmsnorm weight
+        random(&mut rng, b * l * d), // x
+        random(&mut rng, b * c),     // cond
+        random(&mut rng, b * d),     // delta gamma
+        random(&mut rng, c * 3 * d), // modulation weight (non-zero so every path is live)
+        random(&mut rng, 3 * d),     // modulation bias
+        random(&mut rng, d),         // rmsnorm weight
     ];
     check("adarms", inputs, 1e-2, 1e-2, &|t| {
         let device = t[0].device();
         let mut init = Init::new(0, &device);
         let mut norm = AdaRmsNorm::new(&mut init, d, c);
-        norm.modulation.weight = burn::module::Param::initialized(burn::module::ParamId::new(), t[3].clone().reshape([c, 3 * d]));
-        norm.modulation.bias = Some(burn::module::Param::initialized(burn::module::ParamId::new(), t[4].clone()));
+        norm.modulation.weight = burn::module::Param::initialized(
+            burn::module::ParamId::new(),
+            t[3].clone().reshape([c, 3 * d]),
+        );
+        norm.modulation.bias = Some(burn::module::Param::initialized(
+            burn::module::ParamId::new(),
+            t[4].clone(),
+        ));
         let mut rms = RmsNorm::new(&mut init, d);
         rms.weight = burn::module::Param::initialized(burn::module::ParamId::new(), t[5].clone());
         let x = t[0].clone().reshape([b, l, d]);
@@ -157,7 +175,12 @@ fn tcn_gradients_and_causality() {
     let device = Device::flex();
     let mut init = Init::new(11, &device);
     let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
-    let run = |v: &Vec<f32>| to_vec(tcn.forward(Tensor::<3>::from_data(TensorData::new(v.clone(), [n, c, t_len]), &device)));
+    let run = |v: &Vec<f32>| {
+        to_vec(tcn.forward(Tensor::<3>::from_data(
+            TensorData::new(v.clone(), [n, c, t_len]),
+            &device,
+        )))
+    };
     let base = run(&x);
     let mut x2 = x.clone();
     for ch in 0..c {
@@ -169,7 +192,10 @@ fn tcn_gradients_and_causality() {
             for step in 0..t_len {
                 let i = (s * hidden + h) * t_len + step;
                 if s != 1 || step < t_len - 1 {
-                    assert_eq!(base[i], moved[i], "sample {s} channel {h} step {step} changed");
+                    assert_eq!(
+                        base[i], moved[i],
+                        "sample {s} channel {h} step {step} changed"
+                    );
                 }
             }
         }
@@ -179,7 +205,11 @@ fn tcn_gradients_and_causality() {
 #[test]
 fn gate_passes_values_and_blocks_gradients() {
     let device = dev();
-    let x = Tensor::<2>::from_data(TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2]), &device).require_grad();
+    let x = Tensor::<2>::from_data(
+        TensorData::new(vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0], [3, 2]),
+        &device,
+    )
+    .require_grad();
     let y = contact_gate(x.clone(), &[1.0, 0.0, 1.0]);
     assert_eq!(to_vec(y.clone()), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     let g = to_vec(y.square().sum().backward().pipe(|g| x.grad(&g).unwrap()));
@@ -187,7 +217,10 @@ fn gate_passes_values_and_blocks_gradients() {
     // And through the finite-difference harness with an all-open gate.
     let mut rng = ChaCha8Rng::seed_from_u64(13);
     check("gate", vec![random(&mut rng, 6)], 1e-2, 1e-2, &|t| {
-        project(contact_gate(t[0].clone().reshape([3, 2]), &[1.0, 1.0, 1.0]), 14)
+        project(
+            contact_gate(t[0].clone().reshape([3, 2]), &[1.0, 1.0, 1.0]),
+            14,
+        )
     });
 }
 

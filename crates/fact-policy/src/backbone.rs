@@ -158,7 +158,10 @@ impl Backbone {
         }
         let layer = 2 * d + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_backbone);
         vec![
-            ("backbone.vision", cnn + Linear::count(c_in, d, true) + (c.cameras + c.image_tokens()) * d),
+            (
+                "backbone.vision",
+                cnn + Linear::count(c_in, d, true) + (c.cameras + c.image_tokens()) * d,
+            ),
             ("backbone.text", (c.vocab_size + c.max_text_tokens) * d),
             (
                 "backbone.state",

@@ -73,7 +73,12 @@ impl Checkpoint {
 
     /// Build the model and load `prefix` weights (`"model."` or `"ema."`) into it; every
     /// parameter must be present with its shape and no stray tensor may remain under `prefix`.
-    pub fn model(&mut self, prefix: &str, device: &Device, path: &Path) -> Result<PolicyModel, PolicyError> {
+    pub fn model(
+        &mut self,
+        prefix: &str,
+        device: &Device,
+        path: &Path,
+    ) -> Result<PolicyModel, PolicyError> {
         let model = PolicyModel::new(&self.policy, 0, device);
         let model = params::load_into(model, &mut self.tensors, prefix, path)?;
         if let Some(name) = self.tensors.keys().find(|k| k.starts_with(prefix)) {
@@ -118,7 +123,10 @@ pub fn write_checkpoint(
         META_POLICY.into(),
         serde_json::to_string(&model.config).expect("config serialises"),
     );
-    meta.insert(META_NORM.into(), serde_json::to_string(norm).expect("stats serialise"));
+    meta.insert(
+        META_NORM.into(),
+        serde_json::to_string(norm).expect("stats serialise"),
+    );
     params::write_safetensors(path, &tensors, &meta)?;
     Ok(())
 }

@@ -215,12 +215,18 @@ impl PolicyConfig {
             }
         }
         if self.vocab_size < 3 {
-            return bad("vocab_size", format!("must be at least 3, got {}", self.vocab_size));
+            return bad(
+                "vocab_size",
+                format!("must be at least 3, got {}", self.vocab_size),
+            );
         }
         if self.cnn_channels.is_empty() || self.cnn_channels.contains(&0) {
             return bad(
                 "cnn_channels",
-                format!("needs at least one non-zero entry, got {:?}", self.cnn_channels),
+                format!(
+                    "needs at least one non-zero entry, got {:?}",
+                    self.cnn_channels
+                ),
             );
         }
         let map = self.cnn_map_size();
@@ -244,7 +250,10 @@ impl PolicyConfig {
         if self.d_expert % 2 != 0 {
             return bad(
                 "d_expert",
-                format!("must be even for the sin-cos time embedding, got {}", self.d_expert),
+                format!(
+                    "must be even for the sin-cos time embedding, got {}",
+                    self.d_expert
+                ),
             );
         }
         Ok(())

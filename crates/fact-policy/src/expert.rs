@@ -130,7 +130,8 @@ impl Expert {
             l1: Linear::new(init, if c.variant.adarms() { d } else { 2 * d }, d, true),
             l2: Linear::new(init, d, d, true),
         };
-        let state_proj = (!c.variant.state_in_prefix()).then(|| Linear::new(init, c.state_dim, d, true));
+        let state_proj =
+            (!c.variant.state_in_prefix()).then(|| Linear::new(init, c.state_dim, d, true));
         let layers = (0..c.layers)
             .map(|_| ExpertLayer {
                 pre_norm: ExpertNorm::new(init, c),
@@ -156,7 +157,8 @@ impl Expert {
     pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
         let d = c.d_expert;
         let t_in = if c.variant.adarms() { d } else { 2 * d };
-        let layer = 2 * ExpertNorm::count(c) + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_expert);
+        let layer =
+            2 * ExpertNorm::count(c) + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_expert);
         vec![
             (
                 "expert.embed",

@@ -52,7 +52,11 @@ impl FlowTargets {
 /// The flow-matching loss: per-sample mean squared error between the predicted velocity and
 /// `eps - a_0` over valid chunk steps and all action dims; the batch loss is its mean.
 /// Returns `(loss scalar (1), per-sample loss (batch))`.
-pub fn flow_loss(model: &PolicyModel, input: &PolicyInput, t: &FlowTargets) -> (Tensor<1>, Tensor<1>) {
+pub fn flow_loss(
+    model: &PolicyModel,
+    input: &PolicyInput,
+    t: &FlowTargets,
+) -> (Tensor<1>, Tensor<1>) {
     let c = &model.config;
     let (b, h, a) = (input.batch, c.horizon, c.action_dim);
     let device = input.state.device();
@@ -76,7 +80,12 @@ pub fn flow_loss(model: &PolicyModel, input: &PolicyInput, t: &FlowTargets) -> (
 }
 
 /// Standard normal noise for `batch` chunks, from `rng`.
-pub fn draw_noise<R: Rng + ?Sized>(rng: &mut R, batch: usize, horizon: usize, action_dim: usize) -> Vec<f32> {
+pub fn draw_noise<R: Rng + ?Sized>(
+    rng: &mut R,
+    batch: usize,
+    horizon: usize,
+    action_dim: usize,
+) -> Vec<f32> {
     (0..batch * horizon * action_dim)
         .map(|_| StandardNormal.sample(rng))
         .collect()
@@ -95,8 +104,15 @@ pub fn sample(model: &PolicyModel, input: &PolicyInput, noise: Vec<f32>, steps: 
 
 /// The same integration without a cache: the whole joint network runs every step. For the
 /// equivalence test and as a reference.
-pub fn sample_uncached(model: &PolicyModel, input: &PolicyInput, noise: Vec<f32>, steps: usize) -> Vec<f32> {
-    integrate(model, input, noise, steps, |x, tau| model.forward(input, x, tau))
+pub fn sample_uncached(
+    model: &PolicyModel,
+    input: &PolicyInput,
+    noise: Vec<f32>,
+    steps: usize,
+) -> Vec<f32> {
+    integrate(model, input, noise, steps, |x, tau| {
+        model.forward(input, x, tau)
+    })
 }
 
 fn integrate(

@@ -91,7 +91,10 @@ fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
 
 fn qkv(w: &AttnWeights, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
     let q = split_heads(w.q.forward(x.clone()), c.heads, c.head_dim);
-    let k = repeat_kv(split_heads(w.k.forward(x.clone()), c.kv_heads, c.head_dim), c.heads);
+    let k = repeat_kv(
+        split_heads(w.k.forward(x.clone()), c.kv_heads, c.head_dim),
+        c.heads,
+    );
     let v = repeat_kv(split_heads(w.v.forward(x), c.kv_heads, c.head_dim), c.heads);
     (q, k, v)
 }
@@ -192,9 +195,13 @@ impl PolicyModel {
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
-        let emb = self
-            .expert
-            .embed(c, noisy, tau, &input.state, input.force.extra_tokens.as_ref());
+        let emb = self.expert.embed(
+            c,
+            noisy,
+            tau,
+            &input.state,
+            input.force.extra_tokens.as_ref(),
+        );
         let mut s = emb.tokens;
         let cond = emb.cond.as_ref();
         let lp = c.prefix_len();
@@ -275,9 +282,13 @@ impl PolicyModel {
     ) -> Tensor<3> {
         let c = &self.config;
         let dg = input.force.delta_gamma.as_ref();
-        let emb = self
-            .expert
-            .embed(c, noisy, tau, &input.state, input.force.extra_tokens.as_ref());
+        let emb = self.expert.embed(
+            c,
+            noisy,
+            tau,
+            &input.state,
+            input.force.extra_tokens.as_ref(),
+        );
         let mut s = emb.tokens;
         let cond = emb.cond.as_ref();
         for (el, kv) in self.expert.layers.iter().zip(&cache.layers) {
@@ -307,11 +318,14 @@ impl PolicyModel {
             ids.extend(tok.ids.iter().map(|&i| i as i64));
             valid.extend(tok.valid.iter().copied());
         }
-        let text = Tensor::<2, Int>::from_data(TensorData::new(ids, [batch, c.max_text_tokens]), device);
+        let text =
+            Tensor::<2, Int>::from_data(TensorData::new(ids, [batch, c.max_text_tokens]), device);
         let state = Tensor::<2>::zeros([batch, c.state_dim], device);
         let extra_tokens = (extra > 0).then(|| {
             let n = batch * extra * c.d_expert;
-            let v: Vec<f32> = (0..n).map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0).collect();
+            let v: Vec<f32> = (0..n)
+                .map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0)
+                .collect();
             Tensor::<3>::from_data(TensorData::new(v, [batch, extra, c.d_expert]), device)
         });
         PolicyInput {

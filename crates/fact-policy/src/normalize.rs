@@ -161,7 +161,9 @@ impl NormStats {
             .iter()
             .flat_map(|s| s.observation.state.iter().copied())
             .collect();
-        let state_dim = samples.first().map_or(1, |s| s.observation.state.len().max(1));
+        let state_dim = samples
+            .first()
+            .map_or(1, |s| s.observation.state.len().max(1));
         let action_dim = samples.first().map_or(1, |s| s.actions.action_dim.max(1));
         let mut action = Vec::new();
         for s in samples {
@@ -221,7 +223,9 @@ mod tests {
 
     #[test]
     fn round_trip_and_moments() {
-        let rows: Vec<f32> = (0..1000).flat_map(|i| [i as f32, (i % 7) as f32 * 2.0]).collect();
+        let rows: Vec<f32> = (0..1000)
+            .flat_map(|i| [i as f32, (i % 7) as f32 * 2.0])
+            .collect();
         let s = FeatureStats::from_rows(&rows, 2);
         assert!((s.mean[0] - 499.5).abs() < 1e-3);
         assert!((s.q01[0] - 9.99).abs() < 1e-2 && (s.q99[0] - 989.01).abs() < 1e-2);

@@ -47,7 +47,11 @@ pub fn prepare_input(
         if o.images.len() != config.cameras {
             return Err(PolicyError::Observation {
                 field: format!("images (sample {i})"),
-                message: format!("the model expects {} cameras, got {}", config.cameras, o.images.len()),
+                message: format!(
+                    "the model expects {} cameras, got {}",
+                    config.cameras,
+                    o.images.len()
+                ),
             });
         }
         for (k, img) in o.images.iter().enumerate() {
@@ -67,7 +71,11 @@ pub fn prepare_input(
         if o.state.len() != config.state_dim {
             return Err(PolicyError::Observation {
                 field: format!("state (sample {i})"),
-                message: format!("the model expects {} values, got {}", config.state_dim, o.state.len()),
+                message: format!(
+                    "the model expects {} values, got {}",
+                    config.state_dim,
+                    o.state.len()
+                ),
             });
         }
         let mut st = o.state.clone();
@@ -79,8 +87,14 @@ pub fn prepare_input(
     }
     Ok(PolicyInput {
         batch: b,
-        images: Tensor::from_data(TensorData::new(images, [b * config.cameras, 3, s, s]), device),
-        text: Tensor::<2, Int>::from_data(TensorData::new(ids, [b, config.max_text_tokens]), device),
+        images: Tensor::from_data(
+            TensorData::new(images, [b * config.cameras, 3, s, s]),
+            device,
+        ),
+        text: Tensor::<2, Int>::from_data(
+            TensorData::new(ids, [b, config.max_text_tokens]),
+            device,
+        ),
         text_valid: valid,
         state: Tensor::from_data(TensorData::new(state, [b, config.state_dim]), device),
         force: ForceConditioning::default(),
@@ -111,7 +125,11 @@ impl Policy {
 
     /// One action chunk in physical units for each observation, the sampler's noise drawn
     /// from `seed`.
-    pub fn predict_batch(&self, observations: &[&Observation], seed: u64) -> Result<Vec<ActionChunk>, PolicyError> {
+    pub fn predict_batch(
+        &self,
+        observations: &[&Observation],
+        seed: u64,
+    ) -> Result<Vec<ActionChunk>, PolicyError> {
         let input = self.prepare(observations)?;
         Ok(self.predict_input(&input, seed))
     }
@@ -133,7 +151,11 @@ impl Policy {
     }
 
     /// One action chunk for one observation.
-    pub fn predict(&self, observation: &Observation, seed: u64) -> Result<ActionChunk, PolicyError> {
+    pub fn predict(
+        &self,
+        observation: &Observation,
+        seed: u64,
+    ) -> Result<ActionChunk, PolicyError> {
         Ok(self.predict_batch(&[observation], seed)?.remove(0))
     }
 }

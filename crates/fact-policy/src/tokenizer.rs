@@ -72,7 +72,10 @@ mod tests {
         assert_eq!(a.ids[1], a.ids[4]); // "the" twice
         assert!(a.ids[..6].iter().all(|&i| i >= 1 && i < 512));
         assert_eq!(&a.ids[6..], &[PAD, PAD]);
-        assert_ne!(t.encode("push the button").ids, t.encode("erase the board").ids);
+        assert_ne!(
+            t.encode("push the button").ids,
+            t.encode("erase the board").ids
+        );
         assert_eq!(t.encode("").valid.iter().filter(|v| **v).count(), 1);
     }
 }

@@ -27,9 +27,16 @@ fn randomized(config: &PolicyConfig, seed: u64) -> PolicyModel {
     set_param_values(m, &values)
 }
 
-fn with_delta_gamma(mut input: fact_policy::PolicyInput, d: usize, value: f32) -> fact_policy::PolicyInput {
+fn with_delta_gamma(
+    mut input: fact_policy::PolicyInput,
+    d: usize,
+    value: f32,
+) -> fact_policy::PolicyInput {
     let b = input.batch;
-    input.force.delta_gamma = Some(Tensor::from_data(TensorData::new(vec![value; b * d], [b, d]), &dev()));
+    input.force.delta_gamma = Some(Tensor::from_data(
+        TensorData::new(vec![value; b * d], [b, d]),
+        &dev(),
+    ));
     input
 }
 
@@ -44,7 +51,11 @@ fn shapes_for_every_preset_and_variant() {
                 let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.1);
                 let noisy = Tensor::<3>::zeros([2, c.horizon, c.action_dim], &dev());
                 let out = m.forward(&input, noisy, &[0.5, 0.25]);
-                assert_eq!(out.dims(), [2, c.horizon, c.action_dim], "{preset} {variant:?} extra {extra}");
+                assert_eq!(
+                    out.dims(),
+                    [2, c.horizon, c.action_dim],
+                    "{preset} {variant:?} extra {extra}"
+                );
                 assert!(to_vec(out).iter().all(|v| v.is_finite()));
             }
         }
@@ -63,7 +74,9 @@ fn parameter_counts_from_config_match_the_built_model() {
                 let top = parts.next().unwrap();
                 let second = parts.next().unwrap();
                 let group = match (top, second) {
-                    ("backbone", "cnn" | "image_proj" | "camera_emb" | "image_pos") => "backbone.vision",
+                    ("backbone", "cnn" | "image_proj" | "camera_emb" | "image_pos") => {
+                        "backbone.vision"
+                    }
                     ("backbone", "text_emb" | "text_pos") => "backbone.text",
                     ("backbone", "state_proj") => "backbone.state",
                     ("backbone", "layers") => "backbone.layers",
@@ -75,7 +88,11 @@ fn parameter_counts_from_config_match_the_built_model() {
                 *actual.entry(group.to_string()).or_default() += p.shape.iter().product::<usize>();
             }
             for (group, n) in PolicyModel::param_counts(&c) {
-                assert_eq!(actual.get(group).copied().unwrap_or(0), n, "{preset} {variant:?} {group}");
+                assert_eq!(
+                    actual.get(group).copied().unwrap_or(0),
+                    n,
+                    "{preset} {variant:?} {group}"
+                );
             }
         }
     }
@@ -83,9 +100,15 @@ fn parameter_counts_from_config_match_the_built_model() {
     // 18 x (2 x 2048 x 2304 + 3 x 2048 x 16384)) and about 0.3 B in the expert.
     let c = PolicyConfig::pi05_base();
     let counts: BTreeMap<_, _> = PolicyModel::param_counts(&c).into_iter().collect();
-    assert_eq!(counts["backbone.layers"], 18 * (2 * 2048 * 2048 + 2 * 2048 * 256 + 3 * 2048 * 16384 + 2 * 2048));
+    assert_eq!(
+        counts["backbone.layers"],
+        18 * (2 * 2048 * 2048 + 2 * 2048 * 256 + 3 * 2048 * 16384 + 2 * 2048)
+    );
     let expert: usize = counts["expert.layers"];
-    assert!((250_000_000..450_000_000).contains(&expert), "expert layers {expert}");
+    assert!(
+        (250_000_000..450_000_000).contains(&expert),
+        "expert layers {expert}"
+    );
 }
 
 #[test]
@@ -99,14 +122,30 @@ fn cached_and_uncached_sampling_agree() {
             let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
             let a = sample(&m, &input, noise.clone(), 10);
             let b = sample_uncached(&m, &input, noise, 10);
-            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-            assert!(worst < 1e-5, "{variant:?} extra {extra}: cached and uncached differ by {worst}");
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(
+                worst < 1e-5,
+                "{variant:?} extra {extra}: cached and uncached differ by {worst}"
+            );
             // The prefix matters (the test is not vacuous): other images, other actions.
             let mut other = input.clone();
             other.images = other.images.add_scalar(0.5);
             let mut rng = ChaCha8Rng::seed_from_u64(4);
-            let c2 = sample(&m, &other, draw_noise(&mut rng, 2, c.horizon, c.action_dim), 10);
-            let moved = a.iter().zip(&c2).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+            let c2 = sample(
+                &m,
+                &other,
+                draw_noise(&mut rng, 2, c.horizon, c.action_dim),
+                10,
+            );
+            let moved = a
+                .iter()
+                .zip(&c2)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
             assert!(moved > 1e-4, "{variant:?}: images do not reach the actions");
         }
     }
@@ -119,13 +158,24 @@ fn zero_initialised_adarms_makes_expert_blocks_identity() {
         let m = PolicyModel::new(&c, 5, &dev());
         let input = m.fake_input(2, 2, &dev());
         let noisy = Tensor::<3>::from_data(
-            TensorData::new((0..2 * c.horizon * c.action_dim).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(), [2, c.horizon, c.action_dim]),
+            TensorData::new(
+                (0..2 * c.horizon * c.action_dim)
+                    .map(|i| (i as f32 * 0.37).sin())
+                    .collect::<Vec<_>>(),
+                [2, c.horizon, c.action_dim],
+            ),
             &dev(),
         );
         let tau = [0.3, 0.8];
         let out = to_vec(m.forward(&input, noisy.clone(), &tau));
         // Identity blocks: the head applied straight to the embedded suffix gives the same.
-        let emb = m.expert.embed(&c, noisy, &tau, &input.state, input.force.extra_tokens.as_ref());
+        let emb = m.expert.embed(
+            &c,
+            noisy,
+            &tau,
+            &input.state,
+            input.force.extra_tokens.as_ref(),
+        );
         let direct = to_vec(m.expert.head(&c, emb.tokens, emb.cond.as_ref(), None));
         for (a, b) in out.iter().zip(&direct) {
             assert!((a - b).abs() < 1e-6, "{variant:?}: {a} vs {b}");
@@ -141,10 +191,17 @@ fn zero_delta_gamma_is_the_plain_policy_and_nonzero_changes_it() {
         let plain = m.fake_input(1, 0, &dev());
         let noisy = Tensor::<3>::ones([1, c.horizon, c.action_dim], &dev());
         let a = to_vec(m.forward(&plain, noisy.clone(), &[0.4]));
-        let b = to_vec(m.forward(&with_delta_gamma(plain.clone(), c.d_expert, 0.0), noisy.clone(), &[0.4]));
+        let b = to_vec(m.forward(
+            &with_delta_gamma(plain.clone(), c.d_expert, 0.0),
+            noisy.clone(),
+            &[0.4],
+        ));
         let d = to_vec(m.forward(&with_delta_gamma(plain, c.d_expert, 0.5), noisy, &[0.4]));
         assert_eq!(a, b, "{variant:?}");
-        assert!(a.iter().zip(&d).any(|(x, y)| (x - y).abs() > 1e-4), "{variant:?}");
+        assert!(
+            a.iter().zip(&d).any(|(x, y)| (x - y).abs() > 1e-4),
+            "{variant:?}"
+        );
     }
 }
 

@@ -386,7 +386,11 @@ mod tests {
             NoiseSchedule::parse("ln:0.5").unwrap(),
             NoiseSchedule::LogitNormal { m: 0.5, s: 1.0 }
         );
-        assert!(NoiseSchedule::parse("ln:1,-1").unwrap_err().contains("schedule.s"));
+        assert!(
+            NoiseSchedule::parse("ln:1,-1")
+                .unwrap_err()
+                .contains("schedule.s")
+        );
         assert!(NoiseSchedule::parse("gamma").unwrap_err().contains("gamma"));
     }
 }

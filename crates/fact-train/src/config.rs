@@ -1,0 +1,196 @@
+//! Training configuration: plain serde data, read from TOML, unknown fields rejected.
+
+use std::path::Path;
+
+use fact_policy::{NoiseSchedule, PolicyConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+use crate::synthetic::SyntheticConfig;
+
+/// AdamW and learning-rate schedule. Defaults are PyTorch's AdamW (betas 0.9 / 0.999, eps
+/// 1e-8, weight decay 0.01), set explicitly because burn's own AdamW defaults differ
+/// (eps 1e-5, weight decay 1e-4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    /// Peak learning rate.
+    pub lr: f64,
+    /// Linear warm-up steps from 0 to `lr`.
+    pub warmup_steps: u64,
+    /// Learning rate at the end of the cosine decay, as a fraction of `lr`.
+    pub final_lr_fraction: f64,
+    /// First moment decay.
+    pub beta1: f64,
+    /// Second moment decay.
+    pub beta2: f64,
+    /// Denominator epsilon.
+    pub eps: f64,
+    /// Decoupled weight decay.
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this (0 disables).
+    pub grad_clip: f64,
+    /// Exponential moving average of the weights (e.g. 0.999), none when absent.
+    pub ema: Option<f64>,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            lr: 3e-4,
+            warmup_steps: 100,
+            final_lr_fraction: 0.1,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            ema: None,
+        }
+    }
+}
+
+/// Where training samples come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SourceConfig {
+    /// Synthetic samples whose chunks are a known function of the observation.
+    Synthetic(SyntheticConfig),
+}
+
+impl Default for SourceConfig {
+    fn default() -> Self {
+        Self::Synthetic(SyntheticConfig::default())
+    }
+}
+
+/// A whole training run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// A policy preset name (`tiny`, `small`, `pi05_base`) used when `policy` is absent.
+    pub preset: String,
+    /// Full policy config; overrides `preset`.
+    pub policy: Option<PolicyConfig>,
+    /// Noise schedule of the flow time.
+    pub schedule: NoiseSchedule,
+    /// Optimizer.
+    pub optim: OptimConfig,
+    /// Total optimizer steps.
+    pub steps: u64,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Seed of weights, batches, noise and flow times.
+    pub seed: u64,
+    /// Write a checkpoint every this many steps (and at the end).
+    pub checkpoint_every: u64,
+    /// Append a metrics line every this many steps.
+    pub log_every: u64,
+    /// Measure the per-tau-bin gradient shares every this many steps (0 disables).
+    pub diag_every: u64,
+    /// Samples used to compute the normalisation statistics.
+    pub stats_samples: usize,
+    /// Training data.
+    pub source: SourceConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            preset: "small".into(),
+            policy: None,
+            schedule: NoiseSchedule::pi05(),
+            optim: OptimConfig::default(),
+            steps: 1000,
+            batch_size: 32,
+            seed: 0,
+            checkpoint_every: 200,
+            log_every: 10,
+            diag_every: 50,
+            stats_samples: 2048,
+            source: SourceConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Read a TOML file; errors name the file and the field.
+    pub fn from_file(path: &Path) -> Result<Self, TrainError> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::Io {
+            path: path.display().to_string(),
+            source: e,
+        })?;
+        Self::from_toml(&text).map_err(|e| match e {
+            TrainError::Config { message, .. } => TrainError::Config {
+                path: path.display().to_string(),
+                message,
+            },
+            other => other,
+        })
+    }
+
+    /// Parse TOML text.
+    pub fn from_toml(text: &str) -> Result<Self, TrainError> {
+        let c: Self = toml::from_str(text).map_err(|e| TrainError::Config {
+            path: "<config>".into(),
+            message: e.to_string(),
+        })?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The policy config: `policy` if given, else the preset.
+    pub fn policy_config(&self) -> Result<PolicyConfig, TrainError> {
+        let p = match &self.policy {
+            Some(p) => p.clone(),
+            None => PolicyConfig::preset(&self.preset)?,
+        };
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// Check every field; errors name the field and value.
+    pub fn validate(&self) -> Result<(), TrainError> {
+        let bad = |message: String| {
+            Err(TrainError::Config {
+                path: "<config>".into(),
+                message,
+            })
+        };
+        self.policy_config()?;
+        if let Err(m) = self.schedule.validate() {
+            return bad(m);
+        }
+        if self.steps == 0 {
+            return bad("steps must be at least 1, got 0".into());
+        }
+        if self.batch_size == 0 {
+            return bad("batch_size must be at least 1, got 0".into());
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint_every must be at least 1, got 0".into());
+        }
+        if self.log_every == 0 {
+            return bad("log_every must be at least 1, got 0".into());
+        }
+        let o = &self.optim;
+        if !(o.lr > 0.0 && o.lr.is_finite()) {
+            return bad(format!("optim.lr must be > 0, got {}", o.lr));
+        }
+        if !(0.0..1.0).contains(&o.beta1) || !(0.0..1.0).contains(&o.beta2) {
+            return bad(format!(
+                "optim.beta1 and beta2 must be in [0, 1), got {} and {}",
+                o.beta1, o.beta2
+            ));
+        }
+        if o.eps <= 0.0 {
+            return bad(format!("optim.eps must be > 0, got {}", o.eps));
+        }
+        if let Some(e) = o.ema
+            && !(0.0..1.0).contains(&e)
+        {
+            return bad(format!("optim.ema must be in [0, 1), got {e}"));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,593 @@
+//! The training loop: batches from a [`SampleSource`], the flow loss under a noise schedule,
+//! AdamW with warm-up + cosine and clipping, optional EMA, metrics to JSONL, the paper's
+//! training-starvation diagnostic, and checkpoints from which a run resumes bit for bit.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::tensor::Device;
+use fact_core::{Sample, SampleSource};
+use fact_nn::DeviceKind;
+use fact_nn::params::{
+    ParamInfo, TensorOut, param_grads, param_info, param_values, set_param_values, values_for,
+};
+use fact_policy::flow::{FlowTargets, flow_loss};
+use fact_policy::{
+    Checkpoint, NormStats, PolicyConfig, PolicyModel, prepare_input, write_checkpoint,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::TrainError;
+use crate::config::TrainConfig;
+use crate::optim::{AdamState, ema_update, global_norm, learning_rate};
+
+/// Number of tau bins of the starvation diagnostic (width 0.1).
+pub const TAU_BINS: usize = 10;
+/// The checkpoint's file name inside a run folder.
+pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
+/// The metrics file's name inside a run folder.
+pub const METRICS_FILE: &str = "metrics.jsonl";
+
+const META_TRAIN: &str = "fact.train";
+const META_STATE: &str = "fact.train_state";
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepReport {
+    /// Steps completed.
+    pub step: u64,
+    /// Batch flow loss.
+    pub loss: f32,
+    /// Learning rate used.
+    pub lr: f64,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Optimizer steps per second over the last logging interval.
+    pub steps_per_s: f64,
+    /// Mean loss of the samples in each tau bin [k/10, (k+1)/10) (None where empty).
+    pub bin_loss: Vec<Option<f32>>,
+    /// Share of the batch in each tau bin.
+    pub tau_share: Vec<f32>,
+    /// On diagnostic steps: each bin's share of the gradient norm, `|g_k| / sum_j |g_j|`,
+    /// where `g_k` is the gradient of the batch loss restricted to the samples of bin k.
+    pub grad_share: Option<Vec<f32>>,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct TrainState {
+    step: u64,
+    rng_seed: u64,
+    rng_word_pos: String,
+    last_loss: f32,
+}
+
+/// A training run in a folder.
+pub struct Trainer {
+    config: TrainConfig,
+    policy: PolicyConfig,
+    source: Arc<dyn SampleSource>,
+    device: Device,
+    model: PolicyModel,
+    info: Vec<ParamInfo>,
+    params: Vec<Vec<f32>>,
+    adam: AdamState,
+    ema: Option<Vec<Vec<f32>>>,
+    norm: NormStats,
+    step: u64,
+    rng: ChaCha8Rng,
+    dir: PathBuf,
+    last_checkpoint: Option<u64>,
+    last_loss: f32,
+    interval_start: Instant,
+    interval_steps: u64,
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+    move |e| TrainError::Io {
+        path: path.display().to_string(),
+        source: e,
+    }
+}
+
+impl Trainer {
+    /// Start a new run in `dir` (its checkpoint and metrics are replaced).
+    pub fn new(
+        config: TrainConfig,
+        source: Arc<dyn SampleSource>,
+        dir: &Path,
+        device_kind: DeviceKind,
+    ) -> Result<Self, TrainError> {
+        config.validate()?;
+        let policy = config.policy_config()?;
+        let device = fact_nn::device(device_kind, true);
+        if source.is_empty() {
+            return Err(TrainError::Config {
+                path: source.describe(),
+                message: "the sample source is empty".into(),
+            });
+        }
+        let norm = compute_stats(&*source, &config, &policy)?;
+        let model = PolicyModel::new(&policy, config.seed, &device);
+        let info = param_info(&model);
+        let params = param_values(&model);
+        let sizes: Vec<usize> = params.iter().map(Vec::len).collect();
+        let ema = config.optim.ema.map(|_| params.clone());
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let metrics = dir.join(METRICS_FILE);
+        fact_nn::params::atomic_write(&metrics, b"").map_err(|e| TrainError::Config {
+            path: metrics.display().to_string(),
+            message: e.to_string(),
+        })?;
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_0F_FAC7),
+            config,
+            policy,
+            source,
+            device,
+            model,
+            info,
+            params,
+            adam: AdamState::zeros(&sizes),
+            ema,
+            norm,
+            step: 0,
+            dir: dir.to_path_buf(),
+            last_checkpoint: None,
+            last_loss: f32::NAN,
+            interval_start: Instant::now(),
+            interval_steps: 0,
+        })
+    }
+
+    /// Resume the run in `dir` from its checkpoint. `config` must match the checkpoint's
+    /// except for `steps`, `checkpoint_every`, `log_every` and `diag_every`.
+    pub fn resume(
+        config: TrainConfig,
+        source: Arc<dyn SampleSource>,
+        dir: &Path,
+        device_kind: DeviceKind,
+    ) -> Result<Self, TrainError> {
+        config.validate()?;
+        let path = dir.join(CHECKPOINT_FILE);
+        let mut ck = Checkpoint::read(&path)?;
+        let p = path.display().to_string();
+        let stored: TrainConfig = meta(&ck.meta, META_TRAIN, &p)?;
+        check_resumable(&stored, &config, &p)?;
+        let state: TrainState = meta(&ck.meta, META_STATE, &p)?;
+        let device = fact_nn::device(device_kind, true);
+        let policy = ck.policy.clone();
+        let model = ck.model("model.", &device, &path)?;
+        let info = param_info(&model);
+        let params = param_values(&model);
+        let m = values_for(&model, &mut ck.tensors, "adam.m.", &path)?;
+        let v = values_for(&model, &mut ck.tensors, "adam.v.", &path)?;
+        let ema = if config.optim.ema.is_some() {
+            Some(values_for(&model, &mut ck.tensors, "ema.", &path)?)
+        } else {
+            None
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(state.rng_seed);
+        let pos: u128 = state.rng_word_pos.parse().map_err(|_| TrainError::Config {
+            path: p.clone(),
+            message: format!(
+                "{META_STATE}.rng_word_pos is not a number: {:?}",
+                state.rng_word_pos
+            ),
+        })?;
+        rng.set_word_pos(pos);
+        truncate_metrics(&dir.join(METRICS_FILE), state.step)?;
+        Ok(Self {
+            config,
+            policy,
+            source,
+            device,
+            model,
+            info,
+            params,
+            adam: AdamState { m, v },
+            ema,
+            norm: ck.norm,
+            step: state.step,
+            rng,
+            dir: dir.to_path_buf(),
+            last_checkpoint: Some(state.step),
+            last_loss: state.last_loss,
+            interval_start: Instant::now(),
+            interval_steps: 0,
+        })
+    }
+
+    /// Steps completed.
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// The run's config.
+    pub fn config(&self) -> &TrainConfig {
+        &self.config
+    }
+
+    /// The policy config.
+    pub fn policy_config(&self) -> &PolicyConfig {
+        &self.policy
+    }
+
+    /// The run folder.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// The checkpoint path.
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.dir.join(CHECKPOINT_FILE)
+    }
+
+    /// Current weights, host-side, in parameter order.
+    pub fn params(&self) -> &[Vec<f32>] {
+        &self.params
+    }
+
+    /// Normalised actions and validity of a sample.
+    fn targets_of(&self, s: &Sample) -> (Vec<f32>, Vec<f32>) {
+        let mut a = s.actions.data.clone();
+        self.norm.normalize_actions(&mut a);
+        let valid = s
+            .action_valid
+            .iter()
+            .map(|&v| f32::from(u8::from(v)))
+            .collect();
+        (a, valid)
+    }
+
+    fn check_sample(&self, s: &Sample, index: usize) -> Result<(), TrainError> {
+        let c = &self.policy;
+        if s.actions.horizon != c.horizon
+            || s.actions.action_dim != c.action_dim
+            || s.action_valid.len() != c.horizon
+        {
+            return Err(TrainError::Config {
+                path: self.source.describe(),
+                message: format!(
+                    "sample {index}: action chunk is {} x {} (valid {}), the policy expects horizon {} x action_dim {}",
+                    s.actions.horizon,
+                    s.actions.action_dim,
+                    s.action_valid.len(),
+                    c.horizon,
+                    c.action_dim
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Loss (and per-sample losses) and gradients for a subset of the batch; the loss is
+    /// the subset's sum divided by `full` so that subset gradients add up to the batch's.
+    fn loss_and_grads(
+        &self,
+        samples: &[&Sample],
+        targets: &FlowTargets,
+        full: usize,
+    ) -> Result<(f32, Vec<f32>, Vec<Option<Vec<f32>>>), TrainError> {
+        let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
+        let input = prepare_input(&self.policy, &self.norm, &obs, &self.device)?;
+        let (_, per_sample) = flow_loss(&self.model, &input, targets);
+        let loss = per_sample.clone().sum().div_scalar(full as f64);
+        let per = fact_nn::to_vec(per_sample.clone().detach());
+        let mut grads = loss.clone().backward();
+        let g = param_grads(&self.model, &mut grads);
+        let value = fact_nn::to_vec(loss.detach())[0];
+        Ok((value, per, g))
+    }
+
+    /// One optimizer step.
+    pub fn train_step(&mut self) -> Result<StepReport, TrainError> {
+        let c = &self.policy;
+        let b = self.config.batch_size;
+        let indices: Vec<usize> = (0..b)
+            .map(|_| self.rng.random_range(0..self.source.len()))
+            .collect();
+        let mut samples = Vec::with_capacity(b);
+        for &i in &indices {
+            let s = self.source.get(i)?;
+            self.check_sample(&s, i)?;
+            samples.push(s);
+        }
+        let mut actions = Vec::with_capacity(b * c.horizon * c.action_dim);
+        let mut valid = Vec::with_capacity(b * c.horizon);
+        for s in &samples {
+            let (a, v) = self.targets_of(s);
+            actions.extend(a);
+            valid.extend(v);
+        }
+        let targets = FlowTargets::draw(actions, valid, b, &self.config.schedule, &mut self.rng);
+        let refs: Vec<&Sample> = samples.iter().collect();
+        let (loss, per_sample, grads) = self.loss_and_grads(&refs, &targets, b)?;
+        if !loss.is_finite() {
+            return Err(TrainError::NonFinite {
+                step: self.step + 1,
+                loss,
+                checkpoint: match self.last_checkpoint {
+                    Some(s) => format!("{} at step {s}", self.checkpoint_path().display()),
+                    None => "none written yet".into(),
+                },
+            });
+        }
+        let bins: Vec<usize> = targets
+            .tau
+            .iter()
+            .map(|t| ((t * TAU_BINS as f32) as usize).min(TAU_BINS - 1))
+            .collect();
+        let diag = self.config.diag_every > 0 && self.step % self.config.diag_every == 0;
+        let grad_share = if diag {
+            Some(self.grad_shares(&refs, &targets, &bins)?)
+        } else {
+            None
+        };
+        let mut bin_loss = vec![0.0f32; TAU_BINS];
+        let mut bin_n = vec![0usize; TAU_BINS];
+        for (k, l) in bins.iter().zip(&per_sample) {
+            bin_loss[*k] += l;
+            bin_n[*k] += 1;
+        }
+        let bin_loss = bin_loss
+            .iter()
+            .zip(&bin_n)
+            .map(|(s, n)| (*n > 0).then(|| s / *n as f32))
+            .collect();
+        let tau_share = bin_n.iter().map(|n| *n as f32 / b as f32).collect();
+
+        let grad_norm = global_norm(&grads);
+        let o = &self.config.optim;
+        let clip_scale = if o.grad_clip > 0.0 && grad_norm > o.grad_clip {
+            o.grad_clip / (grad_norm + 1e-6)
+        } else {
+            1.0
+        };
+        let lr = learning_rate(o, self.step, self.config.steps);
+        self.adam
+            .step(o, self.step + 1, lr, clip_scale, &mut self.params, &grads);
+        if let (Some(ema), Some(decay)) = (self.ema.as_mut(), o.ema) {
+            ema_update(ema, &self.params, decay);
+        }
+        // Cloning a module clones tensor handles, not weights.
+        self.model = set_param_values(self.model.clone(), &self.params);
+        self.step += 1;
+        self.last_loss = loss;
+        self.interval_steps += 1;
+        let elapsed = self.interval_start.elapsed().as_secs_f64();
+        let report = StepReport {
+            step: self.step,
+            loss,
+            lr,
+            grad_norm,
+            steps_per_s: self.interval_steps as f64 / elapsed.max(1e-9),
+            bin_loss,
+            tau_share,
+            grad_share,
+        };
+        if self.step % self.config.log_every == 0 || diag || self.step == self.config.steps {
+            self.append_metrics(&report)?;
+            self.interval_start = Instant::now();
+            self.interval_steps = 0;
+        }
+        if self.step % self.config.checkpoint_every == 0 || self.step == self.config.steps {
+            self.save()?;
+        }
+        Ok(report)
+    }
+
+    /// The paper's starvation diagnostic, measured: the gradient of the batch loss restricted
+    /// to each tau bin, and each bin's share of the summed norms.
+    fn grad_shares(
+        &self,
+        samples: &[&Sample],
+        targets: &FlowTargets,
+        bins: &[usize],
+    ) -> Result<Vec<f32>, TrainError> {
+        let c = &self.policy;
+        let per = c.horizon * c.action_dim;
+        let b = samples.len();
+        let mut norms = vec![0.0f64; TAU_BINS];
+        for (k, norm) in norms.iter_mut().enumerate() {
+            let idx: Vec<usize> = (0..b).filter(|&i| bins[i] == k).collect();
+            if idx.is_empty() {
+                continue;
+            }
+            let sub: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
+            let t = FlowTargets {
+                actions: idx
+                    .iter()
+                    .flat_map(|&i| targets.actions[i * per..(i + 1) * per].iter().copied())
+                    .collect(),
+                valid: idx
+                    .iter()
+                    .flat_map(|&i| {
+                        targets.valid[i * c.horizon..(i + 1) * c.horizon]
+                            .iter()
+                            .copied()
+                    })
+                    .collect(),
+                noise: idx
+                    .iter()
+                    .flat_map(|&i| targets.noise[i * per..(i + 1) * per].iter().copied())
+                    .collect(),
+                tau: idx.iter().map(|&i| targets.tau[i]).collect(),
+            };
+            let (_, _, g) = self.loss_and_grads(&sub, &t, b)?;
+            *norm = global_norm(&g);
+        }
+        let total: f64 = norms.iter().sum();
+        Ok(norms
+            .iter()
+            .map(|n| (n / total.max(1e-30)) as f32)
+            .collect())
+    }
+
+    fn append_metrics(&self, r: &StepReport) -> Result<(), TrainError> {
+        let path = self.dir.join(METRICS_FILE);
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(io_err(&path))?;
+        let line = serde_json::to_string(r).expect("report serialises");
+        writeln!(f, "{line}").map_err(io_err(&path))
+    }
+
+    /// Run until `config.steps`, calling `observe` after every step.
+    pub fn run(&mut self, observe: &mut dyn FnMut(&StepReport)) -> Result<(), TrainError> {
+        while self.step < self.config.steps {
+            let r = self.train_step()?;
+            observe(&r);
+        }
+        Ok(())
+    }
+
+    /// Write the checkpoint (weights, EMA, optimizer, step, RNG, stats, configs) atomically.
+    pub fn save(&mut self) -> Result<(), TrainError> {
+        let mut extra = Vec::new();
+        for (i, info) in self.info.iter().enumerate() {
+            extra.push(TensorOut {
+                name: format!("adam.m.{}", info.name),
+                shape: info.shape.clone(),
+                values: &self.adam.m[i],
+            });
+            extra.push(TensorOut {
+                name: format!("adam.v.{}", info.name),
+                shape: info.shape.clone(),
+                values: &self.adam.v[i],
+            });
+            if let Some(ema) = &self.ema {
+                extra.push(TensorOut {
+                    name: format!("ema.{}", info.name),
+                    shape: info.shape.clone(),
+                    values: &ema[i],
+                });
+            }
+        }
+        let state = TrainState {
+            step: self.step,
+            rng_seed: self.config.seed ^ 0x5EED_0F_FAC7,
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            last_loss: self.last_loss,
+        };
+        let mut meta = BTreeMap::new();
+        meta.insert(
+            META_TRAIN.to_string(),
+            serde_json::to_string(&self.config).expect("config serialises"),
+        );
+        meta.insert(
+            META_STATE.to_string(),
+            serde_json::to_string(&state).expect("state serialises"),
+        );
+        write_checkpoint(
+            &self.checkpoint_path(),
+            &self.model,
+            &self.norm,
+            extra,
+            meta,
+        )?;
+        self.last_checkpoint = Some(self.step);
+        Ok(())
+    }
+}
+
+fn meta<T: serde::de::DeserializeOwned>(
+    m: &BTreeMap<String, String>,
+    key: &str,
+    path: &str,
+) -> Result<T, TrainError> {
+    let text = m.get(key).ok_or_else(|| TrainError::Config {
+        path: path.to_string(),
+        message: format!("metadata {key} is missing: not a training checkpoint"),
+    })?;
+    serde_json::from_str(text).map_err(|e| TrainError::Config {
+        path: path.to_string(),
+        message: format!("metadata {key}: {e}"),
+    })
+}
+
+fn check_resumable(
+    stored: &TrainConfig,
+    given: &TrainConfig,
+    path: &str,
+) -> Result<(), TrainError> {
+    let mut a = serde_json::to_value(stored).expect("serialises");
+    let mut b = serde_json::to_value(given).expect("serialises");
+    for field in ["steps", "checkpoint_every", "log_every", "diag_every"] {
+        a.as_object_mut().map(|o| o.remove(field));
+        b.as_object_mut().map(|o| o.remove(field));
+    }
+    let (ao, bo) = (
+        a.as_object().cloned().unwrap_or_default(),
+        b.as_object().cloned().unwrap_or_default(),
+    );
+    for (k, av) in &ao {
+        let bv = bo.get(k).cloned().unwrap_or(serde_json::Value::Null);
+        if *av != bv {
+            return Err(TrainError::ResumeMismatch {
+                path: path.to_string(),
+                field: k.clone(),
+                checkpoint: av.to_string(),
+                given: bv.to_string(),
+            });
+        }
+    }
+    Ok(())
+}
+
+fn truncate_metrics(path: &Path, step: u64) -> Result<(), TrainError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<StepReport>(l)
+                .map(|r| r.step <= step)
+                .unwrap_or(false)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    fact_nn::params::atomic_write(path, kept.as_bytes()).map_err(|e| TrainError::Config {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Normalisation statistics from up to `stats_samples` evenly spaced samples.
+pub fn compute_stats(
+    source: &dyn SampleSource,
+    config: &TrainConfig,
+    policy: &PolicyConfig,
+) -> Result<NormStats, TrainError> {
+    let n = source.len().min(config.stats_samples.max(1));
+    let mut samples = Vec::with_capacity(n);
+    for k in 0..n {
+        samples.push(source.get(k * source.len() / n)?);
+    }
+    Ok(NormStats::from_samples(
+        &samples,
+        policy.normalization.clone(),
+    ))
+}
+
+/// Read every line of a metrics file.
+pub fn read_metrics(path: &Path) -> Result<Vec<StepReport>, TrainError> {
+    let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| TrainError::Config {
+                path: path.display().to_string(),
+                message: format!("line {}: {e}", i + 1),
+            })
+        })
+        .collect()
+}

@@ -1,0 +1,298 @@
+//! Trainer behaviour on the synthetic source: learning, exact resume, NaN handling, bad input.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use fact_core::{CoreError, Sample, SampleSource};
+use fact_nn::DeviceKind;
+use fact_policy::{PolicyConfig, load_policy};
+use fact_train::{
+    SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, TrainError, Trainer, build_source,
+    read_metrics,
+};
+
+fn tiny_config(steps: u64) -> TrainConfig {
+    TrainConfig {
+        preset: "tiny".into(),
+        steps,
+        batch_size: 16,
+        seed: 3,
+        checkpoint_every: 10,
+        log_every: 5,
+        diag_every: 5,
+        stats_samples: 512,
+        source: SourceConfig::Synthetic(SyntheticConfig {
+            samples: 512,
+            seed: 11,
+        }),
+        ..TrainConfig::default()
+    }
+}
+
+#[test]
+fn training_lowers_the_loss_and_sampled_actions_follow_the_known_function() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(1200);
+    cfg.optim.lr = 3e-3;
+    cfg.optim.warmup_steps = 20;
+    cfg.schedule = fact_policy::NoiseSchedule::fact();
+    cfg.checkpoint_every = 1200;
+    cfg.batch_size = 32;
+    let source = build_source(&cfg).unwrap();
+    let mut t = Trainer::new(cfg.clone(), source, dir.path(), DeviceKind::Flex).unwrap();
+    t.run(&mut |_| {}).unwrap();
+    let m = read_metrics(&dir.path().join("metrics.jsonl")).unwrap();
+    let first: f32 = m[..3].iter().map(|r| r.loss).sum::<f32>() / 3.0;
+    let last: f32 = m[m.len() - 5..].iter().map(|r| r.loss).sum::<f32>() / 5.0;
+    assert!(last < 0.5 * first, "loss {first} -> {last}");
+    // Diagnostic lines carry gradient shares that sum to one.
+    let d = m
+        .iter()
+        .find_map(|r| r.grad_share.clone())
+        .expect("a diagnostic step");
+    assert!((d.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+
+    // Sampled chunks against the known function on held-out observations. Tolerance: the
+    // motion RMSE must be under 25 % of the motion values' own RMS spread, and the gripper
+    // (0 or 1 by instruction) within 0.25.
+    let policy = load_policy(
+        &dir.path().join("checkpoint.safetensors"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    let pc = PolicyConfig::tiny();
+    let src = SyntheticSource::new(
+        SyntheticConfig {
+            samples: 512,
+            seed: 11,
+        },
+        &pc,
+    );
+    let (mut err, mut spread, mut n, mut grip) = (0.0f64, 0.0f64, 0usize, 0.0f32);
+    let mean_motion = {
+        let mut s = 0.0f64;
+        let mut k = 0;
+        for i in 1000..1040 {
+            let (o, task) = src.observation(i);
+            let e = src.expected(&o.state, task);
+            for h in 0..pc.horizon {
+                for j in 0..6 {
+                    s += e.step(h)[j] as f64;
+                    k += 1;
+                }
+            }
+        }
+        s / k as f64
+    };
+    for i in 1000..1040 {
+        let (o, task) = src.observation(i);
+        let want = src.expected(&o.state, task);
+        let got = policy.predict(&o, i as u64).unwrap();
+        for h in 0..pc.horizon {
+            for j in 0..6 {
+                err += (got.step(h)[j] - want.step(h)[j]).powi(2) as f64;
+                spread += (want.step(h)[j] as f64 - mean_motion).powi(2);
+                n += 1;
+            }
+            grip = grip.max((got.step(h)[6] - want.step(h)[6]).abs());
+        }
+    }
+    let ratio = (err / n as f64).sqrt() / (spread / n as f64).sqrt();
+    eprintln!("motion RMSE / spread = {ratio:.3}, gripper error {grip:.3}");
+    assert!(ratio < 0.25, "motion RMSE is {ratio:.3} of the spread");
+    assert!(grip < 0.25, "gripper off by {grip}");
+}
+
+#[test]
+fn twenty_steps_equal_ten_plus_resume_plus_ten_bit_for_bit() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(20);
+    cfg.optim.ema = Some(0.9);
+    let source = build_source(&cfg).unwrap();
+    let mut full = Trainer::new(cfg.clone(), source.clone(), a.path(), DeviceKind::Flex).unwrap();
+    full.run(&mut |_| {}).unwrap();
+
+    let mut half_cfg = cfg.clone();
+    half_cfg.steps = 10;
+    let mut first = Trainer::new(half_cfg, source.clone(), b.path(), DeviceKind::Flex).unwrap();
+    first.run(&mut |_| {}).unwrap();
+    drop(first);
+    let mut second = Trainer::resume(cfg.clone(), source, b.path(), DeviceKind::Flex).unwrap();
+    assert_eq!(second.step(), 10);
+    second.run(&mut |_| {}).unwrap();
+
+    assert_eq!(
+        full.params(),
+        second.params(),
+        "weights differ after resume"
+    );
+    let fa = std::fs::read(a.path().join("checkpoint.safetensors")).unwrap();
+    let fb = std::fs::read(b.path().join("checkpoint.safetensors")).unwrap();
+    assert!(fa == fb, "checkpoint files differ");
+    let ma = std::fs::read_to_string(a.path().join("metrics.jsonl")).unwrap();
+    let mb = std::fs::read_to_string(b.path().join("metrics.jsonl")).unwrap();
+    let strip = |s: &str| -> Vec<(u64, f32)> {
+        s.lines()
+            .map(|l| {
+                let r: fact_train::StepReport = serde_json::from_str(l).unwrap();
+                (r.step, r.loss)
+            })
+            .collect()
+    };
+    assert_eq!(strip(&ma), strip(&mb));
+}
+
+/// Wraps a source and yields NaN actions once poisoned.
+struct Poisonable {
+    inner: SyntheticSource,
+    poison: Arc<AtomicBool>,
+}
+
+impl SampleSource for Poisonable {
+    fn len(&self) -> usize {
+        self.inner.len()
+    }
+    fn get(&self, i: usize) -> Result<Sample, CoreError> {
+        let mut s = self.inner.get(i)?;
+        if self.poison.load(Ordering::SeqCst) {
+            s.actions.data.iter_mut().for_each(|v| *v = f32::NAN);
+        }
+        Ok(s)
+    }
+    fn describe(&self) -> String {
+        "poisonable".into()
+    }
+}
+
+#[test]
+fn nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(50);
+    let poison = Arc::new(AtomicBool::new(false));
+    let src = Arc::new(Poisonable {
+        inner: SyntheticSource::new(
+            SyntheticConfig {
+                samples: 512,
+                seed: 11,
+            },
+            &PolicyConfig::tiny(),
+        ),
+        poison: poison.clone(),
+    });
+    let mut t = Trainer::new(cfg, src, dir.path(), DeviceKind::Flex).unwrap();
+    for _ in 0..12 {
+        t.train_step().unwrap();
+    }
+    poison.store(true, Ordering::SeqCst);
+    let err = t.train_step().unwrap_err();
+    match &err {
+        TrainError::NonFinite {
+            step, checkpoint, ..
+        } => {
+            assert_eq!(*step, 13);
+            assert!(checkpoint.contains("step 10"), "{checkpoint}");
+        }
+        other => panic!("unexpected error {other}"),
+    }
+    assert!(err.to_string().contains("step 13"));
+    // The checkpoint on disk is the good one from step 10.
+    let p = load_policy(
+        &dir.path().join("checkpoint.safetensors"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    assert!(
+        fact_nn::params::param_values(&p.model)
+            .iter()
+            .flatten()
+            .all(|v| v.is_finite())
+    );
+}
+
+#[test]
+fn bad_inputs_give_errors_naming_file_and_field() {
+    // Unknown field in a config.
+    let err = TrainConfig::from_toml("steps = 10\nbatchsize = 3\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("batchsize"), "{err}");
+    let err = TrainConfig::from_toml("preset = \"tiny\"\n[policy]\nlayers = 2\nwidth = 3\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("width"), "{err}");
+    let err = TrainConfig::from_toml("preset = \"huge\"\n")
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("huge"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let f = dir.path().join("bad.toml");
+    std::fs::write(&f, "steps = 0\n").unwrap();
+    let err = TrainConfig::from_file(&f).unwrap_err().to_string();
+    assert!(err.contains("bad.toml") && err.contains("steps"), "{err}");
+
+    // A trained checkpoint, then damaged copies of it.
+    let cfg = tiny_config(10);
+    let mut t = Trainer::new(
+        cfg.clone(),
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    t.run(&mut |_| {}).unwrap();
+    let ck = dir.path().join("checkpoint.safetensors");
+    let bytes = std::fs::read(&ck).unwrap();
+    let trunc = dir.path().join("truncated.safetensors");
+    std::fs::write(&trunc, &bytes[..bytes.len() / 2]).unwrap();
+    let err = load_policy(&trunc, &burn::tensor::Device::flex())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("truncated.safetensors"), "{err}");
+
+    // A checkpoint whose config does not match its weights: rewrite the metadata.
+    let mut ckpt = fact_policy::Checkpoint::read(&ck).unwrap();
+    let mut wider = ckpt.policy.clone();
+    wider.d_expert = 24;
+    ckpt.meta
+        .insert("fact.policy".into(), serde_json::to_string(&wider).unwrap());
+    let tensors: Vec<fact_nn::params::TensorOut> = ckpt
+        .tensors
+        .iter()
+        .map(|(k, v)| fact_nn::params::TensorOut {
+            name: k.clone(),
+            shape: v.shape.clone(),
+            values: &v.values,
+        })
+        .collect();
+    let mismatch = dir.path().join("mismatch.safetensors");
+    fact_nn::params::write_safetensors(&mismatch, &tensors, &ckpt.meta).unwrap();
+    let err = load_policy(&mismatch, &burn::tensor::Device::flex())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("mismatch.safetensors") && err.contains("expert."),
+        "{err}"
+    );
+
+    // Resuming with a different schedule is refused, naming the field.
+    let mut other = cfg.clone();
+    other.schedule = fact_policy::NoiseSchedule::Uniform;
+    let err = Trainer::resume(
+        other,
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(err.contains("schedule"), "{err}");
+
+    // An observation of the wrong shape.
+    let policy = load_policy(&ck, &burn::tensor::Device::flex()).unwrap();
+    let mut o = fact_core::Observation::blank(2, 16, 8, "push");
+    o.state.pop();
+    let err = policy.predict(&o, 0).unwrap_err().to_string();
+    assert!(err.contains("state") && err.contains('7'), "{err}");
+}
