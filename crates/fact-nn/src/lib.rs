@@ -22,7 +22,7 @@ pub use error::NnError;
 pub use gate::contact_gate;
 pub use init::Init;
 pub use linear::Linear;
-pub use mlp::GatedMlp;
+pub use mlp::{GatedMlp, gelu_tanh};
 pub use norm::{AdaRmsNorm, RmsNorm, rms_normalize};
 pub use tcn::{CausalTcn, TcnBlock};
 pub use time::sincos_time_embedding;

@@ -1,8 +1,18 @@
 use burn::module::Module;
 use burn::tensor::Tensor;
-use burn::tensor::activation::gelu_approximate;
+use burn::tensor::activation::sigmoid;
 
 use crate::{Init, Linear};
+
+/// The tanh approximation of GELU, `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))`,
+/// computed as the identical `x sigmoid(2 sqrt(2/pi) (x + 0.044715 x^3))`: one exponential per
+/// element instead of burn's `powf` and `tanh` (which took 40 % of sampling time on flex).
+pub fn gelu_tanh<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    const C1: f64 = 2.0 * 0.797_884_560_802_865_4; // 2 sqrt(2/pi)
+    const C2: f64 = C1 * 0.044_715;
+    let inner = (x.clone() * x.clone()).mul_scalar(C2).add_scalar(C1) * x.clone();
+    x * sigmoid(inner)
+}
 
 /// Gemma's gated MLP: `down(gelu_tanh(gate(x)) * up(x))`, no biases.
 #[derive(Module, Debug)]
@@ -32,7 +42,7 @@ impl GatedMlp {
 
     /// `x`: `(..., d)` -> `(..., d)`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        let g = gelu_approximate(self.gate.forward(x.clone()));
+        let g = gelu_tanh(self.gate.forward(x.clone()));
         self.down.forward(g * self.up.forward(x))
     }
 }

@@ -87,4 +87,27 @@ impl AdaRmsNorm {
         }
         (rms_normalize(x) * scale.add_scalar(1.0) + shift, gate)
     }
+
+    /// The norm without a time condition, for time-independent context tokens: only the
+    /// modulation's bias acts (as for a zero condition vector), plus `delta_gamma`.
+    /// `x`: `(batch, len, d)`; returns `y` and the gate `(1 or batch, 1, d)`.
+    pub fn forward_static(
+        &self,
+        x: Tensor<3>,
+        delta_gamma: Option<&Tensor<2>>,
+    ) -> (Tensor<3>, Tensor<3>) {
+        let d = self.modulation.d_out() / 3;
+        let m: Tensor<3> = match &self.modulation.bias {
+            Some(b) => b.val().reshape([1, 1, 3 * d]),
+            None => Tensor::zeros([1, 1, 3 * d], &x.device()),
+        };
+        let mut scale = m.clone().narrow(2, 0, d);
+        let shift = m.clone().narrow(2, d, d);
+        let gate = m.narrow(2, 2 * d, d);
+        if let Some(dg) = delta_gamma {
+            let [b, _] = dg.dims();
+            scale = scale + dg.clone().reshape([b, 1, d]);
+        }
+        (rms_normalize(x) * scale.add_scalar(1.0) + shift, gate)
+    }
 }

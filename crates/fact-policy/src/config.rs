@@ -128,9 +128,9 @@ impl PolicyConfig {
             layers: 4,
             heads: 4,
             kv_heads: 4,
-            head_dim: 32,
-            mlp_backbone: 512,
-            mlp_expert: 256,
+            head_dim: 16,
+            mlp_backbone: 256,
+            mlp_expert: 128,
             sample_steps: 10,
             normalization: NormConfig::default(),
         }

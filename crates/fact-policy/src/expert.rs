@@ -43,9 +43,9 @@ impl ExpertNorm {
         }
     }
 
-    /// `x`: `(batch, len, d)`; `cond`: `(batch, d)` (needed for the adaptive norm);
-    /// `delta_gamma`: `(batch, d)`. Returns `y` and the residual gate `(batch, 1, d)` (None for
-    /// a plain norm, meaning gate 1).
+    /// Norm for action tokens. `x`: `(batch, len, d)`; `cond`: `(batch, d)` (needed for the
+    /// adaptive norm); `delta_gamma`: `(batch, d)`. Returns `y` and the residual gate
+    /// `(batch, 1, d)` (None for a plain norm, meaning gate 1).
     pub fn forward(
         &self,
         x: Tensor<3>,
@@ -60,6 +60,52 @@ impl ExpertNorm {
             (_, Some(plain), _) => (plain.forward(x, delta_gamma), None),
             _ => unreachable!("adaptive expert norm without a time condition"),
         }
+    }
+
+    /// Norm for time-independent context tokens (force history, pi0's state): the adaptive
+    /// norm without its time condition (bias only), so their keys and values can be cached
+    /// with the prefix. Returns `y` and the gate `(1, 1, d)` (None for a plain norm).
+    pub fn forward_context(
+        &self,
+        x: Tensor<3>,
+        delta_gamma: Option<&Tensor<2>>,
+    ) -> (Tensor<3>, Option<Tensor<3>>) {
+        match (&self.ada, &self.plain) {
+            (Some(ada), _) => {
+                let (y, g) = ada.forward_static(x, delta_gamma);
+                (y, Some(g))
+            }
+            (_, Some(plain)) => (plain.forward(x, delta_gamma), None),
+            _ => unreachable!("expert norm without weights"),
+        }
+    }
+
+    /// Norm over a whole suffix `(batch, n_ctx + n_act, d)`: context rows as in
+    /// [`forward_context`](Self::forward_context), action rows as in [`forward`](Self::forward).
+    /// The gate is `(batch, n_ctx + n_act, d)` when adaptive.
+    pub fn forward_suffix(
+        &self,
+        x: Tensor<3>,
+        n_ctx: usize,
+        cond: Option<&Tensor<2>>,
+        delta_gamma: Option<&Tensor<2>>,
+    ) -> (Tensor<3>, Option<Tensor<3>>) {
+        if n_ctx == 0 {
+            return self.forward(x, cond, delta_gamma);
+        }
+        let [b, len, d] = x.dims();
+        let n_act = len - n_ctx;
+        let (yc, gc) = self.forward_context(x.clone().narrow(1, 0, n_ctx), delta_gamma);
+        let (ya, ga) = self.forward(x.narrow(1, n_ctx, n_act), cond, delta_gamma);
+        let y = Tensor::cat(vec![yc, ya], 1);
+        let gate = match (gc, ga) {
+            (Some(gc), Some(ga)) => Some(Tensor::cat(
+                vec![gc.expand([b, n_ctx, d]), ga.expand([b, n_act, d])],
+                1,
+            )),
+            _ => None,
+        };
+        (y, gate)
     }
 }
 
@@ -112,9 +158,9 @@ pub struct Expert {
     pub action_out: Linear,
 }
 
-/// Suffix embeddings ready for the layers.
-pub struct SuffixEmbedding {
-    /// `(batch, suffix_len, d_expert)`: extras, state (pi0), actions.
+/// Action-token embeddings for one flow time.
+pub struct ActionEmbedding {
+    /// `(batch, horizon, d_expert)`.
     pub tokens: Tensor<3>,
     /// `(batch, d_expert)` time condition for the adaptive norms.
     pub cond: Option<Tensor<2>>,
@@ -180,43 +226,54 @@ impl Expert {
         ]
     }
 
-    /// Embed the suffix. `noisy`: `(batch, horizon, action_dim)`; `tau`: `batch` flow times;
-    /// `state`: `(batch, state_dim)`; `extra`: `(batch, n_extra, d_expert)`.
-    pub fn embed(
+    /// The time-independent context tokens placed before the actions: the extra (force)
+    /// tokens, then pi0's state token. `state`: `(batch, state_dim)`; `extra`:
+    /// `(batch, n_extra, d_expert)`. Returns `(batch, n_ctx, d_expert)` or None when empty.
+    pub fn embed_context(
         &self,
         c: &PolicyConfig,
-        noisy: Tensor<3>,
-        tau: &[f32],
         state: &Tensor<2>,
         extra: Option<&Tensor<3>>,
-    ) -> SuffixEmbedding {
-        let [b, h, _] = noisy.dims();
-        let d = c.d_expert;
-        let device = noisy.device();
-        let actions = self.action_in.forward(noisy) + self.action_pos.val().reshape([1, h, d]);
-        let temb = sincos_time_embedding(tau, d, &device);
-        let (action_tokens, cond) = if c.variant.adarms() {
-            let cond = silu(self.time.l2.forward(silu(self.time.l1.forward(temb))));
-            (actions, Some(cond))
-        } else {
-            let t: Tensor<3> = temb.reshape([b, 1, d]).repeat_dim(1, h);
-            let mixed = self
-                .time
-                .l2
-                .forward(silu(self.time.l1.forward(Tensor::cat(vec![actions, t], 2))));
-            (mixed, None)
-        };
+    ) -> Option<Tensor<3>> {
+        let [b, _] = state.dims();
         let mut parts = Vec::new();
         if let Some(e) = extra {
             parts.push(e.clone());
         }
         if let Some(sp) = &self.state_proj {
-            parts.push(sp.forward(state.clone()).reshape([b, 1, d]));
+            parts.push(sp.forward(state.clone()).reshape([b, 1, c.d_expert]));
         }
-        parts.push(action_tokens);
-        SuffixEmbedding {
-            tokens: Tensor::cat(parts, 1),
-            cond,
+        (!parts.is_empty()).then(|| Tensor::cat(parts, 1))
+    }
+
+    /// Embed the noisy actions at flow times `tau`. `noisy`: `(batch, horizon, action_dim)`.
+    pub fn embed_actions(
+        &self,
+        c: &PolicyConfig,
+        noisy: Tensor<3>,
+        tau: &[f32],
+    ) -> ActionEmbedding {
+        let [b, h, _] = noisy.dims();
+        let d = c.d_expert;
+        let device = noisy.device();
+        let actions = self.action_in.forward(noisy) + self.action_pos.val().reshape([1, h, d]);
+        let temb = sincos_time_embedding(tau, d, &device);
+        if c.variant.adarms() {
+            let cond = silu(self.time.l2.forward(silu(self.time.l1.forward(temb))));
+            ActionEmbedding {
+                tokens: actions,
+                cond: Some(cond),
+            }
+        } else {
+            let t: Tensor<3> = temb.reshape([b, 1, d]).expand([b, h, d]);
+            let mixed = self
+                .time
+                .l2
+                .forward(silu(self.time.l1.forward(Tensor::cat(vec![actions, t], 2))));
+            ActionEmbedding {
+                tokens: mixed,
+                cond: None,
+            }
         }
     }
 
@@ -230,8 +287,8 @@ impl Expert {
         delta_gamma: Option<&Tensor<2>>,
     ) -> Tensor<3> {
         let [_, len, _] = suffix.dims();
-        let (y, _) = self.final_norm.forward(suffix, cond, delta_gamma);
-        self.action_out
-            .forward(y.narrow(1, len - c.horizon, c.horizon))
+        let actions = suffix.narrow(1, len - c.horizon, c.horizon);
+        let (y, _) = self.final_norm.forward(actions, cond, delta_gamma);
+        self.action_out.forward(y)
     }
 }

@@ -3,6 +3,13 @@
 //! (prefix tokens see the prefix; extra suffix tokens see the prefix and each other; pi0's
 //! state token sees the prefix, the extras and itself; action tokens see everything).
 //!
+//! The suffix is `[context tokens] [action tokens]`: the context (FACT's force-history tokens
+//! and pi0's state token) never sees the actions and its expert norms take no time condition
+//! (adaptive norms apply only their learned bias to it), so it is independent of the flow
+//! time. The sampler therefore runs prefix and context once per observation and caches their
+//! keys and values; each Euler step runs only the horizon action tokens. That is what keeps
+//! FACT's 30 history tokens from multiplying the cost of every denoising step.
+//!
 //! Papers: pi0 (arXiv 2410.24164), pi0.5 (arXiv 2504.16054); FACT (this repository's paper),
 //! whose force injection plugs in through [`ForceConditioning`].
 
@@ -76,6 +83,22 @@ fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
 fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [b, h, l, dh] = x.dims();
     x.swap_dims(1, 2).reshape([b, l, h * dh])
+}
+
+/// burn's fused attention kernel, for the inference path (the training path uses
+/// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
+/// that both agree).
+fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>) -> Tensor<4> {
+    let [b, h, lq, _] = q.dims();
+    let lk = k.dims()[2];
+    burn::tensor::module::attention(
+        q,
+        k,
+        v,
+        None,
+        Some(bias.clone().expand([b, h, lq, lk])),
+        burn::tensor::ops::AttentionModuleOptions::default(),
+    )
 }
 
 /// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
@@ -183,6 +206,11 @@ impl PolicyModel {
         }
     }
 
+    /// Number of context tokens (extras and pi0's state) before the action tokens.
+    pub fn context_len(&self, input: &PolicyInput) -> usize {
+        input.force.extra_len() + usize::from(!self.config.variant.state_in_prefix())
+    }
+
     /// The velocity field without a cache: one joint attention per layer over prefix and
     /// suffix, as in training. `noisy`: `(batch, horizon, action_dim)`; `tau`: `batch` times.
     /// Returns `(batch, horizon, action_dim)`.
@@ -190,19 +218,20 @@ impl PolicyModel {
         let c = &self.config;
         let device = noisy.device();
         let extra = input.force.extra_len();
+        let n_ctx = self.context_len(input);
         let dg = input.force.delta_gamma.as_ref();
         let masks = self.masks(input, extra, &device);
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
-        let emb = self.expert.embed(
-            c,
-            noisy,
-            tau,
-            &input.state,
-            input.force.extra_tokens.as_ref(),
-        );
-        let mut s = emb.tokens;
+        let emb = self.expert.embed_actions(c, noisy, tau);
+        let ctx = self
+            .expert
+            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
+        let mut s = match ctx {
+            Some(ctx) => Tensor::cat(vec![ctx, emb.tokens], 1),
+            None => emb.tokens,
+        };
         let cond = emb.cond.as_ref();
         let lp = c.prefix_len();
         let ls = c.suffix_len(extra);
@@ -215,7 +244,7 @@ impl PolicyModel {
             .enumerate()
         {
             let hp = bl.pre_norm.forward(p.clone(), None);
-            let (hs, gate_a) = el.pre_norm.forward(s.clone(), cond, dg);
+            let (hs, gate_a) = el.pre_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
             let (qp, kp, vp) = qkv(&bl.attn, hp, c);
             let (qs, ks, vs) = qkv(&el.attn, hs, c);
             let q = Tensor::cat(vec![qp, qs], 2);
@@ -225,7 +254,7 @@ impl PolicyModel {
             let ap = merge_heads(att.clone().narrow(2, 0, lp));
             let as_ = merge_heads(att.narrow(2, lp, ls));
             s = gated_residual(s, el.attn.o.forward(as_), gate_a);
-            let (hs, gate_m) = el.post_norm.forward(s.clone(), cond, dg);
+            let (hs, gate_m) = el.post_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
             s = gated_residual(s, el.mlp.forward(hs), gate_m);
             if l < last {
                 // The prefix output of the last layer feeds nothing: skip its MLP.
@@ -236,42 +265,74 @@ impl PolicyModel {
         self.expert.head(c, s, cond, dg)
     }
 
-    /// Run the prefix once and keep every layer's keys and values.
+    /// Run everything that does not depend on the flow time once: the prefix through the
+    /// backbone layers and the context tokens (extras, pi0's state) through the expert
+    /// layers, keeping every layer's keys and values `(batch, heads, prefix + context, dh)`.
     pub fn prefix_cache(&self, input: &PolicyInput) -> KvCache {
         let c = &self.config;
         let device = input.state.device();
+        let extra = input.force.extra_len();
+        let n_ctx = self.context_len(input);
         let lp = c.prefix_len();
-        let bias = self.bias(input, 0, 0..lp, lp, &device);
+        let dg = input.force.delta_gamma.as_ref();
+        let bias_p = self.bias(input, extra, 0..lp, lp, &device);
+        let bias_c =
+            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, lp + n_ctx, &device));
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let mut ctx = self
+            .expert
+            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
         let last = c.layers - 1;
         let mut layers = Vec::with_capacity(c.layers);
-        for (l, bl) in self.backbone.layers.iter().enumerate() {
+        for (l, (bl, el)) in self
+            .backbone
+            .layers
+            .iter()
+            .zip(&self.expert.layers)
+            .enumerate()
+        {
             let hp = bl.pre_norm.forward(p.clone(), None);
             let (q, k, v) = qkv(&bl.attn, hp, c);
-            layers.push(LayerKv {
-                k: k.clone(),
-                v: v.clone(),
-            });
+            let (k_all, v_all) = match ctx.take() {
+                Some(s) => {
+                    let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
+                    let (qc, kc, vc) = qkv(&el.attn, hs, c);
+                    let k_all = Tensor::cat(vec![k.clone(), kc], 2);
+                    let v_all = Tensor::cat(vec![v.clone(), vc], 2);
+                    let bias = bias_c.as_ref().expect("context bias");
+                    let att = merge_heads(fused_sdpa(qc, k_all.clone(), v_all.clone(), bias));
+                    let s = gated_residual(s, el.attn.o.forward(att), gate_a);
+                    let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
+                    ctx = Some(gated_residual(s, el.mlp.forward(hs), gate_m));
+                    (k_all, v_all)
+                }
+                None => (k.clone(), v.clone()),
+            };
+            layers.push(LayerKv { k: k_all, v: v_all });
             if l < last {
-                let att = merge_heads(sdpa(q, k, v, Some(&bias)));
+                let att = merge_heads(fused_sdpa(q, k, v, &bias_p));
                 p = p + bl.attn.o.forward(att);
                 p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
             }
         }
-        KvCache { layers, len: lp }
+        KvCache {
+            layers,
+            len: lp + n_ctx,
+        }
     }
 
-    /// The suffix-side attention bias against a cached prefix: `(batch, 1, suffix, prefix + suffix)`.
+    /// The action tokens' attention bias against the cache: `(batch, 1, horizon, cache + horizon)`.
     pub fn suffix_bias(&self, input: &PolicyInput) -> Tensor<4> {
         let extra = input.force.extra_len();
         let lp = self.config.prefix_len();
         let ls = self.config.suffix_len(extra);
-        self.bias(input, extra, lp..lp + ls, lp + ls, &input.state.device())
+        let start = lp + ls - self.config.horizon;
+        self.bias(input, extra, start..lp + ls, lp + ls, &input.state.device())
     }
 
-    /// The velocity field from a prefix cache: only the suffix runs.
+    /// The velocity field from a cache: only the action tokens run.
     pub fn forward_cached(
         &self,
         input: &PolicyInput,
@@ -282,13 +343,7 @@ impl PolicyModel {
     ) -> Tensor<3> {
         let c = &self.config;
         let dg = input.force.delta_gamma.as_ref();
-        let emb = self.expert.embed(
-            c,
-            noisy,
-            tau,
-            &input.state,
-            input.force.extra_tokens.as_ref(),
-        );
+        let emb = self.expert.embed_actions(c, noisy, tau);
         let mut s = emb.tokens;
         let cond = emb.cond.as_ref();
         for (el, kv) in self.expert.layers.iter().zip(&cache.layers) {
@@ -296,7 +351,7 @@ impl PolicyModel {
             let (q, k, v) = qkv(&el.attn, hs, c);
             let k = Tensor::cat(vec![kv.k.clone(), k], 2);
             let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let att = merge_heads(sdpa(q, k, v, Some(bias)));
+            let att = merge_heads(fused_sdpa(q, k, v, bias));
             s = gated_residual(s, el.attn.o.forward(att), gate_a);
             let (hs, gate_m) = el.post_norm.forward(s.clone(), cond, dg);
             s = gated_residual(s, el.mlp.forward(hs), gate_m);

@@ -1,0 +1,495 @@
+//! Command-line definitions and their handlers.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use fact_core::Observation;
+use fact_nn::DeviceKind;
+use fact_policy::{Checkpoint, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy};
+use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::plot::{self, Panel, Series};
+
+/// fact: force-aware flow-matching policies for contact-rich manipulation.
+#[derive(Debug, Parser)]
+#[command(name = "fact", version, about, long_about = None)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// The main job: a reduced reproduction of the paper's experiment (needs the simulator).
+    Quickstart,
+    /// Noise schedules: probability mass below a threshold, means, densities (paper fig. 3a).
+    Schedule(ScheduleArgs),
+    /// Model inspection.
+    Model {
+        #[command(subcommand)]
+        command: ModelCommand,
+    },
+    /// Train a policy from a TOML config.
+    Train(TrainArgs),
+    /// One action chunk from a checkpoint and an observation.
+    Sample(SampleArgs),
+    /// Plots of training runs.
+    Plot {
+        #[command(subcommand)]
+        command: PlotCommand,
+    },
+    /// Benchmarks that print their figures.
+    Bench {
+        #[command(subcommand)]
+        command: crate::bench::BenchCommand,
+    },
+}
+
+#[derive(Debug, Args)]
+struct ScheduleArgs {
+    /// Schedules to compare: beta, beta:A,B, ln, ln:M, ln:M,S, uniform (repeatable; default
+    /// beta, ln:1.5, uniform). Ratios are to the first.
+    #[arg(short, long = "schedule")]
+    schedules: Vec<String>,
+    /// Threshold x of P(tau < x).
+    #[arg(long, default_value_t = 0.2)]
+    below: f64,
+    /// Monte Carlo draws for the sampled column.
+    #[arg(long, default_value_t = 1_000_000)]
+    samples: usize,
+    /// Seed of the draws.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Draw the densities to FILE.png or FILE.svg.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Print JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum ModelCommand {
+    /// Parameters per module, computed from the config (no weights are allocated).
+    Info {
+        /// Preset: tiny, small, pi05_base.
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Variant: pi05, pi0, pi0_adarms.
+        #[arg(long)]
+        variant: Option<String>,
+        /// Print JSON.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// Training config (TOML); see configs/.
+    #[arg(long)]
+    config: PathBuf,
+    /// Run folder (checkpoint.safetensors, metrics.jsonl); default runs/<config name>.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue the run in the folder from its checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Override the config's total steps.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Compute device: flex (CPU) or cuda (with the cuda feature).
+    #[arg(long, default_value = "flex")]
+    device: String,
+    /// Draw the loss curves to <out>/metrics.png at the end.
+    #[arg(long)]
+    plot: bool,
+}
+
+#[derive(Debug, Args)]
+struct SampleArgs {
+    /// Checkpoint file.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Observation as JSON (the `Observation` type).
+    #[arg(long, conflicts_with = "synthetic")]
+    observation: Option<PathBuf>,
+    /// Use sample INDEX of the checkpoint's synthetic training source.
+    #[arg(long)]
+    synthetic: Option<usize>,
+    /// Sampler noise seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Also write the observation used to this JSON file.
+    #[arg(long)]
+    save_observation: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Subcommand)]
+enum PlotCommand {
+    /// Loss curves and the per-tau-bin gradient shares of a training run.
+    Metrics {
+        /// Run folder (holding metrics.jsonl).
+        run: PathBuf,
+        /// Output file (.png or .svg); default <run>/metrics.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+/// Dispatch.
+pub fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Quickstart => quickstart(),
+        Command::Schedule(a) => schedule(a),
+        Command::Model {
+            command:
+                ModelCommand::Info {
+                    preset,
+                    variant,
+                    json,
+                },
+        } => model_info(&preset, variant.as_deref(), json),
+        Command::Train(a) => train(a),
+        Command::Sample(a) => sample(a),
+        Command::Plot {
+            command: PlotCommand::Metrics { run, out },
+        } => {
+            let out = out.unwrap_or_else(|| run.join("metrics.png"));
+            plot_metrics(&run, &out)?;
+            println!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Bench { command } => crate::bench::run(command),
+    }
+}
+
+fn quickstart() -> Result<ExitCode> {
+    println!("fact quickstart: not yet available.");
+    println!();
+    println!("The main job (pi0.5 against FACT on a force-critical task, 40 rollouts each, with");
+    println!("Fisher's exact test) needs the MuJoCo simulator and the evaluation, which have not");
+    println!("landed yet. What works today:");
+    println!(
+        "  fact schedule                     the paper's noise-schedule figures (8.9 %, 54.5 %, 6.1x)"
+    );
+    println!("  fact model info --preset small    parameters per module");
+    println!("  fact train --config configs/synthetic-tiny.toml --plot");
+    println!("  fact bench policy                 sampling latency and training throughput");
+    Ok(ExitCode::SUCCESS)
+}
+
+fn parse_schedules(names: &[String]) -> Result<Vec<NoiseSchedule>> {
+    let names: Vec<String> = if names.is_empty() {
+        vec!["beta".into(), "ln:1.5".into(), "uniform".into()]
+    } else {
+        names.to_vec()
+    };
+    names
+        .iter()
+        .map(|n| NoiseSchedule::parse(n).map_err(anyhow::Error::msg))
+        .collect()
+}
+
+fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
+    if !(a.below > 0.0 && a.below < 1.0) {
+        bail!("--below must be in (0, 1), got {}", a.below);
+    }
+    if a.samples == 0 {
+        bail!("--samples must be at least 1");
+    }
+    let schedules = parse_schedules(&a.schedules)?;
+    let mut rows = Vec::new();
+    let first = schedules[0].cdf(a.below);
+    for s in &schedules {
+        let mut rng = ChaCha8Rng::seed_from_u64(a.seed);
+        let hits = (0..a.samples)
+            .filter(|_| s.sample(&mut rng) < a.below)
+            .count();
+        let exact = s.cdf(a.below);
+        rows.push(serde_json::json!({
+            "schedule": s,
+            "label": s.label(),
+            "below": a.below,
+            "p_below_exact": exact,
+            "p_below_sampled": hits as f64 / a.samples as f64,
+            "mean": s.mean(),
+            "ratio_to_first": exact / first,
+        }));
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+    } else {
+        println!(
+            "{:<22} {:>14} {:>16} {:>8} {:>9}",
+            "schedule",
+            format!("P(tau<{}) exact", a.below),
+            format!("sampled (n={})", a.samples),
+            "mean",
+            "ratio"
+        );
+        for r in &rows {
+            println!(
+                "{:<22} {:>13.1}% {:>15.2}% {:>8.3} {:>8.1}x",
+                r["label"].as_str().unwrap_or(""),
+                r["p_below_exact"].as_f64().unwrap_or(f64::NAN) * 100.0,
+                r["p_below_sampled"].as_f64().unwrap_or(f64::NAN) * 100.0,
+                r["mean"].as_f64().unwrap_or(f64::NAN),
+                r["ratio_to_first"].as_f64().unwrap_or(f64::NAN),
+            );
+        }
+    }
+    if let Some(path) = &a.plot {
+        let series = schedules
+            .iter()
+            .map(|s| Series {
+                label: format!(
+                    "{}: {:.1}% below {}",
+                    s.label(),
+                    s.cdf(a.below) * 100.0,
+                    a.below
+                ),
+                points: (1..1000)
+                    .map(|i| {
+                        let x = i as f64 / 1000.0;
+                        (x, s.pdf(x))
+                    })
+                    .collect(),
+            })
+            .collect();
+        plot::draw(
+            path,
+            &[Panel {
+                title: format!(
+                    "Noise-level densities; tau < {} is the contact-correction regime",
+                    a.below
+                ),
+                x_label: "tau (0 = clean, 1 = noise)".into(),
+                y_label: "density".into(),
+                series,
+                vlines: vec![a.below],
+                log_y: false,
+            }],
+        )?;
+        eprintln!("wrote {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn parse_variant(v: &str) -> Result<Variant> {
+    match v {
+        "pi05" => Ok(Variant::Pi05),
+        "pi0" => Ok(Variant::Pi0),
+        "pi0_adarms" | "pi0-adarms" => Ok(Variant::Pi0Adarms),
+        _ => bail!("unknown variant {v:?}: use pi05, pi0 or pi0_adarms"),
+    }
+}
+
+fn model_info(preset: &str, variant: Option<&str>, json: bool) -> Result<ExitCode> {
+    let mut c = PolicyConfig::preset(preset)?;
+    if let Some(v) = variant {
+        c.variant = parse_variant(v)?;
+    }
+    let counts = PolicyModel::param_counts(&c);
+    let total: usize = counts.iter().map(|(_, n)| n).sum();
+    if json {
+        let m: serde_json::Map<String, serde_json::Value> = counts
+            .iter()
+            .map(|(k, n)| (k.to_string(), (*n).into()))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(
+                &serde_json::json!({"preset": preset, "variant": c.variant, "modules": m, "total": total})
+            )?
+        );
+    } else {
+        println!(
+            "preset {preset} ({:?}): backbone width {}, expert width {}, {} layers, prefix {} tokens, horizon {}",
+            c.variant,
+            c.d_backbone,
+            c.d_expert,
+            c.layers,
+            c.prefix_len(),
+            c.horizon
+        );
+        println!("{:<18} {:>15}", "module", "parameters");
+        for (k, n) in &counts {
+            println!("{k:<18} {:>15}", group_digits(*n));
+        }
+        println!("{:<18} {:>15}", "total", group_digits(total));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `1234567` -> `1,234,567`.
+pub fn group_digits(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, ch) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i) % 3 == 0 {
+            out.push(',');
+        }
+        out.push(ch);
+    }
+    out
+}
+
+fn train(a: TrainArgs) -> Result<ExitCode> {
+    let mut config = TrainConfig::from_file(&a.config)?;
+    if let Some(s) = a.steps {
+        config.steps = s;
+    }
+    config.validate()?;
+    let out = a.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(
+            a.config
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_else(|| "run".into()),
+        )
+    });
+    let kind = DeviceKind::parse(&a.device)?;
+    let source = fact_train::build_source(&config)?;
+    tracing::info!("training data: {}", source.describe());
+    let mut trainer = if a.resume {
+        let t = Trainer::resume(config.clone(), source, &out, kind)?;
+        tracing::info!("resumed {} at step {}", out.display(), t.step());
+        t
+    } else {
+        Trainer::new(config.clone(), source, &out, kind)?
+    };
+    let bar = ProgressBar::new(config.steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:40.cyan/blue} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    bar.set_position(trainer.step());
+    trainer.run(&mut |r| {
+        bar.set_position(r.step);
+        bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
+    })?;
+    bar.finish();
+    println!("checkpoint: {}", trainer.checkpoint_path().display());
+    println!(
+        "metrics:    {}",
+        out.join(fact_train::trainer::METRICS_FILE).display()
+    );
+    if a.plot {
+        let png = out.join("metrics.png");
+        plot_metrics(&out, &png)?;
+        println!("plot:       {}", png.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
+    let m = read_metrics(&run.join(fact_train::trainer::METRICS_FILE))?;
+    if m.is_empty() {
+        bail!("{}: no metrics yet", run.display());
+    }
+    let loss = Series {
+        label: "flow loss".into(),
+        points: m.iter().map(|r| (r.step as f64, r.loss as f64)).collect(),
+    };
+    let below = |v: &[f32]| (v[0] + v[1]) as f64;
+    let grad = Series {
+        label: "share of gradient norm from tau < 0.2".into(),
+        points: m
+            .iter()
+            .filter_map(|r| r.grad_share.as_ref().map(|g| (r.step as f64, below(g))))
+            .collect(),
+    };
+    let mass = Series {
+        label: "share of samples with tau < 0.2".into(),
+        points: m
+            .iter()
+            .map(|r| (r.step as f64, below(&r.tau_share)))
+            .collect(),
+    };
+    let low_loss = Series {
+        label: "loss of samples with tau < 0.1".into(),
+        points: m
+            .iter()
+            .filter_map(|r| r.bin_loss[0].map(|l| (r.step as f64, l as f64)))
+            .collect(),
+    };
+    plot::draw(
+        out,
+        &[
+            Panel {
+                title: format!("Training loss ({})", run.display()),
+                x_label: "step".into(),
+                y_label: "loss".into(),
+                series: vec![loss, low_loss],
+                vlines: vec![],
+                log_y: true,
+            },
+            Panel {
+                title: "Training signal in the contact-correction regime".into(),
+                x_label: "step".into(),
+                y_label: "share".into(),
+                series: vec![grad, mass],
+                vlines: vec![],
+                log_y: false,
+            },
+        ],
+    )
+}
+
+fn sample(a: SampleArgs) -> Result<ExitCode> {
+    let device = fact_nn::device(DeviceKind::Flex, false);
+    let policy = load_policy(&a.checkpoint, &device)?;
+    let obs: Observation = match (&a.observation, a.synthetic) {
+        (Some(p), _) => {
+            let text =
+                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: not an observation", p.display()))?
+        }
+        (None, Some(i)) => {
+            let ck = Checkpoint::read(&a.checkpoint)?;
+            let cfg: TrainConfig = ck
+                .meta
+                .get("fact.train")
+                .map(|t| serde_json::from_str(t))
+                .transpose()?
+                .with_context(|| {
+                    format!("{}: no training config stored", a.checkpoint.display())
+                })?;
+            match &cfg.source {
+                SourceConfig::Synthetic(s) => {
+                    SyntheticSource::new(s.clone(), &ck.policy).observation(i).0
+                }
+            }
+        }
+        (None, None) => bail!("give --observation FILE.json or --synthetic INDEX"),
+    };
+    if let Some(p) = &a.save_observation {
+        fact_nn::params::atomic_write(p, serde_json::to_string_pretty(&obs)?.as_bytes())?;
+    }
+    let chunk = policy.predict(&obs, a.seed)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&chunk)?);
+    } else {
+        println!(
+            "action chunk: {} steps x {} values (dx dy dz [m], rx ry rz [rad], gripper)",
+            chunk.horizon, chunk.action_dim
+        );
+        for h in 0..chunk.horizon {
+            let row: Vec<String> = chunk.step(h).iter().map(|v| format!("{v:+.5}")).collect();
+            println!("{h:>3}  {}", row.join(" "));
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
