@@ -227,7 +227,7 @@ pub fn write_safetensors(
     // serde_json's Map is ordered by key (no preserve_order feature), so the header is stable.
     let mut head =
         serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
-    while head.len() % 8 != 0 {
+    while !head.len().is_multiple_of(8) {
         head.push(b' ');
     }
     let mut out = Vec::with_capacity(8 + head.len() + offset);
@@ -265,10 +265,13 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), NnError> {
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// Tensors by name.
+pub type Tensors = BTreeMap<String, TensorIn>;
+/// String metadata by key.
+pub type Metadata = BTreeMap<String, String>;
+
 /// Read every tensor and the metadata of a safetensors file.
-pub fn read_safetensors(
-    path: &Path,
-) -> Result<(BTreeMap<String, TensorIn>, BTreeMap<String, String>), NnError> {
+pub fn read_safetensors(path: &Path) -> Result<(Tensors, Metadata), NnError> {
     let p = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|e| NnError::Io {
         path: p.clone(),

@@ -184,7 +184,8 @@ fn tcn_gradients_and_causality() {
     let base = run(&x);
     let mut x2 = x.clone();
     for ch in 0..c {
-        x2[(1 * c + ch) * t_len + t_len - 1] += 1.0; // sample 1, last step
+        let sample = 1;
+        x2[(sample * c + ch) * t_len + t_len - 1] += 1.0; // last step
     }
     let moved = run(&x2);
     for s in 0..n {

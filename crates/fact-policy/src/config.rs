@@ -230,7 +230,7 @@ impl PolicyConfig {
             );
         }
         let map = self.cnn_map_size();
-        if map == 0 || map % self.image_grid != 0 {
+        if map == 0 || !map.is_multiple_of(self.image_grid) {
             return bad(
                 "image_grid",
                 format!(
@@ -241,13 +241,13 @@ impl PolicyConfig {
                 ),
             );
         }
-        if self.heads % self.kv_heads != 0 {
+        if !self.heads.is_multiple_of(self.kv_heads) {
             return bad(
                 "kv_heads",
                 format!("{} does not divide heads = {}", self.kv_heads, self.heads),
             );
         }
-        if self.d_expert % 2 != 0 {
+        if !self.d_expert.is_multiple_of(2) {
             return bad(
                 "d_expert",
                 format!(

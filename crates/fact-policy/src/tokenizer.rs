@@ -70,7 +70,7 @@ mod tests {
         assert_eq!(a.ids.len(), 8);
         assert_eq!(a.valid.iter().filter(|v| **v).count(), 6);
         assert_eq!(a.ids[1], a.ids[4]); // "the" twice
-        assert!(a.ids[..6].iter().all(|&i| i >= 1 && i < 512));
+        assert!(a.ids[..6].iter().all(|&i| (1..512).contains(&i)));
         assert_eq!(&a.ids[6..], &[PAD, PAD]);
         assert_ne!(
             t.encode("push the button").ids,

@@ -34,6 +34,8 @@ pub const CHECKPOINT_FILE: &str = "checkpoint.safetensors";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 
 const META_TRAIN: &str = "fact.train";
+/// Mixed into the seed of the trainer's stream so it differs from the weights' stream.
+const RNG_SALT: u64 = 0x5EED_0FAC_7000_0001;
 const META_STATE: &str = "fact.train_state";
 
 /// One line of `metrics.jsonl`.
@@ -65,6 +67,9 @@ struct TrainState {
     rng_word_pos: String,
     last_loss: f32,
 }
+
+/// Batch loss, per-sample losses and per-parameter gradients.
+type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>);
 
 /// A training run in a folder.
 pub struct Trainer {
@@ -124,7 +129,7 @@ impl Trainer {
             message: e.to_string(),
         })?;
         Ok(Self {
-            rng: ChaCha8Rng::seed_from_u64(config.seed ^ 0x5EED_0F_FAC7),
+            rng: ChaCha8Rng::seed_from_u64(config.seed ^ RNG_SALT),
             config,
             policy,
             source,
@@ -272,7 +277,7 @@ impl Trainer {
         samples: &[&Sample],
         targets: &FlowTargets,
         full: usize,
-    ) -> Result<(f32, Vec<f32>, Vec<Option<Vec<f32>>>), TrainError> {
+    ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, &self.device)?;
         let (_, per_sample) = flow_loss(&self.model, &input, targets);
@@ -322,14 +327,14 @@ impl Trainer {
             .iter()
             .map(|t| ((t * TAU_BINS as f32) as usize).min(TAU_BINS - 1))
             .collect();
-        let diag = self.config.diag_every > 0 && self.step % self.config.diag_every == 0;
+        let diag = self.config.diag_every > 0 && self.step.is_multiple_of(self.config.diag_every);
         let grad_share = if diag {
             Some(self.grad_shares(&refs, &targets, &bins)?)
         } else {
             None
         };
-        let mut bin_loss = vec![0.0f32; TAU_BINS];
-        let mut bin_n = vec![0usize; TAU_BINS];
+        let mut bin_loss = [0.0f32; TAU_BINS];
+        let mut bin_n = [0usize; TAU_BINS];
         for (k, l) in bins.iter().zip(&per_sample) {
             bin_loss[*k] += l;
             bin_n[*k] += 1;
@@ -370,12 +375,14 @@ impl Trainer {
             tau_share,
             grad_share,
         };
-        if self.step % self.config.log_every == 0 || diag || self.step == self.config.steps {
+        if self.step.is_multiple_of(self.config.log_every) || diag || self.step == self.config.steps
+        {
             self.append_metrics(&report)?;
             self.interval_start = Instant::now();
             self.interval_steps = 0;
         }
-        if self.step % self.config.checkpoint_every == 0 || self.step == self.config.steps {
+        if self.step.is_multiple_of(self.config.checkpoint_every) || self.step == self.config.steps
+        {
             self.save()?;
         }
         Ok(report)
@@ -392,7 +399,7 @@ impl Trainer {
         let c = &self.policy;
         let per = c.horizon * c.action_dim;
         let b = samples.len();
-        let mut norms = vec![0.0f64; TAU_BINS];
+        let mut norms = [0.0f64; TAU_BINS];
         for (k, norm) in norms.iter_mut().enumerate() {
             let idx: Vec<usize> = (0..b).filter(|&i| bins[i] == k).collect();
             if idx.is_empty() {
@@ -472,7 +479,7 @@ impl Trainer {
         }
         let state = TrainState {
             step: self.step,
-            rng_seed: self.config.seed ^ 0x5EED_0F_FAC7,
+            rng_seed: self.config.seed ^ RNG_SALT,
             rng_word_pos: self.rng.get_word_pos().to_string(),
             last_loss: self.last_loss,
         };

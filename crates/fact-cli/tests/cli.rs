@@ -1,0 +1,152 @@
+//! The `fact` binary as a user runs it.
+
+use std::path::Path;
+use std::process::Command;
+
+fn fact(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_fact"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("fact runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).to_string(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn is_png(p: &Path) -> bool {
+    std::fs::read(p)
+        .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n") && b.len() > 1000)
+        .unwrap_or(false)
+}
+
+#[test]
+fn schedule_prints_the_papers_figures_and_plots() {
+    let dir = tempfile::tempdir().unwrap();
+    let png = dir.path().join("densities.png");
+    let (ok, out, err) = fact(&[
+        "schedule",
+        "--samples",
+        "100000",
+        "--plot",
+        png.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("8.9%"), "{out}");
+    assert!(out.contains("54.5%"), "{out}");
+    assert!(out.contains("6.1x"), "{out}");
+    assert!(is_png(&png));
+    let (ok, out, _) = fact(&[
+        "schedule",
+        "-s",
+        "ln:-1.5",
+        "-s",
+        "ln:0.5",
+        "--json",
+        "--samples",
+        "1000",
+    ]);
+    assert!(ok);
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let p = v[1]["p_below_exact"].as_f64().unwrap();
+    assert!((p - 0.1877).abs() < 1e-4, "{p}");
+    let (ok, _, err) = fact(&["schedule", "-s", "gamma"]);
+    assert!(!ok && err.contains("gamma"), "{err}");
+}
+
+#[test]
+fn model_info_counts_pi05_base_without_allocating_it() {
+    let (ok, out, err) = fact(&["model", "info", "--preset", "pi05_base", "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let total = v["total"].as_u64().unwrap();
+    assert!((2_500_000_000..3_500_000_000).contains(&total), "{total}");
+    let (ok, out, _) = fact(&["model", "info", "--preset", "small", "--variant", "pi0"]);
+    assert!(ok && out.contains("expert.layers"), "{out}");
+}
+
+#[test]
+fn train_plot_resume_and_sample_from_a_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("run.toml");
+    std::fs::write(
+        &cfg,
+        "preset = \"tiny\"\nsteps = 30\nbatch_size = 8\ncheckpoint_every = 10\nlog_every = 5\n\
+         diag_every = 10\nstats_samples = 64\n[source]\nkind = \"synthetic\"\nsamples = 64\nseed = 1\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let (c, r) = (cfg.to_str().unwrap(), run.to_str().unwrap());
+    let (ok, out, err) = fact(&["train", "--config", c, "--out", r, "--plot"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("checkpoint.safetensors"), "{out}");
+    assert!(is_png(&run.join("metrics.png")));
+    // Resume with more steps.
+    let (ok, _, err) = fact(&[
+        "train", "--config", c, "--out", r, "--resume", "--steps", "40",
+    ]);
+    assert!(ok, "{err}");
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    assert_eq!(last["step"], 40);
+
+    let ck = run.join("checkpoint.safetensors");
+    let obs = dir.path().join("obs.json");
+    let (k, o) = (ck.to_str().unwrap(), obs.to_str().unwrap());
+    let (ok, out, err) = fact(&[
+        "sample",
+        "--checkpoint",
+        k,
+        "--synthetic",
+        "3",
+        "--save-observation",
+        o,
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let chunk: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(chunk["horizon"], 4);
+    assert_eq!(chunk["data"].as_array().unwrap().len(), 4 * 7);
+    // The saved observation gives the same chunk for the same seed.
+    let (ok, out2, err) = fact(&["sample", "--checkpoint", k, "--observation", o, "--json"]);
+    assert!(ok, "{err}");
+    assert_eq!(out, out2);
+}
+
+#[test]
+fn bad_input_fails_cleanly_naming_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("bad.toml");
+    std::fs::write(&cfg, "preset = \"tiny\"\nstepz = 3\n").unwrap();
+    let out_dir = dir.path().join("r");
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(err.contains("bad.toml") && err.contains("stepz"), "{err}");
+    let junk = dir.path().join("junk.safetensors");
+    std::fs::write(&junk, b"not a checkpoint").unwrap();
+    let (ok, _, err) = fact(&[
+        "sample",
+        "--checkpoint",
+        junk.to_str().unwrap(),
+        "--synthetic",
+        "0",
+    ]);
+    assert!(!ok && err.contains("junk.safetensors"), "{err}");
+    let (ok, _, err) = fact(&["train", "--config", "/nonexistent/x.toml"]);
+    assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
+}
+
+#[test]
+fn quickstart_exits_zero_and_says_what_is_missing() {
+    let (ok, out, _) = fact(&["quickstart"]);
+    assert!(ok);
+    assert!(out.contains("not yet"), "{out}");
+}
