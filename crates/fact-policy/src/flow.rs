@@ -49,6 +49,26 @@ impl FlowTargets {
     }
 }
 
+impl FlowTargets {
+    /// The targets of the samples at `indices` (in that order), for chunks of
+    /// `horizon x action_dim`.
+    pub fn subset(&self, indices: &[usize], horizon: usize, action_dim: usize) -> Self {
+        let per = horizon * action_dim;
+        let rows = |v: &[f32], w: usize| -> Vec<f32> {
+            indices
+                .iter()
+                .flat_map(|&i| v[i * w..(i + 1) * w].iter().copied())
+                .collect()
+        };
+        Self {
+            actions: rows(&self.actions, per),
+            valid: rows(&self.valid, horizon),
+            noise: rows(&self.noise, per),
+            tau: indices.iter().map(|&i| self.tau[i]).collect(),
+        }
+    }
+}
+
 /// The flow-matching loss: per-sample mean squared error between the predicted velocity and
 /// `eps - a_0` over valid chunk steps and all action dims; the batch loss is its mean.
 /// Returns `(loss scalar (1), per-sample loss (batch))`.

@@ -8,9 +8,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum NormMode {
-    /// `(x - mean) / (std + 1e-6)`.
+    /// `(x - mean) / std`.
     MeanStd,
-    /// `2 (x - q01) / (q99 - q01 + 1e-6) - 1` (openpi's quantile normalisation).
+    /// `2 (x - q01) / (q99 - q01) - 1` (openpi's quantile normalisation).
     Quantile,
     /// Left as is.
     Identity,
@@ -99,33 +99,38 @@ impl FeatureStats {
         self.mean.len()
     }
 
+    /// Offset and scale of dimension `j`: normalised = (x - offset) / scale. A dimension that
+    /// was constant in the statistics (spread under 1e-6) gets scale 1 rather than a huge
+    /// gain that would turn any deviation at inference into an enormous input.
+    fn affine(&self, mode: NormMode, j: usize) -> (f32, f32) {
+        let floor = |s: f32| if s > 1e-6 { s } else { 1.0 };
+        match mode {
+            NormMode::MeanStd => (self.mean[j], floor(self.std[j])),
+            NormMode::Quantile => {
+                let half = floor(self.q99[j] - self.q01[j]) * 0.5;
+                (self.q01[j] + half, half)
+            }
+            NormMode::Identity => (0.0, 1.0),
+        }
+    }
+
     /// Normalise rows of width `dim()` in place.
     pub fn normalize(&self, mode: NormMode, values: &mut [f32]) {
         let d = self.dim();
+        let coef: Vec<(f32, f32)> = (0..d).map(|j| self.affine(mode, j)).collect();
         for (i, v) in values.iter_mut().enumerate() {
-            let j = i % d;
-            *v = match mode {
-                NormMode::MeanStd => (*v - self.mean[j]) / (self.std[j] + 1e-6),
-                NormMode::Quantile => {
-                    2.0 * (*v - self.q01[j]) / (self.q99[j] - self.q01[j] + 1e-6) - 1.0
-                }
-                NormMode::Identity => *v,
-            };
+            let (o, s) = coef[i % d];
+            *v = (*v - o) / s;
         }
     }
 
     /// Undo [`normalize`](Self::normalize) in place.
     pub fn denormalize(&self, mode: NormMode, values: &mut [f32]) {
         let d = self.dim();
+        let coef: Vec<(f32, f32)> = (0..d).map(|j| self.affine(mode, j)).collect();
         for (i, v) in values.iter_mut().enumerate() {
-            let j = i % d;
-            *v = match mode {
-                NormMode::MeanStd => *v * (self.std[j] + 1e-6) + self.mean[j],
-                NormMode::Quantile => {
-                    (*v + 1.0) * 0.5 * (self.q99[j] - self.q01[j] + 1e-6) + self.q01[j]
-                }
-                NormMode::Identity => *v,
-            };
+            let (o, s) = coef[i % d];
+            *v = *v * s + o;
         }
     }
 }
@@ -241,5 +246,21 @@ mod tests {
         s.normalize(NormMode::MeanStd, &mut v);
         let m: f32 = v.iter().step_by(2).sum::<f32>() / 1000.0;
         assert!(m.abs() < 1e-4);
+        let mut both = vec![s.q01[0], 0.0, s.q99[0], 0.0];
+        s.normalize(NormMode::Quantile, &mut both);
+        assert!((both[0] + 1.0).abs() < 1e-5 && (both[2] - 1.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn constant_dimensions_are_not_blown_up() {
+        // A feature that never varied in the statistics (a gripper always 0).
+        let s = FeatureStats::from_rows(&[0.0, 5.0, 0.0, 6.0, 0.0, 7.0], 2);
+        for mode in [NormMode::MeanStd, NormMode::Quantile] {
+            let mut v = vec![1.0, 6.0];
+            s.normalize(mode, &mut v);
+            assert!(v[0].abs() <= 2.0, "{mode:?}: {}", v[0]);
+            s.denormalize(mode, &mut v);
+            assert!((v[0] - 1.0).abs() < 1e-6 && (v[1] - 6.0).abs() < 1e-5);
+        }
     }
 }

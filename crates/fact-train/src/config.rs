@@ -82,6 +82,10 @@ pub struct TrainConfig {
     pub batch_size: usize,
     /// Seed of weights, batches, noise and flow times.
     pub seed: u64,
+    /// Data-parallel workers per step: the batch is split into this many fixed shards whose
+    /// gradients are computed on separate threads and summed in order. A config value, not
+    /// the machine's core count, so that the same config gives the same bytes everywhere.
+    pub workers: usize,
     /// Write a checkpoint every this many steps (and at the end).
     pub checkpoint_every: u64,
     /// Append a metrics line every this many steps.
@@ -104,6 +108,7 @@ impl Default for TrainConfig {
             steps: 1000,
             batch_size: 32,
             seed: 0,
+            workers: 2,
             checkpoint_every: 200,
             log_every: 10,
             diag_every: 50,
@@ -166,6 +171,12 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size must be at least 1, got 0".into());
+        }
+        if self.workers == 0 || self.workers > self.batch_size {
+            return bad(format!(
+                "workers must be between 1 and batch_size = {}, got {}",
+                self.batch_size, self.workers
+            ));
         }
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every must be at least 1, got 0".into());

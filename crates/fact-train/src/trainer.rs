@@ -77,7 +77,8 @@ pub struct Trainer {
     policy: PolicyConfig,
     source: Arc<dyn SampleSource>,
     device: Device,
-    model: PolicyModel,
+    /// One replica per data-parallel worker, all holding `params`.
+    models: Vec<PolicyModel>,
     info: Vec<ParamInfo>,
     params: Vec<Vec<f32>>,
     adam: AdamState,
@@ -120,6 +121,7 @@ impl Trainer {
         let model = PolicyModel::new(&policy, config.seed, &device);
         let info = param_info(&model);
         let params = param_values(&model);
+        let workers = config.workers;
         let sizes: Vec<usize> = params.iter().map(Vec::len).collect();
         let ema = config.optim.ema.map(|_| params.clone());
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
@@ -134,7 +136,7 @@ impl Trainer {
             policy,
             source,
             device,
-            model,
+            models: replicas(model, &params, workers),
             info,
             params,
             adam: AdamState::zeros(&sizes),
@@ -169,6 +171,7 @@ impl Trainer {
         let model = ck.model("model.", &device, &path)?;
         let info = param_info(&model);
         let params = param_values(&model);
+        let workers = config.workers;
         let m = values_for(&model, &mut ck.tensors, "adam.m.", &path)?;
         let v = values_for(&model, &mut ck.tensors, "adam.v.", &path)?;
         let ema = if config.optim.ema.is_some() {
@@ -191,7 +194,7 @@ impl Trainer {
             policy,
             source,
             device,
-            model,
+            models: replicas(model, &params, workers),
             info,
             params,
             adam: AdamState { m, v },
@@ -274,19 +277,73 @@ impl Trainer {
     /// the subset's sum divided by `full` so that subset gradients add up to the batch's.
     fn loss_and_grads(
         &self,
+        model: &PolicyModel,
         samples: &[&Sample],
         targets: &FlowTargets,
         full: usize,
     ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, &self.device)?;
-        let (_, per_sample) = flow_loss(&self.model, &input, targets);
+        let (_, per_sample) = flow_loss(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
         let per = fact_nn::to_vec(per_sample.clone().detach());
         let mut grads = loss.clone().backward();
-        let g = param_grads(&self.model, &mut grads);
+        let g = param_grads(model, &mut grads);
         let value = fact_nn::to_vec(loss.detach())[0];
         Ok((value, per, g))
+    }
+
+    /// Loss and gradients of the whole batch, split into `workers` fixed contiguous shards
+    /// computed in parallel (one model replica each) and summed in shard order. The split
+    /// depends on the config only, so results do not depend on the machine's core count.
+    fn batch_loss_and_grads(
+        &self,
+        samples: &[&Sample],
+        targets: &FlowTargets,
+    ) -> Result<LossAndGrads, TrainError> {
+        let b = samples.len();
+        let c = &self.policy;
+        let w = self.models.len().min(b).max(1);
+        let bounds: Vec<(usize, usize)> = (0..w).map(|k| (k * b / w, (k + 1) * b / w)).collect();
+        let run = |k: usize| {
+            let (lo, hi) = bounds[k];
+            let idx: Vec<usize> = (lo..hi).collect();
+            let t = targets.subset(&idx, c.horizon, c.action_dim);
+            self.loss_and_grads(&self.models[k], &samples[lo..hi], &t, b)
+        };
+        let results: Vec<Result<LossAndGrads, TrainError>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = (1..w).map(|k| scope.spawn(move || run(k))).collect();
+            let mut out = vec![run(0)];
+            for h in handles {
+                out.push(h.join().unwrap_or_else(|_| {
+                    Err(TrainError::Config {
+                        path: "<trainer>".into(),
+                        message: "a training worker panicked".into(),
+                    })
+                }));
+            }
+            out
+        });
+        let mut loss = 0.0f32;
+        let mut per_sample = Vec::with_capacity(b);
+        let mut grads: Vec<Option<Vec<f32>>> = Vec::new();
+        for r in results {
+            let (l, p, g) = r?;
+            loss += l;
+            per_sample.extend(p);
+            if grads.is_empty() {
+                grads = g;
+            } else {
+                for (acc, gk) in grads.iter_mut().zip(g) {
+                    match (acc.as_mut(), gk) {
+                        (Some(a), Some(gk)) => a.iter_mut().zip(&gk).for_each(|(x, y)| *x += y),
+                        (None, Some(gk)) => *acc = Some(gk),
+                        _ => {}
+                    }
+                }
+            }
+        }
+        Ok((loss, per_sample, grads))
     }
 
     /// One optimizer step.
@@ -311,7 +368,7 @@ impl Trainer {
         }
         let targets = FlowTargets::draw(actions, valid, b, &self.config.schedule, &mut self.rng);
         let refs: Vec<&Sample> = samples.iter().collect();
-        let (loss, per_sample, grads) = self.loss_and_grads(&refs, &targets, b)?;
+        let (loss, per_sample, grads) = self.batch_loss_and_grads(&refs, &targets)?;
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {
                 step: self.step + 1,
@@ -360,7 +417,9 @@ impl Trainer {
             ema_update(ema, &self.params, decay);
         }
         // Cloning a module clones tensor handles, not weights.
-        self.model = set_param_values(self.model.clone(), &self.params);
+        for m in &mut self.models {
+            *m = set_param_values(m.clone(), &self.params);
+        }
         self.step += 1;
         self.last_loss = loss;
         self.interval_steps += 1;
@@ -397,7 +456,6 @@ impl Trainer {
         bins: &[usize],
     ) -> Result<Vec<f32>, TrainError> {
         let c = &self.policy;
-        let per = c.horizon * c.action_dim;
         let b = samples.len();
         let mut norms = [0.0f64; TAU_BINS];
         for (k, norm) in norms.iter_mut().enumerate() {
@@ -406,26 +464,8 @@ impl Trainer {
                 continue;
             }
             let sub: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
-            let t = FlowTargets {
-                actions: idx
-                    .iter()
-                    .flat_map(|&i| targets.actions[i * per..(i + 1) * per].iter().copied())
-                    .collect(),
-                valid: idx
-                    .iter()
-                    .flat_map(|&i| {
-                        targets.valid[i * c.horizon..(i + 1) * c.horizon]
-                            .iter()
-                            .copied()
-                    })
-                    .collect(),
-                noise: idx
-                    .iter()
-                    .flat_map(|&i| targets.noise[i * per..(i + 1) * per].iter().copied())
-                    .collect(),
-                tau: idx.iter().map(|&i| targets.tau[i]).collect(),
-            };
-            let (_, _, g) = self.loss_and_grads(&sub, &t, b)?;
+            let t = targets.subset(&idx, c.horizon, c.action_dim);
+            let (_, _, g) = self.loss_and_grads(&self.models[0], &sub, &t, b)?;
             *norm = global_norm(&g);
         }
         let total: f64 = norms.iter().sum();
@@ -494,7 +534,7 @@ impl Trainer {
         );
         write_checkpoint(
             &self.checkpoint_path(),
-            &self.model,
+            &self.models[0],
             &self.norm,
             extra,
             meta,
@@ -502,6 +542,17 @@ impl Trainer {
         self.last_checkpoint = Some(self.step);
         Ok(())
     }
+}
+
+/// `workers` replicas of `model` with their own parameter tensors (so that each worker
+/// records its own autodiff graph).
+fn replicas(model: PolicyModel, params: &[Vec<f32>], workers: usize) -> Vec<PolicyModel> {
+    let mut v = Vec::with_capacity(workers.max(1));
+    for _ in 1..workers.max(1) {
+        v.push(set_param_values(model.clone(), params));
+    }
+    v.insert(0, model);
+    v
 }
 
 fn meta<T: serde::de::DeserializeOwned>(

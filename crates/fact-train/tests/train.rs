@@ -296,3 +296,35 @@ fn bad_inputs_give_errors_naming_file_and_field() {
     let err = policy.predict(&o, 0).unwrap_err().to_string();
     assert!(err.contains("state") && err.contains('7'), "{err}");
 }
+
+#[test]
+fn data_parallel_shards_match_one_worker_to_rounding() {
+    let run = |workers: usize| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(5);
+        cfg.workers = workers;
+        let mut t = Trainer::new(
+            cfg.clone(),
+            build_source(&cfg).unwrap(),
+            dir.path(),
+            DeviceKind::Flex,
+        )
+        .unwrap();
+        let losses: Vec<f32> = (0..5).map(|_| t.train_step().unwrap().loss).collect();
+        (losses, t.params().to_vec())
+    };
+    let (l1, p1) = run(1);
+    let (l3, p3) = run(3);
+    for (a, b) in l1.iter().zip(&l3) {
+        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "loss {a} vs {b}");
+    }
+    let worst = p1
+        .iter()
+        .flatten()
+        .zip(p3.iter().flatten())
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "weights differ by {worst}");
+    // And the sharded run is itself reproducible bit for bit.
+    assert_eq!(run(3).1, p3);
+}
