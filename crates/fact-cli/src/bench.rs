@@ -7,7 +7,7 @@ use anyhow::Result;
 use clap::Subcommand;
 use fact_nn::DeviceKind;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{PolicyConfig, PolicyModel};
+use fact_policy::{InferenceWeights, PolicyConfig, PolicyModel};
 use fact_train::{SourceConfig, SyntheticConfig, TrainConfig, Trainer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -88,16 +88,23 @@ fn bench_policy(
         let device = fact_nn::device(kind, false);
         let model = PolicyModel::new(&c, 0, &device);
         let input = model.fake_input(1, extra, &device);
+        let weights = InferenceWeights::new(&model);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let noise = draw_noise(&mut rng, 1, c.horizon, c.action_dim);
         let (p50, p99, mean) = one.install(|| {
             time_calls(iters, || {
-                std::hint::black_box(sample(&model, &input, noise.clone(), c.sample_steps));
+                std::hint::black_box(sample(
+                    &model,
+                    &weights,
+                    &input,
+                    noise.clone(),
+                    c.sample_steps,
+                ));
             })
         });
         let (c50, _, _) = one.install(|| {
             time_calls(iters, || {
-                std::hint::black_box(model.prefix_cache(&input));
+                std::hint::black_box(model.prefix_cache(&weights, &input));
             })
         });
         let (u50, u99, _) = one.install(|| {

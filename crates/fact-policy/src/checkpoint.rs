@@ -136,9 +136,5 @@ pub fn load_policy(path: &Path, device: &Device) -> Result<Policy, PolicyError> 
     let mut ck = Checkpoint::read(path)?;
     let prefix = if ck.has_ema() { "ema." } else { "model." };
     let model = ck.model(prefix, device, path)?;
-    Ok(Policy {
-        model,
-        norm: ck.norm,
-        device: device.clone(),
-    })
+    Ok(Policy::new(model, ck.norm, device.clone()))
 }

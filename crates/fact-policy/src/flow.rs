@@ -11,6 +11,7 @@ use fact_nn::to_vec;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
+use crate::inference::InferenceWeights;
 use crate::model::{PolicyInput, PolicyModel};
 use crate::schedule::NoiseSchedule;
 
@@ -112,13 +113,20 @@ pub fn draw_noise<R: Rng + ?Sized>(
 }
 
 /// Integrate from `noise` (tau = 1) to tau = 0 in `steps` Euler steps, running the prefix once
-/// and the suffix against its cache each step. Returns normalised chunks
+/// and the action tokens against its cache each step (`weights` from
+/// [`InferenceWeights::new`]). Returns normalised chunks
 /// `(batch, horizon, action_dim)`, row-major.
-pub fn sample(model: &PolicyModel, input: &PolicyInput, noise: Vec<f32>, steps: usize) -> Vec<f32> {
-    let cache = model.prefix_cache(input);
+pub fn sample(
+    model: &PolicyModel,
+    weights: &InferenceWeights,
+    input: &PolicyInput,
+    noise: Vec<f32>,
+    steps: usize,
+) -> Vec<f32> {
+    let cache = model.prefix_cache(weights, input);
     let bias = model.suffix_bias(input);
     integrate(model, input, noise, steps, |x, tau| {
-        model.forward_cached(input, &cache, &bias, x, tau)
+        model.forward_cached(weights, input, &cache, &bias, x, tau)
     })
 }
 

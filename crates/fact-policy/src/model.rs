@@ -15,7 +15,7 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{Init, KvCache, LayerKv, attention_bias, sdpa};
+use fact_nn::{Init, attention_bias, sdpa};
 
 use crate::backbone::{AttnWeights, Backbone};
 use crate::config::PolicyConfig;
@@ -74,13 +74,13 @@ struct Masks {
 }
 
 /// Split `(batch, len, heads * dh)` into `(batch, heads, len, dh)`.
-fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
+pub(crate) fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
     let [b, l, _] = x.dims();
     x.reshape([b, l, heads, dh]).swap_dims(1, 2)
 }
 
 /// Merge `(batch, heads, len, dh)` into `(batch, len, heads * dh)`.
-fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+pub(crate) fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [b, h, l, dh] = x.dims();
     x.swap_dims(1, 2).reshape([b, l, h * dh])
 }
@@ -88,7 +88,7 @@ fn merge_heads(x: Tensor<4>) -> Tensor<3> {
 /// burn's fused attention kernel, for the inference path (the training path uses
 /// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
 /// that both agree).
-fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>) -> Tensor<4> {
+pub(crate) fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>) -> Tensor<4> {
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
     burn::tensor::module::attention(
@@ -102,7 +102,7 @@ fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>) -> Ten
 }
 
 /// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
-fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
+pub(crate) fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
     let [b, kv, l, dh] = x.dims();
     if kv == heads {
         return x;
@@ -265,62 +265,20 @@ impl PolicyModel {
         self.expert.head(c, s, cond, dg)
     }
 
-    /// Run everything that does not depend on the flow time once: the prefix through the
-    /// backbone layers and the context tokens (extras, pi0's state) through the expert
-    /// layers, keeping every layer's keys and values `(batch, heads, prefix + context, dh)`.
-    pub fn prefix_cache(&self, input: &PolicyInput) -> KvCache {
-        let c = &self.config;
-        let device = input.state.device();
+    /// Attention biases of the cache pass: prefix queries over the prefix
+    /// `(batch, 1, prefix, prefix)`, and context queries over prefix and context.
+    pub(crate) fn cache_biases(
+        &self,
+        input: &PolicyInput,
+        device: &Device,
+    ) -> (Tensor<4>, Option<Tensor<4>>) {
         let extra = input.force.extra_len();
         let n_ctx = self.context_len(input);
-        let lp = c.prefix_len();
-        let dg = input.force.delta_gamma.as_ref();
-        let bias_p = self.bias(input, extra, 0..lp, lp, &device);
+        let lp = self.config.prefix_len();
+        let bias_p = self.bias(input, extra, 0..lp, lp, device);
         let bias_c =
-            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, lp + n_ctx, &device));
-        let mut p = self
-            .backbone
-            .embed(c, input.images.clone(), input.text.clone(), &input.state);
-        let mut ctx = self
-            .expert
-            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
-        let last = c.layers - 1;
-        let mut layers = Vec::with_capacity(c.layers);
-        for (l, (bl, el)) in self
-            .backbone
-            .layers
-            .iter()
-            .zip(&self.expert.layers)
-            .enumerate()
-        {
-            let hp = bl.pre_norm.forward(p.clone(), None);
-            let (q, k, v) = qkv(&bl.attn, hp, c);
-            let (k_all, v_all) = match ctx.take() {
-                Some(s) => {
-                    let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
-                    let (qc, kc, vc) = qkv(&el.attn, hs, c);
-                    let k_all = Tensor::cat(vec![k.clone(), kc], 2);
-                    let v_all = Tensor::cat(vec![v.clone(), vc], 2);
-                    let bias = bias_c.as_ref().expect("context bias");
-                    let att = merge_heads(fused_sdpa(qc, k_all.clone(), v_all.clone(), bias));
-                    let s = gated_residual(s, el.attn.o.forward(att), gate_a);
-                    let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
-                    ctx = Some(gated_residual(s, el.mlp.forward(hs), gate_m));
-                    (k_all, v_all)
-                }
-                None => (k.clone(), v.clone()),
-            };
-            layers.push(LayerKv { k: k_all, v: v_all });
-            if l < last {
-                let att = merge_heads(fused_sdpa(q, k, v, &bias_p));
-                p = p + bl.attn.o.forward(att);
-                p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
-            }
-        }
-        KvCache {
-            layers,
-            len: lp + n_ctx,
-        }
+            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, lp + n_ctx, device));
+        (bias_p, bias_c)
     }
 
     /// The action tokens' attention bias against the cache: `(batch, 1, horizon, cache + horizon)`.
@@ -330,33 +288,6 @@ impl PolicyModel {
         let ls = self.config.suffix_len(extra);
         let start = lp + ls - self.config.horizon;
         self.bias(input, extra, start..lp + ls, lp + ls, &input.state.device())
-    }
-
-    /// The velocity field from a cache: only the action tokens run.
-    pub fn forward_cached(
-        &self,
-        input: &PolicyInput,
-        cache: &KvCache,
-        bias: &Tensor<4>,
-        noisy: Tensor<3>,
-        tau: &[f32],
-    ) -> Tensor<3> {
-        let c = &self.config;
-        let dg = input.force.delta_gamma.as_ref();
-        let emb = self.expert.embed_actions(c, noisy, tau);
-        let mut s = emb.tokens;
-        let cond = emb.cond.as_ref();
-        for (el, kv) in self.expert.layers.iter().zip(&cache.layers) {
-            let (hs, gate_a) = el.pre_norm.forward(s.clone(), cond, dg);
-            let (q, k, v) = qkv(&el.attn, hs, c);
-            let k = Tensor::cat(vec![kv.k.clone(), k], 2);
-            let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let att = merge_heads(fused_sdpa(q, k, v, bias));
-            s = gated_residual(s, el.attn.o.forward(att), gate_a);
-            let (hs, gate_m) = el.post_norm.forward(s.clone(), cond, dg);
-            s = gated_residual(s, el.mlp.forward(hs), gate_m);
-        }
-        self.expert.head(c, s, cond, dg)
     }
 
     /// A dummy input of the right shapes, for shape tests and benchmarks: grey images, a

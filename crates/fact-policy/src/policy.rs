@@ -9,6 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::PolicyError;
 use crate::config::PolicyConfig;
 use crate::flow;
+use crate::inference::InferenceWeights;
 use crate::model::{ForceConditioning, PolicyInput, PolicyModel};
 use crate::normalize::NormStats;
 use crate::tokenizer::Tokenizer;
@@ -106,6 +107,8 @@ pub fn prepare_input(
 pub struct Policy {
     /// The network.
     pub model: PolicyModel,
+    /// Its weights rearranged for the sampler.
+    pub inference: InferenceWeights,
     /// The statistics it was trained with.
     pub norm: NormStats,
     /// Where it runs.
@@ -113,6 +116,17 @@ pub struct Policy {
 }
 
 impl Policy {
+    /// A policy from a model and its training statistics.
+    pub fn new(model: PolicyModel, norm: NormStats, device: Device) -> Self {
+        let inference = InferenceWeights::new(&model);
+        Self {
+            model,
+            inference,
+            norm,
+            device,
+        }
+    }
+
     /// The policy's config.
     pub fn config(&self) -> &PolicyConfig {
         &self.model.config
@@ -139,7 +153,7 @@ impl Policy {
         let c = &self.model.config;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let noise = flow::draw_noise(&mut rng, input.batch, c.horizon, c.action_dim);
-        let mut out = flow::sample(&self.model, input, noise, c.sample_steps);
+        let mut out = flow::sample(&self.model, &self.inference, input, noise, c.sample_steps);
         self.norm.denormalize_actions(&mut out);
         out.chunks(c.horizon * c.action_dim)
             .map(|chunk| ActionChunk {

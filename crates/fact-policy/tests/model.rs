@@ -6,7 +6,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use fact_nn::params::{param_info, param_values, set_param_values};
 use fact_nn::to_vec;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{PolicyConfig, PolicyModel, Variant};
+use fact_policy::{InferenceWeights, PolicyConfig, PolicyModel, Variant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -120,7 +120,8 @@ fn cached_and_uncached_sampling_agree() {
             let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.2);
             let mut rng = ChaCha8Rng::seed_from_u64(4);
             let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
-            let a = sample(&m, &input, noise.clone(), 10);
+            let w = InferenceWeights::new(&m);
+            let a = sample(&m, &w, &input, noise.clone(), 10);
             let b = sample_uncached(&m, &input, noise, 10);
             let worst = a
                 .iter()
@@ -137,6 +138,7 @@ fn cached_and_uncached_sampling_agree() {
             let mut rng = ChaCha8Rng::seed_from_u64(4);
             let c2 = sample(
                 &m,
+                &w,
                 &other,
                 draw_noise(&mut rng, 2, c.horizon, c.action_dim),
                 10,

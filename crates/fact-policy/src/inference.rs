@@ -1,0 +1,277 @@
+//! The sampler's fast path. Weights are rearranged once per loaded policy so that each Euler
+//! step issues few, larger operations: query, key and value projections in one matmul, the
+//! MLP's gate and up projections in one matmul, and the modulation of every adaptive expert
+//! norm (all layers, pre-attention, pre-MLP and final) in one matmul of the time condition.
+//! On burn's eager CPU backend each operation costs a few microseconds whatever its size, so
+//! at the small preset's widths the operation count, not the arithmetic, bounds latency.
+//!
+//! The training path (`PolicyModel::forward`) keeps the plain weights; the cache-equivalence
+//! test checks that both give the same actions.
+
+use burn::tensor::Tensor;
+use burn::tensor::module::linear;
+use fact_nn::{GatedMlp, KvCache, LayerKv, gelu_tanh, rms_normalize};
+
+use crate::backbone::AttnWeights;
+use crate::config::PolicyConfig;
+use crate::expert::{ExpertNorm, gated_residual};
+use crate::model::{PolicyInput, PolicyModel, fused_sdpa, merge_heads, repeat_kv, split_heads};
+
+/// One layer's fused projections.
+#[derive(Debug, Clone)]
+struct FusedLayer {
+    /// `(d, (heads + 2 kv_heads) head_dim)`: `[q | k | v]`.
+    qkv: Tensor<2>,
+    /// `(d, 2 hidden)`: `[gate | up]`.
+    gate_up: Tensor<2>,
+}
+
+impl FusedLayer {
+    fn new(attn: &AttnWeights, mlp: &GatedMlp) -> Self {
+        Self {
+            qkv: Tensor::cat(
+                vec![
+                    attn.q.weight.val(),
+                    attn.k.weight.val(),
+                    attn.v.weight.val(),
+                ],
+                1,
+            ),
+            gate_up: Tensor::cat(vec![mlp.gate.weight.val(), mlp.up.weight.val()], 1),
+        }
+    }
+
+    fn qkv(&self, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let (hq, hk) = (c.heads * c.head_dim, c.kv_heads * c.head_dim);
+        let y = linear(x, self.qkv.clone(), None);
+        let q = split_heads(y.clone().narrow(2, 0, hq), c.heads, c.head_dim);
+        let k = repeat_kv(
+            split_heads(y.clone().narrow(2, hq, hk), c.kv_heads, c.head_dim),
+            c.heads,
+        );
+        let v = repeat_kv(
+            split_heads(y.narrow(2, hq + hk, hk), c.kv_heads, c.head_dim),
+            c.heads,
+        );
+        (q, k, v)
+    }
+
+    fn mlp(&self, mlp: &GatedMlp, x: Tensor<3>) -> Tensor<3> {
+        let gu = linear(x, self.gate_up.clone(), None);
+        let m = gu.dims()[2] / 2;
+        mlp.down
+            .forward(gelu_tanh(gu.clone().narrow(2, 0, m)) * gu.narrow(2, m, m))
+    }
+}
+
+/// How an expert norm gets its scale and shift in a step.
+#[derive(Debug, Clone)]
+enum NormPlan {
+    /// Adaptive: slot `index` of the fused modulation.
+    Ada(usize),
+    /// Plain: `1 + w`, `(1, 1, d)`.
+    Plain(Tensor<3>),
+}
+
+/// Weights rearranged for sampling; build once per model with [`InferenceWeights::new`].
+#[derive(Debug, Clone)]
+pub struct InferenceWeights {
+    backbone: Vec<FusedLayer>,
+    expert: Vec<FusedLayer>,
+    /// Per expert layer: pre-attention and pre-MLP norm plans; then the final norm's.
+    norms: Vec<(NormPlan, NormPlan)>,
+    final_norm: NormPlan,
+    /// `(d, 3 d n)` and `(3 d n)` over the `n` adaptive norms in order (layer pre, layer post,
+    /// ..., final), the scale parts of the bias shifted by 1.
+    modulation: Option<(Tensor<2>, Tensor<1>)>,
+}
+
+impl InferenceWeights {
+    /// Rearrange `model`'s weights (a copy: later changes to the model are not seen).
+    pub fn new(model: &PolicyModel) -> Self {
+        let backbone = model
+            .backbone
+            .layers
+            .iter()
+            .map(|l| FusedLayer::new(&l.attn, &l.mlp))
+            .collect();
+        let expert = model
+            .expert
+            .layers
+            .iter()
+            .map(|l| FusedLayer::new(&l.attn, &l.mlp))
+            .collect();
+        let d = model.config.d_expert;
+        let mut weights = Vec::new();
+        let mut biases = Vec::new();
+        let mut plan = |n: &ExpertNorm| -> NormPlan {
+            match (&n.ada, &n.plain) {
+                (Some(ada), _) => {
+                    weights.push(ada.modulation.weight.val());
+                    let b = match &ada.modulation.bias {
+                        Some(b) => b.val(),
+                        None => Tensor::zeros([3 * d], &ada.modulation.weight.device()),
+                    };
+                    let one = Tensor::<1>::ones([d], &b.device());
+                    let zeros = Tensor::<1>::zeros([2 * d], &b.device());
+                    biases.push(b + Tensor::cat(vec![one, zeros], 0));
+                    NormPlan::Ada(weights.len() - 1)
+                }
+                (_, Some(plain)) => {
+                    NormPlan::Plain(plain.weight.val().add_scalar(1.0).reshape([1, 1, d]))
+                }
+                _ => unreachable!("expert norm without weights"),
+            }
+        };
+        let norms: Vec<(NormPlan, NormPlan)> = model
+            .expert
+            .layers
+            .iter()
+            .map(|l| (plan(&l.pre_norm), plan(&l.post_norm)))
+            .collect();
+        let final_norm = plan(&model.expert.final_norm);
+        let modulation =
+            (!weights.is_empty()).then(|| (Tensor::cat(weights, 1), Tensor::cat(biases, 0)));
+        Self {
+            backbone,
+            expert,
+            norms,
+            final_norm,
+            modulation,
+        }
+    }
+}
+
+/// Apply a norm plan: `y = rms(x) * scale + shift`, gate for the residual.
+fn apply(
+    plan: &NormPlan,
+    x: Tensor<3>,
+    m: Option<&Tensor<3>>,
+    d: usize,
+    delta_gamma: Option<&Tensor<3>>,
+) -> (Tensor<3>, Option<Tensor<3>>) {
+    let (scale, shift, gate) = match plan {
+        NormPlan::Ada(i) => {
+            let m = m.expect("adaptive norms need the modulation");
+            let base = 3 * d * i;
+            (
+                m.clone().narrow(2, base, d),
+                Some(m.clone().narrow(2, base + d, d)),
+                Some(m.clone().narrow(2, base + 2 * d, d)),
+            )
+        }
+        NormPlan::Plain(s) => (s.clone(), None, None),
+    };
+    let scale = match delta_gamma {
+        Some(dg) => scale + dg.clone(),
+        None => scale,
+    };
+    let y = rms_normalize(x) * scale;
+    (
+        match shift {
+            Some(s) => y + s,
+            None => y,
+        },
+        gate,
+    )
+}
+
+impl PolicyModel {
+    /// Run everything that does not depend on the flow time once: the prefix through the
+    /// backbone layers and the context tokens (extras, pi0's state) through the expert
+    /// layers, keeping every layer's keys and values `(batch, heads, prefix + context, dh)`.
+    pub fn prefix_cache(&self, w: &InferenceWeights, input: &PolicyInput) -> KvCache {
+        let c = &self.config;
+        let device = input.state.device();
+        let n_ctx = self.context_len(input);
+        let lp = c.prefix_len();
+        let dg = input.force.delta_gamma.as_ref();
+        let (bias_p, bias_c) = self.cache_biases(input, &device);
+        let mut p = self
+            .backbone
+            .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let mut ctx = self
+            .expert
+            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
+        let last = c.layers - 1;
+        let mut layers = Vec::with_capacity(c.layers);
+        for (l, (bl, el)) in self
+            .backbone
+            .layers
+            .iter()
+            .zip(&self.expert.layers)
+            .enumerate()
+        {
+            let hp = bl.pre_norm.forward(p.clone(), None);
+            let (q, k, v) = w.backbone[l].qkv(hp, c);
+            let (k_all, v_all) = match ctx.take() {
+                Some(s) => {
+                    let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
+                    let (qc, kc, vc) = w.expert[l].qkv(hs, c);
+                    let k_all = Tensor::cat(vec![k.clone(), kc], 2);
+                    let v_all = Tensor::cat(vec![v.clone(), vc], 2);
+                    let bias = bias_c.as_ref().expect("context bias");
+                    let att = merge_heads(fused_sdpa(qc, k_all.clone(), v_all.clone(), bias));
+                    let s = gated_residual(s, el.attn.o.forward(att), gate_a);
+                    let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
+                    ctx = Some(gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m));
+                    (k_all, v_all)
+                }
+                None => (k.clone(), v.clone()),
+            };
+            layers.push(LayerKv { k: k_all, v: v_all });
+            if l < last {
+                let att = merge_heads(fused_sdpa(q, k, v, &bias_p));
+                p = p + bl.attn.o.forward(att);
+                p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
+            }
+        }
+        KvCache {
+            layers,
+            len: lp + n_ctx,
+        }
+    }
+
+    /// The velocity field from a cache: only the action tokens run, with one matmul for
+    /// every norm's modulation, one for q/k/v and one for gate/up per layer.
+    pub fn forward_cached(
+        &self,
+        w: &InferenceWeights,
+        input: &PolicyInput,
+        cache: &KvCache,
+        bias: &Tensor<4>,
+        noisy: Tensor<3>,
+        tau: &[f32],
+    ) -> Tensor<3> {
+        let c = &self.config;
+        let d = c.d_expert;
+        let b = input.batch;
+        let dg: Option<Tensor<3>> = input
+            .force
+            .delta_gamma
+            .as_ref()
+            .map(|g| g.clone().reshape([b, 1, d]));
+        let emb = self.expert.embed_actions(c, noisy, tau);
+        let m: Option<Tensor<3>> = match (&w.modulation, &emb.cond) {
+            (Some((wm, bm)), Some(cond)) => {
+                let n = bm.dims()[0];
+                Some(linear(cond.clone(), wm.clone(), Some(bm.clone())).reshape([b, 1, n]))
+            }
+            _ => None,
+        };
+        let mut s = emb.tokens;
+        for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.layers).enumerate() {
+            let (pre, post) = &w.norms[l];
+            let (hs, gate_a) = apply(pre, s.clone(), m.as_ref(), d, dg.as_ref());
+            let (q, k, v) = w.expert[l].qkv(hs, c);
+            let k = Tensor::cat(vec![kv.k.clone(), k], 2);
+            let v = Tensor::cat(vec![kv.v.clone(), v], 2);
+            let att = merge_heads(fused_sdpa(q, k, v, bias));
+            s = gated_residual(s, el.attn.o.forward(att), gate_a);
+            let (hs, gate_m) = apply(post, s.clone(), m.as_ref(), d, dg.as_ref());
+            s = gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m);
+        }
+        let (y, _) = apply(&w.final_norm, s, m.as_ref(), d, dg.as_ref());
+        self.expert.action_out.forward(y)
+    }
+}
