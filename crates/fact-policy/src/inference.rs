@@ -70,7 +70,7 @@ enum NormPlan {
     /// Adaptive: slot `index` of the fused modulation.
     Ada(usize),
     /// Plain: `1 + w`, `(1, 1, d)`.
-    Plain(Tensor<3>),
+    Plain(Box<Tensor<3>>),
 }
 
 /// Weights rearranged for sampling; build once per model with [`InferenceWeights::new`].
@@ -117,9 +117,9 @@ impl InferenceWeights {
                     biases.push(b + Tensor::cat(vec![one, zeros], 0));
                     NormPlan::Ada(weights.len() - 1)
                 }
-                (_, Some(plain)) => {
-                    NormPlan::Plain(plain.weight.val().add_scalar(1.0).reshape([1, 1, d]))
-                }
+                (_, Some(plain)) => NormPlan::Plain(Box::new(
+                    plain.weight.val().add_scalar(1.0).reshape([1, 1, d]),
+                )),
                 _ => unreachable!("expert norm without weights"),
             }
         };
@@ -160,7 +160,7 @@ fn apply(
                 Some(m.clone().narrow(2, base + 2 * d, d)),
             )
         }
-        NormPlan::Plain(s) => (s.clone(), None, None),
+        NormPlan::Plain(s) => ((**s).clone(), None, None),
     };
     let scale = match delta_gamma {
         Some(dg) => scale + dg.clone(),
