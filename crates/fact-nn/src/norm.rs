@@ -7,13 +7,10 @@ const EPS: f64 = 1e-6;
 
 /// `x / sqrt(mean(x^2) + 1e-6)` over the last axis. `x`: `(batch, len, d)`.
 pub fn rms_normalize(x: Tensor<3>) -> Tensor<3> {
-    let inv = x
-        .clone()
-        .square()
+    let inv = (x.clone() * x.clone())
         .mean_dim(2)
         .add_scalar(EPS)
-        .sqrt()
-        .recip();
+        .powf_scalar(-0.5);
     x * inv
 }
 
