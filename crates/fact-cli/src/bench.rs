@@ -108,7 +108,7 @@ fn bench_policy(
             })
         });
         let (u50, u99, _) = one.install(|| {
-            time_calls(iters.div_ceil(4), || {
+            time_calls(iters.div_ceil(20).max(5), || {
                 std::hint::black_box(sample_uncached(
                     &model,
                     &input,

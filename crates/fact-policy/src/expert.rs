@@ -246,6 +246,26 @@ impl Expert {
         (!parts.is_empty()).then(|| Tensor::cat(parts, 1))
     }
 
+    /// Noisy actions to expert width plus the chunk position, before any time input.
+    /// `noisy`: `(batch, horizon, action_dim)` -> `(batch, horizon, d_expert)`.
+    pub fn action_tokens(&self, noisy: Tensor<3>) -> Tensor<3> {
+        let [_, h, _] = noisy.dims();
+        let d = self.action_pos.shape().dims::<2>()[1];
+        self.action_in.forward(noisy) + self.action_pos.val().reshape([1, h, d])
+    }
+
+    /// The adaptive norms' time condition: two Linear + swish layers over the sin-cos
+    /// embedding of `tau` (one per sample), `(batch, d_expert)`.
+    pub fn time_condition(
+        &self,
+        c: &PolicyConfig,
+        tau: &[f32],
+        device: &burn::tensor::Device,
+    ) -> Tensor<2> {
+        let temb = sincos_time_embedding(tau, c.d_expert, device);
+        silu(self.time.l2.forward(silu(self.time.l1.forward(temb))))
+    }
+
     /// Embed the noisy actions at flow times `tau`. `noisy`: `(batch, horizon, action_dim)`.
     pub fn embed_actions(
         &self,
@@ -256,15 +276,14 @@ impl Expert {
         let [b, h, _] = noisy.dims();
         let d = c.d_expert;
         let device = noisy.device();
-        let actions = self.action_in.forward(noisy) + self.action_pos.val().reshape([1, h, d]);
-        let temb = sincos_time_embedding(tau, d, &device);
+        let actions = self.action_tokens(noisy);
         if c.variant.adarms() {
-            let cond = silu(self.time.l2.forward(silu(self.time.l1.forward(temb))));
             ActionEmbedding {
                 tokens: actions,
-                cond: Some(cond),
+                cond: Some(self.time_condition(c, tau, &device)),
             }
         } else {
+            let temb = sincos_time_embedding(tau, d, &device);
             let t: Tensor<3> = temb.reshape([b, 1, d]).expand([b, h, d]);
             let mixed = self
                 .time

@@ -157,10 +157,17 @@ fn integrate(
         &device,
     );
     let dt = -1.0 / steps as f32;
-    for i in 0..steps {
-        let tau = vec![1.0 + i as f32 * dt; input.batch];
+    for t in step_times(steps) {
+        let tau = vec![t; input.batch];
         let v = velocity(x.clone(), &tau);
         x = x + v.mul_scalar(dt);
     }
     to_vec(x)
+}
+
+/// The flow times at which an `steps`-step Euler sampler evaluates the velocity:
+/// `1 + i dt` with `dt = -1/steps`, i = 0..steps (computed in f32 exactly as the sampler does).
+pub fn step_times(steps: usize) -> Vec<f32> {
+    let dt = -1.0 / steps as f32;
+    (0..steps).map(|i| 1.0 + i as f32 * dt).collect()
 }

@@ -84,6 +84,9 @@ pub struct InferenceWeights {
     /// `(d, 3 d n)` and `(3 d n)` over the `n` adaptive norms in order (layer pre, layer post,
     /// ..., final), the scale parts of the bias shifted by 1.
     modulation: Option<(Tensor<2>, Tensor<1>)>,
+    /// The modulation of every norm at each of the sampler's flow times (they are the same for
+    /// every call: 1, 1 - 1/N, ...), `(1, 1, 3 d n)` each; only for adaptive variants.
+    per_step: Vec<(f32, Tensor<3>)>,
 }
 
 impl InferenceWeights {
@@ -132,12 +135,29 @@ impl InferenceWeights {
         let final_norm = plan(&model.expert.final_norm);
         let modulation =
             (!weights.is_empty()).then(|| (Tensor::cat(weights, 1), Tensor::cat(biases, 0)));
+        let c = &model.config;
+        let per_step = match &modulation {
+            Some((wm, bm)) if c.variant.adarms() => crate::flow::step_times(c.sample_steps)
+                .into_iter()
+                .map(|tau| {
+                    let device = wm.device();
+                    let cond = model.expert.time_condition(c, &[tau], &device);
+                    let n = bm.dims()[0];
+                    (
+                        tau,
+                        linear(cond, wm.clone(), Some(bm.clone())).reshape([1, 1, n]),
+                    )
+                })
+                .collect(),
+            _ => Vec::new(),
+        };
         Self {
             backbone,
             expert,
             norms,
             final_norm,
             modulation,
+            per_step,
         }
     }
 }
@@ -251,15 +271,22 @@ impl PolicyModel {
             .delta_gamma
             .as_ref()
             .map(|g| g.clone().reshape([b, 1, d]));
-        let emb = self.expert.embed_actions(c, noisy, tau);
-        let m: Option<Tensor<3>> = match (&w.modulation, &emb.cond) {
-            (Some((wm, bm)), Some(cond)) => {
+        let same_tau = tau.iter().all(|t| t.to_bits() == tau[0].to_bits());
+        let cached = w
+            .per_step
+            .iter()
+            .find(|(t, _)| same_tau && t.to_bits() == tau[0].to_bits())
+            .map(|(_, m)| m.clone());
+        let (mut s, m) = match (cached, &w.modulation) {
+            (Some(m), _) => (self.expert.action_tokens(noisy), Some(m)),
+            (None, Some((wm, bm))) if c.variant.adarms() => {
+                let cond = self.expert.time_condition(c, tau, &noisy.device());
                 let n = bm.dims()[0];
-                Some(linear(cond.clone(), wm.clone(), Some(bm.clone())).reshape([b, 1, n]))
+                let m = linear(cond, wm.clone(), Some(bm.clone())).reshape([b, 1, n]);
+                (self.expert.action_tokens(noisy), Some(m))
             }
-            _ => None,
+            _ => (self.expert.embed_actions(c, noisy, tau).tokens, None),
         };
-        let mut s = emb.tokens;
         for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.layers).enumerate() {
             let (pre, post) = &w.norms[l];
             let (hs, gate_a) = apply(pre, s.clone(), m.as_ref(), d, dg.as_ref());
