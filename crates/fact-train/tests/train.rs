@@ -328,3 +328,17 @@ fn data_parallel_shards_match_one_worker_to_rounding() {
     // And the sharded run is itself reproducible bit for bit.
     assert_eq!(run(3).1, p3);
 }
+
+#[test]
+fn shipped_configs_parse_and_policy_small_is_the_preset() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    for name in ["synthetic-tiny.toml", "synthetic-small.toml"] {
+        let c = TrainConfig::from_file(&root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        c.validate().unwrap();
+    }
+    let text = std::fs::read_to_string(root.join("policy-small.toml")).unwrap();
+    assert_eq!(
+        PolicyConfig::from_toml(&text).unwrap(),
+        PolicyConfig::small()
+    );
+}
