@@ -355,3 +355,27 @@ pub fn load_into<M: Module>(
     let values = values_for(&module, tensors, prefix, path)?;
     Ok(set_param_values(module, &values))
 }
+
+/// Copy into `target` every parameter of `source` with the same name and shape; returns the
+/// updated module and the names of `target`'s parameters that had no match (for example a
+/// force encoder added on top of a base model).
+pub fn copy_matching<T: Module, S: Module>(target: T, source: &S) -> (T, Vec<String>) {
+    let src: BTreeMap<String, (Vec<usize>, Vec<f32>)> = param_info(source)
+        .into_iter()
+        .zip(param_values(source))
+        .map(|(i, v)| (i.name, (i.shape, v)))
+        .collect();
+    let mut unmatched = Vec::new();
+    let values: Vec<Vec<f32>> = param_info(&target)
+        .into_iter()
+        .zip(param_values(&target))
+        .map(|(info, own)| match src.get(&info.name) {
+            Some((shape, v)) if *shape == info.shape => v.clone(),
+            _ => {
+                unmatched.push(info.name);
+                own
+            }
+        })
+        .collect();
+    (set_param_values(target, &values), unmatched)
+}

@@ -3,6 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::PolicyError;
+use crate::force::{ForceConfig, ForceMethod};
 use crate::normalize::NormConfig;
 
 /// How the action expert learns the flow time, and where the state goes.
@@ -75,6 +76,8 @@ pub struct PolicyConfig {
     pub sample_steps: usize,
     /// Per-feature normalisation modes.
     pub normalization: NormConfig,
+    /// Force input: method (none, fact, ta_vla) and force-to-noise.
+    pub force: ForceConfig,
 }
 
 impl Default for PolicyConfig {
@@ -107,6 +110,7 @@ impl PolicyConfig {
             mlp_expert: 32,
             sample_steps: 10,
             normalization: NormConfig::default(),
+            force: ForceConfig::default(),
         }
     }
 
@@ -133,6 +137,7 @@ impl PolicyConfig {
             mlp_expert: 128,
             sample_steps: 10,
             normalization: NormConfig::default(),
+            force: ForceConfig::default(),
         }
     }
 
@@ -161,6 +166,7 @@ impl PolicyConfig {
             mlp_expert: 4096,
             sample_steps: 10,
             normalization: NormConfig::default(),
+            force: ForceConfig::default(),
         }
     }
 
@@ -256,7 +262,41 @@ impl PolicyConfig {
                 ),
             );
         }
+        match &self.force.method {
+            ForceMethod::TaVla(t) if t.frames == 0 || t.frames > fact_core::HISTORY_LEN => {
+                return bad(
+                    "force.frames",
+                    format!(
+                        "must be between 1 and {}, got {}",
+                        fact_core::HISTORY_LEN,
+                        t.frames
+                    ),
+                );
+            }
+            ForceMethod::Fact(f) if f.tcn_blocks == 0 || f.tcn_hidden == 0 || f.tcn_kernel == 0 => {
+                return bad(
+                    "force.tcn_*",
+                    format!(
+                        "tcn_blocks, tcn_hidden and tcn_kernel must be at least 1, got {}, {}, {}",
+                        f.tcn_blocks, f.tcn_hidden, f.tcn_kernel
+                    ),
+                );
+            }
+            ForceMethod::Fact(f) if f.contact_threshold.is_nan() || f.contact_threshold < 0.0 => {
+                return bad(
+                    "force.contact_threshold",
+                    format!("must be >= 0, got {}", f.contact_threshold),
+                );
+            }
+            _ => {}
+        }
         Ok(())
+    }
+
+    /// The same config with another force method.
+    pub fn with_force(mut self, method: ForceMethod, noise: bool) -> Self {
+        self.force = ForceConfig { method, noise };
+        self
     }
 
     /// Side of the CNN's output map: the image halved once per conv layer (rounding up).

@@ -15,7 +15,22 @@ use fact_nn::{GatedMlp, KvCache, LayerKv, gelu_tanh, rms_normalize};
 use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
 use crate::expert::{ExpertNorm, gated_residual};
-use crate::model::{PolicyInput, PolicyModel, fused_sdpa, merge_heads, repeat_kv, split_heads};
+use crate::model::{
+    ForceConditioning, PolicyInput, PolicyModel, extra_attention, fused_sdpa, merge_heads,
+    repeat_kv, split_heads,
+};
+
+/// What the sampler keeps per observation: the keys and values of prefix and pi0's state
+/// token, those of the extra (force) tokens, and the force conditioning.
+#[derive(Debug, Clone)]
+pub struct SampleCache {
+    /// Prefix (and pi0 state) keys and values per layer.
+    pub kv: KvCache,
+    /// Extra tokens' keys and values per layer (empty without extras).
+    pub extra: Vec<LayerKv>,
+    /// The batch's force conditioning.
+    pub force: ForceConditioning,
+}
 
 /// One layer's fused projections.
 #[derive(Debug, Clone)]
@@ -197,24 +212,27 @@ fn apply(
 }
 
 impl PolicyModel {
-    /// Run everything that does not depend on the flow time once: the prefix through the
-    /// backbone layers and the context tokens (extras, pi0's state) through the expert
-    /// layers, keeping every layer's keys and values `(batch, heads, prefix + context, dh)`.
-    pub fn prefix_cache(&self, w: &InferenceWeights, input: &PolicyInput) -> KvCache {
+    /// Run everything that does not depend on the flow time once: the force encoder, the
+    /// prefix through the backbone layers and the context tokens (extras, pi0's state) through
+    /// the expert layers, keeping every layer's keys and values.
+    pub fn prefix_cache(&self, w: &InferenceWeights, input: &PolicyInput) -> SampleCache {
         let c = &self.config;
         let device = input.state.device();
-        let n_ctx = self.context_len(input);
+        let force = self.conditioning(input);
+        let extra = force.extra_len();
+        let n_ctx = self.context_len(&force);
         let lp = c.prefix_len();
-        let dg = input.force.delta_gamma.as_ref();
-        let (bias_p, bias_c) = self.cache_biases(input, &device);
+        let dg = force.delta_gamma.as_ref();
+        let (bias_p, bias_c) = self.cache_biases(input, &force, &device);
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
         let mut ctx = self
             .expert
-            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
+            .embed_context(c, &input.state, force.extra_tokens.as_ref());
         let last = c.layers - 1;
         let mut layers = Vec::with_capacity(c.layers);
+        let mut extras = Vec::new();
         for (l, (bl, el)) in self
             .backbone
             .layers
@@ -224,31 +242,51 @@ impl PolicyModel {
         {
             let hp = bl.pre_norm.forward(p.clone(), None);
             let (q, k, v) = w.backbone[l].qkv(hp, c);
-            let (k_all, v_all) = match ctx.take() {
+            let (k_main, v_main) = match ctx.take() {
                 Some(s) => {
                     let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
                     let (qc, kc, vc) = w.expert[l].qkv(hs, c);
-                    let k_all = Tensor::cat(vec![k.clone(), kc], 2);
-                    let v_all = Tensor::cat(vec![v.clone(), vc], 2);
+                    let k_all = Tensor::cat(vec![k.clone(), kc.clone()], 2);
+                    let v_all = Tensor::cat(vec![v.clone(), vc.clone()], 2);
                     let bias = bias_c.as_ref().expect("context bias");
-                    let att = merge_heads(fused_sdpa(qc, k_all.clone(), v_all.clone(), bias));
+                    let att = merge_heads(fused_sdpa(qc, k_all, v_all, bias));
                     let s = gated_residual(s, el.attn.o.forward(att), gate_a);
                     let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
                     ctx = Some(gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m));
-                    (k_all, v_all)
+                    if extra > 0 {
+                        extras.push(LayerKv {
+                            k: kc.clone().narrow(2, 0, extra),
+                            v: vc.clone().narrow(2, 0, extra),
+                        });
+                    }
+                    if n_ctx > extra {
+                        (
+                            Tensor::cat(vec![k.clone(), kc.narrow(2, extra, n_ctx - extra)], 2),
+                            Tensor::cat(vec![v.clone(), vc.narrow(2, extra, n_ctx - extra)], 2),
+                        )
+                    } else {
+                        (k.clone(), v.clone())
+                    }
                 }
                 None => (k.clone(), v.clone()),
             };
-            layers.push(LayerKv { k: k_all, v: v_all });
+            layers.push(LayerKv {
+                k: k_main,
+                v: v_main,
+            });
             if l < last {
                 let att = merge_heads(fused_sdpa(q, k, v, &bias_p));
                 p = p + bl.attn.o.forward(att);
                 p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
             }
         }
-        KvCache {
-            layers,
-            len: lp + n_ctx,
+        SampleCache {
+            kv: KvCache {
+                layers,
+                len: lp + n_ctx - extra,
+            },
+            extra: extras,
+            force,
         }
     }
 
@@ -258,7 +296,7 @@ impl PolicyModel {
         &self,
         w: &InferenceWeights,
         input: &PolicyInput,
-        cache: &KvCache,
+        cache: &SampleCache,
         bias: &Tensor<4>,
         noisy: Tensor<3>,
         tau: &[f32],
@@ -287,13 +325,24 @@ impl PolicyModel {
             }
             _ => (self.expert.embed_actions(c, noisy, tau).tokens, None),
         };
-        for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.layers).enumerate() {
+        for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.kv.layers).enumerate() {
             let (pre, post) = &w.norms[l];
             let (hs, gate_a) = apply(pre, s.clone(), m.as_ref(), d, dg.as_ref());
             let (q, k, v) = w.expert[l].qkv(hs, c);
             let k = Tensor::cat(vec![kv.k.clone(), k], 2);
             let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let att = merge_heads(fused_sdpa(q, k, v, bias));
+            let mut att = merge_heads(fused_sdpa(q.clone(), k, v, bias));
+            if let Some(x) = cache.extra.get(l) {
+                att = att
+                    + extra_attention(
+                        q,
+                        x.k.clone(),
+                        x.v.clone(),
+                        cache.force.extra_gates.as_ref(),
+                        l,
+                        true,
+                    );
+            }
             s = gated_residual(s, el.attn.o.forward(att), gate_a);
             let (hs, gate_m) = apply(post, s.clone(), m.as_ref(), d, dg.as_ref());
             s = gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m);

@@ -20,6 +20,7 @@ use fact_nn::{Init, attention_bias, sdpa};
 use crate::backbone::{AttnWeights, Backbone};
 use crate::config::PolicyConfig;
 use crate::expert::{Expert, gated_residual};
+use crate::force::{ForceEncoder, ForceModule, WrenchInput};
 
 /// What a force encoder hands the policy (FACT's extension point). Without it the model is
 /// exactly the plain policy.
@@ -29,6 +30,9 @@ pub struct ForceConditioning {
     pub extra_tokens: Option<Tensor<3>>,
     /// `(batch, d_expert)` added to every expert norm's scale.
     pub delta_gamma: Option<Tensor<2>>,
+    /// `(batch or 1, layers, heads * head_dim)`: per layer, the gate on the action tokens'
+    /// attention to the extra tokens (ones when absent). Encoders zero-initialise it.
+    pub extra_gates: Option<Tensor<3>>,
 }
 
 impl ForceConditioning {
@@ -51,8 +55,11 @@ pub struct PolicyInput {
     pub text_valid: Vec<bool>,
     /// `(batch, state_dim)`, normalised.
     pub state: Tensor<2>,
-    /// Force conditioning (none for the plain policy).
+    /// Force conditioning given directly (tests, benchmarks); a model with a force encoder
+    /// computes its own from `wrench` instead.
     pub force: ForceConditioning,
+    /// F/T input for the model's force encoder.
+    pub wrench: Option<WrenchInput>,
 }
 
 /// The policy network: backbone and action expert.
@@ -65,6 +72,8 @@ pub struct PolicyModel {
     pub backbone: Backbone,
     /// Suffix side.
     pub expert: Expert,
+    /// Force encoder (none for the plain policy).
+    pub force: Option<ForceModule>,
 }
 
 /// Attention bookkeeping for one batch: which key each query may see.
@@ -101,6 +110,37 @@ pub(crate) fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor
     )
 }
 
+/// The action tokens' attention to the extra (force) tokens, scaled per channel by layer
+/// `layer`'s gate: `q`: `(batch, heads, horizon, dh)`, `k`, `v`: `(batch, heads, n, dh)`;
+/// returns `(batch, horizon, heads * dh)`. A separate softmax, so that with a zero gate the
+/// extra tokens change nothing (Flamingo-style gated attention); `gates`
+/// `(batch or 1, layers, heads * dh)` absent means gate 1.
+pub(crate) fn extra_attention(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    gates: Option<&Tensor<3>>,
+    layer: usize,
+    fused: bool,
+) -> Tensor<3> {
+    let [b, _, lq, _] = q.dims();
+    let lk = k.dims()[2];
+    let att = if fused {
+        let open = Tensor::<4>::zeros([b, 1, lq, lk], &q.device());
+        fused_sdpa(q, k, v, &open)
+    } else {
+        sdpa(q, k, v, None)
+    };
+    let out = merge_heads(att);
+    match gates {
+        Some(g) => {
+            let [gb, _, w] = g.dims();
+            out * g.clone().narrow(1, layer, 1).reshape([gb, 1, w])
+        }
+        None => out,
+    }
+}
+
 /// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
 pub(crate) fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
     let [b, kv, l, dh] = x.dims();
@@ -128,10 +168,12 @@ impl PolicyModel {
         let mut init = Init::new(seed, device);
         let backbone = Backbone::new(&mut init, config);
         let expert = Expert::new(&mut init, config);
+        let force = ForceModule::new(&mut init, config);
         Self {
             config: config.clone(),
             backbone,
             expert,
+            force,
         }
     }
 
@@ -140,7 +182,17 @@ impl PolicyModel {
     pub fn param_counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
         let mut v = Backbone::counts(c);
         v.extend(Expert::counts(c));
+        v.extend(ForceModule::counts(c));
         v
+    }
+
+    /// The force conditioning of a batch: the encoder's when the model has one and the input
+    /// carries F/T, else whatever the input brings.
+    pub fn conditioning(&self, input: &PolicyInput) -> ForceConditioning {
+        match (&self.force, &input.wrench) {
+            (Some(enc), Some(w)) => enc.encode(&self.config, w),
+            _ => input.force.clone(),
+        }
     }
 
     /// Block id of every position (prefix 0, extras 1, pi0 state 2, actions 3) and whether
@@ -176,39 +228,43 @@ impl PolicyModel {
         (block, valid)
     }
 
-    /// Attention bias for queries `q_range` over keys `0..k_len` of the joint sequence.
-    fn bias(
+    /// Attention bias for queries `q_range` over the joint positions `keys`.
+    pub(crate) fn bias(
         &self,
         input: &PolicyInput,
         extra: usize,
         q_range: std::ops::Range<usize>,
-        k_len: usize,
+        keys: &[usize],
         device: &Device,
     ) -> Tensor<4> {
         let (block, valid) = self.blocks(input, extra);
         let l = block.len();
         let lq = q_range.len();
-        let mut allowed = Vec::with_capacity(input.batch * lq * k_len);
+        let mut allowed = Vec::with_capacity(input.batch * lq * keys.len());
         for s in 0..input.batch {
             for i in q_range.clone() {
-                for j in 0..k_len {
-                    allowed.push(valid[s * l + j] && block[j] <= block[i]);
+                for &j in keys {
+                    // Extra tokens (block 1) are seen only by each other: the action tokens
+                    // reach them through the gated attention.
+                    let extra_key = block[j] == 1 && block[i] != 1;
+                    allowed.push(valid[s * l + j] && block[j] <= block[i] && !extra_key);
                 }
             }
         }
-        attention_bias(&allowed, input.batch, lq, k_len, device)
+        attention_bias(&allowed, input.batch, lq, keys.len(), device)
     }
 
     fn masks(&self, input: &PolicyInput, extra: usize, device: &Device) -> Masks {
         let l = self.config.prefix_len() + self.config.suffix_len(extra);
+        let keys: Vec<usize> = (0..l).collect();
         Masks {
-            joint: self.bias(input, extra, 0..l, l, device),
+            joint: self.bias(input, extra, 0..l, &keys, device),
         }
     }
 
     /// Number of context tokens (extras and pi0's state) before the action tokens.
-    pub fn context_len(&self, input: &PolicyInput) -> usize {
-        input.force.extra_len() + usize::from(!self.config.variant.state_in_prefix())
+    pub fn context_len(&self, force: &ForceConditioning) -> usize {
+        force.extra_len() + usize::from(!self.config.variant.state_in_prefix())
     }
 
     /// The velocity field without a cache: one joint attention per layer over prefix and
@@ -217,9 +273,10 @@ impl PolicyModel {
     pub fn forward(&self, input: &PolicyInput, noisy: Tensor<3>, tau: &[f32]) -> Tensor<3> {
         let c = &self.config;
         let device = noisy.device();
-        let extra = input.force.extra_len();
-        let n_ctx = self.context_len(input);
-        let dg = input.force.delta_gamma.as_ref();
+        let force = self.conditioning(input);
+        let extra = force.extra_len();
+        let n_ctx = self.context_len(&force);
+        let dg = force.delta_gamma.as_ref();
         let masks = self.masks(input, extra, &device);
         let mut p = self
             .backbone
@@ -227,7 +284,8 @@ impl PolicyModel {
         let emb = self.expert.embed_actions(c, noisy, tau);
         let ctx = self
             .expert
-            .embed_context(c, &input.state, input.force.extra_tokens.as_ref());
+            .embed_context(c, &input.state, force.extra_tokens.as_ref());
+        let hz = c.horizon;
         let mut s = match ctx {
             Some(ctx) => Tensor::cat(vec![ctx, emb.tokens], 1),
             None => emb.tokens,
@@ -247,12 +305,30 @@ impl PolicyModel {
             let (hs, gate_a) = el.pre_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
             let (qp, kp, vp) = qkv(&bl.attn, hp, c);
             let (qs, ks, vs) = qkv(&el.attn, hs, c);
-            let q = Tensor::cat(vec![qp, qs], 2);
-            let k = Tensor::cat(vec![kp, ks], 2);
-            let v = Tensor::cat(vec![vp, vs], 2);
+            let q = Tensor::cat(vec![qp, qs.clone()], 2);
+            let k = Tensor::cat(vec![kp, ks.clone()], 2);
+            let v = Tensor::cat(vec![vp, vs.clone()], 2);
             let att = sdpa(q, k, v, Some(&masks.joint));
             let ap = merge_heads(att.clone().narrow(2, 0, lp));
-            let as_ = merge_heads(att.narrow(2, lp, ls));
+            let mut as_ = merge_heads(att.narrow(2, lp, ls));
+            if extra > 0 {
+                let qa = qs.narrow(2, ls - hz, hz);
+                let ax = extra_attention(
+                    qa,
+                    ks.narrow(2, 0, extra),
+                    vs.narrow(2, 0, extra),
+                    force.extra_gates.as_ref(),
+                    l,
+                    false,
+                );
+                as_ = Tensor::cat(
+                    vec![
+                        as_.clone().narrow(1, 0, ls - hz),
+                        as_.narrow(1, ls - hz, hz) + ax,
+                    ],
+                    1,
+                );
+            }
             s = gated_residual(s, el.attn.o.forward(as_), gate_a);
             let (hs, gate_m) = el.post_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
             s = gated_residual(s, el.mlp.forward(hs), gate_m);
@@ -270,24 +346,31 @@ impl PolicyModel {
     pub(crate) fn cache_biases(
         &self,
         input: &PolicyInput,
+        force: &ForceConditioning,
         device: &Device,
     ) -> (Tensor<4>, Option<Tensor<4>>) {
-        let extra = input.force.extra_len();
-        let n_ctx = self.context_len(input);
+        let extra = force.extra_len();
+        let n_ctx = self.context_len(force);
         let lp = self.config.prefix_len();
-        let bias_p = self.bias(input, extra, 0..lp, lp, device);
+        let prefix: Vec<usize> = (0..lp).collect();
+        let with_ctx: Vec<usize> = (0..lp + n_ctx).collect();
+        let bias_p = self.bias(input, extra, 0..lp, &prefix, device);
         let bias_c =
-            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, lp + n_ctx, device));
+            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, &with_ctx, device));
         (bias_p, bias_c)
     }
 
     /// The action tokens' attention bias against the cache: `(batch, 1, horizon, cache + horizon)`.
-    pub fn suffix_bias(&self, input: &PolicyInput) -> Tensor<4> {
-        let extra = input.force.extra_len();
+    /// `force` is the batch's [`conditioning`](Self::conditioning).
+    pub fn suffix_bias(&self, input: &PolicyInput, force: &ForceConditioning) -> Tensor<4> {
+        let extra = force.extra_len();
         let lp = self.config.prefix_len();
         let ls = self.config.suffix_len(extra);
         let start = lp + ls - self.config.horizon;
-        self.bias(input, extra, start..lp + ls, lp + ls, &input.state.device())
+        // The cache holds the prefix and pi0's state token, not the extras (see
+        // `extra_attention`); then the action tokens.
+        let keys: Vec<usize> = (0..lp).chain(lp + extra..lp + ls).collect();
+        self.bias(input, extra, start..lp + ls, &keys, &input.state.device())
     }
 
     /// A dummy input of the right shapes, for shape tests and benchmarks: grey images, a
@@ -323,7 +406,9 @@ impl PolicyModel {
             force: ForceConditioning {
                 extra_tokens,
                 delta_gamma: None,
+                extra_gates: None,
             },
+            wrench: None,
         }
     }
 }

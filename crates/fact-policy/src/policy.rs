@@ -9,6 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::PolicyError;
 use crate::config::PolicyConfig;
 use crate::flow;
+use crate::force::{ForceModule, wrench_input};
 use crate::inference::InferenceWeights;
 use crate::model::{ForceConditioning, PolicyInput, PolicyModel};
 use crate::normalize::NormStats;
@@ -30,11 +31,13 @@ fn push_image(img: &Image, size: usize, out: &mut Vec<f32>) {
 }
 
 /// Turn observations into model tensors: images resized and scaled, the instruction
-/// tokenised, the state normalised with `norm`. Errors name the offending field.
+/// tokenised, the state normalised with `norm`, and the F/T windows when the policy reads
+/// force (`noise_seeds`, one per observation, feed force-to-noise). Errors name the field.
 pub fn prepare_input(
     config: &PolicyConfig,
     norm: &NormStats,
     observations: &[&Observation],
+    noise_seeds: &[u64],
     device: &Device,
 ) -> Result<PolicyInput, PolicyError> {
     let b = observations.len();
@@ -86,6 +89,25 @@ pub fn prepare_input(
         ids.extend(t.ids.iter().map(|&v| v as i64));
         valid.extend(t.valid);
     }
+    let wrench = if config.force.enabled() {
+        let threshold = ForceModule::threshold(config);
+        Some(
+            wrench_input(
+                &config.force,
+                threshold,
+                norm,
+                observations,
+                noise_seeds,
+                device,
+            )
+            .map_err(|m| PolicyError::Observation {
+                field: "wrench".into(),
+                message: m,
+            })?,
+        )
+    } else {
+        None
+    };
     Ok(PolicyInput {
         batch: b,
         images: Tensor::from_data(
@@ -99,6 +121,7 @@ pub fn prepare_input(
         text_valid: valid,
         state: Tensor::from_data(TensorData::new(state, [b, config.state_dim]), device),
         force: ForceConditioning::default(),
+        wrench,
     })
 }
 
@@ -132,9 +155,22 @@ impl Policy {
         &self.model.config
     }
 
-    /// Tensors for a batch of observations.
-    pub fn prepare(&self, observations: &[&Observation]) -> Result<PolicyInput, PolicyError> {
-        prepare_input(&self.model.config, &self.norm, observations, &self.device)
+    /// Tensors for a batch of observations (force-to-noise draws from `seed`).
+    pub fn prepare(
+        &self,
+        observations: &[&Observation],
+        seed: u64,
+    ) -> Result<PolicyInput, PolicyError> {
+        let seeds: Vec<u64> = (0..observations.len() as u64)
+            .map(|i| seed ^ (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+            .collect();
+        prepare_input(
+            &self.model.config,
+            &self.norm,
+            observations,
+            &seeds,
+            &self.device,
+        )
     }
 
     /// One action chunk in physical units for each observation, the sampler's noise drawn
@@ -144,7 +180,7 @@ impl Policy {
         observations: &[&Observation],
         seed: u64,
     ) -> Result<Vec<ActionChunk>, PolicyError> {
-        let input = self.prepare(observations)?;
+        let input = self.prepare(observations, seed)?;
         Ok(self.predict_input(&input, seed))
     }
 

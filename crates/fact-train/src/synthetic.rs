@@ -5,9 +5,14 @@
 //! `a[h][j] = 0.01 tanh(sum_k M[j][k] s_k) (1 - h / H) + 0.002 (2 task - 1)` for the motion
 //! dims, gripper `a[h][last] = task`. M is drawn once from the seed. The exterior image is a
 //! solid colour from the first three state values, the wrist image a fixed gradient.
+//!
+//! Half the samples (index / 2 even) are in contact: the current F/T window reads
+//! `fz = -(1 + 4 |s_0|)` N and `fx = 0.3 s_1` N, reached over the last ten history windows; the
+//! others read sensor noise of 0.05 N, below the 0.5 N contact threshold.
 
 use fact_core::{
     ActionChunk, CoreError, ForceWindow, HISTORY_LEN, Image, Observation, Sample, SampleSource,
+    WINDOW_LEN, WRENCH_DIM,
 };
 use fact_policy::PolicyConfig;
 use rand::{Rng, SeedableRng};
@@ -131,12 +136,40 @@ impl SyntheticSource {
                 rgb,
             });
         }
+        let contact = (index / 2) % 2 == 0;
+        let (fz, fx) = if contact {
+            (
+                -(1.0 + 4.0 * state[0].abs()),
+                0.3 * state.get(1).copied().unwrap_or(0.0),
+            )
+        } else {
+            (0.0, 0.0)
+        };
+        let mut window = |level: f32| {
+            let mut w = Vec::with_capacity(WINDOW_LEN * WRENCH_DIM);
+            for _ in 0..WINDOW_LEN {
+                for k in 0..WRENCH_DIM {
+                    let base = match k {
+                        0 => fx * level,
+                        2 => fz * level,
+                        _ => 0.0,
+                    };
+                    let z: f32 = StandardNormal.sample(&mut rng);
+                    w.push(base + 0.05 * z);
+                }
+            }
+            ForceWindow(w)
+        };
+        let history = (0..HISTORY_LEN)
+            .map(|h| window(((h as f32 - (HISTORY_LEN - 10) as f32) / 10.0).clamp(0.0, 1.0)))
+            .collect();
+        let wrench = window(1.0);
         (
             Observation {
                 images,
                 state,
-                wrench: ForceWindow::zeros(),
-                history: vec![ForceWindow::zeros(); HISTORY_LEN],
+                wrench,
+                history,
                 instruction: INSTRUCTIONS[task].to_string(),
             },
             task,

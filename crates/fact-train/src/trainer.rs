@@ -279,11 +279,12 @@ impl Trainer {
         &self,
         model: &PolicyModel,
         samples: &[&Sample],
+        seeds: &[u64],
         targets: &FlowTargets,
         full: usize,
     ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
-        let input = prepare_input(&self.policy, &self.norm, &obs, &self.device)?;
+        let input = prepare_input(&self.policy, &self.norm, &obs, seeds, &self.device)?;
         let (_, per_sample) = flow_loss(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
         let per = fact_nn::to_vec(per_sample.clone().detach());
@@ -299,6 +300,7 @@ impl Trainer {
     fn batch_loss_and_grads(
         &self,
         samples: &[&Sample],
+        seeds: &[u64],
         targets: &FlowTargets,
     ) -> Result<LossAndGrads, TrainError> {
         let b = samples.len();
@@ -309,7 +311,7 @@ impl Trainer {
             let (lo, hi) = bounds[k];
             let idx: Vec<usize> = (lo..hi).collect();
             let t = targets.subset(&idx, c.horizon, c.action_dim);
-            self.loss_and_grads(&self.models[k], &samples[lo..hi], &t, b)
+            self.loss_and_grads(&self.models[k], &samples[lo..hi], &seeds[lo..hi], &t, b)
         };
         let results: Vec<Result<LossAndGrads, TrainError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = (1..w).map(|k| scope.spawn(move || run(k))).collect();
@@ -368,7 +370,9 @@ impl Trainer {
         }
         let targets = FlowTargets::draw(actions, valid, b, &self.config.schedule, &mut self.rng);
         let refs: Vec<&Sample> = samples.iter().collect();
-        let (loss, per_sample, grads) = self.batch_loss_and_grads(&refs, &targets)?;
+        // Per-sample seeds of force-to-noise.
+        let seeds: Vec<u64> = (0..b).map(|_| self.rng.random::<u64>()).collect();
+        let (loss, per_sample, grads) = self.batch_loss_and_grads(&refs, &seeds, &targets)?;
         if !loss.is_finite() {
             return Err(TrainError::NonFinite {
                 step: self.step + 1,
@@ -386,7 +390,7 @@ impl Trainer {
             .collect();
         let diag = self.config.diag_every > 0 && self.step.is_multiple_of(self.config.diag_every);
         let grad_share = if diag {
-            Some(self.grad_shares(&refs, &targets, &bins)?)
+            Some(self.grad_shares(&refs, &seeds, &targets, &bins)?)
         } else {
             None
         };
@@ -452,6 +456,7 @@ impl Trainer {
     fn grad_shares(
         &self,
         samples: &[&Sample],
+        seeds: &[u64],
         targets: &FlowTargets,
         bins: &[usize],
     ) -> Result<Vec<f32>, TrainError> {
@@ -465,7 +470,8 @@ impl Trainer {
             }
             let sub: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
             let t = targets.subset(&idx, c.horizon, c.action_dim);
-            let (_, _, g) = self.loss_and_grads(&self.models[0], &sub, &t, b)?;
+            let sub_seeds: Vec<u64> = idx.iter().map(|&i| seeds[i]).collect();
+            let (_, _, g) = self.loss_and_grads(&self.models[0], &sub, &sub_seeds, &t, b)?;
             *norm = global_norm(&g);
         }
         let total: f64 = norms.iter().sum();

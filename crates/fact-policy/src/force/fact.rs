@@ -1,0 +1,204 @@
+//! FACT's time-aware force injection (paper section 4.2):
+//! - contact state: the current window (27 x 6) mean-pooled to 6 values, a two-layer MLP and a
+//!   zero-initialised projection W_gamma to a delta-gamma of the expert's width, shared by all
+//!   layers and added to every adaptive norm's scale;
+//! - contact history: each of the 30 previous windows encoded by one shared causal TCN (4
+//!   dilated residual blocks, kernel 3, dilations 1, 2, 4, 8, hidden 64), its last step
+//!   projected to a token; the 30 tokens are prepended to the action expert's input;
+//! - contact gating: for samples whose current window shows no contact (force magnitude under
+//!   0.5 N, see [`window_in_contact`](super::window_in_contact)) no gradient reaches any
+//!   encoder parameter, while the forward pass is unchanged.
+
+use burn::module::{Module, Param};
+use burn::tensor::Tensor;
+use burn::tensor::activation::silu;
+use fact_core::{HISTORY_LEN, WINDOW_LEN, WRENCH_DIM};
+use fact_nn::{CausalTcn, Init, Linear, contact_gate};
+use serde::{Deserialize, Serialize};
+
+use super::{ForceEncoder, WrenchInput, zero_gates};
+use crate::config::PolicyConfig;
+use crate::model::ForceConditioning;
+
+/// FACT's settings, with the paper's ablation switches (table 3).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FactConfig {
+    /// Use the current reading (delta-gamma); false is "w/o curr. read".
+    pub current: bool,
+    /// Use the history tokens; false is "w/o history".
+    pub history: bool,
+    /// Gate gradients on non-contact samples; false is "w/o grad th".
+    pub gate: bool,
+    /// Contact threshold delta (N).
+    pub contact_threshold: f32,
+    /// Hidden width of the contact-state MLP (0: the expert width).
+    pub mlp_hidden: usize,
+    /// TCN hidden width.
+    pub tcn_hidden: usize,
+    /// TCN residual blocks (dilations 1, 2, 4, ...).
+    pub tcn_blocks: usize,
+    /// TCN kernel size.
+    pub tcn_kernel: usize,
+}
+
+impl Default for FactConfig {
+    fn default() -> Self {
+        Self {
+            current: true,
+            history: true,
+            gate: true,
+            contact_threshold: 0.5,
+            mlp_hidden: 0,
+            tcn_hidden: 64,
+            tcn_blocks: 4,
+            tcn_kernel: 3,
+        }
+    }
+}
+
+impl FactConfig {
+    /// `fact`, or `fact-no-gate`, `fact-no-current`, `fact-no-history`.
+    pub fn label(&self) -> String {
+        let mut s = "fact".to_string();
+        if !self.gate {
+            s += "-no-gate";
+        }
+        if !self.current {
+            s += "-no-current";
+        }
+        if !self.history {
+            s += "-no-history";
+        }
+        s
+    }
+
+    fn hidden(&self, c: &PolicyConfig) -> usize {
+        if self.mlp_hidden == 0 {
+            c.d_expert
+        } else {
+            self.mlp_hidden
+        }
+    }
+}
+
+/// FACT's encoder.
+#[derive(Module, Debug)]
+pub struct FactEncoder {
+    /// Contact-state MLP, first layer `(6, hidden)`.
+    pub state1: Option<Linear>,
+    /// Contact-state MLP, second layer `(hidden, hidden)`.
+    pub state2: Option<Linear>,
+    /// W_gamma `(hidden, d_expert)`, zero-initialised.
+    pub w_gamma: Option<Linear>,
+    /// Shared causal TCN over each history window.
+    pub tcn: Option<CausalTcn>,
+    /// TCN output to a token `(tcn_hidden, d_expert)`.
+    pub token: Option<Linear>,
+    /// `(layers, heads * head_dim)`: zero-initialised gates on the actions' attention to the
+    /// history tokens.
+    pub attn_gates: Option<Param<Tensor<2>>>,
+    /// Whether the contact gate is on.
+    pub gate: bool,
+}
+
+impl FactEncoder {
+    /// Build from the policy config.
+    pub fn new(init: &mut Init, f: &FactConfig, c: &PolicyConfig) -> Self {
+        let h = f.hidden(c);
+        let (state1, state2, w_gamma) = if f.current {
+            (
+                Some(Linear::new(init, WRENCH_DIM, h, true)),
+                Some(Linear::new(init, h, h, true)),
+                Some(Linear::zeros(init, h, c.d_expert, true)),
+            )
+        } else {
+            (None, None, None)
+        };
+        let (tcn, token, attn_gates) = if f.history {
+            (
+                Some(CausalTcn::new(
+                    init,
+                    WRENCH_DIM,
+                    f.tcn_hidden,
+                    f.tcn_blocks,
+                    f.tcn_kernel,
+                )),
+                Some(Linear::new(init, f.tcn_hidden, c.d_expert, true)),
+                Some(zero_gates(init, c)),
+            )
+        } else {
+            (None, None, None)
+        };
+        Self {
+            state1,
+            state2,
+            w_gamma,
+            tcn,
+            token,
+            attn_gates,
+            gate: f.gate,
+        }
+    }
+
+    /// Parameter counts per part.
+    pub fn counts(f: &FactConfig, c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+        let h = f.hidden(c);
+        let mut v = Vec::new();
+        if f.current {
+            v.push((
+                "force.fact.current",
+                Linear::count(WRENCH_DIM, h, true)
+                    + Linear::count(h, h, true)
+                    + Linear::count(h, c.d_expert, true),
+            ));
+        }
+        if f.history {
+            v.push((
+                "force.fact.history",
+                CausalTcn::count(WRENCH_DIM, f.tcn_hidden, f.tcn_blocks, f.tcn_kernel)
+                    + Linear::count(f.tcn_hidden, c.d_expert, true)
+                    + c.layers * c.heads * c.head_dim,
+            ));
+        }
+        v
+    }
+}
+
+impl ForceEncoder for FactEncoder {
+    fn encode(&self, c: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
+        let [b, _, _] = input.current.dims();
+        let open = vec![1.0f32; b];
+        let mask = if self.gate { &input.contact } else { &open };
+        let delta_gamma = match (&self.state1, &self.state2, &self.w_gamma) {
+            (Some(l1), Some(l2), Some(wg)) => {
+                let mean: Tensor<2> = input.current.clone().mean_dim(1).reshape([b, WRENCH_DIM]);
+                let h = silu(l2.forward(silu(l1.forward(mean))));
+                Some(contact_gate(wg.forward(h), mask))
+            }
+            _ => None,
+        };
+        let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
+            (Some(tcn), Some(tok), Some(g)) => {
+                let n = b * HISTORY_LEN;
+                // (n, 27, 6) -> (n, 6, 27) -> TCN -> last (causal) step -> token.
+                let y = tcn.forward(input.history.clone().swap_dims(1, 2));
+                let hidden = y.dims()[1];
+                let last: Tensor<2> = y.narrow(2, WINDOW_LEN - 1, 1).reshape([n, hidden]);
+                let tokens = tok.forward(last).reshape([b, HISTORY_LEN * c.d_expert]);
+                let tokens = contact_gate(tokens, mask).reshape([b, HISTORY_LEN, c.d_expert]);
+                // The attention gates are encoder parameters too: gate them per sample.
+                let [layers, w] = g.dims();
+                let gates: Tensor<2> = g.val().reshape([1, layers * w]).expand([b, layers * w]);
+                let gates = contact_gate(gates, mask).reshape([b, layers, w]);
+                (Some(tokens), Some(gates))
+            }
+            _ => (None, None),
+        };
+        ForceConditioning {
+            extra_tokens,
+            delta_gamma,
+            extra_gates,
+        }
+    }
+}

@@ -1,0 +1,220 @@
+//! Force encoders: how F/T readings reach the policy. Each method is one file behind the
+//! [`ForceEncoder`] trait and one [`ForceMethod`] variant; a `match` builds it.
+//!
+//! Every encoder hands the model a [`ForceConditioning`](crate::ForceConditioning): a
+//! delta-gamma added to every expert norm's scale, extra context tokens, or both. Extra tokens
+//! reach the action tokens through a separate attention whose output is scaled by a
+//! zero-initialised per-layer gate, so a model fresh from a base checkpoint gives exactly the
+//! base model's actions.
+
+mod fact;
+mod tavla;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use fact_core::{HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
+
+pub use fact::{FactConfig, FactEncoder};
+pub use tavla::{TaVlaConfig, TaVlaEncoder};
+
+use crate::config::PolicyConfig;
+use crate::model::ForceConditioning;
+use crate::normalize::NormStats;
+
+/// Which force method a policy uses. In TOML: `method = "none"`, or a table
+/// `[policy.force.method.fact]` / `[policy.force.method.ta_vla]` with the method's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum ForceMethod {
+    /// No force input: the plain pi0 / pi0.5 policy.
+    #[default]
+    None,
+    /// FACT: time-aware force injection (current reading -> delta-gamma, history -> TCN tokens,
+    /// contact gate).
+    Fact(FactConfig),
+    /// TA-VLA: a force history flattened through an MLP into one expert token.
+    TaVla(TaVlaConfig),
+}
+
+/// The force part of a policy config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForceConfig {
+    /// The method.
+    pub method: ForceMethod,
+    /// Force-to-noise (paper appendix "Noise Ablation"): replace the whole F/T stream by i.i.d.
+    /// N(0, 1) values of the same shapes, in training and evaluation.
+    pub noise: bool,
+}
+
+impl Default for ForceConfig {
+    fn default() -> Self {
+        Self {
+            method: ForceMethod::None,
+            noise: false,
+        }
+    }
+}
+
+impl ForceConfig {
+    /// Whether the policy reads F/T at all.
+    pub fn enabled(&self) -> bool {
+        !matches!(self.method, ForceMethod::None)
+    }
+
+    /// A short name: `none`, `fact`, `tavla`, with `+noise`.
+    pub fn label(&self) -> String {
+        let m = match &self.method {
+            ForceMethod::None => "none".to_string(),
+            ForceMethod::Fact(f) => f.label(),
+            ForceMethod::TaVla(_) => "tavla".into(),
+        };
+        if self.noise { format!("{m}+noise") } else { m }
+    }
+}
+
+/// F/T input of a batch, normalised, plus the contact flags of the current window.
+#[derive(Debug, Clone)]
+pub struct WrenchInput {
+    /// `(batch, 27, 6)`: the current window.
+    pub current: Tensor<3>,
+    /// `(batch * 30, 27, 6)`: the previous windows, oldest first, sample-major.
+    pub history: Tensor<3>,
+    /// Per sample: 1 when the current window shows contact, else 0.
+    pub contact: Vec<f32>,
+}
+
+/// Contact, as the gate defines it: the bias-removed force magnitude `|(fx, fy, fz)|` of some
+/// sample of the window exceeds `threshold` (0.5 N in the paper). Torques are not used: a
+/// held tool's torque offsets would read as contact.
+pub fn window_in_contact(window: &[f32], threshold: f32) -> bool {
+    window
+        .chunks_exact(WRENCH_DIM)
+        .any(|f| (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() > threshold)
+}
+
+/// Build the F/T input of `observations`: normalised with `norm`, or, when `config.noise`,
+/// replaced by N(0, 1) noise drawn per observation from `noise_seeds[i]` (per sample, so a
+/// batch split into shards draws the same noise). Errors name the observation and field.
+pub fn wrench_input(
+    config: &ForceConfig,
+    threshold: f32,
+    norm: &NormStats,
+    observations: &[&Observation],
+    noise_seeds: &[u64],
+    device: &Device,
+) -> Result<WrenchInput, String> {
+    let b = observations.len();
+    let w = WINDOW_LEN * WRENCH_DIM;
+    let mut current = Vec::with_capacity(b * w);
+    let mut history = Vec::with_capacity(b * HISTORY_LEN * w);
+    let mut contact = Vec::with_capacity(b);
+    for (i, o) in observations.iter().enumerate() {
+        if o.wrench.0.len() != w {
+            return Err(format!(
+                "wrench (sample {i}): {} values, expected 27 x 6",
+                o.wrench.0.len()
+            ));
+        }
+        if o.history.len() != HISTORY_LEN || o.history.iter().any(|h| h.0.len() != w) {
+            return Err(format!(
+                "history (sample {i}): expected {HISTORY_LEN} windows of 27 x 6, got {} windows",
+                o.history.len()
+            ));
+        }
+        let mut cur = o.wrench.0.clone();
+        let mut hist: Vec<f32> = o.history.iter().flat_map(|h| h.0.iter().copied()).collect();
+        if config.noise {
+            let mut rng =
+                ChaCha8Rng::seed_from_u64(noise_seeds.get(i).copied().unwrap_or(i as u64));
+            cur.iter_mut()
+                .chain(hist.iter_mut())
+                .for_each(|v| *v = StandardNormal.sample(&mut rng));
+            contact.push(f32::from(u8::from(window_in_contact(&cur, threshold))));
+        } else {
+            contact.push(f32::from(u8::from(window_in_contact(&cur, threshold))));
+            norm.normalize_wrench(&mut cur);
+            norm.normalize_wrench(&mut hist);
+        }
+        current.extend(cur);
+        history.extend(hist);
+    }
+    Ok(WrenchInput {
+        current: Tensor::from_data(
+            TensorData::new(current, [b, WINDOW_LEN, WRENCH_DIM]),
+            device,
+        ),
+        history: Tensor::from_data(
+            TensorData::new(history, [b * HISTORY_LEN, WINDOW_LEN, WRENCH_DIM]),
+            device,
+        ),
+        contact,
+    })
+}
+
+/// What every force encoder does.
+pub trait ForceEncoder {
+    /// The conditioning for a batch. `layers`: the expert's depth (one attention gate each).
+    fn encode(&self, config: &PolicyConfig, input: &WrenchInput) -> ForceConditioning;
+}
+
+/// The force encoder of a policy, one variant per method.
+// One per model: the variants' size difference costs nothing worth a Box.
+#[allow(clippy::large_enum_variant)]
+#[derive(Module, Debug)]
+pub enum ForceModule {
+    /// FACT.
+    Fact(FactEncoder),
+    /// TA-VLA.
+    TaVla(TaVlaEncoder),
+}
+
+impl ForceModule {
+    /// Build the encoder a config names (None for the plain policy).
+    pub fn new(init: &mut fact_nn::Init, c: &PolicyConfig) -> Option<Self> {
+        match &c.force.method {
+            ForceMethod::None => None,
+            ForceMethod::Fact(f) => Some(Self::Fact(FactEncoder::new(init, f, c))),
+            ForceMethod::TaVla(t) => Some(Self::TaVla(TaVlaEncoder::new(init, t, c))),
+        }
+    }
+
+    /// Parameter counts per part, from the config alone.
+    pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+        match &c.force.method {
+            ForceMethod::None => Vec::new(),
+            ForceMethod::Fact(f) => FactEncoder::counts(f, c),
+            ForceMethod::TaVla(t) => TaVlaEncoder::counts(t, c),
+        }
+    }
+
+    /// The contact threshold the method gates on (N); methods without a gate report 0.5 for
+    /// the contact flags they do not use.
+    pub fn threshold(c: &PolicyConfig) -> f32 {
+        match &c.force.method {
+            ForceMethod::Fact(f) => f.contact_threshold,
+            _ => 0.5,
+        }
+    }
+}
+
+impl ForceEncoder for ForceModule {
+    fn encode(&self, config: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
+        match self {
+            Self::Fact(e) => e.encode(config, input),
+            Self::TaVla(e) => e.encode(config, input),
+        }
+    }
+}
+
+/// Zero-initialised attention gates `(layers, heads * head_dim)` for extra tokens.
+pub(crate) fn zero_gates(
+    init: &mut fact_nn::Init,
+    c: &PolicyConfig,
+) -> burn::module::Param<Tensor<2>> {
+    init.zeros([c.layers, c.heads * c.head_dim])
+}
