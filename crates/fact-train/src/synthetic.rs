@@ -136,7 +136,7 @@ impl SyntheticSource {
                 rgb,
             });
         }
-        let contact = (index / 2) % 2 == 0;
+        let contact = (index / 2).is_multiple_of(2);
         let (fz, fx) = if contact {
             (
                 -(1.0 + 4.0 * state[0].abs()),
