@@ -223,7 +223,7 @@ impl PolicyModel {
         let n_ctx = self.context_len(&force);
         let lp = c.prefix_len();
         let dg = force.delta_gamma.as_ref();
-        let (bias_p, bias_c) = self.cache_biases(input, &force, &device);
+        let biases = self.cache_biases(input, &force, &device);
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
@@ -246,10 +246,23 @@ impl PolicyModel {
                 Some(s) => {
                     let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
                     let (qc, kc, vc) = w.expert[l].qkv(hs, c);
-                    let k_all = Tensor::cat(vec![k.clone(), kc.clone()], 2);
-                    let v_all = Tensor::cat(vec![v.clone(), vc.clone()], 2);
-                    let bias = bias_c.as_ref().expect("context bias");
-                    let att = merge_heads(fused_sdpa(qc, k_all, v_all, bias));
+                    // Extras and pi0's state token attend separately: each sees the prefix
+                    // and its own group only.
+                    let group = |start: usize, len: usize, bias: &Tensor<4>| {
+                        let k_all =
+                            Tensor::cat(vec![k.clone(), kc.clone().narrow(2, start, len)], 2);
+                        let v_all =
+                            Tensor::cat(vec![v.clone(), vc.clone().narrow(2, start, len)], 2);
+                        fused_sdpa(qc.clone().narrow(2, start, len), k_all, v_all, bias)
+                    };
+                    let mut parts = Vec::new();
+                    if let Some(bx) = &biases.extras {
+                        parts.push(group(0, extra, bx));
+                    }
+                    if let Some(bs) = &biases.state {
+                        parts.push(group(extra, n_ctx - extra, bs));
+                    }
+                    let att = merge_heads(Tensor::cat(parts, 2));
                     let s = gated_residual(s, el.attn.o.forward(att), gate_a);
                     let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
                     ctx = Some(gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m));
@@ -275,7 +288,7 @@ impl PolicyModel {
                 v: v_main,
             });
             if l < last {
-                let att = merge_heads(fused_sdpa(q, k, v, &bias_p));
+                let att = merge_heads(fused_sdpa(q, k, v, &biases.prefix));
                 p = p + bl.attn.o.forward(att);
                 p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
             }

@@ -76,6 +76,13 @@ pub struct PolicyModel {
     pub force: Option<ForceModule>,
 }
 
+/// Biases of the cache pass (see [`PolicyModel::cache_biases`]).
+pub(crate) struct CacheBiases {
+    pub prefix: Tensor<4>,
+    pub extras: Option<Tensor<4>>,
+    pub state: Option<Tensor<4>>,
+}
+
 /// Attention bookkeeping for one batch: which key each query may see.
 struct Masks {
     /// `(batch, 1, L, L)` over prefix + suffix.
@@ -342,22 +349,28 @@ impl PolicyModel {
     }
 
     /// Attention biases of the cache pass: prefix queries over the prefix
-    /// `(batch, 1, prefix, prefix)`, and context queries over prefix and context.
+    /// `(batch, 1, prefix, prefix)`; extra tokens over prefix and extras; pi0's state token
+    /// over prefix and itself (each group attends only the keys it may see, so that adding
+    /// extras leaves the state token's arithmetic exactly as in the base model).
     pub(crate) fn cache_biases(
         &self,
         input: &PolicyInput,
         force: &ForceConditioning,
         device: &Device,
-    ) -> (Tensor<4>, Option<Tensor<4>>) {
+    ) -> CacheBiases {
         let extra = force.extra_len();
         let n_ctx = self.context_len(force);
         let lp = self.config.prefix_len();
         let prefix: Vec<usize> = (0..lp).collect();
-        let with_ctx: Vec<usize> = (0..lp + n_ctx).collect();
-        let bias_p = self.bias(input, extra, 0..lp, &prefix, device);
-        let bias_c =
-            (n_ctx > 0).then(|| self.bias(input, extra, lp..lp + n_ctx, &with_ctx, device));
-        (bias_p, bias_c)
+        let with_extras: Vec<usize> = (0..lp + extra).collect();
+        let with_state: Vec<usize> = (0..lp).chain(lp + extra..lp + n_ctx).collect();
+        CacheBiases {
+            prefix: self.bias(input, extra, 0..lp, &prefix, device),
+            extras: (extra > 0)
+                .then(|| self.bias(input, extra, lp..lp + extra, &with_extras, device)),
+            state: (n_ctx > extra)
+                .then(|| self.bias(input, extra, lp + extra..lp + n_ctx, &with_state, device)),
+        }
     }
 
     /// The action tokens' attention bias against the cache: `(batch, 1, horizon, cache + horizon)`.

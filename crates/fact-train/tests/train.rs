@@ -342,3 +342,75 @@ fn shipped_configs_parse_and_policy_small_is_the_preset() {
         PolicyConfig::small()
     );
 }
+
+#[test]
+fn every_force_method_and_ablation_trains_and_its_loss_falls() {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::{FactConfig, TaVlaConfig};
+    let f = FactConfig::default();
+    let methods = [
+        (ForceMethod::Fact(f.clone()), false),
+        (
+            ForceMethod::Fact(FactConfig {
+                gate: false,
+                ..f.clone()
+            }),
+            false,
+        ),
+        (
+            ForceMethod::Fact(FactConfig {
+                current: false,
+                ..f.clone()
+            }),
+            false,
+        ),
+        (
+            ForceMethod::Fact(FactConfig {
+                history: false,
+                ..f.clone()
+            }),
+            false,
+        ),
+        (ForceMethod::TaVla(TaVlaConfig::default()), false),
+        (ForceMethod::Fact(f), true),
+    ];
+    for (method, noise) in methods {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(30);
+        cfg.policy = Some(PolicyConfig::tiny().with_force(method.clone(), noise));
+        cfg.batch_size = 8;
+        cfg.optim.lr = 3e-3;
+        cfg.optim.warmup_steps = 5;
+        cfg.log_every = 1;
+        let mut t = Trainer::new(
+            cfg.clone(),
+            build_source(&cfg).unwrap(),
+            dir.path(),
+            DeviceKind::Flex,
+        )
+        .unwrap();
+        let losses: Vec<f32> = (0..30).map(|_| t.train_step().unwrap().loss).collect();
+        let first = losses[..5].iter().sum::<f32>() / 5.0;
+        let last = losses[25..].iter().sum::<f32>() / 5.0;
+        assert!(
+            last < 0.8 * first,
+            "{method:?} noise {noise}: loss {first} -> {last}"
+        );
+        // The checkpoint loads back as a force policy that samples.
+        let p = load_policy(
+            &dir.path().join("checkpoint.safetensors"),
+            &burn::tensor::Device::flex(),
+        )
+        .unwrap();
+        assert!(p.model.force.is_some());
+        let (o, _) = SyntheticSource::new(
+            SyntheticConfig {
+                samples: 512,
+                seed: 11,
+            },
+            &PolicyConfig::tiny(),
+        )
+        .observation(2);
+        assert!(p.predict(&o, 0).unwrap().data.iter().all(|v| v.is_finite()));
+    }
+}

@@ -1,0 +1,267 @@
+//! Contract tests over every force method and ablation.
+
+use std::collections::BTreeMap;
+
+use burn::tensor::{Device, Tensor, TensorData};
+use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
+use fact_nn::params::{copy_matching, param_grads, param_info, param_values, set_param_values};
+use fact_nn::to_vec;
+use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
+use fact_policy::force::{FactConfig, TaVlaConfig, window_in_contact, wrench_input};
+use fact_policy::{
+    ForceConfig, ForceMethod, InferenceWeights, NormStats, PolicyConfig, PolicyModel, Variant,
+    prepare_input,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn methods() -> Vec<ForceMethod> {
+    let f = FactConfig::default();
+    vec![
+        ForceMethod::Fact(f.clone()),
+        ForceMethod::Fact(FactConfig {
+            gate: false,
+            ..f.clone()
+        }),
+        ForceMethod::Fact(FactConfig {
+            current: false,
+            ..f.clone()
+        }),
+        ForceMethod::Fact(FactConfig {
+            history: false,
+            ..f
+        }),
+        ForceMethod::TaVla(TaVlaConfig::default()),
+    ]
+}
+
+/// An observation whose F/T reads `fz` newtons (plus a ramp in the history).
+fn observation(c: &PolicyConfig, fz: f32, seed: u64) -> Observation {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "push the button");
+    o.state = (0..c.state_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    for img in &mut o.images {
+        img.rgb
+            .iter_mut()
+            .for_each(|p| *p = rng.random_range(0..=255));
+    }
+    let window = |level: f32, rng: &mut ChaCha8Rng| {
+        ForceWindow(
+            (0..WINDOW_LEN * WRENCH_DIM)
+                .map(|i| if i % WRENCH_DIM == 2 { fz * level } else { 0.0 } + rng.random_range(-0.02..0.02))
+                .collect(),
+        )
+    };
+    o.history = (0..HISTORY_LEN)
+        .map(|h| window(h as f32 / HISTORY_LEN as f32, &mut rng))
+        .collect();
+    o.wrench = window(1.0, &mut rng);
+    o
+}
+
+fn randomized(m: PolicyModel, seed: u64) -> PolicyModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<Vec<f32>> = param_values(&m)
+        .into_iter()
+        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
+        .collect();
+    set_param_values(m, &v)
+}
+
+fn norm(c: &PolicyConfig) -> NormStats {
+    NormStats::identity(c.state_dim, c.action_dim)
+}
+
+#[test]
+fn a_force_model_fresh_from_a_base_gives_exactly_the_base_actions() {
+    let device = Device::flex();
+    for variant in [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms] {
+        let base_cfg = PolicyConfig::tiny().with_variant(variant);
+        let base = randomized(PolicyModel::new(&base_cfg, 1, &device), 2);
+        let obs = [
+            observation(&base_cfg, -4.0, 3),
+            observation(&base_cfg, 0.0, 4),
+        ];
+        let refs: Vec<&Observation> = obs.iter().collect();
+        let base_in = prepare_input(&base_cfg, &norm(&base_cfg), &refs, &[0, 1], &device).unwrap();
+        let noisy = Tensor::<3>::from_data(
+            TensorData::new(
+                (0..2 * base_cfg.horizon * base_cfg.action_dim)
+                    .map(|i| (i as f32 * 0.7).sin())
+                    .collect::<Vec<_>>(),
+                [2, base_cfg.horizon, base_cfg.action_dim],
+            ),
+            &device,
+        );
+        let want = to_vec(base.forward(&base_in, noisy.clone(), &[0.3, 0.9]));
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let noise = draw_noise(&mut rng, 2, base_cfg.horizon, base_cfg.action_dim);
+        let want_sample = sample(
+            &base,
+            &InferenceWeights::new(&base),
+            &base_in,
+            noise.clone(),
+            10,
+        );
+        for method in methods() {
+            let cfg = base_cfg.clone().with_force(method.clone(), false);
+            let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 7, &device), &base);
+            assert!(
+                !unmatched.is_empty() && unmatched.iter().all(|n| n.starts_with("force.")),
+                "{unmatched:?}"
+            );
+            let input = prepare_input(&cfg, &norm(&cfg), &refs, &[0, 1], &device).unwrap();
+            assert!(input.wrench.is_some());
+            let got = to_vec(m.forward(&input, noisy.clone(), &[0.3, 0.9]));
+            assert_eq!(
+                got, want,
+                "{variant:?} {method:?}: forward differs from the base"
+            );
+            let got_sample = sample(&m, &InferenceWeights::new(&m), &input, noise.clone(), 10);
+            assert_eq!(
+                got_sample, want_sample,
+                "{variant:?} {method:?}: sampling differs from the base"
+            );
+        }
+    }
+}
+
+/// Gradients of every force parameter for the loss of sample `which` of the batch.
+fn force_grads(
+    m: &PolicyModel,
+    cfg: &PolicyConfig,
+    obs: &[Observation],
+    which: usize,
+) -> BTreeMap<String, Vec<f32>> {
+    let device = Device::flex().autodiff();
+    let refs: Vec<&Observation> = obs.iter().collect();
+    let input = prepare_input(cfg, &norm(cfg), &refs, &[0, 1], &device).unwrap();
+    let b = obs.len();
+    let n = b * cfg.horizon * cfg.action_dim;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let actions: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let t = FlowTargets::draw(
+        actions,
+        vec![1.0; b * cfg.horizon],
+        b,
+        &fact_policy::NoiseSchedule::Uniform,
+        &mut rng,
+    );
+    let (_, per) = flow_loss(m, &input, &t);
+    let mut grads = per.narrow(0, which, 1).sum().backward();
+    param_info(m)
+        .into_iter()
+        .zip(param_grads(m, &mut grads))
+        .filter(|(i, _)| i.name.starts_with("force."))
+        .map(|(i, g)| (i.name, g.unwrap_or_default()))
+        .collect()
+}
+
+#[test]
+fn the_contact_gate_blocks_exactly_the_non_contact_gradients() {
+    let device = Device::flex().autodiff();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let m = randomized(PolicyModel::new(&cfg, 1, &device), 3);
+    // Sample 0 reads 0.2 N (no contact), sample 1 reads 6 N.
+    let obs = vec![observation(&cfg, -0.2, 1), observation(&cfg, -6.0, 2)];
+    assert!(!window_in_contact(&obs[0].wrench.0, 0.5) && window_in_contact(&obs[1].wrench.0, 0.5));
+    let free = force_grads(&m, &cfg, &obs, 0);
+    assert!(!free.is_empty());
+    for (name, g) in &free {
+        assert!(
+            g.iter().all(|v| *v == 0.0),
+            "{name}: gradient reached a non-contact sample"
+        );
+    }
+    let touch = force_grads(&m, &cfg, &obs, 1);
+    for (name, g) in &touch {
+        assert!(
+            g.iter().any(|v| *v != 0.0),
+            "{name}: no gradient from a contact sample"
+        );
+    }
+    // Without the gate (the "w/o grad th" ablation) the non-contact sample trains the encoder.
+    let cfg = PolicyConfig::tiny().with_force(
+        ForceMethod::Fact(FactConfig {
+            gate: false,
+            ..FactConfig::default()
+        }),
+        false,
+    );
+    let m = randomized(PolicyModel::new(&cfg, 1, &device), 3);
+    let open = force_grads(&m, &cfg, &obs, 0);
+    assert!(open.values().all(|g| g.iter().any(|v| *v != 0.0)));
+}
+
+#[test]
+fn force_to_noise_keeps_shapes_and_replaces_the_readings() {
+    let device = Device::flex();
+    let c = PolicyConfig::tiny();
+    let obs = [observation(&c, -5.0, 1), observation(&c, 0.0, 2)];
+    let refs: Vec<&Observation> = obs.iter().collect();
+    let stats = norm(&c);
+    let real = ForceConfig {
+        method: ForceMethod::Fact(FactConfig::default()),
+        noise: false,
+    };
+    let noisy = ForceConfig {
+        noise: true,
+        ..real.clone()
+    };
+    let a = wrench_input(&real, 0.5, &stats, &refs, &[1, 2], &device).unwrap();
+    let b = wrench_input(&noisy, 0.5, &stats, &refs, &[1, 2], &device).unwrap();
+    let b2 = wrench_input(&noisy, 0.5, &stats, &refs, &[1, 2], &device).unwrap();
+    let b3 = wrench_input(&noisy, 0.5, &stats, &refs, &[3, 4], &device).unwrap();
+    assert_eq!(a.current.dims(), b.current.dims());
+    assert_eq!(a.history.dims(), b.history.dims());
+    let (va, vb) = (to_vec(a.current.clone()), to_vec(b.current.clone()));
+    assert!(va.iter().zip(&vb).filter(|(x, y)| x != y).count() > va.len() * 9 / 10);
+    assert_eq!(vb, to_vec(b2.current.clone()), "same seeds, same noise");
+    assert_ne!(vb, to_vec(b3.current), "other seeds, other noise");
+    // Standard normal: mean near 0, variance near 1.
+    let h = to_vec(b.history);
+    let mean = h.iter().sum::<f32>() / h.len() as f32;
+    let var = h.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / h.len() as f32;
+    assert!(
+        mean.abs() < 0.05 && (var - 1.0).abs() < 0.05,
+        "mean {mean} var {var}"
+    );
+    assert_eq!(a.contact, vec![1.0, 0.0]);
+}
+
+#[test]
+fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
+    let device = Device::flex();
+    for method in methods() {
+        let cfg = PolicyConfig::tiny().with_force(method.clone(), false);
+        let m = PolicyModel::new(&cfg, 1, &device);
+        let built: usize = param_info(&m)
+            .iter()
+            .filter(|p| p.name.starts_with("force."))
+            .map(|p| p.shape.iter().product::<usize>())
+            .sum();
+        let counted: usize = PolicyModel::param_counts(&cfg)
+            .iter()
+            .filter(|(k, _)| k.starts_with("force."))
+            .map(|(_, n)| n)
+            .sum();
+        assert_eq!(built, counted, "{method:?}");
+    }
+    // At pi0.5's widths: FACT about 2.2 M, TA-VLA about 2.1 M (paper table A.2).
+    let added = |method| -> usize {
+        PolicyModel::param_counts(&PolicyConfig::pi05_base().with_force(method, false))
+            .iter()
+            .filter(|(k, _)| k.starts_with("force."))
+            .map(|(_, n)| n)
+            .sum()
+    };
+    let fact = added(ForceMethod::Fact(FactConfig::default()));
+    let tavla = added(ForceMethod::TaVla(TaVlaConfig::default()));
+    assert!((2_000_000..2_500_000).contains(&fact), "FACT adds {fact}");
+    assert!(
+        (1_900_000..2_400_000).contains(&tavla),
+        "TA-VLA adds {tavla}"
+    );
+}
