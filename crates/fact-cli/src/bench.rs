@@ -1,33 +1,40 @@
-//! `fact bench policy`: sampling latency and training throughput, printed.
+//! `fact bench policy`: sampling latency and training throughput per force method, printed.
 
 use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::Result;
 use clap::Subcommand;
+use fact_core::SampleSource;
 use fact_nn::DeviceKind;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{InferenceWeights, PolicyConfig, PolicyModel};
-use fact_train::{SourceConfig, SyntheticConfig, TrainConfig, Trainer};
+use fact_policy::{InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, prepare_input};
+use fact_train::{SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, Trainer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+
+use crate::commands::parse_force;
 
 /// Benchmarks.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
-    /// Action-chunk sampling latency (one thread) and training throughput (all threads).
+    /// Action-chunk sampling latency (one thread) and training throughput (all threads) of
+    /// each force method, and of the plain policy with raw extra suffix tokens.
     Policy {
         /// Policy preset.
         #[arg(long, default_value = "small")]
         preset: String,
-        /// Extra suffix tokens (FACT's 30 force-history tokens).
+        /// Force methods to time (comma-separated; see `fact model info --help`).
+        #[arg(long, default_value = "none,fact,tavla")]
+        methods: String,
+        /// Raw extra suffix tokens for the plain-policy row (FACT's 30 history tokens); 0 skips it.
         #[arg(long, default_value_t = 30)]
         extra_tokens: usize,
-        /// Timed sampling calls.
+        /// Timed sampling calls per method.
         #[arg(long, default_value_t = 200)]
         iters: usize,
-        /// Timed training steps.
-        #[arg(long, default_value_t = 10)]
+        /// Timed training steps per method (0 skips training).
+        #[arg(long, default_value_t = 5)]
         train_steps: u64,
         /// Training batch size.
         #[arg(long, default_value_t = 32)]
@@ -43,25 +50,12 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[i.min(sorted.len() - 1)]
 }
 
-/// Dispatch.
-pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
-    match cmd {
-        BenchCommand::Policy {
-            preset,
-            extra_tokens,
-            iters,
-            train_steps,
-            batch,
-            json,
-        } => bench_policy(&preset, extra_tokens, iters, train_steps, batch, json),
-    }
-}
-
+/// p50, p99 and mean in milliseconds of `iters` calls after 5 warm-up calls.
 fn time_calls(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     for _ in 0..5.min(iters) {
         f();
     }
-    let mut ms: Vec<f64> = (0..iters)
+    let mut ms: Vec<f64> = (0..iters.max(1))
         .map(|_| {
             let t = Instant::now();
             f();
@@ -73,126 +67,171 @@ fn time_calls(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     (percentile(&ms, 0.5), percentile(&ms, 0.99), mean)
 }
 
+/// Dispatch.
+pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
+    match cmd {
+        BenchCommand::Policy {
+            preset,
+            methods,
+            extra_tokens,
+            iters,
+            train_steps,
+            batch,
+            json,
+        } => bench_policy(&preset, &methods, extra_tokens, iters, train_steps, batch, json),
+    }
+}
+
+struct Case {
+    label: String,
+    config: PolicyConfig,
+    /// Raw extra tokens for the plain policy (0 for force methods, which make their own).
+    raw_extra: usize,
+}
+
 fn bench_policy(
     preset: &str,
+    methods: &str,
     extra: usize,
     iters: usize,
     train_steps: u64,
     batch: usize,
     json: bool,
 ) -> Result<ExitCode> {
-    let c = PolicyConfig::preset(preset)?;
+    let base = PolicyConfig::preset(preset)?;
+    let mut cases = Vec::new();
+    for name in methods.split(',').map(str::trim).filter(|s| !s.is_empty()) {
+        cases.push(Case {
+            label: name.to_string(),
+            config: base.clone().with_force(parse_force(name)?, false),
+            raw_extra: 0,
+        });
+    }
+    if extra > 0 {
+        cases.push(Case {
+            label: format!("none+{extra}tok"),
+            config: base.clone(),
+            raw_extra: extra,
+        });
+    }
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut rows = Vec::new();
     for kind in DeviceKind::compiled() {
         let device = fact_nn::device(kind, false);
-        let model = PolicyModel::new(&c, 0, &device);
-        let input = model.fake_input(1, extra, &device);
-        let weights = InferenceWeights::new(&model);
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let noise = draw_noise(&mut rng, 1, c.horizon, c.action_dim);
-        let (p50, p99, mean) = one.install(|| {
-            time_calls(iters, || {
-                std::hint::black_box(sample(
-                    &model,
-                    &weights,
-                    &input,
-                    noise.clone(),
-                    c.sample_steps,
-                ));
-            })
-        });
-        let (c50, _, _) = one.install(|| {
-            time_calls(iters, || {
-                std::hint::black_box(model.prefix_cache(&weights, &input));
-            })
-        });
-        let (u50, u99, _) = one.install(|| {
-            time_calls(iters.div_ceil(20).max(5), || {
-                std::hint::black_box(sample_uncached(
-                    &model,
-                    &input,
-                    noise.clone(),
-                    c.sample_steps,
-                ));
-            })
-        });
-        // Training throughput on the synthetic source, all threads.
-        let dir = std::env::temp_dir().join(format!("fact-bench-{}", std::process::id()));
-        let cfg = TrainConfig {
-            preset: preset.to_string(),
-            steps: train_steps + 2,
-            batch_size: batch,
-            checkpoint_every: 1_000_000,
-            log_every: 1_000_000,
-            diag_every: 0,
-            stats_samples: 256,
-            source: SourceConfig::Synthetic(SyntheticConfig {
-                samples: 1024,
-                seed: 0,
-            }),
-            ..TrainConfig::default()
-        };
-        let source = fact_train::build_source(&cfg)?;
-        let mut t = Trainer::new(cfg, source, &dir, kind)?;
-        t.train_step()?; // warm-up
-        t.train_step()?;
-        let start = Instant::now();
-        for _ in 0..train_steps {
-            t.train_step()?;
+        let mut plain_p50 = None;
+        for case in &cases {
+            let c = &case.config;
+            let model = PolicyModel::new(c, 0, &device);
+            let input: PolicyInput = if case.raw_extra > 0 {
+                model.fake_input(1, case.raw_extra, &device)
+            } else {
+                // A synthetic observation in contact, so force encoders run their real path.
+                let src = SyntheticSource::new(SyntheticConfig { samples: 4, seed: 0 }, c);
+                let s = src.get(0)?;
+                let norm = NormStats::identity(c.state_dim, c.action_dim);
+                prepare_input(c, &norm, &[&s.observation], &[0], &device)?
+            };
+            let weights = InferenceWeights::new(&model);
+            let mut rng = ChaCha8Rng::seed_from_u64(0);
+            let noise = draw_noise(&mut rng, 1, c.horizon, c.action_dim);
+            let (p50, p99, mean) = one.install(|| {
+                time_calls(iters, || {
+                    std::hint::black_box(sample(&model, &weights, &input, noise.clone(), c.sample_steps));
+                })
+            });
+            let (c50, _, _) = one.install(|| {
+                time_calls(iters, || {
+                    std::hint::black_box(model.prefix_cache(&weights, &input));
+                })
+            });
+            let (u50, u99, _) = one.install(|| {
+                time_calls(iters.div_ceil(20).max(5), || {
+                    std::hint::black_box(sample_uncached(&model, &input, noise.clone(), c.sample_steps));
+                })
+            });
+            if case.label == "none" {
+                plain_p50 = Some(p50);
+            }
+            let (train_s, samples_s) = if train_steps > 0 && case.raw_extra == 0 {
+                let dir = std::env::temp_dir().join(format!("fact-bench-{}", std::process::id()));
+                let cfg = TrainConfig {
+                    policy: Some(c.clone()),
+                    steps: train_steps + 2,
+                    batch_size: batch,
+                    checkpoint_every: 1_000_000,
+                    log_every: 1_000_000,
+                    diag_every: 0,
+                    stats_samples: 256,
+                    source: SourceConfig::Synthetic(SyntheticConfig { samples: 1024, seed: 0 }),
+                    ..TrainConfig::default()
+                };
+                let source = fact_train::build_source(&cfg)?;
+                let mut t = Trainer::new(cfg, source, &dir, kind)?;
+                t.train_step()?; // warm-up
+                t.train_step()?;
+                let start = Instant::now();
+                for _ in 0..train_steps {
+                    t.train_step()?;
+                }
+                let secs = start.elapsed().as_secs_f64();
+                let _ = std::fs::remove_dir_all(&dir);
+                (
+                    Some(secs / train_steps as f64),
+                    Some(batch as f64 * train_steps as f64 / secs),
+                )
+            } else {
+                (None, None)
+            };
+            rows.push(serde_json::json!({
+                "device": kind.name(),
+                "preset": preset,
+                "method": case.label,
+                "sample_steps": c.sample_steps,
+                "cameras": c.cameras,
+                "sample_p50_ms": p50,
+                "sample_p99_ms": p99,
+                "sample_mean_ms": mean,
+                "overhead_vs_plain": plain_p50.map(|b| p50 / b - 1.0),
+                "cache_p50_ms": c50,
+                "step_p50_ms": (p50 - c50) / c.sample_steps as f64,
+                "uncached_p50_ms": u50,
+                "uncached_p99_ms": u99,
+                "train_batch": batch,
+                "train_step_s": train_s,
+                "train_samples_per_s": samples_s,
+                "threads_train": rayon::current_num_threads(),
+            }));
         }
-        let secs = start.elapsed().as_secs_f64();
-        let _ = std::fs::remove_dir_all(&dir);
-        rows.push(serde_json::json!({
-            "device": kind.name(),
-            "preset": preset,
-            "extra_tokens": extra,
-            "sample_steps": c.sample_steps,
-            "cameras": c.cameras,
-            "sample_p50_ms": p50,
-            "sample_p99_ms": p99,
-            "sample_mean_ms": mean,
-            "cache_p50_ms": c50,
-            "step_p50_ms": (p50 - c50) / c.sample_steps as f64,
-            "uncached_p50_ms": u50,
-            "uncached_p99_ms": u99,
-            "train_batch": batch,
-            "train_step_s": secs / train_steps as f64,
-            "train_samples_per_s": (batch as f64 * train_steps as f64) / secs,
-            "threads_train": rayon::current_num_threads(),
-        }));
     }
     if json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
-    } else {
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "preset {preset}: {} cameras, {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
+        base.cameras,
+        base.sample_steps,
+        base.horizon,
+        rayon::current_num_threads()
+    );
+    println!(
+        "{:<6} {:<16} {:>9} {:>9} {:>9} {:>9} {:>11} {:>10} {:>10}",
+        "device", "method", "p50 ms", "p99 ms", "vs plain", "cache ms", "step ms", "no-cache", "samples/s"
+    );
+    for r in &rows {
+        let f = |k: &str| r[k].as_f64();
         println!(
-            "preset {preset}: {} cameras, {} extra suffix tokens, {} Euler steps, horizon {}",
-            c.cameras, extra, c.sample_steps, c.horizon
+            "{:<6} {:<16} {:>9.2} {:>9.2} {:>9} {:>9.2} {:>11.3} {:>10.2} {:>10}",
+            r["device"].as_str().unwrap_or(""),
+            r["method"].as_str().unwrap_or(""),
+            f("sample_p50_ms").unwrap_or(0.0),
+            f("sample_p99_ms").unwrap_or(0.0),
+            f("overhead_vs_plain").map_or("-".into(), |o| format!("{:+.1}%", o * 100.0)),
+            f("cache_p50_ms").unwrap_or(0.0),
+            f("step_p50_ms").unwrap_or(0.0),
+            f("uncached_p50_ms").unwrap_or(0.0),
+            f("train_samples_per_s").map_or("-".into(), |v| format!("{v:.1}")),
         );
-        for r in &rows {
-            println!(
-                "[{}] sampling (1 thread, KV cache): p50 {:.2} ms  p99 {:.2} ms   without cache: p50 {:.2} ms  p99 {:.2} ms",
-                r["device"].as_str().unwrap_or(""),
-                r["sample_p50_ms"].as_f64().unwrap_or(0.0),
-                r["sample_p99_ms"].as_f64().unwrap_or(0.0),
-                r["uncached_p50_ms"].as_f64().unwrap_or(0.0),
-                r["uncached_p99_ms"].as_f64().unwrap_or(0.0),
-            );
-            println!(
-                "[{}]   of which prefix + context cache p50 {:.2} ms, each Euler step about {:.2} ms",
-                r["device"].as_str().unwrap_or(""),
-                r["cache_p50_ms"].as_f64().unwrap_or(0.0),
-                r["step_p50_ms"].as_f64().unwrap_or(0.0),
-            );
-            println!(
-                "[{}] training (batch {}, {} threads): {:.3} s/step, {:.1} samples/s",
-                r["device"].as_str().unwrap_or(""),
-                batch,
-                r["threads_train"],
-                r["train_step_s"].as_f64().unwrap_or(0.0),
-                r["train_samples_per_s"].as_f64().unwrap_or(0.0),
-            );
-        }
     }
     Ok(ExitCode::SUCCESS)
 }

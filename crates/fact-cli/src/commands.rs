@@ -7,7 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use fact_core::Observation;
 use fact_nn::DeviceKind;
-use fact_policy::{Checkpoint, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy};
+use fact_policy::force::{FactConfig, TaVlaConfig};
+use fact_policy::{Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy};
 use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -83,11 +84,34 @@ enum ModelCommand {
         /// Variant: pi05, pi0, pi0_adarms.
         #[arg(long)]
         variant: Option<String>,
+        /// Force method: none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla, or
+        /// `all` for the added-parameter table of every method.
+        #[arg(long, default_value = "none")]
+        force: String,
         /// Print JSON.
         #[arg(long)]
         json: bool,
     },
 }
+
+/// A force method by its command-line name.
+pub fn parse_force(name: &str) -> Result<ForceMethod> {
+    let f = FactConfig::default();
+    Ok(match name {
+        "none" => ForceMethod::None,
+        "fact" => ForceMethod::Fact(f),
+        "fact-no-gate" => ForceMethod::Fact(FactConfig { gate: false, ..f }),
+        "fact-no-current" => ForceMethod::Fact(FactConfig { current: false, ..f }),
+        "fact-no-history" => ForceMethod::Fact(FactConfig { history: false, ..f }),
+        "tavla" | "ta-vla" => ForceMethod::TaVla(TaVlaConfig::default()),
+        _ => bail!(
+            "unknown force method {name:?}: use none, fact, fact-no-gate, fact-no-current, fact-no-history or tavla"
+        ),
+    })
+}
+
+/// Every force method name `parse_force` knows, plain first.
+pub const FORCE_METHODS: [&str; 6] = ["none", "fact", "fact-no-gate", "fact-no-current", "fact-no-history", "tavla"];
 
 #[derive(Debug, Args)]
 struct TrainArgs {
@@ -155,9 +179,10 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                 ModelCommand::Info {
                     preset,
                     variant,
+                    force,
                     json,
                 },
-        } => model_info(&preset, variant.as_deref(), json),
+        } => model_info(&preset, variant.as_deref(), &force, json),
         Command::Train(a) => train(a),
         Command::Sample(a) => sample(a),
         Command::Plot {
@@ -293,11 +318,15 @@ fn parse_variant(v: &str) -> Result<Variant> {
     }
 }
 
-fn model_info(preset: &str, variant: Option<&str>, json: bool) -> Result<ExitCode> {
+fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> Result<ExitCode> {
     let mut c = PolicyConfig::preset(preset)?;
     if let Some(v) = variant {
         c.variant = parse_variant(v)?;
     }
+    if force == "all" {
+        return added_params_table(&c, preset, json);
+    }
+    c.force.method = parse_force(force)?;
     let counts = PolicyModel::param_counts(&c);
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     if json {
@@ -326,6 +355,44 @@ fn model_info(preset: &str, variant: Option<&str>, json: bool) -> Result<ExitCod
             println!("{k:<18} {:>15}", group_digits(*n));
         }
         println!("{:<18} {:>15}", "total", group_digits(total));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The parameters each force method adds on top of the shared backbone (paper table A.2).
+fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<ExitCode> {
+    let base_total: usize = PolicyModel::param_counts(base).iter().map(|(_, n)| n).sum();
+    let mut rows = Vec::new();
+    for name in FORCE_METHODS.iter().skip(1) {
+        let c = base.clone().with_force(parse_force(name)?, false);
+        let parts: Vec<(&str, usize)> = PolicyModel::param_counts(&c)
+            .into_iter()
+            .filter(|(k, _)| k.starts_with("force."))
+            .collect();
+        let added: usize = parts.iter().map(|(_, n)| n).sum();
+        rows.push((name.to_string(), added, parts));
+    }
+    if json {
+        let v: Vec<serde_json::Value> = rows
+            .iter()
+            .map(|(n, a, parts)| {
+                let p: serde_json::Map<String, serde_json::Value> =
+                    parts.iter().map(|(k, v)| (k.to_string(), (*v).into())).collect();
+                serde_json::json!({"method": n, "added": a, "parts": p})
+            })
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({"preset": preset, "base": base_total, "methods": v}))?
+        );
+    } else {
+        println!("added parameters at preset {preset} (backbone and expert: {})", group_digits(base_total));
+        println!("{:<18} {:>12}   parts", "method", "added");
+        for (n, a, parts) in &rows {
+            let p: Vec<String> = parts.iter().map(|(k, v)| format!("{k} {}", group_digits(*v))).collect();
+            println!("{n:<18} {:>12}   {}", group_digits(*a), p.join(", "));
+        }
+        println!("paper table A.2 at pi0.5 widths: FACT about 2.2 M, TA-VLA about 2.1 M, ForceVLA about 45 M");
     }
     Ok(ExitCode::SUCCESS)
 }
