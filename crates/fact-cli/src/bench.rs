@@ -8,7 +8,9 @@ use clap::Subcommand;
 use fact_core::SampleSource;
 use fact_nn::DeviceKind;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, prepare_input};
+use fact_policy::{
+    InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, prepare_input,
+};
 use fact_train::{SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, Trainer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -78,7 +80,15 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             train_steps,
             batch,
             json,
-        } => bench_policy(&preset, &methods, extra_tokens, iters, train_steps, batch, json),
+        } => bench_policy(
+            &preset,
+            &methods,
+            extra_tokens,
+            iters,
+            train_steps,
+            batch,
+            json,
+        ),
     }
 }
 
@@ -126,7 +136,13 @@ fn bench_policy(
                 model.fake_input(1, case.raw_extra, &device)
             } else {
                 // A synthetic observation in contact, so force encoders run their real path.
-                let src = SyntheticSource::new(SyntheticConfig { samples: 4, seed: 0 }, c);
+                let src = SyntheticSource::new(
+                    SyntheticConfig {
+                        samples: 4,
+                        seed: 0,
+                    },
+                    c,
+                );
                 let s = src.get(0)?;
                 let norm = NormStats::identity(c.state_dim, c.action_dim);
                 prepare_input(c, &norm, &[&s.observation], &[0], &device)?
@@ -136,7 +152,13 @@ fn bench_policy(
             let noise = draw_noise(&mut rng, 1, c.horizon, c.action_dim);
             let (p50, p99, mean) = one.install(|| {
                 time_calls(iters, || {
-                    std::hint::black_box(sample(&model, &weights, &input, noise.clone(), c.sample_steps));
+                    std::hint::black_box(sample(
+                        &model,
+                        &weights,
+                        &input,
+                        noise.clone(),
+                        c.sample_steps,
+                    ));
                 })
             });
             let (c50, _, _) = one.install(|| {
@@ -146,7 +168,12 @@ fn bench_policy(
             });
             let (u50, u99, _) = one.install(|| {
                 time_calls(iters.div_ceil(20).max(5), || {
-                    std::hint::black_box(sample_uncached(&model, &input, noise.clone(), c.sample_steps));
+                    std::hint::black_box(sample_uncached(
+                        &model,
+                        &input,
+                        noise.clone(),
+                        c.sample_steps,
+                    ));
                 })
             });
             if case.label == "none" {
@@ -162,7 +189,10 @@ fn bench_policy(
                     log_every: 1_000_000,
                     diag_every: 0,
                     stats_samples: 256,
-                    source: SourceConfig::Synthetic(SyntheticConfig { samples: 1024, seed: 0 }),
+                    source: SourceConfig::Synthetic(SyntheticConfig {
+                        samples: 1024,
+                        seed: 0,
+                    }),
                     ..TrainConfig::default()
                 };
                 let source = fact_train::build_source(&cfg)?;
@@ -216,7 +246,15 @@ fn bench_policy(
     );
     println!(
         "{:<6} {:<16} {:>9} {:>9} {:>9} {:>9} {:>11} {:>10} {:>10}",
-        "device", "method", "p50 ms", "p99 ms", "vs plain", "cache ms", "step ms", "no-cache", "samples/s"
+        "device",
+        "method",
+        "p50 ms",
+        "p99 ms",
+        "vs plain",
+        "cache ms",
+        "step ms",
+        "no-cache",
+        "samples/s"
     );
     for r in &rows {
         let f = |k: &str| r[k].as_f64();

@@ -8,7 +8,9 @@ use clap::{Args, Parser, Subcommand};
 use fact_core::Observation;
 use fact_nn::DeviceKind;
 use fact_policy::force::{FactConfig, TaVlaConfig};
-use fact_policy::{Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy};
+use fact_policy::{
+    Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy,
+};
 use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
@@ -101,8 +103,14 @@ pub fn parse_force(name: &str) -> Result<ForceMethod> {
         "none" => ForceMethod::None,
         "fact" => ForceMethod::Fact(f),
         "fact-no-gate" => ForceMethod::Fact(FactConfig { gate: false, ..f }),
-        "fact-no-current" => ForceMethod::Fact(FactConfig { current: false, ..f }),
-        "fact-no-history" => ForceMethod::Fact(FactConfig { history: false, ..f }),
+        "fact-no-current" => ForceMethod::Fact(FactConfig {
+            current: false,
+            ..f
+        }),
+        "fact-no-history" => ForceMethod::Fact(FactConfig {
+            history: false,
+            ..f
+        }),
         "tavla" | "ta-vla" => ForceMethod::TaVla(TaVlaConfig::default()),
         _ => bail!(
             "unknown force method {name:?}: use none, fact, fact-no-gate, fact-no-current, fact-no-history or tavla"
@@ -111,7 +119,14 @@ pub fn parse_force(name: &str) -> Result<ForceMethod> {
 }
 
 /// Every force method name `parse_force` knows, plain first.
-pub const FORCE_METHODS: [&str; 6] = ["none", "fact", "fact-no-gate", "fact-no-current", "fact-no-history", "tavla"];
+pub const FORCE_METHODS: [&str; 6] = [
+    "none",
+    "fact",
+    "fact-no-gate",
+    "fact-no-current",
+    "fact-no-history",
+    "tavla",
+];
 
 #[derive(Debug, Args)]
 struct TrainArgs {
@@ -376,23 +391,35 @@ fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<E
         let v: Vec<serde_json::Value> = rows
             .iter()
             .map(|(n, a, parts)| {
-                let p: serde_json::Map<String, serde_json::Value> =
-                    parts.iter().map(|(k, v)| (k.to_string(), (*v).into())).collect();
+                let p: serde_json::Map<String, serde_json::Value> = parts
+                    .iter()
+                    .map(|(k, v)| (k.to_string(), (*v).into()))
+                    .collect();
                 serde_json::json!({"method": n, "added": a, "parts": p})
             })
             .collect();
         println!(
             "{}",
-            serde_json::to_string_pretty(&serde_json::json!({"preset": preset, "base": base_total, "methods": v}))?
+            serde_json::to_string_pretty(
+                &serde_json::json!({"preset": preset, "base": base_total, "methods": v})
+            )?
         );
     } else {
-        println!("added parameters at preset {preset} (backbone and expert: {})", group_digits(base_total));
+        println!(
+            "added parameters at preset {preset} (backbone and expert: {})",
+            group_digits(base_total)
+        );
         println!("{:<18} {:>12}   parts", "method", "added");
         for (n, a, parts) in &rows {
-            let p: Vec<String> = parts.iter().map(|(k, v)| format!("{k} {}", group_digits(*v))).collect();
+            let p: Vec<String> = parts
+                .iter()
+                .map(|(k, v)| format!("{k} {}", group_digits(*v)))
+                .collect();
             println!("{n:<18} {:>12}   {}", group_digits(*a), p.join(", "));
         }
-        println!("paper table A.2 at pi0.5 widths: FACT about 2.2 M, TA-VLA about 2.1 M, ForceVLA about 45 M");
+        println!(
+            "paper table A.2 at pi0.5 widths: FACT about 2.2 M, TA-VLA about 2.1 M, ForceVLA about 45 M"
+        );
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -1,8 +1,6 @@
 use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
-use burn::tensor::module::conv1d;
-use burn::tensor::ops::ConvOptions;
 
 use crate::Init;
 
@@ -53,22 +51,38 @@ impl TcnBlock {
             + if c_in != c_out { c_out * c_in } else { 0 }
     }
 
-    fn causal(&self, x: Tensor<3>, w: Tensor<3>, b: Tensor<1>) -> Tensor<3> {
-        let pad = (self.kernel - 1) * self.dilation;
-        conv1d(
-            x,
-            w,
-            Some(b),
-            ConvOptions::new_with_padding([1], [(pad, 0)], [self.dilation], 1),
-        )
+    /// A dilated causal convolution in channels-last layout, as one matmul: the `kernel`
+    /// time-shifted copies of the (left-padded) input are concatenated on the channel axis
+    /// and multiplied by the weight reshaped to `(kernel * in, out)`. burn-flex's direct
+    /// conv1d took about 5 ms for FACT's 30 windows; this form is a few gemm calls.
+    /// `x`: `(n, t, in)` -> `(n, t, out)`.
+    fn causal(&self, x: Tensor<3>, w: &Param<Tensor<3>>, b: &Param<Tensor<1>>) -> Tensor<3> {
+        let [n, t, c_in] = x.dims();
+        let [c_out, _, k] = w.shape().dims::<3>();
+        let pad = (k - 1) * self.dilation;
+        let padded = if pad > 0 {
+            Tensor::cat(vec![Tensor::zeros([n, pad, c_in], &x.device()), x], 1)
+        } else {
+            x
+        };
+        let taps: Vec<Tensor<3>> = (0..k)
+            .map(|j| padded.clone().narrow(1, j * self.dilation, t))
+            .collect();
+        let unfolded = Tensor::cat(taps, 2);
+        // (out, in, k) -> (k, in, out) -> (k * in, out): row j * in + c holds W[:, c, j].
+        let weight = w.val().permute([2, 1, 0]).reshape([k * c_in, c_out]);
+        burn::tensor::module::linear(unfolded, weight, Some(b.val()))
     }
 
-    /// `x`: `(n, c_in, t)` -> `(n, c_out, t)`.
+    /// `x`: `(n, t, c_in)` -> `(n, t, c_out)`, channels last.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = relu(self.causal(x.clone(), self.conv1_w.val(), self.conv1_b.val()));
-        let h = relu(self.causal(h, self.conv2_w.val(), self.conv2_b.val()));
+        let h = relu(self.causal(x.clone(), &self.conv1_w, &self.conv1_b));
+        let h = relu(self.causal(h, &self.conv2_w, &self.conv2_b));
         let skip = match &self.skip_w {
-            Some(w) => conv1d(x, w.val(), None, ConvOptions::new([1], [0], [1], 1)),
+            Some(w) => {
+                let [c_out, c_in, _] = w.shape().dims::<3>();
+                x.matmul(w.val().reshape([c_out, c_in]).transpose().unsqueeze())
+            }
             None => x,
         };
         relu(h + skip)
@@ -106,7 +120,8 @@ impl CausalTcn {
             .sum()
     }
 
-    /// `x`: `(n, c_in, t)` -> `(n, hidden, t)`; output step t depends on inputs 0..=t only.
+    /// `x`: `(n, t, c_in)` -> `(n, t, hidden)` (channels last); output step t depends on
+    /// inputs 0..=t only.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.blocks.iter().fold(x, |h, b| b.forward(h))
     }

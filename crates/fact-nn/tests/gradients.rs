@@ -168,7 +168,7 @@ fn tcn_gradients_and_causality() {
         let device = t[0].device();
         let mut init = Init::new(11, &device);
         let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
-        project(tcn.forward(t[0].clone().reshape([n, c, t_len])), 8)
+        project(tcn.forward(t[0].clone().reshape([n, t_len, c])), 8)
     });
     // Causality: changing the last input step changes no earlier output step, and samples do
     // not leak into each other.
@@ -177,7 +177,7 @@ fn tcn_gradients_and_causality() {
     let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
     let run = |v: &Vec<f32>| {
         to_vec(tcn.forward(Tensor::<3>::from_data(
-            TensorData::new(v.clone(), [n, c, t_len]),
+            TensorData::new(v.clone(), [n, t_len, c]),
             &device,
         )))
     };
@@ -185,13 +185,13 @@ fn tcn_gradients_and_causality() {
     let mut x2 = x.clone();
     for ch in 0..c {
         let sample = 1;
-        x2[(sample * c + ch) * t_len + t_len - 1] += 1.0; // last step
+        x2[(sample * t_len + t_len - 1) * c + ch] += 1.0; // last step
     }
     let moved = run(&x2);
     for s in 0..n {
         for h in 0..hidden {
             for step in 0..t_len {
-                let i = (s * hidden + h) * t_len + step;
+                let i = (s * t_len + step) * hidden + h;
                 if s != 1 || step < t_len - 1 {
                     assert_eq!(
                         base[i], moved[i],
@@ -200,6 +200,48 @@ fn tcn_gradients_and_causality() {
                 }
             }
         }
+    }
+}
+
+#[test]
+fn tcn_block_equals_burns_dilated_causal_conv1d() {
+    use burn::tensor::activation::relu;
+    use burn::tensor::module::conv1d;
+    use burn::tensor::ops::ConvOptions;
+    let device = Device::flex();
+    let (n, c, t_len, hidden, k, d) = (2, 6, 27, 8, 3, 4);
+    let mut init = Init::new(5, &device);
+    let block = fact_nn::TcnBlock::new(&mut init, c, hidden, k, d);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let x = Tensor::<3>::from_data(
+        TensorData::new(random(&mut rng, n * t_len * c), [n, t_len, c]),
+        &device,
+    );
+    let ours = to_vec(block.forward(x.clone()));
+    // Reference in burn's (n, channels, time) layout.
+    let xc = x.swap_dims(1, 2);
+    let opts = || ConvOptions::new_with_padding([1], [((k - 1) * d, 0)], [d], 1);
+    let h = relu(conv1d(
+        xc.clone(),
+        block.conv1_w.val(),
+        Some(block.conv1_b.val()),
+        opts(),
+    ));
+    let h = relu(conv1d(
+        h,
+        block.conv2_w.val(),
+        Some(block.conv2_b.val()),
+        opts(),
+    ));
+    let skip = conv1d(
+        xc,
+        block.skip_w.as_ref().unwrap().val(),
+        None,
+        ConvOptions::new([1], [0], [1], 1),
+    );
+    let reference = to_vec(relu(h + skip).swap_dims(1, 2));
+    for (a, b) in ours.iter().zip(&reference) {
+        assert!((a - b).abs() < 1e-5, "{a} vs {b}");
     }
 }
 

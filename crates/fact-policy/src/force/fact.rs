@@ -181,10 +181,10 @@ impl ForceEncoder for FactEncoder {
         let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
             (Some(tcn), Some(tok), Some(g)) => {
                 let n = b * HISTORY_LEN;
-                // (n, 27, 6) -> (n, 6, 27) -> TCN -> last (causal) step -> token.
-                let y = tcn.forward(input.history.clone().swap_dims(1, 2));
-                let hidden = y.dims()[1];
-                let last: Tensor<2> = y.narrow(2, WINDOW_LEN - 1, 1).reshape([n, hidden]);
+                // (n, 27, 6) -> TCN (channels last) -> last (causal) step -> token.
+                let y = tcn.forward(input.history.clone());
+                let hidden = y.dims()[2];
+                let last: Tensor<2> = y.narrow(1, WINDOW_LEN - 1, 1).reshape([n, hidden]);
                 let tokens = tok.forward(last).reshape([b, HISTORY_LEN * c.d_expert]);
                 let tokens = contact_gate(tokens, mask).reshape([b, HISTORY_LEN, c.d_expert]);
                 // The attention gates are encoder parameters too: gate them per sample.
