@@ -8,7 +8,22 @@ use std::process::ExitCode;
 
 use clap::Parser;
 
+/// Keep freed memory in the process instead of returning it to the kernel after every large
+/// tensor: burn allocates and frees multi-megabyte buffers each training step, and glibc's
+/// defaults turned that into mmap/munmap and page-fault churn (measured on FACT training: 6.3 s
+/// of 12.9 s was system time; with these settings 0.5 s of 8.7 s).
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any other thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 fn main() -> ExitCode {
+    tune_allocator();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     tracing_subscriber::fmt()

@@ -332,10 +332,24 @@ fn data_parallel_shards_match_one_worker_to_rounding() {
 #[test]
 fn shipped_configs_parse_and_policy_small_is_the_preset() {
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-    for name in ["synthetic-tiny.toml", "synthetic-small.toml"] {
+    for name in [
+        "synthetic-tiny.toml",
+        "synthetic-small.toml",
+        "synthetic-tiny-fact.toml",
+    ] {
         let c = TrainConfig::from_file(&root.join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
         c.validate().unwrap();
     }
+    let fact = TrainConfig::from_file(&root.join("synthetic-tiny-fact.toml")).unwrap();
+    let p = fact.policy_config().unwrap();
+    assert_eq!(p.force.label(), "fact");
+    assert_eq!(
+        PolicyConfig {
+            force: Default::default(),
+            ..p
+        },
+        PolicyConfig::tiny()
+    );
     let text = std::fs::read_to_string(root.join("policy-small.toml")).unwrap();
     assert_eq!(
         PolicyConfig::from_toml(&text).unwrap(),
