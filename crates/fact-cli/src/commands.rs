@@ -37,7 +37,10 @@ enum Command {
         #[command(subcommand)]
         command: ModelCommand,
     },
-    /// Train a policy from a TOML config.
+    /// Train the base policy (the stand-in for pretrained pi0.5): a plain policy, no force
+    /// encoder, no LoRA; post-train from it with `fact train --init`.
+    Pretrain(TrainArgs),
+    /// Train a policy from a TOML config (from scratch, or post-train with --init and --lora).
     Train(TrainArgs),
     /// One action chunk from a checkpoint and an observation.
     Sample(SampleArgs),
@@ -148,6 +151,13 @@ struct TrainArgs {
     /// Draw the loss curves to <out>/metrics.png at the end.
     #[arg(long)]
     plot: bool,
+    /// Start from this base checkpoint (matching weights copied, base statistics kept).
+    #[arg(long)]
+    init: Option<PathBuf>,
+    /// LoRA rank for post-training (alpha = 2 x rank): the base frozen, adapters and force
+    /// modules trained.
+    #[arg(long)]
+    lora: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -198,7 +208,8 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                     json,
                 },
         } => model_info(&preset, variant.as_deref(), &force, json),
-        Command::Train(a) => train(a),
+        Command::Pretrain(a) => train(a, true),
+        Command::Train(a) => train(a, false),
         Command::Sample(a) => sample(a),
         Command::Plot {
             command: PlotCommand::Metrics { run, out },
@@ -437,12 +448,33 @@ pub fn group_digits(n: usize) -> String {
     out
 }
 
-fn train(a: TrainArgs) -> Result<ExitCode> {
+fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
     let mut config = TrainConfig::from_file(&a.config)?;
     if let Some(s) = a.steps {
         config.steps = s;
     }
+    if let Some(p) = &a.init {
+        config.init = Some(p.display().to_string());
+    }
+    if let Some(r) = a.lora {
+        config.lora = Some(fact_policy::LoraConfig {
+            rank: r,
+            alpha: 2.0 * r as f32,
+        });
+    }
     config.validate()?;
+    if pretrain {
+        let p = config.policy_config()?;
+        if p.force.enabled() || config.lora.is_some() || config.init.is_some() {
+            bail!(
+                "{}: pretrain trains the plain base policy: no force method, no LoRA, no --init (got force {}, lora {:?}, init {:?})",
+                a.config.display(),
+                p.force.label(),
+                config.lora,
+                config.init
+            );
+        }
+    }
     let out = a.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(
             a.config

@@ -150,3 +150,65 @@ fn quickstart_exits_zero_and_says_what_is_missing() {
     assert!(ok);
     assert!(out.contains("not yet"), "{out}");
 }
+
+#[test]
+fn pretrain_then_post_train_with_init_and_lora() {
+    let dir = tempfile::tempdir().unwrap();
+    let base_cfg = dir.path().join("base.toml");
+    std::fs::write(
+        &base_cfg,
+        "preset = \"tiny\"\nsteps = 6\nbatch_size = 8\nstats_samples = 64\n[source]\nkind = \"synthetic\"\nsamples = 64\n",
+    )
+    .unwrap();
+    let base = dir.path().join("base");
+    let (ok, _, err) = fact(&[
+        "pretrain",
+        "--config",
+        base_cfg.to_str().unwrap(),
+        "--out",
+        base.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let fact_cfg = dir.path().join("fact.toml");
+    std::fs::write(
+        &fact_cfg,
+        "steps = 4\nbatch_size = 8\nstats_samples = 64\n[policy]\nhorizon = 4\nstate_dim = 8\nimage_size = 16\n\
+         cnn_channels = [4, 8]\nimage_grid = 2\nvocab_size = 64\nmax_text_tokens = 6\nd_backbone = 16\n\
+         d_expert = 16\nlayers = 2\nheads = 2\nkv_heads = 2\nhead_dim = 8\nmlp_backbone = 32\nmlp_expert = 32\n\
+         [policy.force.method.fact]\n[source]\nkind = \"synthetic\"\nsamples = 64\n",
+    )
+    .unwrap();
+    // pretrain refuses a force policy.
+    let (ok, _, err) = fact(&[
+        "pretrain",
+        "--config",
+        fact_cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("pretrain"), "{err}");
+    let post = dir.path().join("post");
+    let ck = base.join("checkpoint.safetensors");
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        fact_cfg.to_str().unwrap(),
+        "--out",
+        post.to_str().unwrap(),
+        "--init",
+        ck.to_str().unwrap(),
+        "--lora",
+        "2",
+    ]);
+    assert!(ok, "{err}");
+    let (ok, out, err) = fact(&[
+        "sample",
+        "--checkpoint",
+        post.join("checkpoint.safetensors").to_str().unwrap(),
+        "--synthetic",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("horizon"));
+}

@@ -21,7 +21,7 @@ pub use device::{DeviceKind, device};
 pub use error::NnError;
 pub use gate::contact_gate;
 pub use init::Init;
-pub use linear::Linear;
+pub use linear::{Linear, Lora};
 pub use mlp::{GatedMlp, gelu_tanh};
 pub use norm::{AdaRmsNorm, RmsNorm, rms_normalize};
 pub use tcn::{CausalTcn, TcnBlock};

@@ -3,13 +3,28 @@ use burn::tensor::Tensor;
 
 use crate::Init;
 
-/// `y = x W + b`, weight `(d_in, d_out)`.
+/// `y = x W + b`, weight `(d_in, d_out)`, with an optional LoRA adapter:
+/// `y = x W + b + (alpha / r) (x A) B`.
 #[derive(Module, Debug)]
 pub struct Linear {
     /// `(d_in, d_out)`.
     pub weight: Param<Tensor<2>>,
     /// `(d_out)`.
     pub bias: Option<Param<Tensor<1>>>,
+    /// Low-rank adapter (Hu et al. 2021), absent unless added.
+    pub lora: Option<Lora>,
+}
+
+/// A LoRA adapter: `A` `(d_in, r)` drawn like a layer's weight, `B` `(r, d_out)` zero, so an
+/// adapted layer starts as the original.
+#[derive(Module, Debug)]
+pub struct Lora {
+    /// `(d_in, r)`.
+    pub a: Param<Tensor<2>>,
+    /// `(r, d_out)`, zero-initialised.
+    pub b: Param<Tensor<2>>,
+    /// `alpha / r`.
+    pub scale: f32,
 }
 
 impl Linear {
@@ -18,7 +33,11 @@ impl Linear {
         let bound = 1.0 / (d_in as f32).sqrt();
         let weight = init.uniform([d_in, d_out], bound);
         let bias = bias.then(|| init.uniform([d_out], bound));
-        Self { weight, bias }
+        Self {
+            weight,
+            bias,
+            lora: None,
+        }
     }
 
     /// Weight and bias zero (the zero-initialised projections of AdaRMS and FACT).
@@ -26,7 +45,28 @@ impl Linear {
         Self {
             weight: init.zeros([d_in, d_out]),
             bias: bias.then(|| init.zeros([d_out])),
+            lora: None,
         }
+    }
+
+    /// Add a LoRA adapter of rank `rank` and scale `alpha / rank` (replacing any adapter).
+    pub fn with_lora(mut self, init: &mut Init, rank: usize, alpha: f32) -> Self {
+        let (d_in, d_out) = (self.d_in(), self.d_out());
+        self.lora = Some(Lora {
+            a: init.uniform([d_in, rank], 1.0 / (d_in as f32).sqrt()),
+            b: init.zeros([rank, d_out]),
+            scale: alpha / rank as f32,
+        });
+        self
+    }
+
+    /// Fold the adapter into the weight, `W + (alpha / r) A B`, and drop it.
+    pub fn merge_lora(mut self) -> Self {
+        if let Some(l) = self.lora.take() {
+            let delta = l.a.val().matmul(l.b.val()).mul_scalar(l.scale);
+            self.weight = self.weight.map(|w| w + delta);
+        }
+        self
     }
 
     /// Parameter count of a `Linear(d_in, d_out)`, without building it.
@@ -46,6 +86,17 @@ impl Linear {
 
     /// `x`: `(..., d_in)` -> `(..., d_out)`.
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        burn::tensor::module::linear(x, self.weight.val(), self.bias.as_ref().map(|b| b.val()))
+        let y = burn::tensor::module::linear(
+            x.clone(),
+            self.weight.val(),
+            self.bias.as_ref().map(|b| b.val()),
+        );
+        match &self.lora {
+            Some(l) => {
+                let low = burn::tensor::module::linear(x, l.a.val(), None);
+                y + burn::tensor::module::linear(low, l.b.val(), None).mul_scalar(l.scale)
+            }
+            None => y,
+        }
     }
 }

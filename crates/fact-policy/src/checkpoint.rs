@@ -10,6 +10,7 @@ use fact_nn::params::{self, TensorIn, TensorOut};
 
 use crate::PolicyError;
 use crate::config::PolicyConfig;
+use crate::lora::LoraConfig;
 use crate::model::PolicyModel;
 use crate::normalize::NormStats;
 use crate::policy::Policy;
@@ -18,6 +19,8 @@ use crate::policy::Policy;
 pub const META_POLICY: &str = "fact.policy";
 /// Metadata key of the normalisation statistics (JSON).
 pub const META_NORM: &str = "fact.norm";
+/// Metadata key of the LoRA settings (JSON), present when the weights carry adapters.
+pub const META_LORA: &str = "fact.lora";
 /// Metadata key of the format version.
 pub const META_FORMAT: &str = "fact.format";
 /// Current format version.
@@ -79,7 +82,16 @@ impl Checkpoint {
         device: &Device,
         path: &Path,
     ) -> Result<PolicyModel, PolicyError> {
-        let model = PolicyModel::new(&self.policy, 0, device);
+        let mut model = PolicyModel::new(&self.policy, 0, device);
+        if let Some(text) = self.meta.get(META_LORA) {
+            let lora: LoraConfig =
+                serde_json::from_str(text).map_err(|e| PolicyError::Checkpoint {
+                    path: path.display().to_string(),
+                    field: META_LORA.into(),
+                    message: e.to_string(),
+                })?;
+            model = model.with_lora(&lora, 0);
+        }
         let model = params::load_into(model, &mut self.tensors, prefix, path)?;
         if let Some(name) = self.tensors.keys().find(|k| k.starts_with(prefix)) {
             return Err(fact_nn::NnError::Unexpected {

@@ -139,8 +139,9 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// A policy from a model and its training statistics.
+    /// A policy from a model and its training statistics (LoRA adapters are merged).
     pub fn new(model: PolicyModel, norm: NormStats, device: Device) -> Self {
+        let model = model.merge_lora();
         let inference = InferenceWeights::new(&model);
         Self {
             model,

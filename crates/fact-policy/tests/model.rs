@@ -210,3 +210,55 @@ fn same_seed_same_weights() {
     assert_eq!(a, b);
     assert_ne!(a, other);
 }
+
+#[test]
+fn lora_starts_as_the_base_and_merged_equals_unmerged() {
+    let device = dev();
+    let c = PolicyConfig::tiny();
+    let base = randomized(&c, 21);
+    let input = base.fake_input(2, 0, &device);
+    let noisy = Tensor::<3>::ones([2, c.horizon, c.action_dim], &device);
+    let want = to_vec(base.forward(&input, noisy.clone(), &[0.2, 0.7]));
+    let lora = fact_policy::LoraConfig {
+        rank: 4,
+        alpha: 8.0,
+    };
+    let adapted = base.with_lora(&lora, 3);
+    assert!(adapted.has_lora());
+    // B = 0: exactly the base.
+    assert_eq!(
+        to_vec(adapted.forward(&input, noisy.clone(), &[0.2, 0.7])),
+        want
+    );
+    // Random adapters: merged and unmerged agree to 1e-5.
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let values: Vec<Vec<f32>> = param_info(&adapted)
+        .iter()
+        .zip(param_values(&adapted))
+        .map(|(i, v)| {
+            if i.name.contains(".lora.") {
+                v.iter().map(|_| rng.random_range(-0.2f32..0.2)).collect()
+            } else {
+                v
+            }
+        })
+        .collect();
+    let adapted = set_param_values(adapted, &values);
+    let unmerged = to_vec(adapted.forward(&input, noisy.clone(), &[0.2, 0.7]));
+    let merged_model = adapted.merge_lora();
+    assert!(!merged_model.has_lora());
+    let merged = to_vec(merged_model.forward(&input, noisy, &[0.2, 0.7]));
+    let worst = unmerged
+        .iter()
+        .zip(&merged)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-5, "merged and unmerged differ by {worst}");
+    assert!(
+        unmerged
+            .iter()
+            .zip(&want)
+            .any(|(a, b)| (a - b).abs() > 1e-3),
+        "adapters had no effect"
+    );
+}

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use fact_policy::{NoiseSchedule, PolicyConfig};
+use fact_policy::{LoraConfig, NoiseSchedule, PolicyConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -96,6 +96,13 @@ pub struct TrainConfig {
     pub stats_samples: usize,
     /// Training data.
     pub source: SourceConfig,
+    /// Start from this base checkpoint (the paper's pretrained pi0.5 stand-in): every
+    /// parameter of matching name and shape is copied, new modules (force encoders) are
+    /// initialised from `seed`, and the base's normalisation statistics are kept.
+    pub init: Option<String>,
+    /// LoRA post-training: adapters on the attention and MLP projections, the base frozen,
+    /// force modules trained fully. None trains every parameter.
+    pub lora: Option<LoraConfig>,
 }
 
 impl Default for TrainConfig {
@@ -114,6 +121,8 @@ impl Default for TrainConfig {
             diag_every: 50,
             stats_samples: 2048,
             source: SourceConfig::default(),
+            init: None,
+            lora: None,
         }
     }
 }
@@ -171,6 +180,11 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size must be at least 1, got 0".into());
+        }
+        if let Some(l) = &self.lora
+            && l.rank == 0
+        {
+            return bad("lora.rank must be at least 1, got 0".into());
         }
         if self.workers == 0 || self.workers > self.batch_size {
             return bad(format!(

@@ -12,7 +12,8 @@ use burn::tensor::Device;
 use fact_core::{Sample, SampleSource};
 use fact_nn::DeviceKind;
 use fact_nn::params::{
-    ParamInfo, TensorOut, param_grads, param_info, param_values, set_param_values, values_for,
+    ParamInfo, TensorOut, copy_matching, freeze_except, param_grads, param_info, param_values,
+    set_param_values, values_for,
 };
 use fact_policy::flow::{FlowTargets, flow_loss};
 use fact_policy::{
@@ -117,8 +118,14 @@ impl Trainer {
                 message: "the sample source is empty".into(),
             });
         }
-        let norm = compute_stats(&*source, &config, &policy)?;
-        let model = PolicyModel::new(&policy, config.seed, &device);
+        let mut norm = compute_stats(&*source, &config, &policy)?;
+        let mut model = PolicyModel::new(&policy, config.seed, &device);
+        if let Some(base) = &config.init {
+            let (m, stats) = from_base(model, Path::new(base), &device)?;
+            model = m;
+            norm = stats;
+        }
+        let model = adapt(model, &config);
         let info = param_info(&model);
         let params = param_values(&model);
         let workers = config.workers;
@@ -169,6 +176,10 @@ impl Trainer {
         let device = fact_nn::device(device_kind, true);
         let policy = ck.policy.clone();
         let model = ck.model("model.", &device, &path)?;
+        let model = match &config.lora {
+            Some(_) => freeze_base(model),
+            None => model,
+        };
         let info = param_info(&model);
         let params = param_values(&model);
         let workers = config.workers;
@@ -538,6 +549,12 @@ impl Trainer {
             META_STATE.to_string(),
             serde_json::to_string(&state).expect("state serialises"),
         );
+        if let Some(l) = &self.config.lora {
+            meta.insert(
+                fact_policy::checkpoint::META_LORA.to_string(),
+                serde_json::to_string(l).expect("lora config serialises"),
+            );
+        }
         write_checkpoint(
             &self.checkpoint_path(),
             &self.models[0],
@@ -548,6 +565,53 @@ impl Trainer {
         self.last_checkpoint = Some(self.step);
         Ok(())
     }
+}
+
+/// Copy a base checkpoint's weights into `model` (every parameter but the force encoder's
+/// must be found with its shape) and return its normalisation statistics.
+fn from_base(
+    model: PolicyModel,
+    path: &Path,
+    device: &Device,
+) -> Result<(PolicyModel, NormStats), TrainError> {
+    let mut ck = Checkpoint::read(path)?;
+    let prefix = if ck.has_ema() { "ema." } else { "model." };
+    let base = ck.model(prefix, device, path)?.merge_lora();
+    let (model, unmatched) = copy_matching(model, &base);
+    if let Some(name) = unmatched.iter().find(|n| !n.starts_with("force.")) {
+        return Err(TrainError::Config {
+            path: path.display().to_string(),
+            message: format!(
+                "the base checkpoint has no parameter {name} of the right shape: its policy config does not match this run's"
+            ),
+        });
+    }
+    tracing::info!(
+        "initialised from base {} ({} new parameters: {})",
+        path.display(),
+        unmatched.len(),
+        if unmatched.is_empty() {
+            "none".to_string()
+        } else {
+            unmatched.join(", ")
+        }
+    );
+    Ok((model, ck.norm))
+}
+
+/// Add LoRA adapters and freeze the base when the config asks for LoRA.
+fn adapt(model: PolicyModel, config: &TrainConfig) -> PolicyModel {
+    match &config.lora {
+        Some(l) => freeze_base(model.with_lora(l, config.seed ^ 0x10AA_0000_0000_0001)),
+        None => model,
+    }
+}
+
+/// Freeze everything but LoRA adapters and force modules.
+fn freeze_base(model: PolicyModel) -> PolicyModel {
+    freeze_except(model, &|name: &str| {
+        name.contains(".lora.") || name.starts_with("force.")
+    })
 }
 
 /// `workers` replicas of `model` with their own parameter tensors (so that each worker

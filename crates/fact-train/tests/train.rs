@@ -428,3 +428,93 @@ fn every_force_method_and_ablation_trains_and_its_loss_falls() {
         assert!(p.predict(&o, 0).unwrap().data.iter().all(|v| v.is_finite()));
     }
 }
+
+#[test]
+fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::FactConfig;
+    let base_dir = tempfile::tempdir().unwrap();
+    let post_dir = tempfile::tempdir().unwrap();
+    let base_cfg = tiny_config(10);
+    let mut t = Trainer::new(
+        base_cfg.clone(),
+        build_source(&base_cfg).unwrap(),
+        base_dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    t.run(&mut |_| {}).unwrap();
+    let base_ck = base_dir.path().join("checkpoint.safetensors");
+    let base = load_policy(&base_ck, &burn::tensor::Device::flex()).unwrap();
+    let base_values: std::collections::BTreeMap<String, Vec<f32>> =
+        fact_nn::params::param_info(&base.model)
+            .into_iter()
+            .map(|i| i.name)
+            .zip(fact_nn::params::param_values(&base.model))
+            .collect();
+
+    let mut post = tiny_config(8);
+    post.policy =
+        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
+    post.init = Some(base_ck.display().to_string());
+    post.lora = Some(fact_policy::LoraConfig {
+        rank: 2,
+        alpha: 4.0,
+    });
+    post.schedule = fact_policy::NoiseSchedule::fact();
+    post.optim.warmup_steps = 1;
+    post.optim.lr = 1e-2;
+    let mut t = Trainer::new(
+        post.clone(),
+        build_source(&post).unwrap(),
+        post_dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    let before = t.params().to_vec();
+    t.run(&mut |_| {}).unwrap();
+    let after = t.params().to_vec();
+    let post_ck = post_dir.path().join("checkpoint.safetensors");
+    let mut ck = fact_policy::Checkpoint::read(&post_ck).unwrap();
+    let m = ck
+        .model("model.", &burn::tensor::Device::flex(), &post_ck)
+        .unwrap();
+    let names: Vec<String> = fact_nn::params::param_info(&m)
+        .into_iter()
+        .map(|i| i.name)
+        .collect();
+    let (mut moved_lora, mut moved_force) = (false, false);
+    for ((name, b), a) in names.iter().zip(&before).zip(&after) {
+        if name.contains(".lora.") {
+            moved_lora |= a != b;
+        } else if name.starts_with("force.") {
+            moved_force |= a != b;
+        } else {
+            assert_eq!(a, b, "{name}: a frozen base parameter moved");
+            assert_eq!(
+                Some(a),
+                base_values.get(name),
+                "{name}: not the base's value"
+            );
+        }
+    }
+    assert!(moved_lora && moved_force);
+    // The post-trained checkpoint loads (adapters merged) and resumes.
+    let p = load_policy(
+        &post_dir.path().join("checkpoint.safetensors"),
+        &burn::tensor::Device::flex(),
+    )
+    .unwrap();
+    assert!(!p.model.has_lora() && p.model.force.is_some());
+    let mut more = post.clone();
+    more.steps = 10;
+    let mut r = Trainer::resume(
+        more,
+        build_source(&post).unwrap(),
+        post_dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    r.run(&mut |_| {}).unwrap();
+    assert_eq!(r.step(), 10);
+}
