@@ -27,7 +27,7 @@ pub enum BenchCommand {
         #[arg(long, default_value = "small")]
         preset: String,
         /// Force methods to time (comma-separated; see `fact model info --help`).
-        #[arg(long, default_value = "none,fact,tavla")]
+        #[arg(long, default_value = "none,fact,tavla,forcevla")]
         methods: String,
         /// Raw extra suffix tokens for the plain-policy row (FACT's 30 history tokens); 0 skips it.
         #[arg(long, default_value_t = 30)]

@@ -7,7 +7,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use fact_core::Observation;
 use fact_nn::DeviceKind;
-use fact_policy::force::{FactConfig, TaVlaConfig};
+use fact_policy::force::{FactConfig, ForceVlaConfig, TaVlaConfig};
 use fact_policy::{
     Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy,
 };
@@ -89,7 +89,8 @@ enum ModelCommand {
         /// Variant: pi05, pi0, pi0_adarms.
         #[arg(long)]
         variant: Option<String>,
-        /// Force method: none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla, or
+        /// Force method: none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla,
+        /// forcevla, or
         /// `all` for the added-parameter table of every method.
         #[arg(long, default_value = "none")]
         force: String,
@@ -115,8 +116,9 @@ pub fn parse_force(name: &str) -> Result<ForceMethod> {
             ..f
         }),
         "tavla" | "ta-vla" => ForceMethod::TaVla(TaVlaConfig::default()),
+        "forcevla" => ForceMethod::ForceVla(ForceVlaConfig::default()),
         _ => bail!(
-            "unknown force method {name:?}: use none, fact, fact-no-gate, fact-no-current, fact-no-history or tavla"
+            "unknown force method {name:?}: use none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla or forcevla"
         ),
     })
 }

@@ -282,6 +282,17 @@ impl PolicyConfig {
                     ),
                 );
             }
+            ForceMethod::ForceVla(f) if f.experts == 0 || self.horizon > self.prefix_len() + 1 => {
+                return bad(
+                    "force.experts",
+                    format!(
+                        "ForceVLA needs at least one expert and horizon <= prefix + 1 = {}, got {} experts, horizon {}",
+                        self.prefix_len() + 1,
+                        f.experts,
+                        self.horizon
+                    ),
+                );
+            }
             ForceMethod::Fact(f) if f.contact_threshold.is_nan() || f.contact_threshold < 0.0 => {
                 return bad(
                     "force.contact_threshold",

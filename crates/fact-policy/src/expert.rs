@@ -298,16 +298,21 @@ impl Expert {
 
     /// The action head over the last `horizon` suffix positions: `(batch, suffix_len, d)` ->
     /// `(batch, horizon, action_dim)`.
+    /// `offset` `(batch, horizon, d_expert)` (ForceVLA's) is added after the final norm.
     pub fn head(
         &self,
         c: &PolicyConfig,
         suffix: Tensor<3>,
         cond: Option<&Tensor<2>>,
         delta_gamma: Option<&Tensor<2>>,
+        offset: Option<&Tensor<3>>,
     ) -> Tensor<3> {
         let [_, len, _] = suffix.dims();
         let actions = suffix.narrow(1, len - c.horizon, c.horizon);
         let (y, _) = self.final_norm.forward(actions, cond, delta_gamma);
-        self.action_out.forward(y)
+        match offset {
+            Some(o) => self.action_out.forward(y + o.clone()),
+            None => self.action_out.forward(y),
+        }
     }
 }

@@ -30,6 +30,8 @@ pub struct SampleCache {
     pub extra: Vec<LayerKv>,
     /// The batch's force conditioning.
     pub force: ForceConditioning,
+    /// ForceVLA's offset to the expert output before the action head, `(batch, horizon, d)`.
+    pub offset: Option<Tensor<3>>,
 }
 
 /// One layer's fused projections.
@@ -230,7 +232,8 @@ impl PolicyModel {
         let mut ctx = self
             .expert
             .embed_context(c, &input.state, force.extra_tokens.as_ref());
-        let last = c.layers - 1;
+        let full_prefix = self.force.as_ref().is_some_and(|f| f.needs_prefix_output());
+        let last = if full_prefix { c.layers } else { c.layers - 1 };
         let mut layers = Vec::with_capacity(c.layers);
         let mut extras = Vec::new();
         for (l, (bl, el)) in self
@@ -300,6 +303,11 @@ impl PolicyModel {
             },
             extra: extras,
             force,
+            offset: if full_prefix {
+                self.action_offset(input, p)
+            } else {
+                None
+            },
         }
     }
 
@@ -361,6 +369,9 @@ impl PolicyModel {
             s = gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m);
         }
         let (y, _) = apply(&w.final_norm, s, m.as_ref(), d, dg.as_ref());
-        self.expert.action_out.forward(y)
+        match &cache.offset {
+            Some(o) => self.expert.action_out.forward(y + o.clone()),
+            None => self.expert.action_out.forward(y),
+        }
     }
 }

@@ -300,7 +300,8 @@ impl PolicyModel {
         let cond = emb.cond.as_ref();
         let lp = c.prefix_len();
         let ls = c.suffix_len(extra);
-        let last = c.layers - 1;
+        let full_prefix = self.force.as_ref().is_some_and(|f| f.needs_prefix_output());
+        let last = if full_prefix { c.layers } else { c.layers - 1 };
         for (l, (bl, el)) in self
             .backbone
             .layers
@@ -340,12 +341,25 @@ impl PolicyModel {
             let (hs, gate_m) = el.post_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
             s = gated_residual(s, el.mlp.forward(hs), gate_m);
             if l < last {
-                // The prefix output of the last layer feeds nothing: skip its MLP.
+                // The prefix output of the last layer feeds nothing (but ForceVLA): skip its MLP.
                 p = p + bl.attn.o.forward(ap);
                 p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
             }
         }
-        self.expert.head(c, s, cond, dg)
+        let offset = self.action_offset(input, p);
+        self.expert.head(c, s, cond, dg, offset.as_ref())
+    }
+
+    /// ForceVLA's offset from the final prefix output (None for every other method).
+    pub(crate) fn action_offset(
+        &self,
+        input: &PolicyInput,
+        prefix: Tensor<3>,
+    ) -> Option<Tensor<3>> {
+        match (&self.force, &input.wrench) {
+            (Some(f), Some(w)) => f.action_offset(&self.config, prefix, w),
+            _ => None,
+        }
     }
 
     /// Attention biases of the cache pass: prefix queries over the prefix

@@ -7,7 +7,9 @@ use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::params::{copy_matching, param_grads, param_info, param_values, set_param_values};
 use fact_nn::to_vec;
 use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
-use fact_policy::force::{FactConfig, TaVlaConfig, window_in_contact, wrench_input};
+use fact_policy::force::{
+    FactConfig, ForceVlaConfig, TaVlaConfig, window_in_contact, wrench_input,
+};
 use fact_policy::{
     ForceConfig, ForceMethod, InferenceWeights, NormStats, PolicyConfig, PolicyModel, Variant,
     prepare_input,
@@ -32,6 +34,7 @@ fn methods() -> Vec<ForceMethod> {
             ..f
         }),
         ForceMethod::TaVla(TaVlaConfig::default()),
+        ForceMethod::ForceVla(ForceVlaConfig::default()),
     ]
 }
 

@@ -172,7 +172,7 @@ fn zero_initialised_adarms_makes_expert_blocks_identity() {
         let out = to_vec(m.forward(&input, noisy.clone(), &tau));
         // Identity blocks: the head applied straight to the embedded actions gives the same.
         let emb = m.expert.embed_actions(&c, noisy, &tau);
-        let direct = to_vec(m.expert.head(&c, emb.tokens, emb.cond.as_ref(), None));
+        let direct = to_vec(m.expert.head(&c, emb.tokens, emb.cond.as_ref(), None, None));
         for (a, b) in out.iter().zip(&direct) {
             assert!((a - b).abs() < 1e-6, "{variant:?}: {a} vs {b}");
         }

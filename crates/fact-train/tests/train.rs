@@ -386,6 +386,10 @@ fn every_force_method_and_ablation_trains_and_its_loss_falls() {
             false,
         ),
         (ForceMethod::TaVla(TaVlaConfig::default()), false),
+        (
+            ForceMethod::ForceVla(fact_policy::force::ForceVlaConfig::default()),
+            false,
+        ),
         (ForceMethod::Fact(f), true),
     ];
     for (method, noise) in methods {

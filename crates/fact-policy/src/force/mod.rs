@@ -8,6 +8,7 @@
 //! base model's actions.
 
 mod fact;
+mod forcevla;
 mod tavla;
 
 use burn::module::Module;
@@ -19,6 +20,7 @@ use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 pub use fact::{FactConfig, FactEncoder};
+pub use forcevla::{ForceVlaConfig, ForceVlaEncoder};
 pub use tavla::{TaVlaConfig, TaVlaEncoder};
 
 use crate::config::PolicyConfig;
@@ -38,6 +40,9 @@ pub enum ForceMethod {
     Fact(FactConfig),
     /// TA-VLA: a force history flattened through an MLP into one expert token.
     TaVla(TaVlaConfig),
+    /// ForceVLA: a force token and a LIMoE block over the prefix output, added to the expert's
+    /// output before the action head.
+    ForceVla(ForceVlaConfig),
 }
 
 /// The force part of a policy config.
@@ -72,6 +77,7 @@ impl ForceConfig {
             ForceMethod::None => "none".to_string(),
             ForceMethod::Fact(f) => f.label(),
             ForceMethod::TaVla(_) => "tavla".into(),
+            ForceMethod::ForceVla(_) => "forcevla".into(),
         };
         if self.noise { format!("{m}+noise") } else { m }
     }
@@ -171,6 +177,8 @@ pub enum ForceModule {
     Fact(FactEncoder),
     /// TA-VLA.
     TaVla(TaVlaEncoder),
+    /// ForceVLA.
+    ForceVla(ForceVlaEncoder),
 }
 
 impl ForceModule {
@@ -180,7 +188,27 @@ impl ForceModule {
             ForceMethod::None => None,
             ForceMethod::Fact(f) => Some(Self::Fact(FactEncoder::new(init, f, c))),
             ForceMethod::TaVla(t) => Some(Self::TaVla(TaVlaEncoder::new(init, t, c))),
+            ForceMethod::ForceVla(f) => Some(Self::ForceVla(ForceVlaEncoder::new(init, f, c))),
         }
+    }
+
+    /// ForceVLA's offset to the expert output, from the final prefix hidden states
+    /// `(batch, prefix_len, d_backbone)`; None for the other methods.
+    pub fn action_offset(
+        &self,
+        c: &PolicyConfig,
+        prefix: Tensor<3>,
+        input: &WrenchInput,
+    ) -> Option<Tensor<3>> {
+        match self {
+            Self::ForceVla(e) => Some(e.action_offset(c, prefix, input)),
+            _ => None,
+        }
+    }
+
+    /// Whether the method reads the backbone's final prefix output.
+    pub fn needs_prefix_output(&self) -> bool {
+        matches!(self, Self::ForceVla(_))
     }
 
     /// Parameter counts per part, from the config alone.
@@ -189,6 +217,7 @@ impl ForceModule {
             ForceMethod::None => Vec::new(),
             ForceMethod::Fact(f) => FactEncoder::counts(f, c),
             ForceMethod::TaVla(t) => TaVlaEncoder::counts(t, c),
+            ForceMethod::ForceVla(f) => ForceVlaEncoder::counts(f, c),
         }
     }
 
@@ -207,6 +236,11 @@ impl ForceEncoder for ForceModule {
         match self {
             Self::Fact(e) => e.encode(config, input),
             Self::TaVla(e) => e.encode(config, input),
+            // ForceVLA acts after the prefix (see `action_offset`), not through conditioning.
+            Self::ForceVla(_) => {
+                let _ = (config, input);
+                ForceConditioning::default()
+            }
         }
     }
 }

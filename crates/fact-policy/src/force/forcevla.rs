@@ -1,0 +1,152 @@
+//! ForceVLA (arXiv 2505.22159) on this backbone: the current F/T reading (the window's mean,
+//! 6 values) becomes one token through `Linear(6, d_backbone)`; LIMoE, one pre-LN transformer
+//! encoder block over the backbone's prefix output plus that token whose feed-forward part is a
+//! 4-expert top-1 mixture of experts, then `Dense(d_backbone -> d_expert)`; its output at the last
+//! `horizon` positions is added to the action expert's output before the action head.
+//!
+//! Departures, for determinism and simplicity: every expert is evaluated and the top-1 choice
+//! applied as a mask, so no token is dropped (capacity is unbounded, not 1.0), and there is no
+//! router jitter. The final Dense is zero-initialised, so a fresh ForceVLA acts like its base.
+
+use burn::module::Module;
+use burn::tensor::activation::softmax;
+use burn::tensor::{Tensor, TensorData};
+use fact_core::WRENCH_DIM;
+use fact_nn::{GatedMlp, Init, Linear, RmsNorm, sdpa};
+use serde::{Deserialize, Serialize};
+
+use super::WrenchInput;
+use crate::config::PolicyConfig;
+use crate::model::{merge_heads, split_heads};
+
+/// ForceVLA's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ForceVlaConfig {
+    /// Experts in the mixture.
+    pub experts: usize,
+    /// Hidden width of each expert MLP (0: the backbone width).
+    pub expert_hidden: usize,
+}
+
+impl Default for ForceVlaConfig {
+    fn default() -> Self {
+        Self {
+            experts: 4,
+            expert_hidden: 0,
+        }
+    }
+}
+
+impl ForceVlaConfig {
+    fn hidden(&self, c: &PolicyConfig) -> usize {
+        if self.expert_hidden == 0 {
+            c.d_backbone
+        } else {
+            self.expert_hidden
+        }
+    }
+}
+
+/// ForceVLA's encoder and LIMoE block.
+#[derive(Module, Debug)]
+pub struct ForceVlaEncoder {
+    /// `(6, d_backbone)`: the force token.
+    pub token: Linear,
+    /// Pre-attention norm.
+    pub norm1: RmsNorm,
+    /// `(d_backbone, 3 heads * head_dim)` query, key, value.
+    pub qkv: Linear,
+    /// `(heads * head_dim, d_backbone)`.
+    pub out: Linear,
+    /// Pre-MoE norm.
+    pub norm2: RmsNorm,
+    /// `(d_backbone, experts)` router.
+    pub router: Linear,
+    /// The experts.
+    pub experts: Vec<GatedMlp>,
+    /// `(d_backbone, d_expert)`, zero-initialised.
+    pub to_expert: Linear,
+}
+
+impl ForceVlaEncoder {
+    /// Build from the policy config.
+    pub fn new(init: &mut Init, f: &ForceVlaConfig, c: &PolicyConfig) -> Self {
+        let d = c.d_backbone;
+        let hd = c.heads * c.head_dim;
+        Self {
+            token: Linear::new(init, WRENCH_DIM, d, true),
+            norm1: RmsNorm::new(init, d),
+            qkv: Linear::new(init, d, 3 * hd, false),
+            out: Linear::new(init, hd, d, false),
+            norm2: RmsNorm::new(init, d),
+            router: Linear::new(init, d, f.experts, false),
+            experts: (0..f.experts)
+                .map(|_| GatedMlp::new(init, d, f.hidden(c)))
+                .collect(),
+            to_expert: Linear::zeros(init, d, c.d_expert, true),
+        }
+    }
+
+    /// Parameter counts.
+    pub fn counts(f: &ForceVlaConfig, c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+        let d = c.d_backbone;
+        let hd = c.heads * c.head_dim;
+        vec![
+            ("force.forcevla.token", Linear::count(WRENCH_DIM, d, true)),
+            (
+                "force.forcevla.limoe",
+                2 * d
+                    + Linear::count(d, 3 * hd, false)
+                    + Linear::count(hd, d, false)
+                    + Linear::count(d, f.experts, false)
+                    + f.experts * GatedMlp::count(d, f.hidden(c))
+                    + Linear::count(d, c.d_expert, true),
+            ),
+        ]
+    }
+
+    /// The offset added to the expert's output before the action head, `(batch, horizon,
+    /// d_expert)`, from the prefix output `(batch, prefix_len, d_backbone)`.
+    pub fn action_offset(
+        &self,
+        c: &PolicyConfig,
+        prefix: Tensor<3>,
+        input: &WrenchInput,
+    ) -> Tensor<3> {
+        let [b, lp, d] = prefix.dims();
+        let reading: Tensor<2> = input.current.clone().mean_dim(1).reshape([b, WRENCH_DIM]);
+        let token = self.token.forward(reading).reshape([b, 1, d]);
+        let x = Tensor::cat(vec![prefix, token], 1);
+        let l = lp + 1;
+        // Pre-LN self-attention.
+        let hd = c.heads * c.head_dim;
+        let y = self.qkv.forward(self.norm1.forward(x.clone(), None));
+        let q = split_heads(y.clone().narrow(2, 0, hd), c.heads, c.head_dim);
+        let k = split_heads(y.clone().narrow(2, hd, hd), c.heads, c.head_dim);
+        let v = split_heads(y.narrow(2, 2 * hd, hd), c.heads, c.head_dim);
+        let x = x + self.out.forward(merge_heads(sdpa(q, k, v, None)));
+        // Pre-LN top-1 mixture of experts.
+        let h = self.norm2.forward(x.clone(), None);
+        let probs = softmax(self.router.forward(h.clone()), 2);
+        let p = fact_nn::to_vec(probs.clone().detach());
+        let e = self.experts.len();
+        let mut onehot = vec![0.0f32; b * l * e];
+        for (t, row) in p.chunks(e).enumerate() {
+            let best = row
+                .iter()
+                .enumerate()
+                .fold(0, |bi, (i, v)| if *v > row[bi] { i } else { bi });
+            onehot[t * e + best] = 1.0;
+        }
+        let mask = Tensor::<3>::from_data(TensorData::new(onehot, [b, l, e]), &x.device());
+        let weights = probs * mask;
+        let mut moe = Tensor::<3>::zeros([b, l, d], &x.device());
+        for (i, expert) in self.experts.iter().enumerate() {
+            moe = moe + expert.forward(h.clone()) * weights.clone().narrow(2, i, 1);
+        }
+        let x = x + moe;
+        let out = self.to_expert.forward(x);
+        out.narrow(1, l - c.horizon, c.horizon)
+    }
+}
