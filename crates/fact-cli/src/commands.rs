@@ -124,13 +124,14 @@ pub fn parse_force(name: &str) -> Result<ForceMethod> {
 }
 
 /// Every force method name `parse_force` knows, plain first.
-pub const FORCE_METHODS: [&str; 6] = [
+pub const FORCE_METHODS: [&str; 7] = [
     "none",
     "fact",
     "fact-no-gate",
     "fact-no-current",
     "fact-no-history",
     "tavla",
+    "forcevla",
 ];
 
 #[derive(Debug, Args)]

@@ -252,7 +252,8 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
             .sum();
         assert_eq!(built, counted, "{method:?}");
     }
-    // At pi0.5's widths: FACT about 2.2 M, TA-VLA about 2.1 M (paper table A.2).
+    // At pi0.5's widths: FACT about 2.2 M, TA-VLA about 2.1 M, ForceVLA about 45 M (paper
+    // table A.2).
     let added = |method| -> usize {
         PolicyModel::param_counts(&PolicyConfig::pi05_base().with_force(method, false))
             .iter()
@@ -266,5 +267,11 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
     assert!(
         (1_900_000..2_400_000).contains(&tavla),
         "TA-VLA adds {tavla}"
+    );
+    // ForceVLA about 45 M.
+    let forcevla = added(ForceMethod::ForceVla(ForceVlaConfig::default()));
+    assert!(
+        (40_000_000..50_000_000).contains(&forcevla),
+        "ForceVLA adds {forcevla}"
     );
 }

@@ -25,7 +25,8 @@ use crate::model::{merge_heads, split_heads};
 pub struct ForceVlaConfig {
     /// Experts in the mixture.
     pub experts: usize,
-    /// Hidden width of each expert MLP (0: the backbone width).
+    /// Hidden width of each expert's gated MLP (0: half the backbone width, which puts the
+    /// added parameters at pi0.5's widths near the paper's 45 M).
     pub expert_hidden: usize,
 }
 
@@ -41,7 +42,7 @@ impl Default for ForceVlaConfig {
 impl ForceVlaConfig {
     fn hidden(&self, c: &PolicyConfig) -> usize {
         if self.expert_hidden == 0 {
-            c.d_backbone
+            (c.d_backbone / 2).max(1)
         } else {
             self.expert_hidden
         }
