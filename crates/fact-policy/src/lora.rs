@@ -62,50 +62,38 @@ fn merge_mlp(m: GatedMlp) -> GatedMlp {
 }
 
 impl PolicyModel {
+    /// Apply `attn` and `mlp` to every layer's attention and MLP, backbone and expert alike.
+    fn map_projections(
+        mut self,
+        mut attn: impl FnMut(AttnWeights) -> AttnWeights,
+        mut mlp: impl FnMut(GatedMlp) -> GatedMlp,
+    ) -> Self {
+        for layer in &mut self.backbone.layers {
+            replace(&mut layer.attn, &mut attn);
+            replace(&mut layer.mlp, &mut mlp);
+        }
+        for layer in &mut self.expert.layers {
+            replace(&mut layer.attn, &mut attn);
+            replace(&mut layer.mlp, &mut mlp);
+        }
+        self
+    }
+
     /// Add LoRA adapters (drawn from `seed`) to every attention and MLP projection of the
     /// backbone and the expert. B starts at zero, so the model's output is unchanged.
-    pub fn with_lora(mut self, lora: &LoraConfig, seed: u64) -> Self {
+    pub fn with_lora(self, lora: &LoraConfig, seed: u64) -> Self {
         let device = self.expert.action_out.weight.device();
-        let mut init = Init::new(seed, &device);
-        self.backbone.layers = std::mem::take(&mut self.backbone.layers)
-            .into_iter()
-            .map(|mut layer| {
-                layer.attn = adapt_attn(layer.attn, &mut init, lora);
-                layer.mlp = adapt_mlp(layer.mlp, &mut init, lora);
-                layer
-            })
-            .collect();
-        self.expert.layers = std::mem::take(&mut self.expert.layers)
-            .into_iter()
-            .map(|mut layer| {
-                layer.attn = adapt_attn(layer.attn, &mut init, lora);
-                layer.mlp = adapt_mlp(layer.mlp, &mut init, lora);
-                layer
-            })
-            .collect();
-        self
+        let init = std::cell::RefCell::new(Init::new(seed, &device));
+        self.map_projections(
+            |a| adapt_attn(a, &mut init.borrow_mut(), lora),
+            |m| adapt_mlp(m, &mut init.borrow_mut(), lora),
+        )
     }
 
     /// Fold every LoRA adapter into its weight (for inference); a model without adapters is
     /// returned unchanged.
-    pub fn merge_lora(mut self) -> Self {
-        self.backbone.layers = std::mem::take(&mut self.backbone.layers)
-            .into_iter()
-            .map(|mut layer| {
-                layer.attn = merge_attn(layer.attn);
-                layer.mlp = merge_mlp(layer.mlp);
-                layer
-            })
-            .collect();
-        self.expert.layers = std::mem::take(&mut self.expert.layers)
-            .into_iter()
-            .map(|mut layer| {
-                layer.attn = merge_attn(layer.attn);
-                layer.mlp = merge_mlp(layer.mlp);
-                layer
-            })
-            .collect();
-        self
+    pub fn merge_lora(self) -> Self {
+        self.map_projections(merge_attn, merge_mlp)
     }
 
     /// Whether any projection carries an adapter.
@@ -114,4 +102,10 @@ impl PolicyModel {
             .iter()
             .any(|p| p.name.contains(".lora."))
     }
+}
+
+/// Replace `*slot` by `f(*slot)`. Modules have no cheap default, so the value is moved out
+/// through a clone of its tensor handles (no weights are copied).
+fn replace<T: Clone>(slot: &mut T, f: &mut impl FnMut(T) -> T) {
+    *slot = f(slot.clone());
 }
