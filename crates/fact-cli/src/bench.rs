@@ -5,14 +5,14 @@ use std::time::Instant;
 
 use anyhow::Result;
 use clap::Subcommand;
-use fact_core::SampleSource;
+use fact_core::{ForceWindow, SampleSource, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::DeviceKind;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
 use fact_policy::{
     InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, prepare_input,
 };
 use fact_train::{SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, Trainer};
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::commands::parse_force;
@@ -99,6 +99,56 @@ struct Case {
     raw_extra: usize,
 }
 
+/// Sampling latency in a rollout: the F/T history shifts by one window per call, so the
+/// policy's window cache encodes one new window instead of 30. Observation preparation is
+/// outside the timed region, as in the other rows.
+fn rollout_latency(
+    c: &PolicyConfig,
+    device: &fact_nn::Device,
+    iters: usize,
+    noise: &[f32],
+) -> Result<(f64, f64)> {
+    let policy = fact_policy::Policy::new(
+        PolicyModel::new(c, 0, device),
+        NormStats::identity(c.state_dim, c.action_dim),
+        device.clone(),
+    );
+    let src = SyntheticSource::new(
+        SyntheticConfig {
+            samples: 4,
+            seed: 0,
+        },
+        c,
+    );
+    let mut obs = src.get(0)?.observation;
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut ms = Vec::with_capacity(iters);
+    for i in 0..iters + 5 {
+        let current = obs.wrench.clone();
+        obs.history.remove(0);
+        obs.history.push(current);
+        obs.wrench = ForceWindow(
+            (0..WINDOW_LEN * WRENCH_DIM)
+                .map(|_| rng.random_range(-3.0f32..0.0))
+                .collect(),
+        );
+        let input = policy.prepare(&[&obs], 0)?;
+        let t = Instant::now();
+        std::hint::black_box(sample(
+            &policy.model,
+            &policy.inference,
+            &input,
+            noise.to_vec(),
+            c.sample_steps,
+        ));
+        if i >= 5 {
+            ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    ms.sort_by(f64::total_cmp);
+    Ok((percentile(&ms, 0.5), percentile(&ms, 0.99)))
+}
+
 fn bench_policy(
     preset: &str,
     methods: &str,
@@ -179,6 +229,11 @@ fn bench_policy(
             if case.label == "none" {
                 plain_p50 = Some(p50);
             }
+            let rollout = case
+                .config
+                .force
+                .method_uses_history()
+                .then(|| one.install(|| rollout_latency(c, &device, iters, &noise)));
             let (train_s, samples_s) = if train_steps > 0 && case.raw_extra == 0 {
                 let dir = std::env::temp_dir().join(format!("fact-bench-{}", std::process::id()));
                 let cfg = TrainConfig {
@@ -231,6 +286,16 @@ fn bench_policy(
                 "train_samples_per_s": samples_s,
                 "threads_train": rayon::current_num_threads(),
             }));
+            if let Some(Ok((r50, r99))) = rollout {
+                rows.push(serde_json::json!({
+                    "device": kind.name(),
+                    "preset": preset,
+                    "method": format!("{} rollout", case.label),
+                    "sample_p50_ms": r50,
+                    "sample_p99_ms": r99,
+                    "overhead_vs_plain": plain_p50.map(|b| r50 / b - 1.0),
+                }));
+            }
         }
     }
     if json {

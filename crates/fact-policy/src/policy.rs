@@ -9,7 +9,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::PolicyError;
 use crate::config::PolicyConfig;
 use crate::flow;
-use crate::force::{ForceModule, wrench_input};
+use crate::force::{ForceModule, WindowCache, wrench_input};
 use crate::inference::InferenceWeights;
 use crate::model::{ForceConditioning, PolicyInput, PolicyModel};
 use crate::normalize::NormStats;
@@ -132,6 +132,8 @@ pub struct Policy {
     pub model: PolicyModel,
     /// Its weights rearranged for the sampler.
     pub inference: InferenceWeights,
+    /// Encoded F/T history windows kept across calls (FACT); cleared by [`Policy::reset`].
+    pub window_cache: WindowCache,
     /// The statistics it was trained with.
     pub norm: NormStats,
     /// Where it runs.
@@ -146,6 +148,7 @@ impl Policy {
         Self {
             model,
             inference,
+            window_cache: WindowCache::default(),
             norm,
             device,
         }
@@ -165,13 +168,24 @@ impl Policy {
         let seeds: Vec<u64> = (0..observations.len() as u64)
             .map(|i| seed ^ (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
             .collect();
-        prepare_input(
+        let mut input = prepare_input(
             &self.model.config,
             &self.norm,
             observations,
             &seeds,
             &self.device,
-        )
+        )?;
+        if let Some(w) = input.wrench.as_mut()
+            && !self.model.config.force.noise
+        {
+            w.cache = Some(self.window_cache.clone());
+        }
+        Ok(input)
+    }
+
+    /// Start a new episode: forget the encoded history windows.
+    pub fn reset(&self) {
+        self.window_cache.clear();
     }
 
     /// One action chunk in physical units for each observation, the sampler's noise drawn

@@ -275,3 +275,42 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
         "ForceVLA adds {forcevla}"
     );
 }
+
+#[test]
+fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows() {
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let build = || {
+        let model = randomized(PolicyModel::new(&cfg, 1, &device), 8);
+        fact_policy::Policy::new(model, norm(&cfg), device.clone())
+    };
+    let (warm, cold) = (build(), build());
+    let mut obs = observation(&cfg, -3.0, 1);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    for step in 0..4 {
+        if step > 0 {
+            // The history shifts by one window per step; the old current window enters it.
+            let current = obs.wrench.clone();
+            obs.history.remove(0);
+            obs.history.push(current);
+            obs.wrench = ForceWindow(
+                (0..WINDOW_LEN * WRENCH_DIM)
+                    .map(|_| rng.random_range(-4.0..0.5))
+                    .collect(),
+            );
+        }
+        let a = warm.predict(&obs, 9).unwrap();
+        assert_eq!(
+            warm.window_cache.len(),
+            HISTORY_LEN + step,
+            "step {step}: one new window per step"
+        );
+        cold.reset();
+        let b = cold.predict(&obs, 9).unwrap();
+        for (x, y) in a.data.iter().zip(&b.data) {
+            assert!((x - y).abs() < 1e-5, "step {step}: {x} vs {y}");
+        }
+    }
+    warm.reset();
+    assert!(warm.window_cache.is_empty());
+}

@@ -165,6 +165,51 @@ impl FactEncoder {
     }
 }
 
+impl FactEncoder {
+    /// One token per history window, `(batch * 30, d_expert)`: the TCN's last (causal) step
+    /// projected. With a [`WindowCache`](super::WindowCache) only windows not seen before run.
+    fn history_tokens(&self, tcn: &CausalTcn, tok: &Linear, input: &WrenchInput) -> Tensor<2> {
+        let encode = |windows: Tensor<3>| -> Tensor<2> {
+            let [n, _, _] = windows.dims();
+            let y = tcn.forward(windows);
+            let hidden = y.dims()[2];
+            tok.forward(y.narrow(1, WINDOW_LEN - 1, 1).reshape([n, hidden]))
+        };
+        let Some(cache) = &input.cache else {
+            return encode(input.history.clone());
+        };
+        let w = WINDOW_LEN * WRENCH_DIM;
+        let windows: Vec<&[f32]> = input.history_host.chunks_exact(w).collect();
+        let keys: Vec<u64> = windows.iter().map(|v| super::WindowCache::key(v)).collect();
+        let mut tokens: Vec<Option<Vec<f32>>> = keys.iter().map(|k| cache.get(*k)).collect();
+        let missing: Vec<usize> = (0..keys.len()).filter(|&i| tokens[i].is_none()).collect();
+        let device = input.history.device();
+        if !missing.is_empty() {
+            let data: Vec<f32> = missing
+                .iter()
+                .flat_map(|&i| windows[i].iter().copied())
+                .collect();
+            let batch = Tensor::<3>::from_data(
+                burn::tensor::TensorData::new(data, [missing.len(), WINDOW_LEN, WRENCH_DIM]),
+                &device,
+            );
+            let fresh = fact_nn::to_vec(encode(batch));
+            let d = fresh.len() / missing.len();
+            for (j, &i) in missing.iter().enumerate() {
+                let t = fresh[j * d..(j + 1) * d].to_vec();
+                cache.insert(keys[i], t.clone());
+                tokens[i] = Some(t);
+            }
+        }
+        let d = tokens[0].as_ref().map_or(0, Vec::len);
+        let flat: Vec<f32> = tokens.into_iter().flatten().flatten().collect();
+        Tensor::from_data(
+            burn::tensor::TensorData::new(flat, [keys.len(), d]),
+            &device,
+        )
+    }
+}
+
 impl ForceEncoder for FactEncoder {
     fn encode(&self, c: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
         let [b, _, _] = input.current.dims();
@@ -180,12 +225,9 @@ impl ForceEncoder for FactEncoder {
         };
         let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
             (Some(tcn), Some(tok), Some(g)) => {
-                let n = b * HISTORY_LEN;
-                // (n, 27, 6) -> TCN (channels last) -> last (causal) step -> token.
-                let y = tcn.forward(input.history.clone());
-                let hidden = y.dims()[2];
-                let last: Tensor<2> = y.narrow(1, WINDOW_LEN - 1, 1).reshape([n, hidden]);
-                let tokens = tok.forward(last).reshape([b, HISTORY_LEN * c.d_expert]);
+                let tokens = self
+                    .history_tokens(tcn, tok, input)
+                    .reshape([b, HISTORY_LEN * c.d_expert]);
                 let tokens = contact_gate(tokens, mask).reshape([b, HISTORY_LEN, c.d_expert]);
                 // The attention gates are encoder parameters too: gate them per sample.
                 let [layers, w] = g.dims();

@@ -71,6 +71,12 @@ impl ForceConfig {
         !matches!(self.method, ForceMethod::None)
     }
 
+    /// Whether the method encodes the history windows one by one (FACT with history), so a
+    /// rollout can reuse them from call to call.
+    pub fn method_uses_history(&self) -> bool {
+        matches!(&self.method, ForceMethod::Fact(f) if f.history) && !self.noise
+    }
+
     /// A short name: `none`, `fact`, `tavla`, with `+noise`.
     pub fn label(&self) -> String {
         let m = match &self.method {
@@ -92,6 +98,78 @@ pub struct WrenchInput {
     pub history: Tensor<3>,
     /// Per sample: 1 when the current window shows contact, else 0.
     pub contact: Vec<f32>,
+    /// Host copy of `history`, row-major, for [`WindowCache`] look-ups.
+    pub history_host: Vec<f32>,
+    /// Encoded history windows kept across calls (inference only; training passes None).
+    pub cache: Option<WindowCache>,
+}
+
+/// Tokens of F/T history windows already encoded, keyed by the window's exact values. A robot's
+/// history shifts by one window per 15 Hz step, so in a rollout 29 of FACT's 30 windows were
+/// encoded the step before and only the new one runs through the TCN. Bounded: the oldest
+/// entries go first. Only for inference: the encoder's weights must not change while it lives.
+#[derive(Debug, Clone, Default)]
+pub struct WindowCache {
+    inner: std::sync::Arc<std::sync::Mutex<WindowCacheInner>>,
+}
+
+#[derive(Debug, Default)]
+struct WindowCacheInner {
+    tokens: std::collections::HashMap<u64, Vec<f32>>,
+    order: std::collections::VecDeque<u64>,
+}
+
+/// Windows kept: a few histories' worth.
+const WINDOW_CACHE_CAPACITY: usize = 4 * HISTORY_LEN;
+
+impl WindowCache {
+    /// FNV-1a over the window's f32 bit patterns.
+    pub fn key(window: &[f32]) -> u64 {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for v in window {
+            for b in v.to_bits().to_le_bytes() {
+                h ^= b as u64;
+                h = h.wrapping_mul(0x0000_0100_0000_01b3);
+            }
+        }
+        h
+    }
+
+    /// The cached token of `key`.
+    pub fn get(&self, key: u64) -> Option<Vec<f32>> {
+        self.inner.lock().ok()?.tokens.get(&key).cloned()
+    }
+
+    /// Remember `token` for `key`, evicting the oldest entries beyond the capacity.
+    pub fn insert(&self, key: u64, token: Vec<f32>) {
+        let Ok(mut g) = self.inner.lock() else { return };
+        if g.tokens.insert(key, token).is_none() {
+            g.order.push_back(key);
+        }
+        while g.order.len() > WINDOW_CACHE_CAPACITY {
+            if let Some(old) = g.order.pop_front() {
+                g.tokens.remove(&old);
+            }
+        }
+    }
+
+    /// Number of windows held.
+    pub fn len(&self) -> usize {
+        self.inner.lock().map(|g| g.tokens.len()).unwrap_or(0)
+    }
+
+    /// Whether it holds nothing.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Forget everything (a new episode, or new weights).
+    pub fn clear(&self) {
+        if let Ok(mut g) = self.inner.lock() {
+            g.tokens.clear();
+            g.order.clear();
+        }
+    }
 }
 
 /// Contact, as the gate defines it: the bias-removed force magnitude `|(fx, fy, fz)|` of some
@@ -154,6 +232,8 @@ pub fn wrench_input(
             TensorData::new(current, [b, WINDOW_LEN, WRENCH_DIM]),
             device,
         ),
+        history_host: history.clone(),
+        cache: None,
         history: Tensor::from_data(
             TensorData::new(history, [b * HISTORY_LEN, WINDOW_LEN, WRENCH_DIM]),
             device,
