@@ -124,14 +124,11 @@ fn rollout_latency(
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut ms = Vec::with_capacity(iters);
     for i in 0..iters + 5 {
-        let current = obs.wrench.clone();
-        obs.history.remove(0);
-        obs.history.push(current);
-        obs.wrench = ForceWindow(
+        obs.push_window(ForceWindow(
             (0..WINDOW_LEN * WRENCH_DIM)
                 .map(|_| rng.random_range(-3.0f32..0.0))
                 .collect(),
-        );
+        ));
         let input = policy.prepare(&[&obs], 0)?;
         let t = Instant::now();
         std::hint::black_box(sample(

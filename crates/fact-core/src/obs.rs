@@ -92,6 +92,16 @@ pub struct Observation {
 }
 
 impl Observation {
+    /// Advance the F/T stream by one policy step: the current window joins the history (the
+    /// oldest window leaves) and `window` becomes the current one.
+    pub fn push_window(&mut self, window: ForceWindow) {
+        let current = std::mem::replace(&mut self.wrench, window);
+        if !self.history.is_empty() {
+            self.history.remove(0);
+        }
+        self.history.push(current);
+    }
+
     /// An observation with black images, zero force and the given state, for tests and
     /// shape checks.
     pub fn blank(cameras: usize, image_size: usize, state_dim: usize, instruction: &str) -> Self {
@@ -137,5 +147,24 @@ impl ActionChunk {
     /// Step `i` of the chunk.
     pub fn step(&self, i: usize) -> &[f32] {
         &self.data[i * self.action_dim..(i + 1) * self.action_dim]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn push_window_shifts_the_history_by_one() {
+        let mut o = Observation::blank(2, 4, 3, "x");
+        for i in 0..3 {
+            o.push_window(ForceWindow(vec![i as f32 + 1.0; ForceWindow::LEN]));
+        }
+        assert_eq!(o.history.len(), HISTORY_LEN);
+        assert_eq!(o.wrench.0[0], 3.0);
+        assert_eq!(o.history[HISTORY_LEN - 1].0[0], 2.0);
+        assert_eq!(o.history[HISTORY_LEN - 2].0[0], 1.0);
+        assert_eq!(o.history[HISTORY_LEN - 3].0[0], 0.0);
+        assert_eq!(o.wrench.mean()[0], 3.0);
     }
 }

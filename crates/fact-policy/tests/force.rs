@@ -290,14 +290,11 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
     for step in 0..4 {
         if step > 0 {
             // The history shifts by one window per step; the old current window enters it.
-            let current = obs.wrench.clone();
-            obs.history.remove(0);
-            obs.history.push(current);
-            obs.wrench = ForceWindow(
+            obs.push_window(ForceWindow(
                 (0..WINDOW_LEN * WRENCH_DIM)
                     .map(|_| rng.random_range(-4.0..0.5))
                     .collect(),
-            );
+            ));
         }
         let a = warm.predict(&obs, 9).unwrap();
         assert_eq!(
