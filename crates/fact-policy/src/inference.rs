@@ -256,7 +256,7 @@ impl PolicyModel {
                             Tensor::cat(vec![k.clone(), kc.clone().narrow(2, start, len)], 2);
                         let v_all =
                             Tensor::cat(vec![v.clone(), vc.clone().narrow(2, start, len)], 2);
-                        fused_sdpa(qc.clone().narrow(2, start, len), k_all, v_all, bias)
+                        fused_sdpa(qc.clone().narrow(2, start, len), k_all, v_all, Some(bias))
                     };
                     let mut parts = Vec::new();
                     if let Some(bx) = &biases.extras {
@@ -291,7 +291,7 @@ impl PolicyModel {
                 v: v_main,
             });
             if l < last {
-                let att = merge_heads(fused_sdpa(q, k, v, &biases.prefix));
+                let att = merge_heads(fused_sdpa(q, k, v, Some(&biases.prefix)));
                 p = p + bl.attn.o.forward(att);
                 p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
             }
@@ -352,7 +352,7 @@ impl PolicyModel {
             let (q, k, v) = w.expert[l].qkv(hs, c);
             let k = Tensor::cat(vec![kv.k.clone(), k], 2);
             let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let mut att = merge_heads(fused_sdpa(q.clone(), k, v, bias));
+            let mut att = merge_heads(fused_sdpa(q.clone(), k, v, Some(bias)));
             if let Some(x) = cache.extra.get(l) {
                 att = att
                     + extra_attention(

@@ -104,7 +104,12 @@ pub(crate) fn merge_heads(x: Tensor<4>) -> Tensor<3> {
 /// burn's fused attention kernel, for the inference path (the training path uses
 /// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
 /// that both agree).
-pub(crate) fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor<4>) -> Tensor<4> {
+pub(crate) fn fused_sdpa(
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    bias: Option<&Tensor<4>>,
+) -> Tensor<4> {
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
     burn::tensor::module::attention(
@@ -112,7 +117,7 @@ pub(crate) fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: &Tensor
         k,
         v,
         None,
-        Some(bias.clone().expand([b, h, lq, lk])),
+        bias.map(|bias| bias.clone().expand([b, h, lq, lk])),
         burn::tensor::ops::AttentionModuleOptions::default(),
     )
 }
@@ -130,11 +135,8 @@ pub(crate) fn extra_attention(
     layer: usize,
     fused: bool,
 ) -> Tensor<3> {
-    let [b, _, lq, _] = q.dims();
-    let lk = k.dims()[2];
     let att = if fused {
-        let open = Tensor::<4>::zeros([b, 1, lq, lk], &q.device());
-        fused_sdpa(q, k, v, &open)
+        fused_sdpa(q, k, v, None)
     } else {
         sdpa(q, k, v, None)
     };

@@ -11,6 +11,19 @@ use fact_train::{
     read_metrics,
 };
 
+/// A new run of `cfg` in `dir`, trained to its last step.
+fn trained(cfg: &TrainConfig, dir: &std::path::Path) -> Trainer {
+    let mut t = Trainer::new(
+        cfg.clone(),
+        build_source(cfg).unwrap(),
+        dir,
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    t.run(&mut |_| {}).unwrap();
+    t
+}
+
 fn tiny_config(steps: u64) -> TrainConfig {
     TrainConfig {
         preset: "tiny".into(),
@@ -233,14 +246,7 @@ fn bad_inputs_give_errors_naming_file_and_field() {
 
     // A trained checkpoint, then damaged copies of it.
     let cfg = tiny_config(10);
-    let mut t = Trainer::new(
-        cfg.clone(),
-        build_source(&cfg).unwrap(),
-        dir.path(),
-        DeviceKind::Flex,
-    )
-    .unwrap();
-    t.run(&mut |_| {}).unwrap();
+    trained(&cfg, dir.path());
     let ck = dir.path().join("checkpoint.safetensors");
     let bytes = std::fs::read(&ck).unwrap();
     let trunc = dir.path().join("truncated.safetensors");
@@ -440,14 +446,7 @@ fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
     let base_dir = tempfile::tempdir().unwrap();
     let post_dir = tempfile::tempdir().unwrap();
     let base_cfg = tiny_config(10);
-    let mut t = Trainer::new(
-        base_cfg.clone(),
-        build_source(&base_cfg).unwrap(),
-        base_dir.path(),
-        DeviceKind::Flex,
-    )
-    .unwrap();
-    t.run(&mut |_| {}).unwrap();
+    trained(&base_cfg, base_dir.path());
     let base_ck = base_dir.path().join("checkpoint.safetensors");
     let base = load_policy(&base_ck, &burn::tensor::Device::flex()).unwrap();
     let base_values: std::collections::BTreeMap<String, Vec<f32>> =
