@@ -16,7 +16,10 @@ fn main() {
     match find() {
         Ok(dir) => {
             println!("cargo:rustc-link-search=native={}", dir.display());
-            println!("cargo:rustc-link-lib=dylib:+verbatim={}", locate::lib_name());
+            println!(
+                "cargo:rustc-link-lib=dylib:+verbatim={}",
+                locate::lib_name()
+            );
             println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
             // Read by dependents as DEP_MUJOCO_LIB_DIR.
             println!("cargo:lib_dir={}", dir.display());

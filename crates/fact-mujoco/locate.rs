@@ -107,14 +107,24 @@ pub fn fetch(python: &str, arch: &str, cache: &Path) -> Result<PathBuf, String> 
             Ok(()) => Ok(()),
             // Another build got there first.
             Err(_) if cache.join("lib").join(lib_name()).is_file() => Ok(()),
-            Err(e) => Err(format!("moving {} to {}: {e}", staging.display(), cache.display())),
+            Err(e) => Err(format!(
+                "moving {} to {}: {e}",
+                staging.display(),
+                cache.display()
+            )),
         }
     });
     let _ = std::fs::remove_dir_all(&staging);
     result.map(|()| lib_dir)
 }
 
-fn fetch_into(python: &str, platform: &str, file: &str, sha: &str, staging: &Path) -> Result<(), String> {
+fn fetch_into(
+    python: &str,
+    platform: &str,
+    file: &str,
+    sha: &str,
+    staging: &Path,
+) -> Result<(), String> {
     let download = staging.join("download");
     let spec = format!("{DISTRIBUTION}=={VERSION}");
     let out = Command::new(python)
@@ -124,7 +134,12 @@ fn fetch_into(python: &str, platform: &str, file: &str, sha: &str, staging: &Pat
         .arg(&download)
         .arg(&spec)
         .output()
-        .map_err(|e| format!("running `{python} -m pip download {spec}`: {e}; {}", advice()))?;
+        .map_err(|e| {
+            format!(
+                "running `{python} -m pip download {spec}`: {e}; {}",
+                advice()
+            )
+        })?;
     if !out.status.success() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         let tail: Vec<&str> = stderr.lines().rev().take(6).collect();
@@ -138,7 +153,11 @@ fn fetch_into(python: &str, platform: &str, file: &str, sha: &str, staging: &Pat
     }
     let wheel = download.join(file);
     if !wheel.is_file() {
-        return Err(format!("pip did not produce {}; {}", wheel.display(), advice()));
+        return Err(format!(
+            "pip did not produce {}; {}",
+            wheel.display(),
+            advice()
+        ));
     }
     let got = sha256_file(&wheel)?;
     if got != sha {
@@ -174,7 +193,11 @@ fn fetch_into(python: &str, platform: &str, file: &str, sha: &str, staging: &Pat
         ));
     }
     if !staging.join("lib").join(lib_name()).is_file() {
-        return Err(format!("{} holds no mujoco/{}", wheel.display(), lib_name()));
+        return Err(format!(
+            "{} holds no mujoco/{}",
+            wheel.display(),
+            lib_name()
+        ));
     }
     let _ = std::fs::remove_dir_all(&download);
     Ok(())

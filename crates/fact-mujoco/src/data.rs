@@ -14,6 +14,8 @@ pub struct Contact {
     pub pos: [f64; 3],
     /// Penetration distance (m; negative when penetrating).
     pub dist: f64,
+    /// Contact frame, row-major 3x3: the first row is the normal (from geom1 towards geom2).
+    pub frame: [f64; 9],
 }
 
 /// Simulation state (`mjData`) of a [`Model`].
@@ -119,9 +121,13 @@ impl Data {
     /// unstable simulation; MuJoCo resets such data itself).
     pub fn diverged(&self) -> bool {
         let w = &self.raw().warning;
-        [sys::mjtWarning_mjWARN_BADQPOS, sys::mjtWarning_mjWARN_BADQVEL, sys::mjtWarning_mjWARN_BADQACC]
-            .iter()
-            .any(|&i| w[i as usize].number > 0)
+        [
+            sys::mjtWarning_mjWARN_BADQPOS,
+            sys::mjtWarning_mjWARN_BADQVEL,
+            sys::mjtWarning_mjWARN_BADQACC,
+        ]
+        .iter()
+        .any(|&i| w[i as usize].number > 0)
     }
 
     slices! {
@@ -194,7 +200,13 @@ impl Data {
         assert!(site < self.model.nsite(), "site {site} out of range");
         // SAFETY: both buffers hold 3 * nv values; site < nsite.
         unsafe {
-            sys::mj_jacSite(self.m(), self.raw(), jacp.as_mut_ptr(), jacr.as_mut_ptr(), site as i32)
+            sys::mj_jacSite(
+                self.m(),
+                self.raw(),
+                jacp.as_mut_ptr(),
+                jacr.as_mut_ptr(),
+                site as i32,
+            )
         };
         Ok(())
     }
@@ -215,7 +227,15 @@ impl Data {
         check_len("solve_m x", len, x.len())?;
         check_len("solve_m y", len, y.len())?;
         // SAFETY: both buffers hold n * nv values.
-        unsafe { sys::mj_solveM(self.m(), self.ptr.as_ptr(), x.as_mut_ptr(), y.as_ptr(), n as i32) };
+        unsafe {
+            sys::mj_solveM(
+                self.m(),
+                self.ptr.as_ptr(),
+                x.as_mut_ptr(),
+                y.as_ptr(),
+                n as i32,
+            )
+        };
         Ok(())
     }
 
@@ -230,8 +250,31 @@ impl Data {
                 geom2: c.geom[1] as usize,
                 pos: c.pos,
                 dist: c.dist,
+                frame: c.frame,
             }
         })
+    }
+
+    /// Number of active contacts.
+    pub fn ncon(&self) -> usize {
+        self.raw().ncon.max(0) as usize
+    }
+
+    /// The force of contact `i` in world coordinates (N), acting on geom2 from geom1 (after
+    /// `step2`/`forward`).
+    pub fn contact_force_world(&self, i: usize) -> [f64; 3] {
+        assert!(i < self.ncon(), "contact {i} out of range");
+        let mut local = [0.0f64; 6];
+        // SAFETY: i < ncon; result holds 6 values.
+        unsafe { sys::mj_contactForce(self.m(), self.raw(), i as i32, local.as_mut_ptr()) };
+        // SAFETY: contact holds ncon entries.
+        let frame = unsafe { (*self.raw().contact.add(i)).frame };
+        // f_world = frame^T f_local (rows of frame are the contact axes).
+        let mut f = [0.0; 3];
+        for (k, fk) in f.iter_mut().enumerate() {
+            *fk = (0..3).map(|r| frame[3 * r + k] * local[r]).sum();
+        }
+        f
     }
 
     /// Casts `dirs.len() / 3` rays from `origin` (world frame; directions need not be unit, the
@@ -286,6 +329,10 @@ fn check_len(what: &'static str, expected: usize, got: usize) -> Result<(), MjEr
     if expected == got {
         Ok(())
     } else {
-        Err(MjError::Length { what, expected, got })
+        Err(MjError::Length {
+            what,
+            expected,
+            got,
+        })
     }
 }

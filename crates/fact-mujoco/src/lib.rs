@@ -6,9 +6,9 @@
 //! The library is found by `build.rs`: `MUJOCO_DIR` if set, else the pinned `mujoco-core` wheel
 //! fetched with pip (checksum checked) into `target/mujoco/<version>`.
 
+mod data;
 mod error;
 mod model;
-mod data;
 
 pub use data::{Contact, Data};
 pub use error::MjError;

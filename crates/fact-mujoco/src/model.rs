@@ -100,7 +100,12 @@ impl Model {
         let mut err = [0 as c_char; 1024];
         // SAFETY: text is NUL-terminated; err is a writable buffer of the size passed.
         let spec = unsafe {
-            sys::mj_parseXMLString(text.as_ptr(), std::ptr::null(), err.as_mut_ptr(), err.len() as i32)
+            sys::mj_parseXMLString(
+                text.as_ptr(),
+                std::ptr::null(),
+                err.as_mut_ptr(),
+                err.len() as i32,
+            )
         };
         if spec.is_null() {
             return Err(MjError::Load(c_text(&err, "parse error")));
@@ -114,7 +119,11 @@ impl Model {
                 let msg = unsafe { CStr::from_ptr(sys::mjs_getError(spec)) }
                     .to_string_lossy()
                     .into_owned();
-                Err(MjError::Load(if msg.is_empty() { "compile error".into() } else { msg }))
+                Err(MjError::Load(if msg.is_empty() {
+                    "compile error".into()
+                } else {
+                    msg
+                }))
             }
         };
         // SAFETY: spec is valid and no longer used (the model is a separate allocation).
@@ -169,7 +178,11 @@ impl Model {
         let c = CString::new(name).map_err(|_| missing())?;
         // SAFETY: the model is valid and c is NUL-terminated.
         let id = unsafe { sys::mj_name2id(self.as_ptr(), kind.raw(), c.as_ptr()) };
-        if id < 0 { Err(missing()) } else { Ok(id as usize) }
+        if id < 0 {
+            Err(missing())
+        } else {
+            Ok(id as usize)
+        }
     }
 
     /// The name of an object, if it has one.
@@ -228,20 +241,34 @@ impl Model {
     /// The qpos address of a joint.
     pub fn joint_qpos_adr(&self, joint: usize) -> usize {
         // SAFETY: joint index checked against njnt.
-        assert!(joint < self.raw().njnt as usize, "joint {joint} out of range");
+        assert!(
+            joint < self.raw().njnt as usize,
+            "joint {joint} out of range"
+        );
         unsafe { *self.raw().jnt_qposadr.add(joint) as usize }
     }
 
     /// The dof address of a joint.
     pub fn joint_dof_adr(&self, joint: usize) -> usize {
-        assert!(joint < self.raw().njnt as usize, "joint {joint} out of range");
+        assert!(
+            joint < self.raw().njnt as usize,
+            "joint {joint} out of range"
+        );
         // SAFETY: joint < njnt.
         unsafe { *self.raw().jnt_dofadr.add(joint) as usize }
     }
 }
 
 fn c_text(buf: &[c_char], fallback: &str) -> String {
-    let bytes: Vec<u8> = buf.iter().take_while(|&&c| c != 0).map(|&c| c as u8).collect();
+    let bytes: Vec<u8> = buf
+        .iter()
+        .take_while(|&&c| c != 0)
+        .map(|&c| c as u8)
+        .collect();
     let s = String::from_utf8_lossy(&bytes).trim().to_string();
-    if s.is_empty() { fallback.to_string() } else { s }
+    if s.is_empty() {
+        fallback.to_string()
+    } else {
+        s
+    }
 }

@@ -34,7 +34,11 @@ fn pendulum() -> Data {
 
 #[test]
 fn version_matches_the_bindings() {
-    assert!(fact_mujoco::version_string().starts_with("4.0"), "{}", fact_mujoco::version_string());
+    assert!(
+        fact_mujoco::version_string().starts_with("4.0"),
+        "{}",
+        fact_mujoco::version_string()
+    );
 }
 
 #[test]
@@ -42,13 +46,20 @@ fn bad_xml_reports_mujocos_message() {
     let err = Model::from_xml("<mujoco><worldbody><body><geom type='sphere'/>").unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, MjError::Load(_)), "{msg}");
-    assert!(msg.to_lowercase().contains("xml") || msg.contains("line"), "{msg}");
-    let err = Model::from_xml("<mujoco><worldbody><geom type='sphere' size='-1'/></worldbody></mujoco>")
-        .unwrap_err();
+    assert!(
+        msg.to_lowercase().contains("xml") || msg.contains("line"),
+        "{msg}"
+    );
+    let err =
+        Model::from_xml("<mujoco><worldbody><geom type='sphere' size='-1'/></worldbody></mujoco>")
+            .unwrap_err();
     assert!(matches!(err, MjError::Load(_)), "{err}");
     let err = Model::from_xml(r#"<mujoco><worldbody><geom type="box" size="1 1 1" material="nope"/></worldbody></mujoco>"#)
         .unwrap_err();
-    assert!(err.to_string().contains("nope") || err.to_string().contains("material"), "{err}");
+    assert!(
+        err.to_string().contains("nope") || err.to_string().contains("material"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -59,7 +70,10 @@ fn names_and_sensors() {
     assert_eq!(m.nu(), 1);
     let site = m.id(ObjKind::Site, "tip").unwrap();
     assert_eq!(m.name(ObjKind::Site, site).as_deref(), Some("tip"));
-    assert!(matches!(m.id(ObjKind::Body, "missing"), Err(MjError::NoSuchName { .. })));
+    assert!(matches!(
+        m.id(ObjKind::Body, "missing"),
+        Err(MjError::NoSuchName { .. })
+    ));
     let f = m.sensor("ft_force").unwrap();
     let t = m.sensor("ft_torque").unwrap();
     assert_eq!((f.dim, t.dim), (3, 3));
@@ -95,7 +109,11 @@ fn jacobian_matches_finite_differences() {
     let p1 = d.site_pos(site);
     for k in 0..3 {
         let fd = (p1[k] - p0[k]) / h;
-        assert!((fd - jp[k]).abs() < 1e-5, "axis {k}: fd {fd} vs jac {}", jp[k]);
+        assert!(
+            (fd - jp[k]).abs() < 1e-5,
+            "axis {k}: fd {fd} vs jac {}",
+            jp[k]
+        );
     }
     assert!((jr[1] - 1.0).abs() < 1e-12, "hinge about y: {jr:?}");
     assert!(d.jac_site(site, &mut [0.0; 2], &mut jr).is_err());
@@ -139,8 +157,16 @@ fn rays_hit_the_floor_at_the_expected_distance() {
     let mut geom = [0i32; 3];
     let mut dist = [0.0; 3];
     let mut normal = [0.0; 9];
-    d.multi_ray([0.0, 0.2, 2.0], &dirs, None, 10.0, &mut geom, &mut dist, Some(&mut normal))
-        .unwrap();
+    d.multi_ray(
+        [0.0, 0.2, 2.0],
+        &dirs,
+        None,
+        10.0,
+        &mut geom,
+        &mut dist,
+        Some(&mut normal),
+    )
+    .unwrap();
     let floor = d.model().id(ObjKind::Geom, "floor").unwrap() as i32;
     assert_eq!(geom[0], floor);
     assert!((dist[0] - 2.0).abs() < 1e-9, "{}", dist[0]);

@@ -1,0 +1,62 @@
+use fact_core::TaskId;
+use fact_sim::{Env, EnvConfig, expert_for};
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let task: TaskId = args[1].parse().unwrap();
+    let n: u64 = args.get(2).map(|s| s.parse().unwrap()).unwrap_or(3);
+    let cameras = args.get(3).map(|s| s == "cam").unwrap_or(false);
+    let verbose = std::env::var("V").is_ok();
+    let mut env = Env::new(
+        task,
+        EnvConfig {
+            cameras,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let mut ok = 0;
+    for seed in 0..n {
+        let t = std::time::Instant::now();
+        let mut obs = env.reset(seed).unwrap();
+        let mut ex = expert_for(task, seed);
+        let status = loop {
+            let goal = env.goal().unwrap().clone();
+            let a = ex.act(&obs, &goal);
+            let (o, st) = env.step(&a).unwrap();
+            obs = o;
+            if verbose {
+                let i = env.info().unwrap();
+                let (p, r) = env.tcp_and_reference().unwrap();
+                eprintln!(
+                    "t {:.2} a {:?} p {:.4?} ref {:.4?} fz {:.2} f {:.2} prog {:.2}",
+                    i.time,
+                    &a[..3],
+                    p,
+                    r,
+                    fact_sim_fz(&obs),
+                    i.contact_force,
+                    i.progress
+                );
+            }
+            if st.done() {
+                break st;
+            }
+        };
+        let i = env.info().unwrap();
+        if status == fact_sim::Status::Success {
+            ok += 1;
+        }
+        println!(
+            "seed {seed}: {status:?} t {:.2}s steps {} peak {:.1} N onset {:?} wall {:.2}s",
+            i.time,
+            i.steps,
+            i.peak_force,
+            i.contact_onset.map(|v| (v * 100.0).round() / 100.0),
+            t.elapsed().as_secs_f64()
+        );
+    }
+    println!("{ok}/{n}");
+}
+fn fact_sim_fz(o: &fact_core::Observation) -> f32 {
+    o.wrench.0[26 * 6 + 2]
+}

@@ -1,0 +1,81 @@
+//! Erasing: approach above one end of the perceived mark, descend to contact, then wipe along
+//! the mark and back while an integral force regulator holds about 8 N on the pad.
+
+use fact_core::Observation;
+
+use super::{Expert, action, push_force, tcp, toward};
+use crate::math::{V3, add};
+use crate::tasks::Goal;
+
+/// Contact force the wiping holds (N).
+const TARGET_FORCE: f64 = 8.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Phase {
+    Approach,
+    Descend,
+    Wipe { offset: f64, forward: bool },
+}
+
+/// The erasing demonstrator.
+#[derive(Debug, Clone)]
+pub struct EraseExpert {
+    err: V3,
+    phase: Phase,
+}
+
+impl EraseExpert {
+    /// With a perception error `err` (m).
+    pub fn new(err: V3) -> Self {
+        Self {
+            err,
+            phase: Phase::Approach,
+        }
+    }
+}
+
+impl Expert for EraseExpert {
+    fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
+        let p = tcp(obs);
+        let start = add(goal.entry, add(self.err, [0.0, -0.015, 0.0]));
+        let end = add(
+            goal.path.first().copied().unwrap_or(goal.entry),
+            add(self.err, [0.0, 0.015, 0.0]),
+        );
+        let f = push_force(obs, 6);
+        match self.phase {
+            Phase::Approach => {
+                let above = [start[0], start[1], start[2] + 0.03];
+                if (p[0] - above[0]).hypot(p[1] - above[1]) < 0.002
+                    && (p[2] - above[2]).abs() < 0.003
+                {
+                    self.phase = Phase::Descend;
+                }
+                action(toward(p, above, 0.12, 3.0))
+            }
+            Phase::Descend => {
+                if f > 1.0 {
+                    self.phase = Phase::Wipe {
+                        offset: 0.003,
+                        forward: true,
+                    };
+                    return action([0.0; 3]);
+                }
+                let speed = if p[2] - start[2] > 0.006 { 0.03 } else { 0.006 };
+                action([0.0, 0.0, -speed * super::DT])
+            }
+            Phase::Wipe { offset, forward } => {
+                let offset = (offset + 0.0003 * (TARGET_FORCE - f)).clamp(0.0, 0.012);
+                let goal_y = if forward { end[1] } else { start[1] };
+                let forward = if (p[1] - goal_y).abs() < 0.002 {
+                    !forward
+                } else {
+                    forward
+                };
+                self.phase = Phase::Wipe { offset, forward };
+                let xy = toward([p[0], p[1], 0.0], [start[0], goal_y, 0.0], 0.025, 6.0);
+                action([xy[0], xy[1], -offset])
+            }
+        }
+    }
+}

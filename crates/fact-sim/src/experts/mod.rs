@@ -1,0 +1,98 @@
+//! Scripted demonstrators in place of the paper's haptic teleoperation. They know the target
+//! pose (privileged) with a realistic perception error (about 1 to 2 mm), move at human-like
+//! speeds that shrink near the target (the paper's delta collapse at contact), and use the F/T
+//! window for their contact strategies: search on rim contact, push until the seating signature,
+//! stop at the hard stop, probe until the latch, regulate force while erasing.
+
+mod button;
+mod erase;
+mod insert;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use fact_core::{Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
+
+use crate::math::{V3, norm, scale, sub};
+use crate::tasks::Goal;
+
+/// Policy period (s).
+pub(crate) const DT: f64 = 1.0 / 15.0;
+
+/// A demonstrator: one action `[dx, dy, dz, dax, day, daz, gripper]` per 15 Hz step.
+pub trait Expert: Send {
+    /// The next action for an observation, given the privileged goal.
+    fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7];
+}
+
+/// The demonstrator of a task, its perception error drawn from `seed`.
+pub fn expert_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
+    let err = perception_error(&mut rng);
+    match task {
+        TaskId::Plug | TaskId::Usb => {
+            Box::new(insert::InsertExpert::new(err, insert::Style::FrictionFit))
+        }
+        TaskId::Key => Box::new(insert::InsertExpert::new(err, insert::Style::HardStop)),
+        TaskId::Button => Box::new(button::ButtonExpert::new(err)),
+        TaskId::Erase => Box::new(erase::EraseExpert::new(err)),
+    }
+}
+
+/// Perception error of the target position: 1.2 mm per horizontal axis, 0.3 mm vertical,
+/// clipped at 2.5 mm.
+fn perception_error(rng: &mut ChaCha8Rng) -> V3 {
+    let h = Normal::new(0.0, 0.0012).expect("valid");
+    let v = Normal::new(0.0, 0.0003).expect("valid");
+    let e = [h.sample(rng), h.sample(rng), v.sample(rng)];
+    let n = norm([e[0], e[1], 0.0]);
+    if n > 0.0025 {
+        [e[0] * 0.0025 / n, e[1] * 0.0025 / n, e[2]]
+    } else {
+        e
+    }
+}
+
+/// The tool centre point from the observation's state (m).
+pub(crate) fn tcp(obs: &Observation) -> V3 {
+    [
+        obs.state[0] as f64,
+        obs.state[1] as f64,
+        obs.state[2] as f64,
+    ]
+}
+
+/// The push force along the tool axis: mean `fz` over the last `n` samples of the window (N).
+pub(crate) fn push_force(obs: &Observation, n: usize) -> f64 {
+    let w = &obs.wrench.0;
+    let n = n.clamp(1, WINDOW_LEN);
+    (WINDOW_LEN - n..WINDOW_LEN)
+        .map(|i| w[i * WRENCH_DIM + 2] as f64)
+        .sum::<f64>()
+        / n as f64
+}
+
+/// The smallest `fz` in the current window (N).
+pub(crate) fn min_push_force(obs: &Observation) -> f64 {
+    (0..WINDOW_LEN)
+        .map(|i| obs.wrench.0[i * WRENCH_DIM + 2] as f64)
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// A step towards `target` at up to `vmax` (m/s), slowing in proportion to the distance
+/// (gain 1/s) so deltas shrink as the target nears.
+pub(crate) fn toward(from: V3, target: V3, vmax: f64, gain: f64) -> V3 {
+    let d = sub(target, from);
+    let dist = norm(d);
+    if dist < 1e-9 {
+        return [0.0; 3];
+    }
+    let step = (vmax.min(gain * dist) * DT).min(dist);
+    scale(d, step / dist)
+}
+
+/// An action from a displacement (no rotation, gripper 0).
+pub(crate) fn action(dx: V3) -> [f32; 7] {
+    [dx[0] as f32, dx[1] as f32, dx[2] as f32, 0.0, 0.0, 0.0, 0.0]
+}

@@ -1,0 +1,328 @@
+//! Shared mechanics of the three insertion tasks (plug, USB, key): a fixture with holes in its
+//! top plate, and below them a clamp on a slide joint whose joint friction is the friction fit
+//! (a hidden force per episode) and whose travel ends in a hard stop at the seating depth.
+//! Everything is MuJoCo contact and joint dynamics; the task only reads the state.
+
+use std::fmt::Write as _;
+
+use fact_mujoco::{Data, Model, ObjKind};
+
+use super::geometry::{Rect, box_geom, plate_with_holes};
+use super::{FailureMode, Goal, Status, ToolContact, body_geoms};
+use crate::SimError;
+use crate::math::V3;
+use crate::robot::Tool;
+
+/// The geometry and hidden parameters of one insertion fixture.
+#[derive(Debug, Clone)]
+pub struct InsertionSpec {
+    /// Task name (for MJCF names).
+    pub name: &'static str,
+    /// The held part.
+    pub tool: Tool,
+    /// Footprint of the fixture (its frame).
+    pub outer: Rect,
+    /// The holes in the top plate.
+    pub holes: Vec<Rect>,
+    /// Height of the fixture's top face above the table (m).
+    pub top: f64,
+    /// Thickness of the top plate: the insertion depth at which the tip meets the clamp (m).
+    pub plate: f64,
+    /// Clamp travel to the hard stop (m).
+    pub travel: f64,
+    /// Friction-fit force: the clamp's joint friction (N).
+    pub friction: f64,
+    /// Contact force above which the part or fixture is damaged (N).
+    pub break_force: f64,
+    /// Whether success needs the push to stop after seating (key) rather than seating alone.
+    pub release_to_succeed: bool,
+    /// Fixture colour.
+    pub rgba: &'static str,
+}
+
+/// One episode of an insertion task.
+#[derive(Debug, Clone)]
+pub struct Insertion {
+    spec: InsertionSpec,
+    pos: [f64; 2],
+    goal: Goal,
+    clamp_qpos: usize,
+    clamp_dof: usize,
+    anchor: f64,
+    fixture_geoms: (usize, usize),
+    clamp_geoms: (usize, usize),
+    touched: bool,
+    entered: bool,
+    seated: bool,
+    released_for: f64,
+    progress: f64,
+    status: Status,
+}
+
+/// Stiffness of the friction fit's stick phase (N/m): an elastic-plastic (bristle) friction
+/// model, stable at 1 kHz, that holds the clamp exactly still below the friction force (MuJoCo's
+/// own joint friction is a soft constraint that creeps under load).
+const CLAMP_STIFFNESS: f64 = 20_000.0;
+/// Effective mass of the clamp (kg): the stick phase rings at about 70 Hz.
+const CLAMP_INERTIA: f64 = 0.1;
+/// Damping of the stick phase (N s/m), half of critical.
+const CLAMP_DAMPING: f64 = 45.0;
+
+/// Seated once the clamp is within this distance of its hard stop (m).
+const SEAT_TOLERANCE: f64 = 0.0005;
+/// Below this contact force the push counts as released (N).
+const RELEASED_FORCE: f64 = 1.0;
+/// How long the release must last (s).
+const RELEASE_TIME: f64 = 0.3;
+
+impl Insertion {
+    /// An episode with the fixture centred at `pos` (x, y on the table).
+    pub fn new(spec: InsertionSpec, pos: [f64; 2]) -> Self {
+        let goal = Goal {
+            entry: [pos[0], pos[1], spec.top],
+            path: Vec::new(),
+        };
+        Self {
+            spec,
+            pos,
+            goal,
+            clamp_qpos: 0,
+            clamp_dof: 0,
+            anchor: 0.0,
+            fixture_geoms: (0, 0),
+            clamp_geoms: (0, 0),
+            touched: false,
+            entered: false,
+            seated: false,
+            released_for: 0.0,
+            progress: 0.0,
+            status: Status::Running,
+        }
+    }
+
+    /// The spec.
+    pub fn spec(&self) -> &InsertionSpec {
+        &self.spec
+    }
+
+    /// The fixture as MJCF.
+    pub fn objects_xml(&self) -> String {
+        let s = &self.spec;
+        let n = s.name;
+        let clamp_h = 0.003;
+        let z_plate = s.top - s.plate;
+        let z_cavity = z_plate - s.travel - clamp_h - 0.002;
+        let hx0 = s
+            .holes
+            .iter()
+            .map(|h| h.cx - h.hx)
+            .fold(f64::INFINITY, f64::min)
+            - 0.002;
+        let hx1 = s
+            .holes
+            .iter()
+            .map(|h| h.cx + h.hx)
+            .fold(f64::NEG_INFINITY, f64::max)
+            + 0.002;
+        let hy0 = s
+            .holes
+            .iter()
+            .map(|h| h.cy - h.hy)
+            .fold(f64::INFINITY, f64::min)
+            - 0.002;
+        let hy1 = s
+            .holes
+            .iter()
+            .map(|h| h.cy + h.hy)
+            .fold(f64::NEG_INFINITY, f64::max)
+            + 0.002;
+        let o = s.outer;
+        let (ox0, ox1, oy0, oy1) = (o.cx - o.hx, o.cx + o.hx, o.cy - o.hy, o.cy + o.hy);
+        let mut x = String::new();
+        let _ = write!(
+            x,
+            "<body name=\"{n}_fixture\" pos=\"{} {} 0\">",
+            self.pos[0], self.pos[1]
+        );
+        x.push_str(&box_geom(
+            "fixture",
+            s.rgba,
+            (ox0, ox1),
+            (oy0, oy1),
+            (0.0, z_cavity),
+        ));
+        // Cavity walls around the clamp (1 mm clear of it).
+        let (cx0, cx1, cy0, cy1) = (hx0 - 0.001, hx1 + 0.001, hy0 - 0.001, hy1 + 0.001);
+        let zc = (z_cavity, z_plate);
+        x.push_str(&box_geom("fixture", s.rgba, (ox0, ox1), (oy0, cy0), zc));
+        x.push_str(&box_geom("fixture", s.rgba, (ox0, ox1), (cy1, oy1), zc));
+        x.push_str(&box_geom("fixture", s.rgba, (ox0, cx0), (cy0, cy1), zc));
+        x.push_str(&box_geom("fixture", s.rgba, (cx1, ox1), (cy0, cy1), zc));
+        x.push_str(&plate_with_holes(
+            "fixture",
+            s.rgba,
+            o,
+            &s.holes,
+            (z_plate, s.top),
+        ));
+        let _ = write!(
+            x,
+            "<body name=\"{n}_clamp\" pos=\"0 0 {}\">\
+             <joint name=\"{n}_clamp\" type=\"slide\" axis=\"0 0 -1\" range=\"0 {}\" damping=\"0\" armature=\"{CLAMP_INERTIA}\"/>",
+            z_plate - 0.5 * clamp_h,
+            s.travel,
+        );
+        x.push_str(
+            &box_geom(
+                "moving",
+                "0.55 0.45 0.2 1",
+                (hx0, hx1),
+                (hy0, hy1),
+                (-0.5 * clamp_h, 0.5 * clamp_h),
+            )
+            .replace("/>", " mass=\"0.01\"/>"),
+        );
+        x.push_str("</body></body>");
+        x
+    }
+
+    /// Resolves ids.
+    pub fn bind(&mut self, model: &Model) -> Result<(), SimError> {
+        let n = self.spec.name;
+        let j = model.id(ObjKind::Joint, &format!("{n}_clamp"))?;
+        self.clamp_qpos = model.joint_qpos_adr(j);
+        self.clamp_dof = model.joint_dof_adr(j);
+        self.fixture_geoms = body_geoms(model, &format!("{n}_fixture"))?;
+        self.clamp_geoms = body_geoms(model, &format!("{n}_clamp"))?;
+        Ok(())
+    }
+
+    /// The friction fit: the clamp sticks to an anchor through a stiff spring whose force
+    /// saturates at the friction force; beyond it the anchor slides along (Coulomb friction).
+    pub fn before_step(&mut self, data: &mut Data) {
+        let q = data.qpos()[self.clamp_qpos];
+        let qd = data.qvel()[self.clamp_dof];
+        let limit = self.spec.friction / CLAMP_STIFFNESS;
+        let stretch = q - self.anchor;
+        if stretch.abs() > limit {
+            self.anchor = q - limit.copysign(stretch);
+        }
+        let f = -CLAMP_STIFFNESS * (q - self.anchor) - CLAMP_DAMPING * qd;
+        data.qfrc_applied_mut()[self.clamp_dof] = f;
+    }
+
+    /// Ground truth after a physics step.
+    pub fn after_step(&mut self, data: &Data, contact: &ToolContact, tcp: V3, dt: f64) {
+        if self.status.done() {
+            return;
+        }
+        let f = contact.magnitude();
+        if contact.touches(self.fixture_geoms) || contact.touches(self.clamp_geoms) {
+            self.touched = true;
+        }
+        let depth = self.spec.top - tcp[2];
+        if depth > 0.002 {
+            self.entered = true;
+        }
+        let q = data.qpos()[self.clamp_qpos];
+        self.progress = (depth.max(0.0) / (self.spec.plate + self.spec.travel)).min(1.0);
+        if q >= self.spec.travel - SEAT_TOLERANCE {
+            self.seated = true;
+        }
+        if contact.sustained > self.spec.break_force {
+            self.status = Status::Failed(FailureMode::Force);
+            return;
+        }
+        if self.seated {
+            if !self.spec.release_to_succeed {
+                self.status = Status::Success;
+            } else if f < RELEASED_FORCE {
+                self.released_for += dt;
+                if self.released_for >= RELEASE_TIME {
+                    self.status = Status::Success;
+                }
+            } else {
+                self.released_for = 0.0;
+            }
+        }
+    }
+
+    /// The status.
+    pub fn status(&self) -> Status {
+        self.status
+    }
+
+    /// Label at timeout: never touched, never entered, or entered but not seated (or seated
+    /// and never released).
+    pub fn timeout_failure(&self) -> FailureMode {
+        if !self.touched {
+            FailureMode::Approach
+        } else if !self.entered {
+            FailureMode::Precision
+        } else {
+            FailureMode::Force
+        }
+    }
+
+    /// The goal.
+    pub fn goal(&self) -> &Goal {
+        &self.goal
+    }
+
+    /// Insertion depth as a share of the full depth.
+    pub fn progress(&self) -> f64 {
+        self.progress
+    }
+}
+
+/// The shared adaptor between the sensor and every part (for the wrist camera's clearance):
+/// a 4 cm cylinder.
+pub const ADAPTOR: &str = "<geom class=\"tool\" type=\"cylinder\" size=\"0.015 0.02\" pos=\"0 0 0.02\" mass=\"0.08\" rgba=\"0.3 0.3 0.32 1\"/>";
+
+/// Implements [`super::Task`] for a type holding an [`Insertion`] in `self.0`.
+macro_rules! insertion_task {
+    ($ty:ty, $id:expr) => {
+        impl $crate::tasks::Task for $ty {
+            fn id(&self) -> fact_core::TaskId {
+                $id
+            }
+            fn tool(&self) -> $crate::robot::Tool {
+                self.0.spec().tool.clone()
+            }
+            fn objects_xml(&self) -> String {
+                self.0.objects_xml()
+            }
+            fn bind(&mut self, model: &fact_mujoco::Model) -> Result<(), $crate::SimError> {
+                self.0.bind(model)
+            }
+            fn before_step(&mut self, data: &mut fact_mujoco::Data) {
+                self.0.before_step(data)
+            }
+            fn after_step(
+                &mut self,
+                data: &fact_mujoco::Data,
+                contact: &$crate::tasks::ToolContact,
+                tcp: $crate::math::V3,
+                dt: f64,
+            ) {
+                self.0.after_step(data, contact, tcp, dt)
+            }
+            fn status(&self) -> $crate::tasks::Status {
+                self.0.status()
+            }
+            fn timeout_failure(&self) -> $crate::tasks::FailureMode {
+                self.0.timeout_failure()
+            }
+            fn goal(&self) -> &$crate::tasks::Goal {
+                self.0.goal()
+            }
+            fn progress(&self) -> f64 {
+                self.0.progress()
+            }
+            fn blur_sigma(&self) -> f64 {
+                self.1
+            }
+        }
+    };
+}
+pub(crate) use insertion_task;

@@ -1,0 +1,165 @@
+//! The five contact-rich tasks of the paper, one file each, behind [`Task`]. Each task builds
+//! its objects as MJCF, runs its mechanism (friction fits, springs, latches, ink) at 1 kHz, and
+//! judges the episode from ground truth: success, or a failure label.
+
+mod button;
+mod erase;
+mod geometry;
+mod insertion;
+mod key;
+mod plug;
+mod usb;
+
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use fact_core::TaskId;
+use fact_mujoco::{Data, Model};
+
+use crate::SimError;
+use crate::math::V3;
+use crate::robot::Tool;
+
+pub use geometry::Rect;
+
+/// Why a rollout failed (the paper's diagnosis plus the two trivial cases).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FailureMode {
+    /// Misaligned at entry: pressed on the rim or never entered.
+    Precision,
+    /// Entered or touched but under-inserted, over-pushed, over-forced, or not latched.
+    Force,
+    /// Never reached contact.
+    Approach,
+    /// Ran out of time for another reason.
+    Timeout,
+}
+
+impl FailureMode {
+    /// The label's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            FailureMode::Precision => "precision",
+            FailureMode::Force => "force",
+            FailureMode::Approach => "approach",
+            FailureMode::Timeout => "timeout",
+        }
+    }
+}
+
+/// Where an episode stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// Still going.
+    Running,
+    /// The task was achieved.
+    Success,
+    /// The task failed for this reason.
+    Failed(FailureMode),
+}
+
+impl Status {
+    /// Whether the episode is over.
+    pub fn done(self) -> bool {
+        !matches!(self, Status::Running)
+    }
+}
+
+/// What touched the tool in the last physics step.
+#[derive(Debug, Clone, Default)]
+pub struct ToolContact {
+    /// Total contact force on the tool (N, world frame).
+    pub force: V3,
+    /// The contact force's magnitude low-passed with a 20 ms time constant (N): what force
+    /// limits are judged on, so a one-millisecond impact spike of the stiff contact model does
+    /// not count as damage while a sustained push does.
+    pub sustained: f64,
+    /// The non-tool geoms in contact with the tool.
+    pub geoms: Vec<usize>,
+}
+
+impl ToolContact {
+    /// Magnitude of the contact force (N).
+    pub fn magnitude(&self) -> f64 {
+        crate::math::norm(self.force)
+    }
+
+    /// Whether any of the given geoms touches the tool.
+    pub fn touches(&self, range: (usize, usize)) -> bool {
+        self.geoms.iter().any(|g| (range.0..range.1).contains(g))
+    }
+}
+
+/// What a demonstrator may know that a policy does not: the task geometry's ground truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Goal {
+    /// Where the tool centre point meets the object: hole centre at the fixture's top, the
+    /// button cap's top centre, or the start of the mark (m, world).
+    pub entry: V3,
+    /// Further waypoints on the surface (the mark's far end for erasing), m, world.
+    pub path: Vec<V3>,
+}
+
+/// A task instance for one episode.
+pub trait Task: Send {
+    /// Which task.
+    fn id(&self) -> TaskId;
+    /// The tool the arm holds.
+    fn tool(&self) -> Tool;
+    /// The task's objects as MJCF worldbody content, at this episode's layout.
+    fn objects_xml(&self) -> String;
+    /// Resolves ids in the compiled model.
+    fn bind(&mut self, model: &Model) -> Result<(), SimError>;
+    /// Before each physics step's force stage: apply the mechanism's forces.
+    fn before_step(&mut self, _data: &mut Data) {}
+    /// After each physics step: update ground truth from the new state and the tool's contacts.
+    fn after_step(&mut self, data: &Data, contact: &ToolContact, tcp: V3, dt: f64);
+    /// The episode's status so far.
+    fn status(&self) -> Status;
+    /// The label of a rollout that ran out of time.
+    fn timeout_failure(&self) -> FailureMode;
+    /// Privileged goal for the demonstrator.
+    fn goal(&self) -> &Goal;
+    /// Task progress in [0, 1] (insertion depth, latch, share erased), for logs.
+    fn progress(&self) -> f64;
+    /// A colour override for a geom at a hit point (the mark's ink).
+    fn shade(&self, _geom: usize, _point: V3) -> Option<[f32; 3]> {
+        None
+    }
+    /// Gaussian blur applied to this task's images (pixels; the key task uses 2).
+    fn blur_sigma(&self) -> f64 {
+        0.0
+    }
+}
+
+/// The paper's randomisation: the object uniform over a 32 x 20 cm area in front of the robot
+/// (x in [0.40, 0.60] m, y in [-0.16, 0.16] m).
+pub fn sample_target(rng: &mut ChaCha8Rng) -> [f64; 2] {
+    [rng.random_range(0.40..0.60), rng.random_range(-0.16..0.16)]
+}
+
+/// A task for one episode, its layout and hidden parameters drawn from `rng`.
+pub fn make_task(id: TaskId, rng: &mut ChaCha8Rng) -> Box<dyn Task> {
+    match id {
+        TaskId::Plug => Box::new(plug::Plug::sample(rng)),
+        TaskId::Usb => Box::new(usb::Usb::sample(rng)),
+        TaskId::Button => Box::new(button::Button::sample(rng)),
+        TaskId::Erase => Box::new(erase::Erase::sample(rng)),
+        TaskId::Key => Box::new(key::Key::sample(rng)),
+    }
+}
+
+/// Geoms of a body, as a half-open id range (the task's parts are declared contiguously).
+pub(crate) fn body_geoms(model: &Model, body: &str) -> Result<(usize, usize), SimError> {
+    let b = model.id(fact_mujoco::ObjKind::Body, body)?;
+    let ids: Vec<usize> = (0..model.ngeom())
+        .filter(|&g| model.geom_body(g) == b)
+        .collect();
+    match (ids.first(), ids.last()) {
+        (Some(&a), Some(&z)) => Ok((a, z + 1)),
+        _ => Err(SimError::Scene(format!("body {body} has no geoms"))),
+    }
+}

@@ -1,0 +1,153 @@
+//! The simulator's contract: every task builds and resets, episodes are deterministic, the
+//! controller tracks free-space targets, the wrist sensor reads the tool's weight, bad input is
+//! refused clearly.
+
+use fact_core::{ForceWindow, HISTORY_LEN, TaskId};
+use fact_sim::{Env, EnvConfig, STATE_DIM, SimError};
+
+fn env(task: TaskId, cameras: bool) -> Env {
+    Env::new(
+        task,
+        EnvConfig {
+            cameras,
+            image_size: 32,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+#[test]
+fn every_task_resets_with_the_observation_shapes() {
+    for task in TaskId::ALL {
+        let mut e = env(task, true);
+        let obs = e.reset(3).unwrap();
+        assert_eq!(obs.images.len(), 2, "{task}");
+        for (k, img) in obs.images.iter().enumerate() {
+            assert_eq!(
+                (img.height, img.width, img.rgb.len()),
+                (32, 32, 32 * 32 * 3),
+                "{task}"
+            );
+            let distinct: std::collections::BTreeSet<&[u8]> = img.rgb.chunks(3).collect();
+            eprintln!("{task} camera {k}: {} colours", distinct.len());
+            assert!(distinct.len() >= 3, "{task} camera {k}: a flat image");
+        }
+        assert_eq!(obs.state.len(), STATE_DIM);
+        assert_eq!(obs.wrench.0.len(), ForceWindow::LEN);
+        assert_eq!(obs.history.len(), HISTORY_LEN);
+        assert_eq!(obs.instruction, task.instruction());
+        let goal = e.goal().unwrap();
+        // The target lies in the paper's 32 x 20 cm area.
+        assert!(
+            (0.39..=0.61).contains(&goal.entry[0]) && goal.entry[1].abs() <= 0.22,
+            "{task}: {goal:?}"
+        );
+        // The tool starts above its target, home within the 5 cm cube.
+        assert!(
+            (0.425..=0.475).contains(&(obs.state[0] as f64)),
+            "{task}: {:?}",
+            &obs.state[..3]
+        );
+        assert!(obs.state[2] as f64 > goal.entry[2] + 0.05);
+    }
+}
+
+#[test]
+fn same_seed_same_episode() {
+    let run = |seed: u64| {
+        let mut e = env(TaskId::Plug, true);
+        let mut out = vec![e.reset(seed).unwrap()];
+        for i in 0..12 {
+            let a = [0.002 * (i as f32).sin(), 0.001, -0.003, 0.0, 0.0, 0.01, 0.0];
+            out.push(e.step(&a).unwrap().0);
+        }
+        out
+    };
+    let a = run(7);
+    assert_eq!(a, run(7));
+    assert_ne!(a[0].state, run(8)[0].state);
+}
+
+#[test]
+fn the_controller_tracks_a_free_space_target_within_a_millimetre() {
+    let mut e = env(TaskId::Button, false);
+    let obs = e.reset(1).unwrap();
+    let start = [
+        obs.state[0] as f64,
+        obs.state[1] as f64,
+        obs.state[2] as f64,
+    ];
+    // 10 steps of (2, -1, 1.5) mm: 2 cm, 1 cm and 1.5 cm in total, then hold.
+    let step = [0.002f32, -0.001, 0.0015];
+    let mut last = obs;
+    for _ in 0..10 {
+        last = e
+            .step(&[step[0], step[1], step[2], 0.0, 0.0, 0.0])
+            .unwrap()
+            .0;
+    }
+    let _ = last;
+    for _ in 0..15 {
+        e.step(&[0.0; 6]).unwrap();
+    }
+    let (p, reference) = e.tcp_and_reference().unwrap();
+    let err = ((p[0] - reference[0]).powi(2)
+        + (p[1] - reference[1]).powi(2)
+        + (p[2] - reference[2]).powi(2))
+    .sqrt();
+    assert!(err < 0.001, "tracking error {err} m");
+    let moved = [p[0] - start[0], p[1] - start[1], p[2] - start[2]];
+    for k in 0..3 {
+        let want = 10.0 * step[k] as f64;
+        assert!(
+            (moved[k] - want).abs() < 0.012,
+            "axis {k}: moved {} for {want}",
+            moved[k]
+        );
+    }
+}
+
+#[test]
+fn the_sensor_reads_the_tool_weight_at_rest() {
+    for task in [TaskId::Plug, TaskId::Erase] {
+        let mut e = env(task, false);
+        e.reset(2).unwrap();
+        e.idle(0.2).unwrap();
+        let w = e.true_wrench().unwrap();
+        let r = e.sensor_frame().unwrap();
+        // The sensor holds the tool up: in world the force on the tool points up with m g.
+        let fz_world = r[6] * w[0] + r[7] * w[1] + r[8] * w[2];
+        let mg = e.tool_mass().unwrap() * 9.81;
+        assert!(
+            (fz_world - mg).abs() < 0.02 * mg,
+            "{task}: {fz_world} vs m g = {mg}"
+        );
+        // After the tare the reported window is near zero.
+        let win = e.window().unwrap();
+        let m = win.mean();
+        assert!(m[..3].iter().all(|v| v.abs() < 0.15), "{task}: {m:?}");
+    }
+}
+
+#[test]
+fn bad_actions_and_misuse_are_refused() {
+    let mut e = env(TaskId::Key, false);
+    assert!(matches!(e.step(&[0.0; 6]), Err(SimError::State(_))));
+    e.reset(0).unwrap();
+    let err = e.step(&[0.0; 3]).unwrap_err().to_string();
+    assert!(err.contains("6"), "{err}");
+    let err = e
+        .step(&[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0])
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("value 1"), "{err}");
+    let bad = Env::new(
+        TaskId::Key,
+        EnvConfig {
+            image_size: 2,
+            ..Default::default()
+        },
+    );
+    assert!(bad.err().unwrap().to_string().contains("image_size"));
+}
