@@ -14,8 +14,6 @@ pub struct Contact {
     pub pos: [f64; 3],
     /// Penetration distance (m; negative when penetrating).
     pub dist: f64,
-    /// Contact frame, row-major 3x3: the first row is the normal (from geom1 towards geom2).
-    pub frame: [f64; 9],
 }
 
 /// Simulation state (`mjData`) of a [`Model`].
@@ -250,7 +248,6 @@ impl Data {
                 geom2: c.geom[1] as usize,
                 pos: c.pos,
                 dist: c.dist,
-                frame: c.frame,
             }
         })
     }

@@ -219,11 +219,21 @@ impl Model {
         unsafe { *self.raw().geom_bodyid.add(geom) as usize }
     }
 
-    /// A body's total mass (kg).
-    pub fn body_mass(&self, body: usize) -> f64 {
+    /// The geoms of a body, as a half-open id range (MuJoCo stores them contiguously).
+    pub fn body_geoms(&self, body: usize) -> std::ops::Range<usize> {
         assert!(body < self.nbody(), "body {body} out of range");
-        // SAFETY: body < nbody.
-        unsafe { *self.raw().body_mass.add(body) }
+        // SAFETY: body < nbody; both arrays have one entry per body.
+        let (adr, num) = unsafe {
+            (
+                *self.raw().body_geomadr.add(body),
+                *self.raw().body_geomnum.add(body),
+            )
+        };
+        if num <= 0 {
+            0..0
+        } else {
+            adr as usize..(adr + num) as usize
+        }
     }
 
     /// Mass of a body and everything attached below it (kg).
@@ -231,11 +241,6 @@ impl Model {
         assert!(body < self.nbody(), "body {body} out of range");
         // SAFETY: body < nbody.
         unsafe { *self.raw().body_subtreemass.add(body) }
-    }
-
-    /// Magnitude of gravity (m/s^2, along -z in fact's scenes).
-    pub fn gravity(&self) -> [f64; 3] {
-        self.raw().opt.gravity
     }
 
     /// The qpos address of a joint.

@@ -15,6 +15,7 @@ use fact_mujoco::{Data, Model};
 
 use crate::SimError;
 use crate::control::{ControlConfig, Controller};
+use crate::error::require_positive;
 use crate::math::{M3, V3, log_so3, mat_mul, mat_to_quat, norm, sub, transpose};
 use crate::robot::{SceneIds, fr3, scene_xml};
 use crate::sensors::{FtConfig, FtSensor, RayCamera, gaussian_blur};
@@ -63,13 +64,7 @@ impl EnvConfig {
                 reason: "must be in 8..=512".into(),
             });
         }
-        if !(self.timeout.is_finite() && self.timeout > 0.0) {
-            return Err(SimError::Config {
-                field: "timeout",
-                value: self.timeout.to_string(),
-                reason: "must be positive".into(),
-            });
-        }
+        require_positive(&[("timeout", self.timeout)])?;
         self.control.validate()?;
         self.ft.validate()
     }
@@ -227,9 +222,9 @@ impl Env {
         }
         let dx = [action[0] as f64, action[1] as f64, action[2] as f64];
         let da = [action[3] as f64, action[4] as f64, action[5] as f64];
-        ep.controller.command(&ep.data, dx, da, 1.0 / POLICY_HZ);
         let end = ((ep.policy_steps + 1) as f64 * CONTROL_HZ / POLICY_HZ).round() as u64;
         let dt = 1.0 / CONTROL_HZ;
+        ep.controller.command(&ep.data, dx, da, 1.0 / POLICY_HZ);
         while ep.physics_steps < end {
             ep.data.step1();
             ep.controller.apply(&mut ep.data);
@@ -299,7 +294,7 @@ impl Env {
                 .render(&mut ep.data, eye, &rot, Some(ep.ids.flange_body), &shade)
                 .image;
             let sigma = task.blur_sigma();
-            vec![gaussian_blur(&ext, sigma), gaussian_blur(&wrist, sigma)]
+            vec![gaussian_blur(ext, sigma), gaussian_blur(wrist, sigma)]
         } else {
             vec![Image::black(n, n), Image::black(n, n)]
         };
@@ -381,15 +376,13 @@ impl Env {
     }
 }
 
-/// MuJoCo's force and torque sensors report the interaction of the tool (child) with the
-/// flange (parent); this is the sign that makes the reading the wrench the sensor exerts on the
-/// tool (checked by the weight test: at rest it holds the tool up).
-const MUJOCO_SIGN: f64 = 1.0;
-
+/// MuJoCo's force and torque sensors at the tool's site report the wrench the flange side (the
+/// sensor) exerts on the tool, which is this crate's convention as it stands (the weight test
+/// checks it: at rest the reading holds the tool up).
 fn true_wrench(data: &Data, ids: &SceneIds) -> [f64; 6] {
     let s = data.sensordata();
     let (f, t) = (ids.force.adr, ids.torque.adr);
-    [s[f], s[f + 1], s[f + 2], s[t], s[t + 1], s[t + 2]].map(|v| MUJOCO_SIGN * v)
+    [s[f], s[f + 1], s[f + 2], s[t], s[t + 1], s[t + 2]]
 }
 
 fn tool_contact(data: &Data, ids: &SceneIds, out: &mut ToolContact) {

@@ -35,3 +35,28 @@ pub enum SimError {
     #[error("{0}")]
     State(&'static str),
 }
+
+/// Checks that every `(field, value)` is finite and positive.
+pub(crate) fn require_positive(fields: &[(&'static str, f64)]) -> Result<(), SimError> {
+    require(fields, |v| v > 0.0, "must be positive and finite")
+}
+
+/// Checks that every `(field, value)` is finite and not negative.
+pub(crate) fn require_non_negative(fields: &[(&'static str, f64)]) -> Result<(), SimError> {
+    require(fields, |v| v >= 0.0, "must be non-negative and finite")
+}
+
+fn require(
+    fields: &[(&'static str, f64)],
+    ok: impl Fn(f64) -> bool,
+    reason: &str,
+) -> Result<(), SimError> {
+    match fields.iter().find(|(_, v)| !(v.is_finite() && ok(*v))) {
+        Some(&(field, v)) => Err(SimError::Config {
+            field,
+            value: v.to_string(),
+            reason: reason.into(),
+        }),
+        None => Ok(()),
+    }
+}

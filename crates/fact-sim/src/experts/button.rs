@@ -3,7 +3,7 @@
 
 use fact_core::Observation;
 
-use super::{Expert, action, min_push_force, push_force, tcp, toward};
+use super::{Expert, action, approach, descend, min_push_force, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -40,13 +40,11 @@ impl Expert for ButtonExpert {
         let f = push_force(obs, 6);
         match self.phase {
             Phase::Approach => {
-                let above = [entry[0], entry[1], entry[2] + 0.03];
-                if (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001
-                    && (p[2] - above[2]).abs() < 0.002
-                {
+                let (a, arrived) = approach(p, entry);
+                if arrived {
                     self.phase = Phase::Descend;
                 }
-                action(toward(p, above, 0.12, 3.0))
+                a
             }
             Phase::Descend => {
                 if f > 0.5 {
@@ -56,8 +54,7 @@ impl Expert for ButtonExpert {
                     };
                     return action([0.0; 3]);
                 }
-                let speed = if p[2] - entry[2] > 0.006 { 0.03 } else { 0.006 };
-                action([0.0, 0.0, -speed * super::DT])
+                descend(p, entry)
             }
             Phase::Press { offset, peak } => {
                 let peak = peak.max(f);

@@ -3,7 +3,7 @@
 
 use fact_core::Observation;
 
-use super::{Expert, action, push_force, tcp, toward};
+use super::{Expert, action, approach, descend, push_force, tcp, toward};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -45,13 +45,11 @@ impl Expert for EraseExpert {
         let f = push_force(obs, 6);
         match self.phase {
             Phase::Approach => {
-                let above = [start[0], start[1], start[2] + 0.03];
-                if (p[0] - above[0]).hypot(p[1] - above[1]) < 0.002
-                    && (p[2] - above[2]).abs() < 0.003
-                {
+                let (a, arrived) = approach(p, start);
+                if arrived {
                     self.phase = Phase::Descend;
                 }
-                action(toward(p, above, 0.12, 3.0))
+                a
             }
             Phase::Descend => {
                 if f > 1.0 {
@@ -61,8 +59,7 @@ impl Expert for EraseExpert {
                     };
                     return action([0.0; 3]);
                 }
-                let speed = if p[2] - start[2] > 0.006 { 0.03 } else { 0.006 };
-                action([0.0, 0.0, -speed * super::DT])
+                descend(p, start)
             }
             Phase::Wipe { offset, forward } => {
                 let offset = (offset + 0.0003 * (TARGET_FORCE - f)).clamp(0.0, 0.012);

@@ -5,7 +5,7 @@
 
 use fact_core::Observation;
 
-use super::{Expert, action, push_force, tcp, toward};
+use super::{Expert, action, approach, descend, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -64,13 +64,11 @@ impl Expert for InsertExpert {
         let depth = entry[2] - p[2];
         match self.phase {
             Phase::Approach => {
-                let above = [entry[0], entry[1], entry[2] + 0.03];
-                if (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001
-                    && (p[2] - above[2]).abs() < 0.002
-                {
+                let (a, arrived) = approach(p, entry);
+                if arrived {
                     self.phase = Phase::Descend;
                 }
-                action(toward(p, above, 0.12, 3.0))
+                a
             }
             Phase::Descend => {
                 if f > 1.5 {
@@ -84,9 +82,7 @@ impl Expert for InsertExpert {
                 if depth > 0.0025 {
                     self.phase = Phase::Push { offset: 0.001 };
                 }
-                let speed = if depth < -0.006 { 0.03 } else { 0.006 };
-                let xy = toward([p[0], p[1], 0.0], [entry[0], entry[1], 0.0], 0.02, 4.0);
-                action([xy[0], xy[1], -speed * super::DT])
+                descend(p, entry)
             }
             Phase::Search { theta } => {
                 if depth > 0.001 {

@@ -92,6 +92,26 @@ pub(crate) fn toward(from: V3, target: V3, vmax: f64, gain: f64) -> V3 {
     scale(d, step / dist)
 }
 
+/// Height above the entry point from which every demonstrator starts its descent (m).
+const HOVER: f64 = 0.03;
+
+/// The approach to the hover point above `entry`: the step and whether it has been reached
+/// (within 1 mm horizontally and 2 mm vertically).
+pub(crate) fn approach(p: V3, entry: V3) -> ([f32; 7], bool) {
+    let above = [entry[0], entry[1], entry[2] + HOVER];
+    let arrived =
+        (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001 && (p[2] - above[2]).abs() < 0.002;
+    (action(toward(p, above, 0.12, 3.0)), arrived)
+}
+
+/// One step of the descent onto `entry`: 30 mm/s down to 6 mm above it, then a careful
+/// 6 mm/s, holding the horizontal position on the entry point.
+pub(crate) fn descend(p: V3, entry: V3) -> [f32; 7] {
+    let speed = if p[2] - entry[2] > 0.006 { 0.03 } else { 0.006 };
+    let xy = toward([p[0], p[1], 0.0], [entry[0], entry[1], 0.0], 0.02, 4.0);
+    action([xy[0], xy[1], -speed * DT])
+}
+
 /// An action from a displacement (no rotation, gripper 0).
 pub(crate) fn action(dx: V3) -> [f32; 7] {
     [dx[0] as f32, dx[1] as f32, dx[2] as f32, 0.0, 0.0, 0.0, 0.0]

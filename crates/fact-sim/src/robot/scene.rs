@@ -91,8 +91,8 @@ pub struct SceneIds {
     pub arm_qpos: [usize; 7],
     /// dof addresses of the seven arm joints.
     pub arm_dof: [usize; 7],
-    /// First geom id of the tool and one past the last.
-    pub tool_geoms: (usize, usize),
+    /// The tool's geoms.
+    pub tool_geoms: std::ops::Range<usize>,
 }
 
 impl SceneIds {
@@ -106,17 +106,10 @@ impl SceneIds {
             arm_dof[i] = model.joint_dof_adr(id);
         }
         let tool_body = model.id(ObjKind::Body, "tool")?;
-        let geoms: Vec<usize> = (0..model.ngeom())
-            .filter(|&g| model.geom_body(g) == tool_body)
-            .collect();
-        let tool_geoms = match (geoms.first(), geoms.last()) {
-            (Some(&a), Some(&b)) if b + 1 - a == geoms.len() => (a, b + 1),
-            _ => {
-                return Err(SimError::Scene(
-                    "the tool needs at least one geom, declared together".into(),
-                ));
-            }
-        };
+        let tool_geoms = model.body_geoms(tool_body);
+        if tool_geoms.is_empty() {
+            return Err(SimError::Scene("the tool has no geoms".into()));
+        }
         Ok(Self {
             tcp: model.id(ObjKind::Site, "tcp")?,
             ft: model.id(ObjKind::Site, "ft")?,
@@ -133,6 +126,6 @@ impl SceneIds {
 
     /// Whether a geom belongs to the tool.
     pub fn is_tool_geom(&self, g: usize) -> bool {
-        (self.tool_geoms.0..self.tool_geoms.1).contains(&g)
+        self.tool_geoms.contains(&g)
     }
 }

@@ -130,9 +130,9 @@ impl RayCamera {
 
 /// A Gaussian blur of standard deviation `sigma` pixels (separable, edges clamped), as the paper
 /// applies to the key task's images (sigma = 2).
-pub fn gaussian_blur(img: &Image, sigma: f64) -> Image {
+pub fn gaussian_blur(img: Image, sigma: f64) -> Image {
     if sigma <= 0.0 {
-        return img.clone();
+        return img;
     }
     let radius = (3.0 * sigma).ceil() as isize;
     let kernel: Vec<f32> = (-radius..=radius)
@@ -140,38 +140,51 @@ pub fn gaussian_blur(img: &Image, sigma: f64) -> Image {
         .collect();
     let sum: f32 = kernel.iter().sum();
     let kernel: Vec<f32> = kernel.iter().map(|k| k / sum).collect();
-    let (h, w) = (img.height as isize, img.width as isize);
+    let (h, w) = (img.height, img.width);
     let src: Vec<f32> = img.rgb.iter().map(|&v| v as f32).collect();
     let mut tmp = vec![0.0f32; src.len()];
-    for r in 0..h {
-        for c in 0..w {
-            for ch in 0..3 {
-                let mut acc = 0.0;
-                for (ki, k) in kernel.iter().enumerate() {
-                    let cc = (c + ki as isize - radius).clamp(0, w - 1);
-                    acc += k * src[((r * w + cc) * 3 + ch) as usize];
-                }
-                tmp[((r * w + c) * 3 + ch) as usize] = acc;
-            }
-        }
-    }
-    let mut out = vec![0u8; src.len()];
-    for r in 0..h {
-        for c in 0..w {
-            for ch in 0..3 {
-                let mut acc = 0.0;
-                for (ki, k) in kernel.iter().enumerate() {
-                    let rr = (r + ki as isize - radius).clamp(0, h - 1);
-                    acc += k * tmp[((rr * w + c) * 3 + ch) as usize];
-                }
-                out[((r * w + c) * 3 + ch) as usize] = acc.round().clamp(0.0, 255.0) as u8;
-            }
-        }
-    }
+    blur_pass(&src, &mut tmp, h, w, &kernel, radius, true);
+    let mut out = vec![0.0f32; src.len()];
+    blur_pass(&tmp, &mut out, h, w, &kernel, radius, false);
+    let out: Vec<u8> = out
+        .iter()
+        .map(|v| v.round().clamp(0.0, 255.0) as u8)
+        .collect();
     Image {
         height: img.height,
         width: img.width,
         rgb: out,
+    }
+}
+
+/// One 1-D pass of a separable blur over an `(h, w, 3)` image, along rows (`horizontal`) or
+/// columns, edges clamped.
+fn blur_pass(
+    src: &[f32],
+    dst: &mut [f32],
+    h: usize,
+    w: usize,
+    kernel: &[f32],
+    radius: isize,
+    horizontal: bool,
+) {
+    let (h, w) = (h as isize, w as isize);
+    for r in 0..h {
+        for c in 0..w {
+            for ch in 0..3 {
+                let mut acc = 0.0;
+                for (ki, k) in kernel.iter().enumerate() {
+                    let o = ki as isize - radius;
+                    let (rr, cc) = if horizontal {
+                        (r, (c + o).clamp(0, w - 1))
+                    } else {
+                        ((r + o).clamp(0, h - 1), c)
+                    };
+                    acc += k * src[((rr * w + cc) * 3 + ch) as usize];
+                }
+                dst[((r * w + c) * 3 + ch) as usize] = acc;
+            }
+        }
     }
 }
 
@@ -186,10 +199,10 @@ mod tests {
             width: 8,
             rgb: vec![100; 192],
         };
-        assert_eq!(gaussian_blur(&flat, 2.0).rgb, flat.rgb);
+        assert_eq!(gaussian_blur(flat.clone(), 2.0).rgb, flat.rgb);
         let mut dot = Image::black(9, 9);
         dot.rgb[(4 * 9 + 4) * 3] = 255;
-        let b = gaussian_blur(&dot, 2.0);
+        let b = gaussian_blur(dot, 2.0);
         assert!(b.rgb[(4 * 9 + 4) * 3] < 30);
         assert!(b.rgb[(4 * 9 + 6) * 3] > 0);
     }

@@ -9,13 +9,14 @@
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
+use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
 use fact_core::{ForceWindow, WINDOW_LEN, WRENCH_DIM};
 
 use super::one_euro::{OneEuro, OneEuroConfig};
 use crate::SimError;
+use crate::error::{require_non_negative, require_positive};
 
 /// Sensor model parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -53,32 +54,16 @@ impl Default for FtConfig {
 impl FtConfig {
     /// Checks every field.
     pub fn validate(&self) -> Result<(), SimError> {
-        for (field, v) in [
+        require_non_negative(&[
             ("ft.noise_force", self.noise_force),
             ("ft.noise_torque", self.noise_torque),
             ("ft.resolution_force", self.resolution_force),
             ("ft.resolution_torque", self.resolution_torque),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(SimError::Config {
-                    field,
-                    value: v.to_string(),
-                    reason: "must be non-negative and finite".into(),
-                });
-            }
-        }
-        for (field, v) in [
+        ])?;
+        require_positive(&[
             ("ft.filter.min_cutoff", self.filter.min_cutoff),
             ("ft.filter.d_cutoff", self.filter.d_cutoff),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(SimError::Config {
-                    field,
-                    value: v.to_string(),
-                    reason: "must be positive".into(),
-                });
-            }
-        }
+        ])?;
         if self.bias.iter().any(|b| !b.is_finite()) {
             return Err(SimError::Config {
                 field: "ft.bias",
@@ -99,7 +84,6 @@ pub struct FtSensor {
     tare: [f64; 6],
     ring: [[f32; WRENCH_DIM]; WINDOW_LEN],
     head: usize,
-    last: [f64; 6],
 }
 
 impl FtSensor {
@@ -113,13 +97,7 @@ impl FtSensor {
             tare: [0.0; 6],
             ring: [[0.0; WRENCH_DIM]; WINDOW_LEN],
             head: 0,
-            last: [0.0; 6],
         })
-    }
-
-    /// The configuration.
-    pub fn config(&self) -> &FtConfig {
-        &self.cfg
     }
 
     /// The raw reading for a true wrench: plus bias and noise, quantised.
@@ -131,13 +109,8 @@ impl FtSensor {
             } else {
                 (self.cfg.noise_torque, self.cfg.resolution_torque)
             };
-            let noise = if sd > 0.0 {
-                Normal::new(0.0, sd)
-                    .expect("sd checked")
-                    .sample(&mut self.rng)
-            } else {
-                0.0
-            };
+            let z: f64 = StandardNormal.sample(&mut self.rng);
+            let noise = sd * z;
             let v = truth[k] + self.cfg.bias[k] + noise;
             out[k] = if res > 0.0 {
                 (v / res).round() * res
@@ -157,13 +130,7 @@ impl FtSensor {
         }
         self.ring[self.head] = out.map(|v| v as f32);
         self.head = (self.head + 1) % WINDOW_LEN;
-        self.last = out;
         out
-    }
-
-    /// The most recent sample (tared).
-    pub fn last(&self) -> [f64; 6] {
-        self.last
     }
 
     /// Takes the tare from `n` samples of a wrench held still, then fills the window with the

@@ -69,12 +69,6 @@ impl OneEuro {
         self.x_prev = Some(out);
         out
     }
-
-    /// Forgets the state.
-    pub fn reset(&mut self) {
-        self.x_prev = None;
-        self.dx_prev = 0.0;
-    }
 }
 
 #[cfg(test)]

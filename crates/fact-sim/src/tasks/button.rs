@@ -3,13 +3,15 @@
 //! shows as a force drop. Pushing past a hidden maximum (threshold + 4-8 N) breaks it, so pressing
 //! at full force is not a winning strategy. Success is latched and released.
 
+use std::ops::Range;
+
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 use fact_core::TaskId;
 use fact_mujoco::{Data, Model, ObjKind};
 
-use super::geometry::{Rect, box_geom, plate_with_holes};
+use super::geometry::{Rect, housing};
 use super::insertion::ADAPTOR;
 use super::{FailureMode, Goal, Status, Task, ToolContact, body_geoms, sample_target};
 use crate::SimError;
@@ -35,8 +37,8 @@ pub struct Button {
     max_force: f64,
     cap_qpos: usize,
     cap_dof: usize,
-    housing_geoms: (usize, usize),
-    cap_geoms: (usize, usize),
+    housing_geoms: Range<usize>,
+    cap_geoms: Range<usize>,
     latched: bool,
     touched: bool,
     touched_cap: bool,
@@ -60,8 +62,8 @@ impl Button {
             max_force,
             cap_qpos: 0,
             cap_dof: 0,
-            housing_geoms: (0, 0),
-            cap_geoms: (0, 0),
+            housing_geoms: 0..0,
+            cap_geoms: 0..0,
             latched: false,
             touched: false,
             touched_cap: false,
@@ -100,52 +102,23 @@ impl Task for Button {
             hy: 0.009,
         };
         let plate = 0.004;
-        let cavity = (TOP - plate - 0.012, TOP - plate);
+        let cavity = Rect {
+            cx: 0.0,
+            cy: 0.0,
+            hx: 0.01,
+            hy: 0.01,
+        };
         let mut x = format!(
             "<body name=\"button_housing\" pos=\"{} {} 0\">",
             self.pos[0], self.pos[1]
         );
-        x.push_str(&box_geom(
-            "fixture",
-            grey,
-            (-0.03, 0.03),
-            (-0.03, 0.03),
-            (0.0, cavity.0),
-        ));
-        x.push_str(&box_geom(
-            "fixture",
-            grey,
-            (-0.03, 0.03),
-            (-0.03, -0.01),
-            cavity,
-        ));
-        x.push_str(&box_geom(
-            "fixture",
-            grey,
-            (-0.03, 0.03),
-            (0.01, 0.03),
-            cavity,
-        ));
-        x.push_str(&box_geom(
-            "fixture",
-            grey,
-            (-0.03, -0.01),
-            (-0.01, 0.01),
-            cavity,
-        ));
-        x.push_str(&box_geom(
-            "fixture",
-            grey,
-            (0.01, 0.03),
-            (-0.01, 0.01),
-            cavity,
-        ));
-        x.push_str(&plate_with_holes(
+        x.push_str(&housing(
             "fixture",
             grey,
             outer,
+            cavity,
             &[hole],
-            (TOP - plate, TOP),
+            [TOP - plate - 0.012, TOP - plate, TOP],
         ));
         let half_h = 0.006;
         x.push_str(&format!(
@@ -182,10 +155,10 @@ impl Task for Button {
         if self.status.done() {
             return;
         }
-        if contact.touches(self.housing_geoms) {
+        if contact.touches(&self.housing_geoms) {
             self.touched = true;
         }
-        let on_cap = contact.touches(self.cap_geoms);
+        let on_cap = contact.touches(&self.cap_geoms);
         if on_cap {
             self.touched = true;
             self.touched_cap = true;

@@ -1,7 +1,5 @@
 //! MJCF building blocks for the fixtures: boxes, and plates with rectangular holes.
 
-use std::fmt::Write as _;
-
 /// An axis-aligned rectangle in a fixture's frame: centre and half sizes (m).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Rect {
@@ -16,10 +14,71 @@ pub struct Rect {
 }
 
 impl Rect {
-    /// Whether a point lies inside, grown by `margin`.
-    pub fn contains(&self, x: f64, y: f64, margin: f64) -> bool {
-        (x - self.cx).abs() <= self.hx + margin && (y - self.cy).abs() <= self.hy + margin
+    /// The smallest rectangle holding all of `rects`, grown by `margin` on every side.
+    pub fn bounding(rects: &[Rect], margin: f64) -> Rect {
+        let x0 = rects
+            .iter()
+            .map(|r| r.cx - r.hx)
+            .fold(f64::INFINITY, f64::min)
+            - margin;
+        let x1 = rects
+            .iter()
+            .map(|r| r.cx + r.hx)
+            .fold(f64::NEG_INFINITY, f64::max)
+            + margin;
+        let y0 = rects
+            .iter()
+            .map(|r| r.cy - r.hy)
+            .fold(f64::INFINITY, f64::min)
+            - margin;
+        let y1 = rects
+            .iter()
+            .map(|r| r.cy + r.hy)
+            .fold(f64::NEG_INFINITY, f64::max)
+            + margin;
+        Rect {
+            cx: 0.5 * (x0 + x1),
+            cy: 0.5 * (y0 + y1),
+            hx: 0.5 * (x1 - x0),
+            hy: 0.5 * (y1 - y0),
+        }
     }
+
+    /// The x and y extents.
+    fn spans(&self) -> ((f64, f64), (f64, f64)) {
+        (
+            (self.cx - self.hx, self.cx + self.hx),
+            (self.cy - self.hy, self.cy + self.hy),
+        )
+    }
+
+    /// A box geom over this rectangle between heights `z`.
+    pub fn box_geom(&self, class: &str, rgba: &str, z: (f64, f64)) -> String {
+        let (x, y) = self.spans();
+        box_geom(class, rgba, x, y, z)
+    }
+}
+
+/// A hollow housing over `outer`: a solid base up to `z[0]`, walls around `cavity` from `z[0]`
+/// to `z[1]`, and a top plate from `z[1]` to `z[2]` with `holes` through it.
+pub fn housing(
+    class: &str,
+    rgba: &str,
+    outer: Rect,
+    cavity: Rect,
+    holes: &[Rect],
+    z: [f64; 3],
+) -> String {
+    let mut s = outer.box_geom(class, rgba, (0.0, z[0]));
+    s.push_str(&plate_with_holes(
+        class,
+        rgba,
+        outer,
+        &[cavity],
+        (z[0], z[1]),
+    ));
+    s.push_str(&plate_with_holes(class, rgba, outer, holes, (z[1], z[2])));
+    s
 }
 
 /// A box geom spanning `[x0, x1] x [y0, y1] x [z0, z1]`.
@@ -88,6 +147,5 @@ pub fn plate_with_holes(
     if x1 > x + 1e-9 {
         s.push_str(&box_geom(class, rgba, (x, x1), (hy0, hy1), z));
     }
-    let _ = write!(s, "");
     s
 }

@@ -4,11 +4,13 @@
 //! Everything is MuJoCo contact and joint dynamics; the task only reads the state.
 
 use std::fmt::Write as _;
+use std::ops::Range;
 
+use fact_core::TaskId;
 use fact_mujoco::{Data, Model, ObjKind};
 
-use super::geometry::{Rect, box_geom, plate_with_holes};
-use super::{FailureMode, Goal, Status, ToolContact, body_geoms};
+use super::geometry::{Rect, housing};
+use super::{FailureMode, Goal, Status, Task, ToolContact, body_geoms};
 use crate::SimError;
 use crate::math::V3;
 use crate::robot::Tool;
@@ -16,8 +18,8 @@ use crate::robot::Tool;
 /// The geometry and hidden parameters of one insertion fixture.
 #[derive(Debug, Clone)]
 pub struct InsertionSpec {
-    /// Task name (for MJCF names).
-    pub name: &'static str,
+    /// Which task this fixture is (its name prefixes the MJCF names).
+    pub task: TaskId,
     /// The held part.
     pub tool: Tool,
     /// Footprint of the fixture (its frame).
@@ -38,6 +40,8 @@ pub struct InsertionSpec {
     pub release_to_succeed: bool,
     /// Fixture colour.
     pub rgba: &'static str,
+    /// Gaussian blur of the task's images (pixels).
+    pub blur: f64,
 }
 
 /// One episode of an insertion task.
@@ -49,8 +53,8 @@ pub struct Insertion {
     clamp_qpos: usize,
     clamp_dof: usize,
     anchor: f64,
-    fixture_geoms: (usize, usize),
-    clamp_geoms: (usize, usize),
+    fixture_geoms: Range<usize>,
+    clamp_geoms: Range<usize>,
     touched: bool,
     entered: bool,
     seated: bool,
@@ -89,8 +93,8 @@ impl Insertion {
             clamp_qpos: 0,
             clamp_dof: 0,
             anchor: 0.0,
-            fixture_geoms: (0, 0),
-            clamp_geoms: (0, 0),
+            fixture_geoms: 0..0,
+            clamp_geoms: 0..0,
             touched: false,
             entered: false,
             seated: false,
@@ -99,71 +103,40 @@ impl Insertion {
             status: Status::Running,
         }
     }
+}
 
-    /// The spec.
-    pub fn spec(&self) -> &InsertionSpec {
-        &self.spec
+impl Task for Insertion {
+    fn id(&self) -> TaskId {
+        self.spec.task
+    }
+
+    fn tool(&self) -> Tool {
+        self.spec.tool.clone()
     }
 
     /// The fixture as MJCF.
-    pub fn objects_xml(&self) -> String {
+    fn objects_xml(&self) -> String {
         let s = &self.spec;
-        let n = s.name;
+        let n = s.task.name();
         let clamp_h = 0.003;
         let z_plate = s.top - s.plate;
         let z_cavity = z_plate - s.travel - clamp_h - 0.002;
-        let hx0 = s
-            .holes
-            .iter()
-            .map(|h| h.cx - h.hx)
-            .fold(f64::INFINITY, f64::min)
-            - 0.002;
-        let hx1 = s
-            .holes
-            .iter()
-            .map(|h| h.cx + h.hx)
-            .fold(f64::NEG_INFINITY, f64::max)
-            + 0.002;
-        let hy0 = s
-            .holes
-            .iter()
-            .map(|h| h.cy - h.hy)
-            .fold(f64::INFINITY, f64::min)
-            - 0.002;
-        let hy1 = s
-            .holes
-            .iter()
-            .map(|h| h.cy + h.hy)
-            .fold(f64::NEG_INFINITY, f64::max)
-            + 0.002;
-        let o = s.outer;
-        let (ox0, ox1, oy0, oy1) = (o.cx - o.hx, o.cx + o.hx, o.cy - o.hy, o.cy + o.hy);
+        let clamp = Rect::bounding(&s.holes, 0.002);
         let mut x = String::new();
         let _ = write!(
             x,
             "<body name=\"{n}_fixture\" pos=\"{} {} 0\">",
             self.pos[0], self.pos[1]
         );
-        x.push_str(&box_geom(
+        // The cavity below the plate is 1 mm clear of the clamp.
+        let cavity = Rect::bounding(&[clamp], 0.001);
+        x.push_str(&housing(
             "fixture",
             s.rgba,
-            (ox0, ox1),
-            (oy0, oy1),
-            (0.0, z_cavity),
-        ));
-        // Cavity walls around the clamp (1 mm clear of it).
-        let (cx0, cx1, cy0, cy1) = (hx0 - 0.001, hx1 + 0.001, hy0 - 0.001, hy1 + 0.001);
-        let zc = (z_cavity, z_plate);
-        x.push_str(&box_geom("fixture", s.rgba, (ox0, ox1), (oy0, cy0), zc));
-        x.push_str(&box_geom("fixture", s.rgba, (ox0, ox1), (cy1, oy1), zc));
-        x.push_str(&box_geom("fixture", s.rgba, (ox0, cx0), (cy0, cy1), zc));
-        x.push_str(&box_geom("fixture", s.rgba, (cx1, ox1), (cy0, cy1), zc));
-        x.push_str(&plate_with_holes(
-            "fixture",
-            s.rgba,
-            o,
+            s.outer,
+            cavity,
             &s.holes,
-            (z_plate, s.top),
+            [z_cavity, z_plate, s.top],
         ));
         let _ = write!(
             x,
@@ -173,22 +146,17 @@ impl Insertion {
             s.travel,
         );
         x.push_str(
-            &box_geom(
-                "moving",
-                "0.55 0.45 0.2 1",
-                (hx0, hx1),
-                (hy0, hy1),
-                (-0.5 * clamp_h, 0.5 * clamp_h),
-            )
-            .replace("/>", " mass=\"0.01\"/>"),
+            &clamp
+                .box_geom("moving", "0.55 0.45 0.2 1", (-0.5 * clamp_h, 0.5 * clamp_h))
+                .replace("/>", " mass=\"0.01\"/>"),
         );
         x.push_str("</body></body>");
         x
     }
 
     /// Resolves ids.
-    pub fn bind(&mut self, model: &Model) -> Result<(), SimError> {
-        let n = self.spec.name;
+    fn bind(&mut self, model: &Model) -> Result<(), SimError> {
+        let n = self.spec.task.name();
         let j = model.id(ObjKind::Joint, &format!("{n}_clamp"))?;
         self.clamp_qpos = model.joint_qpos_adr(j);
         self.clamp_dof = model.joint_dof_adr(j);
@@ -199,7 +167,7 @@ impl Insertion {
 
     /// The friction fit: the clamp sticks to an anchor through a stiff spring whose force
     /// saturates at the friction force; beyond it the anchor slides along (Coulomb friction).
-    pub fn before_step(&mut self, data: &mut Data) {
+    fn before_step(&mut self, data: &mut Data) {
         let q = data.qpos()[self.clamp_qpos];
         let qd = data.qvel()[self.clamp_dof];
         let limit = self.spec.friction / CLAMP_STIFFNESS;
@@ -212,12 +180,12 @@ impl Insertion {
     }
 
     /// Ground truth after a physics step.
-    pub fn after_step(&mut self, data: &Data, contact: &ToolContact, tcp: V3, dt: f64) {
+    fn after_step(&mut self, data: &Data, contact: &ToolContact, tcp: V3, dt: f64) {
         if self.status.done() {
             return;
         }
         let f = contact.magnitude();
-        if contact.touches(self.fixture_geoms) || contact.touches(self.clamp_geoms) {
+        if contact.touches(&self.fixture_geoms) || contact.touches(&self.clamp_geoms) {
             self.touched = true;
         }
         let depth = self.spec.top - tcp[2];
@@ -248,13 +216,13 @@ impl Insertion {
     }
 
     /// The status.
-    pub fn status(&self) -> Status {
+    fn status(&self) -> Status {
         self.status
     }
 
     /// Label at timeout: never touched, never entered, or entered but not seated (or seated
     /// and never released).
-    pub fn timeout_failure(&self) -> FailureMode {
+    fn timeout_failure(&self) -> FailureMode {
         if !self.touched {
             FailureMode::Approach
         } else if !self.entered {
@@ -265,64 +233,20 @@ impl Insertion {
     }
 
     /// The goal.
-    pub fn goal(&self) -> &Goal {
+    fn goal(&self) -> &Goal {
         &self.goal
     }
 
     /// Insertion depth as a share of the full depth.
-    pub fn progress(&self) -> f64 {
+    fn progress(&self) -> f64 {
         self.progress
+    }
+
+    fn blur_sigma(&self) -> f64 {
+        self.spec.blur
     }
 }
 
 /// The shared adaptor between the sensor and every part (for the wrist camera's clearance):
 /// a 4 cm cylinder.
 pub const ADAPTOR: &str = "<geom class=\"tool\" type=\"cylinder\" size=\"0.015 0.02\" pos=\"0 0 0.02\" mass=\"0.08\" rgba=\"0.3 0.3 0.32 1\"/>";
-
-/// Implements [`super::Task`] for a type holding an [`Insertion`] in `self.0`.
-macro_rules! insertion_task {
-    ($ty:ty, $id:expr) => {
-        impl $crate::tasks::Task for $ty {
-            fn id(&self) -> fact_core::TaskId {
-                $id
-            }
-            fn tool(&self) -> $crate::robot::Tool {
-                self.0.spec().tool.clone()
-            }
-            fn objects_xml(&self) -> String {
-                self.0.objects_xml()
-            }
-            fn bind(&mut self, model: &fact_mujoco::Model) -> Result<(), $crate::SimError> {
-                self.0.bind(model)
-            }
-            fn before_step(&mut self, data: &mut fact_mujoco::Data) {
-                self.0.before_step(data)
-            }
-            fn after_step(
-                &mut self,
-                data: &fact_mujoco::Data,
-                contact: &$crate::tasks::ToolContact,
-                tcp: $crate::math::V3,
-                dt: f64,
-            ) {
-                self.0.after_step(data, contact, tcp, dt)
-            }
-            fn status(&self) -> $crate::tasks::Status {
-                self.0.status()
-            }
-            fn timeout_failure(&self) -> $crate::tasks::FailureMode {
-                self.0.timeout_failure()
-            }
-            fn goal(&self) -> &$crate::tasks::Goal {
-                self.0.goal()
-            }
-            fn progress(&self) -> f64 {
-                self.0.progress()
-            }
-            fn blur_sigma(&self) -> f64 {
-                self.1
-            }
-        }
-    };
-}
-pub(crate) use insertion_task;

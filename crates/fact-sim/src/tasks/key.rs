@@ -9,56 +9,49 @@ use rand_chacha::ChaCha8Rng;
 use fact_core::TaskId;
 
 use super::geometry::Rect;
-use super::insertion::{ADAPTOR, Insertion, InsertionSpec, insertion_task};
+use super::insertion::{ADAPTOR, Insertion, InsertionSpec};
 use super::sample_target;
 use crate::robot::Tool;
-
-/// The key task for one episode.
-#[derive(Debug, Clone)]
-pub struct Key(pub Insertion, pub f64);
 
 /// Insertion depth at which the blade meets the tumblers (m).
 const PLATE: f64 = 0.008;
 
-impl Key {
-    /// Layout and hidden seating depth drawn from `rng`.
-    pub fn sample(rng: &mut ChaCha8Rng) -> Self {
-        let pos = sample_target(rng);
-        let seat_depth: f64 = rng.random_range(0.016..0.026);
-        let brass = "0.8 0.65 0.3 1";
-        let tool = Tool {
-            geoms: format!(
-                "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.012 0.002 0.01\" pos=\"0 0 0.05\" mass=\"0.01\" rgba=\"{brass}\"/>\
+/// The episode's fixture: layout and hidden seating depth drawn from `rng`.
+pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
+    let pos = sample_target(rng);
+    let seat_depth: f64 = rng.random_range(0.016..0.026);
+    let brass = "0.8 0.65 0.3 1";
+    let tool = Tool {
+        geoms: format!(
+            "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.012 0.002 0.01\" pos=\"0 0 0.05\" mass=\"0.01\" rgba=\"{brass}\"/>\
                  <geom class=\"tool\" type=\"box\" size=\"0.004 0.001 0.0145\" pos=\"0 0 0.0745\" mass=\"0.004\" rgba=\"{brass}\"/>\
                  <geom class=\"tool\" type=\"capsule\" fromto=\"-0.003 0 0.089 0.003 0 0.089\" size=\"0.001\" mass=\"0.0005\" rgba=\"{brass}\"/>"
-            ),
-            tip: 0.090,
-        };
-        let spec = InsertionSpec {
-            name: "key",
-            tool,
-            outer: Rect {
-                cx: 0.0,
-                cy: 0.0,
-                hx: 0.02,
-                hy: 0.02,
-            },
-            holes: vec![Rect {
-                cx: 0.0,
-                cy: 0.0,
-                hx: 0.0043,
-                hy: 0.0013,
-            }],
-            top: 0.05,
-            plate: PLATE,
-            travel: seat_depth - PLATE,
-            friction: 2.5,
-            break_force: 20.0,
-            release_to_succeed: true,
-            rgba: "0.35 0.35 0.38 1",
-        };
-        Key(Insertion::new(spec, pos), 2.0)
-    }
+        ),
+        tip: 0.090,
+    };
+    let spec = InsertionSpec {
+        task: TaskId::Key,
+        tool,
+        outer: Rect {
+            cx: 0.0,
+            cy: 0.0,
+            hx: 0.02,
+            hy: 0.02,
+        },
+        holes: vec![Rect {
+            cx: 0.0,
+            cy: 0.0,
+            hx: 0.0043,
+            hy: 0.0013,
+        }],
+        top: 0.05,
+        plate: PLATE,
+        travel: seat_depth - PLATE,
+        friction: 2.5,
+        break_force: 20.0,
+        blur: 2.0,
+        release_to_succeed: true,
+        rgba: "0.35 0.35 0.38 1",
+    };
+    Insertion::new(spec, pos)
 }
-
-insertion_task!(Key, TaskId::Key);

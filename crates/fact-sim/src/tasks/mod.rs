@@ -10,6 +10,8 @@ mod key;
 mod plug;
 mod usb;
 
+use std::ops::Range;
+
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -88,8 +90,8 @@ impl ToolContact {
     }
 
     /// Whether any of the given geoms touches the tool.
-    pub fn touches(&self, range: (usize, usize)) -> bool {
-        self.geoms.iter().any(|g| (range.0..range.1).contains(g))
+    pub fn touches(&self, geoms: &Range<usize>) -> bool {
+        self.geoms.iter().any(|g| geoms.contains(g))
     }
 }
 
@@ -144,22 +146,19 @@ pub fn sample_target(rng: &mut ChaCha8Rng) -> [f64; 2] {
 /// A task for one episode, its layout and hidden parameters drawn from `rng`.
 pub fn make_task(id: TaskId, rng: &mut ChaCha8Rng) -> Box<dyn Task> {
     match id {
-        TaskId::Plug => Box::new(plug::Plug::sample(rng)),
-        TaskId::Usb => Box::new(usb::Usb::sample(rng)),
+        TaskId::Plug => Box::new(plug::sample(rng)),
+        TaskId::Usb => Box::new(usb::sample(rng)),
         TaskId::Button => Box::new(button::Button::sample(rng)),
         TaskId::Erase => Box::new(erase::Erase::sample(rng)),
-        TaskId::Key => Box::new(key::Key::sample(rng)),
+        TaskId::Key => Box::new(key::sample(rng)),
     }
 }
 
-/// Geoms of a body, as a half-open id range (the task's parts are declared contiguously).
-pub(crate) fn body_geoms(model: &Model, body: &str) -> Result<(usize, usize), SimError> {
-    let b = model.id(fact_mujoco::ObjKind::Body, body)?;
-    let ids: Vec<usize> = (0..model.ngeom())
-        .filter(|&g| model.geom_body(g) == b)
-        .collect();
-    match (ids.first(), ids.last()) {
-        (Some(&a), Some(&z)) => Ok((a, z + 1)),
-        _ => Err(SimError::Scene(format!("body {body} has no geoms"))),
+/// The geoms of a named body; an error names a body without any.
+pub(crate) fn body_geoms(model: &Model, body: &str) -> Result<Range<usize>, SimError> {
+    let geoms = model.body_geoms(model.id(fact_mujoco::ObjKind::Body, body)?);
+    if geoms.is_empty() {
+        return Err(SimError::Scene(format!("body {body} has no geoms")));
     }
+    Ok(geoms)
 }

@@ -9,58 +9,51 @@ use rand_chacha::ChaCha8Rng;
 use fact_core::TaskId;
 
 use super::geometry::Rect;
-use super::insertion::{ADAPTOR, Insertion, InsertionSpec, insertion_task};
+use super::insertion::{ADAPTOR, Insertion, InsertionSpec};
 use super::sample_target;
 use crate::robot::Tool;
 
-/// The plug task for one episode.
-#[derive(Debug, Clone)]
-pub struct Plug(pub Insertion, pub f64);
-
-impl Plug {
-    /// Layout and hidden friction drawn from `rng`.
-    pub fn sample(rng: &mut ChaCha8Rng) -> Self {
-        let pos = sample_target(rng);
-        let friction = rng.random_range(6.0..10.0);
-        let pin = |x: f64| {
-            format!(
-                "<geom class=\"tool\" type=\"capsule\" fromto=\"{x} 0 0.064 {x} 0 0.079\" size=\"0.002\" mass=\"0.005\" rgba=\"0.75 0.7 0.4 1\"/>"
-            )
-        };
-        let tool = Tool {
-            geoms: format!(
-                "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.018 0.009 0.011\" pos=\"0 0 0.051\" mass=\"0.05\" rgba=\"0.95 0.95 0.95 1\"/>{}{}",
-                pin(-0.0095),
-                pin(0.0095)
-            ),
-            tip: 0.081,
-        };
-        let hole = |cx: f64| Rect {
-            cx,
+/// The episode's fixture: layout and hidden friction drawn from `rng`.
+pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
+    let pos = sample_target(rng);
+    let friction = rng.random_range(6.0..10.0);
+    let pin = |x: f64| {
+        format!(
+            "<geom class=\"tool\" type=\"capsule\" fromto=\"{x} 0 0.064 {x} 0 0.079\" size=\"0.002\" mass=\"0.005\" rgba=\"0.75 0.7 0.4 1\"/>"
+        )
+    };
+    let tool = Tool {
+        geoms: format!(
+            "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.018 0.009 0.011\" pos=\"0 0 0.051\" mass=\"0.05\" rgba=\"0.95 0.95 0.95 1\"/>{}{}",
+            pin(-0.0095),
+            pin(0.0095)
+        ),
+        tip: 0.081,
+    };
+    let hole = |cx: f64| Rect {
+        cx,
+        cy: 0.0,
+        hx: 0.00225,
+        hy: 0.00225,
+    };
+    let spec = InsertionSpec {
+        task: TaskId::Plug,
+        tool,
+        outer: Rect {
+            cx: 0.0,
             cy: 0.0,
-            hx: 0.00225,
-            hy: 0.00225,
-        };
-        let spec = InsertionSpec {
-            name: "plug",
-            tool,
-            outer: Rect {
-                cx: 0.0,
-                cy: 0.0,
-                hx: 0.03,
-                hy: 0.0225,
-            },
-            holes: vec![hole(-0.0095), hole(0.0095)],
-            top: 0.045,
-            plate: 0.013,
-            travel: 0.0055,
-            friction,
-            break_force: 40.0,
-            release_to_succeed: false,
-            rgba: "0.92 0.92 0.9 1",
-        };
-        Plug(Insertion::new(spec, pos), 0.0)
-    }
+            hx: 0.03,
+            hy: 0.0225,
+        },
+        holes: vec![hole(-0.0095), hole(0.0095)],
+        top: 0.045,
+        plate: 0.013,
+        travel: 0.0055,
+        friction,
+        break_force: 40.0,
+        blur: 0.0,
+        release_to_succeed: false,
+        rgba: "0.92 0.92 0.9 1",
+    };
+    Insertion::new(spec, pos)
 }
-
-insertion_task!(Plug, TaskId::Plug);

@@ -7,54 +7,47 @@ use rand_chacha::ChaCha8Rng;
 use fact_core::TaskId;
 
 use super::geometry::Rect;
-use super::insertion::{ADAPTOR, Insertion, InsertionSpec, insertion_task};
+use super::insertion::{ADAPTOR, Insertion, InsertionSpec};
 use super::sample_target;
 use crate::robot::Tool;
 
-/// The USB task for one episode.
-#[derive(Debug, Clone)]
-pub struct Usb(pub Insertion, pub f64);
-
-impl Usb {
-    /// Layout and hidden friction drawn from `rng`.
-    pub fn sample(rng: &mut ChaCha8Rng) -> Self {
-        let pos = sample_target(rng);
-        let friction = rng.random_range(4.0..8.0);
-        let metal = "0.7 0.72 0.75 1";
-        let tool = Tool {
-            geoms: format!(
-                "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.008 0.004 0.01\" pos=\"0 0 0.05\" mass=\"0.02\" rgba=\"0.1 0.1 0.1 1\"/>\
+/// The episode's fixture: layout and hidden friction drawn from `rng`.
+pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
+    let pos = sample_target(rng);
+    let friction = rng.random_range(4.0..8.0);
+    let metal = "0.7 0.72 0.75 1";
+    let tool = Tool {
+        geoms: format!(
+            "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.008 0.004 0.01\" pos=\"0 0 0.05\" mass=\"0.02\" rgba=\"0.1 0.1 0.1 1\"/>\
                  <geom class=\"tool\" type=\"box\" size=\"0.006 0.00225 0.0055\" pos=\"0 0 0.0655\" mass=\"0.005\" rgba=\"{metal}\"/>\
                  <geom class=\"tool\" type=\"capsule\" fromto=\"-0.005 0.00125 0.071 0.005 0.00125 0.071\" size=\"0.001\" mass=\"0.0005\" rgba=\"{metal}\"/>\
                  <geom class=\"tool\" type=\"capsule\" fromto=\"-0.005 -0.00125 0.071 0.005 -0.00125 0.071\" size=\"0.001\" mass=\"0.0005\" rgba=\"{metal}\"/>"
-            ),
-            tip: 0.072,
-        };
-        let spec = InsertionSpec {
-            name: "usb",
-            tool,
-            outer: Rect {
-                cx: 0.0,
-                cy: 0.0,
-                hx: 0.02,
-                hy: 0.015,
-            },
-            holes: vec![Rect {
-                cx: 0.0,
-                cy: 0.0,
-                hx: 0.00615,
-                hy: 0.0024,
-            }],
-            top: 0.04,
-            plate: 0.007,
-            travel: 0.0045,
-            friction,
-            break_force: 40.0,
-            release_to_succeed: false,
-            rgba: "0.25 0.45 0.3 1",
-        };
-        Usb(Insertion::new(spec, pos), 0.0)
-    }
+        ),
+        tip: 0.072,
+    };
+    let spec = InsertionSpec {
+        task: TaskId::Usb,
+        tool,
+        outer: Rect {
+            cx: 0.0,
+            cy: 0.0,
+            hx: 0.02,
+            hy: 0.015,
+        },
+        holes: vec![Rect {
+            cx: 0.0,
+            cy: 0.0,
+            hx: 0.00615,
+            hy: 0.0024,
+        }],
+        top: 0.04,
+        plate: 0.007,
+        travel: 0.0045,
+        friction,
+        break_force: 40.0,
+        blur: 0.0,
+        release_to_succeed: false,
+        rgba: "0.25 0.45 0.3 1",
+    };
+    Insertion::new(spec, pos)
 }
-
-insertion_task!(Usb, TaskId::Usb);
