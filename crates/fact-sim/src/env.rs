@@ -224,7 +224,10 @@ impl Env {
         let da = [action[3] as f64, action[4] as f64, action[5] as f64];
         let end = ((ep.policy_steps + 1) as f64 * CONTROL_HZ / POLICY_HZ).round() as u64;
         let dt = 1.0 / CONTROL_HZ;
-        ep.controller.command(&ep.data, dx, da, 1.0 / POLICY_HZ);
+        // The policy period in whole control steps (66 or 67 ms): the segment ends exactly when
+        // the next command arrives.
+        let period = (end - ep.physics_steps) as f64 * dt;
+        ep.controller.command(&ep.data, dx, da, period);
         while ep.physics_steps < end {
             ep.data.step1();
             ep.controller.apply(&mut ep.data);

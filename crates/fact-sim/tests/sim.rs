@@ -151,3 +151,33 @@ fn bad_actions_and_misuse_are_refused() {
     );
     assert!(bad.err().unwrap().to_string().contains("image_size"));
 }
+
+#[test]
+fn the_tool_follows_its_reference_while_moving() {
+    // 30 mm/s along each axis in turn: the tool stays within half a millimetre of the
+    // reference at every policy step, and each step moves about the commanded 2 mm (a stop at
+    // every 15 Hz boundary, or a tool running ahead of its reference, breaks both).
+    for axis in 0..3 {
+        let mut e = env(TaskId::Button, false);
+        let obs = e.reset(4).unwrap();
+        let start = obs.state[axis] as f64;
+        let mut a = [0.0f32; 6];
+        a[axis] = if axis == 2 { 0.002 } else { -0.002 };
+        for i in 0..15 {
+            e.step(&a).unwrap();
+            let (p, r) = e.tcp_and_reference().unwrap();
+            let err =
+                ((p[0] - r[0]).powi(2) + (p[1] - r[1]).powi(2) + (p[2] - r[2]).powi(2)).sqrt();
+            assert!(
+                err < 0.0005,
+                "axis {axis} step {i}: {err} m from the reference"
+            );
+        }
+        let (p, _) = e.tcp_and_reference().unwrap();
+        let moved = (p[axis] - start).abs();
+        assert!(
+            (0.026..0.031).contains(&moved),
+            "axis {axis}: moved {moved} m for 30 mm commanded"
+        );
+    }
+}

@@ -4,6 +4,7 @@ use fact_mujoco::Data;
 
 use super::trajectory::{Reference, Segment};
 use crate::SimError;
+use crate::error::{require_non_negative, require_positive};
 use crate::math::{
     M3, V3, add, cholesky_apply, cholesky_factor, exp_so3, log_so3, mat_mul, norm, scale, sub,
     transpose,
@@ -16,17 +17,19 @@ use crate::robot::fr3::TAU_LIMITS;
 /// Rotation follows the paper exactly: `a_u = alpha_des - kp_rot e_R - kv_rot (w - w_des)`, then
 /// `f = Lambda a_u`. For translation the paper's `Lambda kp` stiffness was measured to vary from
 /// about 1.5 kN/m at the home pose to 12 kN/m near the table (the FR3's operational-space mass
-/// in z grows from about 5 to 40 kg as the arm folds down), which made contact forces depend on
-/// where the task sits. The stiffness is therefore a constant Cartesian `stiffness_pos` (N/m)
-/// outside `Lambda`, the damping stays `Lambda kv_pos`: `f = Lambda (a_des - kv (v - v_des)) -
-/// K (x - x_des)`. Compliant in contact: 1.5 kN/m means 1.5 N per mm of commanded push.
+/// in z grows severalfold as the arm folds down), which made contact forces depend on where the
+/// task sits, and `Lambda kv` damping left a slow overdamped mode (0.2-0.4 s) that carried any
+/// tracking error over many policy steps. Translation is therefore a Cartesian impedance with a
+/// constant stiffness and, per axis, critical damping for the current operational-space mass:
+/// `f = Lambda a_des - K e - D (v - v_des)`, `D_i = 2 zeta sqrt(K Lambda_ii)`. Compliant in
+/// contact: the default 1.5 kN/m means 1.5 N per millimetre of commanded push.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ControlConfig {
     /// Translational stiffness (N/m), the same everywhere in the workspace.
     pub stiffness_pos: f64,
-    /// Translational damping gain (1/s).
-    pub kv_pos: f64,
+    /// Translational damping ratio (1 = critical).
+    pub damping_ratio: f64,
     /// Rotational stiffness gain (1/s^2).
     pub kp_rot: f64,
     /// Rotational damping gain (1/s).
@@ -47,7 +50,7 @@ impl Default for ControlConfig {
     fn default() -> Self {
         Self {
             stiffness_pos: 1500.0,
-            kv_pos: 35.0,
+            damping_ratio: 1.0,
             kp_rot: 400.0,
             kv_rot: 40.0,
             kp_null: 10.0,
@@ -62,37 +65,19 @@ impl Default for ControlConfig {
 impl ControlConfig {
     /// Checks every field; errors name the field and value.
     pub fn validate(&self) -> Result<(), SimError> {
-        let fields = [
+        require_positive(&[
             ("control.stiffness_pos", self.stiffness_pos),
-            ("control.kv_pos", self.kv_pos),
+            ("control.damping_ratio", self.damping_ratio),
             ("control.kp_rot", self.kp_rot),
             ("control.kv_rot", self.kv_rot),
             ("control.max_step_pos", self.max_step_pos),
             ("control.max_step_rot", self.max_step_rot),
-        ];
-        for (field, v) in fields {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(SimError::Config {
-                    field,
-                    value: v.to_string(),
-                    reason: "must be positive and finite".into(),
-                });
-            }
-        }
-        for (field, v) in [
+        ])?;
+        require_non_negative(&[
             ("control.kp_null", self.kp_null),
             ("control.kv_null", self.kv_null),
             ("control.lambda_damping", self.lambda_damping),
-        ] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(SimError::Config {
-                    field,
-                    value: v.to_string(),
-                    reason: "must be non-negative and finite".into(),
-                });
-            }
-        }
-        Ok(())
+        ])
     }
 }
 
@@ -104,16 +89,11 @@ pub struct Controller {
     segment: Segment,
     posture: [f64; 7],
     nv: usize,
-    jacp: Vec<f64>,
-    jacr: Vec<f64>,
-    /// `J` restricted to rows: (6, nv).
-    jac: Vec<f64>,
-    /// `M^-1 J^T` stored as (6, nv).
-    minv_jt: Vec<f64>,
-    tmp_a: Vec<f64>,
-    tmp_b: Vec<f64>,
-    qvel: Vec<f64>,
-    last_tau: [f64; 7],
+    /// Right-hand sides for one `M^-1` solve, `(7, nv)`: the six rows of the TCP Jacobian `J`
+    /// (translation then rotation) and the null-space posture torque `tau0`.
+    rhs: Vec<f64>,
+    /// `M^-1` applied to each row of `rhs`, `(7, nv)`.
+    sol: Vec<f64>,
 }
 
 impl Controller {
@@ -126,20 +106,9 @@ impl Controller {
             segment: Segment::hold(0.0, [0.0; 3], [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
             posture: crate::robot::fr3::Q_READY,
             nv,
-            jacp: vec![0.0; 3 * nv],
-            jacr: vec![0.0; 3 * nv],
-            jac: vec![0.0; 6 * nv],
-            minv_jt: vec![0.0; 6 * nv],
-            tmp_a: vec![0.0; nv],
-            tmp_b: vec![0.0; nv],
-            qvel: vec![0.0; nv],
-            last_tau: [0.0; 7],
+            rhs: vec![0.0; 7 * nv],
+            sol: vec![0.0; 7 * nv],
         })
-    }
-
-    /// The gains in use.
-    pub fn config(&self) -> &ControlConfig {
-        &self.cfg
     }
 
     /// Holds the tool's current pose and takes the current joints as the null-space posture.
@@ -155,11 +124,6 @@ impl Controller {
     /// The reference now.
     pub fn reference(&self, t: f64) -> Reference {
         self.segment.at(t)
-    }
-
-    /// The torques of the last control step (N m).
-    pub fn last_torques(&self) -> [f64; 7] {
-        self.last_tau
     }
 
     /// A new policy command: move by `dx` (m) and rotate by `dalpha` (axis-angle, rad, world
@@ -201,77 +165,73 @@ impl Controller {
     /// `step1` and `step2`.
     pub fn apply(&mut self, data: &mut Data) {
         let nv = self.nv;
+        let c = self.cfg;
         let reference = self.segment.at(data.time());
-        data.jac_site(self.ids.tcp, &mut self.jacp, &mut self.jacr)
+        let (jac, tau0) = self.rhs.split_at_mut(6 * nv);
+        let (jp, jr) = jac.split_at_mut(3 * nv);
+        data.jac_site(self.ids.tcp, jp, jr)
             .expect("buffers sized for nv");
-        self.jac[..3 * nv].copy_from_slice(&self.jacp);
-        self.jac[3 * nv..].copy_from_slice(&self.jacr);
-        self.qvel.copy_from_slice(data.qvel());
-        let qvel = &self.qvel;
+        let (qpos, qvel) = (data.qpos(), data.qvel());
         let mut twist = [0.0; 6];
         for (r, tw) in twist.iter_mut().enumerate() {
-            *tw = (0..nv).map(|k| self.jac[r * nv + k] * qvel[k]).sum();
+            *tw = (0..nv).map(|k| jac[r * nv + k] * qvel[k]).sum();
         }
-        let x = data.site_pos(self.ids.tcp);
+        tau0.fill(0.0);
+        for k in 0..7 {
+            let (qa, da) = (self.ids.arm_qpos[k], self.ids.arm_dof[k]);
+            tau0[da] = c.kp_null * (self.posture[k] - qpos[qa]) - c.kv_null * qvel[da];
+        }
+        let ep = sub(data.site_pos(self.ids.tcp), reference.p);
         let rm: M3 = data.site_mat(self.ids.tcp);
-        let ep = sub(x, reference.p);
         let er = log_so3(&mat_mul(&rm, &transpose(&reference.r)));
-        let c = &self.cfg;
-        let mut acc = [0.0; 6];
-        for k in 0..3 {
-            acc[k] = reference.a[k] - c.kv_pos * (twist[k] - reference.v[k]);
-            acc[3 + k] =
-                reference.alpha[k] - c.kp_rot * er[k] - c.kv_rot * (twist[3 + k] - reference.w[k]);
-        }
+        // One solve gives M^-1 J^T (rows 0..6) and M^-1 tau0 (row 6).
+        data.solve_m(&mut self.sol, &self.rhs, 7)
+            .expect("buffers sized for nv");
+        let (jac, tau0) = self.rhs.split_at(6 * nv);
+        let row =
+            |m: &[f64], a: usize, b: &[f64]| -> f64 { (0..nv).map(|k| m[a * nv + k] * b[k]).sum() };
         // Lambda^-1 = J M^-1 J^T.
-        let (jac, minv_jt) = (&self.jac, &mut self.minv_jt);
-        data.solve_m(minv_jt, jac, 6).expect("buffers sized for nv");
         let mut lam_inv = [[0.0f64; 6]; 6];
         for i in 0..6 {
             for j in 0..6 {
-                lam_inv[i][j] = (0..nv)
-                    .map(|k| self.jac[i * nv + k] * self.minv_jt[j * nv + k])
-                    .sum();
+                lam_inv[i][j] = row(jac, i, &self.sol[j * nv..(j + 1) * nv]);
             }
         }
         let ok = cholesky_factor(&mut lam_inv, c.lambda_damping);
-        let mut f = acc;
-        if ok {
-            cholesky_apply(&lam_inv, &mut f);
-        }
-        for k in 0..3 {
-            f[k] -= c.stiffness_pos * ep[k];
-        }
-        // Null-space posture torque, projected with the dynamically consistent null space:
-        // tau_null = tau0 - J^T Lambda J M^-1 tau0.
-        let qpos = data.qpos();
-        let qvel = &self.qvel;
-        self.tmp_a.iter_mut().for_each(|v| *v = 0.0);
-        for k in 0..7 {
-            let (qa, da) = (self.ids.arm_qpos[k], self.ids.arm_dof[k]);
-            self.tmp_a[da] = c.kp_null * (self.posture[k] - qpos[qa]) - c.kv_null * qvel[da];
-        }
-        data.solve_m(&mut self.tmp_b, &self.tmp_a, 1)
-            .expect("buffers sized for nv");
+        let mut f = [0.0; 6];
         let mut g = [0.0; 6];
-        for (r, gr) in g.iter_mut().enumerate() {
-            *gr = (0..nv).map(|k| self.jac[r * nv + k] * self.tmp_b[k]).sum();
-        }
         if ok {
+            for k in 0..3 {
+                f[k] = reference.a[k];
+                f[3 + k] = reference.alpha[k]
+                    - c.kp_rot * er[k]
+                    - c.kv_rot * (twist[3 + k] - reference.w[k]);
+            }
+            cholesky_apply(&lam_inv, &mut f);
+            for k in 0..3 {
+                // Lambda_kk, for critical damping along axis k.
+                let mut e = [0.0; 6];
+                e[k] = 1.0;
+                cholesky_apply(&lam_inv, &mut e);
+                let d = 2.0 * c.damping_ratio * (c.stiffness_pos * e[k].max(0.0)).sqrt();
+                f[k] -= c.stiffness_pos * ep[k] + d * (twist[k] - reference.v[k]);
+            }
+            // Null-space posture torque, projected with the dynamically consistent null space:
+            // tau_null = tau0 - J^T Lambda J M^-1 tau0.
+            let minv_tau0 = &self.sol[6 * nv..];
+            for (r, gr) in g.iter_mut().enumerate() {
+                *gr = row(jac, r, minv_tau0);
+            }
             cholesky_apply(&lam_inv, &mut g);
-        } else {
-            g = [0.0; 6];
         }
         let bias = data.qfrc_bias();
         let mut tau = [0.0; 7];
         for k in 0..7 {
             let da = self.ids.arm_dof[k];
-            let jt_f: f64 = (0..6).map(|r| self.jac[r * nv + da] * (f[r] - g[r])).sum();
-            tau[k] = (jt_f + self.tmp_a[da] + bias[da]).clamp(-TAU_LIMITS[k], TAU_LIMITS[k]);
+            let jt_f: f64 = (0..6).map(|r| jac[r * nv + da] * (f[r] - g[r])).sum();
+            tau[k] = (jt_f + tau0[da] + bias[da]).clamp(-TAU_LIMITS[k], TAU_LIMITS[k]);
         }
-        let ctrl = data.ctrl_mut();
-        ctrl[..7].copy_from_slice(&tau);
-        self.last_tau = tau;
+        data.ctrl_mut()[..7].copy_from_slice(&tau);
     }
 }
 

@@ -97,12 +97,14 @@ impl Segment {
     }
 
     /// The reference at time `t`. After the segment's end it keeps the end point (the last
-    /// commanded velocity is not extrapolated: a missing command means stop there).
+    /// commanded velocity is not extrapolated: a missing command means stop there). At the end
+    /// itself (to a microsecond) it still reports the arrival velocity, so the next segment
+    /// chains on smoothly.
     pub fn at(&self, t: f64) -> Reference {
         let s = t - self.start;
         let d = self.pos.duration;
         let (p, mut v, mut a) = self.pos.eval(s);
-        if s >= d {
+        if s > d + 1e-6 {
             v = [0.0; 3];
             a = [0.0; 3];
         }
