@@ -126,9 +126,16 @@ impl Controller {
         self.segment.at(t)
     }
 
-    /// A new policy command: move by `dx` (m) and rotate by `dalpha` (axis-angle, rad, world
-    /// frame) from the tool's measured pose, over `duration` seconds (one policy period).
-    /// Commands longer than the per-step limits are scaled down to them.
+    /// A new policy command: move by `dx` (m) from the tool's measured position and rotate by
+    /// `dalpha` (axis-angle, rad, world frame) from the reference orientation, over `duration`
+    /// seconds (one policy period). Commands longer than the per-step limits are scaled down.
+    ///
+    /// Position goals start from the measured pose, so in contact a command is a push whose
+    /// force is the stiffness times `dx`. Orientation goals start from the reference: from the
+    /// measured orientation, every step's small rotational tracking error became the next goal
+    /// and the tool's yaw drifted about 2 mrad per step under `dalpha = 0` (10 degrees in an
+    /// approach, enough to jam a key). If the reference strays more than `MAX_ROT_WINDUP` from
+    /// the measured orientation (a tool held in contact), it restarts from the measured one.
     pub fn command(&mut self, data: &Data, dx: V3, dalpha: V3, duration: f64) {
         let t = data.time();
         let from = self.segment.at(t);
@@ -137,7 +144,13 @@ impl Controller {
         let p_meas = data.site_pos(self.ids.tcp);
         let r_meas = data.site_mat(self.ids.tcp);
         let p1 = add(p_meas, dx);
-        let r1 = mat_mul(&exp_so3(dalpha), &r_meas);
+        let windup = norm(log_so3(&mat_mul(&from.r, &transpose(&r_meas))));
+        let base = if windup > MAX_ROT_WINDUP {
+            r_meas
+        } else {
+            from.r
+        };
+        let r1 = mat_mul(&exp_so3(dalpha), &base);
         // The rotation from the current reference to the goal, in world frame.
         let rotvec = log_so3(&mat_mul(&r1, &transpose(&from.r)));
         // Arrive with the velocity of the reference's own displacement: in free space that is
@@ -234,6 +247,9 @@ impl Controller {
         data.ctrl_mut()[..7].copy_from_slice(&tau);
     }
 }
+
+/// Largest accepted gap between the reference and the measured orientation (rad).
+const MAX_ROT_WINDUP: f64 = 0.1;
 
 fn clamp_norm(v: V3, max: f64) -> V3 {
     let n = norm(v);
