@@ -19,6 +19,9 @@ fn main() {
         let t = std::time::Instant::now();
         let mut obs = env.reset(seed).unwrap();
         let mut ex = expert_for(task, seed);
+        if verbose {
+            eprintln!("goal {:?}", env.goal().unwrap());
+        }
         let status = loop {
             let goal = env.goal().unwrap().clone();
             let a = ex.act(&obs, &goal);

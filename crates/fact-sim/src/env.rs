@@ -77,7 +77,8 @@ pub struct EpisodeInfo {
     pub time: f64,
     /// Policy steps taken.
     pub steps: usize,
-    /// Largest contact force on the tool so far (N).
+    /// Largest sustained contact force on the tool so far (N; the 20 ms low-pass that force
+    /// limits are judged on, not single-millisecond contact spikes).
     pub peak_force: f64,
     /// Time of the first tool contact (s).
     pub contact_onset: Option<f64>,
@@ -240,7 +241,7 @@ impl Env {
             if f > 0.0 && ep.onset.is_none() {
                 ep.onset = Some(t);
             }
-            ep.peak = ep.peak.max(f);
+            ep.peak = ep.peak.max(ep.contact.sustained);
             let tcp = ep.data.site_pos(ep.ids.tcp);
             ep.task.after_step(&ep.data, &ep.contact, tcp, dt);
             let k = ep.physics_steps;

@@ -181,3 +181,54 @@ fn the_tool_follows_its_reference_while_moving() {
         );
     }
 }
+
+#[test]
+fn every_demonstrator_solves_its_task() {
+    for task in TaskId::ALL {
+        let mut e = env(task, false);
+        for seed in [11, 12] {
+            let mut obs = e.reset(seed).unwrap();
+            let mut expert = fact_sim::expert_for(task, seed);
+            let status = loop {
+                let goal = e.goal().unwrap().clone();
+                let (o, st) = e.step(&expert.act(&obs, &goal)).unwrap();
+                obs = o;
+                if st.done() {
+                    break st;
+                }
+            };
+            let info = e.info().unwrap();
+            assert_eq!(
+                status,
+                fact_sim::Status::Success,
+                "{task} seed {seed}: {info:?}"
+            );
+            assert!(
+                info.contact_onset.is_some() && info.time < 30.0,
+                "{task}: {info:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_tool_keeps_its_orientation_without_rotation_commands() {
+    let mut e = env(TaskId::Key, false);
+    e.reset(5).unwrap();
+    let r0 = e.sensor_frame().unwrap();
+    for i in 0..60 {
+        let s = (i as f32 * 0.3).sin();
+        e.step(&[0.004 * s, -0.003, -0.001 * s, 0.0, 0.0, 0.0])
+            .unwrap();
+    }
+    for _ in 0..10 {
+        e.step(&[0.0; 6]).unwrap();
+    }
+    let r = e.sensor_frame().unwrap();
+    // Angle of r0^T r.
+    let tr: f64 = (0..3)
+        .map(|k| (0..3).map(|j| r0[3 * j + k] * r[3 * j + k]).sum::<f64>())
+        .sum();
+    let angle = ((tr - 1.0) * 0.5).clamp(-1.0, 1.0).acos();
+    assert!(angle < 0.005, "the tool turned {angle} rad");
+}

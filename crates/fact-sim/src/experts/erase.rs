@@ -7,6 +7,9 @@ use super::{Expert, action, approach, descend, push_force, tcp, toward};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
+/// Extra lateral command per newton of contact force, to overcome the pad's friction (m/N).
+const FRICTION_LEAD: f64 = 0.00035;
+
 /// Contact force the wiping holds (N).
 const TARGET_FORCE: f64 = 8.0;
 
@@ -54,7 +57,7 @@ impl Expert for EraseExpert {
             Phase::Descend => {
                 if f > 1.0 {
                     self.phase = Phase::Wipe {
-                        offset: 0.003,
+                        offset: 0.0005,
                         forward: true,
                     };
                     return action([0.0; 3]);
@@ -62,7 +65,9 @@ impl Expert for EraseExpert {
                 descend(p, start)
             }
             Phase::Wipe { offset, forward } => {
-                let offset = (offset + 0.0003 * (TARGET_FORCE - f)).clamp(0.0, 0.012);
+                // Integral force regulation, its step limited so the push builds up gradually.
+                let change = (0.0003 * (TARGET_FORCE - f)).clamp(-0.0003, 0.0003);
+                let offset = (offset + change).clamp(0.0, 0.012);
                 let goal_y = if forward { end[1] } else { start[1] };
                 let forward = if (p[1] - goal_y).abs() < 0.002 {
                     !forward
@@ -70,8 +75,16 @@ impl Expert for EraseExpert {
                     forward
                 };
                 self.phase = Phase::Wipe { offset, forward };
+                // Slide at about 25 mm/s; the lateral command leads the pad by what the pad's
+                // friction holds back at the current force (mu about 0.5, 1.5 N/mm).
                 let xy = toward([p[0], p[1], 0.0], [start[0], goal_y, 0.0], 0.025, 6.0);
-                action([xy[0], xy[1], -offset])
+                let n = xy[0].hypot(xy[1]);
+                let lead = if n > 1e-9 {
+                    FRICTION_LEAD * f.max(0.0) / n
+                } else {
+                    0.0
+                };
+                action([xy[0] * (1.0 + lead), xy[1] * (1.0 + lead), -offset])
             }
         }
     }

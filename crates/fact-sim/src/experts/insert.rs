@@ -16,6 +16,19 @@ const MAX_OFFSET: f64 = 0.01;
 /// Force that, with the tip stalled, marks the key's hard stop (N).
 const STOP_FORCE: f64 = 5.0;
 
+/// Commanded offset into the surface while searching (m): about 1.5 N on the rim.
+const SEARCH_PRESS: f64 = 0.001;
+/// Spiral pitch of the search (m).
+const SEARCH_PITCH: f64 = 0.0007;
+/// The search restarts from the centre beyond this radius (m).
+const SEARCH_RADIUS: f64 = 0.004;
+
+/// Force that marks first contact during the descent (N).
+const CONTACT_FORCE: f64 = 0.4;
+
+/// Steps a caught tip is given to sink before the search slides on.
+const SINK_STEPS: i32 = 8;
+
 /// What ends the push.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Style {
@@ -29,8 +42,15 @@ pub enum Style {
 enum Phase {
     Approach,
     Descend,
-    Search { theta: f64 },
-    Push { offset: f64 },
+    /// Spiral search; `sink` counts steps spent letting a caught tip sink, negative values
+    /// are steps of sliding on after a catch that did not go in.
+    Search {
+        theta: f64,
+        sink: i32,
+    },
+    Push {
+        offset: f64,
+    },
     Release,
     Hold,
 }
@@ -41,7 +61,12 @@ pub struct InsertExpert {
     err: V3,
     style: Style,
     phase: Phase,
-    depths: Vec<f64>,
+    /// Height of the surface felt at first contact (m): the search measures depth from it, not
+    /// from the perceived entry height, whose error would read as a drop.
+    surface: Option<f64>,
+    /// Depths of the last five push steps, newest last (m).
+    recent: [f64; 5],
+    pushes: usize,
 }
 
 impl InsertExpert {
@@ -51,7 +76,9 @@ impl InsertExpert {
             err,
             style,
             phase: Phase::Approach,
-            depths: Vec::new(),
+            surface: None,
+            recent: [0.0; 5],
+            pushes: 0,
         }
     }
 }
@@ -71,9 +98,14 @@ impl Expert for InsertExpert {
                 a
             }
             Phase::Descend => {
-                if f > 1.5 {
+                // The descent's 0.4 mm steps press about 0.6 N on whatever stops them.
+                if f > CONTACT_FORCE {
+                    self.surface = Some(p[2]);
                     self.phase = if depth < 0.0015 {
-                        Phase::Search { theta: 0.0 }
+                        Phase::Search {
+                            theta: 0.0,
+                            sink: 0,
+                        }
                     } else {
                         Phase::Push { offset: 0.001 }
                     };
@@ -84,39 +116,55 @@ impl Expert for InsertExpert {
                 }
                 descend(p, entry)
             }
-            Phase::Search { theta } => {
+            Phase::Search { theta, sink } => {
+                let depth = self.surface.map_or(depth, |z| z - p[2]);
                 if depth > 0.001 {
                     self.phase = Phase::Push { offset: 0.001 };
                     return action([0.0, 0.0, -0.001]);
                 }
+                if depth > 0.0004 && sink >= 0 {
+                    // The tip has started to drop into the opening: stop sliding and let it
+                    // sink; if it stays caught on an edge, slide on along the spiral.
+                    self.phase = Phase::Search {
+                        theta,
+                        sink: if sink >= SINK_STEPS {
+                            -SINK_STEPS
+                        } else {
+                            sink + 1
+                        },
+                    };
+                    return action([0.0, 0.0, -SEARCH_PRESS]);
+                }
+                let sink = (sink + 1).min(0);
                 // Archimedean spiral r = pitch * theta / (2 pi), 0.6 mm of arc per step.
-                let pitch = 0.0007;
-                let r = pitch * theta / std::f64::consts::TAU;
+                let r = SEARCH_PITCH * theta / std::f64::consts::TAU;
                 let next = theta + 0.0006 / r.max(0.0006);
                 self.phase = Phase::Search {
-                    theta: if r > 0.004 { 0.0 } else { next },
+                    theta: if r > SEARCH_RADIUS { 0.0 } else { next },
+                    sink,
                 };
                 let t = [entry[0] + r * theta.cos(), entry[1] + r * theta.sin()];
                 let dx = (t[0] - p[0]).clamp(-0.0015, 0.0015);
                 let dy = (t[1] - p[1]).clamp(-0.0015, 0.0015);
-                action([dx, dy, -0.0015])
+                action([dx, dy, -SEARCH_PRESS])
             }
             Phase::Push { offset } => {
                 // Push at about 5 mm/s: the commanded offset below the measured pose grows while
                 // the part does not advance (the force builds against the fit) and shrinks
                 // when it moves freely.
-                self.depths.push(depth);
-                let n = self.depths.len();
-                let progress = if n > 1 {
-                    self.depths[n - 1] - self.depths[n - 2]
+                self.recent.rotate_left(1);
+                self.recent[4] = depth;
+                self.pushes += 1;
+                let progress = if self.pushes > 1 {
+                    self.recent[4] - self.recent[3]
                 } else {
                     0.0
                 };
                 let offset =
                     (offset + 0.6 * (PUSH_SPEED * super::DT - progress)).clamp(0.0003, MAX_OFFSET);
                 self.phase = Phase::Push { offset };
-                if self.style == Style::HardStop && n > 4 {
-                    let stalled = (self.depths[n - 1] - self.depths[n - 5]).abs() < 0.0003;
+                if self.style == Style::HardStop && self.pushes > 4 {
+                    let stalled = (self.recent[4] - self.recent[0]).abs() < 0.0003;
                     if stalled && f > STOP_FORCE {
                         self.phase = Phase::Release;
                     }

@@ -1,4 +1,4 @@
-//! USB insertion: a USB-A plug (12 x 4.5 mm shell, bottom edges rounded by 1 mm) into a port with
+//! USB insertion: a USB-A plug (12 x 4.5 mm shell, its nose rounded by 1.5 mm) into a port with
 //! 0.3 mm clearance (12.3 x 4.8 mm), the last 4.5 mm a friction fit (hidden 4-8 N).
 
 use rand::Rng;
@@ -19,9 +19,9 @@ pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
     let tool = Tool {
         geoms: format!(
             "{ADAPTOR}<geom class=\"tool\" type=\"box\" size=\"0.008 0.004 0.01\" pos=\"0 0 0.05\" mass=\"0.02\" rgba=\"0.1 0.1 0.1 1\"/>\
-                 <geom class=\"tool\" type=\"box\" size=\"0.006 0.00225 0.0055\" pos=\"0 0 0.0655\" mass=\"0.005\" rgba=\"{metal}\"/>\
-                 <geom class=\"tool\" type=\"capsule\" fromto=\"-0.005 0.00125 0.071 0.005 0.00125 0.071\" size=\"0.001\" mass=\"0.0005\" rgba=\"{metal}\"/>\
-                 <geom class=\"tool\" type=\"capsule\" fromto=\"-0.005 -0.00125 0.071 0.005 -0.00125 0.071\" size=\"0.001\" mass=\"0.0005\" rgba=\"{metal}\"/>"
+                 <geom class=\"tool\" type=\"box\" size=\"0.006 0.00225 0.00525\" pos=\"0 0 0.06525\" mass=\"0.005\" rgba=\"{metal}\"/>\
+                 <geom class=\"tool\" type=\"capsule\" fromto=\"-0.0045 0.00075 0.0705 0.0045 0.00075 0.0705\" size=\"0.0015\" mass=\"0.0005\" rgba=\"{metal}\"/>\
+                 <geom class=\"tool\" type=\"capsule\" fromto=\"-0.0045 -0.00075 0.0705 0.0045 -0.00075 0.0705\" size=\"0.0015\" mass=\"0.0005\" rgba=\"{metal}\"/>"
         ),
         tip: 0.072,
     };
