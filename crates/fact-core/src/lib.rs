@@ -5,11 +5,13 @@
 //! `[fx, fy, fz, tx, ty, tz]`; the history is the [`HISTORY_LEN`] = 30 previous windows (2 s).
 
 mod error;
+mod fs;
 mod obs;
 mod sample;
 mod task;
 
 pub use error::CoreError;
+pub use fs::atomic_write;
 pub use obs::{ActionChunk, ForceWindow, Image, Observation};
 pub use sample::{Batch, Sample, SampleSource};
 pub use task::TaskId;

@@ -244,25 +244,10 @@ pub fn write_safetensors(
 /// Write `bytes` to `path` through a temporary file in the same folder and a rename, so a
 /// reader sees the old file or the new one, never half of one.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<(), NnError> {
-    use std::io::Write;
-    let io = |e| NnError::Io {
+    fact_core::atomic_write(path, bytes).map_err(|e| NnError::Io {
         path: path.display().to_string(),
         source: e,
-    };
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(io)?;
-    }
-    let tmp = path.with_extension(format!(
-        "{}.tmp{}",
-        path.extension().and_then(|e| e.to_str()).unwrap_or(""),
-        std::process::id()
-    ));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(io)?;
-        f.write_all(bytes).map_err(io)?;
-        f.sync_all().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)
+    })
 }
 
 /// Tensors by name.

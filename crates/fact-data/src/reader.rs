@@ -1,0 +1,444 @@
+//! Reading LeRobot v3.0 datasets that carry fact's features: `info.json` is checked first
+//! (version, totals, every needed feature with its dtype and shape), then the data files are
+//! loaded into memory column by column (images stay PNG-encoded until a sample needs them).
+
+use std::fs::File;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use arrow_array::{Array, BooleanArray, RecordBatch, StringArray};
+use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use serde_json::Value;
+
+use fact_core::{WINDOW_LEN, WRENCH_DIM, keys};
+
+use crate::DataError;
+use crate::columns;
+use crate::error::{io, pq};
+use crate::format::{self, CAMERAS, STAGING};
+
+/// One episode's metadata.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeInfo {
+    /// Episode index.
+    pub index: usize,
+    /// Its frames, as global frame indices.
+    pub frames: Range<usize>,
+    /// The task string.
+    pub task: String,
+    /// Success, when the dataset records it.
+    pub success: Option<bool>,
+    /// Failure label, when recorded.
+    pub failure: Option<String>,
+}
+
+/// A loaded dataset.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    root: PathBuf,
+    fps: f64,
+    state_dim: usize,
+    action_dim: usize,
+    image_shape: [usize; 2],
+    episodes: Vec<EpisodeInfo>,
+    /// PNG bytes per camera, per frame.
+    images: Vec<Vec<Vec<u8>>>,
+    state: Vec<f32>,
+    wrench: Vec<f32>,
+    action: Vec<f32>,
+    /// Episode position (into `episodes`) of each frame.
+    frame_episode: Vec<usize>,
+}
+
+fn feature<'a>(info: &'a Value, path: &Path, key: &str) -> Result<&'a Value, DataError> {
+    info["features"].get(key).ok_or_else(|| DataError::Feature {
+        path: path.display().to_string(),
+        feature: key.to_string(),
+        message: "missing from `features`".into(),
+    })
+}
+
+fn shape_of(f: &Value, path: &Path, key: &str, dtype: &[&str]) -> Result<Vec<usize>, DataError> {
+    let bad = |m: String| DataError::Feature {
+        path: path.display().to_string(),
+        feature: key.to_string(),
+        message: m,
+    };
+    let dt = f["dtype"]
+        .as_str()
+        .ok_or_else(|| bad("no `dtype`".into()))?;
+    if dt == "video" {
+        return Err(bad(
+            "stored as video; fact reads image features (PNG in parquet) only".into(),
+        ));
+    }
+    if !dtype.contains(&dt) {
+        return Err(bad(format!(
+            "dtype {dt:?}, expected {}",
+            dtype.join(" or ")
+        )));
+    }
+    f["shape"]
+        .as_array()
+        .ok_or_else(|| bad("no `shape`".into()))?
+        .iter()
+        .map(|v| {
+            v.as_u64()
+                .map(|u| u as usize)
+                .ok_or_else(|| bad(format!("bad shape entry {v}")))
+        })
+        .collect()
+}
+
+impl Dataset {
+    /// Opens and loads a dataset. Errors name the file and the feature.
+    pub fn open(root: &Path) -> Result<Self, DataError> {
+        let info_path = format::info_file(root);
+        if !info_path.exists() {
+            let message = if root.join(STAGING).exists() {
+                "an unfinished collection (staged episodes, no meta/info.json): run `fact collect` again with the same arguments to finish it".to_string()
+            } else {
+                "not a LeRobot dataset: meta/info.json is missing".to_string()
+            };
+            return Err(DataError::Dataset {
+                path: root.display().to_string(),
+                message,
+            });
+        }
+        let text = std::fs::read_to_string(&info_path).map_err(io(&info_path))?;
+        let info: Value = serde_json::from_str(&text).map_err(|e| DataError::Json {
+            path: info_path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let jerr = |m: String| DataError::Json {
+            path: info_path.display().to_string(),
+            message: m,
+        };
+        let version = info["codebase_version"].as_str().unwrap_or("");
+        if version != format::CODEBASE_VERSION {
+            return Err(jerr(format!(
+                "codebase_version {version:?}, expected {:?}",
+                format::CODEBASE_VERSION
+            )));
+        }
+        let total = |k: &str| {
+            info[k]
+                .as_u64()
+                .map(|v| v as usize)
+                .ok_or_else(|| jerr(format!("missing or non-integer `{k}`")))
+        };
+        let (total_episodes, total_frames) = (total("total_episodes")?, total("total_frames")?);
+        let fps = info["fps"]
+            .as_f64()
+            .ok_or_else(|| jerr("missing `fps`".into()))?;
+        let state = shape_of(
+            feature(&info, &info_path, keys::STATE)?,
+            &info_path,
+            keys::STATE,
+            &["float32", "float64"],
+        )?;
+        let action = shape_of(
+            feature(&info, &info_path, keys::ACTION)?,
+            &info_path,
+            keys::ACTION,
+            &["float32", "float64"],
+        )?;
+        let wrench = shape_of(
+            feature(&info, &info_path, keys::WRENCH)?,
+            &info_path,
+            keys::WRENCH,
+            &["float32", "float64"],
+        )?;
+        if wrench != format::WRENCH_SHAPE {
+            return Err(DataError::Feature {
+                path: info_path.display().to_string(),
+                feature: keys::WRENCH.into(),
+                message: format!("shape {wrench:?}, expected {:?}", format::WRENCH_SHAPE),
+            });
+        }
+        let mut image_shape = [0, 0];
+        for c in CAMERAS {
+            let s = shape_of(feature(&info, &info_path, c)?, &info_path, c, &["image"])?;
+            if s.len() != 3 || s[2] != 3 {
+                return Err(DataError::Feature {
+                    path: info_path.display().to_string(),
+                    feature: c.into(),
+                    message: format!("shape {s:?}, expected [height, width, 3]"),
+                });
+            }
+            image_shape = [s[0], s[1]];
+        }
+        let (state_dim, action_dim) = (
+            one_dim(&state, &info_path, keys::STATE)?,
+            one_dim(&action, &info_path, keys::ACTION)?,
+        );
+        let tasks = read_tasks(&format::tasks_file(root))?;
+        let mut ds = Dataset {
+            root: root.to_path_buf(),
+            fps,
+            state_dim,
+            action_dim,
+            image_shape,
+            episodes: Vec::new(),
+            images: vec![Vec::new(); CAMERAS.len()],
+            state: Vec::new(),
+            wrench: Vec::new(),
+            action: Vec::new(),
+            frame_episode: Vec::new(),
+        };
+        let mut episode_of_frame: Vec<i64> = Vec::new();
+        let mut task_of_frame: Vec<i64> = Vec::new();
+        for path in parquet_files(&root.join("data"))? {
+            for batch in read_batches(&path)? {
+                let p = path.display().to_string();
+                for (c, cam) in CAMERAS.iter().enumerate() {
+                    ds.images[c].extend(columns::read_images(
+                        columns::column(&batch, cam, &p)?,
+                        &p,
+                        cam,
+                    )?);
+                }
+                ds.state.extend(columns::read_vectors(
+                    columns::column(&batch, keys::STATE, &p)?,
+                    state_dim,
+                    &p,
+                    keys::STATE,
+                )?);
+                ds.action.extend(columns::read_vectors(
+                    columns::column(&batch, keys::ACTION, &p)?,
+                    action_dim,
+                    &p,
+                    keys::ACTION,
+                )?);
+                ds.wrench.extend(columns::read_matrices(
+                    columns::column(&batch, keys::WRENCH, &p)?,
+                    WINDOW_LEN,
+                    WRENCH_DIM,
+                    &p,
+                    keys::WRENCH,
+                )?);
+                let index = columns::read_i64(&batch, "index", &p)?;
+                let start = episode_of_frame.len() as i64;
+                if let Some(k) = index
+                    .iter()
+                    .enumerate()
+                    .position(|(k, &v)| v != start + k as i64)
+                {
+                    return Err(DataError::Feature {
+                        path: p,
+                        feature: "index".into(),
+                        message: format!(
+                            "row {k} has index {}, expected {}",
+                            index[k],
+                            start + k as i64
+                        ),
+                    });
+                }
+                episode_of_frame.extend(columns::read_i64(&batch, "episode_index", &p)?);
+                task_of_frame.extend(columns::read_i64(&batch, "task_index", &p)?);
+            }
+        }
+        if episode_of_frame.len() != total_frames {
+            return Err(jerr(format!(
+                "total_frames is {total_frames} but the data files hold {}",
+                episode_of_frame.len()
+            )));
+        }
+        // Episodes are contiguous runs of episode_index.
+        let labels = read_episode_labels(root)?;
+        let mut start = 0;
+        for i in 1..=episode_of_frame.len() {
+            if i == episode_of_frame.len() || episode_of_frame[i] != episode_of_frame[start] {
+                let index = episode_of_frame[start] as usize;
+                let t = task_of_frame[start] as usize;
+                let task = tasks.get(t).cloned().ok_or_else(|| DataError::Feature {
+                    path: format::tasks_file(root).display().to_string(),
+                    feature: "task_index".into(),
+                    message: format!("frame {start} uses task {t}, the table has {}", tasks.len()),
+                })?;
+                let (success, failure) = labels
+                    .iter()
+                    .find(|l| l.0 == index)
+                    .map(|l| (l.1, l.2.clone()))
+                    .unwrap_or((None, None));
+                ds.frame_episode
+                    .extend(std::iter::repeat_n(ds.episodes.len(), i - start));
+                ds.episodes.push(EpisodeInfo {
+                    index,
+                    frames: start..i,
+                    task,
+                    success,
+                    failure,
+                });
+                start = i;
+            }
+        }
+        if ds.episodes.len() != total_episodes {
+            return Err(jerr(format!(
+                "total_episodes is {total_episodes} but the data holds {}",
+                ds.episodes.len()
+            )));
+        }
+        Ok(ds)
+    }
+
+    /// The dataset folder.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+    /// Frames per second.
+    pub fn fps(&self) -> f64 {
+        self.fps
+    }
+    /// Frames in all.
+    pub fn len(&self) -> usize {
+        self.frame_episode.len()
+    }
+    /// Whether there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.frame_episode.is_empty()
+    }
+    /// The episodes.
+    pub fn episodes(&self) -> &[EpisodeInfo] {
+        &self.episodes
+    }
+    /// State dimension.
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+    /// Action dimension.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+    /// Image height and width.
+    pub fn image_shape(&self) -> [usize; 2] {
+        self.image_shape
+    }
+    /// The episode (position in [`Dataset::episodes`]) of a frame.
+    pub fn episode_of(&self, frame: usize) -> &EpisodeInfo {
+        &self.episodes[self.frame_episode[frame]]
+    }
+    /// State of a frame.
+    pub fn state(&self, frame: usize) -> &[f32] {
+        &self.state[frame * self.state_dim..(frame + 1) * self.state_dim]
+    }
+    /// Action of a frame.
+    pub fn action(&self, frame: usize) -> &[f32] {
+        &self.action[frame * self.action_dim..(frame + 1) * self.action_dim]
+    }
+    /// F/T window of a frame, `(27, 6)`.
+    pub fn wrench(&self, frame: usize) -> &[f32] {
+        let n = WINDOW_LEN * WRENCH_DIM;
+        &self.wrench[frame * n..(frame + 1) * n]
+    }
+    /// PNG bytes of camera `cam` at a frame.
+    pub fn png(&self, cam: usize, frame: usize) -> &[u8] {
+        &self.images[cam][frame]
+    }
+}
+
+fn one_dim(shape: &[usize], path: &Path, key: &str) -> Result<usize, DataError> {
+    match shape {
+        [n] => Ok(*n),
+        _ => Err(DataError::Feature {
+            path: path.display().to_string(),
+            feature: key.into(),
+            message: format!("shape {shape:?}, expected one dimension"),
+        }),
+    }
+}
+
+/// The `.parquet` files under `dir` (chunk folders), sorted by path.
+fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).map_err(io(&d))? {
+            let p = e.map_err(io(&d))?.path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "parquet") {
+                out.push(p);
+            }
+        }
+    }
+    out.sort();
+    if out.is_empty() {
+        return Err(DataError::Dataset {
+            path: dir.display().to_string(),
+            message: "no parquet data files".into(),
+        });
+    }
+    Ok(out)
+}
+
+fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
+    let f = File::open(path).map_err(io(path))?;
+    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
+        .map_err(pq(path))?
+        .build()
+        .map_err(pq(path))?;
+    reader
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| DataError::Parquet {
+            path: path.display().to_string(),
+            message: e.to_string(),
+        })
+}
+
+fn read_tasks(path: &Path) -> Result<Vec<String>, DataError> {
+    let mut out: Vec<(i64, String)> = Vec::new();
+    for batch in read_batches(path)? {
+        let p = path.display().to_string();
+        let idx = columns::read_i64(&batch, "task_index", &p)?;
+        let col = columns::column(&batch, "task", &p)?;
+        let s = col
+            .as_any()
+            .downcast_ref::<StringArray>()
+            .ok_or_else(|| DataError::Feature {
+                path: p.clone(),
+                feature: "task".into(),
+                message: format!("expected strings, found {}", col.data_type()),
+            })?;
+        out.extend(
+            idx.into_iter()
+                .zip((0..s.len()).map(|i| s.value(i).to_string())),
+        );
+    }
+    out.sort();
+    Ok(out.into_iter().map(|(_, t)| t).collect())
+}
+
+/// `(episode_index, success, failure)`.
+type EpisodeLabel = (usize, Option<bool>, Option<String>);
+
+/// `(episode_index, success, failure)` from the episodes tables, where they carry them.
+fn read_episode_labels(root: &Path) -> Result<Vec<EpisodeLabel>, DataError> {
+    let dir = root.join(format::META).join("episodes");
+    if !dir.exists() {
+        return Ok(Vec::new());
+    }
+    let mut out = Vec::new();
+    for path in parquet_files(&dir)? {
+        for batch in read_batches(&path)? {
+            let p = path.display().to_string();
+            let idx = columns::read_i64(&batch, "episode_index", &p)?;
+            let success = batch
+                .column_by_name("success")
+                .and_then(|c| c.as_any().downcast_ref::<BooleanArray>().cloned());
+            let failure = batch
+                .column_by_name("failure")
+                .and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
+            for (k, &e) in idx.iter().enumerate() {
+                let s = success
+                    .as_ref()
+                    .and_then(|a| (!a.is_null(k)).then(|| a.value(k)));
+                let f = failure
+                    .as_ref()
+                    .and_then(|a| (!a.is_null(k)).then(|| a.value(k).to_string()));
+                out.push((e as usize, s, f));
+            }
+        }
+    }
+    Ok(out)
+}

@@ -1,0 +1,276 @@
+//! Datasets round-trip, resume, and fail clearly on bad input.
+
+use std::path::Path;
+
+use fact_core::{ForceWindow, HISTORY_LEN, Image, SampleSource};
+use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame, LeRobotSource};
+
+fn spec() -> DatasetSpec {
+    DatasetSpec {
+        fps: 15,
+        image_size: [8, 6],
+        state_names: (0..3).map(|i| format!("s{i}")).collect(),
+        action_names: (0..2).map(|i| format!("a{i}")).collect(),
+    }
+}
+
+/// A small episode whose values encode (episode, frame), so reads can be checked exactly.
+fn episode(e: usize, len: usize) -> EpisodeRecord {
+    let frames = (0..len)
+        .map(|f| {
+            let v = (e * 1000 + f) as f32;
+            Frame {
+                images: (0..2)
+                    .map(|c| {
+                        Image::new(
+                            8,
+                            6,
+                            (0..8 * 6 * 3)
+                                .map(|k| ((k + f * 3 + c * 50 + e) % 256) as u8)
+                                .collect(),
+                        )
+                        .unwrap()
+                    })
+                    .collect(),
+                state: vec![v, v + 0.5, -v],
+                wrench: ForceWindow(
+                    (0..ForceWindow::LEN)
+                        .map(|k| v + k as f32 * 0.001)
+                        .collect(),
+                ),
+                action: vec![v * 0.01, 1.0],
+            }
+        })
+        .collect();
+    EpisodeRecord {
+        task: if e.is_multiple_of(2) {
+            "insert the plug into the socket".into()
+        } else {
+            "push the button until it latches".into()
+        },
+        frames,
+        success: e != 1,
+        failure: (e == 1).then(|| "force".to_string()),
+        seed: 100 + e as u64,
+    }
+}
+
+fn write(root: &Path, lens: &[usize]) {
+    let w = DatasetWriter::create(root, spec()).unwrap();
+    for (e, &n) in lens.iter().enumerate() {
+        w.stage(e, &episode(e, n)).unwrap();
+    }
+    let s = w.finalize().unwrap();
+    assert_eq!((s.episodes, s.frames), (lens.len(), lens.iter().sum()));
+}
+
+#[test]
+fn a_dataset_round_trips() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[5, 3, 7]);
+    let ds = Dataset::open(dir.path()).unwrap();
+    assert_eq!(ds.len(), 15);
+    assert_eq!(ds.episodes().len(), 3);
+    assert_eq!(
+        (ds.state_dim(), ds.action_dim(), ds.image_shape()),
+        (3, 2, [8, 6])
+    );
+    let ep1 = &ds.episodes()[1];
+    assert_eq!(ep1.frames, 5..8);
+    assert_eq!(ep1.task, "push the button until it latches");
+    assert_eq!(
+        (ep1.success, ep1.failure.as_deref()),
+        (Some(false), Some("force"))
+    );
+    for (e, ep) in ds.episodes().iter().enumerate() {
+        let rec = episode(e, ep.frames.len());
+        for (f, frame) in ep.frames.clone().enumerate() {
+            assert_eq!(ds.state(frame), rec.frames[f].state.as_slice());
+            assert_eq!(ds.action(frame), rec.frames[f].action.as_slice());
+            assert_eq!(ds.wrench(frame), rec.frames[f].wrench.0.as_slice());
+            for c in 0..2 {
+                assert_eq!(
+                    fact_data::decode_png(ds.png(c, frame), "t").unwrap(),
+                    rec.frames[f].images[c]
+                );
+            }
+        }
+    }
+    // Metadata LeRobot needs.
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("meta/info.json")).unwrap())
+            .unwrap();
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(
+        (
+            info["total_episodes"].as_u64(),
+            info["total_frames"].as_u64(),
+            info["total_tasks"].as_u64()
+        ),
+        (Some(3), Some(15), Some(2))
+    );
+    assert_eq!(
+        info["features"]["observation.wrench"]["shape"],
+        serde_json::json!([27, 6])
+    );
+    assert_eq!(
+        info["features"]["observation.images.wrist"]["names"],
+        serde_json::json!(["height", "width", "channels"])
+    );
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("meta/stats.json")).unwrap())
+            .unwrap();
+    assert_eq!(stats["observation.state"]["count"][0], 15);
+    assert_eq!(
+        stats["observation.wrench"]["mean"]
+            .as_array()
+            .unwrap()
+            .len(),
+        6
+    );
+    assert_eq!(
+        stats["observation.images.exterior"]["mean"]
+            .as_array()
+            .unwrap()
+            .len(),
+        3
+    );
+    assert!(stats["action"]["q99"].is_array());
+    assert!(!dir.path().join(".staging").exists());
+}
+
+#[test]
+fn samples_carry_history_from_the_same_episode_and_padded_chunks() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[40, 6]);
+    let src = LeRobotSource::new(std::sync::Arc::new(Dataset::open(dir.path()).unwrap()), 4);
+    assert_eq!(src.len(), 46);
+    // Frame 35 of episode 0: history is frames 5..35, oldest first.
+    let s = src.get(35).unwrap();
+    assert_eq!(s.observation.history.len(), HISTORY_LEN);
+    assert_eq!(s.observation.history[0].0[0], 5.0);
+    assert_eq!(s.observation.history[HISTORY_LEN - 1].0[0], 34.0);
+    assert_eq!(s.observation.wrench.0[0], 35.0);
+    assert_eq!(s.action_valid, vec![true; 4]);
+    // Frame 2 of episode 1 (global 42): before the episode the first window repeats, never
+    // episode 0's frames; the chunk is padded past the end.
+    let s = src.get(42).unwrap();
+    assert_eq!(s.observation.history[0].0[0], 1000.0);
+    assert_eq!(s.observation.history[HISTORY_LEN - 1].0[0], 1001.0);
+    assert_eq!(s.action_valid, vec![true, true, true, true]);
+    let s = src.get(44).unwrap();
+    assert_eq!(s.action_valid, vec![true, true, false, false]);
+    assert_eq!(s.actions.step(1)[0], 10.05);
+    assert_eq!(s.actions.step(2), &[0.0, 0.0]);
+    assert_eq!(
+        s.observation.instruction,
+        "push the button until it latches"
+    );
+    assert!(src.get(46).is_err());
+}
+
+#[test]
+fn a_killed_collection_resumes_and_the_bytes_are_reproducible() {
+    let a = tempfile::tempdir().unwrap();
+    {
+        let w = DatasetWriter::create(a.path(), spec()).unwrap();
+        w.stage(0, &episode(0, 4)).unwrap();
+        w.stage(1, &episode(1, 2)).unwrap();
+        // Killed here: a partly written temporary file is left behind too.
+        std::fs::write(
+            a.path().join(".staging/episode-000002.parquet.tmp"),
+            b"half",
+        )
+        .unwrap();
+    }
+    let err = Dataset::open(a.path()).unwrap_err().to_string();
+    assert!(err.contains("fact collect"), "{err}");
+    let w = DatasetWriter::create(a.path(), spec()).unwrap();
+    assert_eq!(w.staged().unwrap(), vec![0, 1]);
+    w.stage(2, &episode(2, 3)).unwrap();
+    w.finalize().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    write(b.path(), &[4, 2, 3]);
+    for f in [
+        "meta/info.json",
+        "meta/stats.json",
+        "meta/tasks.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "data/chunk-000/file-000.parquet",
+    ] {
+        assert_eq!(
+            std::fs::read(a.path().join(f)).unwrap(),
+            std::fs::read(b.path().join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    // A finished dataset is not overwritten, and another layout cannot resume a staging area.
+    assert!(DatasetWriter::create(a.path(), spec()).is_err());
+    let c = tempfile::tempdir().unwrap();
+    DatasetWriter::create(c.path(), spec()).unwrap();
+    let mut other = spec();
+    other.image_size = [4, 4];
+    assert!(
+        DatasetWriter::create(c.path(), other)
+            .unwrap_err()
+            .to_string()
+            .contains("image size")
+    );
+}
+
+#[test]
+fn bad_datasets_give_errors_naming_file_and_feature() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[3]);
+    let info_path = dir.path().join("meta/info.json");
+    let info = std::fs::read_to_string(&info_path).unwrap();
+    // A missing feature.
+    let mut v: serde_json::Value = serde_json::from_str(&info).unwrap();
+    v["features"]
+        .as_object_mut()
+        .unwrap()
+        .remove("observation.wrench");
+    std::fs::write(&info_path, v.to_string()).unwrap();
+    let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("observation.wrench") && err.contains("info.json"),
+        "{err}"
+    );
+    // A mistyped one.
+    let mut v: serde_json::Value = serde_json::from_str(&info).unwrap();
+    v["features"]["observation.state"]["dtype"] = "int64".into();
+    std::fs::write(&info_path, v.to_string()).unwrap();
+    let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("observation.state") && err.contains("int64"),
+        "{err}"
+    );
+    // Video features are refused clearly.
+    let mut v: serde_json::Value = serde_json::from_str(&info).unwrap();
+    v["features"]["observation.images.wrist"]["dtype"] = "video".into();
+    std::fs::write(&info_path, v.to_string()).unwrap();
+    let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("observation.images.wrist") && err.contains("video"),
+        "{err}"
+    );
+    std::fs::write(&info_path, &info).unwrap();
+    Dataset::open(dir.path()).unwrap();
+    // A corrupt data file.
+    let data = dir.path().join("data/chunk-000/file-000.parquet");
+    let bytes = std::fs::read(&data).unwrap();
+    std::fs::write(&data, &bytes[..bytes.len() / 2]).unwrap();
+    let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("file-000.parquet") && err.contains("parquet"),
+        "{err}"
+    );
+    // Not a dataset at all.
+    let empty = tempfile::tempdir().unwrap();
+    assert!(
+        Dataset::open(empty.path())
+            .unwrap_err()
+            .to_string()
+            .contains("info.json")
+    );
+}
