@@ -45,6 +45,9 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Simulator speed: real-time factor without and with cameras, and the time to collect
+    /// demonstrations, per task.
+    Sim(crate::sim::BenchSimArgs),
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -89,6 +92,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             batch,
             json,
         ),
+        BenchCommand::Sim(a) => crate::sim::bench_sim(a),
     }
 }
 

@@ -49,6 +49,13 @@ enum Command {
         #[command(subcommand)]
         command: PlotCommand,
     },
+    /// Record scripted demonstrations in simulation into a LeRobot v3.0 dataset.
+    Collect(crate::sim::CollectArgs),
+    /// Inspect or plot a dataset.
+    Dataset {
+        #[command(subcommand)]
+        command: crate::sim::DatasetCommand,
+    },
     /// Benchmarks that print their figures.
     Bench {
         #[command(subcommand)]
@@ -171,7 +178,7 @@ struct SampleArgs {
     /// Observation as JSON (the `Observation` type).
     #[arg(long, conflicts_with = "synthetic")]
     observation: Option<PathBuf>,
-    /// Use sample INDEX of the checkpoint's synthetic training source.
+    /// Use sample INDEX of the checkpoint's training source (synthetic or dataset).
     #[arg(long)]
     synthetic: Option<usize>,
     /// Sampler noise seed.
@@ -223,6 +230,8 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Bench { command } => crate::bench::run(command),
+        Command::Collect(a) => crate::sim::collect(a),
+        Command::Dataset { command } => crate::sim::dataset(command),
     }
 }
 
@@ -230,14 +239,17 @@ fn quickstart() -> Result<ExitCode> {
     println!("fact quickstart: not yet available.");
     println!();
     println!("The main job (pi0.5 against FACT on a force-critical task, 40 rollouts each, with");
-    println!("Fisher's exact test) needs the MuJoCo simulator and the evaluation, which have not");
-    println!("landed yet. What works today:");
+    println!("Fisher's exact test) needs the evaluation, which has not landed yet. What works");
+    println!("today:");
     println!(
         "  fact schedule                     the paper's noise-schedule figures (8.9 %, 54.5 %, 6.1x)"
     );
     println!("  fact model info --preset small    parameters per module");
     println!("  fact train --config configs/synthetic-tiny.toml --plot");
     println!("  fact bench policy                 sampling latency and training throughput");
+    println!("  fact collect --task plug --episodes 100 --out data/plug");
+    println!("                                    scripted demonstrations in simulation");
+    println!("  fact dataset inspect data/plug    and `fact dataset plot`, `fact bench sim`");
     Ok(ExitCode::SUCCESS)
 }
 
@@ -600,6 +612,7 @@ fn sample(a: SampleArgs) -> Result<ExitCode> {
                 SourceConfig::Synthetic(s) => {
                     SyntheticSource::new(s.clone(), &ck.policy).observation(i).0
                 }
+                SourceConfig::Lerobot { .. } => fact_train::build_source(&cfg)?.get(i)?.observation,
             }
         }
         (None, None) => bail!("give --observation FILE.json or --synthetic INDEX"),

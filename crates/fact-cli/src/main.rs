@@ -3,6 +3,7 @@
 mod bench;
 mod commands;
 mod plot;
+mod sim;
 
 use std::process::ExitCode;
 

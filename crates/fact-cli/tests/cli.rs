@@ -212,3 +212,116 @@ fn pretrain_then_post_train_with_init_and_lora() {
     assert!(ok, "{err}");
     assert!(out.contains("horizon"));
 }
+
+#[test]
+fn collect_inspect_plot_and_train_on_a_dataset() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("button");
+    let d = ds.to_str().unwrap();
+    let (ok, out, err) = fact(&[
+        "collect",
+        "--task",
+        "button",
+        "--episodes",
+        "2",
+        "--seed",
+        "5",
+        "--out",
+        d,
+        "--image-size",
+        "32",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("succeeded in 2/2"), "{out}");
+    let (ok, out, err) = fact(&["dataset", "inspect", d]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("2 episodes") && out.contains("success 2"),
+        "{out}"
+    );
+    let png = dir.path().join("ep.png");
+    let (ok, _, err) = fact(&[
+        "dataset",
+        "plot",
+        d,
+        "--episode",
+        "1",
+        "--out",
+        png.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(is_png(&png));
+    let (ok, _, err) = fact(&["dataset", "plot", d, "--episode", "7"]);
+    assert!(!ok && err.contains("no episode 7"), "{err}");
+    // A finished dataset is not overwritten.
+    let (ok, _, err) = fact(&["collect", "--task", "button", "--episodes", "2", "--out", d]);
+    assert!(!ok && err.contains("finished dataset"), "{err}");
+    // Training reads it; the image size must match the policy's.
+    let cfg = dir.path().join("train.toml");
+    std::fs::write(&cfg, format!("preset = \"small\"\nsteps = 2\nbatch_size = 4\n[source]\nkind = \"lerobot\"\npaths = [{d:?}]\n")).unwrap();
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        dir.path().join("run").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("images [32, 32]") && err.contains(d),
+        "{err}"
+    );
+}
+
+#[test]
+fn a_killed_collection_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("key");
+    let d = ds.to_str().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_fact"))
+        .args([
+            "collect",
+            "--task",
+            "key",
+            "--episodes",
+            "6",
+            "--out",
+            d,
+            "--workers",
+            "1",
+            "--image-size",
+            "16",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let first = ds.join(".staging/episode-000000.parquet");
+    let t = std::time::Instant::now();
+    while !first.exists() && t.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(first.exists(), "no episode was staged");
+    let (ok, _, err) = fact(&["dataset", "inspect", d]);
+    assert!(!ok && err.contains("fact collect"), "{err}");
+    let (ok, out, err) = fact(&[
+        "collect",
+        "--task",
+        "key",
+        "--episodes",
+        "6",
+        "--out",
+        d,
+        "--workers",
+        "2",
+        "--image-size",
+        "16",
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("resuming"), "{err}");
+    assert!(out.contains("6 episodes"), "{out}");
+    let (ok, out, _) = fact(&["dataset", "inspect", d]);
+    assert!(ok && out.contains("6 episodes"), "{out}");
+}

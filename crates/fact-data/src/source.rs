@@ -13,38 +13,51 @@ use crate::format::CAMERAS;
 use crate::image::decode_png;
 use crate::reader::Dataset;
 
-/// A [`SampleSource`] over a loaded dataset.
+/// A [`SampleSource`] over one or more loaded datasets (a multi-task pretraining set is the
+/// datasets of several tasks, one after the other).
 #[derive(Debug, Clone)]
 pub struct LeRobotSource {
-    dataset: Arc<Dataset>,
+    datasets: Vec<Arc<Dataset>>,
+    /// First sample index of each dataset, and the total at the end.
+    starts: Vec<usize>,
     horizon: usize,
 }
 
 impl LeRobotSource {
-    /// Samples with action chunks of `horizon` steps.
-    pub fn new(dataset: Arc<Dataset>, horizon: usize) -> Self {
-        Self { dataset, horizon }
+    /// Samples with action chunks of `horizon` steps from `datasets`, in order.
+    pub fn new(datasets: Vec<Arc<Dataset>>, horizon: usize) -> Self {
+        let mut starts = vec![0];
+        for d in &datasets {
+            starts.push(starts.last().copied().unwrap_or(0) + d.len());
+        }
+        Self {
+            datasets,
+            starts,
+            horizon,
+        }
     }
 
-    /// The dataset.
-    pub fn dataset(&self) -> &Dataset {
-        &self.dataset
+    /// The datasets.
+    pub fn datasets(&self) -> &[Arc<Dataset>] {
+        &self.datasets
     }
 }
 
 impl SampleSource for LeRobotSource {
     fn len(&self) -> usize {
-        self.dataset.len()
+        self.starts.last().copied().unwrap_or(0)
     }
 
     fn get(&self, index: usize) -> Result<Sample, CoreError> {
-        let d = &*self.dataset;
-        if index >= d.len() {
+        if index >= self.len() {
             return Err(CoreError::Source {
                 source_name: self.describe(),
-                message: format!("sample {index} out of range ({})", d.len()),
+                message: format!("sample {index} out of range ({})", self.len()),
             });
         }
+        let which = self.starts.partition_point(|&s| s <= index) - 1;
+        let d = &*self.datasets[which];
+        let index = index - self.starts[which];
         let ep = d.episode_of(index);
         let start = ep.frames.start;
         let window = |f: usize| ForceWindow(d.wrench(f).to_vec());
@@ -85,6 +98,11 @@ impl SampleSource for LeRobotSource {
     }
 
     fn describe(&self) -> String {
-        format!("LeRobot dataset {}", self.dataset.root().display())
+        let roots: Vec<String> = self
+            .datasets
+            .iter()
+            .map(|d| d.root().display().to_string())
+            .collect();
+        format!("LeRobot dataset {}", roots.join(" + "))
     }
 }

@@ -143,7 +143,10 @@ fn a_dataset_round_trips() {
 fn samples_carry_history_from_the_same_episode_and_padded_chunks() {
     let dir = tempfile::tempdir().unwrap();
     write(dir.path(), &[40, 6]);
-    let src = LeRobotSource::new(std::sync::Arc::new(Dataset::open(dir.path()).unwrap()), 4);
+    let src = LeRobotSource::new(
+        vec![std::sync::Arc::new(Dataset::open(dir.path()).unwrap())],
+        4,
+    );
     assert_eq!(src.len(), 46);
     // Frame 35 of episode 0: history is frames 5..35, oldest first.
     let s = src.get(35).unwrap();
@@ -273,4 +276,20 @@ fn bad_datasets_give_errors_naming_file_and_feature() {
             .to_string()
             .contains("info.json")
     );
+}
+
+#[test]
+fn several_datasets_make_one_source() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    write(a.path(), &[3]);
+    write(b.path(), &[2, 2]);
+    let open = |p: &Path| std::sync::Arc::new(Dataset::open(p).unwrap());
+    let src = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2);
+    assert_eq!(src.len(), 7);
+    assert_eq!(src.get(2).unwrap().observation.state[0], 2.0);
+    assert_eq!(src.get(3).unwrap().observation.state[0], 0.0);
+    assert_eq!(src.get(5).unwrap().observation.state[0], 1000.0);
+    assert_eq!(src.get(6).unwrap().action_valid, vec![true, false]);
+    assert!(src.describe().contains('+'));
 }

@@ -56,6 +56,13 @@ impl Default for OptimConfig {
 pub enum SourceConfig {
     /// Synthetic samples whose chunks are a known function of the observation.
     Synthetic(SyntheticConfig),
+    /// LeRobot v3.0 datasets with fact's features (from `fact collect`), one after the other:
+    /// several tasks' datasets make the multi-task pretraining set. Relative paths are taken
+    /// from the working directory.
+    Lerobot {
+        /// Dataset folders.
+        paths: Vec<String>,
+    },
 }
 
 impl Default for SourceConfig {

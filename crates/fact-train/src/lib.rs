@@ -22,5 +22,47 @@ pub fn build_source(config: &TrainConfig) -> Result<Arc<dyn SampleSource>, Train
     let policy = config.policy_config()?;
     Ok(match &config.source {
         SourceConfig::Synthetic(s) => Arc::new(SyntheticSource::new(s.clone(), &policy)),
+        SourceConfig::Lerobot { paths } => lerobot_source(paths, &policy)?,
     })
+}
+
+/// Opens the datasets and checks them against the policy's shapes.
+fn lerobot_source(
+    paths: &[String],
+    policy: &fact_policy::PolicyConfig,
+) -> Result<Arc<dyn SampleSource>, TrainError> {
+    if paths.is_empty() {
+        return Err(TrainError::Config {
+            path: "source.paths".into(),
+            message: "name at least one dataset folder".into(),
+        });
+    }
+    let mut datasets = Vec::new();
+    for p in paths {
+        let ds =
+            fact_data::Dataset::open(std::path::Path::new(p)).map_err(|e| TrainError::Config {
+                path: p.clone(),
+                message: e.to_string(),
+            })?;
+        let want = (
+            policy.state_dim,
+            policy.action_dim,
+            [policy.image_size, policy.image_size],
+        );
+        let got = (ds.state_dim(), ds.action_dim(), ds.image_shape());
+        if want != got || policy.cameras != fact_data::format::CAMERAS.len() {
+            return Err(TrainError::Config {
+                path: p.clone(),
+                message: format!(
+                    "the dataset has state {}, action {}, images {:?} x 2, the policy expects state {}, action {}, images {:?} x {}",
+                    got.0, got.1, got.2, want.0, want.1, want.2, policy.cameras
+                ),
+            });
+        }
+        datasets.push(Arc::new(ds));
+    }
+    Ok(Arc::new(fact_data::LeRobotSource::new(
+        datasets,
+        policy.horizon,
+    )))
 }

@@ -1,0 +1,520 @@
+//! Simulator commands: `fact collect` (scripted demonstrations into a LeRobot v3.0 dataset),
+//! `fact dataset inspect|plot`, and `fact bench sim`.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Subcommand};
+use fact_core::{Observation, TaskId};
+use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
+use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, expert_for};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::plot::{self, Panel, Series};
+
+/// Names of the state dimensions the simulator writes.
+pub const STATE_NAMES: [&str; 14] = [
+    "x", "y", "z", "qw", "qx", "qy", "qz", "q1", "q2", "q3", "q4", "q5", "q6", "q7",
+];
+/// Names of the action dimensions.
+pub const ACTION_NAMES: [&str; ACTION_DIM] = ["dx", "dy", "dz", "dax", "day", "daz", "gripper"];
+
+/// Collection settings.
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Task: plug, usb, button, erase, key.
+    #[arg(long)]
+    task: String,
+    /// Episodes to record.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of episode 0; episode i uses seed + i, so results do not depend on the workers.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Output folder (a LeRobot v3.0 dataset); a killed run resumes when started again.
+    #[arg(long)]
+    out: PathBuf,
+    /// Parallel episodes (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Square image size (pixels).
+    #[arg(long, default_value_t = 64)]
+    image_size: usize,
+}
+
+/// Dataset commands.
+#[derive(Debug, Subcommand)]
+pub enum DatasetCommand {
+    /// Summary: episodes, frames, lengths, outcomes, tasks.
+    Inspect {
+        /// The dataset folder.
+        dir: PathBuf,
+    },
+    /// A PNG of one episode's end-effector deltas and force with the contact onset marked.
+    Plot {
+        /// The dataset folder.
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Output file (.png or .svg); default DIR/episode-N.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Contact threshold on the window's mean force magnitude (N).
+        #[arg(long, default_value_t = 1.0)]
+        contact: f64,
+    },
+}
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let b = ProgressBar::new(len);
+    b.set_style(
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    b.set_message(what.to_string());
+    b
+}
+
+/// Runs one demonstration; returns the record and the wall time.
+pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeRecord> {
+    let mut obs: Observation = env.reset(seed)?;
+    let mut expert = expert_for(task, seed);
+    let mut frames = Vec::new();
+    let status = loop {
+        let goal = env.goal().context("episode running")?.clone();
+        let action = expert.act(&obs, &goal);
+        let (next, status) = env.step(&action)?;
+        frames.push(Frame {
+            images: std::mem::take(&mut obs.images),
+            state: std::mem::take(&mut obs.state),
+            wrench: obs.wrench.clone(),
+            action: action.to_vec(),
+        });
+        obs = next;
+        if status.done() {
+            break status;
+        }
+    };
+    let (success, failure) = match status {
+        Status::Success => (true, None),
+        Status::Failed(f) => (false, Some(f.name().to_string())),
+        Status::Running => unreachable!("loop ends when done"),
+    };
+    Ok(EpisodeRecord {
+        task: task.instruction().to_string(),
+        frames,
+        success,
+        failure,
+        seed,
+    })
+}
+
+fn spec(image_size: usize) -> DatasetSpec {
+    DatasetSpec {
+        fps: fact_core::POLICY_HZ as u32,
+        image_size: [image_size, image_size],
+        state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
+        action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+    }
+}
+
+fn default_workers() -> usize {
+    std::thread::available_parallelism().map_or(2, |n| n.get())
+}
+
+/// Records `episodes` demonstrations into `out` with `workers` threads; resumes a staged run.
+/// Returns the wall time and the outcomes.
+pub fn collect_into(
+    task: TaskId,
+    episodes: usize,
+    seed: u64,
+    out: &Path,
+    workers: usize,
+    image_size: usize,
+    quiet: bool,
+) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
+    let writer = DatasetWriter::create(out, spec(image_size))?;
+    let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
+    let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
+    if !done.is_empty() && !quiet {
+        eprintln!(
+            "resuming: {} of {episodes} episodes already recorded in {}",
+            done.len(),
+            out.display()
+        );
+    }
+    let started = Instant::now();
+    let pb = if quiet {
+        ProgressBar::hidden()
+    } else {
+        bar(episodes as u64, &format!("collect {task}"))
+    };
+    pb.set_position(done.len() as u64);
+    let next = AtomicUsize::new(0);
+    let failed: Mutex<Option<anyhow::Error>> = Mutex::new(None);
+    let cfg = EnvConfig {
+        image_size,
+        ..Default::default()
+    };
+    std::thread::scope(|s| {
+        for _ in 0..workers.max(1) {
+            s.spawn(|| {
+                let mut env = match Env::new(task, cfg.clone()) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        *failed.lock().expect("lock") = Some(e.into());
+                        return;
+                    }
+                };
+                loop {
+                    if failed.lock().expect("lock").is_some() {
+                        return;
+                    }
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&i) = todo.get(k) else { return };
+                    let result = demonstrate(&mut env, task, seed + i as u64)
+                        .and_then(|ep| writer.stage(i, &ep).map_err(Into::into));
+                    match result {
+                        Ok(()) => pb.inc(1),
+                        Err(e) => {
+                            *failed.lock().expect("lock") =
+                                Some(e.context(format!("episode {i} (seed {})", seed + i as u64)));
+                            return;
+                        }
+                    }
+                }
+            });
+        }
+    });
+    pb.finish_and_clear();
+    if let Some(e) = failed.into_inner().expect("lock") {
+        return Err(e);
+    }
+    writer.finalize()?;
+    let wall = started.elapsed().as_secs_f64();
+    Ok((wall, Dataset::open(out)?.episodes().to_vec()))
+}
+
+/// `fact collect`.
+pub fn collect(a: CollectArgs) -> Result<ExitCode> {
+    let task: TaskId = a.task.parse()?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let workers = a.workers.unwrap_or_else(default_workers);
+    let (wall, outcomes) = collect_into(
+        task,
+        a.episodes,
+        a.seed,
+        &a.out,
+        workers,
+        a.image_size,
+        false,
+    )?;
+    let ok = outcomes.iter().filter(|e| e.success == Some(true)).count();
+    let frames: usize = outcomes.iter().map(|e| e.frames.len()).sum();
+    println!(
+        "{}: {} episodes, {} frames, in {:.1} s on {workers} workers",
+        a.out.display(),
+        outcomes.len(),
+        frames,
+        wall
+    );
+    println!(
+        "{task}: demonstrator succeeded in {ok}/{} ({:.1} %); mean episode {:.1} s",
+        outcomes.len(),
+        100.0 * ok as f64 / outcomes.len() as f64,
+        frames as f64 / outcomes.len() as f64 / fact_core::POLICY_HZ
+    );
+    let mut labels: std::collections::BTreeMap<&str, usize> = Default::default();
+    for o in &outcomes {
+        if let Some(f) = &o.failure {
+            *labels.entry(f.as_str()).or_default() += 1;
+        }
+    }
+    for (l, n) in labels {
+        println!("  failed ({l}): {n}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `fact dataset ...`.
+pub fn dataset(cmd: DatasetCommand) -> Result<ExitCode> {
+    match cmd {
+        DatasetCommand::Inspect { dir } => inspect(&dir),
+        DatasetCommand::Plot {
+            dir,
+            episode,
+            out,
+            contact,
+        } => {
+            let out = out.unwrap_or_else(|| dir.join(format!("episode-{episode}.png")));
+            plot_episode(&dir, episode, &out, contact)?;
+            println!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
+    }
+}
+
+fn inspect(dir: &Path) -> Result<ExitCode> {
+    let ds = Dataset::open(dir)?;
+    let eps = ds.episodes();
+    let lens: Vec<usize> = eps.iter().map(|e| e.frames.len()).collect();
+    let fps = ds.fps();
+    println!(
+        "{}: LeRobot v3.0, {} episodes, {} frames at {fps} fps",
+        dir.display(),
+        eps.len(),
+        ds.len()
+    );
+    println!(
+        "  images 2 x {:?}, state {}, action {}, wrench [27, 6]",
+        ds.image_shape(),
+        ds.state_dim(),
+        ds.action_dim()
+    );
+    if let (Some(min), Some(max)) = (lens.iter().min(), lens.iter().max()) {
+        let mean = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
+        println!(
+            "  episode length: min {:.1} s, mean {:.1} s, max {:.1} s",
+            *min as f64 / fps,
+            mean / fps,
+            *max as f64 / fps
+        );
+    }
+    let mut tasks: std::collections::BTreeMap<&str, (usize, usize)> = Default::default();
+    let mut labels: std::collections::BTreeMap<String, usize> = Default::default();
+    for e in eps {
+        let t = tasks.entry(e.task.as_str()).or_default();
+        t.0 += 1;
+        if e.success == Some(true) {
+            t.1 += 1;
+        }
+        let l = match (&e.success, &e.failure) {
+            (Some(true), _) => "success".to_string(),
+            (_, Some(f)) => f.clone(),
+            _ => "unlabelled".to_string(),
+        };
+        *labels.entry(l).or_default() += 1;
+    }
+    for (t, (n, ok)) in &tasks {
+        println!("  task {t:?}: {n} episodes, {ok} successful");
+    }
+    let outcome: Vec<String> = labels.iter().map(|(l, n)| format!("{l} {n}")).collect();
+    println!("  outcomes: {}", outcome.join(", "));
+    Ok(ExitCode::SUCCESS)
+}
+
+/// First frame whose window's mean force magnitude exceeds `threshold` (N).
+fn contact_onset(ds: &Dataset, frames: std::ops::Range<usize>, threshold: f64) -> Option<usize> {
+    frames.clone().position(|f| {
+        let w = fact_core::ForceWindow(ds.wrench(f).to_vec()).mean();
+        ((w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) as f64).sqrt() > threshold
+    })
+}
+
+fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Result<()> {
+    let ds = Dataset::open(dir)?;
+    let ep = ds
+        .episodes()
+        .iter()
+        .find(|e| e.index == episode)
+        .with_context(|| {
+            format!(
+                "{}: no episode {episode} (it has {})",
+                dir.display(),
+                ds.episodes().len()
+            )
+        })?
+        .clone();
+    let fps = ds.fps();
+    let t = |k: usize| k as f64 / fps;
+    let mut deltas: Vec<Series> = ["dx", "dy", "dz"]
+        .iter()
+        .map(|l| Series {
+            label: format!("{l} (mm)"),
+            points: Vec::new(),
+        })
+        .collect();
+    let mut force: Vec<Series> = ["fx", "fy", "fz", "|F|"]
+        .iter()
+        .map(|l| Series {
+            label: l.to_string(),
+            points: Vec::new(),
+        })
+        .collect();
+    for (k, f) in ep.frames.clone().enumerate() {
+        if f + 1 < ep.frames.end {
+            let (a, b) = (ds.state(f), ds.state(f + 1));
+            for (c, s) in deltas.iter_mut().enumerate() {
+                s.points.push((t(k), (b[c] - a[c]) as f64 * 1e3));
+            }
+        }
+        let w = fact_core::ForceWindow(ds.wrench(f).to_vec()).mean();
+        for (c, s) in force.iter_mut().take(3).enumerate() {
+            s.points.push((t(k), w[c] as f64));
+        }
+        force[3].points.push((
+            t(k),
+            ((w[0] * w[0] + w[1] * w[1] + w[2] * w[2]) as f64).sqrt(),
+        ));
+    }
+    let onset: Vec<f64> = contact_onset(&ds, ep.frames.clone(), threshold)
+        .map(t)
+        .into_iter()
+        .collect();
+    let outcome = match (&ep.success, &ep.failure) {
+        (Some(true), _) => "success".to_string(),
+        (_, Some(f)) => format!("failed: {f}"),
+        _ => "unlabelled".into(),
+    };
+    plot::draw(
+        out,
+        &[
+            Panel {
+                title: format!(
+                    "{}: episode {episode} ({outcome}), end-effector deltas per 15 Hz step",
+                    ep.task
+                ),
+                x_label: "time (s)".into(),
+                y_label: "delta (mm)".into(),
+                series: deltas,
+                vlines: onset.clone(),
+                log_y: false,
+            },
+            Panel {
+                title: format!(
+                    "F/T window mean (sensor frame; contact onset at |F| > {threshold} N)"
+                ),
+                x_label: "time (s)".into(),
+                y_label: "force (N)".into(),
+                series: force,
+                vlines: onset,
+                log_y: false,
+            },
+        ],
+    )
+}
+
+/// `fact bench sim` settings.
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// Tasks (comma-separated, or all).
+    #[arg(long, default_value = "all")]
+    tasks: String,
+    /// Simulated seconds timed per task and configuration (whole demonstrations).
+    #[arg(long, default_value_t = 30.0)]
+    seconds: f64,
+    /// Demonstrations collected per task for the collection timing (0 skips it).
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Workers for the collection timing.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Serialize)]
+struct SimRow {
+    task: String,
+    rtf_physics: f64,
+    rtf_cameras: f64,
+    collect_s: Option<f64>,
+    collect_episodes: usize,
+    collect_success: usize,
+}
+
+/// Real-time factor of whole demonstrations on this thread until `seconds` are simulated.
+fn real_time_factor(task: TaskId, cameras: bool, seconds: f64) -> Result<f64> {
+    let mut env = Env::new(
+        task,
+        EnvConfig {
+            cameras,
+            ..Default::default()
+        },
+    )?;
+    let (mut sim, mut wall, mut seed) = (0.0, 0.0, 1000u64);
+    while sim < seconds {
+        let t = Instant::now();
+        let _ = demonstrate(&mut env, task, seed)?;
+        wall += t.elapsed().as_secs_f64();
+        sim += env.info().map_or(0.0, |i| i.time);
+        seed += 1;
+    }
+    Ok(sim / wall)
+}
+
+/// `fact bench sim`.
+pub fn bench_sim(a: BenchSimArgs) -> Result<ExitCode> {
+    let tasks: Vec<TaskId> = if a.tasks == "all" {
+        TaskId::ALL.to_vec()
+    } else {
+        a.tasks
+            .split(',')
+            .map(|s| s.trim().parse())
+            .collect::<Result<_, _>>()?
+    };
+    let mut rows = Vec::new();
+    for task in tasks {
+        let rtf_physics = real_time_factor(task, false, a.seconds)?;
+        let rtf_cameras = real_time_factor(task, true, a.seconds)?;
+        let (collect_s, collect_success) = if a.episodes > 0 {
+            let dir =
+                std::env::temp_dir().join(format!("fact-bench-sim-{}-{task}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let (wall, outcomes) = collect_into(task, a.episodes, 0, &dir, a.workers, 64, true)?;
+            let _ = std::fs::remove_dir_all(&dir);
+            (
+                Some(wall),
+                outcomes.iter().filter(|e| e.success == Some(true)).count(),
+            )
+        } else {
+            (None, 0)
+        };
+        if !a.json {
+            eprintln!("{task}: done");
+        }
+        rows.push(SimRow {
+            task: task.to_string(),
+            rtf_physics,
+            rtf_cameras,
+            collect_s,
+            collect_episodes: a.episodes,
+            collect_success,
+        });
+    }
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&rows)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "fact bench sim: real-time factor on one core over {} s of demonstrations per row; collection on {} workers",
+        a.seconds, a.workers
+    );
+    println!(
+        "{:<8} {:>14} {:>16} {:>22}",
+        "task", "physics (x RT)", "+2 cameras (x RT)", "collect (s / success)"
+    );
+    for r in &rows {
+        let c = r.collect_s.map_or("-".to_string(), |s| {
+            format!("{s:.1} / {}/{}", r.collect_success, r.collect_episodes)
+        });
+        println!(
+            "{:<8} {:>14.1} {:>16.1} {:>22}",
+            r.task, r.rtf_physics, r.rtf_cameras, c
+        );
+    }
+    println!(
+        "targets: physics >= 50x, with cameras >= 10x, 100 demonstrations < 300 s per task on 2 cores"
+    );
+    Ok(ExitCode::SUCCESS)
+}
