@@ -245,7 +245,11 @@ impl Dataset {
             )));
         }
         // Episodes are contiguous runs of episode_index.
-        let labels = read_episode_labels(root)?;
+        let labels: std::collections::BTreeMap<usize, (Option<bool>, Option<String>)> =
+            read_episode_labels(root)?
+                .into_iter()
+                .map(|(e, s, f)| (e, (s, f)))
+                .collect();
         let mut start = 0;
         for i in 1..=episode_of_frame.len() {
             if i == episode_of_frame.len() || episode_of_frame[i] != episode_of_frame[start] {
@@ -256,11 +260,7 @@ impl Dataset {
                     feature: "task_index".into(),
                     message: format!("frame {start} uses task {t}, the table has {}", tasks.len()),
                 })?;
-                let (success, failure) = labels
-                    .iter()
-                    .find(|l| l.0 == index)
-                    .map(|l| (l.1, l.2.clone()))
-                    .unwrap_or((None, None));
+                let (success, failure) = labels.get(&index).cloned().unwrap_or((None, None));
                 ds.frame_episode
                     .extend(std::iter::repeat_n(ds.episodes.len(), i - start));
                 ds.episodes.push(EpisodeInfo {

@@ -1,6 +1,7 @@
 //! Feature statistics as LeRobot writes them: mean, std (population), min, max, count and the
 //! quantiles q01, q10, q50, q90, q99, per dimension (the last axis of a feature).
 
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 /// The quantiles LeRobot records.
@@ -96,17 +97,19 @@ fn quantile_sorted(s: &[f32], q: f64) -> f64 {
 }
 
 /// Image statistics from a 256-bin histogram per channel, exact over every pixel, in [0, 1]
-/// (the scale LeRobot normalises images to), shaped `(3, 1, 1)`.
-#[derive(Debug, Clone)]
+/// (the scale LeRobot normalises images to), shaped `(3, 1, 1)`. Histograms of parts (episodes)
+/// merge exactly.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ImageStats {
-    hist: [[u64; 256]; 3],
+    /// 256 bins per channel (serde has no arrays this long).
+    hist: Vec<Vec<u64>>,
     frames: usize,
 }
 
 impl Default for ImageStats {
     fn default() -> Self {
         Self {
-            hist: [[0; 256]; 3],
+            hist: vec![vec![0; 256]; 3],
             frames: 0,
         }
     }
@@ -123,17 +126,27 @@ impl ImageStats {
         self.frames += 1;
     }
 
+    /// Adds another histogram (e.g. one episode's).
+    pub fn merge(&mut self, other: &ImageStats) {
+        for (a, b) in self.hist.iter_mut().zip(&other.hist) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+        self.frames += other.frames;
+    }
+
     /// The `stats.json` entry.
     pub fn to_json(&self) -> Value {
-        let per = |f: &dyn Fn(&[u64; 256]) -> f64| -> Value {
+        let per = |f: &dyn Fn(&[u64]) -> f64| -> Value {
             json!(
                 (0..3)
                     .map(|c| vec![vec![f(&self.hist[c])]])
                     .collect::<Vec<_>>()
             )
         };
-        let n = |h: &[u64; 256]| h.iter().sum::<u64>().max(1) as f64;
-        let mean = |h: &[u64; 256]| {
+        let n = |h: &[u64]| h.iter().sum::<u64>().max(1) as f64;
+        let mean = |h: &[u64]| {
             h.iter()
                 .enumerate()
                 .map(|(v, &k)| v as f64 * k as f64)
@@ -141,7 +154,7 @@ impl ImageStats {
                 / n(h)
                 / 255.0
         };
-        let std = |h: &[u64; 256]| {
+        let std = |h: &[u64]| {
             let m = mean(h) * 255.0;
             (h.iter()
                 .enumerate()
@@ -151,8 +164,8 @@ impl ImageStats {
             .sqrt()
                 / 255.0
         };
-        let min = |h: &[u64; 256]| h.iter().position(|&k| k > 0).unwrap_or(0) as f64 / 255.0;
-        let max = |h: &[u64; 256]| h.iter().rposition(|&k| k > 0).unwrap_or(0) as f64 / 255.0;
+        let min = |h: &[u64]| h.iter().position(|&k| k > 0).unwrap_or(0) as f64 / 255.0;
+        let max = |h: &[u64]| h.iter().rposition(|&k| k > 0).unwrap_or(0) as f64 / 255.0;
         let mut obj = json!({
             "mean": per(&mean),
             "std": per(&std),
@@ -161,7 +174,7 @@ impl ImageStats {
             "count": [self.frames],
         });
         for (name, q) in QUANTILES {
-            let quant = move |h: &[u64; 256]| {
+            let quant = move |h: &[u64]| {
                 let target = q * (n(h) - 1.0);
                 let mut acc = 0u64;
                 for (v, &k) in h.iter().enumerate() {

@@ -27,7 +27,7 @@ use fact_core::{ForceWindow, Image, WINDOW_LEN, WRENCH_DIM, keys};
 use crate::columns::{self, image_type, matrix_type, vector_type};
 use crate::error::{io, pq};
 use crate::format::{self, CAMERAS, STAGING, WRENCH_NAMES};
-use crate::image::{decode_png, encode_png};
+use crate::image::encode_png;
 use crate::stats::{FloatStats, ImageStats};
 use crate::{DataError, atomic_write};
 
@@ -80,6 +80,9 @@ struct StagedMeta {
     failure: Option<String>,
     seed: u64,
     length: usize,
+    /// Pixel histograms per camera, taken from the raw images while staging so that
+    /// finalising never decodes the PNGs again.
+    images: Vec<ImageStats>,
 }
 
 const STAGED_META_KEY: &str = "fact.episode";
@@ -219,6 +222,15 @@ impl DatasetWriter {
             failure: ep.failure.clone(),
             seed: ep.seed,
             length: ep.frames.len(),
+            images: (0..CAMERAS.len())
+                .map(|c| {
+                    let mut h = ImageStats::default();
+                    for f in &ep.frames {
+                        h.add(&f.images[c].rgb);
+                    }
+                    h
+                })
+                .collect(),
         };
         let mut cols: Vec<ArrayRef> = Vec::new();
         let mut pngs: Vec<Vec<Vec<u8>>> = vec![Vec::new(); CAMERAS.len()];
@@ -259,8 +271,25 @@ impl DatasetWriter {
             (0..n).map(|i| i as f32 / fps),
         )));
         cols.push(Arc::new(Int64Array::from_iter_values(0..n as i64)));
-        let mut fields = self.frame_fields();
-        fields.truncate(cols.len());
+        let names = [
+            CAMERAS[0],
+            CAMERAS[1],
+            keys::STATE,
+            keys::WRENCH,
+            keys::ACTION,
+            "timestamp",
+            "frame_index",
+        ];
+        let all = self.frame_fields();
+        let fields: Vec<Field> = names
+            .iter()
+            .map(|n| {
+                all.iter()
+                    .find(|f| f.name() == n)
+                    .expect("a frame field")
+                    .clone()
+            })
+            .collect();
         let mut md = HashMap::new();
         md.insert(
             STAGED_META_KEY.to_string(),
@@ -275,7 +304,9 @@ impl DatasetWriter {
         write_parquet(&path, schema, &[batch])
     }
 
-    /// The data file's columns, in order: the features, then the index columns.
+    /// The data file's columns, sorted by name: the order `info.json`'s `features` object has
+    /// (serde_json keeps object keys sorted), which LeRobot's episode-subset loading requires
+    /// the parquet columns to match.
     fn frame_fields(&self) -> Vec<Field> {
         let mut f: Vec<Field> = CAMERAS
             .iter()
@@ -296,6 +327,7 @@ impl DatasetWriter {
         for c in format::INDEX_COLUMNS {
             f.push(Field::new(c, DataType::Int64, true));
         }
+        f.sort_by(|a, b| a.name().cmp(b.name()));
         f
     }
 
@@ -391,8 +423,12 @@ impl DatasetWriter {
             for (c, cam) in CAMERAS.iter().enumerate() {
                 for png in columns::read_images(columns::column(&batch, cam, &p)?, &p, cam)? {
                     png_bytes += png.len();
-                    image_stats[c].add(&decode_png(&png, cam)?.rgb);
                 }
+                let hist = meta.images.get(c).ok_or_else(|| DataError::Dataset {
+                    path: p.clone(),
+                    message: format!("staged episode without the pixel histogram of {cam}"),
+                })?;
+                image_stats[c].merge(hist);
             }
             let ep_stats = [
                 (keys::STATE, stats_of(&state, self.spec.state_names.len())),
@@ -418,17 +454,26 @@ impl DatasetWriter {
                 writer = Some((p.clone(), open_writer(&p, schema.clone())?));
             }
             file_bytes += png_bytes;
-            let mut cols: Vec<ArrayRef> = batch.columns().to_vec();
-            cols.push(Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
+            let episode: ArrayRef = Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
                 e as i64, n,
-            ))));
-            cols.push(Arc::new(Int64Array::from_iter_values(
-                frames_total as i64..(frames_total + n) as i64,
             )));
-            cols.push(Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
+            let global: ArrayRef = Arc::new(Int64Array::from_iter_values(
+                frames_total as i64..(frames_total + n) as i64,
+            ));
+            let task: ArrayRef = Arc::new(Int64Array::from_iter_values(std::iter::repeat_n(
                 task_index as i64,
                 n,
-            ))));
+            )));
+            let cols: Vec<ArrayRef> = schema
+                .fields()
+                .iter()
+                .map(|f| match f.name().as_str() {
+                    "episode_index" => Ok(episode.clone()),
+                    "index" => Ok(global.clone()),
+                    "task_index" => Ok(task.clone()),
+                    name => columns::column(&batch, name, &p).cloned(),
+                })
+                .collect::<Result<_, _>>()?;
             let (wp, w) = writer.as_mut().expect("opened");
             let full =
                 RecordBatch::try_new(schema.clone(), cols).map_err(|er| DataError::Parquet {

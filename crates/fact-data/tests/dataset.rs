@@ -137,6 +137,22 @@ fn a_dataset_round_trips() {
     );
     assert!(stats["action"]["q99"].is_array());
     assert!(!dir.path().join(".staging").exists());
+    // LeRobot casts the data to the schema of `features`: the same columns in the same order.
+    let f = std::fs::File::open(dir.path().join("data/chunk-000/file-000.parquet")).unwrap();
+    let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f).unwrap();
+    let columns: Vec<String> = b
+        .schema()
+        .fields()
+        .iter()
+        .map(|f| f.name().clone())
+        .collect();
+    let features: Vec<String> = info["features"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect();
+    assert_eq!(columns, features);
 }
 
 #[test]
