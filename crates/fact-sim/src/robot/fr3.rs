@@ -1,7 +1,7 @@
 //! The Franka Research 3 arm, generated as MJCF from its published parameters (REFERENCE.md:
 //! franka_description `robots/fr3`): modified DH kinematics, joint position, velocity and torque
-//! limits, and link inertials. Link collision shapes are simple capsules that only the cameras
-//! see (arm links do not collide); the tool collides.
+//! limits, and link inertials. Link collision shapes are simple capsules between the joints; they
+//! collide with the table and the task fixtures, not with each other.
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_4};
 use std::fmt::Write as _;
@@ -170,7 +170,7 @@ pub fn arm_xml(flange_children: &str) -> String {
     );
     let _ = write!(
         s,
-        "<geom class=\"fr3_visual\" type=\"cylinder\" size=\"0.09 0.07\" pos=\"0 0 0.07\"/>"
+        "<geom class=\"fr3_link\" type=\"cylinder\" size=\"0.09 0.07\" pos=\"0 0 0.07\"/>"
     );
     for i in 0..7 {
         let (pos, q) = link_frame(i);
@@ -198,14 +198,11 @@ pub fn arm_xml(flange_children: &str) -> String {
         if next.iter().map(|v| v * v).sum::<f64>() > 1e-6 {
             let _ = write!(
                 s,
-                "<geom class=\"fr3_visual\" type=\"capsule\" fromto=\"0 0 0 {}\" size=\"{r}\"/>",
+                "<geom class=\"fr3_link\" type=\"capsule\" fromto=\"0 0 0 {}\" size=\"{r}\"/>",
                 fmt3(next)
             );
         } else {
-            let _ = write!(
-                s,
-                "<geom class=\"fr3_visual\" type=\"sphere\" size=\"{r}\"/>"
-            );
+            let _ = write!(s, "<geom class=\"fr3_link\" type=\"sphere\" size=\"{r}\"/>");
         }
     }
     let _ = write!(

@@ -18,14 +18,17 @@ pub struct Tool {
     pub tip: f64,
 }
 
-/// Collision classes: static fixtures 1/1, moving task parts 2/2, the tool 3/3, so the tool
-/// touches everything and fixtures and moving parts never touch each other.
+/// Collision classes (contype/conaffinity; two geoms touch when either's contype shares a bit
+/// with the other's conaffinity): fixtures and the table 9/1, moving task parts 2/2, the tool
+/// 3/3, the arm's links 4/8. The tool touches everything; the arm touches the table and the
+/// fixtures (a policy cannot drive the wrist through them) but neither itself, the tool, nor the
+/// moving parts; fixtures and moving parts never touch each other.
 const DEFAULTS: &str = r#"<default>
   <joint armature="0.1" damping="0.5"/>
   <geom solref="0.01 1" friction="0.4 0.005 0.0001"/>
-  <default class="fr3_visual"><geom contype="0" conaffinity="0" rgba="0.9 0.9 0.92 1"/></default>
+  <default class="fr3_link"><geom contype="4" conaffinity="8" rgba="0.9 0.9 0.92 1"/></default>
   <default class="tool"><geom contype="3" conaffinity="3" rgba="0.15 0.15 0.15 1"/></default>
-  <default class="fixture"><geom contype="1" conaffinity="1" rgba="0.85 0.85 0.8 1"/></default>
+  <default class="fixture"><geom contype="9" conaffinity="1" rgba="0.85 0.85 0.8 1"/></default>
   <default class="moving"><geom contype="2" conaffinity="2" rgba="0.8 0.2 0.2 1"/></default>
   <default class="visual"><geom contype="0" conaffinity="0"/></default>
 </default>"#;
