@@ -12,6 +12,18 @@ mod task;
 
 pub use error::CoreError;
 pub use fs::atomic_write;
+
+/// The `q` quantile of sorted values, interpolating linearly between ranks (numpy's default);
+/// 0 for no values. One definition for the dataset statistics and the policy's normalisation.
+pub fn quantile_sorted(sorted: &[f32], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let pos = q * (sorted.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    let t = pos - lo as f64;
+    sorted[lo] as f64 * (1.0 - t) + sorted[hi] as f64 * t
+}
 pub use obs::{ActionChunk, ForceWindow, Image, Observation};
 pub use sample::{Batch, Sample, SampleSource};
 pub use task::TaskId;

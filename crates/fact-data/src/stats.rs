@@ -75,25 +75,13 @@ impl FloatStats {
                 .map(|v| {
                     let mut s = v.clone();
                     s.sort_by(f32::total_cmp);
-                    quantile_sorted(&s, q)
+                    fact_core::quantile_sorted(&s, q)
                 })
                 .collect();
             obj[name] = json!(qs);
         }
         obj
     }
-}
-
-/// Nearest-rank quantile with linear interpolation between ranks (numpy's default).
-fn quantile_sorted(s: &[f32], q: f64) -> f64 {
-    if s.is_empty() {
-        return 0.0;
-    }
-    let pos = q * (s.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    let t = pos - lo as f64;
-    s[lo] as f64 * (1.0 - t) + s[hi] as f64 * t
 }
 
 /// Image statistics from a 256-bin histogram per channel, exact over every pixel, in [0, 1]

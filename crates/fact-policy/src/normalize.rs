@@ -73,8 +73,8 @@ impl FeatureStats {
         for d in 0..dim {
             let mut col: Vec<f32> = values.iter().skip(d).step_by(dim).copied().collect();
             col.sort_by(f32::total_cmp);
-            q01.push(quantile(&col, 0.01));
-            q99.push(quantile(&col, 0.99));
+            q01.push(fact_core::quantile_sorted(&col, 0.01) as f32);
+            q99.push(fact_core::quantile_sorted(&col, 0.99) as f32);
         }
         Self {
             mean: mean.iter().map(|m| *m as f32).collect(),
@@ -133,17 +133,6 @@ impl FeatureStats {
             *v = *v * s + o;
         }
     }
-}
-
-fn quantile(sorted: &[f32], q: f64) -> f32 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let lo = pos.floor() as usize;
-    let hi = pos.ceil() as usize;
-    let w = (pos - lo as f64) as f32;
-    sorted[lo] * (1.0 - w) + sorted[hi] * w
 }
 
 /// The statistics a policy was trained with.
