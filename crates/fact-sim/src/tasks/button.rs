@@ -13,7 +13,9 @@ use fact_mujoco::{Data, Model, ObjKind};
 
 use super::geometry::{Rect, housing};
 use super::insertion::ADAPTOR;
-use super::{FailureMode, Goal, Status, Task, ToolContact, body_geoms, sample_target};
+use super::{
+    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, sample_target, timeout_label,
+};
 use crate::SimError;
 use crate::math::V3;
 use crate::robot::Tool;
@@ -42,7 +44,7 @@ pub struct Button {
     latched: bool,
     touched: bool,
     touched_cap: bool,
-    released_for: f64,
+    release: Release,
     status: Status,
 }
 
@@ -67,7 +69,7 @@ impl Button {
             latched: false,
             touched: false,
             touched_cap: false,
-            released_for: 0.0,
+            release: Release::new(0.5, 0.2),
             status: Status::Running,
         }
     }
@@ -171,15 +173,8 @@ impl Task for Button {
         if !self.latched && data.qpos()[self.cap_qpos] >= LATCH_TRAVEL {
             self.latched = true;
         }
-        if self.latched {
-            if f < 0.5 {
-                self.released_for += dt;
-                if self.released_for >= 0.2 {
-                    self.status = Status::Success;
-                }
-            } else {
-                self.released_for = 0.0;
-            }
+        if self.latched && self.release.update(f, dt) {
+            self.status = Status::Success;
         }
     }
 
@@ -188,13 +183,7 @@ impl Task for Button {
     }
 
     fn timeout_failure(&self) -> FailureMode {
-        if !self.touched {
-            FailureMode::Approach
-        } else if !self.touched_cap {
-            FailureMode::Precision
-        } else {
-            FailureMode::Force
-        }
+        timeout_label(self.touched, self.touched_cap)
     }
 
     fn goal(&self) -> &Goal {

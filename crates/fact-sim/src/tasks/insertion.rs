@@ -10,7 +10,7 @@ use fact_core::TaskId;
 use fact_mujoco::{Data, Model, ObjKind};
 
 use super::geometry::{Rect, housing};
-use super::{FailureMode, Goal, Status, Task, ToolContact, body_geoms};
+use super::{FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, timeout_label};
 use crate::SimError;
 use crate::math::V3;
 use crate::robot::Tool;
@@ -58,7 +58,7 @@ pub struct Insertion {
     touched: bool,
     entered: bool,
     seated: bool,
-    released_for: f64,
+    release: Release,
     progress: f64,
     status: Status,
 }
@@ -98,7 +98,7 @@ impl Insertion {
             touched: false,
             entered: false,
             seated: false,
-            released_for: 0.0,
+            release: Release::new(RELEASED_FORCE, RELEASE_TIME),
             progress: 0.0,
             status: Status::Running,
         }
@@ -201,17 +201,9 @@ impl Task for Insertion {
             self.status = Status::Failed(FailureMode::Force);
             return;
         }
-        if self.seated {
-            if !self.spec.release_to_succeed {
-                self.status = Status::Success;
-            } else if f < RELEASED_FORCE {
-                self.released_for += dt;
-                if self.released_for >= RELEASE_TIME {
-                    self.status = Status::Success;
-                }
-            } else {
-                self.released_for = 0.0;
-            }
+        // Friction-fit parts succeed on seating; the key also needs the push to stop.
+        if self.seated && (!self.spec.release_to_succeed || self.release.update(f, dt)) {
+            self.status = Status::Success;
         }
     }
 
@@ -223,13 +215,7 @@ impl Task for Insertion {
     /// Label at timeout: never touched, never entered, or entered but not seated (or seated
     /// and never released).
     fn timeout_failure(&self) -> FailureMode {
-        if !self.touched {
-            FailureMode::Approach
-        } else if !self.entered {
-            FailureMode::Precision
-        } else {
-            FailureMode::Force
-        }
+        timeout_label(self.touched, self.entered)
     }
 
     /// The goal.

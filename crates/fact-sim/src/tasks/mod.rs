@@ -95,6 +95,43 @@ impl ToolContact {
     }
 }
 
+/// How long the push on a finished part (latched button, seated key) has stayed released: the
+/// task succeeds once the contact force stayed below `force` for `time` seconds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Release {
+    force: f64,
+    time: f64,
+    held: f64,
+}
+
+impl Release {
+    /// Released means under `force` (N) for `time` (s).
+    pub(crate) fn new(force: f64, time: f64) -> Self {
+        Self {
+            force,
+            time,
+            held: 0.0,
+        }
+    }
+
+    /// Advances by one physics step with contact force `f`; true once released long enough.
+    pub(crate) fn update(&mut self, f: f64, dt: f64) -> bool {
+        self.held = if f < self.force { self.held + dt } else { 0.0 };
+        self.held >= self.time
+    }
+}
+
+/// The label of a rollout that ran out of time, from how far it got: never touched anything
+/// (`approach`), touched but never engaged the part (`precision`: pressed on the rim, missed the
+/// cap), or engaged without finishing (`force`: under-inserted, not latched).
+pub(crate) fn timeout_label(touched: bool, engaged: bool) -> FailureMode {
+    match (touched, engaged) {
+        (false, _) => FailureMode::Approach,
+        (true, false) => FailureMode::Precision,
+        (true, true) => FailureMode::Force,
+    }
+}
+
 /// What a demonstrator may know that a policy does not: the task geometry's ground truth.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Goal {
