@@ -1,7 +1,16 @@
-//! The paper's evaluation. Today: the statistics of its tables (section 6), success rates with
-//! Wilson 95 % intervals and Fisher's exact test between two methods' 2 x 2 tables of
-//! successes and failures.
+//! The paper's evaluation (section 6): closed-loop rollouts of a policy in the simulator
+//! ([`rollout`]), their summary ([`summary`]), failure diagnosis from the force trace
+//! ([`diagnose`]), and the statistics of the paper's tables ([`stats`]: Wilson intervals and
+//! Fisher's exact test).
 
+pub mod diagnose;
+mod error;
+pub mod rollout;
 pub mod stats;
+pub mod summary;
 
+pub use diagnose::{Agreement, DiagnoseConfig, diagnose};
+pub use error::EvalError;
+pub use rollout::{Actor, EVAL_SEED, EvalSpec, ForceTrace, RolloutRecord, evaluate, run_episode};
 pub use stats::{Counts, Z95, fisher_one_sided, fisher_two_sided, wilson};
+pub use summary::Summary;

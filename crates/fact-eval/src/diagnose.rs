@@ -1,0 +1,193 @@
+//! Failure diagnosis from the force trace alone (the paper's figure 2), so that it applies to
+//! real-robot logs, where no simulator says why an episode failed.
+//!
+//! The rules, applied to a failed episode's per-step force magnitude `|F|`:
+//! 1. `no_contact`: `|F|` never reaches `contact` (1 N): the policy never touched the object.
+//! 2. `force` (over-push): `|F|` reached the task's force limit and the episode ended near
+//!    its maximum: the part was pushed past its seat, the button broken, the board gouged.
+//! 3. `precision`: force builds and *saturates*: over the last `tail` seconds the force stays
+//!    at least `saturated_share` of its maximum with little variation (coefficient of
+//!    variation below `steadiness`), and the maximum is at least `saturated_min`: the part
+//!    presses against the rim and cannot go further.
+//! 4. `force` (under-push): contact happened but the force did not stay up: the part entered
+//!    or the surface was touched, and the policy stopped short, so no seating rise came.
+//!
+//! Ground-truth labels map onto the same classes: `precision` and `force` to themselves,
+//! `approach` to `no_contact`, `timeout` and `unstable` to `other`. Agreement is the share of
+//! failed episodes where the diagnosis equals the mapped label.
+
+use std::collections::BTreeMap;
+
+use fact_core::TaskId;
+use serde::{Deserialize, Serialize};
+
+use crate::rollout::ForceTrace;
+
+/// Thresholds of the rules (module docs).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DiagnoseConfig {
+    /// Contact threshold on `|F|` (N).
+    pub contact: f32,
+    /// Seconds at the end of the trace judged for saturation.
+    pub tail: f64,
+    /// Share of the maximum the tail must keep to count as saturated.
+    pub saturated_share: f32,
+    /// Smallest maximum (N) that counts as force building up.
+    pub saturated_min: f32,
+    /// Largest coefficient of variation of a saturated tail.
+    pub steadiness: f32,
+    /// Share of the task's force limit at which the episode counts as over-pushed.
+    pub limit_share: f32,
+}
+
+impl Default for DiagnoseConfig {
+    fn default() -> Self {
+        Self {
+            contact: 1.0,
+            tail: 2.0,
+            saturated_share: 0.5,
+            saturated_min: 3.0,
+            steadiness: 0.25,
+            limit_share: 0.85,
+        }
+    }
+}
+
+/// The force limit of each task's hardware (N): the simulator's break forces (plug and USB
+/// 40 N, key 20 N, board 20 N) and, for the button, the lowest breaking force it can have.
+pub fn force_limit(task: TaskId) -> f32 {
+    match task {
+        TaskId::Plug | TaskId::Usb => 40.0,
+        TaskId::Key | TaskId::Erase => 20.0,
+        TaskId::Button => 9.0,
+    }
+}
+
+/// The diagnosis classes.
+pub const CLASSES: [&str; 4] = ["precision", "force", "no_contact", "other"];
+
+/// A failed episode's failure mode, from its force trace (module docs).
+pub fn diagnose(trace: &ForceTrace, task: TaskId, cfg: &DiagnoseConfig) -> &'static str {
+    let f = trace.magnitude();
+    let max = f.iter().copied().fold(0.0f32, f32::max);
+    if max < cfg.contact {
+        return "no_contact";
+    }
+    let last = *f.last().unwrap_or(&0.0);
+    if max >= cfg.limit_share * force_limit(task) && last >= 0.8 * max {
+        return "force";
+    }
+    let n = ((cfg.tail * trace.hz).round() as usize).clamp(1, f.len());
+    let tail = &f[f.len() - n..];
+    let mean = tail.iter().sum::<f32>() / n as f32;
+    let var = tail.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n as f32;
+    let cv = if mean > 0.0 { var.sqrt() / mean } else { f32::INFINITY };
+    if max >= cfg.saturated_min && mean >= cfg.saturated_share * max && cv <= cfg.steadiness {
+        "precision"
+    } else {
+        "force"
+    }
+}
+
+/// A ground-truth failure label in the diagnosis classes.
+pub fn map_label(label: &str) -> &'static str {
+    match label {
+        "precision" => "precision",
+        "force" => "force",
+        "approach" => "no_contact",
+        _ => "other",
+    }
+}
+
+/// Diagnoses set beside ground truth.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Agreement {
+    /// Failed episodes with a ground-truth label.
+    pub labelled: usize,
+    /// Of those, the diagnosis matched.
+    pub agreed: usize,
+    /// `confusion[truth][diagnosis]` counts.
+    pub confusion: BTreeMap<String, BTreeMap<String, usize>>,
+    /// Diagnoses of all failed episodes, labelled or not.
+    pub diagnosed: BTreeMap<String, usize>,
+}
+
+impl Agreement {
+    /// Add one failed episode: its diagnosis and, when known, its ground-truth label.
+    pub fn add(&mut self, diagnosis: &str, truth: Option<&str>) {
+        *self.diagnosed.entry(diagnosis.to_string()).or_default() += 1;
+        if let Some(t) = truth {
+            let t = map_label(t);
+            self.labelled += 1;
+            if t == diagnosis {
+                self.agreed += 1;
+            }
+            *self
+                .confusion
+                .entry(t.to_string())
+                .or_default()
+                .entry(diagnosis.to_string())
+                .or_default() += 1;
+        }
+    }
+
+    /// Share of labelled failures where the diagnosis matched (none without labels).
+    pub fn rate(&self) -> Option<f64> {
+        (self.labelled > 0).then(|| self.agreed as f64 / self.labelled as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn trace(f: impl Fn(usize) -> f32, n: usize) -> ForceTrace {
+        ForceTrace {
+            hz: 15.0,
+            force: (0..n).map(|i| [0.0, 0.0, f(i)]).collect(),
+        }
+    }
+
+    #[test]
+    fn no_contact_when_force_stays_small() {
+        let t = trace(|i| 0.1 * (i % 3) as f32, 300);
+        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "no_contact");
+    }
+
+    #[test]
+    fn saturated_rim_push_is_precision() {
+        // Contact at step 100, force builds to 12 N and stays there.
+        let t = trace(|i| if i < 100 { 0.0 } else { (0.5 * (i - 100) as f32).min(12.0) }, 900);
+        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
+    }
+
+    #[test]
+    fn stopping_short_is_force() {
+        // Friction-fit sliding at 7 N, then the policy stops pushing: the force relaxes.
+        let t = trace(|i| if (100..300).contains(&i) { 7.0 } else { 0.3 }, 900);
+        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "force");
+    }
+
+    #[test]
+    fn ending_at_the_limit_is_force() {
+        let t = trace(|i| i as f32 * 0.1, 200);
+        assert_eq!(diagnose(&t, TaskId::Key, &Default::default()), "force");
+        // The same ramp on the plug's 40 N hardware stays below its limit and saturates.
+        let t = trace(|i| (i as f32 * 0.1).min(15.0), 400);
+        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
+    }
+
+    #[test]
+    fn agreement_counts_matches_and_maps_labels() {
+        let mut a = Agreement::default();
+        a.add("precision", Some("precision"));
+        a.add("force", Some("precision"));
+        a.add("no_contact", Some("approach"));
+        a.add("force", None);
+        assert_eq!((a.labelled, a.agreed), (3, 2));
+        assert_eq!(a.confusion["precision"]["force"], 1);
+        assert_eq!(a.diagnosed["force"], 2);
+        assert!((a.rate().unwrap() - 2.0 / 3.0).abs() < 1e-12);
+    }
+}

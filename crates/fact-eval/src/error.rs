@@ -1,0 +1,55 @@
+//! Errors of the evaluation.
+
+use std::path::Path;
+
+/// What went wrong in an evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// Reading or writing a file.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// A bad line in a rollout log.
+    #[error("{path}, line {line}: {message}")]
+    Log {
+        /// The log file.
+        path: String,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        message: String,
+    },
+    /// A bad setting.
+    #[error("config: {0}")]
+    Config(String),
+    /// The policy (or other actor) failed.
+    #[error("policy: {0}")]
+    Actor(String),
+    /// The simulator failed.
+    #[error(transparent)]
+    Sim(#[from] fact_sim::SimError),
+    /// One rollout failed to run (not: the task failed).
+    #[error("rollout {index} (seed {seed}): {message}")]
+    Rollout {
+        /// Rollout index.
+        index: usize,
+        /// Its seed.
+        seed: u64,
+        /// The cause.
+        message: String,
+    },
+}
+
+impl EvalError {
+    /// An I/O error on `path`.
+    pub fn io(path: &Path, source: std::io::Error) -> Self {
+        Self::Io {
+            path: path.display().to_string(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,365 @@
+//! Closed-loop rollouts of a policy in the simulator: one seeded episode per rollout, run in
+//! parallel across workers, each finished rollout appended to a JSONL log so that a killed
+//! evaluation resumes where it stopped.
+//!
+//! Seeds: rollout `i` resets the environment with `seed + i` and draws the sampler's noise at
+//! its `k`-th policy call from `mix(seed + i, k)`, so a rollout's outcome depends on its own
+//! seed only, never on the number of workers or on which worker ran it.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use fact_core::{ActionChunk, Observation, POLICY_HZ, TaskId};
+use fact_policy::Policy;
+use fact_sim::{Env, EnvConfig, SimError, Status};
+use serde::{Deserialize, Serialize};
+
+use crate::EvalError;
+
+/// Something that turns observations into action chunks: an in-process policy, a remote
+/// policy server, a scripted controller.
+pub trait Actor {
+    /// A new episode starts (forget any per-episode state).
+    fn reset(&mut self) -> Result<(), EvalError>;
+    /// One action chunk for `obs`; `seed` is the sampler's noise seed for this call.
+    fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError>;
+}
+
+impl Actor for Policy {
+    fn reset(&mut self) -> Result<(), EvalError> {
+        Policy::reset(self);
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError> {
+        self.predict(obs, seed)
+            .map_err(|e| EvalError::Actor(e.to_string()))
+    }
+}
+
+/// The sampler seed of policy call `k` in the episode with seed `seed` (SplitMix64 finaliser).
+pub fn call_seed(seed: u64, k: u64) -> u64 {
+    let mut z = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(k.wrapping_add(1).wrapping_mul(0xD1B5_4A32_D192_ED69));
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// The force the policy saw, one entry per policy step (15 Hz): the mean over each 27-sample
+/// F/T window of the force in the sensor frame (N, bias removed by the tare), rounded to
+/// 0.01 N. This is all a real robot's log has, so failure diagnosis reads only this.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ForceTrace {
+    /// Samples per second.
+    pub hz: f64,
+    /// Force x, y, z (N) per step.
+    pub force: Vec<[f32; 3]>,
+}
+
+impl ForceTrace {
+    /// An empty trace at the policy rate.
+    pub fn new() -> Self {
+        Self {
+            hz: POLICY_HZ,
+            force: Vec::new(),
+        }
+    }
+
+    /// Append the mean force of one observation's current window.
+    pub fn push(&mut self, obs: &Observation) {
+        let m = obs.wrench.mean();
+        let r = |v: f32| (v * 100.0).round() / 100.0;
+        self.force.push([r(m[0]), r(m[1]), r(m[2])]);
+    }
+
+    /// Force magnitude per step (N).
+    pub fn magnitude(&self) -> Vec<f32> {
+        self.force
+            .iter()
+            .map(|f| (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt())
+            .collect()
+    }
+}
+
+/// One finished rollout, as a line of the JSONL log.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RolloutRecord {
+    /// Rollout index within the evaluation.
+    pub index: usize,
+    /// Environment seed (`seed + index`).
+    pub seed: u64,
+    /// Task.
+    pub task: TaskId,
+    /// Whether the task was achieved.
+    pub success: bool,
+    /// Ground-truth failure label from the simulator (`precision`, `force`, `approach`,
+    /// `timeout`, or `unstable` if the physics diverged); none on success.
+    pub failure: Option<String>,
+    /// Episode duration (s).
+    pub duration: f64,
+    /// Largest sustained contact force on the tool (N, 20 ms low-pass).
+    pub peak_force: f64,
+    /// Time of first tool contact (s).
+    pub contact_onset: Option<f64>,
+    /// Policy steps executed.
+    pub steps: usize,
+    /// Policy calls (action chunks sampled).
+    pub calls: usize,
+    /// The force the policy saw.
+    pub trace: ForceTrace,
+}
+
+/// What to evaluate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalSpec {
+    /// Task.
+    pub task: TaskId,
+    /// Rollouts.
+    pub rollouts: usize,
+    /// Seed of rollout 0 (rollout `i` uses `seed + i`). Keep it away from the demonstration
+    /// seeds (collection uses 0, 1, ...) so the policy is tested on unseen episodes.
+    pub seed: u64,
+    /// Actions executed from each chunk before the policy is asked again.
+    pub execute: usize,
+    /// Simulator settings (the paper's 60 s timeout by default).
+    pub env: EnvConfig,
+}
+
+/// Default first evaluation seed: far from the demonstrations' 0, 1, 2, ...
+pub const EVAL_SEED: u64 = 1_000_000;
+
+/// Run one episode with `actor`; the simulator's divergence ends the rollout as a failure
+/// labelled `unstable` rather than aborting the evaluation.
+pub fn run_episode(
+    env: &mut Env,
+    actor: &mut dyn Actor,
+    index: usize,
+    seed: u64,
+    execute: usize,
+) -> Result<RolloutRecord, EvalError> {
+    if execute == 0 {
+        return Err(EvalError::Config("execute must be at least 1".into()));
+    }
+    let mut obs = env.reset(seed)?;
+    actor.reset()?;
+    let mut trace = ForceTrace::new();
+    trace.push(&obs);
+    let mut calls = 0usize;
+    let status = 'episode: loop {
+        let chunk = actor.act(&obs, call_seed(seed, calls as u64))?;
+        calls += 1;
+        if chunk.horizon == 0 {
+            return Err(EvalError::Actor("the actor returned an empty chunk".into()));
+        }
+        for h in 0..execute.min(chunk.horizon) {
+            match env.step(chunk.step(h)) {
+                Ok((o, st)) => {
+                    obs = o;
+                    trace.push(&obs);
+                    if st.done() {
+                        break 'episode Some(st);
+                    }
+                }
+                Err(SimError::Unstable { time, seed }) => {
+                    tracing::warn!("rollout {index}: physics diverged at {time:.3} s (seed {seed})");
+                    break 'episode None;
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+    };
+    let info = env
+        .info()
+        .ok_or_else(|| EvalError::Actor("the episode vanished".into()))?;
+    let (success, failure) = match status {
+        Some(Status::Success) => (true, None),
+        Some(Status::Failed(m)) => (false, Some(m.name().to_string())),
+        Some(Status::Running) => unreachable!("loop exits on done statuses only"),
+        None => (false, Some("unstable".to_string())),
+    };
+    Ok(RolloutRecord {
+        index,
+        seed,
+        task: env.task(),
+        success,
+        failure,
+        duration: info.time,
+        peak_force: info.peak_force,
+        contact_onset: info.contact_onset,
+        steps: info.steps,
+        calls,
+        trace,
+    })
+}
+
+/// Read a JSONL rollout log. A torn last line (a kill mid-write) is dropped; any other bad
+/// line is an error naming the file and line. Records of another task or seed are refused.
+pub fn read_log(path: &Path, spec: Option<&EvalSpec>) -> Result<Vec<RolloutRecord>, EvalError> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(EvalError::io(path, e)),
+    };
+    let lines: Vec<&str> = text.lines().collect();
+    let mut out = Vec::new();
+    for (n, line) in lines.iter().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let r: RolloutRecord = match serde_json::from_str(line) {
+            Ok(r) => r,
+            Err(_) if n + 1 == lines.len() && !text.ends_with('\n') => break,
+            Err(e) => {
+                return Err(EvalError::Log {
+                    path: path.display().to_string(),
+                    line: n + 1,
+                    message: e.to_string(),
+                });
+            }
+        };
+        if let Some(s) = spec
+            && (r.task != s.task || r.seed != s.seed + r.index as u64)
+        {
+            return Err(EvalError::Log {
+                path: path.display().to_string(),
+                line: n + 1,
+                message: format!(
+                    "rollout {} is task {} seed {}, but this evaluation is task {} from seed {}: use another --out",
+                    r.index, r.task, r.seed, s.task, s.seed
+                ),
+            });
+        }
+        out.push(r);
+    }
+    Ok(out)
+}
+
+/// Write records to a JSONL file atomically, sorted by index (so the bytes do not depend on
+/// the order in which workers finished).
+pub fn write_log(path: &Path, records: &[RolloutRecord]) -> Result<(), EvalError> {
+    let mut sorted: Vec<&RolloutRecord> = records.iter().collect();
+    sorted.sort_by_key(|r| r.index);
+    let mut text = String::new();
+    for r in sorted {
+        text.push_str(&serde_json::to_string(r).map_err(|e| EvalError::Config(e.to_string()))?);
+        text.push('\n');
+    }
+    fact_core::atomic_write(path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
+}
+
+/// Run `spec.rollouts` rollouts on `workers` threads, each with its own environment and an
+/// actor from `make_actor`. With `log`, rollouts already in it are skipped (resume) and each
+/// new one is appended as it finishes; at the end the log is rewritten sorted by index.
+/// `on_done` sees each finished rollout (for progress bars). Returns all records by index.
+pub fn evaluate(
+    spec: &EvalSpec,
+    workers: usize,
+    make_actor: &(dyn Fn() -> Result<Box<dyn Actor>, EvalError> + Sync),
+    log: Option<&Path>,
+    on_done: &(dyn Fn(&RolloutRecord) + Sync),
+) -> Result<Vec<RolloutRecord>, EvalError> {
+    spec.env
+        .validate()
+        .map_err(|e| EvalError::Config(e.to_string()))?;
+    if spec.execute == 0 {
+        return Err(EvalError::Config("execute must be at least 1".into()));
+    }
+    let mut done: BTreeMap<usize, RolloutRecord> = BTreeMap::new();
+    if let Some(p) = log {
+        for r in read_log(p, Some(spec))? {
+            if r.index < spec.rollouts {
+                done.insert(r.index, r);
+            }
+        }
+        // Drop a torn line now, so appends start on a clean line.
+        write_log(p, &done.values().cloned().collect::<Vec<_>>())?;
+    }
+    let todo: Vec<usize> = (0..spec.rollouts).filter(|i| !done.contains_key(i)).collect();
+    let appender = match log {
+        Some(p) => Some(Mutex::new(
+            std::fs::OpenOptions::new()
+                .append(true)
+                .create(true)
+                .open(p)
+                .map_err(|e| EvalError::io(p, e))?,
+        )),
+        None => None,
+    };
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<RolloutRecord>> = Mutex::new(Vec::new());
+    let failed: Mutex<Option<EvalError>> = Mutex::new(None);
+    let log_path: PathBuf = log.map(Path::to_path_buf).unwrap_or_default();
+    let workers = workers.clamp(1, todo.len().max(1));
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                let fail = |e: EvalError| {
+                    let mut f = failed.lock().expect("lock");
+                    if f.is_none() {
+                        *f = Some(e);
+                    }
+                };
+                // One thread per worker for the network too: workers are the parallelism.
+                let pool = match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
+                    Ok(p) => p,
+                    Err(e) => return fail(EvalError::Actor(e.to_string())),
+                };
+                pool.install(|| {
+                    let (mut env, mut actor) = match Env::new(spec.task, spec.env.clone())
+                        .map_err(EvalError::from)
+                        .and_then(|e| Ok((e, make_actor()?)))
+                    {
+                        Ok(x) => x,
+                        Err(e) => return fail(e),
+                    };
+                    loop {
+                        if failed.lock().expect("lock").is_some() {
+                            return;
+                        }
+                        let k = next.fetch_add(1, Ordering::Relaxed);
+                        let Some(&i) = todo.get(k) else { return };
+                        let seed = spec.seed + i as u64;
+                        match run_episode(&mut env, actor.as_mut(), i, seed, spec.execute) {
+                            Ok(r) => {
+                                if let Some(a) = &appender {
+                                    let line = serde_json::to_string(&r).expect("serialisable")
+                                        + "\n";
+                                    let mut f = a.lock().expect("lock");
+                                    if let Err(e) = f.write_all(line.as_bytes()).and_then(|_| f.flush())
+                                    {
+                                        return fail(EvalError::io(&log_path, e));
+                                    }
+                                }
+                                on_done(&r);
+                                results.lock().expect("lock").push(r);
+                            }
+                            Err(e) => {
+                                return fail(EvalError::Rollout {
+                                    index: i,
+                                    seed,
+                                    message: e.to_string(),
+                                });
+                            }
+                        }
+                    }
+                });
+            });
+        }
+    });
+    if let Some(e) = failed.into_inner().expect("lock") {
+        return Err(e);
+    }
+    for r in results.into_inner().expect("lock") {
+        done.insert(r.index, r);
+    }
+    let all: Vec<RolloutRecord> = done.into_values().collect();
+    if let Some(p) = log {
+        write_log(p, &all)?;
+    }
+    Ok(all)
+}

@@ -1,0 +1,112 @@
+//! Rollouts: independent of the number of workers, resumable after a kill, diagnosed.
+
+use fact_core::{ActionChunk, Observation, TaskId};
+use fact_eval::rollout::{read_log, write_log};
+use fact_eval::{Actor, EvalError, EvalSpec, RolloutRecord, evaluate};
+use fact_sim::EnvConfig;
+
+/// Descends at 6 cm/s with a lateral drift drawn from each call's seed: it touches the plate
+/// and presses on it, so rollouts contact, fail and differ by seed.
+struct Descend;
+
+impl Actor for Descend {
+    fn reset(&mut self) -> Result<(), EvalError> {
+        Ok(())
+    }
+
+    fn act(&mut self, _obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError> {
+        let jitter = |k: u64| ((seed >> k) & 0xff) as f32 / 255.0 - 0.5;
+        let step = [
+            0.002 * jitter(0),
+            0.002 * jitter(8),
+            -0.004,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        ];
+        Ok(ActionChunk::new(4, 7, step.repeat(4)).expect("shape"))
+    }
+}
+
+fn spec(rollouts: usize) -> EvalSpec {
+    EvalSpec {
+        task: TaskId::Plug,
+        rollouts,
+        seed: 77,
+        execute: 3,
+        env: EnvConfig {
+            cameras: false,
+            timeout: 5.0,
+            ..Default::default()
+        },
+    }
+}
+
+fn make() -> Result<Box<dyn Actor>, EvalError> {
+    Ok(Box::new(Descend))
+}
+
+#[test]
+fn results_do_not_depend_on_workers_and_logs_are_sorted() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.jsonl"), dir.path().join("b.jsonl"));
+    let one = evaluate(&spec(4), 1, &make, Some(&a), &|_| {}).unwrap();
+    let two = evaluate(&spec(4), 2, &make, Some(&b), &|_| {}).unwrap();
+    assert_eq!(one, two);
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    assert_eq!(
+        one.iter().map(|r| (r.index, r.seed)).collect::<Vec<_>>(),
+        vec![(0, 77), (1, 78), (2, 79), (3, 80)]
+    );
+    // The rollouts really ran: the tool reached the plate and the trace saw it.
+    for r in &one {
+        assert!(!r.success);
+        assert!(r.contact_onset.is_some(), "{r:?}");
+        assert!(r.trace.magnitude().iter().any(|&f| f > 1.0));
+        assert_eq!(r.trace.force.len(), r.steps + 1);
+        assert_eq!(r.calls, r.steps.div_ceil(3));
+    }
+    // Different seeds, different episodes.
+    assert_ne!(one[0].trace, one[1].trace);
+}
+
+#[test]
+fn a_killed_evaluation_resumes_and_matches_an_uninterrupted_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = evaluate(&spec(3), 2, &make, None, &|_| {}).unwrap();
+    // A kill after rollout 1 finished, in the middle of writing rollout 2's line.
+    let log = dir.path().join("log.jsonl");
+    write_log(&log, &full[1..2]).unwrap();
+    let mut torn = std::fs::read_to_string(&log).unwrap();
+    let line = serde_json::to_string(&full[2]).unwrap();
+    torn.push_str(&line[..line.len() / 2]);
+    std::fs::write(&log, torn).unwrap();
+    let ran = std::sync::Mutex::new(Vec::new());
+    let resumed = evaluate(&spec(3), 1, &make, Some(&log), &|r: &RolloutRecord| {
+        ran.lock().unwrap().push(r.index)
+    })
+    .unwrap();
+    assert_eq!(resumed, full);
+    let mut ran = ran.into_inner().unwrap();
+    ran.sort();
+    assert_eq!(ran, vec![0, 2], "rollout 1 was kept, not rerun");
+    assert_eq!(read_log(&log, None).unwrap(), full);
+}
+
+#[test]
+fn a_log_of_another_evaluation_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log.jsonl");
+    evaluate(&spec(1), 1, &make, Some(&log), &|_| {}).unwrap();
+    let other = EvalSpec {
+        seed: 5,
+        ..spec(1)
+    };
+    let e = evaluate(&other, 1, &make, Some(&log), &|_| {}).unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains("log.jsonl") && msg.contains("seed 77"), "{msg}");
+    std::fs::write(&log, "{not json}\n{}\n").unwrap();
+    let msg = read_log(&log, None).unwrap_err().to_string();
+    assert!(msg.contains("line 1"), "{msg}");
+}
