@@ -56,10 +56,62 @@ enum Command {
         #[command(subcommand)]
         command: crate::sim::DatasetCommand,
     },
-    /// Benchmarks that print their figures.
-    Bench {
+    /// The paper's experiments from a protocol file (`fact bench --protocol
+    /// configs/paper.toml`), or a speed benchmark that prints its figures (`fact bench policy`,
+    /// `fact bench sim`).
+    Bench(BenchArgs),
+    /// Reports of protocol benches.
+    Report {
         #[command(subcommand)]
-        command: crate::bench::BenchCommand,
+        command: ReportCommand,
+    },
+    /// Closed-loop rollouts of a checkpoint in simulation: success rate, Wilson interval,
+    /// failure labels and their force-trace diagnosis, Fisher's exact test against a baseline.
+    Eval(crate::eval::EvalArgs),
+    /// Failure modes from force traces alone, of a rollout log or a dataset, beside the
+    /// ground-truth labels where there are any.
+    Diagnose(crate::eval::DiagnoseArgs),
+}
+
+#[derive(Debug, Args)]
+#[command(args_conflicts_with_subcommands = true)]
+struct BenchArgs {
+    #[command(subcommand)]
+    command: Option<crate::bench::BenchCommand>,
+    /// Protocol file (configs/paper.toml, configs/smoke.toml): data, bases, post-training,
+    /// evaluation and the report, each stage cached and resumed.
+    #[arg(long)]
+    protocol: Option<PathBuf>,
+    /// Bench folder (default runs/bench-<protocol name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Only these tables (comma-separated names from the protocol); `base` runs only the
+    /// demonstrations and the pretrained bases.
+    #[arg(long, value_delimiter = ',')]
+    only: Vec<String>,
+    /// Run shard i of N (`--shard 0/4`): every N-th (method, task) job from the i-th; join the
+    /// shard folders with `fact report merge`.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Parallel rollouts and collection workers (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
+}
+
+#[derive(Debug, Subcommand)]
+enum ReportCommand {
+    /// Re-render the report of a bench folder into <folder>/report.
+    Render {
+        /// The bench folder.
+        dir: PathBuf,
+    },
+    /// Join shard folders of one protocol into one folder and render its report.
+    Merge {
+        /// Destination bench folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// The shard folders.
+        shards: Vec<PathBuf>,
     },
 }
 
@@ -229,10 +281,61 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             println!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
-        Command::Bench { command } => crate::bench::run(command),
+        Command::Bench(a) => bench(a),
+        Command::Report { command } => {
+            let md = match command {
+                ReportCommand::Render { dir } => crate::report::render(&dir)?,
+                ReportCommand::Merge { out, shards } => crate::report::merge(&out, &shards)?,
+            };
+            println!("report: {}", md.display());
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Collect(a) => crate::sim::collect(a),
         Command::Dataset { command } => crate::sim::dataset(command),
+        Command::Eval(a) => crate::eval::eval(a),
+        Command::Diagnose(a) => crate::eval::diagnose_cmd(a),
     }
+}
+
+fn bench(a: BenchArgs) -> Result<ExitCode> {
+    if let Some(c) = a.command {
+        return crate::bench::run(c);
+    }
+    let Some(path) = a.protocol else {
+        bail!("give --protocol FILE.toml (e.g. configs/paper.toml), or a subcommand: policy, sim");
+    };
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("reading protocol {}", path.display()))?;
+    let p = crate::protocol::Protocol::from_toml(&text)
+        .with_context(|| format!("protocol {}", path.display()))?;
+    let out = a
+        .out
+        .unwrap_or_else(|| PathBuf::from("runs").join(format!("bench-{}", p.name)));
+    let shard = a
+        .shard
+        .as_deref()
+        .map(crate::protocol::parse_shard)
+        .transpose()?
+        .unwrap_or((0, 1));
+    crate::report::record_provenance(&out)?;
+    let opt = crate::protocol::RunOptions {
+        only: a.only,
+        shard,
+        workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+    };
+    let jobs = crate::protocol::run(&p, &text, &out, &opt)?;
+    let md = crate::report::render(&out)?;
+    println!("{} jobs run in {}", jobs.len(), out.display());
+    print!(
+        "{}",
+        std::fs::read_to_string(&md)
+            .unwrap_or_default()
+            .split("### Failure modes")
+            .next()
+            .unwrap_or("")
+    );
+    println!("report: {}", md.display());
+    Ok(ExitCode::SUCCESS)
 }
 
 fn quickstart() -> Result<ExitCode> {
@@ -499,28 +602,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         )
     });
     let kind = DeviceKind::parse(&a.device)?;
-    let source = fact_train::build_source(&config)?;
-    tracing::info!("training data: {}", source.describe());
-    let mut trainer = if a.resume {
-        let t = Trainer::resume(config.clone(), source, &out, kind)?;
-        tracing::info!("resumed {} at step {}", out.display(), t.step());
-        t
-    } else {
-        Trainer::new(config.clone(), source, &out, kind)?
-    };
-    let bar = ProgressBar::new(config.steps);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{bar:40.cyan/blue} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("valid template"),
-    );
-    bar.set_position(trainer.step());
-    trainer.run(&mut |r| {
-        bar.set_position(r.step);
-        bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
-    })?;
-    bar.finish();
+    let trainer = run_training(config, &out, kind, a.resume, "train")?;
     println!("checkpoint: {}", trainer.checkpoint_path().display());
     println!(
         "metrics:    {}",
@@ -532,6 +614,42 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         println!("plot:       {}", png.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Train `config` into the run folder `out` (continuing it with `resume`) with a progress
+/// bar labelled `label`; returns the finished trainer.
+pub fn run_training(
+    config: TrainConfig,
+    out: &Path,
+    kind: DeviceKind,
+    resume: bool,
+    label: &str,
+) -> Result<Trainer> {
+    let source = fact_train::build_source(&config)?;
+    tracing::info!("training data: {}", source.describe());
+    let steps = config.steps;
+    let mut trainer = if resume {
+        let t = Trainer::resume(config, source, out, kind)?;
+        tracing::info!("resumed {} at step {}", out.display(), t.step());
+        t
+    } else {
+        Trainer::new(config, source, out, kind)?
+    };
+    let bar = ProgressBar::new(steps);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{prefix} {bar:40.cyan/blue} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+        )
+        .expect("valid template"),
+    );
+    bar.set_prefix(label.to_string());
+    bar.set_position(trainer.step());
+    trainer.run(&mut |r| {
+        bar.set_position(r.step);
+        bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
+    })?;
+    bar.finish_and_clear();
+    Ok(trainer)
 }
 
 fn plot_metrics(run: &Path, out: &Path) -> Result<()> {

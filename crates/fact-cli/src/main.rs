@@ -2,7 +2,10 @@
 
 mod bench;
 mod commands;
+mod eval;
 mod plot;
+mod protocol;
+mod report;
 mod sim;
 
 use std::process::ExitCode;

@@ -175,3 +175,223 @@ where
     }
     Ok(())
 }
+
+/// A panel of success rates with intervals: categories on x (tasks), one marker per group
+/// (method) and category, with a vertical interval bar.
+pub struct IntervalPanel {
+    /// Title.
+    pub title: String,
+    /// Y axis label.
+    pub y_label: String,
+    /// Category names along x.
+    pub categories: Vec<String>,
+    /// Per group: its label and, per category, `(value, low, high)` if measured.
+    pub groups: Vec<(String, Vec<Option<(f64, f64, f64)>>)>,
+}
+
+/// A stacked-bar panel: one bar per category, split into parts that add up to its height.
+pub struct StackPanel {
+    /// Title.
+    pub title: String,
+    /// Y axis label.
+    pub y_label: String,
+    /// Bar names.
+    pub categories: Vec<String>,
+    /// Parts: label, colour index (so a label keeps its colour across plots) and the value
+    /// per bar.
+    pub parts: Vec<(String, usize, Vec<f64>)>,
+}
+
+fn backend_for(path: &Path) -> Result<String> {
+    register_font();
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    if ext != "png" && ext != "svg" {
+        bail!("{}: plot files end in .png or .svg", path.display());
+    }
+    Ok(ext)
+}
+
+fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+/// Draw interval panels stacked vertically.
+pub fn draw_intervals(path: &Path, panels: &[IntervalPanel]) -> Result<()> {
+    let ext = backend_for(path)?;
+    let size = (1000, 420 * panels.len().max(1) as u32);
+    if ext == "png" {
+        let root = BitMapBackend::new(path, size).into_drawing_area();
+        intervals_on(&root, panels)?;
+        root.present()
+            .with_context(|| format!("writing {}", path.display()))
+    } else {
+        let root = SVGBackend::new(path, size).into_drawing_area();
+        intervals_on(&root, panels)?;
+        root.present()
+            .with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+fn intervals_on<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    panels: &[IntervalPanel],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    for (area, p) in root
+        .split_evenly((panels.len().max(1), 1))
+        .iter()
+        .zip(panels)
+    {
+        let nc = p.categories.len().max(1);
+        let ng = p.groups.len().max(1);
+        let mut chart = ChartBuilder::on(area)
+            .caption(&p.title, ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(-0.5..(nc as f64 - 0.5), 0.0..1.05)
+            .map_err(err)?;
+        let cats = p.categories.clone();
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .x_labels(nc)
+            .x_label_formatter(&move |x| {
+                let i = x.round();
+                if (x - i).abs() < 1e-6 && i >= 0.0 {
+                    cats.get(i as usize).cloned().unwrap_or_default()
+                } else {
+                    String::new()
+                }
+            })
+            .y_desc(p.y_label.as_str())
+            .draw()
+            .map_err(err)?;
+        let width = 0.7;
+        for (g, (label, values)) in p.groups.iter().enumerate() {
+            let color = COLORS[g % COLORS.len()];
+            let dx = -width / 2.0 + width * (g as f64 + 0.5) / ng as f64;
+            let pts: Vec<(f64, f64, f64, f64)> = values
+                .iter()
+                .enumerate()
+                .filter_map(|(c, v)| v.map(|(m, lo, hi)| (c as f64 + dx, m, lo, hi)))
+                .collect();
+            chart
+                .draw_series(pts.iter().map(|&(x, _, lo, hi)| {
+                    PathElement::new(vec![(x, lo), (x, hi)], color.stroke_width(2))
+                }))
+                .map_err(err)?;
+            chart
+                .draw_series(
+                    pts.iter()
+                        .map(|&(x, m, _, _)| Circle::new((x, m), 5, color.filled())),
+                )
+                .map_err(err)?
+                .label(label.clone())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 5, color.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+    }
+    Ok(())
+}
+
+/// Draw one stacked-bar panel.
+pub fn draw_stacked(path: &Path, p: &StackPanel) -> Result<()> {
+    let ext = backend_for(path)?;
+    let size = (1000, 480);
+    if ext == "png" {
+        let root = BitMapBackend::new(path, size).into_drawing_area();
+        stacked_on(&root, p)?;
+        root.present()
+            .with_context(|| format!("writing {}", path.display()))
+    } else {
+        let root = SVGBackend::new(path, size).into_drawing_area();
+        stacked_on(&root, p)?;
+        root.present()
+            .with_context(|| format!("writing {}", path.display()))
+    }
+}
+
+fn stacked_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, p: &StackPanel) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let nc = p.categories.len().max(1);
+    let top = (0..nc)
+        .map(|c| {
+            p.parts
+                .iter()
+                .map(|(_, _, v)| v.get(c).copied().unwrap_or(0.0))
+                .sum::<f64>()
+        })
+        .fold(0.0f64, f64::max)
+        .max(1e-9);
+    let mut chart = ChartBuilder::on(root)
+        .caption(&p.title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5..(nc as f64 - 0.5), 0.0..top * 1.25)
+        .map_err(err)?;
+    let cats = p.categories.clone();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(nc)
+        .x_label_formatter(&move |x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                cats.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(p.y_label.as_str())
+        .draw()
+        .map_err(err)?;
+    let mut base = vec![0.0; nc];
+    for (label, k, values) in &p.parts {
+        let color = COLORS[k % COLORS.len()];
+        let rects: Vec<Rectangle<(f64, f64)>> = (0..nc)
+            .map(|c| {
+                let v = values.get(c).copied().unwrap_or(0.0);
+                let r = Rectangle::new(
+                    [(c as f64 - 0.3, base[c]), (c as f64 + 0.3, base[c] + v)],
+                    color.filled(),
+                );
+                base[c] += v;
+                r
+            })
+            .collect();
+        chart
+            .draw_series(rects)
+            .map_err(err)?
+            .label(label.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}

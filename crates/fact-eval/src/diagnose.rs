@@ -82,7 +82,11 @@ pub fn diagnose(trace: &ForceTrace, task: TaskId, cfg: &DiagnoseConfig) -> &'sta
     let tail = &f[f.len() - n..];
     let mean = tail.iter().sum::<f32>() / n as f32;
     let var = tail.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n as f32;
-    let cv = if mean > 0.0 { var.sqrt() / mean } else { f32::INFINITY };
+    let cv = if mean > 0.0 {
+        var.sqrt() / mean
+    } else {
+        f32::INFINITY
+    };
     if max >= cfg.saturated_min && mean >= cfg.saturated_share * max && cv <= cfg.steadiness {
         "precision"
     } else {
@@ -152,13 +156,25 @@ mod tests {
     #[test]
     fn no_contact_when_force_stays_small() {
         let t = trace(|i| 0.1 * (i % 3) as f32, 300);
-        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "no_contact");
+        assert_eq!(
+            diagnose(&t, TaskId::Plug, &Default::default()),
+            "no_contact"
+        );
     }
 
     #[test]
     fn saturated_rim_push_is_precision() {
         // Contact at step 100, force builds to 12 N and stays there.
-        let t = trace(|i| if i < 100 { 0.0 } else { (0.5 * (i - 100) as f32).min(12.0) }, 900);
+        let t = trace(
+            |i| {
+                if i < 100 {
+                    0.0
+                } else {
+                    (0.5 * (i - 100) as f32).min(12.0)
+                }
+            },
+            900,
+        );
         assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
     }
 

@@ -166,7 +166,9 @@ pub fn run_episode(
                     }
                 }
                 Err(SimError::Unstable { time, seed }) => {
-                    tracing::warn!("rollout {index}: physics diverged at {time:.3} s (seed {seed})");
+                    tracing::warn!(
+                        "rollout {index}: physics diverged at {time:.3} s (seed {seed})"
+                    );
                     break 'episode None;
                 }
                 Err(e) => return Err(e.into()),
@@ -279,7 +281,9 @@ pub fn evaluate(
         // Drop a torn line now, so appends start on a clean line.
         write_log(p, &done.values().cloned().collect::<Vec<_>>())?;
     }
-    let todo: Vec<usize> = (0..spec.rollouts).filter(|i| !done.contains_key(i)).collect();
+    let todo: Vec<usize> = (0..spec.rollouts)
+        .filter(|i| !done.contains_key(i))
+        .collect();
     let appender = match log {
         Some(p) => Some(Mutex::new(
             std::fs::OpenOptions::new()
@@ -327,10 +331,11 @@ pub fn evaluate(
                         match run_episode(&mut env, actor.as_mut(), i, seed, spec.execute) {
                             Ok(r) => {
                                 if let Some(a) = &appender {
-                                    let line = serde_json::to_string(&r).expect("serialisable")
-                                        + "\n";
+                                    let line =
+                                        serde_json::to_string(&r).expect("serialisable") + "\n";
                                     let mut f = a.lock().expect("lock");
-                                    if let Err(e) = f.write_all(line.as_bytes()).and_then(|_| f.flush())
+                                    if let Err(e) =
+                                        f.write_all(line.as_bytes()).and_then(|_| f.flush())
                                     {
                                         return fail(EvalError::io(&log_path, e));
                                     }

@@ -52,7 +52,11 @@ impl Summary {
             rollouts: n,
             successes: counts.successes,
             rate: if n == 0 { 0.0 } else { counts.rate() },
-            ci95: if n == 0 { (0.0, 1.0) } else { wilson(counts, Z95) },
+            ci95: if n == 0 {
+                (0.0, 1.0)
+            } else {
+                wilson(counts, Z95)
+            },
             failures,
             diagnosis,
             mean_success_duration: mean(&ok.iter().map(|r| r.duration).collect::<Vec<_>>()),

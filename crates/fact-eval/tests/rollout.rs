@@ -99,13 +99,13 @@ fn a_log_of_another_evaluation_is_refused_by_name() {
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("log.jsonl");
     evaluate(&spec(1), 1, &make, Some(&log), &|_| {}).unwrap();
-    let other = EvalSpec {
-        seed: 5,
-        ..spec(1)
-    };
+    let other = EvalSpec { seed: 5, ..spec(1) };
     let e = evaluate(&other, 1, &make, Some(&log), &|_| {}).unwrap_err();
     let msg = e.to_string();
-    assert!(msg.contains("log.jsonl") && msg.contains("seed 77"), "{msg}");
+    assert!(
+        msg.contains("log.jsonl") && msg.contains("seed 77"),
+        "{msg}"
+    );
     std::fs::write(&log, "{not json}\n{}\n").unwrap();
     let msg = read_log(&log, None).unwrap_err().to_string();
     assert!(msg.contains("line 1"), "{msg}");

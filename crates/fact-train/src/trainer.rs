@@ -719,3 +719,14 @@ pub fn read_metrics(path: &Path) -> Result<Vec<StepReport>, TrainError> {
         })
         .collect()
 }
+
+/// The training step a run's checkpoint was written at (none for a checkpoint without
+/// training state, e.g. one written by another tool).
+pub fn checkpoint_step(path: &Path) -> Result<Option<u64>, TrainError> {
+    let ck = fact_policy::Checkpoint::read(path)?;
+    Ok(ck
+        .meta
+        .get(META_STATE)
+        .and_then(|s| serde_json::from_str::<TrainState>(s).ok())
+        .map(|s| s.step))
+}

@@ -1,0 +1,369 @@
+//! `fact eval` (closed-loop rollouts of a checkpoint in simulation, with a summary and
+//! Fisher's exact test against a baseline) and `fact diagnose` (failure modes from force
+//! traces, of a rollout log or a dataset).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use clap::Args;
+use fact_core::TaskId;
+use fact_data::Dataset;
+use fact_eval::diagnose::{CLASSES, map_label};
+use fact_eval::rollout::read_log;
+use fact_eval::{
+    Actor, Agreement, DiagnoseConfig, EVAL_SEED, EvalSpec, ForceTrace, Summary, diagnose,
+    fisher_one_sided, fisher_two_sided,
+};
+use fact_nn::DeviceKind;
+use fact_policy::load_policy;
+use fact_sim::EnvConfig;
+
+use crate::sim::{bar, default_workers};
+
+/// `fact eval` settings.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Policy checkpoint.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Task: plug, usb, button, erase, key.
+    #[arg(long)]
+    pub task: String,
+    /// Rollouts (the paper: 40).
+    #[arg(long, default_value_t = 40)]
+    pub rollouts: usize,
+    /// Seed of rollout 0; rollout i uses seed + i (default: far from the demonstrations').
+    #[arg(long, default_value_t = EVAL_SEED)]
+    pub seed: u64,
+    /// Actions executed from each chunk before replanning.
+    #[arg(long, default_value_t = 8)]
+    pub execute: usize,
+    /// Episode time limit (s): the paper's 60 s.
+    #[arg(long, default_value_t = 60.0)]
+    pub timeout: f64,
+    /// Parallel rollouts (default: one per core).
+    #[arg(long)]
+    pub workers: Option<usize>,
+    /// Output folder: rollouts.jsonl (resumed when present) and summary.json; default
+    /// <checkpoint folder>/eval-<task>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Compare with this baseline's summary.json (or its folder): Fisher's exact test.
+    #[arg(long)]
+    pub baseline: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// An in-process policy per worker, from a checkpoint.
+pub fn policy_actor(checkpoint: &Path) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
+    let device = fact_nn::device(DeviceKind::Flex, false);
+    let p = load_policy(checkpoint, &device)
+        .map_err(|e| fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display())))?;
+    Ok(Box::new(p))
+}
+
+/// The environment for a checkpoint: images at the policy's size.
+pub fn env_for(checkpoint: &Path, timeout: f64) -> Result<EnvConfig> {
+    let ck = fact_policy::Checkpoint::read(checkpoint)?;
+    Ok(EnvConfig {
+        image_size: ck.policy.image_size,
+        timeout,
+        ..Default::default()
+    })
+}
+
+/// Run (or resume) an evaluation into `out`, with a progress bar; returns its summary.
+pub fn run_eval(
+    checkpoint: &Path,
+    spec: &EvalSpec,
+    workers: usize,
+    out: &Path,
+    label: &str,
+) -> Result<Summary> {
+    let log = out.join("rollouts.jsonl");
+    let pb = bar(spec.rollouts as u64, label);
+    let done = read_log(&log, Some(spec))?
+        .iter()
+        .filter(|r| r.index < spec.rollouts)
+        .count();
+    pb.set_position(done as u64);
+    let successes = std::sync::atomic::AtomicUsize::new(0);
+    let records = fact_eval::evaluate(
+        spec,
+        workers,
+        &|| policy_actor(checkpoint),
+        Some(&log),
+        &|r| {
+            if r.success {
+                successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+            pb.inc(1);
+        },
+    )?;
+    pb.finish_and_clear();
+    let summary = Summary::new(spec.task, &records, &DiagnoseConfig::default());
+    fact_core::atomic_write(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
+    Ok(summary)
+}
+
+/// Read a summary.json (or the one in a folder).
+pub fn read_summary(path: &Path) -> Result<Summary> {
+    let file = if path.is_dir() {
+        path.join("summary.json")
+    } else {
+        path.to_path_buf()
+    };
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an evaluation summary", file.display()))
+}
+
+/// Human-readable lines of a summary.
+pub fn print_summary(s: &Summary) {
+    println!(
+        "{}: {}/{} succeeded ({:.1} %, Wilson 95 % [{:.1}, {:.1}] %)",
+        s.task,
+        s.successes,
+        s.rollouts,
+        100.0 * s.rate,
+        100.0 * s.ci95.0,
+        100.0 * s.ci95.1
+    );
+    if let Some(d) = s.mean_success_duration {
+        println!("  mean successful episode {d:.1} s");
+    }
+    println!("  mean peak sustained force {:.1} N", s.mean_peak_force);
+    for (l, n) in &s.failures {
+        println!("  failed ({l}): {n}");
+    }
+    print_agreement(&s.diagnosis);
+}
+
+fn print_agreement(a: &Agreement) {
+    if a.diagnosed.is_empty() {
+        return;
+    }
+    let d: Vec<String> = a
+        .diagnosed
+        .iter()
+        .map(|(k, v)| format!("{k} {v}"))
+        .collect();
+    println!("  force-trace diagnosis of the failures: {}", d.join(", "));
+    if let Some(r) = a.rate() {
+        println!(
+            "  agreement with the simulator's labels: {}/{} ({:.0} %)",
+            a.agreed,
+            a.labelled,
+            100.0 * r
+        );
+        println!(
+            "    {:<12} {}",
+            "truth \\ diag",
+            CLASSES.map(|c| format!("{c:>10}")).join("")
+        );
+        for (t, row) in &a.confusion {
+            let cells: String = CLASSES
+                .iter()
+                .map(|c| format!("{:>10}", row.get(*c).copied().unwrap_or(0)))
+                .collect();
+            println!("    {t:<12} {cells}");
+        }
+    }
+}
+
+/// `fact eval`.
+pub fn eval(a: EvalArgs) -> Result<ExitCode> {
+    let task: TaskId = a.task.parse()?;
+    if a.rollouts == 0 {
+        bail!("--rollouts must be at least 1");
+    }
+    if a.execute == 0 {
+        bail!("--execute must be at least 1");
+    }
+    let spec = EvalSpec {
+        task,
+        rollouts: a.rollouts,
+        seed: a.seed,
+        execute: a.execute,
+        env: env_for(&a.checkpoint, a.timeout)?,
+    };
+    let out = a.out.clone().unwrap_or_else(|| {
+        a.checkpoint
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(format!("eval-{task}"))
+    });
+    let workers = a.workers.unwrap_or_else(default_workers);
+    let started = std::time::Instant::now();
+    let s = run_eval(&a.checkpoint, &spec, workers, &out, &format!("eval {task}"))?;
+    let baseline = a.baseline.as_deref().map(read_summary).transpose()?;
+    if a.json {
+        let mut v = serde_json::to_value(&s)?;
+        if let Some(b) = &baseline {
+            v["fisher_one_sided"] = fisher_one_sided(s.counts(), b.counts()).into();
+            v["fisher_two_sided"] = fisher_two_sided(s.counts(), b.counts()).into();
+        }
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        print_summary(&s);
+        if let Some(b) = &baseline {
+            println!(
+                "  against the baseline's {}/{}: Fisher's exact test p = {:.3} one-sided (this method succeeds more often; the paper's tables), {:.3} two-sided",
+                b.successes,
+                b.rollouts,
+                fisher_one_sided(s.counts(), b.counts()),
+                fisher_two_sided(s.counts(), b.counts())
+            );
+        }
+        println!(
+            "rollouts: {} ({:.0} s on {workers} workers)",
+            out.join("rollouts.jsonl").display(),
+            started.elapsed().as_secs_f64()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `fact diagnose` settings.
+#[derive(Debug, Args)]
+pub struct DiagnoseArgs {
+    /// A rollout log (rollouts.jsonl, or the folder holding it) or a LeRobot dataset folder.
+    pub path: PathBuf,
+    /// Print one line per failed episode too.
+    #[arg(long)]
+    pub each: bool,
+    /// Print JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// One episode to diagnose: its task, outcome when known, label when known, trace.
+struct Case {
+    name: String,
+    task: TaskId,
+    success: Option<bool>,
+    label: Option<String>,
+    trace: ForceTrace,
+}
+
+fn dataset_cases(dir: &Path) -> Result<Vec<Case>> {
+    let ds = Dataset::open(dir)?;
+    let mut out = Vec::new();
+    for ep in ds.episodes() {
+        let task = TaskId::ALL
+            .into_iter()
+            .find(|t| t.instruction() == ep.task)
+            .with_context(|| {
+                format!(
+                    "{}: episode {} has task {:?}, not one of the simulator's instructions",
+                    dir.display(),
+                    ep.index,
+                    ep.task
+                )
+            })?;
+        let mut trace = ForceTrace {
+            hz: ds.fps(),
+            force: Vec::with_capacity(ep.frames.len()),
+        };
+        for f in ep.frames.clone() {
+            let w = ds.wrench(f);
+            let mut m = [0f32; 3];
+            let n = w.len() / fact_core::WRENCH_DIM;
+            for row in w.chunks(fact_core::WRENCH_DIM) {
+                for k in 0..3 {
+                    m[k] += row[k] / n as f32;
+                }
+            }
+            trace.force.push(m);
+        }
+        out.push(Case {
+            name: format!("episode {}", ep.index),
+            task,
+            success: ep.success,
+            label: ep.failure.clone(),
+            trace,
+        });
+    }
+    Ok(out)
+}
+
+/// `fact diagnose`.
+pub fn diagnose_cmd(a: DiagnoseArgs) -> Result<ExitCode> {
+    let log = if a.path.is_dir() {
+        a.path.join("rollouts.jsonl")
+    } else {
+        a.path.clone()
+    };
+    let cases: Vec<Case> = if log.is_file() {
+        read_log(&log, None)?
+            .into_iter()
+            .map(|r| Case {
+                name: format!("rollout {} (seed {})", r.index, r.seed),
+                task: r.task,
+                success: Some(r.success),
+                label: r.failure,
+                trace: r.trace,
+            })
+            .collect()
+    } else if fact_data::format::info_file(&a.path).is_file() {
+        dataset_cases(&a.path)?
+    } else {
+        bail!(
+            "{}: neither a rollout log (rollouts.jsonl) nor a LeRobot dataset (meta/info.json)",
+            a.path.display()
+        );
+    };
+    let cfg = DiagnoseConfig::default();
+    let mut agreement = Agreement::default();
+    let mut rows = Vec::new();
+    let mut successes = 0;
+    for c in &cases {
+        if c.success == Some(true) {
+            successes += 1;
+            continue;
+        }
+        let d = diagnose(&c.trace, c.task, &cfg);
+        agreement.add(d, c.label.as_deref());
+        rows.push(serde_json::json!({
+            "episode": c.name, "task": c.task, "diagnosis": d,
+            "label": c.label, "label_class": c.label.as_deref().map(map_label),
+        }));
+    }
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "episodes": cases.len(), "successes": successes,
+                "failures": rows, "agreement": agreement,
+            }))?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{}: {} episodes, {} successful, {} diagnosed (rules: fact-eval/src/diagnose.rs)",
+        a.path.display(),
+        cases.len(),
+        successes,
+        rows.len()
+    );
+    if a.each {
+        for r in &rows {
+            println!(
+                "  {:<24} {:<10} (label: {})",
+                r["episode"].as_str().unwrap_or(""),
+                r["diagnosis"].as_str().unwrap_or(""),
+                r["label"].as_str().unwrap_or("none")
+            );
+        }
+    }
+    print_agreement(&agreement);
+    Ok(ExitCode::SUCCESS)
+}

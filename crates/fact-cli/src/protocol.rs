@@ -1,0 +1,514 @@
+//! `fact bench --protocol P.toml`: the paper's experiments end to end. Stages, each cached in
+//! the output folder and resumed after a kill:
+//!
+//! 1. `data/<task>`: scripted demonstrations (`fact collect`);
+//! 2. `base/<variant>`: the pretrained base, one per backbone variant, on every task's
+//!    demonstrations with the base config (the Beta schedule: the stand-in for pi0.5 / pi0);
+//! 3. `runs/<method>/<task>`: post-training from the base (LoRA or full), then
+//!    `runs/<method>/<task>/eval`: the rollouts and their summary;
+//! 4. `report/`: the tables, CSV / JSON, plots (`fact report`).
+//!
+//! The work of step 3 is a list of (method, task) jobs in protocol order; `--only` keeps the
+//! jobs of some tables, `--shard i/N` keeps job k when k mod N = i, and each shard builds the
+//! data and bases it needs (so on a shared filesystem run `--only base` once first).
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use fact_core::TaskId;
+use fact_eval::{EVAL_SEED, EvalSpec, Summary};
+use fact_nn::DeviceKind;
+use fact_policy::{ForceConfig, NoiseSchedule, Variant};
+use fact_sim::EnvConfig;
+use fact_train::{SourceConfig, TrainConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::commands::{parse_force, run_training};
+use crate::eval::run_eval;
+use crate::sim::collect_into;
+
+/// One method of the protocol: a backbone variant, a schedule and a force method.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Method {
+    /// Short name (folder names, table references).
+    pub name: String,
+    /// Name in tables and plots.
+    pub label: String,
+    /// Backbone variant: pi05, pi0, pi0_adarms.
+    #[serde(default = "default_variant")]
+    pub variant: Variant,
+    /// Post-training noise schedule: beta, ln, ln:M, ln:M,S, uniform, beta:A,B.
+    pub schedule: String,
+    /// Force method: none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla,
+    /// forcevla.
+    #[serde(default = "default_force")]
+    pub force: String,
+    /// Force-to-noise: N(0, 1) in place of the F/T stream.
+    #[serde(default)]
+    pub noise: bool,
+}
+
+fn default_variant() -> Variant {
+    Variant::Pi05
+}
+
+fn default_force() -> String {
+    "none".into()
+}
+
+/// One table of the report.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Table {
+    /// Short name (`--only`, file names).
+    pub name: String,
+    /// Caption.
+    pub title: String,
+    /// Rows, by method name.
+    pub methods: Vec<String>,
+    /// The method p-values are computed against (one-sided Fisher), if any.
+    #[serde(default)]
+    pub baseline: Option<String>,
+    /// Per-row baselines instead (same order as `methods`, "" for none): the paired tests
+    /// of the paper's force-to-noise table.
+    #[serde(default)]
+    pub baselines: Option<Vec<String>>,
+    /// Columns (default: every protocol task).
+    #[serde(default)]
+    pub tasks: Option<Vec<TaskId>>,
+    /// For sweeps: the x value of each method (same order), plotted as success rate over x.
+    #[serde(default)]
+    pub sweep: Option<Vec<f64>>,
+    /// The x axis name of a sweep.
+    #[serde(default)]
+    pub sweep_label: Option<String>,
+}
+
+impl Table {
+    /// The method row `m` is tested against, if any (never itself).
+    pub fn baseline_of(&self, m: &str) -> Option<&str> {
+        let b = match &self.baselines {
+            Some(v) => self
+                .methods
+                .iter()
+                .position(|x| x == m)
+                .and_then(|i| v.get(i))
+                .map(String::as_str),
+            None => self.baseline.as_deref(),
+        };
+        b.filter(|b| !b.is_empty() && *b != m)
+    }
+}
+
+/// A whole protocol file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Protocol {
+    /// Name, shown in the report.
+    pub name: String,
+    /// Why these sizes (shown in the report).
+    #[serde(default)]
+    pub notes: String,
+    /// Tasks with demonstrations (and the base's training data).
+    pub tasks: Vec<TaskId>,
+    /// Demonstrations per task.
+    pub demos: usize,
+    /// Seed of demonstration 0.
+    #[serde(default)]
+    pub demo_seed: u64,
+    /// Square image size of data and policy.
+    #[serde(default = "default_image")]
+    pub image_size: usize,
+    /// Rollouts per (method, task).
+    pub rollouts: usize,
+    /// Seed of rollout 0.
+    #[serde(default = "default_eval_seed")]
+    pub eval_seed: u64,
+    /// Actions executed per chunk.
+    #[serde(default = "default_execute")]
+    pub execute: usize,
+    /// Episode time limit (s).
+    #[serde(default = "default_timeout")]
+    pub timeout: f64,
+    /// Base pretraining (its `source` is set by the bench; `schedule` should stay Beta).
+    pub base: TrainConfig,
+    /// Post-training (its `schedule` and force method are set per method).
+    pub post: TrainConfig,
+    /// The methods.
+    #[serde(rename = "method")]
+    pub methods: Vec<Method>,
+    /// The tables.
+    #[serde(rename = "table")]
+    pub tables: Vec<Table>,
+}
+
+fn default_image() -> usize {
+    64
+}
+fn default_eval_seed() -> u64 {
+    EVAL_SEED
+}
+fn default_execute() -> usize {
+    8
+}
+fn default_timeout() -> f64 {
+    60.0
+}
+
+/// A (method, task) job.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct Job {
+    /// Method name.
+    pub method: String,
+    /// Task.
+    pub task: TaskId,
+}
+
+impl Protocol {
+    /// Read and check a protocol file; errors name the file and the field.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading protocol {}", path.display()))?;
+        Self::from_toml(&text).with_context(|| format!("protocol {}", path.display()))
+    }
+
+    /// Parse and check TOML text.
+    pub fn from_toml(text: &str) -> Result<Self> {
+        let p: Self = toml::from_str(text)?;
+        p.validate()?;
+        Ok(p)
+    }
+
+    /// Check references and values.
+    pub fn validate(&self) -> Result<()> {
+        if self.tasks.is_empty() || self.demos == 0 || self.rollouts == 0 || self.execute == 0 {
+            bail!("tasks, demos, rollouts and execute must be non-empty / at least 1");
+        }
+        self.base.validate().context("[base]")?;
+        self.post.validate().context("[post]")?;
+        let mut names = BTreeSet::new();
+        for m in &self.methods {
+            if !names.insert(m.name.as_str()) {
+                bail!("method {:?} is defined twice", m.name);
+            }
+            if m.name.is_empty() || m.name.contains(['/', '\\', '.']) {
+                bail!("method name {:?} must be a plain folder name", m.name);
+            }
+            NoiseSchedule::parse(&m.schedule)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("method {:?}: schedule", m.name))?;
+            parse_force(&m.force).with_context(|| format!("method {:?}: force", m.name))?;
+        }
+        for t in &self.tables {
+            if let Some(b) = &t.baselines
+                && b.len() != t.methods.len()
+            {
+                bail!(
+                    "table {:?}: baselines has {} entries for {} methods",
+                    t.name,
+                    b.len(),
+                    t.methods.len()
+                );
+            }
+            let pairs = t.baselines.iter().flatten().filter(|b| !b.is_empty());
+            for m in t.methods.iter().chain(&t.baseline).chain(pairs) {
+                if !names.contains(m.as_str()) {
+                    bail!(
+                        "table {:?} names method {m:?}, which is not defined",
+                        t.name
+                    );
+                }
+            }
+            for task in t.tasks.iter().flatten() {
+                if !self.tasks.contains(task) {
+                    bail!("table {:?} uses task {task}, not in `tasks`", t.name);
+                }
+            }
+            if let Some(x) = &t.sweep
+                && x.len() != t.methods.len()
+            {
+                bail!(
+                    "table {:?}: sweep has {} values for {} methods",
+                    t.name,
+                    x.len(),
+                    t.methods.len()
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// A method by name.
+    pub fn method(&self, name: &str) -> Option<&Method> {
+        self.methods.iter().find(|m| m.name == name)
+    }
+
+    /// A table's tasks.
+    pub fn table_tasks(&self, t: &Table) -> Vec<TaskId> {
+        t.tasks.clone().unwrap_or_else(|| self.tasks.clone())
+    }
+
+    /// Every job of the selected tables (all when `only` is empty), in protocol order, each
+    /// once.
+    pub fn jobs(&self, only: &[String]) -> Result<Vec<Job>> {
+        for o in only {
+            if !self.tables.iter().any(|t| &t.name == o) {
+                bail!(
+                    "--only {o:?}: no such table (tables: {})",
+                    self.tables
+                        .iter()
+                        .map(|t| t.name.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+            }
+        }
+        let mut out: Vec<Job> = Vec::new();
+        for t in &self.tables {
+            if !only.is_empty() && !only.contains(&t.name) {
+                continue;
+            }
+            let pairs = t.baselines.iter().flatten().filter(|b| !b.is_empty());
+            for m in t.methods.iter().chain(&t.baseline).chain(pairs) {
+                for task in self.table_tasks(t) {
+                    let j = Job {
+                        method: m.clone(),
+                        task,
+                    };
+                    if !out.contains(&j) {
+                        out.push(j);
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// The base training config of a variant, reading `datasets`.
+    pub fn base_config(&self, variant: Variant, datasets: &[PathBuf]) -> Result<TrainConfig> {
+        let mut c = self.base.clone();
+        let mut p = c.policy_config()?.with_variant(variant);
+        p.image_size = self.image_size;
+        c.policy = Some(p);
+        c.source = SourceConfig::Lerobot {
+            paths: datasets.iter().map(|d| d.display().to_string()).collect(),
+        };
+        c.init = None;
+        c.lora = None;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The post-training config of a method on one task's dataset, from `base`.
+    pub fn post_config(&self, m: &Method, dataset: &Path, base: &Path) -> Result<TrainConfig> {
+        let mut c = self.post.clone();
+        let mut p = c.policy_config()?.with_variant(m.variant);
+        p.image_size = self.image_size;
+        p.force = ForceConfig {
+            method: parse_force(&m.force)?,
+            noise: m.noise,
+        };
+        c.policy = Some(p);
+        c.schedule = NoiseSchedule::parse(&m.schedule).map_err(anyhow::Error::msg)?;
+        c.source = SourceConfig::Lerobot {
+            paths: vec![dataset.display().to_string()],
+        };
+        c.init = Some(base.display().to_string());
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The evaluation of one job.
+    pub fn eval_spec(&self, task: TaskId) -> EvalSpec {
+        EvalSpec {
+            task,
+            rollouts: self.rollouts,
+            seed: self.eval_seed,
+            execute: self.execute,
+            env: EnvConfig {
+                image_size: self.image_size,
+                timeout: self.timeout,
+                ..Default::default()
+            },
+        }
+    }
+}
+
+/// The layout of a bench folder.
+pub struct Layout(pub PathBuf);
+
+impl Layout {
+    /// The protocol as run.
+    pub fn protocol(&self) -> PathBuf {
+        self.0.join("protocol.toml")
+    }
+    /// A task's demonstrations.
+    pub fn data(&self, task: TaskId) -> PathBuf {
+        self.0.join("data").join(task.name())
+    }
+    /// A variant's base run.
+    pub fn base(&self, variant: Variant) -> PathBuf {
+        self.0.join("base").join(variant_name(variant))
+    }
+    /// A job's training run.
+    pub fn run(&self, method: &str, task: TaskId) -> PathBuf {
+        self.0.join("runs").join(method).join(task.name())
+    }
+    /// A job's evaluation.
+    pub fn eval(&self, method: &str, task: TaskId) -> PathBuf {
+        self.run(method, task).join("eval")
+    }
+    /// The report.
+    pub fn report(&self) -> PathBuf {
+        self.0.join("report")
+    }
+}
+
+/// A variant's folder name.
+pub fn variant_name(v: Variant) -> &'static str {
+    match v {
+        Variant::Pi05 => "pi05",
+        Variant::Pi0 => "pi0",
+        Variant::Pi0Adarms => "pi0_adarms",
+    }
+}
+
+/// Parse `i/N`.
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n) = s
+        .split_once('/')
+        .with_context(|| format!("--shard {s:?}: write it as i/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (
+        i.trim()
+            .parse()
+            .with_context(|| format!("--shard {s:?}: i"))?,
+        n.trim()
+            .parse()
+            .with_context(|| format!("--shard {s:?}: N"))?,
+    );
+    if n == 0 || i >= n {
+        bail!("--shard {s:?}: need 0 <= i < N");
+    }
+    Ok((i, n))
+}
+
+/// What to run of a protocol.
+pub struct RunOptions {
+    /// Tables to run (empty: all); `base` alone runs only the data and bases.
+    pub only: Vec<String>,
+    /// This shard, of how many.
+    pub shard: (usize, usize),
+    /// Parallel rollouts / collection workers.
+    pub workers: usize,
+}
+
+/// Run (or resume) a protocol into `out`; returns the jobs this shard finished.
+pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec<Job>> {
+    let layout = Layout(out.to_path_buf());
+    let stored = layout.protocol();
+    if stored.is_file() {
+        let old = Protocol::from_file(&stored)?;
+        if old != *p {
+            bail!(
+                "{} holds a bench of a different protocol ({}); use another --out, or delete it to start over",
+                out.display(),
+                stored.display()
+            );
+        }
+    } else {
+        fact_core::atomic_write(&stored, text.as_bytes())
+            .with_context(|| format!("writing {}", stored.display()))?;
+    }
+    let base_only = opt.only.iter().any(|o| o == "base");
+    let only: Vec<String> = opt.only.iter().filter(|o| *o != "base").cloned().collect();
+    let all = if base_only && only.is_empty() {
+        Vec::new()
+    } else {
+        p.jobs(&only)?
+    };
+    let mine: Vec<Job> = all
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| k % opt.shard.1 == opt.shard.0)
+        .map(|(_, j)| j.clone())
+        .collect();
+    let mut variants: Vec<Variant> = Vec::new();
+    for j in &mine {
+        let v = p.method(&j.method).expect("validated").variant;
+        if !variants.contains(&v) {
+            variants.push(v);
+        }
+    }
+    if base_only && variants.is_empty() {
+        for m in &p.methods {
+            if !variants.contains(&m.variant) {
+                variants.push(m.variant);
+            }
+        }
+    }
+    let started = std::time::Instant::now();
+    // 1. Demonstrations (every task: the bases train on all of them).
+    let mut datasets = Vec::new();
+    for &task in &p.tasks {
+        let dir = layout.data(task);
+        if !fact_data::format::info_file(&dir).is_file() {
+            eprintln!("[data] {task}: {} demonstrations", p.demos);
+            collect_into(
+                task,
+                p.demos,
+                p.demo_seed,
+                &dir,
+                opt.workers,
+                p.image_size,
+                false,
+            )?;
+        }
+        datasets.push(dir);
+    }
+    // 2. Bases.
+    for &v in &variants {
+        let dir = layout.base(v);
+        let cfg = p.base_config(v, &datasets)?;
+        train_cached(cfg, &dir, &format!("[base {}]", variant_name(v)))?;
+    }
+    // 3. Post-training and evaluation.
+    let n = mine.len();
+    for (k, j) in mine.iter().enumerate() {
+        let m = p.method(&j.method).expect("validated");
+        let base = layout.base(m.variant).join("checkpoint.safetensors");
+        let run_dir = layout.run(&m.name, j.task);
+        let cfg = p.post_config(m, &layout.data(j.task), &base)?;
+        let tag = format!("[{}/{n}] {} {}", k + 1, m.name, j.task);
+        let ck = train_cached(cfg, &run_dir, &format!("{tag} train"))?;
+        let spec = p.eval_spec(j.task);
+        let s: Summary = run_eval(
+            &ck,
+            &spec,
+            opt.workers,
+            &layout.eval(&m.name, j.task),
+            &format!("{tag} eval"),
+        )?;
+        eprintln!(
+            "{tag}: {}/{} ({:.1} %)  [{:.0} min elapsed]",
+            s.successes,
+            s.rollouts,
+            100.0 * s.rate,
+            started.elapsed().as_secs_f64() / 60.0
+        );
+    }
+    Ok(mine)
+}
+
+/// Train into `dir` unless its checkpoint is complete; resume a partial one. Returns the
+/// checkpoint path.
+fn train_cached(cfg: TrainConfig, dir: &Path, label: &str) -> Result<PathBuf> {
+    let ck = dir.join("checkpoint.safetensors");
+    if ck.is_file() && fact_train::trainer::checkpoint_step(&ck)?.unwrap_or(0) >= cfg.steps {
+        return Ok(ck);
+    }
+    let resume = ck.is_file();
+    run_training(cfg, dir, DeviceKind::Flex, resume, label)?;
+    Ok(ck)
+}

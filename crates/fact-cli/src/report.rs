@@ -1,0 +1,718 @@
+//! The report of a protocol bench: the paper's tables as Markdown (success rate, one-sided
+//! Fisher p-value against the table's baseline, the "All" column), CSV and JSON of every
+//! number, and PNG plots (schedule densities, the LN sweep, success rates with intervals,
+//! failure modes per method, force profiles of a success, a precision and a force failure).
+//! `fact report merge` joins the folders of several shards first.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use fact_core::TaskId;
+use fact_eval::diagnose::CLASSES;
+use fact_eval::rollout::read_log;
+use fact_eval::{RolloutRecord, Summary, fisher_one_sided, fisher_two_sided};
+use fact_policy::NoiseSchedule;
+use serde_json::json;
+
+use crate::eval::read_summary;
+use crate::plot::{self, IntervalPanel, Panel, Series, StackPanel};
+use crate::protocol::{Layout, Protocol, Table};
+
+/// The summaries of a bench folder, by (method, task).
+pub type Results = BTreeMap<(String, TaskId), Summary>;
+
+/// Load every finished evaluation of the protocol's methods.
+pub fn load_results(p: &Protocol, layout: &Layout) -> Result<Results> {
+    let mut out = Results::new();
+    for m in &p.methods {
+        for &t in &p.tasks {
+            let f = layout.eval(&m.name, t).join("summary.json");
+            if f.is_file() {
+                let s = read_summary(&f)?;
+                if s.rollouts as usize == p.rollouts {
+                    out.insert((m.name.clone(), t), s);
+                }
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// One cell of a table.
+struct Cell {
+    rate: f64,
+    n: u32,
+    p_one: Option<f64>,
+    p_two: Option<f64>,
+}
+
+fn cells(p: &Protocol, t: &Table, r: &Results) -> Vec<(String, Vec<Option<Cell>>, Option<f64>)> {
+    let tasks = p.table_tasks(t);
+    t.methods
+        .iter()
+        .map(|m| {
+            let row: Vec<Option<Cell>> = tasks
+                .iter()
+                .map(|&task| {
+                    let s = r.get(&(m.clone(), task))?;
+                    let base = t.baseline_of(m).and_then(|b| r.get(&(b.to_string(), task)));
+                    Some(Cell {
+                        rate: s.rate,
+                        n: s.rollouts,
+                        p_one: base.map(|b| fisher_one_sided(s.counts(), b.counts())),
+                        p_two: base.map(|b| fisher_two_sided(s.counts(), b.counts())),
+                    })
+                })
+                .collect();
+            let all = row
+                .iter()
+                .all(Option::is_some)
+                .then(|| row.iter().flatten().map(|c| c.rate).sum::<f64>() / row.len() as f64);
+            (m.clone(), row, all)
+        })
+        .collect()
+}
+
+/// A p-value the paper's way: `.055`, `<.001`, `1.00`.
+pub fn fmt_p(p: f64) -> String {
+    if p < 0.001 {
+        "<.001".into()
+    } else if p >= 0.995 {
+        "1.00".into()
+    } else {
+        let s = format!("{p:.3}");
+        s.trim_start_matches('0').to_string()
+    }
+}
+
+fn label_of<'a>(p: &'a Protocol, m: &'a str) -> &'a str {
+    p.method(m).map(|x| x.label.as_str()).unwrap_or(m)
+}
+
+/// A table as Markdown.
+fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
+    let tasks = p.table_tasks(t);
+    let rows = cells(p, t, r);
+    let with_p = t.methods.iter().any(|m| t.baseline_of(m).is_some());
+    let mut s = format!("### {}: {}\n\n", t.name, t.title);
+    let mut head = String::from("| Method |");
+    let mut rule = String::from("|---|");
+    for task in &tasks {
+        head.push_str(&format!(" {task} SR [%] |"));
+        rule.push_str("---:|");
+        if with_p {
+            head.push_str(" p |");
+            rule.push_str("---:|");
+        }
+    }
+    head.push_str(" All [%] |");
+    rule.push_str("---:|");
+    s.push_str(&head);
+    s.push('\n');
+    s.push_str(&rule);
+    s.push('\n');
+    for (m, row, all) in &rows {
+        let _ = write!(s, "| {} |", label_of(p, m));
+        for c in row {
+            match c {
+                Some(c) => {
+                    let _ = write!(s, " {:.1} |", 100.0 * c.rate);
+                    if with_p {
+                        let _ = write!(s, " {} |", c.p_one.map(fmt_p).unwrap_or("--".into()));
+                    }
+                }
+                None => {
+                    s.push_str(" (not run) |");
+                    if with_p {
+                        s.push_str(" |");
+                    }
+                }
+            }
+        }
+        match all {
+            Some(a) => {
+                let _ = write!(s, " {:.1} |", 100.0 * a);
+            }
+            None => s.push_str(" |"),
+        }
+        s.push('\n');
+    }
+    let n = rows
+        .iter()
+        .flat_map(|(_, row, _)| row.iter().flatten().map(|c| c.n))
+        .next()
+        .unwrap_or(p.rollouts as u32);
+    s.push_str(&format!("\nSR: success rate over {n} rollouts per cell. "));
+    if with_p {
+        let against = match (&t.baseline, &t.baselines) {
+            (_, Some(_)) => {
+                "each row's paired baseline (rows marked -- are the baselines)".to_string()
+            }
+            (Some(b), None) => label_of(p, b).to_string(),
+            (None, None) => unreachable!("with_p needs a baseline"),
+        };
+        s.push_str(&format!(
+            "p: Fisher's exact test against {against}, **one-sided** (alternative: the method succeeds more often), the way the paper's tables are computed; two-sided values are in `tables/{}.csv`. ",
+            t.name
+        ));
+    }
+    s.push_str("All: the mean success rate over the table's tasks.\n\n");
+    s
+}
+
+fn table_csv(p: &Protocol, t: &Table, r: &Results) -> String {
+    let mut s = String::from(
+        "method,label,task,successes,rollouts,rate,ci95_low,ci95_high,p_one_sided,p_two_sided\n",
+    );
+    for m in &t.methods {
+        for task in p.table_tasks(t) {
+            let Some(x) = r.get(&(m.clone(), task)) else {
+                continue;
+            };
+            let base = t.baseline_of(m).and_then(|b| r.get(&(b.to_string(), task)));
+            let (p1, p2) = match base {
+                Some(b) => (
+                    format!("{:.6}", fisher_one_sided(x.counts(), b.counts())),
+                    format!("{:.6}", fisher_two_sided(x.counts(), b.counts())),
+                ),
+                None => (String::new(), String::new()),
+            };
+            let _ = writeln!(
+                s,
+                "{m},{:?},{task},{},{},{:.4},{:.4},{:.4},{p1},{p2}",
+                label_of(p, m),
+                x.successes,
+                x.rollouts,
+                x.rate,
+                x.ci95.0,
+                x.ci95.1
+            );
+        }
+    }
+    s
+}
+
+/// Where the report came from: the commands and commits that produced the bench folder.
+fn provenance(layout: &Layout) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(layout.0.join("provenance.jsonl"))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// Append this invocation (command line, git commit, time) to `<out>/provenance.jsonl`.
+pub fn record_provenance(out: &Path) -> Result<()> {
+    let commit = std::process::Command::new("git")
+        .args(["rev-parse", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into());
+    let dirty = std::process::Command::new("git")
+        .args(["status", "--porcelain", "--untracked-files=no"])
+        .output()
+        .ok()
+        .map(|o| !o.stdout.is_empty())
+        .unwrap_or(false);
+    let line = json!({
+        "command": std::env::args().collect::<Vec<_>>().join(" "),
+        "commit": commit,
+        "dirty": dirty,
+        "version": env!("CARGO_PKG_VERSION"),
+        "started_unix": std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0),
+        "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    });
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let path = out.join("provenance.jsonl");
+    let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+    text.push_str(&line.to_string());
+    text.push('\n');
+    fact_core::atomic_write(&path, text.as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// Pick, per task, the force profile of a success, a precision failure and a force failure
+/// (by ground-truth label) from the rollouts of the methods in protocol order.
+fn profiles(p: &Protocol, layout: &Layout) -> Result<Vec<(TaskId, Vec<(String, RolloutRecord)>)>> {
+    let mut out = Vec::new();
+    for &task in &p.tasks {
+        let mut found: BTreeMap<&str, (String, RolloutRecord)> = BTreeMap::new();
+        for m in &p.methods {
+            let log = layout.eval(&m.name, task).join("rollouts.jsonl");
+            if !log.is_file() {
+                continue;
+            }
+            for r in read_log(&log, None)? {
+                let kind = if r.success {
+                    "success"
+                } else {
+                    match r.failure.as_deref() {
+                        Some("precision") => "precision failure",
+                        Some("force") => "force failure",
+                        _ => continue,
+                    }
+                };
+                found.entry(kind).or_insert_with(|| (m.label.clone(), r));
+            }
+            if found.len() == 3 {
+                break;
+            }
+        }
+        if !found.is_empty() {
+            out.push((
+                task,
+                found
+                    .into_iter()
+                    .map(|(k, (m, r))| (format!("{k} ({m}, seed {})", r.seed), r))
+                    .collect(),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// Render the report of the bench folder `out` into `out/report`; returns the Markdown file.
+pub fn render(out: &Path) -> Result<PathBuf> {
+    let layout = Layout(out.to_path_buf());
+    let p = Protocol::from_file(&layout.protocol())
+        .with_context(|| format!("{} is not a bench folder", out.display()))?;
+    let r = load_results(&p, &layout)?;
+    let dir = layout.report();
+    std::fs::create_dir_all(dir.join("tables"))
+        .with_context(|| format!("creating {}", dir.display()))?;
+    let write = |name: &str, text: &str| -> Result<()> {
+        let f = dir.join(name);
+        fact_core::atomic_write(&f, text.as_bytes())
+            .with_context(|| format!("writing {}", f.display()))
+    };
+    // Tables.
+    let mut md = format!("# fact bench report: {}\n\n", p.name);
+    if !p.notes.is_empty() {
+        md.push_str(&p.notes);
+        md.push_str("\n\n");
+    }
+    let expected = p.jobs(&[])?.len();
+    md.push_str(&format!(
+        "{} of {} (method, task) evaluations finished; {} demonstrations per task, {} rollouts per evaluation (seeds {}..), {} s timeout, {} actions executed per chunk.\n\n",
+        r.len(),
+        expected,
+        p.demos,
+        p.rollouts,
+        p.eval_seed,
+        p.timeout,
+        p.execute
+    ));
+    let mut tables_json = Vec::new();
+    for t in &p.tables {
+        md.push_str(&table_markdown(&p, t, &r));
+        write(&format!("tables/{}.csv", t.name), &table_csv(&p, t, &r))?;
+        let rows: Vec<serde_json::Value> = cells(&p, t, &r)
+            .into_iter()
+            .map(|(m, row, all)| {
+                let cells: Vec<serde_json::Value> = p
+                    .table_tasks(t)
+                    .iter()
+                    .zip(row)
+                    .map(|(task, c)| match c {
+                        Some(c) => json!({"task": task, "rate": c.rate, "rollouts": c.n, "p_one_sided": c.p_one, "p_two_sided": c.p_two}),
+                        None => json!({"task": task, "rate": null}),
+                    })
+                    .collect();
+                json!({"method": m, "label": label_of(&p, &m), "cells": cells, "all": all})
+            })
+            .collect();
+        tables_json
+            .push(json!({"name": t.name, "title": t.title, "baseline": t.baseline, "rows": rows}));
+    }
+    // Failure modes and their diagnosis.
+    md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them.\n\n| Method | Task | failures | labels | diagnosis | agreement |\n|---|---|---:|---|---|---:|\n");
+    for ((m, task), s) in &r {
+        let failed = s.rollouts - s.successes;
+        if failed == 0 {
+            continue;
+        }
+        let labels: Vec<String> = s.failures.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let diag: Vec<String> = s
+            .diagnosis
+            .diagnosed
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect();
+        let _ = writeln!(
+            md,
+            "| {} | {task} | {failed} | {} | {} | {} |",
+            label_of(&p, m),
+            labels.join(", "),
+            diag.join(", "),
+            s.diagnosis
+                .rate()
+                .map(|x| format!("{:.0} %", 100.0 * x))
+                .unwrap_or_default()
+        );
+    }
+    md.push('\n');
+    // All summaries.
+    let mut csv = String::from(
+        "method,task,successes,rollouts,rate,ci95_low,ci95_high,mean_success_duration,mean_peak_force,failures_precision,failures_force,failures_approach,failures_timeout,diagnosis_agreement\n",
+    );
+    for ((m, task), s) in &r {
+        let f = |k: &str| s.failures.get(k).copied().unwrap_or(0);
+        let _ = writeln!(
+            csv,
+            "{m},{task},{},{},{:.4},{:.4},{:.4},{},{:.3},{},{},{},{},{}",
+            s.successes,
+            s.rollouts,
+            s.rate,
+            s.ci95.0,
+            s.ci95.1,
+            s.mean_success_duration
+                .map(|d| format!("{d:.3}"))
+                .unwrap_or_default(),
+            s.mean_peak_force,
+            f("precision"),
+            f("force"),
+            f("approach"),
+            f("timeout"),
+            s.diagnosis
+                .rate()
+                .map(|x| format!("{x:.4}"))
+                .unwrap_or_default()
+        );
+    }
+    write("results.csv", &csv)?;
+    let summaries: Vec<serde_json::Value> = r
+        .iter()
+        .map(|((m, _), s)| json!({"method": m, "summary": s}))
+        .collect();
+    // Plots.
+    let mut figures = Vec::new();
+    let schedules: Vec<NoiseSchedule> = {
+        let mut v: Vec<NoiseSchedule> = Vec::new();
+        for m in &p.methods {
+            let s = NoiseSchedule::parse(&m.schedule).map_err(anyhow::Error::msg)?;
+            if !v.contains(&s) {
+                v.push(s);
+            }
+        }
+        v
+    };
+    let mut sched_csv = String::from("tau");
+    for s in &schedules {
+        let _ = write!(sched_csv, ",{}", s.label().replace(',', ";"));
+    }
+    sched_csv.push('\n');
+    for i in 1..200 {
+        let x = i as f64 / 200.0;
+        let _ = write!(sched_csv, "{x:.3}");
+        for s in &schedules {
+            let _ = write!(sched_csv, ",{:.6}", s.pdf(x));
+        }
+        sched_csv.push('\n');
+    }
+    write("schedules.csv", &sched_csv)?;
+    plot::draw(
+        &dir.join("schedules.png"),
+        &[Panel {
+            title:
+                "Noise-level densities of the protocol's schedules (tau < 0.2: contact correction)"
+                    .into(),
+            x_label: "tau (0 = clean, 1 = noise)".into(),
+            y_label: "density".into(),
+            series: schedules
+                .iter()
+                .map(|s| Series {
+                    label: format!("{}: {:.1}% below 0.2", s.label(), 100.0 * s.cdf(0.2)),
+                    points: (1..500)
+                        .map(|i| (i as f64 / 500.0, s.pdf(i as f64 / 500.0)))
+                        .collect(),
+                })
+                .collect(),
+            vlines: vec![0.2],
+            log_y: false,
+        }],
+    )?;
+    figures.push((
+        "schedules.png".to_string(),
+        "Noise-level densities (paper fig. 3a)",
+    ));
+    let mut panels = Vec::new();
+    for t in p.tables.iter().filter(|t| t.sweep.is_none()) {
+        let tasks = p.table_tasks(t);
+        panels.push(IntervalPanel {
+            title: format!("{}: success rate with Wilson 95 % intervals", t.name),
+            y_label: "success rate".into(),
+            categories: tasks.iter().map(|t| t.name().to_string()).collect(),
+            groups: t
+                .methods
+                .iter()
+                .map(|m| {
+                    (
+                        label_of(&p, m).to_string(),
+                        tasks
+                            .iter()
+                            .map(|&task| {
+                                r.get(&(m.clone(), task))
+                                    .map(|s| (s.rate, s.ci95.0, s.ci95.1))
+                            })
+                            .collect(),
+                    )
+                })
+                .collect(),
+        });
+    }
+    if !panels.is_empty() {
+        plot::draw_intervals(&dir.join("success.png"), &panels)?;
+        figures.push((
+            "success.png".to_string(),
+            "Success rates with Wilson 95 % intervals",
+        ));
+    }
+    let mut sweep_json = Vec::new();
+    for t in p.tables.iter().filter(|t| t.sweep.is_some()) {
+        let xs = t.sweep.as_ref().expect("filtered");
+        let mut sweep_csv = format!(
+            "{},task,method,rate,ci95_low,ci95_high\n",
+            t.sweep_label.as_deref().unwrap_or("x")
+        );
+        let mut series = Vec::new();
+        for task in p.table_tasks(t) {
+            let mut pts = Vec::new();
+            let mut lo = Vec::new();
+            let mut hi = Vec::new();
+            for (x, m) in xs.iter().zip(&t.methods) {
+                if let Some(s) = r.get(&(m.clone(), task)) {
+                    pts.push((*x, s.rate));
+                    lo.push((*x, s.ci95.0));
+                    hi.push((*x, s.ci95.1));
+                    let _ = writeln!(
+                        sweep_csv,
+                        "{x},{task},{m},{:.4},{:.4},{:.4}",
+                        s.rate, s.ci95.0, s.ci95.1
+                    );
+                    sweep_json.push(json!({"table": t.name, "x": x, "task": task, "method": m, "rate": s.rate, "ci95": s.ci95}));
+                }
+            }
+            series.push(Series {
+                label: format!("{task}: success rate"),
+                points: pts,
+            });
+            series.push(Series {
+                label: format!("{task}: Wilson 95 % low"),
+                points: lo,
+            });
+            series.push(Series {
+                label: format!("{task}: Wilson 95 % high"),
+                points: hi,
+            });
+        }
+        write(&format!("{}.csv", t.name), &sweep_csv)?;
+        let file = format!("{}.png", t.name);
+        plot::draw(
+            &dir.join(&file),
+            &[Panel {
+                title: t.title.clone(),
+                x_label: t.sweep_label.clone().unwrap_or_else(|| "x".into()),
+                y_label: "success rate".into(),
+                series,
+                vlines: vec![],
+                log_y: false,
+            }],
+        )?;
+        figures.push((file, "Logit-Normal location sweep"));
+    }
+    // Failure modes per method, over every task it ran.
+    let methods: Vec<&str> = p
+        .methods
+        .iter()
+        .map(|m| m.name.as_str())
+        .filter(|m| r.keys().any(|(x, _)| x == m))
+        .collect();
+    if !methods.is_empty() {
+        // Success green, precision red, force blue, then the rest.
+        let labels = [
+            ("success", 2),
+            ("precision", 1),
+            ("force", 0),
+            ("approach", 3),
+            ("timeout", 4),
+            ("unstable", 5),
+        ];
+        let parts = labels
+            .iter()
+            .map(|(l, color)| {
+                (
+                    l.to_string(),
+                    *color,
+                    methods
+                        .iter()
+                        .map(|m| {
+                            let (mut k, mut n) = (0usize, 0usize);
+                            for ((x, _), s) in &r {
+                                if x == m {
+                                    n += s.rollouts as usize;
+                                    k += if *l == "success" {
+                                        s.successes as usize
+                                    } else {
+                                        s.failures.get(*l).copied().unwrap_or(0)
+                                    };
+                                }
+                            }
+                            k as f64 / n.max(1) as f64
+                        })
+                        .collect(),
+                )
+            })
+            .filter(|(_, _, v): &(String, usize, Vec<f64>)| v.iter().any(|x| *x > 0.0))
+            .collect();
+        plot::draw_stacked(
+            &dir.join("failures.png"),
+            &StackPanel {
+                title: "Outcomes per method (share of all its rollouts; failure labels from the simulator)".into(),
+                y_label: "share of rollouts".into(),
+                categories: methods.iter().map(|m| label_of(&p, m).to_string()).collect(),
+                parts,
+            },
+        )?;
+        figures.push(("failures.png".to_string(), "Failure modes per method"));
+    }
+    // Force profiles.
+    let prof = profiles(&p, &layout)?;
+    if !prof.is_empty() {
+        let mut prof_csv = String::from("task,case,seed,t,fx,fy,fz,magnitude\n");
+        let panels: Vec<Panel> = prof
+            .iter()
+            .map(|(task, cases)| Panel {
+                title: format!("{task}: force the policy saw (|F|, window means)"),
+                x_label: "time (s)".into(),
+                y_label: "|F| (N)".into(),
+                series: cases
+                    .iter()
+                    .map(|(name, rec)| {
+                        for (i, f) in rec.trace.force.iter().enumerate() {
+                            let m = (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt();
+                            let _ = writeln!(
+                                prof_csv,
+                                "{task},{:?},{},{:.4},{},{},{},{m:.3}",
+                                name,
+                                rec.seed,
+                                i as f64 / rec.trace.hz,
+                                f[0],
+                                f[1],
+                                f[2]
+                            );
+                        }
+                        Series {
+                            label: name.clone(),
+                            points: rec
+                                .trace
+                                .magnitude()
+                                .iter()
+                                .enumerate()
+                                .map(|(i, &m)| (i as f64 / rec.trace.hz, m as f64))
+                                .collect(),
+                        }
+                    })
+                    .collect(),
+                vlines: vec![],
+                log_y: false,
+            })
+            .collect();
+        plot::draw(&dir.join("forces.png"), &panels)?;
+        write("forces.csv", &prof_csv)?;
+        figures.push(("forces.png".to_string(), "Force profiles: a success, a precision failure and a force failure per task (paper fig. 2, A.3)"));
+    }
+    md.push_str("### Figures\n\n");
+    for (f, caption) in &figures {
+        let _ = writeln!(md, "**{caption}**\n\n![{caption}]({f})\n");
+    }
+    md.push_str("### Provenance\n\n");
+    let prov = provenance(&layout);
+    for line in &prov {
+        let _ = writeln!(
+            md,
+            "- `{}` at commit `{}`{}",
+            line["command"].as_str().unwrap_or(""),
+            line["commit"].as_str().unwrap_or(""),
+            if line["dirty"].as_bool() == Some(true) {
+                " (with uncommitted changes)"
+            } else {
+                ""
+            }
+        );
+    }
+    md.push_str(&format!("\nDiagnosis classes: {}.\n", CLASSES.join(", ")));
+    write("README.md", &md)?;
+    let report = json!({
+        "protocol": p, "finished": r.len(), "expected": expected,
+        "tables": tables_json, "sweeps": sweep_json, "summaries": summaries, "provenance": prov,
+    });
+    write("report.json", &serde_json::to_string_pretty(&report)?)?;
+    Ok(dir.join("README.md"))
+}
+
+/// Join shard folders into `out`: the protocol must be the same; each evaluation (and its
+/// rollout log) is copied; then the report is rendered.
+pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<PathBuf> {
+    if shards.is_empty() {
+        bail!("give the shard folders to merge");
+    }
+    let first = Protocol::from_file(&Layout(shards[0].clone()).protocol())?;
+    let text = std::fs::read_to_string(Layout(shards[0].clone()).protocol())?;
+    let dest = Layout(out.to_path_buf());
+    if dest.protocol().is_file() {
+        if Protocol::from_file(&dest.protocol())? != first {
+            bail!("{}: a bench of another protocol", out.display());
+        }
+    } else {
+        fact_core::atomic_write(&dest.protocol(), text.as_bytes())?;
+    }
+    let mut prov = String::new();
+    for s in shards {
+        let l = Layout(s.clone());
+        let p = Protocol::from_file(&l.protocol())?;
+        if p != first {
+            bail!(
+                "{} was run with another protocol than {}",
+                s.display(),
+                shards[0].display()
+            );
+        }
+        for m in &p.methods {
+            for &t in &p.tasks {
+                let src = l.eval(&m.name, t);
+                if !src.join("summary.json").is_file() || src == dest.eval(&m.name, t) {
+                    continue;
+                }
+                for f in ["summary.json", "rollouts.jsonl"] {
+                    let bytes = std::fs::read(src.join(f))
+                        .with_context(|| format!("reading {}", src.join(f).display()))?;
+                    fact_core::atomic_write(&dest.eval(&m.name, t).join(f), &bytes)?;
+                }
+            }
+        }
+        if l.0 != dest.0 {
+            prov.push_str(
+                &std::fs::read_to_string(l.0.join("provenance.jsonl")).unwrap_or_default(),
+            );
+        }
+    }
+    if !prov.is_empty() {
+        let path = dest.0.join("provenance.jsonl");
+        let mut text = std::fs::read_to_string(&path).unwrap_or_default();
+        for line in prov.lines() {
+            if !text.lines().any(|l| l == line) {
+                text.push_str(line);
+                text.push('\n');
+            }
+        }
+        fact_core::atomic_write(&path, text.as_bytes())?;
+    }
+    render(out)
+}
