@@ -28,8 +28,9 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// The main job: a reduced reproduction of the paper's experiment (needs the simulator).
-    Quickstart,
+    /// The main job: a reduced reproduction of the paper's experiment: pi0.5 against FACT on a
+    /// force-critical task, 40 rollouts each, Fisher's exact test, a report.
+    Quickstart(QuickstartArgs),
     /// Noise schedules: probability mass below a threshold, means, densities (paper fig. 3a).
     Schedule(ScheduleArgs),
     /// Model inspection.
@@ -71,6 +72,16 @@ enum Command {
     /// Failure modes from force traces alone, of a rollout log or a dataset, beside the
     /// ground-truth labels where there are any.
     Diagnose(crate::eval::DiagnoseArgs),
+}
+
+#[derive(Debug, Args)]
+struct QuickstartArgs {
+    /// Output folder.
+    #[arg(long, default_value = "runs/quickstart")]
+    out: PathBuf,
+    /// Parallel rollouts and collection workers (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
 }
 
 #[derive(Debug, Args)]
@@ -259,7 +270,7 @@ enum PlotCommand {
 /// Dispatch.
 pub fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
-        Command::Quickstart => quickstart(),
+        Command::Quickstart(a) => quickstart(a),
         Command::Schedule(a) => schedule(a),
         Command::Model {
             command:
@@ -338,21 +349,34 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn quickstart() -> Result<ExitCode> {
-    println!("fact quickstart: not yet available.");
-    println!();
-    println!("The main job (pi0.5 against FACT on a force-critical task, 40 rollouts each, with");
-    println!("Fisher's exact test) needs the evaluation, which has not landed yet. What works");
-    println!("today:");
+/// The main job's protocol, embedded so that `fact quickstart` needs no file.
+pub const QUICKSTART: &str = include_str!("../../../configs/quickstart.toml");
+
+fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
+    let p =
+        crate::protocol::Protocol::from_toml(QUICKSTART).context("embedded quickstart protocol")?;
+    println!("fact quickstart: {}", p.notes.lines().next().unwrap_or(""));
     println!(
-        "  fact schedule                     the paper's noise-schedule figures (8.9 %, 54.5 %, 6.1x)"
+        "folder: {} (a killed run resumes; delete it to start over)",
+        a.out.display()
     );
-    println!("  fact model info --preset small    parameters per module");
-    println!("  fact train --config configs/synthetic-tiny.toml --plot");
-    println!("  fact bench policy                 sampling latency and training throughput");
-    println!("  fact collect --task plug --episodes 100 --out data/plug");
-    println!("                                    scripted demonstrations in simulation");
-    println!("  fact dataset inspect data/plug    and `fact dataset plot`, `fact bench sim`");
+    let started = std::time::Instant::now();
+    crate::report::record_provenance(&a.out)?;
+    let opt = crate::protocol::RunOptions {
+        only: Vec::new(),
+        shard: (0, 1),
+        workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+    };
+    crate::protocol::run(&p, QUICKSTART, &a.out, &opt)?;
+    let md = crate::report::render(&a.out)?;
+    let text = std::fs::read_to_string(&md).unwrap_or_default();
+    println!();
+    print!("{}", text.split("### Figures").next().unwrap_or(""));
+    println!(
+        "report: {} ({:.1} min)",
+        md.display(),
+        started.elapsed().as_secs_f64() / 60.0
+    );
     Ok(ExitCode::SUCCESS)
 }
 

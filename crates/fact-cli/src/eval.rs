@@ -45,6 +45,9 @@ pub struct EvalArgs {
     /// Parallel rollouts (default: one per core).
     #[arg(long)]
     pub workers: Option<usize>,
+    /// Object placement area `X,Y` (m), as given to `fact collect` (default the paper's).
+    #[arg(long)]
+    pub workspace: Option<String>,
     /// Output folder: rollouts.jsonl (resumed when present) and summary.json; default
     /// <checkpoint folder>/eval-<task>.
     #[arg(long)]
@@ -193,7 +196,10 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         rollouts: a.rollouts,
         seed: a.seed,
         execute: a.execute,
-        env: env_for(&a.checkpoint, a.timeout)?,
+        env: EnvConfig {
+            workspace: crate::sim::parse_workspace(a.workspace.as_deref())?,
+            ..env_for(&a.checkpoint, a.timeout)?
+        },
     };
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint

@@ -132,6 +132,9 @@ pub struct Protocol {
     /// Episode time limit (s).
     #[serde(default = "default_timeout")]
     pub timeout: f64,
+    /// Object placement, for demonstrations and rollouts (default the paper's 32 x 20 cm).
+    #[serde(default)]
+    pub workspace: fact_sim::Workspace,
     /// Base pretraining (its `source` is set by the bench; `schedule` should stay Beta).
     pub base: TrainConfig,
     /// Post-training (its `schedule` and force method are set per method).
@@ -187,6 +190,9 @@ impl Protocol {
             bail!("tasks, demos, rollouts and execute must be non-empty / at least 1");
         }
         self.base.validate().context("[base]")?;
+        self.env()
+            .validate()
+            .context("workspace / timeout / image_size")?;
         self.post.validate().context("[post]")?;
         let mut names = BTreeSet::new();
         for m in &self.methods {
@@ -320,6 +326,16 @@ impl Protocol {
         Ok(c)
     }
 
+    /// The simulator settings of demonstrations and rollouts.
+    pub fn env(&self) -> EnvConfig {
+        EnvConfig {
+            image_size: self.image_size,
+            timeout: self.timeout,
+            workspace: self.workspace,
+            ..Default::default()
+        }
+    }
+
     /// The evaluation of one job.
     pub fn eval_spec(&self, task: TaskId) -> EvalSpec {
         EvalSpec {
@@ -327,11 +343,7 @@ impl Protocol {
             rollouts: self.rollouts,
             seed: self.eval_seed,
             execute: self.execute,
-            env: EnvConfig {
-                image_size: self.image_size,
-                timeout: self.timeout,
-                ..Default::default()
-            },
+            env: self.env(),
         }
     }
 }
@@ -461,7 +473,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
                 p.demo_seed,
                 &dir,
                 opt.workers,
-                p.image_size,
+                p.env(),
                 false,
             )?;
         }
@@ -511,4 +523,62 @@ fn train_cached(cfg: TrainConfig, dir: &Path, label: &str) -> Result<PathBuf> {
     let resume = ck.is_file();
     run_training(cfg, dir, DeviceKind::Flex, resume, label)?;
     Ok(ck)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_quickstart_protocol_is_the_issues_main_job() {
+        let p = Protocol::from_toml(crate::commands::QUICKSTART).unwrap();
+        // One force-critical task, pi0.5 against FACT, 40 rollouts each, with a p-value.
+        assert_eq!(p.tasks.len(), 1);
+        assert!(matches!(
+            p.tasks[0],
+            TaskId::Button | TaskId::Erase | TaskId::Key
+        ));
+        assert_eq!(p.rollouts, 40);
+        let main = &p.tables[0];
+        let [a, b] = &main.methods[..] else {
+            panic!("{main:?}")
+        };
+        let (a, b) = (p.method(a).unwrap(), p.method(b).unwrap());
+        assert_eq!((a.schedule.as_str(), a.force.as_str()), ("beta", "none"));
+        assert_eq!((b.schedule.as_str(), b.force.as_str()), ("ln", "fact"));
+        assert_eq!(main.baseline.as_deref(), Some(a.name.as_str()));
+    }
+
+    #[test]
+    fn every_shipped_protocol_parses_and_shards_cover_every_job_once() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+        for name in ["smoke.toml", "paper.toml", "quickstart.toml"] {
+            let p = Protocol::from_file(&dir.join(name)).unwrap();
+            let jobs = p.jobs(&[]).unwrap();
+            let mut seen: Vec<Job> = Vec::new();
+            for i in 0..3 {
+                seen.extend(
+                    jobs.iter()
+                        .enumerate()
+                        .filter(|(k, _)| k % 3 == i)
+                        .map(|(_, j)| j.clone()),
+                );
+            }
+            seen.sort();
+            let mut all = jobs.clone();
+            all.sort();
+            assert_eq!(seen, all, "{name}");
+        }
+    }
+
+    #[test]
+    fn bad_references_and_shards_are_named() {
+        assert!(parse_shard("1/3").is_ok());
+        for s in ["3/3", "x", "1/0", "a/b"] {
+            assert!(parse_shard(s).unwrap_err().to_string().contains(s));
+        }
+        let text = crate::commands::QUICKSTART.replace("baseline = \"pi05\"", "baseline = \"pi9\"");
+        let e = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
+        assert!(e.contains("pi9"), "{e}");
+    }
 }

@@ -45,6 +45,28 @@ pub struct CollectArgs {
     /// Square image size (pixels).
     #[arg(long, default_value_t = 64)]
     image_size: usize,
+    /// Object placement area `X,Y` (m, centred at x = 0.5, y = 0); default the paper's
+    /// 0.20,0.32 (32 x 20 cm).
+    #[arg(long)]
+    workspace: Option<String>,
+}
+
+/// `X,Y` in metres to a workspace centred where the paper's is (none: the paper's).
+pub fn parse_workspace(text: Option<&str>) -> Result<fact_sim::Workspace> {
+    let mut ws = fact_sim::Workspace::default();
+    if let Some(t) = text {
+        let v: Vec<f64> = t
+            .split(',')
+            .map(|x| x.trim().parse::<f64>())
+            .collect::<std::result::Result<_, _>>()
+            .with_context(|| format!("--workspace {t:?}: write X,Y in metres, e.g. 0.06,0.06"))?;
+        let [x, y] = v[..] else {
+            bail!("--workspace {t:?}: write X,Y in metres, e.g. 0.06,0.06");
+        };
+        ws.size = [x, y];
+        ws.validate()?;
+    }
+    Ok(ws)
 }
 
 /// Dataset commands.
@@ -137,10 +159,11 @@ pub fn collect_into(
     seed: u64,
     out: &Path,
     workers: usize,
-    image_size: usize,
+    cfg: EnvConfig,
     quiet: bool,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
-    let writer = DatasetWriter::create(out, spec(image_size))?;
+    cfg.validate()?;
+    let writer = DatasetWriter::create(out, spec(cfg.image_size))?;
     let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
     let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
     if !done.is_empty() && !quiet {
@@ -159,10 +182,6 @@ pub fn collect_into(
     pb.set_position(done.len() as u64);
     let next = AtomicUsize::new(0);
     let failed: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-    let cfg = EnvConfig {
-        image_size,
-        ..Default::default()
-    };
     std::thread::scope(|s| {
         for _ in 0..workers.max(1) {
             s.spawn(|| {
@@ -215,7 +234,11 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
         a.seed,
         &a.out,
         workers,
-        a.image_size,
+        EnvConfig {
+            image_size: a.image_size,
+            workspace: parse_workspace(a.workspace.as_deref())?,
+            ..Default::default()
+        },
         false,
     )?;
     let ok = outcomes.iter().filter(|e| e.success == Some(true)).count();
@@ -471,7 +494,15 @@ pub fn bench_sim(a: BenchSimArgs) -> Result<ExitCode> {
             let dir =
                 std::env::temp_dir().join(format!("fact-bench-sim-{}-{task}", std::process::id()));
             let _ = std::fs::remove_dir_all(&dir);
-            let (wall, outcomes) = collect_into(task, a.episodes, 0, &dir, a.workers, 64, true)?;
+            let (wall, outcomes) = collect_into(
+                task,
+                a.episodes,
+                0,
+                &dir,
+                a.workers,
+                EnvConfig::default(),
+                true,
+            )?;
             let _ = std::fs::remove_dir_all(&dir);
             (
                 Some(wall),

@@ -145,10 +145,18 @@ fn bad_input_fails_cleanly_naming_the_problem() {
 }
 
 #[test]
-fn quickstart_exits_zero_and_says_what_is_missing() {
-    let (ok, out, _) = fact(&["quickstart"]);
-    assert!(ok);
-    assert!(out.contains("not yet"), "{out}");
+fn quickstart_refuses_a_folder_of_another_protocol() {
+    // The quickstart itself takes up to 20 minutes (not a test); its protocol is checked by
+    // the unit tests of `protocol.rs`. A folder holding another bench is refused by name.
+    let dir = tempfile::tempdir().unwrap();
+    let smoke = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/smoke.toml");
+    std::fs::write(
+        dir.path().join("protocol.toml"),
+        std::fs::read(smoke).unwrap(),
+    )
+    .unwrap();
+    let (ok, _, err) = fact(&["quickstart", "--out", dir.path().to_str().unwrap()]);
+    assert!(!ok && err.contains("different protocol"), "{err}");
 }
 
 #[test]

@@ -19,7 +19,7 @@ use crate::error::require_positive;
 use crate::math::{M3, V3, log_so3, mat_mul, mat_to_quat, norm, sub, transpose};
 use crate::robot::{SceneIds, fr3, scene_xml};
 use crate::sensors::{FtConfig, FtSensor, RayCamera, gaussian_blur};
-use crate::tasks::{Goal, Status, Task, ToolContact, make_task};
+use crate::tasks::{Goal, Status, Task, ToolContact, Workspace, make_task};
 
 /// State vector layout: TCP position (3), TCP orientation quaternion w x y z (4), joints (7).
 pub const STATE_DIM: usize = 14;
@@ -36,6 +36,8 @@ pub struct EnvConfig {
     pub cameras: bool,
     /// Episode time limit (s): the paper's 60 s.
     pub timeout: f64,
+    /// Where objects are placed (the paper's 32 x 20 cm by default).
+    pub workspace: Workspace,
     /// Controller gains and limits.
     pub control: ControlConfig,
     /// F/T sensor model.
@@ -48,6 +50,7 @@ impl Default for EnvConfig {
             image_size: 64,
             cameras: true,
             timeout: 60.0,
+            workspace: Workspace::default(),
             control: ControlConfig::default(),
             ft: FtConfig::default(),
         }
@@ -65,6 +68,7 @@ impl EnvConfig {
             });
         }
         require_positive(&[("timeout", self.timeout)])?;
+        self.workspace.validate()?;
         self.control.validate()?;
         self.ft.validate()
     }
@@ -150,7 +154,7 @@ impl Env {
     /// cube), settling, sensor tare. Returns the first observation.
     pub fn reset(&mut self, seed: u64) -> Result<Observation, SimError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut task = make_task(self.task, &mut rng);
+        let mut task = make_task(self.task, &mut rng, &self.cfg.workspace);
         let home = [
             0.45 + rng.random_range(-0.025..0.025),
             rng.random_range(-0.025..0.025),

@@ -19,4 +19,4 @@ pub mod tasks;
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;
 pub use experts::{Expert, expert_for};
-pub use tasks::{FailureMode, Goal, Status, Task};
+pub use tasks::{FailureMode, Goal, Status, Task, Workspace};

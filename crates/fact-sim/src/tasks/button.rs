@@ -50,8 +50,8 @@ pub struct Button {
 
 impl Button {
     /// Layout and hidden forces drawn from `rng`.
-    pub fn sample(rng: &mut ChaCha8Rng) -> Self {
-        let pos = sample_target(rng);
+    pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Self {
+        let pos = sample_target(rng, ws);
         let threshold: f64 = rng.random_range(5.0..10.0);
         let max_force = threshold + rng.random_range(4.0..8.0);
         Self {

@@ -47,8 +47,8 @@ pub struct Erase {
 
 impl Erase {
     /// Mark position and size drawn from `rng`.
-    pub fn sample(rng: &mut ChaCha8Rng) -> Self {
-        let c = sample_target(rng);
+    pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Self {
+        let c = sample_target(rng, ws);
         let half_len: f64 = rng.random_range(0.03..0.05);
         let half_width: f64 = rng.random_range(0.0075..0.0125);
         let mark = Rect {

@@ -17,8 +17,8 @@ use crate::robot::Tool;
 const PLATE: f64 = 0.008;
 
 /// The episode's fixture: layout and hidden seating depth drawn from `rng`.
-pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
-    let pos = sample_target(rng);
+pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
+    let pos = sample_target(rng, ws);
     let seat_depth: f64 = rng.random_range(0.016..0.026);
     let brass = "0.8 0.65 0.3 1";
     let tool = Tool {

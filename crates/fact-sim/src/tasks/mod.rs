@@ -174,20 +174,61 @@ pub trait Task: Send {
     }
 }
 
-/// The paper's randomisation: the object uniform over a 32 x 20 cm area in front of the robot
-/// (x in [0.40, 0.60] m, y in [-0.16, 0.16] m).
-pub fn sample_target(rng: &mut ChaCha8Rng) -> [f64; 2] {
-    [rng.random_range(0.40..0.60), rng.random_range(-0.16..0.16)]
+/// Where objects are placed: uniform over a rectangle in front of the robot.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Workspace {
+    /// Centre (m, base frame).
+    pub center: [f64; 2],
+    /// Side lengths along x and y (m).
+    pub size: [f64; 2],
+}
+
+impl Default for Workspace {
+    /// The paper's randomisation: the object uniform over a 32 x 20 cm area in front of the
+    /// robot (x in [0.40, 0.60] m, y in [-0.16, 0.16] m).
+    fn default() -> Self {
+        Self {
+            center: [0.5, 0.0],
+            size: [0.20, 0.32],
+        }
+    }
+}
+
+impl Workspace {
+    /// Checks the rectangle stays within the reach the fixtures were laid out for.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let ok = (0..2).all(|i| self.size[i] >= 0.0 && self.size[i].is_finite())
+            && self.center[0] - self.size[0] / 2.0 >= 0.38 - 1e-9
+            && self.center[0] + self.size[0] / 2.0 <= 0.62 + 1e-9
+            && self.center[1].abs() + self.size[1] / 2.0 <= 0.18 + 1e-9;
+        if ok {
+            Ok(())
+        } else {
+            Err(SimError::Config {
+                field: "workspace",
+                value: format!("{self:?}"),
+                reason: "must lie within x in [0.38, 0.62] m, |y| <= 0.18 m".into(),
+            })
+        }
+    }
+}
+
+/// An object position uniform over the workspace.
+pub fn sample_target(rng: &mut ChaCha8Rng, ws: &Workspace) -> [f64; 2] {
+    let u: f64 = rng.random_range(-0.5..0.5);
+    let v: f64 = rng.random_range(-0.5..0.5);
+    [ws.center[0] + u * ws.size[0], ws.center[1] + v * ws.size[1]]
 }
 
 /// A task for one episode, its layout and hidden parameters drawn from `rng`.
-pub fn make_task(id: TaskId, rng: &mut ChaCha8Rng) -> Box<dyn Task> {
+pub fn make_task(id: TaskId, rng: &mut ChaCha8Rng, ws: &Workspace) -> Box<dyn Task> {
     match id {
-        TaskId::Plug => Box::new(plug::sample(rng)),
-        TaskId::Usb => Box::new(usb::sample(rng)),
-        TaskId::Button => Box::new(button::Button::sample(rng)),
-        TaskId::Erase => Box::new(erase::Erase::sample(rng)),
-        TaskId::Key => Box::new(key::sample(rng)),
+        TaskId::Plug => Box::new(plug::sample(rng, ws)),
+        TaskId::Usb => Box::new(usb::sample(rng, ws)),
+        TaskId::Button => Box::new(button::Button::sample(rng, ws)),
+        TaskId::Erase => Box::new(erase::Erase::sample(rng, ws)),
+        TaskId::Key => Box::new(key::sample(rng, ws)),
     }
 }
 

@@ -14,8 +14,8 @@ use super::sample_target;
 use crate::robot::Tool;
 
 /// The episode's fixture: layout and hidden friction drawn from `rng`.
-pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
-    let pos = sample_target(rng);
+pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
+    let pos = sample_target(rng, ws);
     let friction = rng.random_range(6.0..10.0);
     let pin = |x: f64| {
         format!(

@@ -12,8 +12,8 @@ use super::sample_target;
 use crate::robot::Tool;
 
 /// The episode's fixture: layout and hidden friction drawn from `rng`.
-pub fn sample(rng: &mut ChaCha8Rng) -> Insertion {
-    let pos = sample_target(rng);
+pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
+    let pos = sample_target(rng, ws);
     let friction = rng.random_range(4.0..8.0);
     let metal = "0.7 0.72 0.75 1";
     let tool = Tool {
