@@ -102,7 +102,7 @@ pub struct RolloutRecord {
     pub failure: Option<String>,
     /// Episode duration (s).
     pub duration: f64,
-    /// Largest sustained contact force on the tool (N, 20 ms low-pass).
+    /// Largest sustained contact force on the tool (N, 100 ms low-pass).
     pub peak_force: f64,
     /// Time of first tool contact (s).
     pub contact_onset: Option<f64>,

@@ -81,7 +81,7 @@ pub struct EpisodeInfo {
     pub time: f64,
     /// Policy steps taken.
     pub steps: usize,
-    /// Largest sustained contact force on the tool so far (N; the 20 ms low-pass that force
+    /// Largest sustained contact force on the tool so far (N; the 100 ms low-pass that force
     /// limits are judged on, not single-millisecond contact spikes).
     pub peak_force: f64,
     /// Time of the first tool contact (s).
@@ -417,8 +417,12 @@ fn tool_contact(data: &Data, ids: &SceneIds, out: &mut ToolContact) {
     out.sustained += a * (out.magnitude() - out.sustained);
 }
 
-/// Time constant of the sustained-force low-pass (s).
-const SUSTAIN_TAU: f64 = 0.02;
+/// Time constant of the sustained-force low-pass (s). 100 ms: a part breaks under a push that
+/// lasts, not under the few-millisecond spike of the stiff contact model when the tool taps a
+/// surface at a few cm/s (with 20 ms, a policy's 9 cm/s touch-down on the plug's plate read as a
+/// 40 N push and "broke" the socket at first contact: a misalignment mislabelled as a force
+/// failure).
+const SUSTAIN_TAU: f64 = 0.1;
 
 /// A camera rotation (columns x right, y down, z forward) looking from `eye` at `at`, world z up.
 fn look_at(eye: V3, at: V3) -> M3 {

@@ -188,7 +188,15 @@ impl Task for Insertion {
         if contact.touches(&self.fixture_geoms) || contact.touches(&self.clamp_geoms) {
             self.touched = true;
         }
-        let depth = self.spec.top - tcp[2];
+        // Below the plate's top and over the hole (within 3 mm of its axis): the tip cannot be
+        // there without being in the hole. Beside the fixture the depth means nothing.
+        let off =
+            ((tcp[0] - self.goal.entry[0]).powi(2) + (tcp[1] - self.goal.entry[1]).powi(2)).sqrt();
+        let depth = if off < ENTRY_RADIUS {
+            self.spec.top - tcp[2]
+        } else {
+            0.0
+        };
         if depth > 0.002 {
             self.entered = true;
         }
@@ -232,6 +240,9 @@ impl Task for Insertion {
         self.spec.blur
     }
 }
+
+/// How far from the hole's axis the tip may be and still count as in the hole (m).
+const ENTRY_RADIUS: f64 = 0.003;
 
 /// The shared adaptor between the sensor and every part (for the wrist camera's clearance):
 /// a 4 cm cylinder.

@@ -75,9 +75,9 @@ impl Status {
 pub struct ToolContact {
     /// Total contact force on the tool (N, world frame).
     pub force: V3,
-    /// The contact force's magnitude low-passed with a 20 ms time constant (N): what force
-    /// limits are judged on, so a one-millisecond impact spike of the stiff contact model does
-    /// not count as damage while a sustained push does.
+    /// The contact force's magnitude low-passed with a 100 ms time constant (N): what force
+    /// limits are judged on, so the impact spike of the stiff contact model when the tool taps
+    /// a surface does not count as damage while a sustained push does.
     pub sustained: f64,
     /// The non-tool geoms in contact with the tool.
     pub geoms: Vec<usize>,
