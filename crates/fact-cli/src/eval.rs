@@ -170,12 +170,12 @@ fn print_agreement(a: &Agreement) {
         println!(
             "    {:<12} {}",
             "truth \\ diag",
-            CLASSES.map(|c| format!("{c:>10}")).join("")
+            CLASSES.map(|c| format!("{c:>12}")).join("")
         );
         for (t, row) in &a.confusion {
             let cells: String = CLASSES
                 .iter()
-                .map(|c| format!("{:>10}", row.get(*c).copied().unwrap_or(0)))
+                .map(|c| format!("{:>12}", row.get(*c).copied().unwrap_or(0)))
                 .collect();
             println!("    {t:<12} {cells}");
         }

@@ -5,12 +5,11 @@
 //! 1. `no_contact`: `|F|` never reaches `contact` (1 N): the policy never touched the object.
 //! 2. `force` (over-push): `|F|` reached the task's force limit and the episode ended near
 //!    its maximum: the part was pushed past its seat, the button broken, the board gouged.
-//! 3. `precision`: force builds and *saturates*: over the last `tail` seconds the force stays
-//!    at least `saturated_share` of its maximum with little variation (coefficient of
-//!    variation below `steadiness`), and the maximum is at least `saturated_min`: the part
-//!    presses against the rim and cannot go further.
+//! 3. `precision`: force builds and *saturates*: to the end of the episode (the last `tail`
+//!    seconds) the tool stays in contact (`persistence` of the steps) with a median force of at
+//!    least `pressing`: the part presses against the rim and cannot go further.
 //! 4. `force` (under-push): contact happened but the force did not stay up: the part entered
-//!    or the surface was touched, and the policy stopped short, so no seating rise came.
+//!    and the policy stopped short, so no seating rise came.
 //!
 //! Ground-truth labels map onto the same classes: `precision` and `force` to themselves,
 //! `approach` to `no_contact`, `timeout` and `unstable` to `other`. Agreement is the share of
@@ -29,14 +28,12 @@ use crate::rollout::ForceTrace;
 pub struct DiagnoseConfig {
     /// Contact threshold on `|F|` (N).
     pub contact: f32,
-    /// Seconds at the end of the trace judged for saturation.
+    /// Seconds at the end of the trace judged for a lasting push.
     pub tail: f64,
-    /// Share of the maximum the tail must keep to count as saturated.
-    pub saturated_share: f32,
-    /// Smallest maximum (N) that counts as force building up.
-    pub saturated_min: f32,
-    /// Largest coefficient of variation of a saturated tail.
-    pub steadiness: f32,
+    /// Smallest median `|F|` over the tail (N) that counts as still pressing.
+    pub pressing: f32,
+    /// Share of the tail's steps that must be in contact to count as still pressing.
+    pub persistence: f32,
     /// Share of the task's force limit at which the episode counts as over-pushed.
     pub limit_share: f32,
 }
@@ -45,10 +42,9 @@ impl Default for DiagnoseConfig {
     fn default() -> Self {
         Self {
             contact: 1.0,
-            tail: 2.0,
-            saturated_share: 0.5,
-            saturated_min: 3.0,
-            steadiness: 0.25,
+            tail: 3.0,
+            pressing: 1.5,
+            persistence: 0.8,
             limit_share: 0.85,
         }
     }
@@ -79,15 +75,11 @@ pub fn diagnose(trace: &ForceTrace, task: TaskId, cfg: &DiagnoseConfig) -> &'sta
         return "force";
     }
     let n = ((cfg.tail * trace.hz).round() as usize).clamp(1, f.len());
-    let tail = &f[f.len() - n..];
-    let mean = tail.iter().sum::<f32>() / n as f32;
-    let var = tail.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n as f32;
-    let cv = if mean > 0.0 {
-        var.sqrt() / mean
-    } else {
-        f32::INFINITY
-    };
-    if max >= cfg.saturated_min && mean >= cfg.saturated_share * max && cv <= cfg.steadiness {
+    let mut tail = f[f.len() - n..].to_vec();
+    let touching = tail.iter().filter(|&&v| v >= cfg.contact).count() as f32 / n as f32;
+    tail.sort_by(f32::total_cmp);
+    let median = tail[n / 2];
+    if median >= cfg.pressing && touching >= cfg.persistence {
         "precision"
     } else {
         "force"
@@ -172,6 +164,21 @@ mod tests {
                 } else {
                     (0.5 * (i - 100) as f32).min(12.0)
                 }
+            },
+            900,
+        );
+        assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
+    }
+
+    #[test]
+    fn a_noisy_search_on_the_plate_with_bumps_is_precision() {
+        // A policy sliding over the plate pressing 1.5 to 5 N, bumping at 30 N now and then:
+        // what the small CPU policy does beside the hole.
+        let t = trace(
+            |i| match i {
+                0..100 => 0.2,
+                _ if i % 97 == 0 => 30.0,
+                _ => 1.5 + 3.5 * ((i * 37 % 11) as f32 / 10.0),
             },
             900,
         );
