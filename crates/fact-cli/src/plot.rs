@@ -176,6 +176,9 @@ where
     Ok(())
 }
 
+/// A measured value with its interval: `(value, low, high)`.
+pub type Interval = (f64, f64, f64);
+
 /// A panel of success rates with intervals: categories on x (tasks), one marker per group
 /// (method) and category, with a vertical interval bar.
 pub struct IntervalPanel {
@@ -186,7 +189,7 @@ pub struct IntervalPanel {
     /// Category names along x.
     pub categories: Vec<String>,
     /// Per group: its label and, per category, `(value, low, high)` if measured.
-    pub groups: Vec<(String, Vec<Option<(f64, f64, f64)>>)>,
+    pub groups: Vec<(String, Vec<Option<Interval>>)>,
 }
 
 /// A stacked-bar panel: one bar per category, split into parts that add up to its height.

@@ -240,10 +240,15 @@ pub fn record_provenance(out: &Path) -> Result<()> {
 
 /// Pick, per task, the force profile of a success, a precision failure and a force failure
 /// (by ground-truth label) from the rollouts of the methods in protocol order.
-fn profiles(p: &Protocol, layout: &Layout) -> Result<Vec<(TaskId, Vec<(String, RolloutRecord)>)>> {
+/// Per task, named example rollouts.
+type Profiles = Vec<(TaskId, Vec<(String, RolloutRecord)>)>;
+
+fn profiles(p: &Protocol, layout: &Layout) -> Result<Profiles> {
     let mut out = Vec::new();
     for &task in &p.tasks {
         let mut found: BTreeMap<&str, (String, RolloutRecord)> = BTreeMap::new();
+        // With none of the three, the first rollout at all, so the figure is never empty.
+        let mut fallback: Option<(String, RolloutRecord)> = None;
         for m in &p.methods {
             let log = layout.eval(&m.name, task).join("rollouts.jsonl");
             if !log.is_file() {
@@ -256,7 +261,12 @@ fn profiles(p: &Protocol, layout: &Layout) -> Result<Vec<(TaskId, Vec<(String, R
                     match r.failure.as_deref() {
                         Some("precision") => "precision failure",
                         Some("force") => "force failure",
-                        _ => continue,
+                        _ => {
+                            if fallback.is_none() {
+                                fallback = Some((m.label.clone(), r));
+                            }
+                            continue;
+                        }
                     }
                 };
                 found.entry(kind).or_insert_with(|| (m.label.clone(), r));
@@ -264,6 +274,13 @@ fn profiles(p: &Protocol, layout: &Layout) -> Result<Vec<(TaskId, Vec<(String, R
             if found.len() == 3 {
                 break;
             }
+        }
+        if found.is_empty()
+            && let Some((m, r)) = fallback
+        {
+            let label = format!("{} failure", r.failure.as_deref().unwrap_or("other"));
+            out.push((task, vec![(format!("{label} ({m}, seed {})", r.seed), r)]));
+            continue;
         }
         if !found.is_empty() {
             out.push((

@@ -106,6 +106,37 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     for png in ["schedules", "success", "sweep", "failures", "forces"] {
         assert!(is_png(a.join(format!("report/{png}.png"))), "{png}.png");
     }
+    // The diagnosis reads a rollout log and a dataset, beside their labels.
+    let (ok, out, err) = fact(&[
+        "diagnose",
+        a.join("runs/pi05/plug/eval").to_str().unwrap(),
+        "--each",
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("2 episodes") && out.contains("rollout 0 (seed 1000000)"),
+        "{out}"
+    );
+    assert!(
+        out.contains("agreement with the simulator's labels"),
+        "{out}"
+    );
+    let (ok, out, err) = fact(&["diagnose", a.join("data/plug").to_str().unwrap(), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["episodes"], 2);
+    // The smoke protocol's 3 s limit cuts the demonstrations short: labelled failures.
+    let failures = v["failures"].as_array().unwrap();
+    assert_eq!(
+        v["successes"].as_u64().unwrap() as usize + failures.len(),
+        2
+    );
+    assert!(!failures.is_empty());
+    for f in failures {
+        assert!(f["label"].is_string() && f["diagnosis"].is_string(), "{f}");
+    }
+    let (ok, _, err) = fact(&["diagnose", dir.path().to_str().unwrap()]);
+    assert!(!ok && err.contains("neither a rollout log"), "{err}");
     // A kill in the middle of an evaluation: its summary gone, its log torn. The bench
     // resumes, reruns only what is missing, and arrives at the same numbers.
     let eval = a.join("runs/fact/plug/eval");
