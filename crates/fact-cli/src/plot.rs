@@ -50,41 +50,56 @@ const COLORS: [RGBColor; 6] = [
     RGBColor(140, 86, 75),
 ];
 
-/// Draw `panels` stacked vertically into `path` (`.png` or `.svg`).
-pub fn draw(path: &Path, panels: &[Panel]) -> Result<()> {
+/// The extension of a plot file (png or svg), its folder created and the font registered.
+fn backend_for(path: &Path) -> Result<String> {
     register_font();
-    let h = 420 * panels.len() as u32;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    if ext != "png" && ext != "svg" {
+        bail!("{}: plot files end in .png or .svg", path.display());
     }
-    match ext.as_str() {
-        "png" => {
-            let root = BitMapBackend::new(path, (900, h)).into_drawing_area();
-            draw_on(&root, panels)?;
-            root.present()
-                .with_context(|| format!("writing {}", path.display()))?;
+    Ok(ext)
+}
+
+fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow::anyhow!("{e:?}")
+}
+
+/// Draw into `path` with the PNG or SVG backend, chosen by its extension.
+macro_rules! render {
+    ($path:expr, $size:expr, |$root:ident| $body:expr) => {{
+        let path: &Path = $path;
+        let what = || format!("writing {}", path.display());
+        if backend_for(path)? == "png" {
+            let $root = BitMapBackend::new(path, $size).into_drawing_area();
+            $body?;
+            $root.present().with_context(what)
+        } else {
+            let $root = SVGBackend::new(path, $size).into_drawing_area();
+            $body?;
+            $root.present().with_context(what)
         }
-        "svg" => {
-            let root = SVGBackend::new(path, (900, h)).into_drawing_area();
-            draw_on(&root, panels)?;
-            root.present()
-                .with_context(|| format!("writing {}", path.display()))?;
-        }
-        _ => bail!("{}: plot files end in .png or .svg", path.display()),
-    }
-    Ok(())
+    }};
+}
+
+/// Draw `panels` stacked vertically into `path` (`.png` or `.svg`).
+pub fn draw(path: &Path, panels: &[Panel]) -> Result<()> {
+    render!(path, (900, 420 * panels.len() as u32), |root| draw_on(
+        &root, panels
+    ))
 }
 
 fn draw_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, panels: &[Panel]) -> Result<()>
 where
     DB::ErrorType: 'static,
 {
-    root.fill(&WHITE).map_err(|e| anyhow::anyhow!("{e:?}"))?;
+    root.fill(&WHITE).map_err(err)?;
     let areas = root.split_evenly((panels.len(), 1));
     for (area, p) in areas.iter().zip(panels) {
         let xs = p.series.iter().flat_map(|s| s.points.iter().map(|q| q.0));
@@ -124,7 +139,7 @@ where
                     .x_desc(p.x_label.as_str())
                     .y_desc(p.y_label.as_str())
                     .draw()
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                    .map_err(err)?;
                 for &v in &p.vlines {
                     chart
                         .draw_series(DashedLineSeries::new(
@@ -133,7 +148,7 @@ where
                             4,
                             RGBColor(128, 128, 128).stroke_width(2),
                         ))
-                        .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                        .map_err(err)?;
                 }
                 for (i, s) in p.series.iter().enumerate() {
                     let color = COLORS[i % COLORS.len()];
@@ -145,7 +160,7 @@ where
                         .collect();
                     chart
                         .draw_series(LineSeries::new(pts, color.stroke_width(2)))
-                        .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                        .map_err(err)?
                         .label(s.label.clone())
                         .legend(move |(x, y)| {
                             PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
@@ -156,21 +171,17 @@ where
                     .background_style(WHITE.mix(0.8))
                     .border_style(BLACK)
                     .draw()
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+                    .map_err(err)?;
             }};
         }
         if p.log_y {
             body!(
                 builder
                     .build_cartesian_2d(x0..x1, (y0..y1).log_scale())
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?
+                    .map_err(err)?
             );
         } else {
-            body!(
-                builder
-                    .build_cartesian_2d(x0..x1, y0..y1)
-                    .map_err(|e| anyhow::anyhow!("{e:?}"))?
-            );
+            body!(builder.build_cartesian_2d(x0..x1, y0..y1).map_err(err)?);
         }
     }
     Ok(())
@@ -205,41 +216,55 @@ pub struct StackPanel {
     pub parts: Vec<(String, usize, Vec<f64>)>,
 }
 
-fn backend_for(path: &Path) -> Result<String> {
-    register_font();
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .unwrap_or("")
-        .to_ascii_lowercase();
-    if ext != "png" && ext != "svg" {
-        bail!("{}: plot files end in .png or .svg", path.display());
-    }
-    Ok(ext)
-}
-
-fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
-}
-
 /// Draw interval panels stacked vertically.
 pub fn draw_intervals(path: &Path, panels: &[IntervalPanel]) -> Result<()> {
-    let ext = backend_for(path)?;
-    let size = (1000, 420 * panels.len().max(1) as u32);
-    if ext == "png" {
-        let root = BitMapBackend::new(path, size).into_drawing_area();
-        intervals_on(&root, panels)?;
-        root.present()
-            .with_context(|| format!("writing {}", path.display()))
-    } else {
-        let root = SVGBackend::new(path, size).into_drawing_area();
-        intervals_on(&root, panels)?;
-        root.present()
-            .with_context(|| format!("writing {}", path.display()))
-    }
+    render!(path, (1000, 420 * panels.len().max(1) as u32), |root| {
+        intervals_on(&root, panels)
+    })
+}
+
+/// A chart with categories along x at 0, 1, 2, ... and `y` along y, its mesh drawn.
+fn category_chart<'a, DB: DrawingBackend>(
+    area: &'a DrawingArea<DB, Shift>,
+    title: &str,
+    categories: &[String],
+    y_label: &str,
+    y: std::ops::Range<f64>,
+) -> Result<
+    ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+>
+where
+    DB::ErrorType: 'static,
+{
+    let nc = categories.len().max(1);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(-0.5..(nc as f64 - 0.5), y)
+        .map_err(err)?;
+    let cats = categories.to_vec();
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(nc)
+        .x_label_formatter(&move |x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                cats.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        })
+        .y_desc(y_label)
+        .draw()
+        .map_err(err)?;
+    Ok(chart)
 }
 
 fn intervals_on<DB: DrawingBackend>(
@@ -255,31 +280,8 @@ where
         .iter()
         .zip(panels)
     {
-        let nc = p.categories.len().max(1);
         let ng = p.groups.len().max(1);
-        let mut chart = ChartBuilder::on(area)
-            .caption(&p.title, ("sans-serif", 20))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(-0.5..(nc as f64 - 0.5), 0.0..1.05)
-            .map_err(err)?;
-        let cats = p.categories.clone();
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(nc)
-            .x_label_formatter(&move |x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    cats.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
-            .y_desc(p.y_label.as_str())
-            .draw()
-            .map_err(err)?;
+        let mut chart = category_chart(area, &p.title, &p.categories, &p.y_label, 0.0..1.05)?;
         let width = 0.7;
         for (g, (label, values)) in p.groups.iter().enumerate() {
             let color = COLORS[g % COLORS.len()];
@@ -316,19 +318,7 @@ where
 
 /// Draw one stacked-bar panel.
 pub fn draw_stacked(path: &Path, p: &StackPanel) -> Result<()> {
-    let ext = backend_for(path)?;
-    let size = (1000, 480);
-    if ext == "png" {
-        let root = BitMapBackend::new(path, size).into_drawing_area();
-        stacked_on(&root, p)?;
-        root.present()
-            .with_context(|| format!("writing {}", path.display()))
-    } else {
-        let root = SVGBackend::new(path, size).into_drawing_area();
-        stacked_on(&root, p)?;
-        root.present()
-            .with_context(|| format!("writing {}", path.display()))
-    }
+    render!(path, (1000, 480), |root| stacked_on(&root, p))
 }
 
 fn stacked_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, p: &StackPanel) -> Result<()>
@@ -346,29 +336,7 @@ where
         })
         .fold(0.0f64, f64::max)
         .max(1e-9);
-    let mut chart = ChartBuilder::on(root)
-        .caption(&p.title, ("sans-serif", 20))
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5..(nc as f64 - 0.5), 0.0..top * 1.25)
-        .map_err(err)?;
-    let cats = p.categories.clone();
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(nc)
-        .x_label_formatter(&move |x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 {
-                cats.get(i as usize).cloned().unwrap_or_default()
-            } else {
-                String::new()
-            }
-        })
-        .y_desc(p.y_label.as_str())
-        .draw()
-        .map_err(err)?;
+    let mut chart = category_chart(root, &p.title, &p.categories, &p.y_label, 0.0..top * 1.25)?;
     let mut base = vec![0.0; nc];
     for (label, k, values) in &p.parts {
         let color = COLORS[k % COLORS.len()];

@@ -1,26 +1,10 @@
 //! The `fact` binary as a user runs it.
 
+mod common;
+use common::{fact, is_png};
+
 use std::path::Path;
 use std::process::Command;
-
-fn fact(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_fact"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("fact runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
-
-fn is_png(p: &Path) -> bool {
-    std::fs::read(p)
-        .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n") && b.len() > 1000)
-        .unwrap_or(false)
-}
 
 #[test]
 fn schedule_prints_the_papers_figures_and_plots() {

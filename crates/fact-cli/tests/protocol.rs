@@ -2,21 +2,10 @@
 //! paper's structure, a killed bench resumes to the same numbers, shards merge to the same
 //! report. Structure, not numbers: the smoke protocol trains for a few steps.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
+use common::{fact, is_png};
 
-fn fact(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_fact"))
-        .args(args)
-        .env("RUST_LOG", "warn")
-        .output()
-        .expect("fact runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).to_string(),
-        String::from_utf8_lossy(&out.stderr).to_string(),
-    )
-}
+use std::path::Path;
 
 fn smoke() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -38,12 +27,6 @@ fn tables(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("report/report.json")).unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     v["tables"].clone()
-}
-
-fn is_png(p: PathBuf) -> bool {
-    std::fs::read(&p)
-        .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n") && b.len() > 1000)
-        .unwrap_or(false)
 }
 
 #[test]
@@ -104,7 +87,7 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     let results = std::fs::read_to_string(a.join("report/results.csv")).unwrap();
     assert_eq!(results.lines().count(), 7, "{results}");
     for png in ["schedules", "success", "sweep", "failures", "forces"] {
-        assert!(is_png(a.join(format!("report/{png}.png"))), "{png}.png");
+        assert!(is_png(&a.join(format!("report/{png}.png"))), "{png}.png");
     }
     // The diagnosis reads a rollout log and a dataset, beside their labels.
     let (ok, out, err) = fact(&[
