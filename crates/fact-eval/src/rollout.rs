@@ -368,3 +368,19 @@ pub fn evaluate(
     }
     Ok(all)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn records_round_trip_through_json_bit_for_bit() {
+        // A resumed evaluation compares records read back from its log with fresh ones.
+        let mut x = 0.123_456_789_f64;
+        for i in 0..10_000 {
+            x = (x * 3.987_654_321 + 0.5).fract() * 10f64.powi(i % 7 - 2);
+            let back: f64 = serde_json::from_str(&serde_json::to_string(&x).unwrap()).unwrap();
+            assert_eq!(back.to_bits(), x.to_bits(), "{x:?}");
+        }
+    }
+}
