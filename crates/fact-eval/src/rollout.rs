@@ -371,8 +371,6 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
-    use super::*;
-
     #[test]
     fn records_round_trip_through_json_bit_for_bit() {
         // A resumed evaluation compares records read back from its log with fresh ones.
