@@ -45,7 +45,8 @@ pub struct EvalArgs {
     /// Parallel rollouts (default: one per core).
     #[arg(long)]
     pub workers: Option<usize>,
-    /// Object placement area `X,Y` (m), as given to `fact collect` (default the paper's).
+    /// Object placement area `X,Y` (m). Default: the area the checkpoint's training data was
+    /// recorded with (its `meta/simulator.json`), else the paper's 0.20,0.32.
     #[arg(long)]
     pub workspace: Option<String>,
     /// Output folder: rollouts.jsonl (resumed when present) and summary.json; default
@@ -68,12 +69,26 @@ pub fn policy_actor(checkpoint: &Path) -> Result<Box<dyn Actor>, fact_eval::Eval
     Ok(Box::new(p))
 }
 
-/// The environment for a checkpoint: images at the policy's size.
+/// The environment for a checkpoint: images at the policy's size; objects placed as in the
+/// first dataset it was trained on, when that dataset recorded its simulator settings.
 pub fn env_for(checkpoint: &Path, timeout: f64) -> Result<EnvConfig> {
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
+    let trained: Option<fact_train::TrainConfig> = ck
+        .meta
+        .get("fact.train")
+        .and_then(|t| serde_json::from_str(t).ok());
+    let recorded = match trained.map(|t| t.source) {
+        Some(fact_train::SourceConfig::Lerobot { paths }) => match paths.first() {
+            Some(p) if Path::new(p).is_dir() => crate::sim::recorded_env(Path::new(p))?,
+            _ => None,
+        },
+        _ => None,
+    };
+    let workspace = recorded.map(|e| e.workspace).unwrap_or_default();
     Ok(EnvConfig {
         image_size: ck.policy.image_size,
         timeout,
+        workspace,
         ..Default::default()
     })
 }
@@ -196,9 +211,15 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         rollouts: a.rollouts,
         seed: a.seed,
         execute: a.execute,
-        env: EnvConfig {
-            workspace: crate::sim::parse_workspace(a.workspace.as_deref())?,
-            ..env_for(&a.checkpoint, a.timeout)?
+        env: {
+            let env = env_for(&a.checkpoint, a.timeout)?;
+            match a.workspace.as_deref() {
+                Some(w) => EnvConfig {
+                    workspace: crate::sim::parse_workspace(Some(w))?,
+                    ..env
+                },
+                None => env,
+            }
         },
     };
     let out = a.out.clone().unwrap_or_else(|| {
@@ -208,6 +229,17 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             .join(format!("eval-{task}"))
     });
     let workers = a.workers.unwrap_or_else(default_workers);
+    let ws = spec.env.workspace;
+    eprintln!(
+        "{} rollouts of {task} from seed {}, objects over {:.0} x {:.0} cm around ({:.2}, {:.2}) m, {} s limit",
+        spec.rollouts,
+        spec.seed,
+        100.0 * ws.size[0],
+        100.0 * ws.size[1],
+        ws.center[0],
+        ws.center[1],
+        spec.env.timeout
+    );
     let started = std::time::Instant::now();
     let s = run_eval(&a.checkpoint, &spec, workers, &out, &format!("eval {task}"))?;
     let baseline = a.baseline.as_deref().map(read_summary).transpose()?;

@@ -64,7 +64,8 @@ pub fn parse_workspace(text: Option<&str>) -> Result<fact_sim::Workspace> {
             bail!("--workspace {t:?}: write X,Y in metres, e.g. 0.06,0.06");
         };
         ws.size = [x, y];
-        ws.validate()?;
+        ws.validate()
+            .with_context(|| format!("--workspace {t:?}"))?;
     }
     Ok(ws)
 }
@@ -138,13 +139,28 @@ pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeReco
     })
 }
 
-fn spec(image_size: usize) -> DatasetSpec {
+fn spec(cfg: &EnvConfig) -> DatasetSpec {
     DatasetSpec {
         fps: fact_core::POLICY_HZ as u32,
-        image_size: [image_size, image_size],
+        image_size: [cfg.image_size, cfg.image_size],
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
+        simulator: Some(serde_json::json!({ "env": cfg })),
     }
+}
+
+/// The simulator settings a dataset was recorded with (none for other datasets).
+pub fn recorded_env(dataset: &Path) -> Result<Option<EnvConfig>> {
+    let Some(v) = Dataset::open(dataset)?.simulator()? else {
+        return Ok(None);
+    };
+    let env = serde_json::from_value(v["env"].clone()).with_context(|| {
+        format!(
+            "{}: meta/simulator.json has no valid `env`",
+            dataset.display()
+        )
+    })?;
+    Ok(Some(env))
 }
 
 pub fn default_workers() -> usize {
@@ -163,7 +179,7 @@ pub fn collect_into(
     quiet: bool,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
     cfg.validate()?;
-    let writer = DatasetWriter::create(out, spec(cfg.image_size))?;
+    let writer = DatasetWriter::create(out, spec(&cfg))?;
     let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
     let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
     if !done.is_empty() && !quiet {

@@ -222,9 +222,34 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
         d,
         "--image-size",
         "32",
+        "--workspace",
+        "0.04,0.0",
     ]);
     assert!(ok, "{err}");
     assert!(out.contains("succeeded in 2/2"), "{out}");
+    // The simulator settings are recorded beside the data, for evaluation to match.
+    let sim: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(d).join("meta/simulator.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        sim["env"]["workspace"]["size"],
+        serde_json::json!([0.04, 0.0])
+    );
+    assert_eq!(sim["env"]["image_size"], 32);
+    let (ok, _, err) = fact(&[
+        "collect",
+        "--task",
+        "button",
+        "--out",
+        d,
+        "--workspace",
+        "0.5,0.5",
+    ]);
+    assert!(
+        !ok && err.contains("--workspace") && err.contains("0.5,0.5"),
+        "{err}"
+    );
     let (ok, out, err) = fact(&["dataset", "inspect", d]);
     assert!(ok, "{err}");
     assert!(

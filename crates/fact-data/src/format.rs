@@ -34,6 +34,12 @@ pub fn episodes_file(root: &Path, chunk: usize, file: usize) -> PathBuf {
     ))
 }
 
+/// `meta/simulator.json`: fact's record of the simulator settings (not part of LeRobot's
+/// format; LeRobot ignores it).
+pub fn simulator_file(root: &Path) -> PathBuf {
+    root.join(META).join("simulator.json")
+}
+
 /// `meta/info.json`.
 pub fn info_file(root: &Path) -> PathBuf {
     root.join(META).join("info.json")

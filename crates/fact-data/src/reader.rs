@@ -282,6 +282,21 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// The simulator settings recorded with the dataset (`meta/simulator.json`), if any.
+    pub fn simulator(&self) -> Result<Option<serde_json::Value>, DataError> {
+        let p = format::simulator_file(&self.root);
+        match std::fs::read_to_string(&p) {
+            Ok(t) => serde_json::from_str(&t)
+                .map(Some)
+                .map_err(|e| DataError::Dataset {
+                    path: p.display().to_string(),
+                    message: e.to_string(),
+                }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io(&p)(e)),
+        }
+    }
+
     /// The dataset folder.
     pub fn root(&self) -> &Path {
         &self.root

@@ -70,6 +70,11 @@ pub struct DatasetSpec {
     pub state_names: Vec<String>,
     /// Names of the action dimensions.
     pub action_names: Vec<String>,
+    /// The settings of the simulator that recorded it, written to `meta/simulator.json`
+    /// (where objects stood, the time limit, ...), so an evaluation can match them. A resumed
+    /// collection must give the same.
+    #[serde(default)]
+    pub simulator: Option<serde_json::Value>,
 }
 
 /// The episode metadata stored in a staged file.
@@ -132,7 +137,7 @@ impl DatasetWriter {
                 return Err(DataError::Dataset {
                     path: root.display().to_string(),
                     message:
-                        "holds episodes staged with another image size or state/action layout; \
+                        "holds episodes staged with another image size, state/action layout or simulator setting; \
                               choose another folder or delete it"
                             .into(),
                 });
@@ -528,6 +533,13 @@ impl DatasetWriter {
             "video_path": null,
             "features": self.features_json(),
         });
+        if let Some(sim) = &self.spec.simulator {
+            let p = format::simulator_file(&self.root);
+            atomic_write(
+                &p,
+                serde_json::to_string_pretty(sim).expect("json").as_bytes(),
+            )?;
+        }
         let info_path = format::info_file(&self.root);
         atomic_write(
             &info_path,

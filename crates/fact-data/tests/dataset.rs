@@ -6,11 +6,16 @@ use fact_core::{ForceWindow, HISTORY_LEN, Image, SampleSource};
 use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame, LeRobotSource};
 
 fn spec() -> DatasetSpec {
+    spec_with_simulator(None)
+}
+
+fn spec_with_simulator(simulator: Option<serde_json::Value>) -> DatasetSpec {
     DatasetSpec {
         fps: 15,
         image_size: [8, 6],
         state_names: (0..3).map(|i| format!("s{i}")).collect(),
         action_names: (0..2).map(|i| format!("a{i}")).collect(),
+        simulator,
     }
 }
 
@@ -308,4 +313,23 @@ fn several_datasets_make_one_source() {
     assert_eq!(src.get(5).unwrap().observation.state[0], 1000.0);
     assert_eq!(src.get(6).unwrap().action_valid, vec![true, false]);
     assert!(src.describe().contains('+'));
+}
+
+#[test]
+fn simulator_settings_are_recorded_and_a_resume_must_match_them() {
+    let a = tempfile::tempdir().unwrap();
+    let sim = serde_json::json!({"env": {"timeout": 60.0, "workspace": {"size": [0.0, 0.0]}}});
+    let w = DatasetWriter::create(a.path(), spec_with_simulator(Some(sim.clone()))).unwrap();
+    w.stage(0, &episode(0, 3)).unwrap();
+    // Resuming with other settings would mix episodes of two setups.
+    assert!(DatasetWriter::create(a.path(), spec()).is_err());
+    let w = DatasetWriter::create(a.path(), spec_with_simulator(Some(sim.clone()))).unwrap();
+    w.finalize().unwrap();
+    let ds = Dataset::open(a.path()).unwrap();
+    assert_eq!(ds.simulator().unwrap(), Some(sim));
+    let b = tempfile::tempdir().unwrap();
+    let w = DatasetWriter::create(b.path(), spec()).unwrap();
+    w.stage(0, &episode(0, 3)).unwrap();
+    w.finalize().unwrap();
+    assert_eq!(Dataset::open(b.path()).unwrap().simulator().unwrap(), None);
 }

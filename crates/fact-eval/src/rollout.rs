@@ -241,6 +241,75 @@ pub fn read_log(path: &Path, spec: Option<&EvalSpec>) -> Result<Vec<RolloutRecor
     Ok(out)
 }
 
+/// The settings of the evaluation whose rollouts a log holds: `<log>.spec.json`.
+pub fn spec_path(log: &Path) -> PathBuf {
+    let mut name = log.file_name().unwrap_or_default().to_os_string();
+    name.push(".spec.json");
+    log.with_file_name(name)
+}
+
+/// Record `spec` beside the log, or check that it is the one recorded: a log resumed with
+/// other settings (rollout count aside) would mix two evaluations.
+fn check_spec(log: &Path, spec: &EvalSpec) -> Result<(), EvalError> {
+    let path = spec_path(log);
+    let mut mine = serde_json::to_value(spec).map_err(|e| EvalError::Config(e.to_string()))?;
+    mine.as_object_mut().map(|o| o.remove("rollouts"));
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let old: serde_json::Value =
+                serde_json::from_str(&text).map_err(|e| EvalError::Log {
+                    path: path.display().to_string(),
+                    line: 1,
+                    message: e.to_string(),
+                })?;
+            if old != mine {
+                let mut diffs = Vec::new();
+                differences("", &old, &mine, &mut diffs);
+                return Err(EvalError::Log {
+                    path: path.display().to_string(),
+                    line: 1,
+                    message: format!(
+                        "the rollouts here were run with other settings: {}; use another --out",
+                        diffs.join(", ")
+                    ),
+                });
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let text = serde_json::to_string_pretty(&mine)
+                .map_err(|e| EvalError::Config(e.to_string()))?;
+            fact_core::atomic_write(&path, text.as_bytes()).map_err(|e| EvalError::io(&path, e))
+        }
+        Err(e) => Err(EvalError::io(&path, e)),
+    }
+}
+
+/// `field old (this evaluation: new)` for every leaf where two JSON values differ.
+fn differences(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            for k in keys {
+                let null = serde_json::Value::Null;
+                let name = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                differences(
+                    &name,
+                    x.get(k).unwrap_or(&null),
+                    y.get(k).unwrap_or(&null),
+                    out,
+                );
+            }
+        }
+        _ if a != b => out.push(format!("{at} {a} (this evaluation: {b})")),
+        _ => {}
+    }
+}
+
 /// Write records to a JSONL file atomically, sorted by index (so the bytes do not depend on
 /// the order in which workers finished).
 pub fn write_log(path: &Path, records: &[RolloutRecord]) -> Result<(), EvalError> {
@@ -273,6 +342,7 @@ pub fn evaluate(
     }
     let mut done: BTreeMap<usize, RolloutRecord> = BTreeMap::new();
     if let Some(p) = log {
+        check_spec(p, spec)?;
         for r in read_log(p, Some(spec))? {
             if r.index < spec.rollouts {
                 done.insert(r.index, r);

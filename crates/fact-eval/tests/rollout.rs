@@ -106,6 +106,16 @@ fn a_log_of_another_evaluation_is_refused_by_name() {
         msg.contains("log.jsonl") && msg.contains("seed 77"),
         "{msg}"
     );
+    // Other simulator settings on the same log are refused too.
+    let mut moved = spec(1);
+    moved.env.workspace.size = [0.0, 0.0];
+    let msg = evaluate(&moved, 1, &make, Some(&log), &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("log.jsonl.spec.json") && msg.contains("other settings"),
+        "{msg}"
+    );
     std::fs::write(&log, "{not json}\n{}\n").unwrap();
     let msg = read_log(&log, None).unwrap_err().to_string();
     assert!(msg.contains("line 1"), "{msg}");
