@@ -115,10 +115,12 @@ pub fn run_eval(
         &|| policy_actor(checkpoint),
         Some(&log),
         &|r| {
-            let ok = successes.load(std::sync::atomic::Ordering::Relaxed) + usize::from(r.success);
-            if r.success {
-                successes.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            }
+            use std::sync::atomic::Ordering::Relaxed;
+            let ok = if r.success {
+                successes.fetch_add(1, Relaxed) + 1
+            } else {
+                successes.load(Relaxed)
+            };
             // Successes among the rollouts run now (resumed ones are not counted).
             pb.set_message(format!("{label} ({ok} new successes)"));
             pb.inc(1);
