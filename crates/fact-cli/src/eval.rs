@@ -317,15 +317,7 @@ fn dataset_cases(dir: &Path) -> Result<Vec<Case>> {
             force: Vec::with_capacity(ep.frames.len()),
         };
         for f in ep.frames.clone() {
-            let w = ds.wrench(f);
-            let mut m = [0f32; 3];
-            let n = w.len() / fact_core::WRENCH_DIM;
-            for row in w.chunks(fact_core::WRENCH_DIM) {
-                for k in 0..3 {
-                    m[k] += row[k] / n as f32;
-                }
-            }
-            trace.force.push(m);
+            trace.push_mean(fact_core::window_mean(ds.wrench(f)));
         }
         out.push(Case {
             name: format!("episode {}", ep.index),

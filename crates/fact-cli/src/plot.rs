@@ -216,6 +216,26 @@ pub struct StackPanel {
     pub parts: Vec<(String, usize, Vec<f64>)>,
 }
 
+/// The legend of a category chart, in its upper right corner.
+fn upper_right_legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
+}
+
 /// Draw interval panels stacked vertically.
 pub fn draw_intervals(path: &Path, panels: &[IntervalPanel]) -> Result<()> {
     render!(path, (1000, 420 * panels.len().max(1) as u32), |root| {
@@ -305,13 +325,7 @@ where
                 .label(label.clone())
                 .legend(move |(x, y)| Circle::new((x + 10, y), 5, color.filled()));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        upper_right_legend(&mut chart)?;
     }
     Ok(())
 }
@@ -357,12 +371,6 @@ where
             .label(label.clone())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 15, y + 5)], color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
+    upper_right_legend(&mut chart)?;
     Ok(())
 }

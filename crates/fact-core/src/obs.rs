@@ -66,14 +66,21 @@ impl ForceWindow {
 
     /// Mean over the window's samples: `[fx, fy, fz, tx, ty, tz]`.
     pub fn mean(&self) -> [f32; WRENCH_DIM] {
-        let mut m = [0.0f32; WRENCH_DIM];
-        for row in self.0.chunks_exact(WRENCH_DIM) {
-            for (a, b) in m.iter_mut().zip(row) {
-                *a += b;
-            }
-        }
-        m.map(|v| v / WINDOW_LEN as f32)
+        window_mean(&self.0)
     }
+}
+
+/// The mean wrench of a window given as rows of `WRENCH_DIM` values (a `ForceWindow`'s data,
+/// or a dataset's `observation.wrench` row).
+pub fn window_mean(values: &[f32]) -> [f32; WRENCH_DIM] {
+    let mut m = [0.0f32; WRENCH_DIM];
+    let rows = (values.len() / WRENCH_DIM).max(1);
+    for row in values.chunks_exact(WRENCH_DIM) {
+        for (a, b) in m.iter_mut().zip(row) {
+            *a += b;
+        }
+    }
+    m.map(|v| v / rows as f32)
 }
 
 /// What the policy sees at one 15 Hz step.

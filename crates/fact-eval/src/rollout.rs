@@ -72,7 +72,11 @@ impl ForceTrace {
 
     /// Append the mean force of one observation's current window.
     pub fn push(&mut self, obs: &Observation) {
-        let m = obs.wrench.mean();
+        self.push_mean(obs.wrench.mean());
+    }
+
+    /// Append one window's mean wrench (its force part, rounded to 0.01 N).
+    pub fn push_mean(&mut self, m: [f32; fact_core::WRENCH_DIM]) {
         let r = |v: f32| (v * 100.0).round() / 100.0;
         self.force.push([r(m[0]), r(m[1]), r(m[2])]);
     }
