@@ -4,12 +4,14 @@
 //! 15 Hz. An F/T window holds [`WINDOW_LEN`] = ceil(400 / 15) = 27 samples of
 //! `[fx, fy, fz, tx, ty, tz]`; the history is the [`HISTORY_LEN`] = 30 previous windows (2 s).
 
+mod actor;
 mod error;
 mod fs;
 mod obs;
 mod sample;
 mod task;
 
+pub use actor::{Actor, ActorError, call_seed};
 pub use error::CoreError;
 pub use fs::atomic_write;
 

@@ -53,3 +53,9 @@ impl EvalError {
         }
     }
 }
+
+impl From<fact_core::ActorError> for EvalError {
+    fn from(e: fact_core::ActorError) -> Self {
+        EvalError::Actor(e.0)
+    }
+}

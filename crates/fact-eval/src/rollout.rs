@@ -12,43 +12,13 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use fact_core::{ActionChunk, Observation, POLICY_HZ, TaskId};
-use fact_policy::Policy;
+use fact_core::{Observation, POLICY_HZ, TaskId};
 use fact_sim::{Env, EnvConfig, SimError, Status};
 use serde::{Deserialize, Serialize};
 
 use crate::EvalError;
 
-/// Something that turns observations into action chunks: an in-process policy, a remote
-/// policy server, a scripted controller.
-pub trait Actor {
-    /// A new episode starts (forget any per-episode state).
-    fn reset(&mut self) -> Result<(), EvalError>;
-    /// One action chunk for `obs`; `seed` is the sampler's noise seed for this call.
-    fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError>;
-}
-
-impl Actor for Policy {
-    fn reset(&mut self) -> Result<(), EvalError> {
-        Policy::reset(self);
-        Ok(())
-    }
-
-    fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError> {
-        self.predict(obs, seed)
-            .map_err(|e| EvalError::Actor(e.to_string()))
-    }
-}
-
-/// The sampler seed of policy call `k` in the episode with seed `seed` (SplitMix64 finaliser).
-pub fn call_seed(seed: u64, k: u64) -> u64 {
-    let mut z = seed
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        .wrapping_add(k.wrapping_add(1).wrapping_mul(0xD1B5_4A32_D192_ED69));
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+pub use fact_core::{Actor, call_seed};
 
 /// The force the policy saw, one entry per policy step (15 Hz): the mean over each 27-sample
 /// F/T window of the force in the sensor frame (N, bias removed by the tare), rounded to

@@ -1,6 +1,6 @@
 //! Rollouts: independent of the number of workers, resumable after a kill, diagnosed.
 
-use fact_core::{ActionChunk, Observation, TaskId};
+use fact_core::{ActionChunk, ActorError, Observation, TaskId};
 use fact_eval::rollout::{read_log, write_log};
 use fact_eval::{Actor, EvalError, EvalSpec, RolloutRecord, evaluate};
 use fact_sim::EnvConfig;
@@ -10,11 +10,11 @@ use fact_sim::EnvConfig;
 struct Descend;
 
 impl Actor for Descend {
-    fn reset(&mut self) -> Result<(), EvalError> {
+    fn reset(&mut self) -> Result<(), ActorError> {
         Ok(())
     }
 
-    fn act(&mut self, _obs: &Observation, seed: u64) -> Result<ActionChunk, EvalError> {
+    fn act(&mut self, _obs: &Observation, seed: u64) -> Result<ActionChunk, ActorError> {
         let jitter = |k: u64| ((seed >> k) & 0xff) as f32 / 255.0 - 0.5;
         let step = [
             0.002 * jitter(0),

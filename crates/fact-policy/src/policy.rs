@@ -2,7 +2,7 @@
 //! physical units out, with the training's normalisation statistics.
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_core::{ActionChunk, Image, Observation};
+use fact_core::{ActionChunk, Actor, ActorError, Image, Observation};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -154,6 +154,18 @@ impl Policy {
         }
     }
 
+    /// A second handle on the same weights with its own, empty history cache: one per client
+    /// of a policy server, so that one client's episode reset never touches another's.
+    pub fn fork(&self) -> Self {
+        Self {
+            model: self.model.clone(),
+            inference: self.inference.clone(),
+            window_cache: WindowCache::default(),
+            norm: self.norm.clone(),
+            device: self.device.clone(),
+        }
+    }
+
     /// The policy's config.
     pub fn config(&self) -> &PolicyConfig {
         &self.model.config
@@ -222,5 +234,17 @@ impl Policy {
         seed: u64,
     ) -> Result<ActionChunk, PolicyError> {
         Ok(self.predict_batch(&[observation], seed)?.remove(0))
+    }
+}
+
+impl Actor for Policy {
+    fn reset(&mut self) -> Result<(), ActorError> {
+        Policy::reset(self);
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, ActorError> {
+        self.predict(obs, seed)
+            .map_err(|e| ActorError(e.to_string()))
     }
 }

@@ -211,70 +211,113 @@ impl Env {
     /// relative to the measured pose). Returns the next observation and the status; the episode
     /// ends on success, failure or the time limit.
     pub fn step(&mut self, action: &[f32]) -> Result<(Observation, Status), SimError> {
-        if action.len() < 6 {
-            return Err(SimError::Action(format!(
-                "expected at least 6 values (dx, d-alpha), got {}",
-                action.len()
-            )));
-        }
-        if let Some(i) = action.iter().position(|v| !v.is_finite()) {
-            return Err(SimError::Action(format!("value {i} is {}", action[i])));
-        }
-        let mut ep = self.ep.take().ok_or(SimError::State("step before reset"))?;
-        if ep.status.done() {
-            self.ep = Some(ep);
-            return Err(SimError::State("the episode is over; call reset"));
-        }
-        let dx = [action[0] as f64, action[1] as f64, action[2] as f64];
-        let da = [action[3] as f64, action[4] as f64, action[5] as f64];
+        let (dx, da) = parse_action(action)?;
+        let mut ep = self.take_running()?;
         let end = ((ep.policy_steps + 1) as f64 * CONTROL_HZ / POLICY_HZ).round() as u64;
-        let dt = 1.0 / CONTROL_HZ;
         // The policy period in whole control steps (66 or 67 ms): the segment ends exactly when
         // the next command arrives.
-        let period = (end - ep.physics_steps) as f64 * dt;
+        let period = (end - ep.physics_steps) as f64 / CONTROL_HZ;
         ep.controller.command(&ep.data, dx, da, period);
         while ep.physics_steps < end {
-            ep.data.step1();
-            ep.controller.apply(&mut ep.data);
-            ep.task.before_step(&mut ep.data);
-            ep.data.step2();
-            ep.physics_steps += 1;
-            tool_contact(&ep.data, &ep.ids, &mut ep.contact);
-            let f = ep.contact.magnitude();
-            let t = ep.data.time() - ep.t0;
-            if f > 0.0 && ep.onset.is_none() {
-                ep.onset = Some(t);
-            }
-            ep.peak = ep.peak.max(ep.contact.sustained);
-            let tcp = ep.data.site_pos(ep.ids.tcp);
-            ep.task.after_step(&ep.data, &ep.contact, tcp, dt);
-            let k = ep.physics_steps;
-            if (k * FT_HZ as u64) / CONTROL_HZ as u64
-                != ((k - 1) * FT_HZ as u64) / CONTROL_HZ as u64
-            {
-                let w = true_wrench(&ep.data, &ep.ids);
-                ep.ft.sample(w);
-            }
-            if ep.task.status().done() {
+            if physics_tick(&mut ep) {
                 break;
             }
         }
         if ep.data.diverged() {
-            let time = ep.data.time();
-            let seed = ep.seed;
-            self.ep = Some(ep);
-            return Err(SimError::Unstable { time, seed });
+            return Err(self.diverged(ep));
         }
         ep.policy_steps += 1;
-        ep.status = ep.task.status();
-        if !ep.status.done() && ep.data.time() - ep.t0 >= self.cfg.timeout - 1e-9 {
-            ep.status = Status::Failed(ep.task.timeout_failure());
-        }
+        ep.status = self.judge(&ep);
         ep.obs.push_window(ep.ft.window());
         self.observe(&mut ep);
         let out = (ep.obs.clone(), ep.status);
         self.ep = Some(ep);
         Ok(out)
+    }
+
+    /// The 1 kHz interface of a real-time runner, part 1: command a move by `action` (as in
+    /// [`Env::step`], relative to the measured pose) that the controller's trajectory spreads
+    /// over `duration` seconds. Physics advances only through [`Env::tick`].
+    pub fn command(&mut self, action: &[f32], duration: f64) -> Result<(), SimError> {
+        let (dx, da) = parse_action(action)?;
+        if !(duration.is_finite() && duration > 0.0) {
+            return Err(SimError::Action(format!(
+                "the move's duration must be positive, got {duration}"
+            )));
+        }
+        let ep = self.running_mut()?;
+        ep.controller.command(&ep.data, dx, da, duration);
+        Ok(())
+    }
+
+    /// Part 2: stop and hold the measured pose (watchdog, safety stop).
+    pub fn hold(&mut self) -> Result<(), SimError> {
+        let ep = self.running_mut()?;
+        ep.controller.hold(&ep.data);
+        Ok(())
+    }
+
+    /// Part 3: one control period (1 ms) of controller and physics, the F/T sensor sampled at
+    /// its 400 Hz. Returns the episode's status after it (the time limit included).
+    pub fn tick(&mut self) -> Result<Status, SimError> {
+        let mut ep = self.take_running()?;
+        physics_tick(&mut ep);
+        if ep.data.diverged() {
+            return Err(self.diverged(ep));
+        }
+        ep.status = self.judge(&ep);
+        let st = ep.status;
+        self.ep = Some(ep);
+        Ok(st)
+    }
+
+    /// Part 4: a 15 Hz frame: the sensor's latest window joins the F/T stream and the cameras
+    /// render; returns the observation a policy would get now.
+    pub fn capture(&mut self) -> Result<Observation, SimError> {
+        let mut ep = self
+            .ep
+            .take()
+            .ok_or(SimError::State("capture before reset"))?;
+        ep.policy_steps += 1;
+        ep.obs.push_window(ep.ft.window());
+        self.observe(&mut ep);
+        let obs = ep.obs.clone();
+        self.ep = Some(ep);
+        Ok(obs)
+    }
+
+    /// The episode, which must still be running.
+    fn take_running(&mut self) -> Result<Episode, SimError> {
+        let ep = self.ep.take().ok_or(SimError::State("step before reset"))?;
+        if ep.status.done() {
+            self.ep = Some(ep);
+            return Err(SimError::State("the episode is over; call reset"));
+        }
+        Ok(ep)
+    }
+
+    fn running_mut(&mut self) -> Result<&mut Episode, SimError> {
+        match self.ep.as_mut() {
+            None => Err(SimError::State("command before reset")),
+            Some(ep) if ep.status.done() => Err(SimError::State("the episode is over; call reset")),
+            Some(ep) => Ok(ep),
+        }
+    }
+
+    /// The task's verdict, or the time limit's.
+    fn judge(&self, ep: &Episode) -> Status {
+        let st = ep.task.status();
+        if !st.done() && ep.data.time() - ep.t0 >= self.cfg.timeout - 1e-9 {
+            Status::Failed(ep.task.timeout_failure())
+        } else {
+            st
+        }
+    }
+
+    fn diverged(&mut self, ep: Episode) -> SimError {
+        let (time, seed) = (ep.data.time(), ep.seed);
+        self.ep = Some(ep);
+        SimError::Unstable { time, seed }
     }
 
     fn observe(&mut self, ep: &mut Episode) {
@@ -355,6 +398,11 @@ impl Env {
         self.ep.as_ref().map(|e| e.ft.window())
     }
 
+    /// The sensor's newest 400 Hz sample (after the tare): what a safety monitor reads.
+    pub fn latest_wrench(&self) -> Option<[f32; 6]> {
+        self.ep.as_ref().map(|e| e.ft.latest())
+    }
+
     /// The F/T sensor frame now (row-major rotation, columns are its axes in world).
     pub fn sensor_frame(&self) -> Option<M3> {
         self.ep.as_ref().map(|e| e.data.site_mat(e.ids.ft))
@@ -382,6 +430,47 @@ impl Env {
         }
         Ok(())
     }
+}
+
+/// `[dx, dy, dz, dax, day, daz, ..]` as vectors, refusing short or non-finite actions.
+fn parse_action(action: &[f32]) -> Result<(V3, V3), SimError> {
+    if action.len() < 6 {
+        return Err(SimError::Action(format!(
+            "expected at least 6 values (dx, d-alpha), got {}",
+            action.len()
+        )));
+    }
+    if let Some(i) = action.iter().position(|v| !v.is_finite()) {
+        return Err(SimError::Action(format!("value {i} is {}", action[i])));
+    }
+    let v = |i: usize| action[i] as f64;
+    Ok(([v(0), v(1), v(2)], [v(3), v(4), v(5)]))
+}
+
+/// One control period: controller, physics, contact bookkeeping, the task's judgement and the
+/// F/T sensor at 400 Hz. Returns whether the task has finished.
+fn physics_tick(ep: &mut Episode) -> bool {
+    let dt = 1.0 / CONTROL_HZ;
+    ep.data.step1();
+    ep.controller.apply(&mut ep.data);
+    ep.task.before_step(&mut ep.data);
+    ep.data.step2();
+    ep.physics_steps += 1;
+    tool_contact(&ep.data, &ep.ids, &mut ep.contact);
+    let f = ep.contact.magnitude();
+    let t = ep.data.time() - ep.t0;
+    if f > 0.0 && ep.onset.is_none() {
+        ep.onset = Some(t);
+    }
+    ep.peak = ep.peak.max(ep.contact.sustained);
+    let tcp = ep.data.site_pos(ep.ids.tcp);
+    ep.task.after_step(&ep.data, &ep.contact, tcp, dt);
+    let k = ep.physics_steps;
+    if (k * FT_HZ as u64) / CONTROL_HZ as u64 != ((k - 1) * FT_HZ as u64) / CONTROL_HZ as u64 {
+        let w = true_wrench(&ep.data, &ep.ids);
+        ep.ft.sample(w);
+    }
+    ep.task.status().done()
 }
 
 /// MuJoCo's force and torque sensors at the tool's site report the wrench the flange side (the

@@ -232,3 +232,60 @@ fn the_tool_keeps_its_orientation_without_rotation_commands() {
     let angle = ((tr - 1.0) * 0.5).clamp(-1.0, 1.0).acos();
     assert!(angle < 0.005, "the tool turned {angle} rad");
 }
+
+/// The real-time interface (command, 1 kHz ticks, 15 Hz capture) is the same simulator as the
+/// 15 Hz step: driving it tick by tick on the step's schedule gives the same observations, bit
+/// for bit.
+#[test]
+fn ticking_at_1khz_reproduces_the_15hz_step() {
+    let actions: Vec<[f32; 7]> = (0..10)
+        .map(|i| {
+            [
+                0.003 * (i as f32).cos(),
+                -0.001,
+                -0.004,
+                0.0,
+                0.01,
+                0.0,
+                0.0,
+            ]
+        })
+        .collect();
+    let mut stepped = env(TaskId::Plug, true);
+    let mut ticked = env(TaskId::Plug, true);
+    assert_eq!(stepped.reset(5).unwrap(), ticked.reset(5).unwrap());
+    let mut physics = 0u64;
+    for (i, a) in actions.iter().enumerate() {
+        let (obs, st) = stepped.step(a).unwrap();
+        let end = ((i as u64 + 1) as f64 * 1000.0 / 15.0).round() as u64;
+        ticked.command(a, (end - physics) as f64 / 1000.0).unwrap();
+        let mut tick_status = None;
+        while physics < end {
+            tick_status = Some(ticked.tick().unwrap());
+            physics += 1;
+        }
+        assert_eq!(tick_status, Some(st), "step {i}");
+        assert_eq!(ticked.capture().unwrap(), obs, "step {i}");
+    }
+    assert_eq!(stepped.info(), ticked.info());
+    // A hold keeps the measured pose.
+    ticked.hold().unwrap();
+    let before = ticked.tcp_and_reference().unwrap().0;
+    for _ in 0..200 {
+        ticked.tick().unwrap();
+    }
+    let after = ticked.tcp_and_reference().unwrap().0;
+    let moved = (0..3)
+        .map(|k| (after[k] - before[k]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(moved < 2e-3, "moved {moved} m while holding");
+    assert!(matches!(
+        ticked.command(&[0.0; 3], 0.1),
+        Err(SimError::Action(_))
+    ));
+    assert!(matches!(
+        ticked.command(&[0.0; 7], 0.0),
+        Err(SimError::Action(_))
+    ));
+}

@@ -150,6 +150,11 @@ impl FtSensor {
         }
     }
 
+    /// The newest sample (tared), without copying the window.
+    pub fn latest(&self) -> [f32; WRENCH_DIM] {
+        self.ring[(self.head + WINDOW_LEN - 1) % WINDOW_LEN]
+    }
+
     /// The current window: the last 27 samples, oldest first, `(27, 6)`.
     pub fn window(&self) -> ForceWindow {
         let mut v = Vec::with_capacity(ForceWindow::LEN);

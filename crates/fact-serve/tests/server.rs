@@ -1,0 +1,341 @@
+//! The policy server: openpi's protocol, remote actions equal to in-process ones, per-client
+//! F/T histories, health check, API keys, bad input answered and contained.
+
+use std::io::{Read, Write};
+use std::net::TcpStream;
+
+use fact_core::{ForceWindow, Observation, WINDOW_LEN, WRENCH_DIM};
+use fact_nn::params::{param_values, set_param_values};
+use fact_policy::force::FactConfig;
+use fact_policy::{ForceMethod, NormStats, Policy, PolicyConfig, PolicyModel};
+use fact_serve::wire::{self, NdArray, map};
+use fact_serve::{Client, ServeConfig, ServeError, Server, ServerHandle};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rmpv::Value;
+use tungstenite::Message;
+use tungstenite::protocol::frame::coding::CloseCode;
+
+/// A tiny FACT policy with random weights (every force path active).
+fn policy() -> Policy {
+    let device = burn::tensor::Device::flex();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let m = PolicyModel::new(&cfg, 1, &device);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let v: Vec<Vec<f32>> = param_values(&m)
+        .into_iter()
+        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
+        .collect();
+    let m = set_param_values(m, &v);
+    Policy::new(
+        m,
+        NormStats::identity(cfg.state_dim, cfg.action_dim),
+        device,
+    )
+}
+
+fn serve(config: ServeConfig) -> ServerHandle {
+    Server::bind("127.0.0.1:0", policy(), config)
+        .unwrap()
+        .spawn()
+}
+
+fn window(rng: &mut ChaCha8Rng, fz: f32) -> ForceWindow {
+    ForceWindow(
+        (0..WINDOW_LEN * WRENCH_DIM)
+            .map(|i| if i % WRENCH_DIM == 2 { fz } else { 0.0 } + rng.random_range(-0.05..0.05))
+            .collect(),
+    )
+}
+
+/// An episode's observations as the simulator makes them: the first window fills the
+/// history, then one window per 15 Hz step.
+fn episode(p: &Policy, seed: u64, steps: usize) -> Vec<Observation> {
+    let c = p.config();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut o = Observation::blank(c.cameras, 20, c.state_dim, "insert the plug");
+    let w = window(&mut rng, 0.0);
+    o.history = vec![w.clone(); fact_core::HISTORY_LEN];
+    o.wrench = w;
+    let mut out = vec![o.clone()];
+    for s in 0..steps {
+        o.push_window(window(&mut rng, -0.5 * s as f32));
+        o.state = (0..c.state_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        for img in &mut o.images {
+            img.rgb
+                .iter_mut()
+                .for_each(|v| *v = rng.random_range(0..=255));
+        }
+        out.push(o.clone());
+    }
+    out
+}
+
+#[test]
+fn remote_actions_equal_in_process_actions_with_the_server_keeping_the_history() {
+    let server = serve(ServeConfig::default());
+    let local = policy();
+    let mut client = Client::connect(&server.url(), None).unwrap();
+    let info = client.info().clone();
+    assert_eq!(
+        (info.horizon, info.action_dim),
+        (local.config().horizon, local.config().action_dim)
+    );
+    let Value::Map(meta) = client.metadata() else {
+        panic!("metadata is not a map")
+    };
+    assert_eq!(wire::get(meta, "uses_force"), Some(&Value::Boolean(true)));
+    let obs = episode(&local, 3, 12);
+    for run in 0..2 {
+        // Calls every 1, 3 or 4 steps: the client sends only the windows since its last call.
+        let mut calls = 0;
+        local.reset();
+        client.reset();
+        for (i, o) in obs.iter().enumerate() {
+            if ![0, 1, 4, 8, 11].contains(&i) {
+                continue;
+            }
+            let seed = 100 + i as u64;
+            let remote = client.infer(o, Some(seed)).unwrap();
+            let here = local.predict(o, seed).unwrap();
+            assert_eq!(remote, here, "run {run}, step {i}");
+            calls += 1;
+        }
+        assert_eq!(calls, 5);
+        let t = client.last_timing().unwrap();
+        assert!(t.policy_infer_ms > 0.0 && t.server_infer_ms >= t.policy_infer_ms);
+        assert!(t.prev_total_ms.is_some());
+    }
+    // The history matters: the same last observation with another past gives other actions.
+    let other = episode(&local, 4, 12);
+    let mut fresh = other[11].clone();
+    fresh.images = obs[11].images.clone();
+    fresh.state = obs[11].state.clone();
+    fresh.wrench = obs[11].wrench.clone();
+    assert_ne!(
+        local.predict(&fresh, 111).unwrap(),
+        local.predict(&obs[11], 111).unwrap()
+    );
+}
+
+#[test]
+fn several_clients_at_once_each_with_its_own_episode() {
+    let server = serve(ServeConfig::default());
+    let url = server.url();
+    let handles: Vec<_> = (0..4u64)
+        .map(|c| {
+            let url = url.clone();
+            std::thread::spawn(move || {
+                let local = policy();
+                let mut client = Client::connect(&url, None).unwrap();
+                for (i, o) in episode(&local, c, 5).iter().enumerate() {
+                    let seed = c * 1000 + i as u64;
+                    assert_eq!(
+                        client.infer(o, Some(seed)).unwrap(),
+                        local.predict(o, seed).unwrap(),
+                        "client {c}, step {i}"
+                    );
+                }
+            })
+        })
+        .collect();
+    for h in handles {
+        h.join().unwrap();
+    }
+}
+
+fn http_get(addr: std::net::SocketAddr, path: &str, headers: &str) -> String {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n{headers}\r\n").unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    out
+}
+
+#[test]
+fn health_check_api_key_and_client_limit() {
+    let server = serve(ServeConfig {
+        api_key: Some("s3cret".into()),
+        max_clients: 1,
+        ..Default::default()
+    });
+    let health = http_get(server.addr(), "/healthz", "");
+    assert!(health.starts_with("HTTP/1.1 200"), "{health}");
+    assert!(health.ends_with("\r\n\r\nOK\n"), "{health}");
+    for key in [None, Some("wrong")] {
+        let e = Client::connect(&server.url(), key)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("401") && e.contains("API key"), "{key:?}: {e}");
+    }
+    let client = Client::connect(&server.url(), Some("s3cret")).unwrap();
+    // A second client while the first is connected: refused with 503.
+    let e = Client::connect(&server.url(), Some("s3cret"))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("503") && e.contains("limit of 1"), "{e}");
+    client.close();
+    // Its slot frees once it has left.
+    let mut ok = false;
+    for _ in 0..100 {
+        if server.active_clients() == 0 {
+            ok = Client::connect(&server.url(), Some("s3cret")).is_ok();
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    assert!(ok, "the slot was not freed");
+}
+
+/// Send `msg` on a fresh raw connection; return the text error frame and the close code.
+fn refused(url: &str, msg: Message) -> (String, Option<CloseCode>) {
+    let (mut ws, _) = tungstenite::connect(url).unwrap();
+    let meta = ws.read().unwrap();
+    assert!(meta.is_binary());
+    ws.send(msg).unwrap();
+    let text = match ws.read().unwrap() {
+        Message::Text(t) => t.to_string(),
+        other => panic!("expected a text error frame, got {other:?}"),
+    };
+    let code = loop {
+        match ws.read() {
+            Ok(Message::Close(f)) => break f.map(|f| f.code),
+            Ok(_) => continue,
+            Err(e) => panic!("no close frame: {e}"),
+        }
+    };
+    (text, code)
+}
+
+fn good_request(p: &Policy) -> Vec<(String, Value)> {
+    let o = &episode(p, 9, 0)[0];
+    let img = |k: usize| NdArray {
+        dtype: wire::DType::parse("|u1").unwrap(),
+        shape: vec![o.images[k].height, o.images[k].width, 3],
+        data: o.images[k].rgb.clone(),
+    };
+    vec![
+        ("observation/image".into(), img(0).to_value()),
+        ("observation/wrist_image".into(), img(1).to_value()),
+        (
+            "observation/state".into(),
+            NdArray::from_f32(vec![o.state.len()], &o.state).to_value(),
+        ),
+        (
+            "observation/wrench".into(),
+            NdArray::from_f32(vec![WINDOW_LEN, WRENCH_DIM], &o.wrench.0).to_value(),
+        ),
+        ("prompt".into(), Value::from("insert the plug")),
+    ]
+}
+
+fn with(p: &Policy, key: &str, v: Option<Value>) -> Message {
+    let mut m = good_request(p);
+    m.retain(|(k, _)| k != key);
+    if let Some(v) = v {
+        m.push((key.to_string(), v));
+    }
+    let v = Value::Map(m.into_iter().map(|(k, v)| (Value::from(k), v)).collect());
+    Message::binary(wire::pack(&v))
+}
+
+#[test]
+fn bad_requests_get_a_named_error_and_close_1011_and_disturb_no_one() {
+    let server = serve(ServeConfig {
+        max_message_bytes: 64 << 10,
+        ..Default::default()
+    });
+    let p = policy();
+    // A client mid-episode before, during and after the bad requests.
+    let mut bystander = Client::connect(&server.url(), None).unwrap();
+    let obs = episode(&p, 1, 6);
+    assert_eq!(
+        bystander.infer(&obs[0], Some(1)).unwrap(),
+        p.predict(&obs[0], 1).unwrap()
+    );
+    let f64_state = NdArray {
+        dtype: wire::DType::parse("<f8").unwrap(),
+        shape: vec![2],
+        data: vec![0; 16],
+    };
+    let cases: Vec<(Message, &str)> = vec![
+        (Message::binary(vec![0xc1, 0x00, 0x01]), "malformed msgpack"),
+        (
+            Message::binary(wire::pack(&Value::from(3))),
+            "must be a map",
+        ),
+        (
+            with(&p, "observation/state", None),
+            "\"observation/state\": missing",
+        ),
+        (
+            with(&p, "observation/state", Some(f64_state.to_value())),
+            "\"observation/state\": the model expects",
+        ),
+        (
+            with(
+                &p,
+                "observation/image",
+                Some(NdArray::from_f32(vec![4, 4, 3], &[0.0; 48]).to_value()),
+            ),
+            "\"observation/image\": expected uint8 (|u1) pixels, got <f4",
+        ),
+        (
+            with(
+                &p,
+                "observation/wrench",
+                Some(NdArray::from_f32(vec![6, 27], &[0.0; 162]).to_value()),
+            ),
+            "\"observation/wrench\": expected shape",
+        ),
+        (
+            with(
+                &p,
+                "observation/wrench",
+                Some(Value::Map(vec![
+                    (Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true)),
+                    (Value::Binary(b"data".to_vec()), Value::Binary(vec![0; 8])),
+                    (Value::Binary(b"dtype".to_vec()), Value::from("<c8")),
+                    (
+                        Value::Binary(b"shape".to_vec()),
+                        Value::Array(vec![Value::from(1)]),
+                    ),
+                ])),
+            ),
+            "(complex) is not supported",
+        ),
+        (
+            with(&p, "observation/wrench", None),
+            "\"observation/wrench\": missing",
+        ),
+        (
+            Message::binary(vec![0u8; 100 << 10]),
+            "exceeds the limit of 65536",
+        ),
+        (Message::text("{}"), "expected a binary msgpack frame"),
+    ];
+    for (i, (msg, want)) in cases.into_iter().enumerate() {
+        let (text, code) = refused(&server.url(), msg);
+        assert!(text.contains(want), "case {i}: {text:?} lacks {want:?}");
+        assert_eq!(code, Some(CloseCode::Error), "case {i}");
+        // The bystander's episode goes on undisturbed.
+        let o = &obs[1 + i % 5];
+        let seed = 10 + i as u64;
+        assert!(bystander.infer(o, Some(seed)).is_ok(), "case {i}");
+    }
+    // And the server still takes new clients, with the same answers as in-process.
+    let mut late = Client::connect(&server.url(), None).unwrap();
+    assert_eq!(
+        late.infer(&obs[0], Some(5)).unwrap(),
+        p.predict(&obs[0], 5).unwrap()
+    );
+    // The Rust client reports a server error as such.
+    let e = late
+        .request(&map(vec![("prompt", Value::from(1))]))
+        .unwrap_err();
+    assert!(matches!(e, ServeError::Server(_)), "{e}");
+}
