@@ -48,6 +48,9 @@ pub enum BenchCommand {
     /// Simulator speed: real-time factor without and with cameras, and the time to collect
     /// demonstrations, per task.
     Sim(crate::sim::BenchSimArgs),
+    /// Policy server latency over loopback, request to reply, p50 and p99 with 1 and with 8
+    /// concurrent clients, against the model's own sampling time.
+    Serve(crate::serve::BenchServeArgs),
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -93,6 +96,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
             json,
         ),
         BenchCommand::Sim(a) => crate::sim::bench_sim(a),
+        BenchCommand::Serve(a) => crate::serve::bench_serve(a),
     }
 }
 

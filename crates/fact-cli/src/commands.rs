@@ -72,6 +72,13 @@ enum Command {
     /// Failure modes from force traces alone, of a rollout log or a dataset, beside the
     /// ground-truth labels where there are any.
     Diagnose(crate::eval::DiagnoseArgs),
+    /// Serve a checkpoint over openpi's websocket protocol (`openpi-client` connects
+    /// unchanged), with `GET /healthz`, an optional API key and one F/T history per client.
+    Serve(crate::serve::ServeArgs),
+    /// One simulated episode driven by a policy server (`--server ws://..`) or a checkpoint,
+    /// step by step (the same outcome as `fact eval` for the seed) or through the real-time
+    /// two-rate runner (`--realtime`).
+    Run(crate::serve::RunArgs),
 }
 
 #[derive(Debug, Args)]
@@ -305,6 +312,8 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Dataset { command } => crate::sim::dataset(command),
         Command::Eval(a) => crate::eval::eval(a),
         Command::Diagnose(a) => crate::eval::diagnose_cmd(a),
+        Command::Serve(a) => crate::serve::serve(a),
+        Command::Run(a) => crate::serve::run(a),
     }
 }
 

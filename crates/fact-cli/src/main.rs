@@ -6,6 +6,7 @@ mod eval;
 mod plot;
 mod protocol;
 mod report;
+mod serve;
 mod sim;
 
 use std::process::ExitCode;

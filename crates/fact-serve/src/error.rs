@@ -15,7 +15,7 @@ pub enum ServeError {
     #[error("malformed msgpack: {0}")]
     Msgpack(String),
     /// Something exceeded a limit.
-    #[error("{what} of {size} exceeds the limit of {limit}")]
+    #[error("{what} of {size} bytes exceeds the limit of {limit} bytes")]
     Limit {
         /// What was too large.
         what: String,
@@ -39,6 +39,7 @@ pub enum ServeError {
         message: String,
     },
     /// The policy failed.
+    #[cfg(feature = "server")]
     #[error(transparent)]
     Policy(#[from] fact_policy::PolicyError),
     /// The robot, sensor or camera failed (runner).

@@ -13,10 +13,12 @@ pub mod client;
 mod error;
 pub mod protocol;
 pub mod runner;
+#[cfg(feature = "server")]
 pub mod server;
 pub mod wire;
 
 pub use client::{Client, ServerInfo};
 pub use error::ServeError;
 pub use protocol::{ModelSpec, ObservationKeys, Session, Timing};
+#[cfg(feature = "server")]
 pub use server::{ServeConfig, Server, ServerHandle};

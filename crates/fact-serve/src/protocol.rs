@@ -25,7 +25,6 @@ use fact_core::{
     CONTROL_HZ, FT_HZ, ForceWindow, HISTORY_LEN, Image, Observation, POLICY_HZ, WINDOW_LEN,
     WRENCH_DIM, call_seed,
 };
-use fact_policy::PolicyConfig;
 use rmpv::Value;
 use serde::{Deserialize, Serialize};
 
@@ -131,8 +130,22 @@ pub struct ModelSpec {
 }
 
 impl ModelSpec {
+    /// The shapes the fuzz target and the decoder tests use: 2 cameras, 14 state values, FACT.
+    pub fn fuzz() -> Self {
+        Self {
+            cameras: 2,
+            image_size: 16,
+            state_dim: 14,
+            horizon: 4,
+            action_dim: 7,
+            uses_force: true,
+            force: "fact".into(),
+        }
+    }
+
     /// The spec of a policy config.
-    pub fn of(c: &PolicyConfig) -> Self {
+    #[cfg(feature = "server")]
+    pub fn of(c: &fact_policy::PolicyConfig) -> Self {
         Self {
             cameras: c.cameras,
             image_size: c.image_size,
@@ -289,6 +302,17 @@ impl Session {
     /// Requests decoded so far.
     pub fn calls(&self) -> u64 {
         self.calls
+    }
+
+    /// Decode a request's raw bytes (msgpack, then [`Session::decode`]).
+    pub fn decode_bytes(
+        &mut self,
+        bytes: &[u8],
+        keys: &ObservationKeys,
+        spec: &ModelSpec,
+        default_prompt: Option<&str>,
+    ) -> Result<Request, ServeError> {
+        self.decode(&wire::unpack(bytes)?, keys, spec, default_prompt)
     }
 
     /// Decode a request against the model's shapes. The session changes only when the whole

@@ -92,6 +92,9 @@ pub struct RunnerConfig {
     pub seed: u64,
     /// The instruction.
     pub instruction: String,
+    /// Threads the policy may use (0: all cores but one, so that the control loop keeps a core
+    /// to itself).
+    pub policy_threads: usize,
 }
 
 impl Default for RunnerConfig {
@@ -107,6 +110,7 @@ impl Default for RunnerConfig {
             duration: 60.0,
             seed: 0,
             instruction: String::new(),
+            policy_threads: 0,
         }
     }
 }
@@ -223,19 +227,27 @@ struct Done {
     sent: Instant,
 }
 
-/// The policy thread: one request at a time.
+/// The policy thread: one request at a time, its tensor work on its own pool of `threads`.
 fn policy_thread(
     mut actor: Box<dyn Actor + Send>,
     seed: u64,
+    threads: usize,
     jobs: mpsc::Receiver<Job>,
     done: mpsc::Sender<Done>,
 ) {
+    let pool = match rayon::ThreadPoolBuilder::new().num_threads(threads).build() {
+        Ok(p) => p,
+        Err(e) => {
+            tracing::error!("could not build the policy's thread pool: {e}");
+            return;
+        }
+    };
     if let Err(e) = actor.reset() {
         tracing::warn!("policy reset failed: {e}");
     }
     for job in jobs {
-        let chunk = actor
-            .act(&job.obs, call_seed(seed, job.call))
+        let chunk = pool
+            .install(|| actor.act(&job.obs, call_seed(seed, job.call)))
             .map_err(|e| e.to_string());
         if done
             .send(Done {
@@ -279,9 +291,16 @@ pub fn run<H: Robot + ForceSensor + Cameras>(
     let (job_tx, job_rx) = mpsc::channel::<Job>();
     let (done_tx, done_rx) = mpsc::channel::<Done>();
     let seed = cfg.seed;
+    let threads = match cfg.policy_threads {
+        0 => std::thread::available_parallelism()
+            .map(|n| n.get().saturating_sub(1))
+            .unwrap_or(1)
+            .max(1),
+        n => n,
+    };
     let worker = std::thread::Builder::new()
         .name("policy".into())
-        .spawn(move || policy_thread(actor, seed, job_rx, done_tx))
+        .spawn(move || policy_thread(actor, seed, threads, job_rx, done_tx))
         .map_err(|e| ServeError::io("starting the policy thread", e))?;
 
     let period = 1.0 / POLICY_HZ;

@@ -272,9 +272,9 @@ fn connection(stream: TcpStream, shared: &Shared, id: u64) {
         }
     };
     let _ = ws.get_ref().set_read_timeout(None);
-    tracing::info!("{peer}: client {id} connected");
+    tracing::debug!("{peer}: client {id} connected");
     match session(&mut ws, shared, id) {
-        Ok(()) => tracing::info!("{peer}: client {id} left"),
+        Ok(()) => tracing::debug!("{peer}: client {id} left"),
         Err(e) => {
             tracing::warn!("{peer}: client {id}: {e}");
             close_with_error(&mut ws, &e.to_string());
@@ -321,7 +321,12 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
                 ));
             }
             Message::Close(_) => return Ok(()),
-            Message::Ping(_) | Message::Pong(_) | Message::Frame(_) => continue,
+            Message::Ping(_) => {
+                // Send the queued pong now.
+                let _ = ws.flush();
+                continue;
+            }
+            Message::Pong(_) | Message::Frame(_) => continue,
         };
         let t0 = Instant::now();
         let value = wire::unpack(&bytes)?;
@@ -361,12 +366,7 @@ fn close_with_error(ws: &mut WebSocket<TcpStream>, message: &str) {
     }));
     // Finish the closing handshake (the peer answers the close frame), or give up after the
     // timeout.
-    loop {
-        match ws.read() {
-            Ok(_) => continue,
-            Err(_) => break,
-        }
-    }
+    while ws.read().is_ok() {}
 }
 
 /// The path of the client's HTTP request line, read without consuming it (the websocket

@@ -5,9 +5,7 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 
 use fact_core::{ForceWindow, Observation, WINDOW_LEN, WRENCH_DIM};
-use fact_nn::params::{param_values, set_param_values};
-use fact_policy::force::FactConfig;
-use fact_policy::{ForceMethod, NormStats, Policy, PolicyConfig, PolicyModel};
+use fact_policy::Policy;
 use fact_serve::wire::{self, NdArray, map};
 use fact_serve::{Client, ServeConfig, ServeError, Server, ServerHandle};
 use rand::{Rng, SeedableRng};
@@ -16,23 +14,8 @@ use rmpv::Value;
 use tungstenite::Message;
 use tungstenite::protocol::frame::coding::CloseCode;
 
-/// A tiny FACT policy with random weights (every force path active).
-fn policy() -> Policy {
-    let device = burn::tensor::Device::flex();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
-    let m = PolicyModel::new(&cfg, 1, &device);
-    let mut rng = ChaCha8Rng::seed_from_u64(4);
-    let v: Vec<Vec<f32>> = param_values(&m)
-        .into_iter()
-        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
-        .collect();
-    let m = set_param_values(m, &v);
-    Policy::new(
-        m,
-        NormStats::identity(cfg.state_dim, cfg.action_dim),
-        device,
-    )
-}
+mod common;
+use common::policy;
 
 fn serve(config: ServeConfig) -> ServerHandle {
     Server::bind("127.0.0.1:0", policy(), config)

@@ -1,0 +1,134 @@
+//! `fact serve` and `fact run`: an episode driven over the websocket ends exactly as the
+//! in-process one of the same seed; the real-time runner drives the simulator; the server
+//! answers its health check.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::process::{Child, Command, Stdio};
+
+mod common;
+use common::fact;
+
+struct Serving(Child);
+
+impl Drop for Serving {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Start `fact serve` on a free port; returns the child and its address.
+fn serve(checkpoint: &str) -> (Serving, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_fact"))
+        .args([
+            "serve",
+            "--checkpoint",
+            checkpoint,
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+        ])
+        .env("RUST_LOG", "warn")
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("fact serve starts");
+    let stderr = child.stderr.take().unwrap();
+    let mut lines = BufReader::new(stderr).lines();
+    let addr = loop {
+        let line = lines
+            .next()
+            .expect("fact serve printed its address")
+            .unwrap();
+        if let Some(rest) = line.split("on ws://").nth(1) {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    // Keep draining its stderr so that it never blocks on a full pipe.
+    std::thread::spawn(move || for _ in lines {});
+    (Serving(child), addr)
+}
+
+#[test]
+fn a_remote_episode_ends_as_the_in_process_one_and_the_runner_drives_the_sim() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("fact.toml");
+    std::fs::write(
+        &cfg,
+        "steps = 3\nbatch_size = 4\ncheckpoint_every = 100\ndiag_every = 0\nstats_samples = 32\n\
+         [policy]\nhorizon = 4\nstate_dim = 14\nimage_size = 16\ncnn_channels = [4, 8]\n\
+         image_grid = 2\nvocab_size = 64\nmax_text_tokens = 6\nd_backbone = 16\nd_expert = 16\n\
+         layers = 2\nheads = 2\nkv_heads = 2\nhead_dim = 8\nmlp_backbone = 32\nmlp_expert = 32\n\
+         sample_steps = 3\n[policy.force]\nnoise = false\n[policy.force.method.fact]\n\
+         [source]\nkind = \"synthetic\"\nsamples = 32\nseed = 3\n",
+    )
+    .unwrap();
+    let run = dir.path().join("run");
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let ck = run.join("checkpoint.safetensors");
+    let ck = ck.to_str().unwrap();
+    let episode = [
+        "--task",
+        "button",
+        "--seed",
+        "1000003",
+        "--timeout",
+        "2",
+        "--json",
+    ];
+    let (ok, local, err) = fact(&[&["run", "--checkpoint", ck][..], &episode[..]].concat());
+    assert!(ok, "{err}");
+    let (_server, addr) = serve(ck);
+    let url = format!("ws://{addr}");
+    let (ok, remote, err) = fact(&[&["run", "--server", url.as_str()][..], &episode[..]].concat());
+    assert!(ok, "{err}");
+    let (l, r): (serde_json::Value, serde_json::Value) = (
+        serde_json::from_str(&local).unwrap(),
+        serde_json::from_str(&remote).unwrap(),
+    );
+    assert!(l["calls"].as_u64().unwrap() >= 3, "{l}");
+    assert_eq!(l, r, "remote and in-process episodes differ");
+
+    // The real-time runner, remote policy, simulated robot.
+    let (ok, out, err) = fact(&[
+        "run",
+        "--server",
+        &url,
+        "--task",
+        "button",
+        "--timeout",
+        "1.5",
+        "--realtime",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let rep: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(rep["ticks"].as_u64().unwrap() > 500, "{rep}");
+    assert!(rep["chunks_used"].as_u64().unwrap() >= 1, "{rep}");
+    assert!(rep["actions"].as_u64().unwrap() >= 1, "{rep}");
+    assert!(rep["jitter_us"]["n"].as_u64().unwrap() > 500, "{rep}");
+
+    // Health check.
+    let mut s = std::net::TcpStream::connect(&addr).unwrap();
+    s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        .unwrap();
+    let mut health = String::new();
+    s.read_to_string(&mut health).unwrap();
+    assert!(
+        health.starts_with("HTTP/1.1 200") && health.ends_with("OK\n"),
+        "{health}"
+    );
+
+    // Bad use is named.
+    let (ok, _, err) = fact(&["run", "--task", "button"]);
+    assert!(!ok && err.contains("--server"), "{err}");
+    let (ok, _, err) = fact(&["run", "--server", "ws://127.0.0.1:1", "--task", "button"]);
+    assert!(!ok && err.contains("ws://127.0.0.1:1"), "{err}");
+}

@@ -1,0 +1,93 @@
+//! The real `openpi-client` package from PyPI, unchanged, against fact's server: it connects
+//! with an API key, reads the metadata, sends numpy observations and gets float32 actions of the
+//! advertised shape, equal to the in-process policy's, and a named error for a bad request.
+//!
+//! The virtual environment is made once under the target folder (pinned versions from
+//! `tests/openpi/requirements.txt`, from PyPI) and reused.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fact_core::{ForceWindow, HISTORY_LEN, Image, Observation};
+use fact_serve::{ServeConfig, Server};
+
+mod common;
+
+fn venv() -> PathBuf {
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("openpi-venv");
+    let python = dir.join("bin/python");
+    let ready = python.exists()
+        && Command::new(&python)
+            .args(["-c", "from openpi_client import websocket_client_policy"])
+            .status()
+            .is_ok_and(|s| s.success());
+    if !ready {
+        let _ = std::fs::remove_dir_all(&dir);
+        let made = Command::new("python3")
+            .args(["-m", "venv"])
+            .arg(&dir)
+            .status()
+            .expect("python3 must be installed to run the openpi-client test");
+        assert!(made.success(), "python3 -m venv {} failed", dir.display());
+        let req = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/requirements.txt");
+        let pip = Command::new(dir.join("bin/pip"))
+            .args(["install", "--quiet", "--disable-pip-version-check", "-r"])
+            .arg(&req)
+            .status()
+            .expect("running pip");
+        assert!(pip.success(), "pip install -r {} failed", req.display());
+    }
+    python
+}
+
+#[test]
+fn the_pypi_openpi_client_drives_the_server_unchanged() {
+    let python = venv();
+    let local = common::policy();
+    let server = Server::bind(
+        "127.0.0.1:0",
+        common::policy(),
+        ServeConfig {
+            api_key: Some("k3y".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap()
+    .spawn();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/check.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(server.url())
+        .arg("k3y")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "check.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let reply: serde_json::Value =
+        serde_json::from_slice(out.stdout.trim_ascii()).expect("check.py prints JSON");
+    let remote: Vec<f32> = reply["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| {
+            row.as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+        })
+        .collect();
+    // The same observation in-process: black 224 x 224 images, zero state and force.
+    let c = local.config();
+    let obs = Observation {
+        images: vec![Image::black(224, 224); c.cameras],
+        state: vec![0.0; c.state_dim],
+        wrench: ForceWindow::zeros(),
+        history: vec![ForceWindow::zeros(); HISTORY_LEN],
+        instruction: "insert the plug".into(),
+    };
+    assert_eq!(remote, local.predict(&obs, 7).unwrap().data);
+}
