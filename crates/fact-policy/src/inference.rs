@@ -325,7 +325,9 @@ impl PolicyModel {
         let c = &self.config;
         let d = c.d_expert;
         let b = input.batch;
-        let dg: Option<Tensor<3>> = input
+        // The force conditioning is the cache's (the encoder's, from the wrench), as in the
+        // joint network: `input.force` only carries conditioning set by hand.
+        let dg: Option<Tensor<3>> = cache
             .force
             .delta_gamma
             .as_ref()

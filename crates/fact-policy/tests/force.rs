@@ -311,3 +311,38 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
     warm.reset();
     assert!(warm.window_cache.is_empty());
 }
+
+/// The sampler's fast path (prefix cache, fused weights) gives the actions of the plain joint
+/// network for every force method fed a real wrench, so no force path (delta-gamma on every
+/// norm, history tokens, gates, ForceVLA's offset) is lost at inference.
+#[test]
+fn cached_sampling_matches_the_joint_network_for_every_force_method() {
+    let device = Device::flex();
+    for method in methods() {
+        let cfg = PolicyConfig::tiny().with_force(method.clone(), false);
+        let m = randomized(PolicyModel::new(&cfg, 1, &device), 5);
+        let obs = [observation(&cfg, -4.0, 7), observation(&cfg, 0.0, 8)];
+        let refs: Vec<&Observation> = obs.iter().collect();
+        let input = prepare_input(&cfg, &norm(&cfg), &refs, &[0, 1], &device).unwrap();
+        assert!(input.wrench.is_some());
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let noise = draw_noise(&mut rng, 2, cfg.horizon, cfg.action_dim);
+        let w = InferenceWeights::new(&m);
+        let fast = sample(&m, &w, &input, noise.clone(), 4);
+        let slow = fact_policy::flow::sample_uncached(&m, &input, noise, 4);
+        let worst = fast
+            .iter()
+            .zip(&slow)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst < 1e-4,
+            "{}: cached and uncached differ by {worst}",
+            method_name(&method)
+        );
+    }
+}
+
+fn method_name(m: &ForceMethod) -> String {
+    format!("{m:?}").chars().take(60).collect()
+}
