@@ -16,8 +16,7 @@ use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
 use crate::expert::{ExpertNorm, gated_residual};
 use crate::model::{
-    ForceConditioning, PolicyInput, PolicyModel, extra_attention, fused_sdpa, merge_heads,
-    repeat_kv, split_heads,
+    ForceConditioning, PolicyInput, PolicyModel, fused_sdpa, merge_heads, repeat_kv, split_heads,
 };
 
 /// What the sampler keeps per observation: the keys and values of prefix and pi0's state
@@ -32,6 +31,10 @@ pub struct SampleCache {
     pub force: ForceConditioning,
     /// ForceVLA's offset to the expert output before the action head, `(batch, horizon, d)`.
     pub offset: Option<Tensor<3>>,
+    /// FACT's delta-gamma laid into the scale slots of the fused modulation, `(batch, 1, 3 d
+    /// n)`: added to each step's modulation in one operation instead of once per norm. Only
+    /// when every expert norm is adaptive.
+    pub dg_modulation: Option<Tensor<3>>,
 }
 
 /// One layer's fused projections.
@@ -179,6 +182,20 @@ impl InferenceWeights {
     }
 }
 
+/// A contiguous copy of `x` (once per call, for tensors every Euler step reads).
+fn contiguous(x: Tensor<4>) -> Tensor<4> {
+    let device = x.device();
+    Tensor::from_data(x.into_data(), &device)
+}
+
+impl InferenceWeights {
+    /// Whether every expert norm takes its scale from the fused modulation.
+    fn all_adaptive(&self) -> bool {
+        let ada = |p: &NormPlan| matches!(p, NormPlan::Ada(_));
+        ada(&self.final_norm) && self.norms.iter().all(|(a, b)| ada(a) && ada(b))
+    }
+}
+
 /// Apply a norm plan: `y = rms(x) * scale + shift`, gate for the residual.
 fn apply(
     plan: &NormPlan,
@@ -270,9 +287,25 @@ impl PolicyModel {
                     let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
                     ctx = Some(gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m));
                     if extra > 0 {
+                        // The gate scales the merged attention output per feature, which is
+                        // the same as scaling each head's values: done once here instead of
+                        // at every Euler step.
+                        let v_extra = vc.clone().narrow(2, 0, extra);
+                        let v_extra = match &force.extra_gates {
+                            Some(g) => {
+                                let gb = g.dims()[0];
+                                v_extra
+                                    * g.clone()
+                                        .narrow(1, l, 1)
+                                        .reshape([gb, c.heads, 1, c.head_dim])
+                            }
+                            None => v_extra,
+                        };
+                        // Stored contiguous: the attention kernel would otherwise copy these
+                        // strided views at every Euler step.
                         extras.push(LayerKv {
-                            k: kc.clone().narrow(2, 0, extra),
-                            v: vc.clone().narrow(2, 0, extra),
+                            k: contiguous(kc.clone().narrow(2, 0, extra)),
+                            v: contiguous(v_extra),
                         });
                     }
                     if n_ctx > extra {
@@ -296,12 +329,29 @@ impl PolicyModel {
                 p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
             }
         }
+        let dg_modulation = match (&force.delta_gamma, &w.modulation) {
+            (Some(g), Some(_)) if w.all_adaptive() => {
+                let b = g.dims()[0];
+                let d = c.d_expert;
+                let g = g.clone().reshape([b, 1, d]);
+                let zeros = Tensor::<3>::zeros([b, 1, 2 * d], &device);
+                let n = 2 * w.norms.len() + 1;
+                let mut parts = Vec::with_capacity(2 * n);
+                for _ in 0..n {
+                    parts.push(g.clone());
+                    parts.push(zeros.clone());
+                }
+                Some(Tensor::cat(parts, 2))
+            }
+            _ => None,
+        };
         SampleCache {
             kv: KvCache {
                 layers,
                 len: lp + n_ctx - extra,
             },
             extra: extras,
+            dg_modulation,
             force,
             offset: if full_prefix {
                 self.action_offset(input, p)
@@ -327,11 +377,14 @@ impl PolicyModel {
         let b = input.batch;
         // The force conditioning is the cache's (the encoder's, from the wrench), as in the
         // joint network: `input.force` only carries conditioning set by hand.
-        let dg: Option<Tensor<3>> = cache
-            .force
-            .delta_gamma
-            .as_ref()
-            .map(|g| g.clone().reshape([b, 1, d]));
+        let dg: Option<Tensor<3>> = match &cache.dg_modulation {
+            Some(_) => None,
+            None => cache
+                .force
+                .delta_gamma
+                .as_ref()
+                .map(|g| g.clone().reshape([b, 1, d])),
+        };
         let same_tau = tau.iter().all(|t| t.to_bits() == tau[0].to_bits());
         let cached = w
             .per_step
@@ -348,24 +401,22 @@ impl PolicyModel {
             }
             _ => (self.expert.embed_actions(c, noisy, tau).tokens, None),
         };
+        let m = match (m, &cache.dg_modulation) {
+            (Some(m), Some(g)) => Some(m + g.clone()),
+            (m, _) => m,
+        };
         for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.kv.layers).enumerate() {
             let (pre, post) = &w.norms[l];
             let (hs, gate_a) = apply(pre, s.clone(), m.as_ref(), d, dg.as_ref());
             let (q, k, v) = w.expert[l].qkv(hs, c);
             let k = Tensor::cat(vec![kv.k.clone(), k], 2);
             let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let mut att = merge_heads(fused_sdpa(q.clone(), k, v, Some(bias)));
+            let mut att = fused_sdpa(q.clone(), k, v, Some(bias));
             if let Some(x) = cache.extra.get(l) {
-                att = att
-                    + extra_attention(
-                        q,
-                        x.k.clone(),
-                        x.v.clone(),
-                        cache.force.extra_gates.as_ref(),
-                        l,
-                        true,
-                    );
+                // The extras' own softmax; their gates are already in their values.
+                att = att + fused_sdpa(q, x.k.clone(), x.v.clone(), None);
             }
+            let att = merge_heads(att);
             s = gated_residual(s, el.attn.o.forward(att), gate_a);
             let (hs, gate_m) = apply(post, s.clone(), m.as_ref(), d, dg.as_ref());
             s = gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m);
