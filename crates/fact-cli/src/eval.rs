@@ -21,19 +21,14 @@ use fact_sim::EnvConfig;
 
 use crate::sim::{bar, default_workers};
 
-/// `fact eval` settings.
+/// What defines a simulated episode, shared by `fact eval` and `fact run`.
 #[derive(Debug, Args)]
-pub struct EvalArgs {
-    /// Policy checkpoint.
-    #[arg(long)]
-    pub checkpoint: PathBuf,
+pub struct EpisodeArgs {
     /// Task: plug, usb, button, erase, key.
     #[arg(long)]
     pub task: String,
-    /// Rollouts (the paper: 40).
-    #[arg(long, default_value_t = 40)]
-    pub rollouts: usize,
-    /// Seed of rollout 0; rollout i uses seed + i (default: far from the demonstrations').
+    /// Seed of the (first) episode; rollout i of `fact eval` uses seed + i (default: far from
+    /// the demonstrations').
     #[arg(long, default_value_t = EVAL_SEED)]
     pub seed: u64,
     /// Actions executed from each chunk before replanning.
@@ -42,13 +37,28 @@ pub struct EvalArgs {
     /// Episode time limit (s): the paper's 60 s.
     #[arg(long, default_value_t = 60.0)]
     pub timeout: f64,
+    /// Object placement area `X,Y` (m). Default: the area the checkpoint's training data was
+    /// recorded with (its `meta/simulator.json`), else the paper's 0.20,0.32 (with a policy
+    /// server, give the training data's).
+    #[arg(long)]
+    pub workspace: Option<String>,
+}
+
+/// `fact eval` settings.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Policy checkpoint.
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// The episodes.
+    #[command(flatten)]
+    pub episode: EpisodeArgs,
+    /// Rollouts (the paper: 40).
+    #[arg(long, default_value_t = 40)]
+    pub rollouts: usize,
     /// Parallel rollouts (default: one per core).
     #[arg(long)]
     pub workers: Option<usize>,
-    /// Object placement area `X,Y` (m). Default: the area the checkpoint's training data was
-    /// recorded with (its `meta/simulator.json`), else the paper's 0.20,0.32.
-    #[arg(long)]
-    pub workspace: Option<String>,
     /// Output folder: rollouts.jsonl (resumed when present) and summary.json; default
     /// <checkpoint folder>/eval-<task>.
     #[arg(long)]
@@ -204,21 +214,21 @@ fn print_agreement(a: &Agreement) {
 
 /// `fact eval`.
 pub fn eval(a: EvalArgs) -> Result<ExitCode> {
-    let task: TaskId = a.task.parse()?;
+    let task: TaskId = a.episode.task.parse()?;
     if a.rollouts == 0 {
         bail!("--rollouts must be at least 1");
     }
-    if a.execute == 0 {
+    if a.episode.execute == 0 {
         bail!("--execute must be at least 1");
     }
     let spec = EvalSpec {
         task,
         rollouts: a.rollouts,
-        seed: a.seed,
-        execute: a.execute,
+        seed: a.episode.seed,
+        execute: a.episode.execute,
         env: {
-            let env = env_for(&a.checkpoint, a.timeout)?;
-            match a.workspace.as_deref() {
+            let env = env_for(&a.checkpoint, a.episode.timeout)?;
+            match a.episode.workspace.as_deref() {
                 Some(w) => EnvConfig {
                     workspace: crate::sim::parse_workspace(Some(w))?,
                     ..env

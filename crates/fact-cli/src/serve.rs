@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use fact_core::{Actor, ForceWindow, HISTORY_LEN, Image, Observation, TaskId};
-use fact_eval::{EVAL_SEED, run_episode};
+use fact_eval::run_episode;
 use fact_nn::DeviceKind;
 use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel, load_policy};
 use fact_serve::runner::{self, Cameras, ForceSensor, Outcome, Robot, RunnerConfig};
@@ -130,22 +130,9 @@ pub struct RunArgs {
     /// API key for the server.
     #[arg(long)]
     pub api_key: Option<String>,
-    /// Task: plug, usb, button, erase, key.
-    #[arg(long)]
-    pub task: String,
-    /// Episode seed (default: rollout 0 of `fact eval`).
-    #[arg(long, default_value_t = EVAL_SEED)]
-    pub seed: u64,
-    /// Actions executed from each chunk.
-    #[arg(long, default_value_t = 8)]
-    pub execute: usize,
-    /// Episode time limit (s).
-    #[arg(long, default_value_t = 60.0)]
-    pub timeout: f64,
-    /// Object placement area `X,Y` (m); default: the checkpoint's training data's, else the
-    /// paper's 0.20,0.32 (give the training data's with --server).
-    #[arg(long)]
-    pub workspace: Option<String>,
+    /// The episode.
+    #[command(flatten)]
+    pub episode: crate::eval::EpisodeArgs,
     /// Image size; default: the policy's (from the checkpoint or the server's metadata).
     #[arg(long)]
     pub image_size: Option<usize>,
@@ -175,7 +162,7 @@ pub struct RunArgs {
 
 /// `fact run`.
 pub fn run(a: RunArgs) -> Result<ExitCode> {
-    let task: TaskId = a.task.parse()?;
+    let task: TaskId = a.episode.task.parse()?;
     let (actor, image_size, env_base): (Box<dyn Actor + Send>, usize, EnvConfig) =
         match (&a.server, &a.checkpoint) {
             (Some(url), None) => {
@@ -189,51 +176,51 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 (Box::new(client), size, EnvConfig::default())
             }
             (None, Some(ck)) => {
-                let env = crate::eval::env_for(ck, a.timeout)?;
+                let env = crate::eval::env_for(ck, a.episode.timeout)?;
                 (Box::new(load(ck)?), env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
         };
     let mut env_cfg = EnvConfig {
         image_size: a.image_size.unwrap_or(image_size),
-        timeout: a.timeout,
+        timeout: a.episode.timeout,
         ..env_base
     };
-    if let Some(w) = a.workspace.as_deref() {
+    if let Some(w) = a.episode.workspace.as_deref() {
         env_cfg.workspace = crate::sim::parse_workspace(Some(w))?;
     }
     let mut env = Env::new(task, env_cfg)?;
     if a.realtime {
         let cfg = RunnerConfig {
-            execute: a.execute,
+            execute: a.episode.execute,
             watchdog: a.watchdog,
             max_chunk_age: a.max_chunk_age,
             max_step: a.max_step,
             max_rotation: a.max_rotation,
             force_limit: a.force_limit,
-            duration: a.timeout,
-            seed: a.seed,
+            duration: a.episode.timeout,
+            seed: a.episode.seed,
             instruction: task.instruction().to_string(),
             ..Default::default()
         };
-        env.reset(a.seed)?;
+        env.reset(a.episode.seed)?;
         let mut rig = SimRig { env: &mut env };
         let report = runner::run(&mut rig, actor, &cfg)?;
         if a.json {
             println!("{}", serde_json::to_string_pretty(&report)?);
         } else {
-            print_report(task, a.seed, &report);
+            print_report(task, a.episode.seed, &report);
         }
         return Ok(ExitCode::SUCCESS);
     }
     let mut actor = actor;
-    let record = run_episode(&mut env, &mut actor, 0, a.seed, a.execute)?;
+    let record = run_episode(&mut env, &mut actor, 0, a.episode.seed, a.episode.execute)?;
     if a.json {
         println!("{}", serde_json::to_string(&record)?);
     } else {
         println!(
             "{task} seed {}: {} after {:.1} s, {} policy calls, peak sustained force {:.1} N",
-            a.seed,
+            a.episode.seed,
             if record.success {
                 "success".to_string()
             } else {
