@@ -12,7 +12,7 @@ use fact_core::{Actor, ForceWindow, HISTORY_LEN, Image, Observation, TaskId};
 use fact_eval::run_episode;
 use fact_nn::DeviceKind;
 use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel, load_policy};
-use fact_serve::runner::{self, Cameras, ForceSensor, Outcome, Robot, RunnerConfig};
+use fact_serve::runner::{self, Cameras, ForceSensor, Outcome, Robot, RunnerConfig, Spread};
 use fact_serve::{Client, ObservationKeys, ServeConfig, ServeError, Server};
 use fact_sim::{Env, EnvConfig, SimError, Status};
 
@@ -363,14 +363,6 @@ pub struct BenchServeArgs {
     pub json: bool,
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
-    v.sort_by(f64::total_cmp);
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
 /// `fact bench serve`: request-to-reply latency over loopback against the model's own
 /// sampling time (one thread each, as a robot's single client sees it).
 pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
@@ -420,8 +412,8 @@ pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
             model_ms.push(t.elapsed().as_secs_f64() * 1e3);
         }
     }
-    let model_p50 = percentile(&mut model_ms.clone(), 0.5);
-    let model_p99 = percentile(&mut model_ms, 0.99);
+    let model = Spread::of(&mut model_ms);
+    let (model_p50, model_p99) = (model.p50, model.p99);
     let server = Server::bind("127.0.0.1:0", policy, ServeConfig::default())?.spawn();
     let mut rows = Vec::new();
     for &n in &a.clients {
@@ -454,13 +446,14 @@ pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
             all.extend(ms);
         }
         let (mut rtt, mut over): (Vec<f64>, Vec<f64>) = all.into_iter().unzip();
+        let (rtt, over) = (Spread::of(&mut rtt), Spread::of(&mut over));
         rows.push(serde_json::json!({
             "clients": n,
-            "requests": rtt.len(),
-            "p50_ms": percentile(&mut rtt, 0.5),
-            "p99_ms": percentile(&mut rtt, 0.99),
-            "overhead_p50_ms": percentile(&mut over, 0.5),
-            "overhead_p99_ms": percentile(&mut over, 0.99),
+            "requests": rtt.n,
+            "p50_ms": rtt.p50,
+            "p99_ms": rtt.p99,
+            "overhead_p50_ms": over.p50,
+            "overhead_p99_ms": over.p99,
         }));
     }
     let out = serde_json::json!({

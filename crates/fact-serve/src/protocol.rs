@@ -29,7 +29,7 @@ use rmpv::Value;
 use serde::{Deserialize, Serialize};
 
 use crate::ServeError;
-use crate::wire::{self, NdArray, get, key_text, kind_of, map};
+use crate::wire::{self, NdArray, get, kind_of, map};
 
 /// Which request keys carry what.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -330,13 +330,6 @@ impl Session {
                 kind_of(v)
             )));
         };
-        let known = keys.all();
-        if let Some((k, _)) = m
-            .iter()
-            .find(|(k, _)| !known.contains(&key_text(k).as_str()))
-        {
-            tracing::debug!("ignoring request key {:?}", key_text(k));
-        }
         let reset = match get(m, &keys.reset) {
             None | Some(Value::Nil) => false,
             Some(r) => wire::scalar(r).map_err(|e| ServeError::key(&keys.reset, e))? != 0.0,
@@ -538,6 +531,7 @@ pub fn reply(actions: &NdArray, timing: &Timing) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::wire::key_text;
 
     fn spec() -> ModelSpec {
         ModelSpec {

@@ -338,12 +338,11 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
         let chunk = policy.predict(&req.obs, req.seed)?;
         let policy_ms = t1.elapsed().as_secs_f64() * 1e3;
         let actions = NdArray::from_f32(vec![chunk.horizon, chunk.action_dim], &chunk.data);
-        let mut timing = Timing {
+        let timing = Timing {
             policy_infer_ms: policy_ms,
-            server_infer_ms: 0.0,
+            server_infer_ms: t0.elapsed().as_secs_f64() * 1e3,
             prev_total_ms: prev_total,
         };
-        timing.server_infer_ms = t0.elapsed().as_secs_f64() * 1e3;
         let out = wire::pack(&protocol::reply(&actions, &timing));
         ws.send(Message::binary(out))
             .map_err(|e| ServeError::ws("sending a reply", e))?;
