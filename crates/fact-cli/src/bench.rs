@@ -17,34 +17,47 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::commands::parse_force;
 
+/// `fact bench policy`.
+#[derive(Debug, clap::Args)]
+pub struct BenchPolicyArgs {
+    /// Policy preset.
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// Override the preset's depth (backbone and expert layers). Every layer costs the plain
+    /// and the force-conditioned policy alike, so `--preset pi05_base --layers 1` times
+    /// openpi's widths and token counts on a CPU at a fraction of the memory and time.
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Force methods to time (comma-separated; see `fact model info --help`).
+    #[arg(long, default_value = "none,fact,tavla,forcevla")]
+    methods: String,
+    /// Raw extra suffix tokens for the plain-policy row (FACT's 30 history tokens); 0 skips it.
+    #[arg(long, default_value_t = 30)]
+    extra_tokens: usize,
+    /// Timed sampling calls per method.
+    #[arg(long, default_value_t = 200)]
+    iters: usize,
+    /// Timed calls of the sampler without the KV cache (default: iters / 20, at least 5;
+    /// 0 skips them).
+    #[arg(long)]
+    uncached_iters: Option<usize>,
+    /// Timed training steps per method (0 skips training).
+    #[arg(long, default_value_t = 5)]
+    train_steps: u64,
+    /// Training batch size.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
 /// Benchmarks.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Action-chunk sampling latency (one thread) and training throughput (all threads) of
     /// each force method, and of the plain policy with raw extra suffix tokens.
-    Policy {
-        /// Policy preset.
-        #[arg(long, default_value = "small")]
-        preset: String,
-        /// Force methods to time (comma-separated; see `fact model info --help`).
-        #[arg(long, default_value = "none,fact,tavla,forcevla")]
-        methods: String,
-        /// Raw extra suffix tokens for the plain-policy row (FACT's 30 history tokens); 0 skips it.
-        #[arg(long, default_value_t = 30)]
-        extra_tokens: usize,
-        /// Timed sampling calls per method.
-        #[arg(long, default_value_t = 200)]
-        iters: usize,
-        /// Timed training steps per method (0 skips training).
-        #[arg(long, default_value_t = 5)]
-        train_steps: u64,
-        /// Training batch size.
-        #[arg(long, default_value_t = 32)]
-        batch: usize,
-        /// Print JSON.
-        #[arg(long)]
-        json: bool,
-    },
+    Policy(BenchPolicyArgs),
     /// Simulator speed: real-time factor without and with cameras, and the time to collect
     /// demonstrations, per task.
     Sim(crate::sim::BenchSimArgs),
@@ -78,23 +91,7 @@ fn time_calls(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
 /// Dispatch.
 pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
     match cmd {
-        BenchCommand::Policy {
-            preset,
-            methods,
-            extra_tokens,
-            iters,
-            train_steps,
-            batch,
-            json,
-        } => bench_policy(
-            &preset,
-            &methods,
-            extra_tokens,
-            iters,
-            train_steps,
-            batch,
-            json,
-        ),
+        BenchCommand::Policy(a) => bench_policy(&a),
         BenchCommand::Sim(a) => crate::sim::bench_sim(a),
         BenchCommand::Serve(a) => crate::serve::bench_serve(a),
     }
@@ -154,16 +151,25 @@ fn rollout_latency(
     Ok((percentile(&ms, 0.5), percentile(&ms, 0.99)))
 }
 
-fn bench_policy(
-    preset: &str,
-    methods: &str,
-    extra: usize,
-    iters: usize,
-    train_steps: u64,
-    batch: usize,
-    json: bool,
-) -> Result<ExitCode> {
-    let base = PolicyConfig::preset(preset)?;
+fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
+    let BenchPolicyArgs {
+        preset,
+        methods,
+        iters,
+        train_steps,
+        batch,
+        json,
+        ..
+    } = a;
+    let (preset, iters, train_steps, batch, json) =
+        (preset.as_str(), *iters, *train_steps, *batch, *json);
+    let extra = a.extra_tokens;
+    let mut base = PolicyConfig::preset(preset)?;
+    if let Some(l) = a.layers {
+        anyhow::ensure!(l > 0, "--layers: 0 layers, expected at least 1");
+        base.layers = l;
+    }
+    let uncached_iters = a.uncached_iters.unwrap_or(iters.div_ceil(20).max(5));
     let mut cases = Vec::new();
     for name in methods.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         cases.push(Case {
@@ -221,16 +227,21 @@ fn bench_policy(
                     std::hint::black_box(model.prefix_cache(&weights, &input));
                 })
             });
-            let (u50, u99, _) = one.install(|| {
-                time_calls(iters.div_ceil(20).max(5), || {
-                    std::hint::black_box(sample_uncached(
-                        &model,
-                        &input,
-                        noise.clone(),
-                        c.sample_steps,
-                    ));
-                })
-            });
+            let (u50, u99) = if uncached_iters > 0 {
+                let (u50, u99, _) = one.install(|| {
+                    time_calls(uncached_iters, || {
+                        std::hint::black_box(sample_uncached(
+                            &model,
+                            &input,
+                            noise.clone(),
+                            c.sample_steps,
+                        ));
+                    })
+                });
+                (Some(u50), Some(u99))
+            } else {
+                (None, None)
+            };
             if case.label == "none" {
                 plain_p50 = Some(p50);
             }
@@ -275,6 +286,7 @@ fn bench_policy(
             rows.push(serde_json::json!({
                 "device": kind.name(),
                 "preset": preset,
+                "layers": c.layers,
                 "method": case.label,
                 "sample_steps": c.sample_steps,
                 "cameras": c.cameras,
@@ -308,8 +320,10 @@ fn bench_policy(
         return Ok(ExitCode::SUCCESS);
     }
     println!(
-        "preset {preset}: {} cameras, {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
+        "preset {preset}: {} layers, {} cameras ({} prefix tokens), {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
+        base.layers,
         base.cameras,
+        base.prefix_len(),
         base.sample_steps,
         base.horizon,
         rayon::current_num_threads()
@@ -329,7 +343,7 @@ fn bench_policy(
     for r in &rows {
         let f = |k: &str| r[k].as_f64();
         println!(
-            "{:<6} {:<16} {:>9.2} {:>9.2} {:>9} {:>9.2} {:>11.3} {:>10.2} {:>10}",
+            "{:<6} {:<16} {:>9.2} {:>9.2} {:>9} {:>9.2} {:>11.3} {:>10} {:>10}",
             r["device"].as_str().unwrap_or(""),
             r["method"].as_str().unwrap_or(""),
             f("sample_p50_ms").unwrap_or(0.0),
@@ -337,7 +351,7 @@ fn bench_policy(
             f("overhead_vs_plain").map_or("-".into(), |o| format!("{:+.1}%", o * 100.0)),
             f("cache_p50_ms").unwrap_or(0.0),
             f("step_p50_ms").unwrap_or(0.0),
-            f("uncached_p50_ms").unwrap_or(0.0),
+            f("uncached_p50_ms").map_or("-".into(), |v| format!("{v:.2}")),
             f("train_samples_per_s").map_or("-".into(), |v| format!("{v:.1}")),
         );
     }

@@ -24,7 +24,7 @@ pub use init::Init;
 pub use linear::{Linear, Lora};
 pub use mlp::{GatedMlp, gelu_tanh};
 pub use norm::{AdaRmsNorm, RmsNorm, rms_normalize};
-pub use tcn::{CausalTcn, TcnBlock};
+pub use tcn::{CausalTcn, PreparedTcn, TcnBlock};
 pub use time::sincos_time_embedding;
 
 /// A tensor's values on the host as `f32`, in row-major order.

@@ -1,6 +1,7 @@
 use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
+use burn::tensor::module::linear;
 
 use crate::Init;
 
@@ -51,42 +52,78 @@ impl TcnBlock {
             + if c_in != c_out { c_out * c_in } else { 0 }
     }
 
+    /// The weights as [`TcnBlock::causal`]'s matmul takes them: each convolution's
+    /// `(out, in, k)` permuted to `(k * in, out)` (row `j * in + c` holds `W[:, c, j]`), the
+    /// skip projection as `(out, in)`. The training path builds them at every call (autodiff
+    /// goes through the permute); inference builds them once with [`CausalTcn::prepare`].
+    fn weights(&self) -> BlockWeights {
+        let unfold = |w: &Param<Tensor<3>>| {
+            let [c_out, c_in, k] = w.shape().dims::<3>();
+            w.val().permute([2, 1, 0]).reshape([k * c_in, c_out])
+        };
+        BlockWeights {
+            conv1: unfold(&self.conv1_w),
+            conv1_b: self.conv1_b.val(),
+            conv2: unfold(&self.conv2_w),
+            conv2_b: self.conv2_b.val(),
+            skip: self.skip_w.as_ref().map(|w| {
+                let [c_out, c_in, _] = w.shape().dims::<3>();
+                w.val().reshape([c_out, c_in])
+            }),
+        }
+    }
+
     /// A dilated causal convolution in channels-last layout, as one matmul: the `kernel`
     /// time-shifted copies of the (left-padded) input are concatenated on the channel axis
-    /// and multiplied by the weight reshaped to `(kernel * in, out)`. burn-flex's direct
-    /// conv1d took about 5 ms for FACT's 30 windows; this form is a few gemm calls.
+    /// and multiplied by the unfolded `(kernel * in, out)` weight. burn-flex's direct conv1d
+    /// took about 5 ms for FACT's 30 windows; this form is a few gemm calls.
     /// `x`: `(n, t, in)` -> `(n, t, out)`.
-    fn causal(&self, x: Tensor<3>, w: &Param<Tensor<3>>, b: &Param<Tensor<1>>) -> Tensor<3> {
+    fn causal(&self, x: Tensor<3>, weight: Tensor<2>, bias: Tensor<1>) -> Tensor<3> {
         let [n, t, c_in] = x.dims();
-        let [c_out, _, k] = w.shape().dims::<3>();
-        let pad = (k - 1) * self.dilation;
+        let pad = (self.kernel - 1) * self.dilation;
         let padded = if pad > 0 {
             Tensor::cat(vec![Tensor::zeros([n, pad, c_in], &x.device()), x], 1)
         } else {
             x
         };
-        let taps: Vec<Tensor<3>> = (0..k)
+        let taps: Vec<Tensor<3>> = (0..self.kernel)
             .map(|j| padded.clone().narrow(1, j * self.dilation, t))
             .collect();
-        let unfolded = Tensor::cat(taps, 2);
-        // (out, in, k) -> (k, in, out) -> (k * in, out): row j * in + c holds W[:, c, j].
-        let weight = w.val().permute([2, 1, 0]).reshape([k * c_in, c_out]);
-        burn::tensor::module::linear(unfolded, weight, Some(b.val()))
+        linear(Tensor::cat(taps, 2), weight, Some(bias))
     }
 
-    /// `x`: `(n, t, c_in)` -> `(n, t, c_out)`, channels last.
-    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = relu(self.causal(x.clone(), &self.conv1_w, &self.conv1_b));
-        let h = relu(self.causal(h, &self.conv2_w, &self.conv2_b));
-        let skip = match &self.skip_w {
-            Some(w) => {
-                let [c_out, c_in, _] = w.shape().dims::<3>();
-                x.matmul(w.val().reshape([c_out, c_in]).transpose().unsqueeze())
-            }
+    fn forward_with(&self, x: Tensor<3>, w: BlockWeights) -> Tensor<3> {
+        let h = relu(self.causal(x.clone(), w.conv1, w.conv1_b));
+        let h = relu(self.causal(h, w.conv2, w.conv2_b));
+        let skip = match w.skip {
+            Some(s) => x.matmul(s.transpose().unsqueeze()),
             None => x,
         };
         relu(h + skip)
     }
+
+    /// `x`: `(n, t, c_in)` -> `(n, t, c_out)`, channels last.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.forward_with(x, self.weights())
+    }
+}
+
+/// One block's weights laid out for the matmul form (see [`TcnBlock::causal`]).
+#[derive(Debug, Clone)]
+struct BlockWeights {
+    conv1: Tensor<2>,
+    conv1_b: Tensor<1>,
+    conv2: Tensor<2>,
+    conv2_b: Tensor<1>,
+    skip: Option<Tensor<2>>,
+}
+
+/// A [`CausalTcn`]'s weights laid out once for inference ([`CausalTcn::prepare`]): the
+/// per-call weight permutes cost more than the convolutions of one F/T window. A copy: later
+/// changes to the network are not seen.
+#[derive(Debug, Clone)]
+pub struct PreparedTcn {
+    blocks: Vec<BlockWeights>,
 }
 
 /// A stack of [`TcnBlock`]s with dilations 1, 2, 4, ... (FACT: 4 blocks, kernel 3, hidden 64).
@@ -124,5 +161,21 @@ impl CausalTcn {
     /// inputs 0..=t only.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.blocks.iter().fold(x, |h, b| b.forward(h))
+    }
+
+    /// The weights laid out for [`CausalTcn::forward_prepared`] (inference).
+    pub fn prepare(&self) -> PreparedTcn {
+        PreparedTcn {
+            blocks: self.blocks.iter().map(TcnBlock::weights).collect(),
+        }
+    }
+
+    /// [`CausalTcn::forward`] with weights from [`CausalTcn::prepare`]: the same operations on
+    /// the same values, so the same output bit for bit, without the weight permutes.
+    pub fn forward_prepared(&self, prepared: &PreparedTcn, x: Tensor<3>) -> Tensor<3> {
+        self.blocks
+            .iter()
+            .zip(&prepared.blocks)
+            .fold(x, |h, (b, w)| b.forward_with(h, w.clone()))
     }
 }

@@ -204,6 +204,27 @@ fn tcn_gradients_and_causality() {
 }
 
 #[test]
+fn prepared_tcn_gives_the_same_bits() {
+    let device = Device::flex();
+    let mut init = Init::new(3, &device);
+    let tcn = CausalTcn::new(&mut init, 6, 16, 4, 3);
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let x = Tensor::<3>::from_data(
+        TensorData::new(random(&mut rng, 5 * 27 * 6), [5, 27, 6]),
+        &device,
+    );
+    let prepared = tcn.prepare();
+    let a = to_vec(tcn.forward(x.clone()));
+    let b = to_vec(tcn.forward_prepared(&prepared, x));
+    assert_eq!(a.len(), 5 * 27 * 16);
+    assert!(a.iter().any(|v| *v != 0.0));
+    assert_eq!(
+        a.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        b.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+}
+
+#[test]
 fn tcn_block_equals_burns_dilated_causal_conv1d() {
     use burn::tensor::activation::relu;
     use burn::tensor::module::conv1d;

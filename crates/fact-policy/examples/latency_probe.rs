@@ -20,13 +20,44 @@ fn main() {
     let args: Vec<String> = std::env::args().collect();
     let (Some(method), Some(calls)) = (args.get(1), args.get(2).and_then(|k| k.parse().ok()))
     else {
-        eprintln!("usage: latency_probe none|fact CALLS");
+        eprintln!(
+            "usage: latency_probe none|fact|fact-no-history|fact-no-current CALLS [small|pi05_base] [LAYERS]"
+        );
         std::process::exit(2);
     };
     let device = burn::tensor::Device::flex();
-    let mut c = PolicyConfig::small();
-    if method == "fact" {
-        c = c.with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let mut c = match args.get(3).map(String::as_str) {
+        None | Some("small") => PolicyConfig::small(),
+        Some("pi05_base") => {
+            // The prompt's token ids only index the embedding: a small vocabulary times the
+            // same sampling and spares the 2 GB table.
+            let mut c = PolicyConfig::pi05_base();
+            c.vocab_size = 1024;
+            c
+        }
+        Some(p) => {
+            eprintln!("preset {p}: expected small or pi05_base");
+            std::process::exit(2);
+        }
+    };
+    if let Some(l) = args.get(4).and_then(|l| l.parse().ok()) {
+        c.layers = l;
+    }
+    match method.as_str() {
+        "none" => {}
+        "fact" => c = c.with_force(ForceMethod::Fact(FactConfig::default()), false),
+        "fact-no-history" | "fact-no-current" => {
+            let f = FactConfig {
+                history: method == "fact-no-current",
+                current: method == "fact-no-history",
+                ..FactConfig::default()
+            };
+            c = c.with_force(ForceMethod::Fact(f), false);
+        }
+        _ => {
+            eprintln!("methods: none, fact, fact-no-history, fact-no-current");
+            std::process::exit(2);
+        }
     }
     let p = Policy::new(
         PolicyModel::new(&c, 0, &device),

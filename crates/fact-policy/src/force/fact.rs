@@ -171,7 +171,10 @@ impl FactEncoder {
     fn history_tokens(&self, tcn: &CausalTcn, tok: &Linear, input: &WrenchInput) -> Tensor<2> {
         let encode = |windows: Tensor<3>| -> Tensor<2> {
             let [n, _, _] = windows.dims();
-            let y = tcn.forward(windows);
+            let y = match &input.cache {
+                Some(cache) => tcn.forward_prepared(cache.prepared_tcn(tcn), windows),
+                None => tcn.forward(windows),
+            };
             let hidden = y.dims()[2];
             tok.forward(y.narrow(1, WINDOW_LEN - 1, 1).reshape([n, hidden]))
         };

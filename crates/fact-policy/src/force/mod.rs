@@ -111,6 +111,8 @@ pub struct WrenchInput {
 #[derive(Debug, Clone, Default)]
 pub struct WindowCache {
     inner: std::sync::Arc<std::sync::Mutex<WindowCacheInner>>,
+    /// The TCN's weights laid out for inference, built at the first encoded window.
+    tcn: std::sync::Arc<std::sync::OnceLock<fact_nn::PreparedTcn>>,
 }
 
 #[derive(Debug, Default)]
@@ -153,6 +155,11 @@ impl WindowCache {
         }
     }
 
+    /// The TCN's inference weights, prepared from `tcn` the first time.
+    pub fn prepared_tcn(&self, tcn: &fact_nn::CausalTcn) -> &fact_nn::PreparedTcn {
+        self.tcn.get_or_init(|| tcn.prepare())
+    }
+
     /// Number of windows held.
     pub fn len(&self) -> usize {
         self.inner.lock().map(|g| g.tokens.len()).unwrap_or(0)
@@ -163,7 +170,8 @@ impl WindowCache {
         self.len() == 0
     }
 
-    /// Forget everything (a new episode, or new weights).
+    /// Forget the encoded windows (a new episode). The prepared weights stay: the cache's
+    /// encoder must not change while it lives.
     pub fn clear(&self) {
         if let Ok(mut g) = self.inner.lock() {
             g.tokens.clear();
