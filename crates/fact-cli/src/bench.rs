@@ -9,7 +9,8 @@ use fact_core::{ForceWindow, SampleSource, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::DeviceKind;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
 use fact_policy::{
-    InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, prepare_input,
+    InferenceWeights, NormStats, PolicyConfig, PolicyInput, PolicyModel, SamplingCost,
+    prepare_input,
 };
 use fact_train::{SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, Trainer};
 use rand::{Rng, SeedableRng};
@@ -245,6 +246,9 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
             if case.label == "none" {
                 plain_p50 = Some(p50);
             }
+            // What the method adds to a rollout call's arithmetic, counted from the config.
+            let counted =
+                SamplingCost::of(c).total() as f64 / SamplingCost::of(&base).total() as f64 - 1.0;
             let rollout = case
                 .config
                 .force
@@ -294,6 +298,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                 "sample_p99_ms": p99,
                 "sample_mean_ms": mean,
                 "overhead_vs_plain": plain_p50.map(|b| p50 / b - 1.0),
+                "counted_macs_vs_plain": (rollout.is_none() && case.raw_extra == 0).then_some(counted),
                 "cache_p50_ms": c50,
                 "step_p50_ms": (p50 - c50) / c.sample_steps as f64,
                 "uncached_p50_ms": u50,
@@ -311,6 +316,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                     "sample_p50_ms": r50,
                     "sample_p99_ms": r99,
                     "overhead_vs_plain": plain_p50.map(|b| r50 / b - 1.0),
+                    "counted_macs_vs_plain": counted,
                 }));
             }
         }
@@ -329,12 +335,16 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
         rayon::current_num_threads()
     );
     println!(
-        "{:<6} {:<16} {:>9} {:>9} {:>9} {:>9} {:>11} {:>10} {:>10}",
+        "MACs +: the multiply-accumulates a method adds to one rollout call, counted from the config (`fact model info --force all`); `fact` times the cold call that encodes all 30 history windows, `fact rollout` the warm one"
+    );
+    println!(
+        "{:<6} {:<16} {:>9} {:>9} {:>9} {:>7} {:>9} {:>11} {:>10} {:>10}",
         "device",
         "method",
         "p50 ms",
         "p99 ms",
         "vs plain",
+        "MACs +",
         "cache ms",
         "step ms",
         "no-cache",
@@ -343,12 +353,13 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
     for r in &rows {
         let f = |k: &str| r[k].as_f64();
         println!(
-            "{:<6} {:<16} {:>9.2} {:>9.2} {:>9} {:>9.2} {:>11.3} {:>10} {:>10}",
+            "{:<6} {:<16} {:>9.2} {:>9.2} {:>9} {:>7} {:>9.2} {:>11.3} {:>10} {:>10}",
             r["device"].as_str().unwrap_or(""),
             r["method"].as_str().unwrap_or(""),
             f("sample_p50_ms").unwrap_or(0.0),
             f("sample_p99_ms").unwrap_or(0.0),
             f("overhead_vs_plain").map_or("-".into(), |o| format!("{:+.1}%", o * 100.0)),
+            f("counted_macs_vs_plain").map_or("-".into(), |o| format!("{:+.1}%", o * 100.0)),
             f("cache_p50_ms").unwrap_or(0.0),
             f("step_p50_ms").unwrap_or(0.0),
             f("uncached_p50_ms").map_or("-".into(), |v| format!("{v:.2}")),

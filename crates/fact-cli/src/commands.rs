@@ -9,7 +9,8 @@ use fact_core::Observation;
 use fact_nn::DeviceKind;
 use fact_policy::force::{FactConfig, ForceVlaConfig, TaVlaConfig};
 use fact_policy::{
-    Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, Variant, load_policy,
+    Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, SamplingCost, Variant,
+    load_policy,
 };
 use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -539,6 +540,8 @@ fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> R
 /// The parameters each force method adds on top of the shared backbone (paper table A.2).
 fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<ExitCode> {
     let base_total: usize = PolicyModel::param_counts(base).iter().map(|(_, n)| n).sum();
+    let base_cost = SamplingCost::of(base);
+    let plain_macs = base_cost.total() as f64;
     let mut rows = Vec::new();
     for name in FORCE_METHODS.iter().skip(1) {
         let c = base.clone().with_force(parse_force(name)?, false);
@@ -547,23 +550,24 @@ fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<E
             .filter(|(k, _)| k.starts_with("force."))
             .collect();
         let added: usize = parts.iter().map(|(_, n)| n).sum();
-        rows.push((name.to_string(), added, parts));
+        let macs = SamplingCost::of(&c).total() as f64;
+        rows.push((name.to_string(), added, parts, macs / plain_macs - 1.0));
     }
     if json {
         let v: Vec<serde_json::Value> = rows
             .iter()
-            .map(|(n, a, parts)| {
+            .map(|(n, a, parts, macs)| {
                 let p: serde_json::Map<String, serde_json::Value> = parts
                     .iter()
                     .map(|(k, v)| (k.to_string(), (*v).into()))
                     .collect();
-                serde_json::json!({"method": n, "added": a, "parts": p})
+                serde_json::json!({"method": n, "added": a, "parts": p, "added_sampling_macs_share": macs})
             })
             .collect();
         println!(
             "{}",
             serde_json::to_string_pretty(
-                &serde_json::json!({"preset": preset, "base": base_total, "methods": v})
+                &serde_json::json!({"preset": preset, "base": base_total, "base_sampling_macs": base_cost, "methods": v})
             )?
         );
     } else {
@@ -571,13 +575,29 @@ fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<E
             "added parameters at preset {preset} (backbone and expert: {})",
             group_digits(base_total)
         );
-        println!("{:<18} {:>12}   parts", "method", "added");
-        for (n, a, parts) in &rows {
+        println!(
+            "sampling one action chunk with the KV cache costs the plain policy {:.3} GMAC (prefix {:.3}, context {:.3}, {} Euler steps {:.3}; image encoder not counted)",
+            plain_macs / 1e9,
+            base_cost.prefix as f64 / 1e9,
+            base_cost.context as f64 / 1e9,
+            base.sample_steps,
+            base_cost.steps as f64 / 1e9,
+        );
+        println!(
+            "{:<18} {:>12} {:>14}   parts",
+            "method", "added", "sampling MACs"
+        );
+        for (n, a, parts, macs) in &rows {
             let p: Vec<String> = parts
                 .iter()
                 .map(|(k, v)| format!("{k} {}", group_digits(*v)))
                 .collect();
-            println!("{n:<18} {:>12}   {}", group_digits(*a), p.join(", "));
+            println!(
+                "{n:<18} {:>12} {:>13.1}%   {}",
+                group_digits(*a),
+                macs * 100.0,
+                p.join(", ")
+            );
         }
         println!(
             "paper table A.2 at pi0.5 widths: FACT about 2.2 M, TA-VLA about 2.1 M, ForceVLA about 45 M"

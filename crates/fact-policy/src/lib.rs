@@ -10,6 +10,7 @@
 pub mod backbone;
 pub mod checkpoint;
 pub mod config;
+pub mod cost;
 mod error;
 pub mod expert;
 pub mod flow;
@@ -24,6 +25,7 @@ pub mod tokenizer;
 
 pub use checkpoint::{Checkpoint, load_policy, write_checkpoint};
 pub use config::{PolicyConfig, Variant};
+pub use cost::SamplingCost;
 pub use error::PolicyError;
 pub use force::{ForceConfig, ForceMethod};
 pub use inference::{InferenceWeights, SampleCache};
