@@ -487,23 +487,33 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
     }
     // 3. Post-training and evaluation.
     let n = mine.len();
+    let jobs_started = std::time::Instant::now();
+    let mut ran = 0usize;
     for (k, j) in mine.iter().enumerate() {
         let m = p.method(&j.method).expect("validated");
         let base = layout.base(m.variant).join("checkpoint.safetensors");
         let run_dir = layout.run(&m.name, j.task);
         let cfg = p.post_config(m, &layout.data(j.task), &base)?;
         let tag = format!("[{}/{n}] {} {}", k + 1, m.name, j.task);
+        let eval_dir = layout.eval(&m.name, j.task);
+        let cached = eval_dir.join("summary.json").is_file();
         let ck = train_cached(cfg, &run_dir, &format!("{tag} train"))?;
         let spec = p.eval_spec(j.task);
-        let s: Summary = run_eval(
-            &ck,
-            &spec,
-            opt.workers,
-            &layout.eval(&m.name, j.task),
-            &format!("{tag} eval"),
-        )?;
+        let s: Summary = run_eval(&ck, &spec, opt.workers, &eval_dir, &format!("{tag} eval"))?;
+        if !cached {
+            ran += 1;
+        }
+        // The rest at this invocation's pace so far (FACT's history jobs train slower than the
+        // plain ones, so early estimates run short).
+        let left = match ran {
+            0 => String::new(),
+            r => format!(
+                ", about {:.0} min left",
+                jobs_started.elapsed().as_secs_f64() / 60.0 / r as f64 * (n - k - 1) as f64
+            ),
+        };
         eprintln!(
-            "{tag}: {}/{} ({:.1} %)  [{:.0} min elapsed]",
+            "{tag}: {}/{} ({:.1} %)  [{:.0} min elapsed{left}]",
             s.successes,
             s.rollouts,
             100.0 * s.rate,
