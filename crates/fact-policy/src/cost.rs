@@ -1,7 +1,7 @@
 //! The arithmetic of one sampling call, counted from the config alone: multiply-accumulates
 //! (MACs) of every matrix product and attention the sampler runs for one action chunk with
 //! the prefix KV cache, batch 1, in a rollout (FACT's window cache encodes one new F/T window
-//! per call). Norms, activations, softmax and the image encoder are left out: the first three
+//! per call; with force-to-noise, all 30). Norms, activations, softmax and the image encoder are left out: the first three
 //! are a few operations per value, and the image encoder is the same for every method (left
 //! out, it makes every method's relative cost larger, not smaller).
 //!
@@ -96,8 +96,14 @@ impl SamplingCost {
                             t * (k * cin * th + k * th * th + skip)
                         })
                         .sum();
-                    // One new window per call; the other 29 tokens come from the cache.
-                    tcn + th * de
+                    // One new window per call, the other 29 tokens from the window cache;
+                    // force-to-noise draws fresh windows each call, so all 30 run.
+                    let windows = if c.force.method_uses_history() {
+                        1
+                    } else {
+                        u(HISTORY_LEN)
+                    };
+                    windows * (tcn + th * de)
                 } else {
                     0
                 };
@@ -212,6 +218,10 @@ mod tests {
         );
         assert!(full.context > plain.context);
         assert_eq!(full.prefix, plain.prefix);
+        // Force-to-noise has no window cache: all 30 windows run through the TCN each call.
+        let noise = SamplingCost::of(&c.clone().with_force(fact(FactConfig::default()), true));
+        let (cur, hist) = (current.encoder, full.encoder - current.encoder);
+        assert_eq!(noise.encoder, cur + 30 * hist);
     }
 
     #[test]
