@@ -25,8 +25,9 @@ pub struct BenchPolicyArgs {
     #[arg(long, default_value = "small")]
     preset: String,
     /// Override the preset's depth (backbone and expert layers). Every layer costs the plain
-    /// and the force-conditioned policy alike, so `--preset pi05_base --layers 1` times
-    /// openpi's widths and token counts on a CPU at a fraction of the memory and time.
+    /// and the force-conditioned policy alike, so `--preset pi05_base --layers 4` times
+    /// openpi's widths and token counts on a CPU at a fraction of the memory and time (at one
+    /// layer the backbone only gives keys and values, which overstates the force methods' share).
     #[arg(long)]
     layers: Option<usize>,
     /// Force methods to time (comma-separated; see `fact model info --help`).
@@ -153,24 +154,16 @@ fn rollout_latency(
 }
 
 fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
-    let BenchPolicyArgs {
-        preset,
-        methods,
-        iters,
-        train_steps,
-        batch,
-        json,
-        ..
-    } = a;
-    let (preset, iters, train_steps, batch, json) =
-        (preset.as_str(), *iters, *train_steps, *batch, *json);
-    let extra = a.extra_tokens;
+    let (preset, methods) = (a.preset.as_str(), a.methods.as_str());
+    let (iters, train_steps, batch, json, extra) =
+        (a.iters, a.train_steps, a.batch, a.json, a.extra_tokens);
     let mut base = PolicyConfig::preset(preset)?;
     if let Some(l) = a.layers {
         anyhow::ensure!(l > 0, "--layers: 0 layers, expected at least 1");
         base.layers = l;
     }
     let uncached_iters = a.uncached_iters.unwrap_or(iters.div_ceil(20).max(5));
+    let plain_macs = SamplingCost::of(&base).total() as f64;
     let mut cases = Vec::new();
     for name in methods.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         cases.push(Case {
@@ -247,8 +240,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                 plain_p50 = Some(p50);
             }
             // What the method adds to a rollout call's arithmetic, counted from the config.
-            let counted =
-                SamplingCost::of(c).total() as f64 / SamplingCost::of(&base).total() as f64 - 1.0;
+            let counted = SamplingCost::of(c).total() as f64 / plain_macs - 1.0;
             let rollout = case
                 .config
                 .force
