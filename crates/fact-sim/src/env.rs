@@ -16,7 +16,7 @@ use fact_mujoco::{Data, Model};
 use crate::SimError;
 use crate::control::{ControlConfig, Controller};
 use crate::error::require_positive;
-use crate::math::{M3, V3, log_so3, mat_mul, mat_to_quat, norm, sub, transpose};
+use crate::math::{M3, V3, log_so3, mat_mul, norm, quat_near, sub, transpose};
 use crate::robot::{SceneIds, fr3, scene_xml};
 use crate::sensors::{FtConfig, FtSensor, RayCamera, gaussian_blur};
 use crate::tasks::{Goal, Status, Task, ToolContact, Workspace, make_task};
@@ -125,6 +125,9 @@ const EXTERIOR_AT: V3 = [0.5, 0.0, 0.03];
 
 /// Tool orientation at home: z down, x along world x.
 const TOOL_DOWN: M3 = [1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0];
+/// Its quaternion `[w, x, y, z]`, a half turn about x: the state's quaternion takes the sign
+/// nearer this one, so it stays continuous around the tool-down posture (see [`quat_near`]).
+const TOOL_DOWN_QUAT: [f64; 4] = [0.0, 1.0, 0.0, 0.0];
 
 impl Env {
     /// An environment for a task; no episode until [`Env::reset`].
@@ -323,7 +326,7 @@ impl Env {
     fn observe(&mut self, ep: &mut Episode) {
         let p = ep.data.site_pos(ep.ids.tcp);
         let r = ep.data.site_mat(ep.ids.tcp);
-        let q = mat_to_quat(&r);
+        let q = quat_near(&r, &TOOL_DOWN_QUAT);
         let mut state = Vec::with_capacity(STATE_DIM);
         state.extend(p.iter().map(|&v| v as f32));
         state.extend(q.iter().map(|&v| v as f32));

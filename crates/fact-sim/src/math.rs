@@ -106,7 +106,9 @@ pub fn log_so3(r: &M3) -> V3 {
     scale(vee, th / (2.0 * th.sin()))
 }
 
-/// Unit quaternion `[w, x, y, z]` of a rotation matrix (w >= 0).
+/// Unit quaternion `[w, x, y, z]` of a rotation matrix (w >= 0). Near a half turn w is near 0
+/// and its sign, so the whole quaternion's, flips with noise: use [`quat_near`] for anything
+/// that must vary continuously (a policy's state).
 pub fn mat_to_quat(r: &M3) -> [f64; 4] {
     let t = r[0] + r[4] + r[8];
     let q = if t > 0.0 {
@@ -145,6 +147,16 @@ pub fn mat_to_quat(r: &M3) -> [f64; 4] {
     let n = (q.iter().map(|v| v * v).sum::<f64>()).sqrt();
     let q = q.map(|v| v / n);
     if q[0] < 0.0 { q.map(|v| -v) } else { q }
+}
+
+/// The quaternion of `r` on the side of `reference`'s hemisphere (`q . reference >= 0`).
+/// `q` and `-q` are the same rotation; picking the one nearer a fixed reference makes the
+/// representation continuous for every rotation within a half turn of it, where "w >= 0" jumps
+/// between `q` and `-q` at every half turn (the tool pointing down is one: w = 0).
+pub fn quat_near(r: &M3, reference: &[f64; 4]) -> [f64; 4] {
+    let q = mat_to_quat(r);
+    let dot: f64 = q.iter().zip(reference).map(|(a, b)| a * b).sum();
+    if dot < 0.0 { q.map(|v| -v) } else { q }
 }
 
 /// Solves `A x = b` in place for a symmetric positive definite `n x n` row-major A (Cholesky,
@@ -232,6 +244,30 @@ mod tests {
         for (a, b) in q.iter().zip([h, 0.0, 0.0, h]) {
             assert!((a - b).abs() < 1e-12, "{q:?}");
         }
+    }
+
+    #[test]
+    fn quaternion_near_a_reference_is_continuous_through_a_half_turn() {
+        // The tool pointing down is a half turn about x: w = 0, where "w >= 0" flips the sign
+        // of the whole quaternion with the smallest tilt. Tilts of a thousandth of a radian
+        // either way must give nearby quaternions.
+        let down = exp_so3([std::f64::consts::PI, 0.0, 0.0]);
+        let reference = [0.0, 1.0, 0.0, 0.0];
+        let mut seen = Vec::new();
+        for tilt in [-1e-3, -1e-9, 0.0, 1e-9, 1e-3] {
+            let r = mat_mul(&down, &exp_so3([tilt, 0.0, 0.0]));
+            let q = quat_near(&r, &reference);
+            assert!(q[1] > 0.99, "tilt {tilt}: {q:?}");
+            seen.push(q);
+        }
+        for w in seen.windows(2) {
+            let d: f64 = w[0].iter().zip(&w[1]).map(|(a, b)| (a - b).abs()).sum();
+            assert!(d < 2e-3, "{:?} -> {:?}", w[0], w[1]);
+        }
+        // The plain conversion does jump there: this is the case the reference exists for.
+        let a = mat_to_quat(&mat_mul(&down, &exp_so3([-1e-3, 0.0, 0.0])));
+        let b = mat_to_quat(&mat_mul(&down, &exp_so3([1e-3, 0.0, 0.0])));
+        assert!((a[1] - b[1]).abs() > 1.9, "{a:?} {b:?}");
     }
 
     #[test]

@@ -192,6 +192,15 @@ fn every_demonstrator_solves_its_task() {
             let status = loop {
                 let goal = e.goal().unwrap().clone();
                 let (o, st) = e.step(&expert.act(&obs, &goal)).unwrap();
+                // The state's quaternion is continuous: q and -q are the same rotation, and the
+                // tool pointing down (w = 0) must not flip between them from step to step.
+                let jump: f32 = (3..7).map(|k| (o.state[k] - obs.state[k]).abs()).sum();
+                assert!(
+                    jump < 0.1 && o.state[4] > 0.9,
+                    "{task} seed {seed}: quaternion {:?} -> {:?}",
+                    &obs.state[3..7],
+                    &o.state[3..7]
+                );
                 obs = o;
                 if st.done() {
                     break st;
