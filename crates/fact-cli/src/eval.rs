@@ -174,6 +174,9 @@ pub fn print_summary(s: &Summary) {
         println!("  mean successful episode {d:.1} s");
     }
     println!("  mean peak sustained force {:.1} N", s.mean_peak_force);
+    if let Some(d) = s.median_closest_failed_mm {
+        println!("  failed rollouts came within {d:.1} mm of the entry point (median)");
+    }
     for (l, n) in &s.failures {
         println!("  failed ({l}): {n}");
     }

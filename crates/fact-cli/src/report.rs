@@ -349,7 +349,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             .push(json!({"name": t.name, "title": t.title, "baseline": t.baseline, "rows": rows}));
     }
     // Failure modes and their diagnosis.
-    md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them.\n\n| Method | Task | failures | labels | diagnosis | agreement |\n|---|---|---:|---|---|---:|\n");
+    md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them. Closest: the failed rollouts' median closest horizontal approach to the entry point (centimetres: the policy never found the part).\n\n| Method | Task | failures | labels | diagnosis | agreement | closest (mm) |\n|---|---|---:|---|---|---:|---:|\n");
     for ((m, task), s) in &r {
         let failed = s.rollouts - s.successes;
         if failed == 0 {
@@ -364,26 +364,29 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             .collect();
         let _ = writeln!(
             md,
-            "| {} | {task} | {failed} | {} | {} | {} |",
+            "| {} | {task} | {failed} | {} | {} | {} | {} |",
             label_of(&p, m),
             labels.join(", "),
             diag.join(", "),
             s.diagnosis
                 .rate()
                 .map(|x| format!("{:.0} %", 100.0 * x))
+                .unwrap_or_default(),
+            s.median_closest_failed_mm
+                .map(|x| format!("{x:.1}"))
                 .unwrap_or_default()
         );
     }
     md.push('\n');
     // All summaries.
     let mut csv = String::from(
-        "method,task,successes,rollouts,rate,ci95_low,ci95_high,mean_success_duration,mean_peak_force,failures_precision,failures_force,failures_approach,failures_timeout,diagnosis_agreement\n",
+        "method,task,successes,rollouts,rate,ci95_low,ci95_high,mean_success_duration,mean_peak_force,failures_precision,failures_force,failures_approach,failures_timeout,diagnosis_agreement,median_closest_failed_mm\n",
     );
     for ((m, task), s) in &r {
         let f = |k: &str| s.failures.get(k).copied().unwrap_or(0);
         let _ = writeln!(
             csv,
-            "{m},{task},{},{},{:.4},{:.4},{:.4},{},{:.3},{},{},{},{},{}",
+            "{m},{task},{},{},{:.4},{:.4},{:.4},{},{:.3},{},{},{},{},{},{}",
             s.successes,
             s.rollouts,
             s.rate,
@@ -400,6 +403,9 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             s.diagnosis
                 .rate()
                 .map(|x| format!("{x:.4}"))
+                .unwrap_or_default(),
+            s.median_closest_failed_mm
+                .map(|x| format!("{x:.2}"))
                 .unwrap_or_default()
         );
     }

@@ -84,6 +84,11 @@ pub struct RolloutRecord {
     pub steps: usize,
     /// Policy calls (action chunks sampled).
     pub calls: usize,
+    /// Closest horizontal approach of the tool centre point to the task's entry point over the
+    /// episode (mm, at the 15 Hz steps): how far off a rollout that never engaged stayed. None
+    /// in logs written before it was recorded.
+    #[serde(default)]
+    pub closest_mm: Option<f64>,
     /// The force the policy saw.
     pub trace: ForceTrace,
 }
@@ -123,6 +128,7 @@ pub fn run_episode(
     actor.reset()?;
     let mut trace = ForceTrace::new();
     trace.push(&obs);
+    let mut closest = Closest::new(env);
     let mut calls = 0usize;
     let status = 'episode: loop {
         let chunk = actor.act(&obs, call_seed(seed, calls as u64))?;
@@ -135,6 +141,7 @@ pub fn run_episode(
                 Ok((o, st)) => {
                     obs = o;
                     trace.push(&obs);
+                    closest.update(env);
                     if st.done() {
                         break 'episode Some(st);
                     }
@@ -169,8 +176,37 @@ pub fn run_episode(
         contact_onset: info.contact_onset,
         steps: info.steps,
         calls,
+        closest_mm: closest.mm(),
         trace,
     })
+}
+
+/// The smallest horizontal distance between the tool centre point and the goal's entry point.
+struct Closest {
+    entry: Option<[f64; 2]>,
+    best: f64,
+}
+
+impl Closest {
+    fn new(env: &Env) -> Self {
+        let entry = env.goal().map(|g| [g.entry[0], g.entry[1]]);
+        let mut c = Self {
+            entry,
+            best: f64::INFINITY,
+        };
+        c.update(env);
+        c
+    }
+
+    fn update(&mut self, env: &Env) {
+        if let (Some(e), Some((tcp, _))) = (self.entry, env.tcp_and_reference()) {
+            self.best = self.best.min((tcp[0] - e[0]).hypot(tcp[1] - e[1]));
+        }
+    }
+
+    fn mm(&self) -> Option<f64> {
+        self.best.is_finite().then_some(1e3 * self.best)
+    }
 }
 
 /// Read a JSONL rollout log. A torn last line (a kill mid-write) is dropped; any other bad

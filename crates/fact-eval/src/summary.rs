@@ -31,6 +31,11 @@ pub struct Summary {
     pub mean_success_duration: Option<f64>,
     /// Mean peak sustained contact force over all rollouts (N).
     pub mean_peak_force: f64,
+    /// Median over the failed rollouts of their closest horizontal approach to the entry
+    /// point (mm): centimetres mean the policy never found the part. None without failures or
+    /// in logs written before it was recorded.
+    #[serde(default)]
+    pub median_closest_failed_mm: Option<f64>,
 }
 
 impl Summary {
@@ -62,6 +67,13 @@ impl Summary {
             mean_success_duration: mean(&ok.iter().map(|r| r.duration).collect::<Vec<_>>()),
             mean_peak_force: mean(&records.iter().map(|r| r.peak_force).collect::<Vec<_>>())
                 .unwrap_or(0.0),
+            median_closest_failed_mm: median(
+                records
+                    .iter()
+                    .filter(|r| !r.success)
+                    .filter_map(|r| r.closest_mm)
+                    .collect(),
+            ),
         }
     }
 
@@ -69,4 +81,18 @@ impl Summary {
     pub fn counts(&self) -> Counts {
         Counts::new(self.successes, self.rollouts)
     }
+}
+
+/// The median (the mean of the middle two for an even count); None when empty.
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
 }

@@ -120,3 +120,51 @@ fn a_log_of_another_evaluation_is_refused_by_name() {
     let msg = read_log(&log, None).unwrap_err().to_string();
     assert!(msg.contains("line 1"), "{msg}");
 }
+
+/// Moves horizontally toward a fixed point (at most 3 mm per step), or holds still when told
+/// to; it never descends.
+struct Seek {
+    target: Option<[f64; 2]>,
+}
+
+impl Actor for Seek {
+    fn reset(&mut self) -> Result<(), ActorError> {
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation, _seed: u64) -> Result<ActionChunk, ActorError> {
+        let mut step = [0.0f32; 7];
+        if let Some(t) = self.target {
+            let d = [t[0] - obs.state[0] as f64, t[1] - obs.state[1] as f64];
+            let n = d[0].hypot(d[1]);
+            let s = if n > 0.003 { 0.003 / n } else { 1.0 };
+            step[0] = (d[0] * s) as f32;
+            step[1] = (d[1] * s) as f32;
+        }
+        Ok(ActionChunk::new(1, 7, step.to_vec()).expect("shape"))
+    }
+}
+
+#[test]
+fn the_closest_approach_to_the_entry_is_recorded() {
+    let s = spec(1);
+    let mut env = fact_sim::Env::new(s.task, s.env.clone()).unwrap();
+    let obs = env.reset(s.seed).unwrap();
+    let entry = env.goal().unwrap().entry;
+    let start = 1e3 * (obs.state[0] as f64 - entry[0]).hypot(obs.state[1] as f64 - entry[1]);
+    assert!(
+        start > 5.0,
+        "the home should start away from the entry: {start} mm"
+    );
+    let run = |target: Option<[f64; 2]>| {
+        let make = move || -> Result<Box<dyn Actor>, EvalError> { Ok(Box::new(Seek { target })) };
+        let r = evaluate(&s, 1, &make, None, &|_| {}).unwrap();
+        r[0].closest_mm.expect("recorded")
+    };
+    // Holding still: the closest is where it started.
+    let still = run(None);
+    assert!((still - start).abs() < 1.0, "{still} vs {start} mm");
+    // Seeking the entry gets within a couple of millimetres of it.
+    let seek = run(Some([entry[0], entry[1]]));
+    assert!(seek < 2.0, "{seek} mm");
+}
