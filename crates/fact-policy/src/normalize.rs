@@ -26,7 +26,16 @@ pub struct NormConfig {
     pub action: NormMode,
     /// F/T values (per component, over windows and history).
     pub wrench: NormMode,
+    /// The smallest scale a state dimension is divided by, in the state's units (m, quaternion
+    /// components, rad). The demonstrations hold the tool's orientation nearly still, so its
+    /// quaternion components spread over about 1e-4: divided by that, the tilt of a few
+    /// milliradians a contact gives becomes an input in the tens, far outside training.
+    pub state_min_scale: f32,
 }
+
+/// [`NormConfig::state_min_scale`]'s default: 1 cm, 0.01 of a unit quaternion (about 1 degree),
+/// 0.01 rad.
+pub const STATE_MIN_SCALE: f32 = 0.01;
 
 impl Default for NormConfig {
     fn default() -> Self {
@@ -34,6 +43,7 @@ impl Default for NormConfig {
             state: NormMode::MeanStd,
             action: NormMode::Quantile,
             wrench: NormMode::MeanStd,
+            state_min_scale: STATE_MIN_SCALE,
         }
     }
 }
@@ -99,35 +109,71 @@ impl FeatureStats {
         self.mean.len()
     }
 
-    /// Offset and scale of dimension `j`: normalised = (x - offset) / scale. A dimension that
-    /// was constant in the statistics (spread under 1e-6) gets scale 1 rather than a huge
-    /// gain that would turn any deviation at inference into an enormous input.
-    fn affine(&self, mode: NormMode, j: usize) -> (f32, f32) {
-        let floor = |s: f32| if s > 1e-6 { s } else { 1.0 };
+    /// Offset and measured scale of dimension `j` (std, or half the 1-99 % range).
+    fn measured(&self, mode: NormMode, j: usize) -> (f32, f32) {
         match mode {
-            NormMode::MeanStd => (self.mean[j], floor(self.std[j])),
+            NormMode::MeanStd => (self.mean[j], self.std[j]),
             NormMode::Quantile => {
-                let half = floor(self.q99[j] - self.q01[j]) * 0.5;
+                let half = (self.q99[j] - self.q01[j]) * 0.5;
                 (self.q01[j] + half, half)
             }
             NormMode::Identity => (0.0, 1.0),
         }
     }
 
+    /// Offset and scale of dimension `j`: normalised = (x - offset) / scale, the scale at least
+    /// `min_scale`. A dimension that was constant in the statistics (spread under 1e-6) gets
+    /// scale 1 (or `min_scale` if larger) rather than a huge gain that would turn any deviation
+    /// at inference into an enormous input.
+    fn affine(&self, mode: NormMode, j: usize, min_scale: f32) -> (f32, f32) {
+        let (o, s) = self.measured(mode, j);
+        if mode == NormMode::Identity {
+            return (o, s);
+        }
+        (
+            o,
+            if s > 1e-6 {
+                s.max(min_scale)
+            } else {
+                1.0f32.max(min_scale)
+            },
+        )
+    }
+
     /// Normalise rows of width `dim()` in place.
     pub fn normalize(&self, mode: NormMode, values: &mut [f32]) {
+        self.normalize_with_floor(mode, 0.0, values)
+    }
+
+    /// Normalise rows of width `dim()` in place, no dimension divided by less than `min_scale`.
+    pub fn normalize_with_floor(&self, mode: NormMode, min_scale: f32, values: &mut [f32]) {
         let d = self.dim();
-        let coef: Vec<(f32, f32)> = (0..d).map(|j| self.affine(mode, j)).collect();
+        let coef: Vec<(f32, f32)> = (0..d).map(|j| self.affine(mode, j, min_scale)).collect();
         for (i, v) in values.iter_mut().enumerate() {
             let (o, s) = coef[i % d];
             *v = (*v - o) / s;
         }
     }
 
-    /// Undo [`normalize`](Self::normalize) in place.
+    /// Undo [`normalize`](Self::normalize) in place, except that a dimension that was constant
+    /// in the statistics gives that constant whatever the value: the data never moved it (the
+    /// demonstrators never turn the tool, never use the gripper), so the network's residue
+    /// there is noise, and at scale 1 it would be a drift of that many radians per step.
     pub fn denormalize(&self, mode: NormMode, values: &mut [f32]) {
         let d = self.dim();
-        let coef: Vec<(f32, f32)> = (0..d).map(|j| self.affine(mode, j)).collect();
+        let coef: Vec<(f32, f32)> = (0..d)
+            .map(|j| {
+                let (o, s) = self.measured(mode, j);
+                (
+                    o,
+                    if mode == NormMode::Identity || s > 1e-6 {
+                        s
+                    } else {
+                        0.0
+                    },
+                )
+            })
+            .collect();
         for (i, v) in values.iter_mut().enumerate() {
             let (o, s) = coef[i % d];
             *v = *v * s + o;
@@ -186,6 +232,7 @@ impl NormStats {
                 state: NormMode::Identity,
                 action: NormMode::Identity,
                 wrench: NormMode::Identity,
+                state_min_scale: 0.0,
             },
             state: FeatureStats::identity(state_dim),
             action: FeatureStats::identity(action_dim),
@@ -195,7 +242,8 @@ impl NormStats {
 
     /// Normalise a state vector in place.
     pub fn normalize_state(&self, v: &mut [f32]) {
-        self.state.normalize(self.config.state, v)
+        self.state
+            .normalize_with_floor(self.config.state, self.config.state_min_scale, v)
     }
     /// Normalise actions `(.., action_dim)` in place.
     pub fn normalize_actions(&self, v: &mut [f32]) {
@@ -241,15 +289,38 @@ mod tests {
     }
 
     #[test]
-    fn constant_dimensions_are_not_blown_up() {
+    fn constant_dimensions_are_not_blown_up_and_come_back_constant() {
         // A feature that never varied in the statistics (a gripper always 0).
         let s = FeatureStats::from_rows(&[0.0, 5.0, 0.0, 6.0, 0.0, 7.0], 2);
         for mode in [NormMode::MeanStd, NormMode::Quantile] {
             let mut v = vec![1.0, 6.0];
             s.normalize(mode, &mut v);
             assert!(v[0].abs() <= 2.0, "{mode:?}: {}", v[0]);
+            // The varying dimension comes back; the constant one is the constant, whatever
+            // the network put there.
+            v[0] = 0.37;
             s.denormalize(mode, &mut v);
-            assert!((v[0] - 1.0).abs() < 1e-6 && (v[1] - 6.0).abs() < 1e-5);
+            assert!(v[0] == 0.0 && (v[1] - 6.0).abs() < 1e-5, "{mode:?}: {v:?}");
         }
+    }
+
+    #[test]
+    fn the_state_is_never_divided_by_less_than_its_floor() {
+        // A quaternion component that spread over 1e-4 in the data: a tilt of 3e-3 at
+        // inference must not become an input of 30.
+        let rows: Vec<f32> = (0..100).map(|i| 1e-4 * (i % 3) as f32).collect();
+        let stats = NormStats {
+            config: NormConfig::default(),
+            state: FeatureStats::from_rows(&rows, 1),
+            action: FeatureStats::identity(1),
+            wrench: FeatureStats::identity(WRENCH_DIM),
+        };
+        let mut v = vec![3e-3];
+        stats.normalize_state(&mut v);
+        assert!(v[0] > 0.1 && v[0] < 0.4, "{v:?}");
+        // Without the floor it would have been about 35.
+        let mut raw = vec![3e-3];
+        stats.state.normalize(NormMode::MeanStd, &mut raw);
+        assert!(raw[0] > 30.0, "{raw:?}");
     }
 }
