@@ -84,15 +84,20 @@ impl Summary {
 }
 
 /// The median (the mean of the middle two for an even count); None when empty.
-fn median(mut v: Vec<f64>) -> Option<f64> {
-    if v.is_empty() {
-        return None;
+fn median(v: Vec<f64>) -> Option<f64> {
+    let mut v: Vec<f32> = v.into_iter().map(|x| x as f32).collect();
+    v.sort_by(f32::total_cmp);
+    (!v.is_empty()).then(|| fact_core::quantile_sorted(&v, 0.5))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn median_of_odd_even_and_empty() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), Some(2.0));
+        assert_eq!(median(vec![4.0, 1.0, 3.0, 2.0]), Some(2.5));
+        assert_eq!(median(Vec::new()), None);
     }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
