@@ -5,11 +5,19 @@
 //! 1. `no_contact`: `|F|` never reaches `contact` (1 N): the policy never touched the object.
 //! 2. `force` (over-push): `|F|` reached the task's force limit and the episode ended near
 //!    its maximum: the part was pushed past its seat, the button broken, the board gouged.
-//! 3. `precision`: force builds and *saturates*: to the end of the episode (the last `tail`
-//!    seconds) the tool stays in contact (`persistence` of the steps) with a median force of at
-//!    least `pressing`: the part presses against the rim and cannot go further.
+//! 3. Still pressing at the end: over the last `tail` seconds the tool is in contact for at
+//!    least `persistence` of the steps, with a median force of at least `pressing`. Then
+//!    - `precision` when the contact force has a lateral part (`lateral` of the axial one or
+//!      more, in the sensor frame): the part presses on the rim or chamfer beside the opening,
+//!      whose reaction is tilted, and cannot go further;
+//!    - `force` (under-push) when it presses straight along the tool axis: aligned, but not
+//!      hard enough to seat, latch or erase.
 //! 4. `force` (under-push): contact happened but the force did not stay up: the part entered
 //!    and the policy stopped short, so no seating rise came.
+//!
+//! The thresholds were set on the paper run's first 15 evaluations (88 failures: the earlier
+//! rule without the lateral test, persistence 0.8 and 1.5 N, agreed on 65, this one on 87) and
+//! are checked on every later one through the summaries' agreement.
 //!
 //! Ground-truth labels map onto the same classes: `precision` and `force` to themselves,
 //! `approach` to `no_contact`, `timeout` and `unstable` to `other`. Agreement is the share of
@@ -36,6 +44,9 @@ pub struct DiagnoseConfig {
     pub persistence: f32,
     /// Share of the task's force limit at which the episode counts as over-pushed.
     pub limit_share: f32,
+    /// Smallest ratio of the tail's lateral contact force to its axial one that counts as
+    /// pressing on a rim (sum of `|(Fx, Fy)|` over sum of `|Fz|` on the contact steps).
+    pub lateral: f32,
 }
 
 impl Default for DiagnoseConfig {
@@ -43,9 +54,10 @@ impl Default for DiagnoseConfig {
         Self {
             contact: 1.0,
             tail: 3.0,
-            pressing: 1.5,
-            persistence: 0.8,
+            pressing: 1.0,
+            persistence: 0.5,
             limit_share: 0.85,
+            lateral: 0.03,
         }
     }
 }
@@ -75,11 +87,22 @@ pub fn diagnose(trace: &ForceTrace, task: TaskId, cfg: &DiagnoseConfig) -> &'sta
         return "force";
     }
     let n = ((cfg.tail * trace.hz).round() as usize).clamp(1, f.len());
-    let mut tail = f[f.len() - n..].to_vec();
+    let start = f.len() - n;
+    let mut tail = f[start..].to_vec();
     let touching = tail.iter().filter(|&&v| v >= cfg.contact).count() as f32 / n as f32;
     tail.sort_by(f32::total_cmp);
     let median = tail[n / 2];
-    if median >= cfg.pressing && touching >= cfg.persistence {
+    if median < cfg.pressing || touching < cfg.persistence {
+        return "force";
+    }
+    let (mut lateral, mut axial) = (0.0f32, 0.0f32);
+    for (v, &m) in trace.force[start..].iter().zip(&f[start..]) {
+        if m >= cfg.contact {
+            lateral += v[0].hypot(v[1]);
+            axial += v[2].abs();
+        }
+    }
+    if lateral >= cfg.lateral * axial {
         "precision"
     } else {
         "force"
@@ -138,10 +161,21 @@ impl Agreement {
 mod tests {
     use super::*;
 
+    /// A trace of axial force `f(i)` with a lateral part of 10 % (a tilted rim contact).
     fn trace(f: impl Fn(usize) -> f32, n: usize) -> ForceTrace {
+        tilted(f, n, 0.1)
+    }
+
+    /// A trace of axial force `f(i)` with a lateral part `share` of it.
+    fn tilted(f: impl Fn(usize) -> f32, n: usize, share: f32) -> ForceTrace {
         ForceTrace {
             hz: 15.0,
-            force: (0..n).map(|i| [0.0, 0.0, f(i)]).collect(),
+            force: (0..n)
+                .map(|i| {
+                    let z = f(i);
+                    [share * z * 0.6, share * z * 0.8, z]
+                })
+                .collect(),
         }
     }
 
@@ -183,6 +217,35 @@ mod tests {
             900,
         );
         assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
+    }
+
+    #[test]
+    fn a_straight_push_short_of_the_latch_is_force_and_the_same_push_tilted_is_precision() {
+        // The button pressed along the tool axis at 4-6 N to the end, below its latch force.
+        let push = |i: usize| {
+            if i < 100 {
+                0.0
+            } else {
+                4.0 + (i % 5) as f32 * 0.5
+            }
+        };
+        let cfg = DiagnoseConfig::default();
+        assert_eq!(
+            diagnose(&tilted(push, 900, 0.005), TaskId::Button, &cfg),
+            "force"
+        );
+        // The same force with a 10 % lateral part is a push on the rim beside the hole.
+        assert_eq!(
+            diagnose(&tilted(push, 900, 0.1), TaskId::Plug, &cfg),
+            "precision"
+        );
+    }
+
+    #[test]
+    fn intermittent_contact_while_searching_is_precision() {
+        // The key sliding over the plate beside its slot: in contact 60 % of the time at 2 N.
+        let t = trace(|i| if i % 5 < 3 { 2.0 } else { 0.3 }, 900);
+        assert_eq!(diagnose(&t, TaskId::Key, &Default::default()), "precision");
     }
 
     #[test]

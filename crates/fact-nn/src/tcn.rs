@@ -1,7 +1,7 @@
 use burn::module::{Module, Param};
-use burn::tensor::Tensor;
 use burn::tensor::activation::relu;
 use burn::tensor::module::linear;
+use burn::tensor::{Int, Tensor, TensorData};
 
 use crate::Init;
 
@@ -106,6 +106,87 @@ impl TcnBlock {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.forward_with(x, self.weights())
     }
+
+    /// The positions a convolution's outputs at `out` read (earlier than 0 is the padding).
+    fn reads(&self, out: &[usize]) -> Vec<usize> {
+        let mut v: Vec<usize> = out
+            .iter()
+            .flat_map(|&p| (0..self.kernel).filter_map(move |j| p.checked_sub(j * self.dilation)))
+            .collect();
+        v.sort_unstable();
+        v.dedup();
+        v
+    }
+
+    /// The block's outputs at positions `plan.out` only, from its input `x` at positions
+    /// `plan.input` (`(n, plan.input.len(), c_in)`): the same sums as [`TcnBlock::forward`]
+    /// at those positions, without computing the others.
+    fn forward_at(&self, x: Tensor<3>, w: BlockWeights, plan: &BlockPlan) -> Tensor<3> {
+        let [n, _, c_in] = x.dims();
+        // One zero row stands for the causal padding.
+        let x = Tensor::cat(vec![x.clone(), Tensor::zeros([n, 1, c_in], &x.device())], 1);
+        let h = relu(self.gathered(x.clone(), &plan.input, &plan.mid, w.conv1, w.conv1_b));
+        let [_, _, c_mid] = h.dims();
+        let h = Tensor::cat(
+            vec![h.clone(), Tensor::zeros([n, 1, c_mid], &h.device())],
+            1,
+        );
+        let h = relu(self.gathered(h, &plan.mid, &plan.out, w.conv2, w.conv2_b));
+        let at_out = select(x, &index_of(&plan.input, &plan.out, 0));
+        let skip = match w.skip {
+            Some(s) => at_out.matmul(s.transpose().unsqueeze()),
+            None => at_out,
+        };
+        relu(h + skip)
+    }
+
+    /// A causal convolution's outputs at `out` from an input known at `have` (plus a last
+    /// zero row for the padding).
+    fn gathered(
+        &self,
+        x: Tensor<3>,
+        have: &[usize],
+        out: &[usize],
+        weight: Tensor<2>,
+        bias: Tensor<1>,
+    ) -> Tensor<3> {
+        let taps: Vec<Tensor<3>> = (0..self.kernel)
+            .map(|j| {
+                let shift = (self.kernel - 1 - j) * self.dilation;
+                select(x.clone(), &index_of(have, out, shift))
+            })
+            .collect();
+        linear(Tensor::cat(taps, 2), weight, Some(bias))
+    }
+}
+
+/// Which positions one block reads and computes for a [`CausalTcn::forward_last`].
+#[derive(Debug, Clone)]
+struct BlockPlan {
+    input: Vec<usize>,
+    mid: Vec<usize>,
+    out: Vec<usize>,
+}
+
+/// For each `p - shift` (`p` in `want`), its row in `have`, or `have.len()` (the zero row)
+/// before the start.
+fn index_of(have: &[usize], want: &[usize], shift: usize) -> Vec<i64> {
+    want.iter()
+        .map(|&p| match p.checked_sub(shift) {
+            Some(q) => have.binary_search(&q).expect("planned position") as i64,
+            None => have.len() as i64,
+        })
+        .collect()
+}
+
+/// Rows `idx` of `x` on the time axis.
+fn select(x: Tensor<3>, idx: &[i64]) -> Tensor<3> {
+    let [_, t, _] = x.dims();
+    if idx.len() == t && idx.iter().enumerate().all(|(i, &v)| v == i as i64) {
+        return x;
+    }
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(idx.to_vec(), [idx.len()]), &x.device());
+    x.select(1, idx)
 }
 
 /// One block's weights laid out for the matmul form (see [`TcnBlock::causal`]).
@@ -177,5 +258,52 @@ impl CausalTcn {
             .iter()
             .zip(&prepared.blocks)
             .fold(x, |h, (b, w)| b.forward_with(h, w.clone()))
+    }
+
+    /// The last step of [`CausalTcn::forward`] alone, `(n, t, c_in)` -> `(n, hidden)`,
+    /// computing only the positions it depends on. With FACT's 4 blocks, kernel 3 and
+    /// 27-sample windows, that is 50 of the 189 hidden-width convolution steps: training
+    /// FACT's history runs the TCN on 30 windows per sample, and this is most of its cost.
+    pub fn forward_last(&self, x: Tensor<3>) -> Tensor<2> {
+        self.last_with(x, self.blocks.iter().map(TcnBlock::weights).collect())
+    }
+
+    /// [`CausalTcn::forward_last`] with weights from [`CausalTcn::prepare`].
+    pub fn forward_last_prepared(&self, prepared: &PreparedTcn, x: Tensor<3>) -> Tensor<2> {
+        self.last_with(x, prepared.blocks.clone())
+    }
+
+    fn last_with(&self, x: Tensor<3>, weights: Vec<BlockWeights>) -> Tensor<2> {
+        let [n, t, _] = x.dims();
+        // Backwards from the last output: what each block must compute and read.
+        let mut plans = Vec::with_capacity(self.blocks.len());
+        let mut out = vec![t - 1];
+        for b in self.blocks.iter().rev() {
+            let mid = b.reads(&out);
+            let mut input = b.reads(&mid);
+            input.extend_from_slice(&out);
+            input.sort_unstable();
+            input.dedup();
+            plans.push(BlockPlan {
+                input: input.clone(),
+                mid,
+                out,
+            });
+            out = input;
+        }
+        plans.reverse();
+        // The first block's input is the whole window; keep the rows it reads.
+        let x = select(
+            x,
+            &index_of(&(0..t).collect::<Vec<_>>(), &plans[0].input, 0),
+        );
+        let y = self
+            .blocks
+            .iter()
+            .zip(weights)
+            .zip(&plans)
+            .fold(x, |h, ((b, w), plan)| b.forward_at(h, w, plan));
+        let hidden = y.dims()[2];
+        y.reshape([n, hidden])
     }
 }

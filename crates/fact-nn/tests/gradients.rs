@@ -204,6 +204,53 @@ fn tcn_gradients_and_causality() {
 }
 
 #[test]
+fn tcn_last_step_alone_equals_the_full_forward_and_has_its_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let (n, c, t_len, hidden) = (4, 6, 27, 16);
+    let x = random(&mut rng, n * t_len * c);
+    let device = Device::flex();
+    let mut init = Init::new(5, &device);
+    let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
+    let input = Tensor::<3>::from_data(TensorData::new(x.clone(), [n, t_len, c]), &device);
+    let full = to_vec(
+        tcn.forward(input.clone())
+            .narrow(1, t_len - 1, 1)
+            .reshape([n, hidden]),
+    );
+    let last = to_vec(tcn.forward_last(input.clone()));
+    let prepared = to_vec(tcn.forward_last_prepared(&tcn.prepare(), input));
+    assert_eq!(last.len(), n * hidden);
+    assert!(last.iter().any(|v| *v != 0.0));
+    for (i, ((a, b), p)) in full.iter().zip(&last).zip(&prepared).enumerate() {
+        assert!((a - b).abs() <= 1e-5 * a.abs().max(1.0), "{i}: {a} vs {b}");
+        assert_eq!(b.to_bits(), p.to_bits(), "{i}: prepared differs");
+    }
+    // Shorter windows than the receptive field, and one step, work too.
+    for t in [1, 5] {
+        let v = random(&mut rng, 2 * t * c);
+        let input = Tensor::<3>::from_data(TensorData::new(v, [2, t, c]), &device);
+        let full = to_vec(
+            tcn.forward(input.clone())
+                .narrow(1, t - 1, 1)
+                .reshape([2, hidden]),
+        );
+        let last = to_vec(tcn.forward_last(input));
+        for (a, b) in full.iter().zip(&last) {
+            assert!(
+                (a - b).abs() <= 1e-5 * a.abs().max(1.0),
+                "t = {t}: {a} vs {b}"
+            );
+        }
+    }
+    check("tcn last step", vec![x], 1e-3, 3e-2, &|t| {
+        let device = t[0].device();
+        let mut init = Init::new(5, &device);
+        let tcn = CausalTcn::new(&mut init, c, hidden, 4, 3);
+        project(tcn.forward_last(t[0].clone().reshape([n, t_len, c])), 3)
+    });
+}
+
+#[test]
 fn prepared_tcn_gives_the_same_bits() {
     let device = Device::flex();
     let mut init = Init::new(3, &device);

@@ -170,13 +170,11 @@ impl FactEncoder {
     /// projected. With a [`WindowCache`](super::WindowCache) only windows not seen before run.
     fn history_tokens(&self, tcn: &CausalTcn, tok: &Linear, input: &WrenchInput) -> Tensor<2> {
         let encode = |windows: Tensor<3>| -> Tensor<2> {
-            let [n, _, _] = windows.dims();
-            let y = match &input.cache {
-                Some(cache) => tcn.forward_prepared(cache.prepared_tcn(tcn), windows),
-                None => tcn.forward(windows),
+            let last = match &input.cache {
+                Some(cache) => tcn.forward_last_prepared(cache.prepared_tcn(tcn), windows),
+                None => tcn.forward_last(windows),
             };
-            let hidden = y.dims()[2];
-            tok.forward(y.narrow(1, WINDOW_LEN - 1, 1).reshape([n, hidden]))
+            tok.forward(last)
         };
         let Some(cache) = &input.cache else {
             return encode(input.history.clone());
