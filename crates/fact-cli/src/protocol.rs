@@ -84,6 +84,10 @@ pub struct Table {
     /// The x axis name of a sweep.
     #[serde(default)]
     pub sweep_label: Option<String>,
+    /// The paper's success rates (%) for this table, by method: one per table task, in the
+    /// table's task order. The report prints them in brackets beside the measured ones.
+    #[serde(default)]
+    pub paper: std::collections::BTreeMap<String, Vec<f64>>,
 }
 
 impl Table {
@@ -232,6 +236,28 @@ impl Protocol {
                     bail!("table {:?} uses task {task}, not in `tasks`", t.name);
                 }
             }
+            let n_tasks = self.table_tasks(t).len();
+            for (m, v) in &t.paper {
+                if !t.methods.contains(m) {
+                    bail!(
+                        "table {:?}: paper names method {m:?}, which is not a row of the table",
+                        t.name
+                    );
+                }
+                if v.len() != n_tasks {
+                    bail!(
+                        "table {:?}: paper.{m} has {} values for {n_tasks} tasks",
+                        t.name,
+                        v.len()
+                    );
+                }
+                if let Some(x) = v.iter().find(|x| !(0.0..=100.0).contains(*x)) {
+                    bail!(
+                        "table {:?}: paper.{m} holds {x}, not a success rate in percent",
+                        t.name
+                    );
+                }
+            }
             if let Some(x) = &t.sweep
                 && x.len() != t.methods.len()
             {
@@ -244,6 +270,18 @@ impl Protocol {
             }
         }
         Ok(())
+    }
+
+    /// What decides the jobs' results: the protocol without its presentation (notes, method
+    /// labels and tables). Two protocols with the same experiment share a bench folder.
+    pub fn experiment(&self) -> Self {
+        let mut e = self.clone();
+        e.notes.clear();
+        e.tables.clear();
+        for m in &mut e.methods {
+            m.label.clear();
+        }
+        e
     }
 
     /// A method by name.
@@ -422,10 +460,20 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
     let stored = layout.protocol();
     if stored.is_file() {
         let old = Protocol::from_file(&stored)?;
-        if old != *p {
+        if old.experiment() != p.experiment() {
             bail!(
                 "{} holds a bench of a different protocol ({}); use another --out, or delete it to start over",
                 out.display(),
+                stored.display()
+            );
+        }
+        if old != *p {
+            // Only notes, labels or tables changed: the cached results stand, the report
+            // shows the new presentation.
+            fact_core::atomic_write(&stored, text.as_bytes())
+                .with_context(|| format!("writing {}", stored.display()))?;
+            tracing::info!(
+                "{}: notes, labels or tables updated from the protocol given",
                 stored.display()
             );
         }
@@ -578,6 +626,39 @@ mod tests {
             let mut all = jobs.clone();
             all.sort();
             assert_eq!(seen, all, "{name}");
+        }
+    }
+
+    #[test]
+    fn presentation_is_not_the_experiment_and_paper_values_are_checked() {
+        let q = crate::commands::QUICKSTART;
+        let p = Protocol::from_toml(q).unwrap();
+        // Notes, labels and tables do not change what the jobs compute.
+        let text = q
+            .replace("label = \"FACT\"", "label = \"FACT (ours)\"")
+            .replace(
+                "baseline = \"pi05\"",
+                "baseline = \"pi05\"\npaper = { pi05 = [15.0], fact = [60.0] }",
+            );
+        let shown = Protocol::from_toml(&text).unwrap();
+        assert_ne!(shown, p);
+        assert_eq!(shown.experiment(), p.experiment());
+        assert_eq!(shown.tables[0].paper["fact"], vec![60.0]);
+        // A training change does.
+        let trained = Protocol::from_toml(&q.replace("steps = 500", "steps = 400")).unwrap();
+        assert_ne!(trained.experiment(), p.experiment());
+        // Paper values: one per task, in percent, of the table's methods.
+        for (bad, named) in [
+            ("paper = { fact = [60.0, 1.0] }", "2 values for 1 tasks"),
+            ("paper = { fact = [0.6e3] }", "600"),
+            ("paper = { pi0 = [1.0] }", "\"pi0\""),
+        ] {
+            let text = q.replace(
+                "baseline = \"pi05\"",
+                &format!("baseline = \"pi05\"\n{bad}"),
+            );
+            let e = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
+            assert!(e.contains(named) && e.contains("main"), "{e}");
         }
     }
 

@@ -113,18 +113,27 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
     s.push('\n');
     s.push_str(&rule);
     s.push('\n');
+    let has_paper = !t.paper.is_empty();
     for (m, row, all) in &rows {
         let _ = write!(s, "| {} |", label_of(p, m));
-        for c in row {
+        let paper = t.paper.get(m);
+        let bracket = |i: Option<usize>| -> String {
+            match (paper, i) {
+                (Some(v), Some(i)) => format!(" ({:.1})", v[i]),
+                (Some(v), None) => format!(" ({:.1})", v.iter().sum::<f64>() / v.len() as f64),
+                _ => String::new(),
+            }
+        };
+        for (i, c) in row.iter().enumerate() {
             match c {
                 Some(c) => {
-                    let _ = write!(s, " {:.1} |", 100.0 * c.rate);
+                    let _ = write!(s, " {:.1}{} |", 100.0 * c.rate, bracket(Some(i)));
                     if with_p {
                         let _ = write!(s, " {} |", c.p_one.map(fmt_p).unwrap_or("--".into()));
                     }
                 }
                 None => {
-                    s.push_str(" (not run) |");
+                    let _ = write!(s, " (not run){} |", bracket(Some(i)));
                     if with_p {
                         s.push_str(" |");
                     }
@@ -133,9 +142,11 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
         }
         match all {
             Some(a) => {
-                let _ = write!(s, " {:.1} |", 100.0 * a);
+                let _ = write!(s, " {:.1}{} |", 100.0 * a, bracket(None));
             }
-            None => s.push_str(" |"),
+            None => {
+                let _ = write!(s, "{} |", bracket(None));
+            }
         }
         s.push('\n');
     }
@@ -158,16 +169,22 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
             t.name
         ));
     }
-    s.push_str("All: the mean success rate over the table's tasks.\n\n");
+    s.push_str("All: the mean success rate over the table's tasks.");
+    if has_paper {
+        s.push_str(
+            " In brackets: the paper's success rate for the same cell (its real-robot experiment).",
+        );
+    }
+    s.push_str("\n\n");
     s
 }
 
 fn table_csv(p: &Protocol, t: &Table, r: &Results) -> String {
     let mut s = String::from(
-        "method,label,task,successes,rollouts,rate,ci95_low,ci95_high,p_one_sided,p_two_sided\n",
+        "method,label,task,successes,rollouts,rate,ci95_low,ci95_high,p_one_sided,p_two_sided,paper_rate\n",
     );
     for m in &t.methods {
-        for task in p.table_tasks(t) {
+        for (i, task) in p.table_tasks(t).into_iter().enumerate() {
             let Some(x) = r.get(&(m.clone(), task)) else {
                 continue;
             };
@@ -179,9 +196,14 @@ fn table_csv(p: &Protocol, t: &Table, r: &Results) -> String {
                 ),
                 None => (String::new(), String::new()),
             };
+            let paper = t
+                .paper
+                .get(m)
+                .map(|v| format!("{:.4}", v[i] / 100.0))
+                .unwrap_or_default();
             let _ = writeln!(
                 s,
-                "{m},{:?},{task},{},{},{:.4},{:.4},{:.4},{p1},{p2}",
+                "{m},{:?},{task},{},{},{:.4},{:.4},{:.4},{p1},{p2},{paper}",
                 label_of(p, m),
                 x.successes,
                 x.rollouts,
@@ -337,9 +359,13 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                     .table_tasks(t)
                     .iter()
                     .zip(row)
-                    .map(|(task, c)| match c {
-                        Some(c) => json!({"task": task, "rate": c.rate, "rollouts": c.n, "p_one_sided": c.p_one, "p_two_sided": c.p_two}),
-                        None => json!({"task": task, "rate": null}),
+                    .enumerate()
+                    .map(|(i, (task, c))| {
+                        let paper = t.paper.get(&m).map(|v| v[i] / 100.0);
+                        match c {
+                            Some(c) => json!({"task": task, "rate": c.rate, "rollouts": c.n, "p_one_sided": c.p_one, "p_two_sided": c.p_two, "paper_rate": paper}),
+                            None => json!({"task": task, "rate": null, "paper_rate": paper}),
+                        }
                     })
                     .collect();
                 json!({"method": m, "label": label_of(&p, &m), "cells": cells, "all": all})

@@ -89,6 +89,53 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     for png in ["schedules", "success", "sweep", "failures", "forces"] {
         assert!(is_png(&a.join(format!("report/{png}.png"))), "{png}.png");
     }
+    // The paper's numbers added to a table: the folder's results stand (nothing reruns), the
+    // report prints them in brackets; a changed experiment is refused.
+    let text = std::fs::read_to_string(smoke()).unwrap();
+    let shown = dir.path().join("shown.toml");
+    std::fs::write(
+        &shown,
+        text.replacen(
+            "baseline = \"pi05\"",
+            "baseline = \"pi05\"\npaper = { pi05 = [12.5] }",
+            1,
+        ),
+    )
+    .unwrap();
+    let log = a.join("runs/fact/plug/eval/rollouts.jsonl");
+    let before = std::fs::read(&log).unwrap();
+    let (ok, out, err) = fact(&[
+        "bench",
+        "--protocol",
+        shown.to_str().unwrap(),
+        "--out",
+        a.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let pi05 = out.lines().find(|l| l.starts_with("| pi0.5 |")).unwrap();
+    assert!(pi05.contains(" (12.5) |"), "{out}");
+    assert!(
+        out.contains("In brackets: the paper's success rate"),
+        "{out}"
+    );
+    let csv = std::fs::read_to_string(a.join("report/tables/main.csv")).unwrap();
+    assert!(
+        csv.lines().next().unwrap().ends_with(",paper_rate"),
+        "{csv}"
+    );
+    assert!(csv.lines().nth(1).unwrap().ends_with(",0.1250"), "{csv}");
+    assert_eq!(tables(&a)[0]["rows"][0]["cells"][0]["paper_rate"], 0.125);
+    assert_eq!(std::fs::read(&log).unwrap(), before, "rollouts rerun");
+    let changed = dir.path().join("changed.toml");
+    std::fs::write(&changed, text.replacen("rollouts = 2", "rollouts = 3", 1)).unwrap();
+    let (ok, _, err) = fact(&[
+        "bench",
+        "--protocol",
+        changed.to_str().unwrap(),
+        "--out",
+        a.to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("different protocol"), "{err}");
     // The diagnosis reads a rollout log and a dataset, beside their labels.
     let (ok, out, err) = fact(&[
         "diagnose",
