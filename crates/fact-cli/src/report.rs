@@ -225,25 +225,33 @@ fn provenance(layout: &Layout) -> Vec<serde_json::Value> {
         .collect()
 }
 
-/// Append this invocation (command line, git commit, time) to `<out>/provenance.jsonl`.
+/// Append this invocation (command line, the commit the binary was built from, time) to
+/// `<out>/provenance.jsonl`; `checkout` is the commit of the folder it ran in, which may differ
+/// (a binary kept from an earlier commit).
 pub fn record_provenance(out: &Path) -> Result<()> {
-    let commit = std::process::Command::new("git")
-        .args(["rev-parse", "HEAD"])
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into());
-    let dirty = std::process::Command::new("git")
-        .args(["status", "--porcelain", "--untracked-files=no"])
-        .output()
-        .ok()
-        .map(|o| !o.stdout.is_empty())
-        .unwrap_or(false);
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let checkout = git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into());
+    let built = env!("FACT_BUILD_COMMIT");
+    let (commit, dirty) = if built.is_empty() {
+        // Built outside a git checkout: the folder's commit is the best guess.
+        let dirty =
+            git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
+        (checkout.clone(), dirty)
+    } else {
+        (built.to_string(), env!("FACT_BUILD_DIRTY") == "true")
+    };
     let line = json!({
         "command": std::env::args().collect::<Vec<_>>().join(" "),
         "commit": commit,
         "dirty": dirty,
+        "checkout": checkout,
         "version": env!("CARGO_PKG_VERSION"),
         "started_unix": std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
@@ -684,11 +692,15 @@ pub fn render(out: &Path) -> Result<PathBuf> {
     md.push_str("### Provenance\n\n");
     let prov = provenance(&layout);
     for line in &prov {
+        let commit = line["commit"].as_str().unwrap_or("");
+        let checkout = match line["checkout"].as_str() {
+            Some(c) if c != commit => format!(", run in a checkout at `{c}`"),
+            _ => String::new(),
+        };
         let _ = writeln!(
             md,
-            "- `{}` at commit `{}`{}",
+            "- `{}` by a binary built at commit `{commit}`{}{checkout}",
             line["command"].as_str().unwrap_or(""),
-            line["commit"].as_str().unwrap_or(""),
             if line["dirty"].as_bool() == Some(true) {
                 " (with uncommitted changes)"
             } else {

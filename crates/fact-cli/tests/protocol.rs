@@ -23,6 +23,17 @@ fn bench(out: &Path, extra: &[&str]) -> String {
     stdout
 }
 
+/// `fact bench` of another protocol file into `out`: (ok, stdout, stderr).
+fn bench_of(protocol: &Path, out: &Path) -> (bool, String, String) {
+    fact(&[
+        "bench",
+        "--protocol",
+        protocol.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+}
+
 fn tables(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("report/report.json")).unwrap();
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
@@ -62,9 +73,17 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
         "{md}"
     );
     assert!(
-        md.contains("bench --protocol") && md.contains("at commit"),
+        md.contains("bench --protocol") && md.contains("built at commit"),
         "{md}"
     );
+    // Provenance names the commit the binary was built from, and the checkout it ran in.
+    let prov = std::fs::read_to_string(a.join("provenance.jsonl")).unwrap();
+    let first: serde_json::Value = serde_json::from_str(prov.lines().next().unwrap()).unwrap();
+    let built = env!("FACT_BUILD_COMMIT");
+    if !built.is_empty() {
+        assert_eq!(first["commit"], built, "{prov}");
+    }
+    assert!(first["checkout"].is_string(), "{prov}");
     let csv = std::fs::read_to_string(a.join("report/tables/main.csv")).unwrap();
     assert!(csv.starts_with("method,label,task,successes,rollouts,rate,ci95_low"));
     assert_eq!(csv.lines().count(), 4, "{csv}");
@@ -104,13 +123,7 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     .unwrap();
     let log = a.join("runs/fact/plug/eval/rollouts.jsonl");
     let before = std::fs::read(&log).unwrap();
-    let (ok, out, err) = fact(&[
-        "bench",
-        "--protocol",
-        shown.to_str().unwrap(),
-        "--out",
-        a.to_str().unwrap(),
-    ]);
+    let (ok, out, err) = bench_of(&shown, &a);
     assert!(ok, "{err}");
     let pi05 = out.lines().find(|l| l.starts_with("| pi0.5 |")).unwrap();
     assert!(pi05.contains(" (12.5) |"), "{out}");
@@ -128,13 +141,7 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     assert_eq!(std::fs::read(&log).unwrap(), before, "rollouts rerun");
     let changed = dir.path().join("changed.toml");
     std::fs::write(&changed, text.replacen("rollouts = 2", "rollouts = 3", 1)).unwrap();
-    let (ok, _, err) = fact(&[
-        "bench",
-        "--protocol",
-        changed.to_str().unwrap(),
-        "--out",
-        a.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = bench_of(&changed, &a);
     assert!(!ok && err.contains("different protocol"), "{err}");
     // The diagnosis reads a rollout log and a dataset, beside their labels.
     let (ok, out, err) = fact(&[

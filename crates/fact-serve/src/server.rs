@@ -227,44 +227,49 @@ fn connection(stream: TcpStream, shared: &Shared, id: u64) {
             return;
         }
     }
-    let n = shared.active.fetch_add(1, Ordering::SeqCst);
-    let _slot = Slot(&shared.active);
-    if n >= shared.config.max_clients {
-        tracing::warn!("{peer}: refused, {n} clients already connected");
-        answer(
-            stream,
-            "503 Service Unavailable",
-            &format!(
-                "the server is at its limit of {} clients\n",
-                shared.config.max_clients
-            ),
-        );
-        return;
-    }
     let limit = shared.config.max_message_bytes;
     let ws_config = WebSocketConfig::default()
         .max_message_size(Some(limit))
         .max_frame_size(Some(limit));
     let api_key = shared.config.api_key.clone();
+    // A client takes its slot only once its key is checked, so a refused handshake never
+    // holds one (a client retrying at once with the right key is not turned away).
+    let admitted = std::cell::Cell::new(false);
     let check = |req: &Request, resp: Response| -> Result<Response, ErrorResponse> {
-        let Some(key) = &api_key else { return Ok(resp) };
-        let given = req
-            .headers()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok());
-        if given == Some(format!("Api-Key {key}").as_str()) {
-            return Ok(resp);
+        if let Some(key) = &api_key {
+            let given = req
+                .headers()
+                .get("authorization")
+                .and_then(|v| v.to_str().ok());
+            if given != Some(format!("Api-Key {key}").as_str()) {
+                let why = if given.is_some() {
+                    "invalid API key in the Authorization header"
+                } else {
+                    "missing API key: this server needs the header `Authorization: Api-Key <key>`"
+                };
+                let mut r = ErrorResponse::new(Some(why.to_string()));
+                *r.status_mut() = StatusCode::UNAUTHORIZED;
+                return Err(r);
+            }
         }
-        let why = if given.is_some() {
-            "invalid API key in the Authorization header"
-        } else {
-            "missing API key: this server needs the header `Authorization: Api-Key <key>`"
-        };
-        let mut r = ErrorResponse::new(Some(why.to_string()));
-        *r.status_mut() = StatusCode::UNAUTHORIZED;
-        Err(r)
+        let n = shared.active.fetch_add(1, Ordering::SeqCst);
+        if n >= shared.config.max_clients {
+            shared.active.fetch_sub(1, Ordering::SeqCst);
+            tracing::warn!("{peer}: refused, {n} clients already connected");
+            let mut r = ErrorResponse::new(Some(format!(
+                "the server is at its limit of {} clients\n",
+                shared.config.max_clients
+            )));
+            *r.status_mut() = StatusCode::SERVICE_UNAVAILABLE;
+            return Err(r);
+        }
+        admitted.set(true);
+        Ok(resp)
     };
-    let mut ws = match tungstenite::accept_hdr_with_config(stream, check, Some(ws_config)) {
+    let accepted = tungstenite::accept_hdr_with_config(stream, check, Some(ws_config));
+    // The slot, if the callback took one, is given back when this function returns.
+    let _slot = admitted.get().then(|| Slot(&shared.active));
+    let mut ws = match accepted {
         Ok(ws) => ws,
         Err(e) => {
             tracing::info!("{peer}: handshake refused: {e}");

@@ -138,6 +138,24 @@ fn http_get(addr: std::net::SocketAddr, path: &str, headers: &str) -> String {
 }
 
 #[test]
+fn a_handshake_in_progress_holds_no_slot() {
+    // A client that sent its request line and stalls (or is refused) must not take the only
+    // slot from one that completes its handshake.
+    let server = serve(ServeConfig {
+        api_key: Some("k".into()),
+        max_clients: 1,
+        ..Default::default()
+    });
+    let mut stalled = TcpStream::connect(server.addr()).unwrap();
+    stalled.write_all(b"GET / HTTP/1.1\r\nHost: x\r\n").unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(100));
+    let client = Client::connect(&server.url(), Some("k"));
+    assert!(client.is_ok(), "{:?}", client.err().map(|e| e.to_string()));
+    assert_eq!(server.active_clients(), 1);
+    drop(stalled);
+}
+
+#[test]
 fn health_check_api_key_and_client_limit() {
     let server = serve(ServeConfig {
         api_key: Some("s3cret".into()),
