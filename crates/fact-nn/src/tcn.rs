@@ -262,8 +262,9 @@ impl CausalTcn {
 
     /// The last step of [`CausalTcn::forward`] alone, `(n, t, c_in)` -> `(n, hidden)`,
     /// computing only the positions it depends on. With FACT's 4 blocks, kernel 3 and
-    /// 27-sample windows, that is 50 of the 189 hidden-width convolution steps: training
-    /// FACT's history runs the TCN on 30 windows per sample, and this is most of its cost.
+    /// 27-sample windows, that is 50 of the 189 hidden-width convolution steps. Training runs
+    /// the TCN on 30 windows per sample; with this path it is about a tenth of FACT's training
+    /// time (perf), the 30 history tokens in every expert layer being the larger part.
     pub fn forward_last(&self, x: Tensor<3>) -> Tensor<2> {
         self.last_with(x, self.blocks.iter().map(TcnBlock::weights).collect())
     }
