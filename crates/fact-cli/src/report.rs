@@ -225,6 +225,32 @@ fn provenance(layout: &Layout) -> Vec<serde_json::Value> {
         .collect()
 }
 
+/// One `provenance.jsonl` record as a sentence: the command, the commit its binary was built
+/// from and, where it differs, the checkout it ran in. Records without `checkout` come from
+/// binaries older than that field, which wrote the checkout's commit as `commit` and did not
+/// know their own; they are printed as such rather than as a build commit.
+fn provenance_entry(line: &serde_json::Value) -> String {
+    let command = line["command"].as_str().unwrap_or("");
+    let commit = line["commit"].as_str().unwrap_or("unknown");
+    let dirty = if line["dirty"].as_bool() == Some(true) {
+        " (with uncommitted changes)"
+    } else {
+        ""
+    };
+    match line["checkout"].as_str() {
+        None => format!(
+            "`{command}` run in a checkout at commit `{commit}`{dirty} (a record from before \
+             provenance named the binary's build commit)"
+        ),
+        Some(c) if c != commit => {
+            format!(
+                "`{command}` by a binary built at commit `{commit}`{dirty}, run in a checkout at `{c}`"
+            )
+        }
+        Some(_) => format!("`{command}` by a binary built at commit `{commit}`{dirty}"),
+    }
+}
+
 /// Append this invocation (command line, the commit the binary was built from, time) to
 /// `<out>/provenance.jsonl`; `checkout` is the commit of the folder it ran in, which may differ
 /// (a binary kept from an earlier commit).
@@ -692,21 +718,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
     md.push_str("### Provenance\n\n");
     let prov = provenance(&layout);
     for line in &prov {
-        let commit = line["commit"].as_str().unwrap_or("");
-        let checkout = match line["checkout"].as_str() {
-            Some(c) if c != commit => format!(", run in a checkout at `{c}`"),
-            _ => String::new(),
-        };
-        let _ = writeln!(
-            md,
-            "- `{}` by a binary built at commit `{commit}`{}{checkout}",
-            line["command"].as_str().unwrap_or(""),
-            if line["dirty"].as_bool() == Some(true) {
-                " (with uncommitted changes)"
-            } else {
-                ""
-            }
-        );
+        let _ = writeln!(md, "- {}", provenance_entry(line));
     }
     md.push_str(&format!("\nDiagnosis classes: {}.\n", CLASSES.join(", ")));
     write("README.md", &md)?;
@@ -776,4 +788,34 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<PathBuf> {
         fact_core::atomic_write(&path, text.as_bytes())?;
     }
     render(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::provenance_entry;
+    use serde_json::json;
+
+    #[test]
+    fn provenance_names_build_and_checkout_and_reads_old_records_as_checkouts() {
+        let same =
+            json!({"command": "fact bench", "commit": "abc", "checkout": "abc", "dirty": false});
+        assert_eq!(
+            provenance_entry(&same),
+            "`fact bench` by a binary built at commit `abc`"
+        );
+        let kept =
+            json!({"command": "old/fact bench", "commit": "abc", "checkout": "def", "dirty": true});
+        assert_eq!(
+            provenance_entry(&kept),
+            "`old/fact bench` by a binary built at commit `abc` (with uncommitted changes), run in a checkout at `def`"
+        );
+        // Written before `checkout` existed: its `commit` was the checkout's.
+        let old = json!({"command": "old/fact bench", "commit": "def", "dirty": false});
+        let entry = provenance_entry(&old);
+        assert!(
+            entry.starts_with("`old/fact bench` run in a checkout at commit `def`"),
+            "{entry}"
+        );
+        assert!(!entry.contains("built at"), "{entry}");
+    }
 }
