@@ -63,6 +63,9 @@ pub enum BenchCommand {
     /// Simulator speed: real-time factor without and with cameras, and the time to collect
     /// demonstrations, per task.
     Sim(crate::sim::BenchSimArgs),
+    /// Whether each task needs force: the force demonstrator against the best of each family
+    /// of agents that never read the F/T sensor, tuned over parameter sweeps; table and plot.
+    Necessity(crate::necessity::NecessityArgs),
     /// Policy server latency over loopback, request to reply, p50 and p99 with 1 and with 8
     /// concurrent clients, against the model's own sampling time.
     Serve(crate::serve::BenchServeArgs),
@@ -96,6 +99,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Policy(a) => bench_policy(&a),
         BenchCommand::Sim(a) => crate::sim::bench_sim(a),
         BenchCommand::Serve(a) => crate::serve::bench_serve(a),
+        BenchCommand::Necessity(a) => crate::necessity::run(a),
     }
 }
 

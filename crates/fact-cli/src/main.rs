@@ -3,6 +3,7 @@
 mod bench;
 mod commands;
 mod eval;
+mod necessity;
 mod plot;
 mod protocol;
 mod report;

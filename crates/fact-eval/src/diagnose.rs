@@ -62,14 +62,10 @@ impl Default for DiagnoseConfig {
     }
 }
 
-/// The force limit of each task's hardware (N): the simulator's break forces (plug and USB
-/// 40 N, key 20 N, board 20 N) and, for the button, the lowest breaking force it can have.
+/// The force limit of each task's hardware (N): the lowest force that breaks it in any episode
+/// ([`fact_sim::tasks::min_break_force`]: key 15 N, plug 9 N, USB 7 N, button 5.5 N, board 20 N).
 pub fn force_limit(task: TaskId) -> f32 {
-    match task {
-        TaskId::Plug | TaskId::Usb => 40.0,
-        TaskId::Key | TaskId::Erase => 20.0,
-        TaskId::Button => 9.0,
-    }
+    fact_sim::tasks::min_break_force(task) as f32
 }
 
 /// The diagnosis classes.
@@ -259,8 +255,8 @@ mod tests {
     fn ending_at_the_limit_is_force() {
         let t = trace(|i| i as f32 * 0.1, 200);
         assert_eq!(diagnose(&t, TaskId::Key, &Default::default()), "force");
-        // The same ramp on the plug's 40 N hardware stays below its limit and saturates.
-        let t = trace(|i| (i as f32 * 0.1).min(15.0), 400);
+        // A ramp that saturates below the plug's lowest break (9 N) is not at its limit.
+        let t = trace(|i| (i as f32 * 0.1).min(6.0), 400);
         assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
     }
 

@@ -1,10 +1,11 @@
 //! The paper's evaluation (section 6): closed-loop rollouts of a policy in the simulator
 //! ([`rollout`]), their summary ([`summary`]), failure diagnosis from the force trace
 //! ([`diagnose`]), and the statistics of the paper's tables ([`stats`]: Wilson intervals and
-//! Fisher's exact test).
+//! Fisher's exact test), and whether a task needs force at all ([`necessity`]).
 
 pub mod diagnose;
 mod error;
+pub mod necessity;
 pub mod rollout;
 pub mod stats;
 pub mod summary;

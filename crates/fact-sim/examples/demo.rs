@@ -6,13 +6,17 @@ fn main() {
     let n: u64 = args.get(2).map(|s| s.parse().unwrap()).unwrap_or(3);
     let cameras = args.get(3).map(|s| s == "cam").unwrap_or(false);
     let verbose = std::env::var("V").is_ok();
-    let mut env = Env::new(
-        task,
-        EnvConfig {
+    let mut env = Env::new(task, {
+        let mut c = EnvConfig {
             cameras,
             ..Default::default()
-        },
-    )
+        };
+        // ARM_FRICTION=0.1 overrides the residual joint friction (a share of the Panda's).
+        if let Ok(v) = std::env::var("ARM_FRICTION") {
+            c.arm.friction_residual = v.parse().unwrap();
+        }
+        c
+    })
     .unwrap();
     let mut ok = 0;
     for seed in 0..n {
@@ -30,8 +34,11 @@ fn main() {
             if verbose {
                 let i = env.info().unwrap();
                 let (p, r) = env.tcp_and_reference().unwrap();
+                let fzs: Vec<f32> = (0..27).map(|k| obs.wrench.0[k * 6 + 2]).collect();
+                let lo = fzs.iter().copied().fold(f32::INFINITY, f32::min);
+                let hi = fzs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
                 eprintln!(
-                    "t {:.2} a {:?} p {:.4?} ref {:.4?} fz {:.2} f {:.2} prog {:.2}",
+                    "t {:.2} a {:?} p {:.4?} ref {:.4?} win {lo:.2}..{hi:.2} fz {:.2} f {:.2} prog {:.2}",
                     i.time,
                     &a[..3],
                     p,

@@ -17,7 +17,7 @@ use crate::SimError;
 use crate::control::{ControlConfig, Controller};
 use crate::error::require_positive;
 use crate::math::{M3, V3, log_so3, mat_mul, norm, quat_near, sub, transpose};
-use crate::robot::{SceneIds, fr3, scene_xml};
+use crate::robot::{ArmConfig, ArmModel, SceneIds, fr3, scene_xml};
 use crate::sensors::{FtConfig, FtSensor, RayCamera, gaussian_blur};
 use crate::tasks::{Goal, Status, Task, ToolContact, Workspace, make_task};
 
@@ -42,6 +42,8 @@ pub struct EnvConfig {
     pub control: ControlConfig,
     /// F/T sensor model.
     pub ft: FtConfig,
+    /// The arm's joint friction and encoder noise.
+    pub arm: ArmConfig,
 }
 
 impl Default for EnvConfig {
@@ -53,6 +55,7 @@ impl Default for EnvConfig {
             workspace: Workspace::default(),
             control: ControlConfig::default(),
             ft: FtConfig::default(),
+            arm: ArmConfig::default(),
         }
     }
 }
@@ -70,6 +73,7 @@ impl EnvConfig {
         require_positive(&[("timeout", self.timeout)])?;
         self.workspace.validate()?;
         self.control.validate()?;
+        self.arm.validate()?;
         self.ft.validate()
     }
 }
@@ -98,6 +102,7 @@ struct Episode {
     data: Data,
     ids: SceneIds,
     controller: Controller,
+    arm: ArmModel,
     ft: FtSensor,
     obs: Observation,
     contact: ToolContact,
@@ -171,10 +176,14 @@ impl Env {
         solve_home(&mut data, &ids, home, &TOOL_DOWN)?;
         let mut controller = Controller::new(self.cfg.control, ids.clone(), model.nv())?;
         controller.hold(&data);
+        let noise_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x454e_434f_4445);
+        let mut arm = ArmModel::sample(&self.cfg.arm, &mut rng, noise_rng, model.nv());
+        arm.settle(&data, &ids);
         // Settle under control for 0.3 s.
         for _ in 0..300 {
             data.step1();
             controller.apply(&mut data);
+            arm.apply(&mut data, &ids);
             task.before_step(&mut data);
             data.step2();
         }
@@ -189,6 +198,7 @@ impl Env {
             data,
             ids,
             controller,
+            arm,
             ft,
             obs: Observation {
                 images: Vec::new(),
@@ -324,13 +334,15 @@ impl Env {
     }
 
     fn observe(&mut self, ep: &mut Episode) {
-        let p = ep.data.site_pos(ep.ids.tcp);
+        let mut p = ep.data.site_pos(ep.ids.tcp);
+        let mut joints = [0.0; 7];
+        ep.arm.observe(&ep.data, &ep.ids, &mut p, &mut joints);
         let r = ep.data.site_mat(ep.ids.tcp);
         let q = quat_near(&r, &TOOL_DOWN_QUAT);
         let mut state = Vec::with_capacity(STATE_DIM);
         state.extend(p.iter().map(|&v| v as f32));
         state.extend(q.iter().map(|&v| v as f32));
-        state.extend(ep.ids.arm_qpos.iter().map(|&a| ep.data.qpos()[a] as f32));
+        state.extend(joints.iter().map(|&a| a as f32));
         ep.obs.state = state;
         let n = self.cfg.image_size;
         ep.obs.images = if self.cfg.cameras {
@@ -428,6 +440,7 @@ impl Env {
         for _ in 0..n {
             ep.data.step1();
             ep.controller.apply(&mut ep.data);
+            ep.arm.apply(&mut ep.data, &ep.ids);
             ep.task.before_step(&mut ep.data);
             ep.data.step2();
         }
@@ -456,6 +469,7 @@ fn physics_tick(ep: &mut Episode) -> bool {
     let dt = 1.0 / CONTROL_HZ;
     ep.data.step1();
     ep.controller.apply(&mut ep.data);
+    ep.arm.apply(&mut ep.data, &ep.ids);
     ep.task.before_step(&mut ep.data);
     ep.data.step2();
     ep.physics_steps += 1;

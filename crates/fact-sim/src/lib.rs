@@ -7,6 +7,7 @@
 // Index loops over small fixed-size matrices read like the formulas they implement.
 #![allow(clippy::needless_range_loop)]
 
+pub mod agents;
 pub mod control;
 mod env;
 mod error;

@@ -17,6 +17,21 @@ fn env(task: TaskId, cameras: bool) -> Env {
     .unwrap()
 }
 
+/// The controller's own tracking, on an arm without joint friction or encoder noise (the
+/// realistic arm's tracking is in `mechanics.rs`).
+fn ideal_env(task: TaskId) -> Env {
+    Env::new(
+        task,
+        EnvConfig {
+            cameras: false,
+            image_size: 32,
+            arm: fact_sim::robot::ArmConfig::ideal(),
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
 #[test]
 fn every_task_resets_with_the_observation_shapes() {
     for task in TaskId::ALL {
@@ -158,7 +173,7 @@ fn the_tool_follows_its_reference_while_moving() {
     // reference at every policy step, and each step moves about the commanded 2 mm (a stop at
     // every 15 Hz boundary, or a tool running ahead of its reference, breaks both).
     for axis in 0..3 {
-        let mut e = env(TaskId::Button, false);
+        let mut e = ideal_env(TaskId::Button);
         let obs = e.reset(4).unwrap();
         let start = obs.state[axis] as f64;
         let mut a = [0.0f32; 6];
@@ -222,7 +237,7 @@ fn every_demonstrator_solves_its_task() {
 
 #[test]
 fn the_tool_keeps_its_orientation_without_rotation_commands() {
-    let mut e = env(TaskId::Key, false);
+    let mut e = ideal_env(TaskId::Key);
     e.reset(5).unwrap();
     let r0 = e.sensor_frame().unwrap();
     for i in 0..60 {

@@ -1,9 +1,11 @@
 //! Button: approach above the perceived cap, descend to contact, then press with a slowly rising
-//! force (the commanded offset grows each step) until the latch shows as a force drop; release.
+//! force (the commanded offset grows each step, about 0.15 N) until the latch's click shows in
+//! the 400 Hz window (its max - min: a 400 Hz sample may catch the click's spike rather than its
+//! dip); release.
 
 use fact_core::Observation;
 
-use super::{Expert, action, approach, descend, min_push_force, push_force, tcp};
+use super::{Expert, action, approach, click, descend, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -34,6 +36,17 @@ impl ButtonExpert {
 }
 
 impl Expert for ButtonExpert {
+    fn pushing(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::Press { .. } | Phase::Release { .. } | Phase::Hold
+        )
+    }
+
+    fn released(&self) -> bool {
+        matches!(self.phase, Phase::Release { .. } | Phase::Hold)
+    }
+
     fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
         let p = tcp(obs);
         let entry = add(goal.entry, self.err);
@@ -47,7 +60,7 @@ impl Expert for ButtonExpert {
                 a
             }
             Phase::Descend => {
-                if f > 0.5 {
+                if f > 0.3 {
                     self.phase = Phase::Press {
                         offset: 0.0005,
                         peak: f,
@@ -58,12 +71,12 @@ impl Expert for ButtonExpert {
             }
             Phase::Press { offset, peak } => {
                 let peak = peak.max(f);
-                if peak > 2.5 && min_push_force(obs) < 0.6 * peak {
+                if peak > 2.5 && click(obs, peak) {
                     self.phase = Phase::Release { steps: 0 };
                     return action([0.0, 0.0, 0.002]);
                 }
                 self.phase = Phase::Press {
-                    offset: offset + 0.00012,
+                    offset: offset + 0.0001,
                     peak,
                 };
                 action([0.0, 0.0, -offset])

@@ -38,6 +38,14 @@ impl EraseExpert {
 }
 
 impl Expert for EraseExpert {
+    fn pushing(&self) -> bool {
+        matches!(self.phase, Phase::Wipe { .. })
+    }
+
+    fn released(&self) -> bool {
+        false
+    }
+
     fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
         let p = tcp(obs);
         let start = add(goal.entry, add(self.err, [0.0, -0.015, 0.0]));
@@ -55,7 +63,7 @@ impl Expert for EraseExpert {
                 a
             }
             Phase::Descend => {
-                if f > 1.0 {
+                if f > 0.3 {
                     self.phase = Phase::Wipe {
                         offset: 0.0005,
                         forward: true,

@@ -1,11 +1,14 @@
 //! Insertion (plug, USB, key): approach above the perceived hole, descend to contact, spiral
-//! search while pressing lightly if the tip rests on the rim, then push. Friction-fit parts are
-//! pushed until seated; the key is pushed until the hard stop shows (force rising with the tip
-//! stalled) and then released.
+//! search while pressing lightly if the tip rests on the rim, then push, and release once the
+//! seat is felt. Friction-fit parts (plug, USB): the fit's friction is learnt while the part
+//! slides under load, and the seat is a stall with the force 1.5 N above it; near those forces
+//! the push rises slowly (0.1 N a step), so it stops well short of the break. The key slides
+//! against the tumblers and its seat is a click in the F/T window (a fall of over a fifth of
+//! the sliding force within the window): the push stops at the click.
 
 use fact_core::Observation;
 
-use super::{Expert, action, approach, descend, push_force, tcp};
+use super::{Expert, action, approach, descend, push_force, tcp, window_fall};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -13,8 +16,16 @@ use crate::tasks::Goal;
 const PUSH_SPEED: f64 = 0.005;
 /// Largest commanded offset below the measured pose while pushing (m): about 15 N.
 const MAX_OFFSET: f64 = 0.01;
-/// Force that, with the tip stalled, marks the key's hard stop (N).
-const STOP_FORCE: f64 = 5.0;
+/// A fall within the window of this share of the sliding force is the seat's click.
+const CLICK_SHARE: f64 = 0.2;
+/// How far above the fit's sliding friction a stalled push marks the seat (N).
+const SEAT_RISE: f64 = 1.5;
+/// Above this force the push's offset grows by at most [`FINE_STEP`] a step (N).
+const FINE_FORCE: f64 = 4.0;
+/// Largest growth of the push's offset per step near the seating forces (m): about 0.1 N.
+const FINE_STEP: f64 = 0.00007;
+/// Three steps in a row that each advance at least this far slide under load (m).
+const SLIDING: f64 = 0.00015;
 
 /// Commanded offset into the surface while searching (m): about 1.5 N on the rim.
 const SEARCH_PRESS: f64 = 0.001;
@@ -32,10 +43,10 @@ const SINK_STEPS: i32 = 8;
 /// What ends the push.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Style {
-    /// Push until seated (the episode ends on seating).
+    /// Push through a friction fit until the seat is felt, then release.
     FrictionFit,
-    /// Push until the hard stop, then release.
-    HardStop,
+    /// Push against friction until the seat clicks, then release.
+    ClickSeat,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -66,7 +77,11 @@ pub struct InsertExpert {
     surface: Option<f64>,
     /// Depths of the last five push steps, newest last (m).
     recent: [f64; 5],
+    /// Push forces of the last five push steps, newest last (N).
+    recent_force: [f64; 5],
     pushes: usize,
+    /// The largest force felt while the part slid under load (N): the fit's friction.
+    sliding: f64,
 }
 
 impl InsertExpert {
@@ -78,12 +93,25 @@ impl InsertExpert {
             phase: Phase::Approach,
             surface: None,
             recent: [0.0; 5],
+            recent_force: [0.0; 5],
             pushes: 0,
+            sliding: 0.0,
         }
     }
 }
 
 impl Expert for InsertExpert {
+    fn pushing(&self) -> bool {
+        matches!(
+            self.phase,
+            Phase::Push { .. } | Phase::Release | Phase::Hold
+        )
+    }
+
+    fn released(&self) -> bool {
+        matches!(self.phase, Phase::Release | Phase::Hold)
+    }
+
     fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
         let p = tcp(obs);
         let entry = add(goal.entry, self.err);
@@ -154,20 +182,48 @@ impl Expert for InsertExpert {
                 // when it moves freely.
                 self.recent.rotate_left(1);
                 self.recent[4] = depth;
+                self.recent_force.rotate_left(1);
+                self.recent_force[4] = f;
                 self.pushes += 1;
                 let progress = if self.pushes > 1 {
                     self.recent[4] - self.recent[3]
                 } else {
                     0.0
                 };
-                let offset =
-                    (offset + 0.6 * (PUSH_SPEED * super::DT - progress)).clamp(0.0003, MAX_OFFSET);
+                let mut change = 0.6 * (PUSH_SPEED * super::DT - progress);
+                if f > FINE_FORCE {
+                    change = change.min(FINE_STEP);
+                }
+                let offset = (offset + change).clamp(0.0003, MAX_OFFSET);
                 self.phase = Phase::Push { offset };
-                if self.style == Style::HardStop && self.pushes > 4 {
-                    let stalled = (self.recent[4] - self.recent[0]).abs() < 0.0003;
-                    if stalled && f > STOP_FORCE {
-                        self.phase = Phase::Release;
+                let steady = self.pushes > 3
+                    && self
+                        .recent
+                        .windows(2)
+                        .skip(1)
+                        .all(|w| w[1] - w[0] > SLIDING);
+                // Resistance felt through three steps of steady motion (not a touch-down).
+                let held = self.recent_force[2..]
+                    .iter()
+                    .copied()
+                    .fold(f64::INFINITY, f64::min);
+                if steady && held > 1.0 {
+                    self.sliding = self.sliding.max(held);
+                }
+                let seated = match self.style {
+                    Style::ClickSeat => {
+                        self.sliding > 0.0
+                            && window_fall(obs) > (CLICK_SHARE * self.sliding).max(0.4)
                     }
+                    Style::FrictionFit => {
+                        let stalled =
+                            self.pushes > 4 && (self.recent[4] - self.recent[1]).abs() < 0.0002;
+                        self.sliding > 0.0 && stalled && f > self.sliding + SEAT_RISE
+                    }
+                };
+                if seated {
+                    self.phase = Phase::Release;
+                    return action([0.0; 3]);
                 }
                 action([0.0, 0.0, -offset])
             }

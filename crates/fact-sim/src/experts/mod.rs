@@ -24,6 +24,12 @@ pub(crate) const DT: f64 = 1.0 / 15.0;
 pub trait Expert: Send {
     /// The next action for an observation, given the privileged goal.
     fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7];
+    /// Whether the demonstrator has reached its contact phase (pushing a part, pressing the
+    /// button, wiping): what came before is approach, descent and search.
+    fn pushing(&self) -> bool;
+    /// Whether the demonstrator has felt the task done and let go (it only releases and holds
+    /// from now on).
+    fn released(&self) -> bool;
 }
 
 /// The demonstrator of a task, its perception error drawn from `seed`.
@@ -34,7 +40,7 @@ pub fn expert_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
         TaskId::Plug | TaskId::Usb => {
             Box::new(insert::InsertExpert::new(err, insert::Style::FrictionFit))
         }
-        TaskId::Key => Box::new(insert::InsertExpert::new(err, insert::Style::HardStop)),
+        TaskId::Key => Box::new(insert::InsertExpert::new(err, insert::Style::ClickSeat)),
         TaskId::Button => Box::new(button::ButtonExpert::new(err)),
         TaskId::Erase => Box::new(erase::EraseExpert::new(err)),
     }
@@ -73,24 +79,47 @@ pub(crate) fn push_force(obs: &Observation, n: usize) -> f64 {
         / n as f64
 }
 
-/// The smallest `fz` in the current window (N).
-pub(crate) fn min_push_force(obs: &Observation) -> f64 {
-    (0..WINDOW_LEN)
+/// Whether the current window holds a click: its `fz` spans more than a quarter of the push's
+/// `peak` (N) within the window (a steady push spans a few hundredths of that).
+pub(crate) fn click(obs: &Observation, peak: f64) -> bool {
+    let (lo, hi) = (0..WINDOW_LEN)
         .map(|i| obs.wrench.0[i * WRENCH_DIM + 2] as f64)
-        .fold(f64::INFINITY, f64::min)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+            (lo.min(v), hi.max(v))
+        });
+    hi - lo > 0.25 * peak
+}
+
+/// The largest fall of `fz` within the current window: the highest sample minus the lowest
+/// one after it (N). A click shows as a fall; a steady or rising push as none.
+pub(crate) fn window_fall(obs: &Observation) -> f64 {
+    let mut peak = f64::NEG_INFINITY;
+    let mut fall = 0.0f64;
+    for i in 0..WINDOW_LEN {
+        let v = obs.wrench.0[i * WRENCH_DIM + 2] as f64;
+        peak = peak.max(v);
+        fall = fall.max(peak - v);
+    }
+    fall
 }
 
 /// A step towards `target` at up to `vmax` (m/s), slowing in proportion to the distance
-/// (gain 1/s) so deltas shrink as the target nears.
+/// (gain 1/s) so deltas shrink as the target nears, but never below [`MIN_STEP`] (or the whole
+/// distance): the arm's joint friction holds a smaller command where it is, so a person
+/// teleoperating it moves in deliberate small steps rather than ever smaller ones.
 pub(crate) fn toward(from: V3, target: V3, vmax: f64, gain: f64) -> V3 {
     let d = sub(target, from);
     let dist = norm(d);
     if dist < 1e-9 {
         return [0.0; 3];
     }
-    let step = (vmax.min(gain * dist) * DT).min(dist);
+    let step = (vmax.min(gain * dist) * DT).max(MIN_STEP).min(dist);
     scale(d, step / dist)
 }
+
+/// The smallest step the demonstrators command towards a target (m): about 0.9 N of push at the
+/// default stiffness, above what the arm's friction holds.
+pub(crate) const MIN_STEP: f64 = 0.0006;
 
 /// Height above the entry point from which every demonstrator starts its descent (m).
 const HOVER: f64 = 0.03;

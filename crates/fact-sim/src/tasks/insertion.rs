@@ -9,7 +9,8 @@ use std::ops::Range;
 use fact_core::TaskId;
 use fact_mujoco::{Data, Model, ObjKind};
 
-use super::geometry::{Rect, housing};
+use super::geometry::{Rect, box_geom, housing};
+use super::mechanism::{MOUNT_LIFT, Mount, StickSlip, Stop};
 use super::{FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, timeout_label};
 use crate::SimError;
 use crate::math::V3;
@@ -34,6 +35,15 @@ pub struct InsertionSpec {
     pub travel: f64,
     /// Friction-fit force: the clamp's joint friction (N).
     pub friction: f64,
+    /// Stiffness of the hard stop at the end of the travel (N/m).
+    pub stop_stiffness: f64,
+    /// Stiffness of the spring the fixture is mounted on (N/m); `None`: bolted to the table.
+    pub mount: Option<f64>,
+    /// The seat at `travel` is a click, not a stop: the friction gives way for
+    /// [`CLICK_GIVE`] and resumes, the part slides on through an overtravel of this length
+    /// (m), and a part pushed through all of it is over-inserted (the lock breaks). `None`:
+    /// the seat is a stiff stop.
+    pub seat_click: Option<f64>,
     /// Contact force above which the part or fixture is damaged (N).
     pub break_force: f64,
     /// Whether success needs the push to stop after seating (key) rather than seating alone.
@@ -52,7 +62,10 @@ pub struct Insertion {
     goal: Goal,
     clamp_qpos: usize,
     clamp_dof: usize,
-    anchor: f64,
+    fit: StickSlip,
+    stop: Stop,
+    mount: Option<Mount>,
+    lift: f64,
     fixture_geoms: Range<usize>,
     clamp_geoms: Range<usize>,
     touched: bool,
@@ -63,14 +76,18 @@ pub struct Insertion {
     status: Status,
 }
 
-/// Stiffness of the friction fit's stick phase (N/m): an elastic-plastic (bristle) friction
-/// model, stable at 1 kHz, that holds the clamp exactly still below the friction force (MuJoCo's
-/// own joint friction is a soft constraint that creeps under load).
+/// Stiffness of the friction fit's stick phase (N/m), see [`StickSlip`].
 const CLAMP_STIFFNESS: f64 = 20_000.0;
 /// Effective mass of the clamp (kg): the stick phase rings at about 70 Hz.
 const CLAMP_INERTIA: f64 = 0.1;
 /// Damping of the stick phase (N s/m), half of critical.
 const CLAMP_DAMPING: f64 = 45.0;
+
+/// How far the friction gives way at a clicking seat (m).
+pub const CLICK_GIVE: f64 = 0.00015;
+
+/// Stiffness of a seat's hard stop (N/m).
+pub const SEAT_STIFFNESS: f64 = 50_000.0;
 
 /// Seated once the clamp is within this distance of its hard stop (m).
 const SEAT_TOLERANCE: f64 = 0.0005;
@@ -82,17 +99,31 @@ const RELEASE_TIME: f64 = 0.3;
 impl Insertion {
     /// An episode with the fixture centred at `pos` (x, y on the table).
     pub fn new(spec: InsertionSpec, pos: [f64; 2]) -> Self {
+        let lift = if spec.mount.is_some() {
+            MOUNT_LIFT
+        } else {
+            0.0
+        };
         let goal = Goal {
-            entry: [pos[0], pos[1], spec.top],
+            entry: [pos[0], pos[1], spec.top + lift],
             path: Vec::new(),
         };
+        // The stop's damping: half of critical on the clamp's inertia.
+        let stop = Stop {
+            at: spec.travel + spec.seat_click.map_or(0.0, |o| o + 0.001),
+            stiffness: spec.stop_stiffness,
+            damping: (spec.stop_stiffness * CLAMP_INERTIA).sqrt(),
+        };
         Self {
+            fit: StickSlip::new(spec.friction, CLAMP_STIFFNESS, CLAMP_DAMPING),
+            stop,
+            mount: spec.mount.map(Mount::new),
+            lift,
             spec,
             pos,
             goal,
             clamp_qpos: 0,
             clamp_dof: 0,
-            anchor: 0.0,
             fixture_geoms: 0..0,
             clamp_geoms: 0..0,
             touched: false,
@@ -125,11 +156,28 @@ impl Task for Insertion {
         let mut x = String::new();
         let _ = write!(
             x,
-            "<body name=\"{n}_fixture\" pos=\"{} {} 0\">",
-            self.pos[0], self.pos[1]
+            "<body name=\"{n}_fixture\" pos=\"{} {} {}\">",
+            self.pos[0], self.pos[1], self.lift
         );
         // The cavity below the plate is 1 mm clear of the clamp.
         let cavity = Rect::bounding(&[clamp], 0.001);
+        if self.mount.is_some() {
+            // On its spring the fixture floats above the table; a post (visual only) shows
+            // what it stands on.
+            x.push_str(&Mount::joint_xml(&format!("{n}_mount")));
+            let post = Rect::bounding(&[s.outer], -0.004);
+            let (px, py) = (
+                (post.cx - post.hx, post.cx + post.hx),
+                (post.cy - post.hy, post.cy + post.hy),
+            );
+            x.push_str(&box_geom(
+                "visual",
+                "0.2 0.2 0.22 1",
+                px,
+                py,
+                (-self.lift, 0.0),
+            ));
+        }
         x.push_str(&housing(
             "fixture",
             s.rgba,
@@ -143,7 +191,8 @@ impl Task for Insertion {
             "<body name=\"{n}_clamp\" pos=\"0 0 {}\">\
              <joint name=\"{n}_clamp\" type=\"slide\" axis=\"0 0 -1\" range=\"0 {}\" damping=\"0\" armature=\"{CLAMP_INERTIA}\"/>",
             z_plate - 0.5 * clamp_h,
-            s.travel,
+            // The stop is a stiff spring; the joint's own limit is a backstop.
+            self.stop.at + 0.002,
         );
         x.push_str(
             &clamp
@@ -162,21 +211,25 @@ impl Task for Insertion {
         self.clamp_dof = model.joint_dof_adr(j);
         self.fixture_geoms = body_geoms(model, &format!("{n}_fixture"))?;
         self.clamp_geoms = body_geoms(model, &format!("{n}_clamp"))?;
+        if let Some(m) = self.mount.as_mut() {
+            m.bind(model, &format!("{n}_mount"))?;
+        }
         Ok(())
     }
 
-    /// The friction fit: the clamp sticks to an anchor through a stiff spring whose force
-    /// saturates at the friction force; beyond it the anchor slides along (Coulomb friction).
+    /// The friction fit (stick-slip, giving way at a clicking seat), the hard stop and the
+    /// mount's spring.
     fn before_step(&mut self, data: &mut Data) {
         let q = data.qpos()[self.clamp_qpos];
         let qd = data.qvel()[self.clamp_dof];
-        let limit = self.spec.friction / CLAMP_STIFFNESS;
-        let stretch = q - self.anchor;
-        if stretch.abs() > limit {
-            self.anchor = q - limit.copysign(stretch);
-        }
-        let f = -CLAMP_STIFFNESS * (q - self.anchor) - CLAMP_DAMPING * qd;
+        let clicking = self.spec.seat_click.is_some()
+            && (self.spec.travel..self.spec.travel + CLICK_GIVE).contains(&q);
+        self.fit.level = if clicking { 0.0 } else { self.spec.friction };
+        let f = self.fit.force(q, qd) + self.stop.force(q, qd);
         data.qfrc_applied_mut()[self.clamp_dof] = f;
+        if let Some(m) = &self.mount {
+            m.apply(data);
+        }
     }
 
     /// Ground truth after a physics step.
@@ -192,8 +245,9 @@ impl Task for Insertion {
         // there without being in the hole. Beside the fixture the depth means nothing.
         let off =
             ((tcp[0] - self.goal.entry[0]).powi(2) + (tcp[1] - self.goal.entry[1]).powi(2)).sqrt();
+        let sunk = self.mount.as_ref().map_or(0.0, |m| m.offset(data));
         let depth = if off < ENTRY_RADIUS {
-            self.spec.top - tcp[2]
+            self.goal.entry[2] - sunk - tcp[2]
         } else {
             0.0
         };
@@ -202,10 +256,19 @@ impl Task for Insertion {
         }
         let q = data.qpos()[self.clamp_qpos];
         self.progress = (depth.max(0.0) / (self.spec.plate + self.spec.travel)).min(1.0);
-        if q >= self.spec.travel - SEAT_TOLERANCE {
+        let tolerance = if self.spec.seat_click.is_some() {
+            0.0
+        } else {
+            SEAT_TOLERANCE
+        };
+        if q >= self.spec.travel - tolerance {
             self.seated = true;
         }
-        if contact.sustained > self.spec.break_force {
+        let over = self
+            .spec
+            .seat_click
+            .is_some_and(|o| q >= self.spec.travel + o);
+        if over || contact.sustained > self.spec.break_force {
             self.status = Status::Failed(FailureMode::Force);
             return;
         }

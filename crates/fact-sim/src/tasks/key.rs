@@ -1,6 +1,12 @@
-//! Key insertion: visually identical keys, the lock's seating depth hidden per episode (16-26 mm)
-//! and fully occluded; tumbler friction along the way and a hard stop at the seat. Success is
-//! seated and no longer pushing; pushing past 20 N at the stop breaks the lock. Images are
+//! Key insertion: visually identical keys of different lengths, so the lock's seating depth is
+//! hidden per episode (14-28 mm) and fully occluded. Past the keyway the blade slides against the
+//! tumblers' friction (hidden, 2-5 N); at the seat the last tumbler drops into place, the
+//! friction gives way for 0.1 mm (a click of a few milliseconds in the 400 Hz F/T stream) and
+//! resumes, and the key slides on through 3 mm of overtravel, beyond which the lock's cam
+//! breaks. The lock sits on a spring of hidden stiffness (1-10 kN/m), so the depth a push
+//! reaches says little about where the key is. Success is seated and no longer pushing: the push
+//! must stop at the click, neither undershooting nor overshooting (the paper's key task). Nothing
+//! in the pose marks the seat: the key moves through it as through the tumblers. Images are
 //! blurred with sigma = 2 px, as in the paper.
 
 use rand::Rng;
@@ -15,11 +21,23 @@ use crate::robot::Tool;
 
 /// Insertion depth at which the blade meets the tumblers (m).
 const PLATE: f64 = 0.008;
+/// Sustained force that breaks the lock whatever the key's depth (N).
+pub const BREAK_FORCE: f64 = 15.0;
+/// The tumblers' friction, uniform (N).
+pub const TUMBLER_FRICTION: (f64, f64) = (2.0, 5.0);
+/// Overtravel past the seat before the lock breaks (m): about half a second of the
+/// demonstrator's push, the eight actions a policy executes from each chunk.
+pub const OVERTRAVEL: f64 = 0.003;
+/// Hidden stiffness of the spring under the lock, uniform (N/m).
+const MOUNT_STIFFNESS: (f64, f64) = (1_000.0, 10_000.0);
 
 /// The episode's fixture: layout and hidden seating depth drawn from `rng`.
 pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
     let pos = sample_target(rng, ws);
-    let seat_depth: f64 = rng.random_range(0.016..0.026);
+    let seat_depth: f64 = rng.random_range(0.014..0.028);
+    let travel = seat_depth - PLATE;
+    let friction = rng.random_range(TUMBLER_FRICTION.0..TUMBLER_FRICTION.1);
+    let mount = rng.random_range(MOUNT_STIFFNESS.0..MOUNT_STIFFNESS.1);
     let brass = "0.8 0.65 0.3 1";
     let tool = Tool {
         geoms: format!(
@@ -46,9 +64,12 @@ pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
         }],
         top: 0.05,
         plate: PLATE,
-        travel: seat_depth - PLATE,
-        friction: 2.5,
-        break_force: 20.0,
+        travel,
+        friction,
+        stop_stiffness: super::insertion::SEAT_STIFFNESS,
+        mount: Some(mount),
+        seat_click: Some(OVERTRAVEL),
+        break_force: BREAK_FORCE,
         blur: 2.0,
         release_to_succeed: true,
         rgba: "0.35 0.35 0.38 1",

@@ -7,6 +7,7 @@ mod erase;
 mod geometry;
 mod insertion;
 mod key;
+mod mechanism;
 mod plug;
 mod usb;
 
@@ -219,6 +220,21 @@ pub fn sample_target(rng: &mut ChaCha8Rng, ws: &Workspace) -> [f64; 2] {
     let u: f64 = rng.random_range(-0.5..0.5);
     let v: f64 = rng.random_range(-0.5..0.5);
     [ws.center[0] + u * ws.size[0], ws.center[1] + v * ws.size[1]]
+}
+
+/// The lowest force that can break a task's part or fixture in any episode (N, sustained over
+/// the 100 ms low-pass): the key's lock 15 N (pushed through its seat's overtravel it breaks at
+/// any force), the plug's socket and the USB port 3 N above
+/// their lowest fit friction (9 and 7 N), the button 1.5 N above its lowest threshold (5.5 N), the
+/// whiteboard 20 N.
+pub fn min_break_force(task: TaskId) -> f64 {
+    match task {
+        TaskId::Key => key::BREAK_FORCE,
+        TaskId::Plug => plug::FRICTION.0 + plug::BREAK_MARGIN.0,
+        TaskId::Usb => usb::FRICTION.0 + usb::BREAK_MARGIN.0,
+        TaskId::Button => button::THRESHOLD.0 + button::BREAK_MARGIN.0,
+        TaskId::Erase => erase::FORCE_HIGH,
+    }
 }
 
 /// A task for one episode, its layout and hidden parameters drawn from `rng`.
