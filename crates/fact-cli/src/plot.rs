@@ -301,7 +301,8 @@ where
         .zip(panels)
     {
         let ng = p.groups.len().max(1);
-        let mut chart = category_chart(area, &p.title, &p.categories, &p.y_label, 0.0..1.05)?;
+        // Headroom above 1 for the legend, so it covers no interval.
+        let mut chart = category_chart(area, &p.title, &p.categories, &p.y_label, 0.0..1.4)?;
         let width = 0.7;
         for (g, (label, values)) in p.groups.iter().enumerate() {
             let color = COLORS[g % COLORS.len()];

@@ -186,13 +186,14 @@ mod tests {
 
     #[test]
     fn saturated_rim_push_is_precision() {
-        // Contact at step 100, force builds to 12 N and stays there.
+        // Contact at step 100, force builds to 7 N and stays there (below the plug's lowest
+        // break, 9 N: at the rim a harder push breaks the socket, a force failure).
         let t = trace(
             |i| {
                 if i < 100 {
                     0.0
                 } else {
-                    (0.5 * (i - 100) as f32).min(12.0)
+                    (0.5 * (i - 100) as f32).min(7.0)
                 }
             },
             900,

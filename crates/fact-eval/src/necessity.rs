@@ -172,11 +172,7 @@ fn push_force(obs: &Observation) -> f64 {
 const AFTER_RELEASE: usize = 23;
 
 /// One demonstration: whether it succeeded, and its release (force, depth, time) if it had one.
-fn demonstration(
-    env: &mut Env,
-    task: TaskId,
-    seed: u64,
-) -> Result<(bool, Option<[f64; 3]>), EvalError> {
+fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, EvalError> {
     let mut obs = env.reset(seed)?;
     let mut expert = expert_for(task, seed);
     let mut start: Option<(f64, f64)> = None;
@@ -235,6 +231,9 @@ fn agent_episode(
     }
 }
 
+/// One episode's outcome: success, and for a demonstration its release (force, depth, time).
+type Outcome = (bool, Option<[f64; 3]>);
+
 enum Job {
     Demo(u64),
     Agent(usize, u64),
@@ -248,7 +247,7 @@ fn run_jobs(
     jobs: Vec<Job>,
     specs: &[AgentSpec],
     progress: &(dyn Fn() + Sync),
-) -> Result<Vec<(bool, Option<[f64; 3]>)>, EvalError> {
+) -> Result<Vec<Outcome>, EvalError> {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(workers.max(1))
         .build()
@@ -322,7 +321,7 @@ pub fn check_task(
     }
     let out = run_jobs(task, &env_cfg, cfg.workers, jobs, &specs, progress)?;
     let n = cfg.episodes;
-    let count = |chunk: &[(bool, Option<[f64; 3]>)]| {
+    let count = |chunk: &[Outcome]| {
         Counts::new(
             chunk.iter().filter(|r| r.0).count() as u32,
             chunk.len() as u32,

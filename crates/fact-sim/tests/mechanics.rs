@@ -211,9 +211,13 @@ fn encoder_noise_is_small_seeded_and_off_when_asked() {
     };
     let noisy = states(ArmConfig::default(), 4);
     assert_eq!(noisy, states(ArmConfig::default(), 4));
-    let mut clean_arm = ArmConfig::default();
-    clean_arm.encoder_noise = 0.0;
-    let clean = states(clean_arm, 4);
+    let clean = states(
+        ArmConfig {
+            encoder_noise: 0.0,
+            ..ArmConfig::default()
+        },
+        4,
+    );
     let mut moved = 0.0f64;
     for (n, c) in noisy.iter().zip(&clean) {
         for k in 0..3 {
