@@ -137,7 +137,11 @@ pub fn run_eval(
         },
     )?;
     pb.finish_and_clear();
-    let summary = Summary::new(spec.task, &records, &DiagnoseConfig::default());
+    let cfg = DiagnoseConfig {
+        time_limit: Some(spec.env.timeout),
+        ..Default::default()
+    };
+    let summary = Summary::new(spec.task, &records, &cfg);
     fact_core::atomic_write(
         &out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?.as_bytes(),

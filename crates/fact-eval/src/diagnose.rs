@@ -4,7 +4,10 @@
 //! The rules, applied to a failed episode's per-step force magnitude `|F|`:
 //! 1. `no_contact`: `|F|` never reaches `contact` (1 N): the policy never touched the object.
 //! 2. `force` (over-push): `|F|` reached the task's force limit and the episode ended near
-//!    its maximum: the part was pushed past its seat, the button broken, the board gouged.
+//!    its maximum: the part was pushed past its seat, the button broken, the board gouged; or,
+//!    where the episodes' time limit is known, the episode ended more than a second before it,
+//!    stopped by the task: a part broken, or the key pushed on through its seat's click and
+//!    overtravel at a sliding force far below any limit.
 //! 3. Still pressing at the end: over the last `tail` seconds the tool is in contact for at
 //!    least `persistence` of the steps, with a median force of at least `pressing`. Then
 //!    - `precision` when the contact force has a lateral part (`lateral` of the axial one or
@@ -47,6 +50,10 @@ pub struct DiagnoseConfig {
     /// Smallest ratio of the tail's lateral contact force to its axial one that counts as
     /// pressing on a rim (sum of `|(Fx, Fy)|` over sum of `|Fz|` on the contact steps).
     pub lateral: f32,
+    /// The episodes' time limit (s), where known (`fact eval` sets it; real-robot logs leave
+    /// it out): a failed episode whose trace ends more than a second before it was stopped by
+    /// the task itself, which in the simulator means a part broken or over-inserted.
+    pub time_limit: Option<f64>,
 }
 
 impl Default for DiagnoseConfig {
@@ -58,6 +65,7 @@ impl Default for DiagnoseConfig {
             persistence: 0.5,
             limit_share: 0.85,
             lateral: 0.03,
+            time_limit: None,
         }
     }
 }
@@ -80,6 +88,12 @@ pub fn diagnose(trace: &ForceTrace, task: TaskId, cfg: &DiagnoseConfig) -> &'sta
     }
     let last = *f.last().unwrap_or(&0.0);
     if max >= cfg.limit_share * force_limit(task) && last >= 0.8 * max {
+        return "force";
+    }
+    if cfg
+        .time_limit
+        .is_some_and(|t| (f.len() as f64) / trace.hz < t - 1.0)
+    {
         return "force";
     }
     let n = ((cfg.tail * trace.hz).round() as usize).clamp(1, f.len());
@@ -259,6 +273,21 @@ mod tests {
         // A ramp that saturates below the plug's lowest break (9 N) is not at its limit.
         let t = trace(|i| (i as f32 * 0.1).min(6.0), 400);
         assert_eq!(diagnose(&t, TaskId::Plug, &Default::default()), "precision");
+    }
+
+    #[test]
+    fn an_episode_stopped_early_by_the_task_is_force() {
+        // The key sliding at 3 N with a 10 % lateral part (rubbing in the keyway) until the
+        // lock broke 10 s into a 60 s episode: without the time limit it reads as a rim push.
+        let slide = |i: usize| if i < 60 { 0.0 } else { 3.0 };
+        let t = tilted(slide, 150, 0.1);
+        let mut cfg = DiagnoseConfig::default();
+        assert_eq!(diagnose(&t, TaskId::Key, &cfg), "precision");
+        cfg.time_limit = Some(60.0);
+        assert_eq!(diagnose(&t, TaskId::Key, &cfg), "force");
+        // The same push lasting to the time limit stays a rim push.
+        let t = tilted(slide, 900, 0.1);
+        assert_eq!(diagnose(&t, TaskId::Key, &cfg), "precision");
     }
 
     #[test]

@@ -45,8 +45,8 @@ impl Default for NecessityConfig {
 }
 
 /// What the demonstrations say about one task's push: per successful demonstration, the push
-/// force (N), the depth below the surface first pushed on (m) and the time since (s) at which
-/// the demonstrator released.
+/// force (N), the depth below the surface first pushed on (m), the height below the entry point
+/// (m) and the time since the push began (s) at which the demonstrator released.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct Calibration {
     /// Push forces at release (N).
@@ -55,6 +55,9 @@ pub struct Calibration {
     pub depths: Vec<f64>,
     /// Push times at release (s).
     pub times: Vec<f64>,
+    /// Heights below the entry point at release (m).
+    #[serde(default)]
+    pub heights: Vec<f64>,
 }
 
 /// One agent's outcome.
@@ -120,7 +123,7 @@ fn quantile(v: &[f64], q: f64) -> Option<f64> {
 }
 
 /// The agents tried on `task`: offsets around the demonstrations' median push force (0.7 to
-/// 1.3 times it), depths and times at their 10 to 90 % quantiles, and force scales of 0.8 to
+/// 1.3 times it), depths, heights and times at their 10 to 90 % quantiles, and force scales of 0.8 to
 /// 1.25 for the reconstruction.
 pub fn sweep(task: TaskId, cal: &Calibration, stiffness: f64) -> Vec<AgentSpec> {
     let median_force = quantile(&cal.forces, 0.5).unwrap_or(5.0);
@@ -144,6 +147,9 @@ pub fn sweep(task: TaskId, cal: &Calibration, stiffness: f64) -> Vec<AgentSpec> 
     for q in quantiles {
         if let Some(d) = quantile(&cal.depths, q) {
             add(Family::Depth, offset(1.1), d);
+        }
+        if let Some(h) = quantile(&cal.heights, q) {
+            add(Family::Height, offset(1.1), h);
         }
         if let Some(t) = quantile(&cal.times, q) {
             add(Family::Time, offset(1.0), t);
@@ -189,7 +195,7 @@ fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, Eval
             let (t0, z0) = *start.get_or_insert((t, z));
             // The step on which the demonstrator decided to let go, from what it felt then.
             if release.is_none() && expert.released() {
-                release = Some([push_force(&obs), z0 - z, t - t0]);
+                release = Some([push_force(&obs), z0 - z, t - t0, goal.entry[2] - z]);
             }
         }
         let (o, st) = env.step(&a)?;
@@ -231,8 +237,9 @@ fn agent_episode(
     }
 }
 
-/// One episode's outcome: success, and for a demonstration its release (force, depth, time).
-type Outcome = (bool, Option<[f64; 3]>);
+/// One episode's outcome: success, and for a demonstration its release (force, depth, time,
+/// height).
+type Outcome = (bool, Option<[f64; 4]>);
 
 enum Job {
     Demo(u64),
@@ -277,6 +284,7 @@ pub fn episode_count(task: TaskId, cfg: &NecessityConfig) -> usize {
         forces: vec![1.0],
         depths: vec![0.01],
         times: vec![1.0],
+        heights: vec![0.01],
     };
     cfg.calibration + cfg.episodes * (1 + sweep(task, &cal, 1500.0).len())
 }
@@ -307,10 +315,11 @@ pub fn check_task(
     )?;
     let mut cal = Calibration::default();
     for (ok, rel) in &calib {
-        if let (true, Some([f, d, t])) = (ok, rel) {
+        if let (true, Some([f, d, t, h])) = (ok, rel) {
             cal.forces.push(*f);
             cal.depths.push(*d);
             cal.times.push(*t);
+            cal.heights.push(*h);
         }
     }
     let specs = sweep(task, &cal, stiffness);
@@ -353,6 +362,7 @@ mod tests {
             forces: vec![6.0, 6.4, 6.2],
             depths: vec![0.012, 0.02, 0.016],
             times: vec![2.0, 4.0, 3.0],
+            heights: vec![0.014, 0.022, 0.018],
         }
     }
 
@@ -362,8 +372,8 @@ mod tests {
         let of = |f: Family| specs.iter().filter(|s| s.family == f).count();
         assert_eq!(
             Family::ALL.map(of),
-            [10, 5, 5, 6, 5],
-            "stall, depth, time, periodic, reconstruct"
+            [10, 5, 5, 5, 6, 5],
+            "stall, depth, height, time, periodic, reconstruct"
         );
         // Offsets around the median force (6.2 N at 1.5 kN/m: 4.13 mm).
         let stall: Vec<f64> = specs

@@ -37,8 +37,9 @@ fn main() {
                 let fzs: Vec<f32> = (0..27).map(|k| obs.wrench.0[k * 6 + 2]).collect();
                 let lo = fzs.iter().copied().fold(f32::INFINITY, f32::min);
                 let hi = fzs.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                let mean = fzs.iter().sum::<f32>() / fzs.len() as f32;
                 eprintln!(
-                    "t {:.2} a {:?} p {:.4?} ref {:.4?} win {lo:.2}..{hi:.2} fz {:.2} f {:.2} prog {:.2}",
+                    "t {:.2} a {:?} p {:.4?} ref {:.4?} win {lo:.2}..{hi:.2} mean {mean:.3} fz {:.2} f {:.2} prog {:.2}",
                     i.time,
                     &a[..3],
                     p,

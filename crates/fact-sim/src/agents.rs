@@ -15,6 +15,8 @@
 //! their own pose- or time-based rule says stop:
 //! - [`Family::Stall`]: until the tool has stopped advancing for some steps;
 //! - [`Family::Depth`]: until a fixed depth below the surface first touched;
+//! - [`Family::Height`]: until a fixed height below the entry point (the object's known place,
+//!   as a policy that learnt the demonstrations' absolute heights would use it);
 //! - [`Family::Time`]: for a fixed time;
 //! - [`Family::Periodic`]: memoryless, push for a while, release briefly, push again.
 //!
@@ -38,8 +40,10 @@ use crate::tasks::Goal;
 pub enum Family {
     /// Push until the pose stops advancing.
     Stall,
-    /// Push to a fixed depth.
+    /// Push to a fixed depth below the surface first touched.
     Depth,
+    /// Push to a fixed height below the entry point.
+    Height,
     /// Push for a fixed time.
     Time,
     /// Push and release periodically, forever.
@@ -50,9 +54,10 @@ pub enum Family {
 
 impl Family {
     /// Every family, in table order.
-    pub const ALL: [Family; 5] = [
+    pub const ALL: [Family; 6] = [
         Family::Stall,
         Family::Depth,
+        Family::Height,
         Family::Time,
         Family::Periodic,
         Family::Reconstruct,
@@ -63,6 +68,7 @@ impl Family {
         match self {
             Family::Stall => "pose stall",
             Family::Depth => "fixed depth",
+            Family::Height => "fixed height",
             Family::Time => "fixed time",
             Family::Periodic => "periodic push",
             Family::Reconstruct => "reconstructed force",
@@ -83,7 +89,7 @@ pub struct AgentSpec {
     /// Commanded push offset below the measured pose (m); unused by `Reconstruct`.
     pub offset: f64,
     /// The family's second parameter: steps without progress (`Stall`), depth below the surface
-    /// (m, `Depth`), push time (s, `Time`), push time per cycle (s, `Periodic`), or the scale of
+    /// (m, `Depth`), height below the entry point (m, `Height`), push time (s, `Time`), push time per cycle (s, `Periodic`), or the scale of
     /// the reconstructed force (`Reconstruct`).
     pub param: f64,
 }
@@ -95,6 +101,7 @@ impl AgentSpec {
         match self.family {
             Family::Stall => format!("{o}, stop after {} still steps", self.param),
             Family::Depth => format!("{o}, depth {:.1} mm", self.param * 1e3),
+            Family::Height => format!("{o}, {:.1} mm below the entry", self.param * 1e3),
             Family::Time => format!("{o}, for {:.1} s", self.param),
             Family::Periodic => format!("{o}, {:.1} s on, 0.5 s off", self.param),
             Family::Reconstruct => format!("force scale {:.2}", self.param),
@@ -159,6 +166,8 @@ pub struct ForceFree {
     lag_fit: (f64, f64),
     /// The previous step's reconstructed force (N).
     last_force: f64,
+    /// Height of the entry point (m).
+    entry: f64,
     /// Consecutive steps in which the tool advanced less than half its downward command.
     stalled: usize,
 }
@@ -178,6 +187,7 @@ impl ForceFree {
             depths: Vec::new(),
             lag_fit: (0.0, 0.0),
             last_force: 0.0,
+            entry: 0.0,
             stalled: 0,
         }
     }
@@ -214,6 +224,7 @@ impl ForceFree {
     /// The next action for a blinded observation (see [`blind`]).
     pub fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
         let p = tcp(obs);
+        self.entry = goal.entry[2];
         // Whatever the caller passed, the demonstrator sees only the reconstruction.
         let mut seen = blind(obs);
         let now = self.reconstructed(p, goal);
@@ -280,6 +291,7 @@ impl ForceFree {
                                 < STILL
                     }
                     Family::Depth => surface - p[2] >= self.spec.param,
+                    Family::Height => self.entry - p[2] >= self.spec.param,
                     Family::Time => t >= self.spec.param,
                     Family::Periodic => {
                         if !erase && t >= self.spec.param {

@@ -30,6 +30,7 @@ use fact_mujoco::Data;
 use super::SceneIds;
 use crate::SimError;
 use crate::error::require_non_negative;
+use crate::tasks::StickSlip;
 
 /// Coulomb friction identified on the Panda's joints (N m), Gaz et al. 2019.
 pub const PANDA_COULOMB: [f64; 7] = [0.546, 0.872, 0.641, 1.279, 0.839, 0.303, 0.565];
@@ -101,7 +102,7 @@ impl ArmConfig {
 #[derive(Debug, Clone)]
 pub struct ArmModel {
     coulomb: [f64; 7],
-    anchor: [f64; 7],
+    friction: [StickSlip; 7],
     noise: f64,
     rng: ChaCha8Rng,
     jp: Vec<f64>,
@@ -117,9 +118,10 @@ impl ArmModel {
         } else {
             lo
         };
+        let coulomb = PANDA_COULOMB.map(|c| c * cfg.friction_residual * scale);
         Self {
-            coulomb: PANDA_COULOMB.map(|c| c * cfg.friction_residual * scale),
-            anchor: [0.0; 7],
+            coulomb,
+            friction: coulomb.map(|c| StickSlip::new(c, STICK_STIFFNESS, STICK_DAMPING)),
             noise: cfg.encoder_noise,
             rng: noise_rng,
             jp: vec![0.0; 3 * nv],
@@ -135,7 +137,7 @@ impl ArmModel {
     /// Starts the friction at rest in the current posture (no torque held).
     pub fn settle(&mut self, data: &Data, ids: &SceneIds) {
         for k in 0..7 {
-            self.anchor[k] = data.qpos()[ids.arm_qpos[k]];
+            self.friction[k].stick_at(data.qpos()[ids.arm_qpos[k]]);
         }
     }
 
@@ -143,14 +145,9 @@ impl ArmModel {
     pub fn apply(&mut self, data: &mut Data, ids: &SceneIds) {
         for k in 0..7 {
             let (q, qd) = (data.qpos()[ids.arm_qpos[k]], data.qvel()[ids.arm_dof[k]]);
-            let tau = if self.coulomb[k] > 0.0 {
-                let limit = self.coulomb[k] / STICK_STIFFNESS;
-                let stretch = q - self.anchor[k];
-                if stretch.abs() > limit {
-                    self.anchor[k] = q - limit.copysign(stretch);
-                }
-                let t = -STICK_STIFFNESS * (q - self.anchor[k]) - STICK_DAMPING * qd;
-                t.clamp(-self.coulomb[k], self.coulomb[k])
+            let c = self.coulomb[k];
+            let tau = if c > 0.0 {
+                self.friction[k].force(q, qd).clamp(-c, c)
             } else {
                 0.0
             };

@@ -2,7 +2,7 @@
 //! hidden per episode (14-28 mm) and fully occluded. Past the keyway the blade slides against the
 //! tumblers' friction (hidden, 2-5 N); at the seat the last tumbler drops into place, the
 //! friction gives way for 0.1 mm (a click of a few milliseconds in the 400 Hz F/T stream) and
-//! resumes, and the key slides on through 3 mm of overtravel, beyond which the lock's cam
+//! resumes, and the key slides on through 5 mm of overtravel, beyond which the lock's cam
 //! breaks. The lock sits on a spring of hidden stiffness (1-10 kN/m), so the depth a push
 //! reaches says little about where the key is. Success is seated and no longer pushing: the push
 //! must stop at the click, neither undershooting nor overshooting (the paper's key task). Nothing
@@ -25,9 +25,11 @@ const PLATE: f64 = 0.008;
 pub const BREAK_FORCE: f64 = 15.0;
 /// The tumblers' friction, uniform (N).
 pub const TUMBLER_FRICTION: (f64, f64) = (2.0, 5.0);
-/// Overtravel past the seat before the lock breaks (m): about half a second of the
-/// demonstrator's push, the eight actions a policy executes from each chunk.
-pub const OVERTRAVEL: f64 = 0.003;
+/// Overtravel past the seat before the lock breaks (m): about a second of the demonstrator's
+/// sliding push (5 mm/s), so that a policy executing 8 actions (0.53 s) of each chunk before it
+/// replans can still react to the click (3 mm left the learned policies no time: most of their
+/// failures were over-insertions).
+pub const OVERTRAVEL: f64 = 0.005;
 /// Hidden stiffness of the spring under the lock, uniform (N/m).
 const MOUNT_STIFFNESS: (f64, f64) = (1_000.0, 10_000.0);
 

@@ -31,6 +31,11 @@ impl StickSlip {
         }
     }
 
+    /// Sticks at `q` with no force held.
+    pub(crate) fn stick_at(&mut self, q: f64) {
+        self.anchor = q;
+    }
+
     /// The friction force at position `q` and velocity `qd`.
     pub(crate) fn force(&mut self, q: f64, qd: f64) -> f64 {
         let limit = self.level / self.stiffness;

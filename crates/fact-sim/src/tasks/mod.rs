@@ -25,6 +25,7 @@ use crate::math::V3;
 use crate::robot::Tool;
 
 pub use geometry::Rect;
+pub(crate) use mechanism::StickSlip;
 
 /// Why a rollout failed (the paper's diagnosis plus the two trivial cases).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
