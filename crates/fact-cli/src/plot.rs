@@ -41,13 +41,15 @@ pub struct Panel {
     pub log_y: bool,
 }
 
-const COLORS: [RGBColor; 6] = [
+const COLORS: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
     RGBColor(255, 127, 14),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
 
 /// The extension of a plot file (png or svg), its folder created and the font registered.
@@ -301,8 +303,9 @@ where
         .zip(panels)
     {
         let ng = p.groups.len().max(1);
-        // Headroom above 1 for the legend, so it covers no interval.
-        let mut chart = category_chart(area, &p.title, &p.categories, &p.y_label, 0.0..1.4)?;
+        // Headroom above 1 for the legend (a line per group), so it covers no interval.
+        let top = 1.1 + 0.085 * ng as f64;
+        let mut chart = category_chart(area, &p.title, &p.categories, &p.y_label, 0.0..top)?;
         let width = 0.7;
         for (g, (label, values)) in p.groups.iter().enumerate() {
             let color = COLORS[g % COLORS.len()];
