@@ -1,5 +1,6 @@
-//! LeRobot v3.0 datasets for fact (REFERENCE.md "LeRobotDataset v3.0" and "What LeRobot's
-//! loader actually requires"): a resumable writer, a reader that checks every feature it needs,
+//! LeRobot v3.0 datasets for fact (the layout of LeRobot's `LeRobotDataset` v3.0,
+//! https://github.com/huggingface/lerobot, and what its loaders 0.6.1 and `lerobot-dataset`
+//! 0.4.4 were found to require): a resumable writer, a reader that checks every feature it needs,
 //! statistics as LeRobot writes them, and the policy's [`fact_core::SampleSource`].
 //!
 //! Features: `observation.images.exterior` and `observation.images.wrist` (PNG in parquet as

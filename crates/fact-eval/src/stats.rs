@@ -2,7 +2,8 @@
 //!
 //! The paper's p-values are **one-sided** Fisher exact tests (alternative: the method succeeds
 //! more often than the baseline): recomputing its 40-rollout counts reproduces every printed
-//! value only that way (REFERENCE.md, "The paper's statistics"). The two-sided test sums the
+//! value only that way (for example plug, pi0.5 + LN 20/40 against pi0.5 12/40: .055 one-sided,
+//! .110 two-sided; key 15/40 against 6/40: .020). The two-sided test sums the
 //! probabilities of every table with the same margins that is no more probable than the
 //! observed one (with a relative tolerance of 1e-7 for ties, as R and SciPy do).
 

@@ -1,7 +1,7 @@
 //! Finite-difference checks of every block's gradients on the flex autodiff device: the
 //! autodiff gradient of `L = sum(out * R)` must match central differences, for the inputs and
-//! the parameters. Catches backends whose backward passes are wrong (see REFERENCE.md: candle's
-//! conv1d and fused norms).
+//! the parameters. Catches backends whose backward passes are wrong (candle 0.11.1's CPU
+//! conv1d, for one, gave wrong gradients when this project compared backends).
 
 use fact_nn::{
     AdaRmsNorm, CausalTcn, Device, GatedMlp, Init, Linear, RmsNorm, Tensor, TensorData,

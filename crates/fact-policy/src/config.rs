@@ -114,7 +114,7 @@ impl PolicyConfig {
         }
     }
 
-    /// The CPU default: about one million parameters (the size REFERENCE.md measured).
+    /// The CPU default: about one million parameters (a size that trains in minutes on 2 cores).
     pub fn small() -> Self {
         Self {
             variant: Variant::Pi05,

@@ -1,4 +1,6 @@
-//! The policy server: openpi's websocket protocol (REFERENCE.md), one thread per client.
+//! The policy server: openpi's websocket protocol (as `openpi-client`'s
+//! `WebsocketClientPolicy` speaks it: a metadata frame on connect, then msgpack-numpy requests
+//! and replies; https://github.com/Physical-Intelligence/openpi), one thread per client.
 //!
 //! On connect the server sends the metadata frame; then each binary msgpack request gets one
 //! binary msgpack reply. Any error (malformed msgpack, a wrong dtype, shape or key, a frame over

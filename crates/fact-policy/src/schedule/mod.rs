@@ -308,7 +308,7 @@ mod tests {
         assert_eq!(format!("{:.1}", pb * 100.0), "8.9");
         assert_eq!(format!("{:.1}", pl * 100.0), "54.5");
         assert_eq!(format!("{:.1}", pl / pb), "6.1");
-        // REFERENCE.md's m sweep.
+        // The LN location sweep's values of P(tau < 0.2), computed once with SciPy.
         for (m, want) in [(-1.5, 0.0019), (-0.5, 0.0296), (0.0, 0.0828), (0.5, 0.1877)] {
             let p = NoiseSchedule::LogitNormal { m, s: 1.0 }.cdf(0.2);
             assert!((p - want).abs() < 5e-5, "m={m}: {p} vs {want}");

@@ -1,5 +1,5 @@
-//! The Franka Research 3 arm, generated as MJCF from its published parameters (REFERENCE.md:
-//! franka_description `robots/fr3`): modified DH kinematics, joint position, velocity and torque
+//! The Franka Research 3 arm, generated as MJCF from its published parameters (Franka's
+//! `franka_description`, `robots/fr3`, https://github.com/frankaemika/franka_description): modified DH kinematics, joint position, velocity and torque
 //! limits, and link inertials. Link collision shapes are simple capsules between the joints; they
 //! collide with the table and the task fixtures, not with each other.
 
