@@ -10,8 +10,9 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use fact_core::{Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
-use fact_sim::agents::{AgentSpec, Family, ForceFree, blind};
+use fact_core::TaskId;
+use fact_sim::agents::{AgentSpec, Family, ForceFree};
+use fact_sim::experts::push_force;
 use fact_sim::{Env, EnvConfig, Status, expert_for};
 
 use crate::EvalError;
@@ -56,7 +57,6 @@ pub struct Calibration {
     /// Push times at release (s).
     pub times: Vec<f64>,
     /// Heights below the entry point at release (m).
-    #[serde(default)]
     pub heights: Vec<f64>,
 }
 
@@ -166,14 +166,6 @@ pub fn sweep(task: TaskId, cal: &Calibration, stiffness: f64) -> Vec<AgentSpec> 
     out
 }
 
-/// The push force the demonstrator feels: the mean `fz` of the window's last 6 samples (N).
-fn push_force(obs: &Observation) -> f64 {
-    (WINDOW_LEN - 6..WINDOW_LEN)
-        .map(|i| obs.wrench.0[i * WRENCH_DIM + 2] as f64)
-        .sum::<f64>()
-        / 6.0
-}
-
 /// Steps an agent that has released for good is given for the task to register the release.
 const AFTER_RELEASE: usize = 23;
 
@@ -195,7 +187,7 @@ fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, Eval
             let (t0, z0) = *start.get_or_insert((t, z));
             // The step on which the demonstrator decided to let go, from what it felt then.
             if release.is_none() && expert.released() {
-                release = Some([push_force(&obs), z0 - z, t - t0, goal.entry[2] - z]);
+                release = Some([push_force(&obs, 6), z0 - z, t - t0, goal.entry[2] - z]);
             }
         }
         let (o, st) = env.step(&a)?;
@@ -222,7 +214,7 @@ fn agent_episode(
             .goal()
             .cloned()
             .ok_or(EvalError::Config("no goal".into()))?;
-        let a = agent.act(&blind(&obs), &goal);
+        let a = agent.act(&obs, &goal);
         let (o, st) = env.step(&a)?;
         obs = o;
         if st.done() {

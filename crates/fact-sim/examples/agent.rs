@@ -2,7 +2,7 @@
 //! `cargo run --release -p fact-sim --example agent -- button stall 0.0037 3 20` (task, family,
 //! offset in m, the family's parameter, episodes); `V=1` prints every step.
 use fact_core::TaskId;
-use fact_sim::agents::{AgentSpec, Family, ForceFree, blind};
+use fact_sim::agents::{AgentSpec, Family, ForceFree};
 use fact_sim::{Env, EnvConfig, Status};
 
 fn main() {
@@ -39,7 +39,7 @@ fn main() {
         let mut agent = ForceFree::new(task, spec, seed, 1500.0);
         let st = loop {
             let goal = env.goal().expect("goal").clone();
-            let a = agent.act(&blind(&obs), &goal);
+            let a = agent.act(&obs, &goal);
             let (o, st) = env.step(&a).expect("step");
             if verbose {
                 let i = env.info().expect("info");

@@ -23,8 +23,8 @@
 //! On board erasing the families other than `Reconstruct` wipe as the demonstrator does with a
 //! constant offset instead of its force regulation (there is nothing to stop).
 //!
-//! The agents see the observation with its wrench and history zeroed: the runner blinds them
-//! ([`blind`]), so no agent can read the sensor by mistake.
+//! [`ForceFree::act`] blinds whatever observation it is given ([`blind`]: wrench and history
+//! zeroed) before anything reads it, so no agent can read the sensor by mistake.
 
 use fact_core::{ForceWindow, Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
 
@@ -221,7 +221,7 @@ impl ForceFree {
         scale * self.stiffness * (lag - c * dx[2])
     }
 
-    /// The next action for a blinded observation (see [`blind`]).
+    /// The next action; the observation's wrench and history are never read (see [`blind`]).
     pub fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
         let p = tcp(obs);
         self.entry = goal.entry[2];

@@ -115,7 +115,7 @@ fn push_agent(task: TaskId, offset: f64) -> Status {
     let mut agent = ForceFree::new(task, spec, seed, e.config().control.stiffness_pos);
     loop {
         let goal = e.goal().unwrap().clone();
-        let (o, st) = e.step(&agent.act(&blind(&obs), &goal)).unwrap();
+        let (o, st) = e.step(&agent.act(&obs, &goal)).unwrap();
         obs = o;
         if st.done() {
             return st;

@@ -70,7 +70,7 @@ pub(crate) fn tcp(obs: &Observation) -> V3 {
 }
 
 /// The push force along the tool axis: mean `fz` over the last `n` samples of the window (N).
-pub(crate) fn push_force(obs: &Observation, n: usize) -> f64 {
+pub fn push_force(obs: &Observation, n: usize) -> f64 {
     let w = &obs.wrench.0;
     let n = n.clamp(1, WINDOW_LEN);
     (WINDOW_LEN - n..WINDOW_LEN)

@@ -78,6 +78,8 @@ impl Stop {
 pub(crate) struct Mount {
     /// Spring stiffness (N/m).
     pub stiffness: f64,
+    /// Damping (N s/m): critical on the mount's inertia.
+    damping: f64,
     qpos: usize,
     dof: usize,
 }
@@ -93,6 +95,7 @@ impl Mount {
     pub(crate) fn new(stiffness: f64) -> Self {
         Self {
             stiffness,
+            damping: 2.0 * (stiffness * MOUNT_ARMATURE).sqrt(),
             qpos: 0,
             dof: 0,
         }
@@ -117,9 +120,8 @@ impl Mount {
     pub(crate) fn apply(&self, data: &mut Data) {
         let q = data.qpos()[self.qpos];
         let qd = data.qvel()[self.dof];
-        let c = 2.0 * (self.stiffness * MOUNT_ARMATURE).sqrt();
         let bias = data.qfrc_bias()[self.dof];
-        data.qfrc_applied_mut()[self.dof] = bias - self.stiffness * q - c * qd;
+        data.qfrc_applied_mut()[self.dof] = bias - self.stiffness * q - self.damping * qd;
     }
 
     /// How far the fixture is pressed down (m).
