@@ -1,11 +1,11 @@
 //! Button: approach above the perceived cap, descend to contact, then press with a slowly rising
 //! force (the commanded offset grows each step, about 0.15 N) until the latch's click shows in
 //! the 400 Hz window (its max - min: a 400 Hz sample may catch the click's spike rather than its
-//! dip); release.
+//! dip); release, a person's reaction time after the click (the press goes on until then).
 
 use fact_core::Observation;
 
-use super::{Expert, action, approach, click, descend, push_force, tcp};
+use super::{Expert, Reaction, action, approach, click, descend, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -23,14 +23,16 @@ enum Phase {
 pub struct ButtonExpert {
     err: V3,
     phase: Phase,
+    reaction: Reaction,
 }
 
 impl ButtonExpert {
-    /// With a perception error `err` (m).
-    pub fn new(err: V3) -> Self {
+    /// With a perception error `err` (m), releasing `reaction` after the click.
+    pub(crate) fn new(err: V3, reaction: Reaction) -> Self {
         Self {
             err,
             phase: Phase::Approach,
+            reaction,
         }
     }
 }
@@ -71,7 +73,7 @@ impl Expert for ButtonExpert {
             }
             Phase::Press { offset, peak } => {
                 let peak = peak.max(f);
-                if peak > 2.5 && click(obs, peak) {
+                if self.reaction.due(peak > 2.5 && click(obs, peak)) {
                     self.phase = Phase::Release { steps: 0 };
                     return action([0.0, 0.0, 0.002]);
                 }

@@ -4,11 +4,13 @@
 //! slides under load, and the seat is a stall with the force 1.5 N above it; near those forces
 //! the push rises slowly (0.1 N a step), so it stops well short of the break. The key slides
 //! against the tumblers and its seat is a click in the F/T window (a fall of over a fifth of
-//! the sliding force within the window): the push stops at the click.
+//! the sliding force within the window): the push stops at the click. The release follows the
+//! felt seat after a person's reaction time ([`REACTION_STEPS`](super::REACTION_STEPS)); the push
+//! goes on as before until then.
 
 use fact_core::Observation;
 
-use super::{Expert, action, approach, descend, push_force, tcp, window_fall};
+use super::{Expert, Reaction, action, approach, descend, push_force, tcp, window_fall};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -82,11 +84,13 @@ pub struct InsertExpert {
     pushes: usize,
     /// The largest force felt while the part slid under load (N): the fit's friction.
     sliding: f64,
+    /// The release follows the felt seat after a person's reaction time.
+    reaction: Reaction,
 }
 
 impl InsertExpert {
-    /// With a perception error `err` (m).
-    pub fn new(err: V3, style: Style) -> Self {
+    /// With a perception error `err` (m), releasing `reaction` after the seat is felt.
+    pub(crate) fn new(err: V3, style: Style, reaction: Reaction) -> Self {
         Self {
             err,
             style,
@@ -96,6 +100,7 @@ impl InsertExpert {
             recent_force: [0.0; 5],
             pushes: 0,
             sliding: 0.0,
+            reaction,
         }
     }
 }
@@ -221,7 +226,7 @@ impl Expert for InsertExpert {
                         self.sliding > 0.0 && stalled && f > self.sliding + SEAT_RISE
                     }
                 };
-                if seated {
+                if self.reaction.due(seated) {
                     self.phase = Phase::Release;
                     return action([0.0; 3]);
                 }

@@ -8,7 +8,7 @@ mod button;
 mod erase;
 mod insert;
 
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
@@ -36,13 +36,60 @@ pub trait Expert: Send {
 pub fn expert_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
     let err = perception_error(&mut rng);
+    let reaction = Reaction::new(rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1));
     match task {
-        TaskId::Plug | TaskId::Usb => {
-            Box::new(insert::InsertExpert::new(err, insert::Style::FrictionFit))
-        }
-        TaskId::Key => Box::new(insert::InsertExpert::new(err, insert::Style::ClickSeat)),
-        TaskId::Button => Box::new(button::ButtonExpert::new(err)),
+        TaskId::Plug | TaskId::Usb => Box::new(insert::InsertExpert::new(
+            err,
+            insert::Style::FrictionFit,
+            reaction,
+        )),
+        TaskId::Key => Box::new(insert::InsertExpert::new(
+            err,
+            insert::Style::ClickSeat,
+            reaction,
+        )),
+        TaskId::Button => Box::new(button::ButtonExpert::new(err, reaction)),
         TaskId::Erase => Box::new(erase::EraseExpert::new(err)),
+    }
+}
+
+/// A person's reaction time to a felt event, in 15 Hz steps after the step whose F/T window
+/// shows it, uniform per episode: 1 to 3 steps (67-200 ms, 67-267 ms after the event itself,
+/// which may fall anywhere in its window), the range of simple reaction times to touch and of
+/// haptic teleoperation. The demonstrators keep doing what they did until then. Without it,
+/// every demonstration released on the very step its window showed the seat, so a learned
+/// policy never saw an event in its F/T history while it was still pushing: the states a
+/// policy that replans every few steps meets right after the event were in no demonstration.
+pub(crate) const REACTION_STEPS: (u32, u32) = (1, 3);
+
+/// The delayed response to an event: [`Reaction::due`] turns true `delay` steps after the
+/// first step that felt it, and stays true.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Reaction {
+    delay: u32,
+    left: Option<u32>,
+}
+
+impl Reaction {
+    /// Respond `delay` steps after the event is felt (0: at once).
+    pub(crate) fn new(delay: u32) -> Self {
+        Self { delay, left: None }
+    }
+
+    /// Feed this step's detection; whether the response is due now. An event felt once
+    /// counts: a person who felt the click does not need to feel it again.
+    pub(crate) fn due(&mut self, felt: bool) -> bool {
+        if self.left.is_none() && felt {
+            self.left = Some(self.delay);
+        }
+        match self.left {
+            Some(0) => true,
+            Some(n) => {
+                self.left = Some(n - 1);
+                false
+            }
+            None => false,
+        }
     }
 }
 
