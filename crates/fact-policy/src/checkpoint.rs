@@ -23,8 +23,9 @@ pub const META_NORM: &str = "fact.norm";
 pub const META_LORA: &str = "fact.lora";
 /// Metadata key of the format version.
 pub const META_FORMAT: &str = "fact.format";
-/// Current format version.
-pub const FORMAT: &str = "1";
+/// Current format version. 2: FACT's `current_token` is written; format 1 files (which lack
+/// it) were trained without the current window's token and read with it off.
+pub const FORMAT: &str = "2";
 
 /// A checkpoint file read into memory.
 #[derive(Debug)]
@@ -59,7 +60,12 @@ impl Checkpoint {
     /// Read a checkpoint; errors name the file and the entry.
     pub fn read(path: &Path) -> Result<Self, PolicyError> {
         let (tensors, meta) = params::read_safetensors(path)?;
-        let policy: PolicyConfig = meta_json(&meta, META_POLICY, path)?;
+        let mut policy: PolicyConfig = meta_json(&meta, META_POLICY, path)?;
+        if meta.get(META_FORMAT).is_none_or(|f| f == "1")
+            && let crate::force::ForceMethod::Fact(f) = &mut policy.force.method
+        {
+            f.current_token = false;
+        }
         policy.validate().map_err(|e| PolicyError::Checkpoint {
             path: path.display().to_string(),
             field: META_POLICY.into(),

@@ -9,7 +9,7 @@
 //! run openpi's widths at all; these counts say what a force method adds at any preset,
 //! `pi05_base` included (`fact model info --force all`).
 
-use fact_core::{HISTORY_LEN, WINDOW_LEN, WRENCH_DIM};
+use fact_core::{WINDOW_LEN, WRENCH_DIM};
 use serde::Serialize;
 
 use crate::config::PolicyConfig;
@@ -96,12 +96,13 @@ impl SamplingCost {
                             t * (k * cin * th + k * th * th + skip)
                         })
                         .sum();
-                    // One new window per call, the other 29 tokens from the window cache;
-                    // force-to-noise draws fresh windows each call, so all 30 run.
+                    // One new window per call (the current one, or the newest history window
+                    // without the current token), the others from the window cache;
+                    // force-to-noise draws fresh windows each call, so all of them run.
                     let windows = if c.force.method_uses_history() {
                         1
                     } else {
-                        u(HISTORY_LEN)
+                        u(f.tokens())
                     };
                     windows * (tcn + th * de)
                 } else {
@@ -145,7 +146,7 @@ impl SamplingCost {
 /// Tokens a method adds to the expert's context: FACT's history tokens, TA-VLA's one.
 fn extra_tokens(m: &ForceMethod) -> usize {
     match m {
-        ForceMethod::Fact(f) if f.history => HISTORY_LEN,
+        ForceMethod::Fact(f) => f.tokens(),
         ForceMethod::TaVla(_) => 1,
         _ => 0,
     }
@@ -207,21 +208,22 @@ mod tests {
         );
         let d = c.d_expert as u64;
         assert_eq!(current.encoder, 6 * d + d * d + d * d);
-        // The history adds 30 context tokens and, at every step and layer, the actions'
-        // attention to them.
+        // The history adds 31 context tokens (30 past windows and the current one) and, at
+        // every step and layer, the actions' attention to them.
+        assert_eq!(FactConfig::default().tokens(), 31);
         let full = SamplingCost::of(&c.clone().with_force(fact(FactConfig::default()), false));
         let hq = (c.heads * c.head_dim) as u64;
-        let extra_attn = 2 * c.horizon as u64 * 30 * hq;
+        let extra_attn = 2 * c.horizon as u64 * 31 * hq;
         assert_eq!(
             full.steps - plain.steps,
             (c.sample_steps * c.layers) as u64 * extra_attn
         );
         assert!(full.context > plain.context);
         assert_eq!(full.prefix, plain.prefix);
-        // Force-to-noise has no window cache: all 30 windows run through the TCN each call.
+        // Force-to-noise has no window cache: all 31 windows run through the TCN each call.
         let noise = SamplingCost::of(&c.clone().with_force(fact(FactConfig::default()), true));
         let (cur, hist) = (current.encoder, full.encoder - current.encoder);
-        assert_eq!(noise.encoder, cur + 30 * hist);
+        assert_eq!(noise.encoder, cur + 31 * hist);
     }
 
     #[test]

@@ -297,9 +297,11 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
             ));
         }
         let a = warm.predict(&obs, 9).unwrap();
+        // The current window is encoded too (its token), and reused when it enters the
+        // history at the next step: one new window per step.
         assert_eq!(
             warm.window_cache.len(),
-            HISTORY_LEN + step,
+            HISTORY_LEN + 1 + step,
             "step {step}: one new window per step"
         );
         cold.reset();
@@ -345,4 +347,85 @@ fn cached_sampling_matches_the_joint_network_for_every_force_method() {
 
 fn method_name(m: &ForceMethod) -> String {
     format!("{m:?}").chars().take(60).collect()
+}
+
+/// A click inside the current window that keeps the window's mean (a dip and an equal rise)
+/// is invisible to the contact-state path, which mean-pools; with the current window's TCN
+/// token (the paper's appendix) it reaches the actions on the step it happens.
+#[test]
+fn a_click_that_keeps_the_window_mean_reaches_the_actions_only_through_the_current_token() {
+    let device = Device::flex();
+    let actions = |current_token: bool, click: bool| {
+        let f = FactConfig {
+            current_token,
+            ..FactConfig::default()
+        };
+        let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false);
+        let model = randomized(PolicyModel::new(&cfg, 1, &device), 8);
+        let policy = fact_policy::Policy::new(model, norm(&cfg), device.clone());
+        let mut obs = observation(&cfg, -3.0, 1);
+        if click {
+            // fz of samples 10-12 falls by 1.5 N, of samples 13-15 rises by as much.
+            for (i, d) in [
+                (10, 1.5),
+                (11, 1.5),
+                (12, 1.5),
+                (13, -1.5),
+                (14, -1.5),
+                (15, -1.5),
+            ] {
+                obs.wrench.0[i * WRENCH_DIM + 2] += d;
+            }
+        }
+        policy.predict(&obs, 9).unwrap().data
+    };
+    let moved = |token: bool| {
+        let (a, b) = (actions(token, false), actions(token, true));
+        a.iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    assert!(moved(false) < 1e-5, "without the token: {}", moved(false));
+    assert!(moved(true) > 1e-4, "with the token: {}", moved(true));
+}
+
+/// A checkpoint of format 1 (before FACT's current-window token) reads with the token off, so
+/// its weights give the actions they were trained to give; a new one keeps the setting.
+#[test]
+fn a_format_1_checkpoint_reads_without_the_current_token() {
+    use fact_nn::params::{read_safetensors, write_safetensors};
+    use fact_policy::checkpoint::{Checkpoint, META_FORMAT, write_checkpoint};
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let model = PolicyModel::new(&cfg, 1, &device);
+    let dir = std::env::temp_dir().join(format!("fact-format1-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("ck.safetensors");
+    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
+    let token = |p: &std::path::Path| match Checkpoint::read(p).unwrap().policy.force.method {
+        ForceMethod::Fact(f) => f.current_token,
+        m => panic!("{m:?}"),
+    };
+    assert!(token(&path));
+    // The same file as format 1 wrote it: no `current_token` in the config, format "1".
+    let (tensors, mut meta) = read_safetensors(&path).unwrap();
+    meta.insert(META_FORMAT.into(), "1".into());
+    let policy = meta.get_mut("fact.policy").unwrap();
+    *policy = policy
+        .replace("\"current_token\":true,", "")
+        .replace(",\"current_token\":true", "");
+    assert!(!policy.contains("current_token"));
+    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
+        .iter()
+        .map(|(name, t)| fact_nn::params::TensorOut {
+            name: name.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    let old = dir.join("old.safetensors");
+    write_safetensors(&old, &outs, &meta).unwrap();
+    assert!(!token(&old));
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -4,7 +4,11 @@
 //!   layers and added to every adaptive norm's scale;
 //! - contact history: each of the 30 previous windows encoded by one shared causal TCN (4
 //!   dilated residual blocks, kernel 3, dilations 1, 2, 4, 8, hidden 64), its last step
-//!   projected to a token; the 30 tokens are prepended to the action expert's input;
+//!   projected to a token; the 30 tokens are prepended to the action expert's input. The
+//!   paper's appendix has the TCN ingest "both the current 27-sample window and the H = 30 past
+//!   windows", so the current window is a 31st token ([`FactConfig::current_token`]): the mean
+//!   the contact-state path sees keeps a few-millisecond click as a 10-15 % dip, the TCN sees its
+//!   shape on the very step it happens;
 //! - contact gating: for samples whose current window shows no contact (force magnitude under
 //!   0.5 N, see [`window_in_contact`](super::window_in_contact)) no gradient reaches any
 //!   encoder parameter, while the forward pass is unchanged.
@@ -40,6 +44,9 @@ pub struct FactConfig {
     pub tcn_blocks: usize,
     /// TCN kernel size.
     pub tcn_kernel: usize,
+    /// The current window also passes the TCN, as a 31st token after the history's 30 (the
+    /// paper's appendix). Checkpoints written before this setting existed read as false.
+    pub current_token: bool,
 }
 
 impl Default for FactConfig {
@@ -53,6 +60,7 @@ impl Default for FactConfig {
             tcn_hidden: 64,
             tcn_blocks: 4,
             tcn_kernel: 3,
+            current_token: true,
         }
     }
 }
@@ -71,6 +79,16 @@ impl FactConfig {
             s += "-no-history";
         }
         s
+    }
+
+    /// Tokens the history path adds to the expert's context: 30, or 31 with the current
+    /// window's; 0 without history.
+    pub fn tokens(&self) -> usize {
+        if self.history {
+            HISTORY_LEN + usize::from(self.current_token)
+        } else {
+            0
+        }
     }
 
     fn hidden(&self, c: &PolicyConfig) -> usize {
@@ -100,6 +118,8 @@ pub struct FactEncoder {
     pub attn_gates: Option<Param<Tensor<2>>>,
     /// Whether the contact gate is on.
     pub gate: bool,
+    /// Whether the current window is a token too.
+    pub current_token: bool,
 }
 
 impl FactEncoder {
@@ -138,6 +158,7 @@ impl FactEncoder {
             token,
             attn_gates,
             gate: f.gate,
+            current_token: f.current_token && f.history,
         }
     }
 
@@ -166,9 +187,18 @@ impl FactEncoder {
 }
 
 impl FactEncoder {
-    /// One token per history window, `(batch * 30, d_expert)`: the TCN's last (causal) step
-    /// projected. With a [`WindowCache`](super::WindowCache) only windows not seen before run.
-    fn history_tokens(&self, tcn: &CausalTcn, tok: &Linear, input: &WrenchInput) -> Tensor<2> {
+    /// One token per window of `windows` (`(n, 27, 6)`, its host copy `host`), `(n, d_expert)`:
+    /// the TCN's last (causal) step projected. With a [`WindowCache`](super::WindowCache) only
+    /// windows not seen before run (a rollout's current window is its next step's newest
+    /// history window, so the current token costs nothing more).
+    fn window_tokens(
+        &self,
+        tcn: &CausalTcn,
+        tok: &Linear,
+        input: &WrenchInput,
+        windows_dev: &Tensor<3>,
+        host: &[f32],
+    ) -> Tensor<2> {
         let encode = |windows: Tensor<3>| -> Tensor<2> {
             let last = match &input.cache {
                 Some(cache) => tcn.forward_last_prepared(cache.prepared_tcn(tcn), windows),
@@ -177,14 +207,14 @@ impl FactEncoder {
             tok.forward(last)
         };
         let Some(cache) = &input.cache else {
-            return encode(input.history.clone());
+            return encode(windows_dev.clone());
         };
         let w = WINDOW_LEN * WRENCH_DIM;
-        let windows: Vec<&[f32]> = input.history_host.chunks_exact(w).collect();
+        let windows: Vec<&[f32]> = host.chunks_exact(w).collect();
         let keys: Vec<u64> = windows.iter().map(|v| super::WindowCache::key(v)).collect();
         let mut tokens: Vec<Option<Vec<f32>>> = keys.iter().map(|k| cache.get(*k)).collect();
         let missing: Vec<usize> = (0..keys.len()).filter(|&i| tokens[i].is_none()).collect();
-        let device = input.history.device();
+        let device = windows_dev.device();
         if !missing.is_empty() {
             let data: Vec<f32> = missing
                 .iter()
@@ -226,10 +256,18 @@ impl ForceEncoder for FactEncoder {
         };
         let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
             (Some(tcn), Some(tok), Some(g)) => {
-                let tokens = self
-                    .history_tokens(tcn, tok, input)
-                    .reshape([b, HISTORY_LEN * c.d_expert]);
-                let tokens = contact_gate(tokens, mask).reshape([b, HISTORY_LEN, c.d_expert]);
+                let mut tokens = self
+                    .window_tokens(tcn, tok, input, &input.history, &input.history_host)
+                    .reshape([b, HISTORY_LEN, c.d_expert]);
+                if self.current_token {
+                    let current = self
+                        .window_tokens(tcn, tok, input, &input.current, &input.current_host)
+                        .reshape([b, 1, c.d_expert]);
+                    tokens = Tensor::cat(vec![tokens, current], 1);
+                }
+                let n = tokens.dims()[1];
+                let tokens = contact_gate(tokens.reshape([b, n * c.d_expert]), mask)
+                    .reshape([b, n, c.d_expert]);
                 // The attention gates are encoder parameters too: gate them per sample.
                 let [layers, w] = g.dims();
                 let gates: Tensor<2> = g.val().reshape([1, layers * w]).expand([b, layers * w]);

@@ -100,6 +100,8 @@ pub struct WrenchInput {
     pub contact: Vec<f32>,
     /// Host copy of `history`, row-major, for [`WindowCache`] look-ups.
     pub history_host: Vec<f32>,
+    /// Host copy of `current`, row-major, for [`WindowCache`] look-ups.
+    pub current_host: Vec<f32>,
     /// Encoded history windows kept across calls (inference only; training passes None).
     pub cache: Option<WindowCache>,
 }
@@ -236,6 +238,7 @@ pub fn wrench_input(
         history.extend(hist);
     }
     Ok(WrenchInput {
+        current_host: current.clone(),
         current: Tensor::from_data(
             TensorData::new(current, [b, WINDOW_LEN, WRENCH_DIM]),
             device,
