@@ -221,8 +221,12 @@ struct TrainArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Continue the run in the folder from its checkpoint.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
+    /// Replace the run the folder holds (its checkpoint and metrics); without it or --resume
+    /// a folder with a checkpoint is refused.
+    #[arg(long)]
+    overwrite: bool,
     /// Override the config's total steps.
     #[arg(long)]
     steps: Option<u64>,
@@ -655,6 +659,9 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         )
     });
     let kind = DeviceKind::parse(&a.device)?;
+    if a.overwrite {
+        fact_train::remove_run(&out)?;
+    }
     let trainer = run_training(config, &out, kind, a.resume, "train")?;
     println!("checkpoint: {}", trainer.checkpoint_path().display());
     println!(

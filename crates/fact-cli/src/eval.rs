@@ -71,6 +71,28 @@ pub struct EvalArgs {
     pub json: bool,
 }
 
+/// What a rollout log records it evaluated: the checkpoint's content hash
+/// (`checkpoint sha256:<hex>`), so a log is never resumed against a retrained checkpoint.
+pub fn checkpoint_identity(checkpoint: &Path) -> Result<String> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut f = std::fs::File::open(checkpoint)
+        .with_context(|| format!("reading {}", checkpoint.display()))?;
+    let mut h = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f
+            .read(&mut buf)
+            .with_context(|| format!("reading {}", checkpoint.display()))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    Ok(format!("checkpoint sha256:{hex}"))
+}
+
 /// An in-process policy per worker, from a checkpoint.
 pub fn policy_actor(checkpoint: &Path) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
     let device = fact_nn::device(DeviceKind::Flex, false);
@@ -112,6 +134,10 @@ pub fn run_eval(
     label: &str,
 ) -> Result<Summary> {
     let log = out.join("rollouts.jsonl");
+    let spec = &EvalSpec {
+        evaluated: Some(checkpoint_identity(checkpoint)?),
+        ..spec.clone()
+    };
     let pb = bar(spec.rollouts as u64, label);
     let done = read_log(&log, Some(spec))?
         .iter()
@@ -243,6 +269,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
                 None => env,
             }
         },
+        evaluated: None,
     };
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint

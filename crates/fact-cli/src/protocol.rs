@@ -382,6 +382,7 @@ impl Protocol {
             seed: self.eval_seed,
             execute: self.execute,
             env: self.env(),
+            evaluated: None,
         }
     }
 }

@@ -139,8 +139,9 @@ pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeReco
     })
 }
 
-fn spec(cfg: &EnvConfig) -> DatasetSpec {
+fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
     DatasetSpec {
+        recording: Some(serde_json::json!({ "task": task.name(), "seed": seed })),
         fps: fact_core::POLICY_HZ as u32,
         image_size: [cfg.image_size, cfg.image_size],
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
@@ -179,7 +180,7 @@ pub fn collect_into(
     quiet: bool,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
     cfg.validate()?;
-    let writer = DatasetWriter::create(out, spec(&cfg))?;
+    let writer = DatasetWriter::create(out, spec(&cfg, task, seed))?;
     let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
     let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
     if !done.is_empty() && !quiet {

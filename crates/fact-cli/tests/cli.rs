@@ -75,6 +75,46 @@ fn train_plot_resume_and_sample_from_a_config() {
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     let last: serde_json::Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
     assert_eq!(last["step"], 40);
+    // A new run into the finished one's folder is refused, and nothing is touched; only
+    // --overwrite replaces it.
+    let before = std::fs::read(run.join("checkpoint.safetensors")).unwrap();
+    let (ok, _, err) = fact(&["train", "--config", c, "--out", r, "--steps", "10"]);
+    assert!(
+        !ok && err.contains("--resume") && err.contains("--overwrite"),
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(run.join("checkpoint.safetensors")).unwrap(),
+        before
+    );
+    assert_eq!(
+        std::fs::read_to_string(run.join("metrics.jsonl")).unwrap(),
+        lines
+    );
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        c,
+        "--out",
+        r,
+        "--overwrite",
+        "--steps",
+        "40",
+    ]);
+    assert!(ok, "{err}");
+    let fresh = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let steps = |text: &str| -> Vec<u64> {
+        text.lines()
+            .map(|l| {
+                serde_json::from_str::<serde_json::Value>(l).unwrap()["step"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect()
+    };
+    // A new run's metrics from step 1 to 40, not the old ones continued.
+    assert_eq!(steps(&fresh), steps(&lines));
+    assert_eq!(steps(&fresh).first(), Some(&1));
 
     let ck = run.join("checkpoint.safetensors");
     let obs = dir.path().join("obs.json");

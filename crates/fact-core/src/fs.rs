@@ -19,3 +19,80 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     }
     std::fs::rename(&tmp, path)
 }
+
+/// Removes the temporary files [`atomic_write`] left in `dir` when a process was killed
+/// mid-write (`NAME.EXT.tmp<pid>`), those of processes no longer running (on Linux, checked
+/// in `/proc`; elsewhere every pid but this process's). Returns how many were removed. A
+/// missing folder holds none.
+pub fn remove_stale_temps(dir: &Path) -> std::io::Result<usize> {
+    let entries = match std::fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mine = std::process::id();
+    let mut removed = 0;
+    for entry in entries {
+        let entry = entry?;
+        let name = entry.file_name();
+        let Some(pid) = name.to_str().and_then(temp_pid) else {
+            continue;
+        };
+        let alive = pid == mine
+            || (cfg!(target_os = "linux") && Path::new("/proc").join(pid.to_string()).exists());
+        if !alive && entry.file_type()?.is_file() {
+            std::fs::remove_file(entry.path())?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
+/// The writer's pid of an [`atomic_write`] temporary file name (`x.json.tmp1234`).
+fn temp_pid(name: &str) -> Option<u32> {
+    let (_, digits) = name.rsplit_once(".tmp")?;
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stale_temps_of_dead_writers_are_removed_and_nothing_else() {
+        let dir = std::env::temp_dir().join(format!("fact-temps-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mine = format!("checkpoint.safetensors.tmp{}", std::process::id());
+        // Pid 4_000_000_000 is above Linux's pid limit: never a running process.
+        let names = [
+            "checkpoint.safetensors.tmp4000000000",
+            "summary.json.tmp4000000001",
+            mine.as_str(),
+            "checkpoint.safetensors",
+            "notes.tmp",
+            "a.tmpx12",
+        ];
+        for n in names {
+            std::fs::write(dir.join(n), b"x").unwrap();
+        }
+        assert_eq!(remove_stale_temps(&dir).unwrap(), 2);
+        let mut left: Vec<String> = std::fs::read_dir(&dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .collect();
+        left.sort();
+        let mut want = vec![
+            mine.clone(),
+            "a.tmpx12".into(),
+            "checkpoint.safetensors".into(),
+            "notes.tmp".into(),
+        ];
+        want.sort();
+        assert_eq!(left, want);
+        assert_eq!(remove_stale_temps(&dir.join("missing")).unwrap(), 0);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -9,11 +9,13 @@ mod error;
 mod fs;
 mod obs;
 mod sample;
+mod settings;
 mod task;
 
 pub use actor::{Actor, ActorError, call_seed};
 pub use error::CoreError;
-pub use fs::atomic_write;
+pub use fs::{atomic_write, remove_stale_temps};
+pub use settings::json_differences;
 
 /// The `q` quantile of sorted values, interpolating linearly between ranks (numpy's default);
 /// 0 for no values. One definition for the dataset statistics and the policy's normalisation.

@@ -75,6 +75,11 @@ pub struct DatasetSpec {
     /// collection must give the same.
     #[serde(default)]
     pub simulator: Option<serde_json::Value>,
+    /// What the collection is (a simulator's: its task and first seed), kept in the staging
+    /// area only: a resumed collection must be the same one, or two would mix into one
+    /// dataset.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recording: Option<serde_json::Value>,
 }
 
 /// The episode metadata stored in a staged file.
@@ -92,12 +97,70 @@ struct StagedMeta {
 
 const STAGED_META_KEY: &str = "fact.episode";
 const SPEC_FILE: &str = "spec.json";
+/// Held by the writer while it lives: the pid of the process writing the staging area.
+const LOCK_FILE: &str = "lock";
 
 /// A dataset being written.
 #[derive(Debug)]
 pub struct DatasetWriter {
     root: PathBuf,
     spec: DatasetSpec,
+    /// The staging area's lock, removed when the writer goes.
+    lock: PathBuf,
+}
+
+impl Drop for DatasetWriter {
+    fn drop(&mut self) {
+        // Only our own lock (finalize removed the staging area with it).
+        if lock_holder(&self.lock) == Some(std::process::id()) {
+            let _ = std::fs::remove_file(&self.lock);
+        }
+    }
+}
+
+/// The pid a lock file names.
+fn lock_holder(lock: &Path) -> Option<u32> {
+    std::fs::read_to_string(lock).ok()?.trim().parse().ok()
+}
+
+/// Whether process `pid` runs (on Linux, from `/proc`; elsewhere any other pid counts as
+/// running, so a stale lock must be removed by hand).
+fn running(pid: u32) -> bool {
+    pid == std::process::id()
+        || !cfg!(target_os = "linux")
+        || Path::new("/proc").join(pid.to_string()).exists()
+}
+
+/// Take the staging area's lock: refused while another live process holds it; a lock left by
+/// a killed collection is taken over.
+fn take_lock(root: &Path, lock: &Path) -> Result<(), DataError> {
+    let me = std::process::id();
+    loop {
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(lock)
+        {
+            Ok(mut f) => {
+                use std::io::Write;
+                return write!(f, "{me}").map_err(io(lock));
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(lock) {
+                Some(pid) if pid != me && running(pid) => {
+                    return Err(DataError::Dataset {
+                        path: root.display().to_string(),
+                        message: format!(
+                            "another collection (pid {pid}) is writing here ({}); wait for it to end or stop it",
+                            lock.display()
+                        ),
+                    });
+                }
+                // Ours, or stale (its writer was killed, or it is half written): take it over.
+                _ => std::fs::remove_file(lock).map_err(io(lock))?,
+            },
+            Err(e) => return Err(io(lock)(e)),
+        }
+    }
 }
 
 /// What `finalize` wrote.
@@ -129,26 +192,36 @@ impl DatasetWriter {
         }
         let staging = root.join(STAGING);
         std::fs::create_dir_all(&staging).map_err(io(&staging))?;
+        let lock = staging.join(LOCK_FILE);
+        take_lock(root, &lock)?;
+        // From here the writer owns the lock: an error below drops it, which releases it.
+        let writer = Self {
+            root: root.to_path_buf(),
+            spec,
+            lock,
+        };
         let spec_path = staging.join(SPEC_FILE);
-        let text = serde_json::to_string_pretty(&spec).expect("spec serialises");
+        let text = serde_json::to_string_pretty(&writer.spec).expect("spec serialises");
         if spec_path.exists() {
             let old = std::fs::read_to_string(&spec_path).map_err(io(&spec_path))?;
             if old != text {
+                let mine = serde_json::to_value(&writer.spec).expect("spec serialises");
+                let diffs = match serde_json::from_str::<serde_json::Value>(&old) {
+                    Ok(v) => fact_core::json_differences(&v, &mine, "this collection"),
+                    Err(e) => vec![format!("{} unreadable: {e}", spec_path.display())],
+                };
                 return Err(DataError::Dataset {
                     path: root.display().to_string(),
-                    message:
-                        "holds episodes staged with another image size, state/action layout or simulator setting; \
-                              choose another folder or delete it"
-                            .into(),
+                    message: format!(
+                        "holds episodes staged by another collection: {}; choose another folder, or delete it to start over",
+                        diffs.join(", ")
+                    ),
                 });
             }
         } else {
             atomic_write(&spec_path, text.as_bytes())?;
         }
-        Ok(Self {
-            root: root.to_path_buf(),
-            spec,
-        })
+        Ok(writer)
     }
 
     fn staged_path(&self, index: usize) -> PathBuf {

@@ -16,6 +16,7 @@ fn spec_with_simulator(simulator: Option<serde_json::Value>) -> DatasetSpec {
         state_names: (0..3).map(|i| format!("s{i}")).collect(),
         action_names: (0..2).map(|i| format!("a{i}")).collect(),
         simulator,
+        recording: None,
     }
 }
 
@@ -234,12 +235,68 @@ fn a_killed_collection_resumes_and_the_bytes_are_reproducible() {
     DatasetWriter::create(c.path(), spec()).unwrap();
     let mut other = spec();
     other.image_size = [4, 4];
+    let msg = DatasetWriter::create(c.path(), other)
+        .unwrap_err()
+        .to_string();
     assert!(
-        DatasetWriter::create(c.path(), other)
-            .unwrap_err()
-            .to_string()
-            .contains("image size")
+        msg.contains("image_size [8,6] (this collection: [4,4])"),
+        "{msg}"
     );
+}
+
+#[test]
+fn a_resume_of_another_collection_is_refused_naming_what_differs() {
+    let dir = tempfile::tempdir().unwrap();
+    let of = |task: &str, seed: u64| DatasetSpec {
+        recording: Some(serde_json::json!({"task": task, "seed": seed})),
+        ..spec()
+    };
+    let w = DatasetWriter::create(dir.path(), of("key", 0)).unwrap();
+    w.stage(0, &episode(0, 3)).unwrap();
+    drop(w);
+    for (other, field) in [
+        (of("button", 0), "recording.task"),
+        (of("key", 7), "recording.seed"),
+    ] {
+        let msg = DatasetWriter::create(dir.path(), other)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            msg.contains(field) && msg.contains("another collection"),
+            "{msg}"
+        );
+    }
+    let w = DatasetWriter::create(dir.path(), of("key", 0)).unwrap();
+    assert_eq!(w.staged().unwrap(), vec![0]);
+}
+
+#[test]
+fn a_staging_area_another_live_process_writes_is_refused_and_a_dead_ones_taken_over() {
+    let dir = tempfile::tempdir().unwrap();
+    drop(DatasetWriter::create(dir.path(), spec()).unwrap());
+    let lock = dir.path().join(".staging/lock");
+    assert!(!lock.exists(), "the lock goes with its writer");
+    // Another process holds it.
+    let mut other = std::process::Command::new("sleep")
+        .arg("30")
+        .spawn()
+        .unwrap();
+    std::fs::write(&lock, other.id().to_string()).unwrap();
+    let msg = DatasetWriter::create(dir.path(), spec())
+        .unwrap_err()
+        .to_string();
+    assert!(msg.contains(&format!("pid {}", other.id())), "{msg}");
+    other.kill().unwrap();
+    other.wait().unwrap();
+    // Its writer is gone: the lock is stale and taken over.
+    let w = DatasetWriter::create(dir.path(), spec()).unwrap();
+    assert_eq!(
+        std::fs::read_to_string(&lock).unwrap(),
+        std::process::id().to_string()
+    );
+    w.stage(0, &episode(0, 2)).unwrap();
+    w.finalize().unwrap();
+    Dataset::open(dir.path()).unwrap();
 }
 
 #[test]

@@ -107,6 +107,10 @@ pub struct EvalSpec {
     pub execute: usize,
     /// Simulator settings (the paper's 60 s timeout by default).
     pub env: EnvConfig,
+    /// What is evaluated, e.g. `checkpoint sha256:...` (none for actors without an identity):
+    /// a log is never resumed against another policy.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub evaluated: Option<String>,
 }
 
 /// Default first evaluation seed: far from the demonstrations' 0, 1, 2, ...
@@ -272,17 +276,41 @@ fn check_spec(log: &Path, spec: &EvalSpec) -> Result<(), EvalError> {
                     line: 1,
                     message: e.to_string(),
                 })?;
-            if old != mine {
-                let mut diffs = Vec::new();
-                differences("", &old, &mine, &mut diffs);
+            // Logs from before specs named what they evaluated cannot be checked: adopt this
+            // evaluation's identity, and say so.
+            let adopt = old.get("evaluated").is_none() && mine.get("evaluated").is_some();
+            let mut compared = old.clone();
+            if adopt && let (Some(o), Some(e)) = (compared.as_object_mut(), mine.get("evaluated")) {
+                o.insert("evaluated".into(), e.clone());
+            }
+            if compared != mine {
+                let diffs = fact_core::json_differences(&compared, &mine, "this evaluation");
+                let hint = if diffs.iter().any(|d| d.starts_with("evaluated ")) {
+                    " (the policy changed since these rollouts: a resumed or retrained run?)"
+                } else {
+                    ""
+                };
                 return Err(EvalError::Log {
                     path: path.display().to_string(),
                     line: 1,
                     message: format!(
-                        "the rollouts here were run with other settings: {}; use another --out",
+                        "the rollouts here were run with other settings: {}{hint}; use another --out",
                         diffs.join(", ")
                     ),
                 });
+            }
+            if adopt {
+                tracing::warn!(
+                    "{}: recorded before evaluations named their policy; its rollouts are taken to be of {}",
+                    path.display(),
+                    mine.get("evaluated")
+                        .map(|e| e.to_string())
+                        .unwrap_or_default()
+                );
+                let text = serde_json::to_string_pretty(&mine)
+                    .map_err(|e| EvalError::Config(e.to_string()))?;
+                fact_core::atomic_write(&path, text.as_bytes())
+                    .map_err(|e| EvalError::io(&path, e))?;
             }
             Ok(())
         }
@@ -292,31 +320,6 @@ fn check_spec(log: &Path, spec: &EvalSpec) -> Result<(), EvalError> {
             fact_core::atomic_write(&path, text.as_bytes()).map_err(|e| EvalError::io(&path, e))
         }
         Err(e) => Err(EvalError::io(&path, e)),
-    }
-}
-
-/// `field old (this evaluation: new)` for every leaf where two JSON values differ.
-fn differences(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
-    match (a, b) {
-        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
-            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-            for k in keys {
-                let null = serde_json::Value::Null;
-                let name = if at.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{at}.{k}")
-                };
-                differences(
-                    &name,
-                    x.get(k).unwrap_or(&null),
-                    y.get(k).unwrap_or(&null),
-                    out,
-                );
-            }
-        }
-        _ if a != b => out.push(format!("{at} {a} (this evaluation: {b})")),
-        _ => {}
     }
 }
 
@@ -335,7 +338,9 @@ pub fn write_log(path: &Path, records: &[RolloutRecord]) -> Result<(), EvalError
 
 /// Run `spec.rollouts` rollouts on `workers` threads, each with its own environment and an
 /// actor from `make_actor`. With `log`, rollouts already in it are skipped (resume) and each
-/// new one is appended as it finishes; at the end the log is rewritten sorted by index.
+/// new one is appended as it finishes; at the end the log is rewritten sorted by index. A log
+/// holding more rollouts than asked for keeps them all (they were paid for); the first
+/// `spec.rollouts` are returned.
 /// `on_done` sees each finished rollout (for progress bars). Returns all records by index.
 pub fn evaluate(
     spec: &EvalSpec,
@@ -351,15 +356,20 @@ pub fn evaluate(
         return Err(EvalError::Config("execute must be at least 1".into()));
     }
     let mut done: BTreeMap<usize, RolloutRecord> = BTreeMap::new();
+    // Rollouts of the log beyond `spec.rollouts`: kept in it, not returned.
+    let mut beyond: Vec<RolloutRecord> = Vec::new();
     if let Some(p) = log {
         check_spec(p, spec)?;
         for r in read_log(p, Some(spec))? {
             if r.index < spec.rollouts {
                 done.insert(r.index, r);
+            } else {
+                beyond.push(r);
             }
         }
         // Drop a torn line now, so appends start on a clean line.
-        write_log(p, &done.values().cloned().collect::<Vec<_>>())?;
+        let all: Vec<RolloutRecord> = done.values().chain(&beyond).cloned().collect();
+        write_log(p, &all)?;
     }
     let todo: Vec<usize> = (0..spec.rollouts)
         .filter(|i| !done.contains_key(i))
@@ -444,7 +454,8 @@ pub fn evaluate(
     }
     let all: Vec<RolloutRecord> = done.into_values().collect();
     if let Some(p) = log {
-        write_log(p, &all)?;
+        let kept: Vec<RolloutRecord> = all.iter().chain(&beyond).cloned().collect();
+        write_log(p, &kept)?;
     }
     Ok(all)
 }

@@ -1,7 +1,7 @@
 //! Rollouts: independent of the number of workers, resumable after a kill, diagnosed.
 
 use fact_core::{ActionChunk, ActorError, Observation, TaskId};
-use fact_eval::rollout::{read_log, write_log};
+use fact_eval::rollout::{read_log, spec_path, write_log};
 use fact_eval::{Actor, EvalError, EvalSpec, RolloutRecord, evaluate};
 use fact_sim::EnvConfig;
 
@@ -40,6 +40,7 @@ fn spec(rollouts: usize) -> EvalSpec {
             timeout: 5.0,
             ..Default::default()
         },
+        evaluated: None,
     }
 }
 
@@ -167,4 +168,51 @@ fn the_closest_approach_to_the_entry_is_recorded() {
     // Seeking the entry gets within a couple of millimetres of it.
     let seek = run(Some([entry[0], entry[1]]));
     assert!(seek < 2.0, "{seek} mm");
+}
+
+#[test]
+fn fewer_rollouts_than_the_log_holds_keep_every_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log.jsonl");
+    let four = evaluate(&spec(4), 2, &make, Some(&log), &|_| {}).unwrap();
+    let two = evaluate(&spec(2), 2, &make, Some(&log), &|_| {}).unwrap();
+    assert_eq!(two, four[..2]);
+    // The other two were paid for: still in the log, and not rerun when asked for again.
+    assert_eq!(read_log(&log, None).unwrap(), four);
+    let ran = std::sync::Mutex::new(0usize);
+    let again = evaluate(&spec(4), 1, &make, Some(&log), &|_| {
+        *ran.lock().unwrap() += 1
+    })
+    .unwrap();
+    assert_eq!(again, four);
+    assert_eq!(*ran.lock().unwrap(), 0);
+}
+
+#[test]
+fn a_log_of_another_policy_is_refused_and_an_unnamed_one_adopted() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("log.jsonl");
+    let named = |h: &str| EvalSpec {
+        evaluated: Some(format!("checkpoint sha256:{h}")),
+        ..spec(1)
+    };
+    evaluate(&named("aaaa"), 1, &make, Some(&log), &|_| {}).unwrap();
+    evaluate(&named("aaaa"), 1, &make, Some(&log), &|_| {}).unwrap();
+    let msg = evaluate(&named("bbbb"), 1, &make, Some(&log), &|_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(
+        msg.contains("sha256:aaaa")
+            && msg.contains("sha256:bbbb")
+            && msg.contains("policy changed"),
+        "{msg}"
+    );
+    // A log from before specs named their policy takes the first name it is resumed with,
+    // and holds to it.
+    let old = dir.path().join("old.jsonl");
+    evaluate(&spec(1), 1, &make, Some(&old), &|_| {}).unwrap();
+    evaluate(&named("cccc"), 1, &make, Some(&old), &|_| {}).unwrap();
+    let spec_text = std::fs::read_to_string(spec_path(&old)).unwrap();
+    assert!(spec_text.contains("sha256:cccc"), "{spec_text}");
+    assert!(evaluate(&named("dddd"), 1, &make, Some(&old), &|_| {}).is_err());
 }

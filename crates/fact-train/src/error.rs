@@ -19,17 +19,29 @@ pub enum TrainError {
         /// The cause.
         source: std::io::Error,
     },
-    /// The loss became NaN or infinite; the last good checkpoint is kept.
+    /// The loss, the gradient or a trained value became NaN or infinite; nothing non-finite
+    /// is written, the last good checkpoint is kept.
     #[error(
-        "loss became {loss} at step {step}; training stopped, the last good checkpoint ({checkpoint}) is kept"
+        "{what} at step {step}; training stopped, the last good checkpoint ({checkpoint}) is kept"
     )]
     NonFinite {
         /// Step at which it happened.
         step: u64,
-        /// The value.
-        loss: f32,
+        /// What became non-finite, with its value: "loss became NaN",
+        /// "parameter expert.layers.0.q.weight became inf".
+        what: String,
         /// Where the last good checkpoint is (or "none written yet").
         checkpoint: String,
+    },
+    /// A new run asked for in a folder that holds another run's checkpoint.
+    #[error(
+        "{path} holds the checkpoint of an earlier run (step {step}): continue it with --resume, or replace it with --overwrite"
+    )]
+    Exists {
+        /// The checkpoint.
+        path: String,
+        /// Its step ("?" when its state cannot be read).
+        step: String,
     },
     /// Resuming with a config that does not match the checkpoint's.
     #[error(

@@ -11,7 +11,7 @@ pub mod trainer;
 pub use config::{OptimConfig, SourceConfig, TrainConfig};
 pub use error::TrainError;
 pub use synthetic::{SyntheticConfig, SyntheticSource};
-pub use trainer::{StepReport, Trainer, read_metrics};
+pub use trainer::{StepReport, Trainer, read_metrics, remove_run};
 
 use std::sync::Arc;
 

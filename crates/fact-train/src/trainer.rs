@@ -94,6 +94,18 @@ pub struct Trainer {
     interval_steps: u64,
 }
 
+/// Remove what killed checkpoint writes left in the run folder.
+fn clean_temps(dir: &Path) -> Result<(), TrainError> {
+    let n = fact_core::remove_stale_temps(dir).map_err(io_err(dir))?;
+    if n > 0 {
+        tracing::info!(
+            "{}: removed {n} temporary files of killed writes",
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {
         path: path.display().to_string(),
@@ -102,7 +114,9 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
 }
 
 impl Trainer {
-    /// Start a new run in `dir` (its checkpoint and metrics are replaced).
+    /// Start a new run in `dir`. A folder that holds a checkpoint is refused
+    /// ([`TrainError::Exists`]): continue it with [`Trainer::resume`], or remove it first
+    /// ([`remove_run`]) to start over.
     pub fn new(
         config: TrainConfig,
         source: Arc<dyn SampleSource>,
@@ -110,6 +124,18 @@ impl Trainer {
         device_kind: DeviceKind,
     ) -> Result<Self, TrainError> {
         config.validate()?;
+        clean_temps(dir)?;
+        let existing = dir.join(CHECKPOINT_FILE);
+        if existing.exists() {
+            let step = checkpoint_step(&existing)
+                .ok()
+                .flatten()
+                .map_or_else(|| "?".to_string(), |s| s.to_string());
+            return Err(TrainError::Exists {
+                path: existing.display().to_string(),
+                step,
+            });
+        }
         let policy = config.policy_config()?;
         let device = fact_nn::device(device_kind, true);
         if source.is_empty() {
@@ -167,6 +193,7 @@ impl Trainer {
         device_kind: DeviceKind,
     ) -> Result<Self, TrainError> {
         config.validate()?;
+        clean_temps(dir)?;
         let path = dir.join(CHECKPOINT_FILE);
         let mut ck = Checkpoint::read(&path)?;
         let p = path.display().to_string();
@@ -385,14 +412,7 @@ impl Trainer {
         let seeds: Vec<u64> = (0..b).map(|_| self.rng.random::<u64>()).collect();
         let (loss, per_sample, grads) = self.batch_loss_and_grads(&refs, &seeds, &targets)?;
         if !loss.is_finite() {
-            return Err(TrainError::NonFinite {
-                step: self.step + 1,
-                loss,
-                checkpoint: match self.last_checkpoint {
-                    Some(s) => format!("{} at step {s}", self.checkpoint_path().display()),
-                    None => "none written yet".into(),
-                },
-            });
+            return Err(self.non_finite(format!("loss became {loss}")));
         }
         let bins: Vec<usize> = targets
             .tau
@@ -419,6 +439,10 @@ impl Trainer {
         let tau_share = bin_n.iter().map(|n| *n as f32 / b as f32).collect();
 
         let grad_norm = global_norm(&grads);
+        if !grad_norm.is_finite() {
+            // Nothing is updated: the weights stay those of the last step.
+            return Err(self.non_finite(format!("gradient norm became {grad_norm}")));
+        }
         let o = &self.config.optim;
         let clip_scale = if o.grad_clip > 0.0 && grad_norm > o.grad_clip {
             o.grad_clip / (grad_norm + 1e-6)
@@ -430,6 +454,9 @@ impl Trainer {
             .step(o, self.step + 1, lr, clip_scale, &mut self.params, &grads);
         if let (Some(ema), Some(decay)) = (self.ema.as_mut(), o.ema) {
             ema_update(ema, &self.params, decay);
+        }
+        if let Some(what) = self.first_non_finite() {
+            return Err(self.non_finite(what));
         }
         // Cloning a module clones tensor handles, not weights.
         for m in &mut self.models {
@@ -512,8 +539,42 @@ impl Trainer {
         Ok(())
     }
 
+    /// The error of a non-finite `what` at the coming step, naming the last good checkpoint.
+    fn non_finite(&self, what: String) -> TrainError {
+        TrainError::NonFinite {
+            step: self.step + 1,
+            what,
+            checkpoint: match self.last_checkpoint {
+                Some(s) => format!("{} at step {s}", self.checkpoint_path().display()),
+                None => "none written yet".into(),
+            },
+        }
+    }
+
+    /// The first non-finite trained value (weights, Adam moments, EMA), named, or None.
+    fn first_non_finite(&self) -> Option<String> {
+        let named = [
+            ("parameter", &self.params),
+            ("Adam first moment of", &self.adam.m),
+            ("Adam second moment of", &self.adam.v),
+        ];
+        let ema = self.ema.as_ref().map(|e| ("EMA of", e));
+        for (kind, values) in named.into_iter().chain(ema) {
+            for (info, v) in self.info.iter().zip(values.iter()) {
+                if let Some(x) = v.iter().find(|x| !x.is_finite()) {
+                    return Some(format!("{kind} {} became {x}", info.name));
+                }
+            }
+        }
+        None
+    }
+
     /// Write the checkpoint (weights, EMA, optimizer, step, RNG, stats, configs) atomically.
+    /// A non-finite value is never written: the checkpoint on disk stays the last good one.
     pub fn save(&mut self) -> Result<(), TrainError> {
+        if let Some(what) = self.first_non_finite() {
+            return Err(self.non_finite(what));
+        }
         let mut extra = Vec::new();
         for (i, info) in self.info.iter().enumerate() {
             extra.push(TensorOut {
@@ -718,6 +779,20 @@ pub fn read_metrics(path: &Path) -> Result<Vec<StepReport>, TrainError> {
             })
         })
         .collect()
+}
+
+/// Remove the run in `dir` (its checkpoint and metrics), so that [`Trainer::new`] may start
+/// over there: what `fact train --overwrite` does. Other files are left.
+pub fn remove_run(dir: &Path) -> Result<(), TrainError> {
+    for name in [CHECKPOINT_FILE, METRICS_FILE] {
+        let p = dir.join(name);
+        match std::fs::remove_file(&p) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(io_err(&p)(e)),
+        }
+    }
+    Ok(())
 }
 
 /// The training step a run's checkpoint was written at (none for a checkpoint without

@@ -521,3 +521,107 @@ fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
     r.run(&mut |_| {}).unwrap();
     assert_eq!(r.step(), 10);
 }
+
+#[test]
+fn a_new_run_refuses_a_folder_that_holds_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(10);
+    trained(&cfg, dir.path());
+    let ck = dir.path().join("checkpoint.safetensors");
+    let before = std::fs::read(&ck).unwrap();
+    let err = Trainer::new(
+        cfg.clone(),
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .err()
+    .expect("a folder with a checkpoint must be refused");
+    let msg = err.to_string();
+    assert!(matches!(err, TrainError::Exists { .. }), "{msg}");
+    assert!(
+        msg.contains("checkpoint.safetensors")
+            && msg.contains("step 10")
+            && msg.contains("--resume"),
+        "{msg}"
+    );
+    // Nothing was touched: the checkpoint and its metrics are the earlier run's.
+    assert_eq!(std::fs::read(&ck).unwrap(), before);
+    assert_eq!(
+        read_metrics(&dir.path().join("metrics.jsonl"))
+            .unwrap()
+            .last()
+            .unwrap()
+            .step,
+        10
+    );
+    // Removing the run on purpose lets a new one start.
+    fact_train::remove_run(dir.path()).unwrap();
+    assert!(!ck.exists());
+    Trainer::new(
+        cfg.clone(),
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+}
+
+#[test]
+fn an_update_that_goes_non_finite_is_never_written() {
+    // The step's loss is finite, but its update is not: a weight decay factor of 1 - 1e40
+    // turns every weight infinite.
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(3);
+    cfg.checkpoint_every = 1;
+    cfg.optim.lr = 1e30;
+    cfg.optim.weight_decay = 1e10;
+    cfg.optim.warmup_steps = 0;
+    let mut t = Trainer::new(
+        cfg.clone(),
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    let err = t.train_step().unwrap_err();
+    match &err {
+        TrainError::NonFinite {
+            step,
+            what,
+            checkpoint,
+        } => {
+            assert_eq!(*step, 1);
+            assert!(
+                what.starts_with("parameter ") && what.contains("inf"),
+                "{what}"
+            );
+            assert_eq!(checkpoint, "none written yet");
+        }
+        other => panic!("unexpected error {other}"),
+    }
+    assert!(!dir.path().join("checkpoint.safetensors").exists());
+    // Saving by hand refuses too.
+    assert!(matches!(t.save(), Err(TrainError::NonFinite { .. })));
+    assert!(!dir.path().join("checkpoint.safetensors").exists());
+}
+
+#[test]
+fn temporary_files_of_killed_checkpoint_writes_are_removed_at_the_next_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(10);
+    trained(&cfg, dir.path());
+    // A write killed before its rename (pid 4e9: above any Linux pid, so never running).
+    let stale = dir.path().join("checkpoint.safetensors.tmp4000000000");
+    std::fs::write(&stale, b"half a checkpoint").unwrap();
+    let mut longer = cfg.clone();
+    longer.steps = 12;
+    Trainer::resume(
+        longer,
+        build_source(&cfg).unwrap(),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    assert!(!stale.exists());
+}
