@@ -73,6 +73,11 @@ enum Command {
     /// Failure modes from force traces alone, of a rollout log or a dataset, beside the
     /// ground-truth labels where there are any.
     Diagnose(crate::eval::DiagnoseArgs),
+    /// Probes of a trained policy (`fact probe force`: how much its actions depend on F/T).
+    Probe {
+        #[command(subcommand)]
+        command: ProbeCommand,
+    },
     /// Serve a checkpoint over openpi's websocket protocol (`openpi-client` connects
     /// unchanged), with `GET /healthz`, an optional API key and one F/T history per client.
     Serve(crate::serve::ServeArgs),
@@ -115,6 +120,14 @@ struct BenchArgs {
     /// Parallel rollouts and collection workers (default: one per core).
     #[arg(long)]
     workers: Option<usize>,
+}
+
+#[derive(Debug, Subcommand)]
+enum ProbeCommand {
+    /// How much a checkpoint's actions depend on the F/T stream, on a dataset's contact
+    /// frames: the first action with its own F/T and with another episode's (all of it, the
+    /// current window, the history), against the demonstrator's.
+    Force(crate::probe::ProbeForceArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -317,6 +330,9 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Dataset { command } => crate::sim::dataset(command),
         Command::Eval(a) => crate::eval::eval(a),
         Command::Diagnose(a) => crate::eval::diagnose_cmd(a),
+        Command::Probe {
+            command: ProbeCommand::Force(a),
+        } => crate::probe::probe(a),
         Command::Serve(a) => crate::serve::serve(a),
         Command::Run(a) => crate::serve::run(a),
     }

@@ -5,6 +5,7 @@ mod commands;
 mod eval;
 mod necessity;
 mod plot;
+mod probe;
 mod protocol;
 mod report;
 mod serve;

@@ -327,6 +327,46 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
         !ok && err.contains("images [32, 32]") && err.contains(d),
         "{err}"
     );
+    // `fact probe force`: a plain policy's actions do not move when another episode's F/T is
+    // put in; FACT's do (after a few steps its zero-initialised force paths are live).
+    let moved = |force: &str| -> f64 {
+        let cfg = dir.path().join(format!("probe-{force}.toml"));
+        std::fs::write(&cfg, format!(
+            "steps = 3\nbatch_size = 4\nstats_samples = 32\n[policy]\nhorizon = 4\nstate_dim = 14\nimage_size = 32\n\
+             cnn_channels = [4, 8]\nimage_grid = 2\nvocab_size = 64\nmax_text_tokens = 6\nd_backbone = 16\n\
+             d_expert = 16\nlayers = 2\nheads = 2\nkv_heads = 2\nhead_dim = 8\nmlp_backbone = 32\nmlp_expert = 32\n\
+             {force}[source]\nkind = \"lerobot\"\npaths = [{d:?}]\n"
+        )).unwrap();
+        let run = dir.path().join(format!("probe-run-{}", force.len()));
+        let (ok, _, err) = fact(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+        ]);
+        assert!(ok, "{err}");
+        let ck = run.join("checkpoint.safetensors");
+        let (ok, out, err) = fact(&[
+            "probe",
+            "force",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--dataset",
+            d,
+            "--frames",
+            "6",
+            "--json",
+        ]);
+        assert!(ok, "{err}");
+        let p: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(p["variants"][0]["input"], "own F/T");
+        assert_eq!(p["variants"][0]["moved_mm"], 0.0);
+        assert!(p["spread_mm"].as_f64().unwrap() > 0.0, "{out}");
+        p["variants"][1]["moved_mm"].as_f64().unwrap()
+    };
+    assert_eq!(moved(""), 0.0);
+    assert!(moved("[policy.force.method.fact]\n") > 0.0);
 }
 
 #[test]
