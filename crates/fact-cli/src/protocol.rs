@@ -183,6 +183,8 @@ impl Protocol {
 
     /// Parse and check TOML text.
     pub fn from_toml(text: &str) -> Result<Self> {
+        let raw: toml::Table = toml::from_str(text)?;
+        fact_train::reject_non_finite(&raw).map_err(anyhow::Error::msg)?;
         let p: Self = toml::from_str(text)?;
         p.validate()?;
         Ok(p)
@@ -587,6 +589,18 @@ fn train_cached(cfg: TrainConfig, dir: &Path, label: &str) -> Result<PathBuf> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_protocol_with_a_non_finite_number_is_refused_naming_the_field() {
+        let text = crate::commands::QUICKSTART.replace("timeout = 60.0", "timeout = nan");
+        assert_ne!(
+            text,
+            crate::commands::QUICKSTART,
+            "the quickstart sets its timeout"
+        );
+        let err = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
+        assert!(err.contains("timeout") && err.contains("finite"), "{err}");
+    }
 
     #[test]
     fn the_quickstart_protocol_is_the_issues_main_job() {

@@ -198,25 +198,56 @@ impl Dataset {
                         cam,
                     )?);
                 }
-                ds.state.extend(columns::read_vectors(
+                let state = columns::read_vectors(
                     columns::column(&batch, keys::STATE, &p)?,
                     state_dim,
                     &p,
                     keys::STATE,
-                )?);
-                ds.action.extend(columns::read_vectors(
+                )?;
+                let action = columns::read_vectors(
                     columns::column(&batch, keys::ACTION, &p)?,
                     action_dim,
                     &p,
                     keys::ACTION,
-                )?);
-                ds.wrench.extend(columns::read_matrices(
+                )?;
+                let wrench = columns::read_matrices(
                     columns::column(&batch, keys::WRENCH, &p)?,
                     WINDOW_LEN,
                     WRENCH_DIM,
                     &p,
                     keys::WRENCH,
-                )?);
+                )?;
+                // A NaN or infinity would train to an unloadable checkpoint.
+                for (name, values, width) in [
+                    (keys::STATE, &state, state_dim),
+                    (keys::ACTION, &action, action_dim),
+                    (keys::WRENCH, &wrench, WINDOW_LEN * WRENCH_DIM),
+                ] {
+                    if let Some(k) = values.iter().position(|v| !v.is_finite()) {
+                        let row = k / width.max(1);
+                        let at = |col: &str| {
+                            columns::read_i64(&batch, col, &p)
+                                .ok()
+                                .and_then(|v| v.get(row).copied())
+                                .map_or("?".to_string(), |v| v.to_string())
+                        };
+                        let message = format!(
+                            "episode {} frame {} (row {row}): value {} is {}; every value must be finite",
+                            at("episode_index"),
+                            at("frame_index"),
+                            k % width.max(1),
+                            values[k]
+                        );
+                        return Err(DataError::Feature {
+                            path: p,
+                            feature: name.into(),
+                            message,
+                        });
+                    }
+                }
+                ds.state.extend(state);
+                ds.action.extend(action);
+                ds.wrench.extend(wrench);
                 let index = columns::read_i64(&batch, "index", &p)?;
                 let start = episode_of_frame.len() as i64;
                 if let Some(k) = index

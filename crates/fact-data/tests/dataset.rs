@@ -390,3 +390,35 @@ fn simulator_settings_are_recorded_and_a_resume_must_match_them() {
     w.finalize().unwrap();
     assert_eq!(Dataset::open(b.path()).unwrap().simulator().unwrap(), None);
 }
+
+#[test]
+fn non_finite_values_are_refused_naming_feature_episode_and_frame() {
+    for (feature, poison) in [
+        (
+            "action",
+            (|f: &mut Frame| f.action[0] = f32::NAN) as fn(&mut Frame),
+        ),
+        ("observation.state", |f: &mut Frame| {
+            f.state[2] = f32::INFINITY
+        }),
+        ("observation.wrench", |f: &mut Frame| {
+            f.wrench.0[40] = f32::NEG_INFINITY
+        }),
+    ] {
+        let dir = tempfile::tempdir().unwrap();
+        let w = DatasetWriter::create(dir.path(), spec()).unwrap();
+        w.stage(0, &episode(0, 3)).unwrap();
+        let mut bad = episode(1, 4);
+        poison(&mut bad.frames[2]);
+        w.stage(1, &bad).unwrap();
+        w.finalize().unwrap();
+        let err = Dataset::open(dir.path()).unwrap_err().to_string();
+        assert!(
+            err.contains(feature)
+                && err.contains("episode 1 frame 2")
+                && err.contains("file-000.parquet")
+                && err.contains("finite"),
+            "{feature}: {err}"
+        );
+    }
+}

@@ -72,6 +72,19 @@ impl Checkpoint {
             message: e.to_string(),
         })?;
         let norm: NormStats = meta_json(&meta, META_NORM, path)?;
+        // A non-finite weight would be sampled and served as NaN actions.
+        for (name, t) in &tensors {
+            if let Some((i, v)) = t.values.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(PolicyError::Checkpoint {
+                    path: path.display().to_string(),
+                    field: name.clone(),
+                    message: format!(
+                        "value {i} of {} is {v}: not a usable checkpoint",
+                        t.values.len()
+                    ),
+                });
+            }
+        }
         Ok(Self {
             policy,
             norm,

@@ -429,3 +429,43 @@ fn a_format_1_checkpoint_reads_without_the_current_token() {
     assert!(!token(&old));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A checkpoint holding a non-finite weight is refused at load, naming the tensor, so it is
+/// never sampled or served.
+#[test]
+fn a_checkpoint_with_a_non_finite_weight_is_refused_naming_the_tensor() {
+    use fact_nn::params::{read_safetensors, write_safetensors};
+    use fact_policy::checkpoint::write_checkpoint;
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny();
+    let model = PolicyModel::new(&cfg, 1, &device);
+    let dir = std::env::temp_dir().join(format!("fact-nan-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("ck.safetensors");
+    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
+    let (mut tensors, meta) = read_safetensors(&path).unwrap();
+    let name = tensors
+        .keys()
+        .find(|k| k.contains("expert"))
+        .unwrap()
+        .clone();
+    tensors.get_mut(&name).unwrap().values[3] = f32::NAN;
+    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
+        .iter()
+        .map(|(n, t)| fact_nn::params::TensorOut {
+            name: n.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    write_safetensors(&path, &outs, &meta).unwrap();
+    let err = fact_policy::load_policy(&path, &device)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains(&name) && err.contains("NaN") && err.contains("ck.safetensors"),
+        "{err}"
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}

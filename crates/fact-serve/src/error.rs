@@ -42,6 +42,16 @@ pub enum ServeError {
     #[cfg(feature = "server")]
     #[error(transparent)]
     Policy(#[from] fact_policy::PolicyError),
+    /// The policy answered a non-finite action, which is never sent to a robot.
+    #[error(
+        "the policy produced a non-finite action (value {index} of the chunk is {value}); not sent"
+    )]
+    NonFinite {
+        /// Its index in the row-major chunk.
+        index: usize,
+        /// The value.
+        value: f32,
+    },
     /// The robot, sensor or camera failed (runner).
     #[error("hardware: {0}")]
     Hardware(String),

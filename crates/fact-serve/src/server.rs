@@ -343,6 +343,9 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
         }
         let t1 = Instant::now();
         let chunk = policy.predict(&req.obs, req.seed)?;
+        if let Some((index, &value)) = chunk.data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+            return Err(ServeError::NonFinite { index, value });
+        }
         let policy_ms = t1.elapsed().as_secs_f64() * 1e3;
         let actions = NdArray::from_f32(vec![chunk.horizon, chunk.action_dim], &chunk.data);
         let timing = Timing {
@@ -354,6 +357,16 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
         ws.send(Message::binary(out))
             .map_err(|e| ServeError::ws("sending a reply", e))?;
         prev_total = Some(t0.elapsed().as_secs_f64() * 1e3);
+    }
+}
+
+/// Refuse to send a chunk holding a non-finite action: its client gets the error frame. Loading
+/// refuses non-finite weights and the decoder non-finite observations, so this guards what
+/// the arithmetic itself might overflow to.
+fn finite_actions(data: &[f32]) -> Result<(), ServeError> {
+    match data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        Some((index, &value)) => Err(ServeError::NonFinite { index, value }),
+        None => Ok(()),
     }
 }
 
@@ -419,4 +432,22 @@ fn answer(mut stream: TcpStream, status: &str, body: &str) {
     );
     let _ = stream.write_all(resp.as_bytes());
     let _ = stream.flush();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_non_finite_action_is_never_sent() {
+        assert!(finite_actions(&[0.1, -2.0, 0.0]).is_ok());
+        let e = finite_actions(&[0.1, f32::NAN, 1.0])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("value 1") && e.contains("NaN") && e.contains("not sent"),
+            "{e}"
+        );
+        assert!(finite_actions(&[f32::INFINITY]).is_err());
+    }
 }

@@ -134,6 +134,35 @@ impl Default for TrainConfig {
     }
 }
 
+/// The first float in a TOML document that is NaN or infinite, as an error naming its field
+/// (`optim.eps is nan: every number must be finite`). TOML spells them `nan` and `inf`; no
+/// setting of fact means either.
+pub fn reject_non_finite(table: &toml::Table) -> Result<(), String> {
+    fn walk(at: &str, v: &toml::Value) -> Result<(), String> {
+        match v {
+            toml::Value::Float(x) if !x.is_finite() => {
+                Err(format!("{at} is {x}: every number must be finite"))
+            }
+            toml::Value::Table(t) => t.iter().try_for_each(|(k, v)| {
+                walk(
+                    &if at.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{at}.{k}")
+                    },
+                    v,
+                )
+            }),
+            toml::Value::Array(a) => a
+                .iter()
+                .enumerate()
+                .try_for_each(|(i, v)| walk(&format!("{at}[{i}]"), v)),
+            _ => Ok(()),
+        }
+    }
+    table.iter().try_for_each(|(k, v)| walk(k, v))
+}
+
 impl TrainConfig {
     /// Read a TOML file; errors name the file and the field.
     pub fn from_file(path: &Path) -> Result<Self, TrainError> {
@@ -150,12 +179,15 @@ impl TrainConfig {
         })
     }
 
-    /// Parse TOML text.
+    /// Parse TOML text. Non-finite numbers (`nan`, `inf`) are refused in every field.
     pub fn from_toml(text: &str) -> Result<Self, TrainError> {
-        let c: Self = toml::from_str(text).map_err(|e| TrainError::Config {
+        let bad = |message: String| TrainError::Config {
             path: "<config>".into(),
-            message: e.to_string(),
-        })?;
+            message,
+        };
+        let raw: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
+        reject_non_finite(&raw).map_err(bad)?;
+        let c: Self = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         c.validate()?;
         Ok(c)
     }

@@ -625,3 +625,29 @@ fn temporary_files_of_killed_checkpoint_writes_are_removed_at_the_next_start() {
     .unwrap();
     assert!(!stale.exists());
 }
+
+#[test]
+fn non_finite_numbers_are_refused_in_every_config_field() {
+    for (field, text) in [
+        ("optim.eps", "[optim]\neps = nan\n"),
+        ("optim.grad_clip", "[optim]\ngrad_clip = inf\n"),
+        ("optim.weight_decay", "[optim]\nweight_decay = -inf\n"),
+        (
+            "optim.final_lr_fraction",
+            "[optim]\nfinal_lr_fraction = nan\n",
+        ),
+        (
+            "schedule.m",
+            "[schedule]\nkind = \"logit_normal\"\nm = nan\ns = 1.0\n",
+        ),
+    ] {
+        let err = TrainConfig::from_toml(&format!("steps = 10\n{text}"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains(field) && err.contains("finite"),
+            "{field}: {err}"
+        );
+    }
+    assert!(TrainConfig::from_toml("steps = 10\n[optim]\neps = 1e-8\n").is_ok());
+}
