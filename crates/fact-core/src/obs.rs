@@ -14,9 +14,15 @@ pub struct Image {
 }
 
 impl Image {
-    /// An image from raw bytes; errors when the length does not match the shape.
+    /// The byte count of a `height x width` RGB image, None when it overflows.
+    pub fn bytes_for(height: usize, width: usize) -> Option<usize> {
+        height.checked_mul(width)?.checked_mul(3)
+    }
+
+    /// An image from raw bytes; errors when the length does not match the shape (or the shape
+    /// overflows).
     pub fn new(height: usize, width: usize, rgb: Vec<u8>) -> Result<Self, CoreError> {
-        let expected = height * width * 3;
+        let expected = Self::bytes_for(height, width).unwrap_or(usize::MAX);
         if rgb.len() != expected {
             return Err(CoreError::Shape {
                 field: "image".into(),

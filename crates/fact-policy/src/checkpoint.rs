@@ -72,6 +72,12 @@ impl Checkpoint {
             message: e.to_string(),
         })?;
         let norm: NormStats = meta_json(&meta, META_NORM, path)?;
+        norm.validate(policy.state_dim, policy.action_dim)
+            .map_err(|message| PolicyError::Checkpoint {
+                path: path.display().to_string(),
+                field: META_NORM.into(),
+                message,
+            })?;
         // A non-finite weight would be sampled and served as NaN actions.
         for (name, t) in &tensors {
             if let Some((i, v)) = t.values.iter().enumerate().find(|(_, v)| !v.is_finite()) {

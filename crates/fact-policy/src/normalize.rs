@@ -240,6 +240,44 @@ impl NormStats {
         }
     }
 
+    /// Check that every statistic has the policy's widths (state `state_dim`, actions
+    /// `action_dim`, F/T 6) and is finite: the normalisers index them by dimension. The error
+    /// names the feature and field (`state.std has 3 values, the policy's state has 14`).
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), String> {
+        for (name, f, dim) in [
+            ("state", &self.state, state_dim),
+            ("action", &self.action, action_dim),
+            ("wrench", &self.wrench, WRENCH_DIM),
+        ] {
+            for (field, v) in [
+                ("mean", &f.mean),
+                ("std", &f.std),
+                ("q01", &f.q01),
+                ("q99", &f.q99),
+            ] {
+                if v.len() != dim {
+                    return Err(format!(
+                        "{name}.{field} has {} values, the policy's {name} has {dim}",
+                        v.len()
+                    ));
+                }
+                if let Some(i) = v.iter().position(|x| !x.is_finite()) {
+                    return Err(format!("{name}.{field}[{i}] is {}", v[i]));
+                }
+            }
+            if let Some(i) = f.std.iter().position(|x| *x < 0.0) {
+                return Err(format!("{name}.std[{i}] is negative ({})", f.std[i]));
+            }
+        }
+        if !(self.config.state_min_scale.is_finite() && self.config.state_min_scale >= 0.0) {
+            return Err(format!(
+                "config.state_min_scale is {}, expected a finite value >= 0",
+                self.config.state_min_scale
+            ));
+        }
+        Ok(())
+    }
+
     /// Normalise a state vector in place.
     pub fn normalize_state(&self, v: &mut [f32]) {
         self.state

@@ -59,7 +59,11 @@ pub fn prepare_input(
             });
         }
         for (k, img) in o.images.iter().enumerate() {
-            if img.rgb.len() != img.height * img.width * 3 || img.height == 0 || img.width == 0 {
+            // Checked: a crafted observation may claim any height and width.
+            if fact_core::Image::bytes_for(img.height, img.width) != Some(img.rgb.len())
+                || img.height == 0
+                || img.width == 0
+            {
                 return Err(PolicyError::Observation {
                     field: format!("images[{k}] (sample {i})"),
                     message: format!(

@@ -469,3 +469,67 @@ fn a_checkpoint_with_a_non_finite_weight_is_refused_naming_the_tensor() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// Normalisation statistics shorter than the policy's widths (or empty) are refused at load,
+/// naming the entry and field, instead of panicking at the first request.
+#[test]
+fn short_normalisation_statistics_are_refused_at_load() {
+    use fact_nn::params::{read_safetensors, write_safetensors};
+    use fact_policy::checkpoint::write_checkpoint;
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny();
+    let model = PolicyModel::new(&cfg, 1, &device);
+    let dir = std::env::temp_dir().join(format!("fact-norm-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("ck.safetensors");
+    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
+    let (tensors, meta) = read_safetensors(&path).unwrap();
+    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
+        .iter()
+        .map(|(n, t)| fact_nn::params::TensorOut {
+            name: n.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    for (edit, want) in [
+        (
+            (|n: &mut NormStats| n.state.std.truncate(3)) as fn(&mut NormStats),
+            "state.std has 3 values",
+        ),
+        (
+            |n: &mut NormStats| n.action.mean.clear(),
+            "action.mean has 0 values",
+        ),
+        (
+            |n: &mut NormStats| n.wrench.q99.pop().map(|_| ()).unwrap(),
+            "wrench.q99 has 5",
+        ),
+    ] {
+        let mut stats = norm(&cfg);
+        edit(&mut stats);
+        let mut m = meta.clone();
+        m.insert("fact.norm".into(), serde_json::to_string(&stats).unwrap());
+        write_safetensors(&path, &outs, &m).unwrap();
+        let err = fact_policy::load_policy(&path, &device)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("fact.norm") && err.contains(want), "{err}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// An observation whose image claims a shape whose byte count overflows is an error naming
+/// the image, not a panic.
+#[test]
+fn an_image_whose_shape_overflows_is_an_error() {
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny();
+    let policy = fact_policy::Policy::new(PolicyModel::new(&cfg, 1, &device), norm(&cfg), device);
+    let mut obs = observation(&cfg, -1.0, 3);
+    obs.images[1].height = usize::MAX / 2;
+    obs.images[1].width = 4;
+    let err = policy.predict(&obs, 0).unwrap_err().to_string();
+    assert!(err.contains("images[1]"), "{err}");
+}
