@@ -55,6 +55,13 @@ pub struct ServeArgs {
     /// Most clients at once.
     #[arg(long, default_value_t = 32)]
     pub max_clients: usize,
+    /// Seconds a client may send nothing (not even a pong to the server's pings) before it is
+    /// closed and its slot freed.
+    #[arg(long, default_value_t = 60.0)]
+    pub idle_timeout: f64,
+    /// Most connections in their HTTP handshake at once.
+    #[arg(long, default_value_t = 64)]
+    pub max_handshakes: usize,
     /// Seed of the sampler noise of requests without `noise_seed`.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -86,6 +93,17 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
         max_clients: a.max_clients,
         seed: a.seed,
         prompt: a.prompt,
+        idle_timeout: {
+            if !(a.idle_timeout.is_finite() && a.idle_timeout > 0.0) {
+                anyhow::bail!(
+                    "--idle-timeout must be a positive number of seconds, got {}",
+                    a.idle_timeout
+                );
+            }
+            std::time::Duration::from_secs_f64(a.idle_timeout)
+        },
+        max_handshakes: a.max_handshakes.max(1),
+        ..ServeConfig::default()
     };
     let addr = format!("{}:{}", a.host, a.port);
     let server = Server::bind(&addr, policy, config.clone())?;

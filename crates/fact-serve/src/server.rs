@@ -41,6 +41,15 @@ pub struct ServeConfig {
     pub seed: u64,
     /// The prompt of requests without one.
     pub prompt: Option<String>,
+    /// A client that sends nothing (not even a pong to the server's pings) for this long is
+    /// closed, freeing its slot; a live client idle between episodes answers the pings and
+    /// stays. Pings go out after half of it without a message.
+    pub idle_timeout: Duration,
+    /// Most connections in their HTTP handshake at once; more are closed at once (a slow
+    /// client holds a thread, not a client slot, while it handshakes).
+    pub max_handshakes: usize,
+    /// Time allowed for a client's whole HTTP request head, however slowly it arrives.
+    pub handshake_timeout: Duration,
 }
 
 impl Default for ServeConfig {
@@ -52,12 +61,15 @@ impl Default for ServeConfig {
             max_clients: 32,
             seed: 0,
             prompt: None,
+            idle_timeout: Duration::from_secs(60),
+            max_handshakes: 64,
+            handshake_timeout: Duration::from_secs(10),
         }
     }
 }
 
-/// Time allowed for a client's HTTP request head.
-const HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
+/// Longest HTTP request head read.
+const MAX_HEAD: usize = 16 << 10;
 
 struct Shared {
     policy: Policy,
@@ -65,6 +77,8 @@ struct Shared {
     config: ServeConfig,
     metadata: Vec<u8>,
     active: AtomicUsize,
+    /// Connections in their handshake now.
+    handshaking: AtomicUsize,
     connections: AtomicU64,
     stop: AtomicBool,
 }
@@ -115,6 +129,7 @@ impl Server {
                 config,
                 metadata,
                 active: AtomicUsize::new(0),
+                handshaking: AtomicUsize::new(0),
                 connections: AtomicU64::new(0),
                 stop: AtomicBool::new(false),
             }),
@@ -142,11 +157,22 @@ impl Server {
                 }
             };
             let shared = self.shared.clone();
+            // Counted here, before the thread starts, so a flood cannot outrun the bound.
+            let n = shared.handshaking.fetch_add(1, Ordering::SeqCst);
+            if n >= shared.config.max_handshakes {
+                shared.handshaking.fetch_sub(1, Ordering::SeqCst);
+                tracing::warn!(
+                    "closed a connection: {n} others are in their handshake (the limit)"
+                );
+                drop(stream);
+                continue;
+            }
             let id = shared.connections.fetch_add(1, Ordering::SeqCst);
             let spawned = std::thread::Builder::new()
                 .name(format!("client-{id}"))
                 .spawn(move || connection(stream, &shared, id));
             if let Err(e) = spawned {
+                self.shared.handshaking.fetch_sub(1, Ordering::SeqCst);
                 tracing::error!("could not start a client thread: {e}");
             }
         }
@@ -212,13 +238,15 @@ impl Drop for Slot<'_> {
 }
 
 fn connection(stream: TcpStream, shared: &Shared, id: u64) {
+    // Counted in by the accept loop; out when the handshake ends, however it ends.
+    let handshake = Slot(&shared.handshaking);
     let peer = stream
         .peer_addr()
         .map(|a| a.to_string())
         .unwrap_or_else(|_| "?".into());
     let _ = stream.set_nodelay(true);
-    let _ = stream.set_read_timeout(Some(HANDSHAKE_TIMEOUT));
-    match request_path(&stream) {
+    let _ = stream.set_read_timeout(Some(shared.config.handshake_timeout));
+    match request_path(&stream, shared.config.handshake_timeout) {
         Ok(path) if path == "/healthz" => {
             answer(stream, "200 OK", "OK\n");
             return;
@@ -243,7 +271,8 @@ fn connection(stream: TcpStream, shared: &Shared, id: u64) {
                 .headers()
                 .get("authorization")
                 .and_then(|v| v.to_str().ok());
-            if given != Some(format!("Api-Key {key}").as_str()) {
+            let expected = format!("Api-Key {key}");
+            if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), expected.as_bytes())) {
                 let why = if given.is_some() {
                     "invalid API key in the Authorization header"
                 } else {
@@ -270,7 +299,7 @@ fn connection(stream: TcpStream, shared: &Shared, id: u64) {
     };
     let accepted = tungstenite::accept_hdr_with_config(stream, check, Some(ws_config));
     // The slot, if the callback took one, is given back when this function returns.
-    let _slot = admitted.get().then(|| Slot(&shared.active));
+    let slot = admitted.get().then(|| Slot(&shared.active));
     let mut ws = match accepted {
         Ok(ws) => ws,
         Err(e) => {
@@ -278,12 +307,21 @@ fn connection(stream: TcpStream, shared: &Shared, id: u64) {
             return;
         }
     };
-    let _ = ws.get_ref().set_read_timeout(None);
+    drop(handshake);
+    // Reads wake every half idle timeout, to ping a quiet client or close a silent one; a
+    // client that stops reading cannot hold a send for longer than the idle timeout.
+    let half = (shared.config.idle_timeout / 2).max(Duration::from_millis(10));
+    let _ = ws.get_ref().set_read_timeout(Some(half));
+    let _ = ws.get_ref().set_write_timeout(Some(
+        shared.config.idle_timeout.max(Duration::from_millis(10)),
+    ));
     tracing::debug!("{peer}: client {id} connected");
     match session(&mut ws, shared, id) {
         Ok(()) => tracing::debug!("{peer}: client {id} left"),
         Err(e) => {
             tracing::warn!("{peer}: client {id}: {e}");
+            // The slot is free while the closing handshake waits on the peer.
+            drop(slot);
             close_with_error(&mut ws, &e.to_string());
         }
     }
@@ -297,11 +335,34 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
     let mut session = Session::new(shared.config.seed.wrapping_add(id));
     let mut prev_total: Option<f64> = None;
     let cfg = &shared.config;
+    let mut last_heard = Instant::now();
     loop {
         let msg = match ws.read() {
-            Ok(m) => m,
+            Ok(m) => {
+                last_heard = Instant::now();
+                m
+            }
             Err(tungstenite::Error::ConnectionClosed | tungstenite::Error::AlreadyClosed) => {
                 return Ok(());
+            }
+            // The read timeout: half the idle timeout without a whole message (a half-sent
+            // frame counts as nothing).
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                if last_heard.elapsed() >= cfg.idle_timeout {
+                    return Err(ServeError::Protocol(format!(
+                        "no message for {:.1} s (the idle timeout): closed to free the slot",
+                        last_heard.elapsed().as_secs_f64()
+                    )));
+                }
+                // A live client answers with a pong, which counts as a message.
+                ws.send(Message::Ping(Vec::new().into()))
+                    .map_err(|e| ServeError::ws("pinging an idle client", e))?;
+                continue;
             }
             Err(tungstenite::Error::Capacity(e)) => {
                 return Err(match e {
@@ -343,9 +404,7 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
         }
         let t1 = Instant::now();
         let chunk = policy.predict(&req.obs, req.seed)?;
-        if let Some((index, &value)) = chunk.data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-            return Err(ServeError::NonFinite { index, value });
-        }
+        finite_actions(&chunk.data)?;
         let policy_ms = t1.elapsed().as_secs_f64() * 1e3;
         let actions = NdArray::from_f32(vec![chunk.horizon, chunk.action_dim], &chunk.data);
         let timing = Timing {
@@ -358,6 +417,18 @@ fn session(ws: &mut WebSocket<TcpStream>, shared: &Shared, id: u64) -> Result<()
             .map_err(|e| ServeError::ws("sending a reply", e))?;
         prev_total = Some(t0.elapsed().as_secs_f64() * 1e3);
     }
+}
+
+/// Whether two byte strings are equal, in time that depends on their lengths only (not on
+/// where they first differ), so that an API key cannot be guessed byte by byte from response
+/// times.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    let diff = a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y));
+    // Keep the fold from being turned into an early-exit comparison.
+    std::hint::black_box(diff) == 0
 }
 
 /// Refuse to send a chunk holding a non-finite action: its client gets the error frame. Loading
@@ -389,16 +460,24 @@ fn close_with_error(ws: &mut WebSocket<TcpStream>, message: &str) {
 }
 
 /// The path of the client's HTTP request line, read without consuming it (the websocket
-/// handshake reads it again).
-fn request_path(stream: &TcpStream) -> Result<String, String> {
+/// handshake reads it again). Waits for the whole request head (up to [`MAX_HEAD`] bytes) within
+/// `timeout` however slowly it arrives, so that the handshake that follows reads a
+/// complete head and a client sending a byte every few seconds is cut off.
+fn request_path(stream: &TcpStream, timeout: Duration) -> Result<String, String> {
     let start = Instant::now();
-    let mut buf = [0u8; 2048];
+    let mut buf = vec![0u8; MAX_HEAD];
     loop {
+        let left = timeout.saturating_sub(start.elapsed());
+        if left.is_zero() {
+            return Err("timed out reading the request head".into());
+        }
+        let _ = stream.set_read_timeout(Some(left));
         let n = stream.peek(&mut buf).map_err(|e| e.to_string())?;
         if n == 0 {
             return Err("closed before the request".into());
         }
-        if let Some(end) = buf[..n].windows(2).position(|w| w == b"\r\n") {
+        if buf[..n].windows(4).any(|w| w == b"\r\n\r\n") {
+            let end = buf[..n].windows(2).position(|w| w == b"\r\n").unwrap_or(n);
             let line = String::from_utf8_lossy(&buf[..end]);
             let mut parts = line.split(' ');
             return match (parts.next(), parts.next()) {
@@ -407,12 +486,9 @@ fn request_path(stream: &TcpStream) -> Result<String, String> {
             };
         }
         if n == buf.len() {
-            return Err("request line too long".into());
+            return Err(format!("request head over {MAX_HEAD} bytes"));
         }
-        if start.elapsed() > HANDSHAKE_TIMEOUT {
-            return Err("timed out reading the request line".into());
-        }
-        std::thread::sleep(Duration::from_millis(1));
+        std::thread::sleep(Duration::from_millis(2));
     }
 }
 
@@ -437,6 +513,15 @@ fn answer(mut stream: TcpStream, status: &str, body: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn keys_compare_equal_only_when_equal() {
+        assert!(constant_time_eq(b"Api-Key s3cret", b"Api-Key s3cret"));
+        assert!(!constant_time_eq(b"Api-Key s3cret", b"Api-Key s3creT"));
+        assert!(!constant_time_eq(b"Api-Key s3cret", b"Api-Key s3cre"));
+        assert!(!constant_time_eq(b"", b"x"));
+        assert!(constant_time_eq(b"", b""));
+    }
 
     #[test]
     fn a_non_finite_action_is_never_sent() {

@@ -340,3 +340,154 @@ fn bad_requests_get_a_named_error_and_close_1011_and_disturb_no_one() {
         .unwrap_err();
     assert!(matches!(e, ServeError::Server(_)), "{e}");
 }
+
+/// Whether the server closed `s` within `within` (a read returns end of file or an error).
+fn closed_within(s: &mut TcpStream, within: std::time::Duration) -> bool {
+    let t = std::time::Instant::now();
+    s.set_read_timeout(Some(std::time::Duration::from_millis(20)))
+        .unwrap();
+    let mut buf = [0u8; 4096];
+    while t.elapsed() < within {
+        match s.read(&mut buf) {
+            Ok(0) => return true,
+            Ok(_) => continue,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) =>
+            {
+                continue;
+            }
+            Err(_) => return true,
+        }
+    }
+    false
+}
+
+#[test]
+fn slow_handshakes_are_cut_off_and_bounded_while_others_are_served() {
+    let ms = std::time::Duration::from_millis;
+    let server = serve(ServeConfig {
+        max_handshakes: 4,
+        handshake_timeout: ms(400),
+        ..Default::default()
+    });
+    let p = policy();
+    let obs = episode(&p, 3, 2);
+    // Two clients trickle their request head a byte at a time; one honest client is served
+    // meanwhile.
+    let mut slow: Vec<TcpStream> = (0..2)
+        .map(|_| TcpStream::connect(server.addr()).unwrap())
+        .collect();
+    for s in &mut slow {
+        s.write_all(b"GET / HTTP/1.1\r\n").unwrap();
+    }
+    let mut honest = Client::connect(&server.url(), None).unwrap();
+    for s in &mut slow {
+        for _ in 0..3 {
+            let _ = s.write_all(b"X");
+            std::thread::sleep(ms(20));
+        }
+    }
+    assert_eq!(
+        honest.infer(&obs[1], Some(2)).unwrap(),
+        p.predict(&obs[1], 2).unwrap()
+    );
+    // Their deadline is for the whole head, however slowly it comes.
+    for s in &mut slow {
+        assert!(
+            closed_within(s, ms(1500)),
+            "a trickling handshake outlived its deadline"
+        );
+    }
+    // Handshakes beyond the bound are closed at once: four stalled ones fill it.
+    let mut stalled: Vec<TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = TcpStream::connect(server.addr()).unwrap();
+            s.write_all(b"GET / HTTP/1.1\r\n").unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(ms(50));
+    let mut fifth = TcpStream::connect(server.addr()).unwrap();
+    assert!(
+        closed_within(&mut fifth, ms(300)),
+        "a handshake beyond the bound was kept"
+    );
+    // The connected client is served throughout.
+    assert_eq!(
+        honest.infer(&obs[2], Some(3)).unwrap(),
+        p.predict(&obs[2], 3).unwrap()
+    );
+    for s in &mut stalled {
+        assert!(closed_within(s, ms(1500)));
+    }
+    // Once they are gone, new clients get in.
+    let mut late = Client::connect(&server.url(), None).unwrap();
+    assert!(late.infer(&obs[0], Some(1)).is_ok());
+}
+
+#[test]
+fn idle_and_half_frame_clients_lose_their_slots_and_a_live_idle_one_stays() {
+    let ms = std::time::Duration::from_millis;
+    let server = serve(ServeConfig {
+        max_clients: 3,
+        idle_timeout: ms(400),
+        ..Default::default()
+    });
+    let p = policy();
+    let obs = episode(&p, 4, 1);
+    // A client that reads its metadata and then does nothing at all (never reads, so it
+    // answers no ping).
+    let (mut silent, _) = tungstenite::connect(server.url()).unwrap();
+    assert!(silent.read().unwrap().is_binary());
+    // One that sends half a frame: a binary frame announcing 1000 bytes, 10 of them sent.
+    let (mut half, _) = tungstenite::connect(server.url()).unwrap();
+    assert!(half.read().unwrap().is_binary());
+    {
+        let s = match half.get_mut() {
+            tungstenite::stream::MaybeTlsStream::Plain(s) => s,
+            _ => unreachable!("plain ws"),
+        };
+        s.write_all(&[0x82, 0x80 | 126, 0x03, 0xe8, 1, 2, 3, 4])
+            .unwrap();
+        s.write_all(&[0u8; 10]).unwrap();
+    }
+    // A live client idle between episodes: it keeps reading, so it answers the pings.
+    let (mut live, _) = tungstenite::connect(server.url()).unwrap();
+    assert!(live.read().unwrap().is_binary());
+    match live.get_mut() {
+        tungstenite::stream::MaybeTlsStream::Plain(s) => s.set_read_timeout(Some(ms(20))).unwrap(),
+        _ => unreachable!("plain ws"),
+    }
+    assert_eq!(server.active_clients(), 3);
+    let t = std::time::Instant::now();
+    while t.elapsed() < ms(1500) {
+        match live.read() {
+            Ok(_) => {}
+            Err(tungstenite::Error::Io(e))
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) => {}
+            Err(e) => panic!("the live idle client was dropped: {e}"),
+        }
+    }
+    // The silent and the half-frame client are gone, their slots free.
+    assert_eq!(server.active_clients(), 1);
+    let mut next = Client::connect(&server.url(), None).unwrap();
+    assert!(next.infer(&obs[0], Some(1)).is_ok());
+    // The live one is still served.
+    live.send(with(&p, "prompt", Some(Value::from("insert the plug"))))
+        .unwrap();
+    let reply = loop {
+        match live.read() {
+            Ok(Message::Binary(b)) => break b,
+            Ok(_) | Err(tungstenite::Error::Io(_)) => continue,
+            Err(e) => panic!("{e}"),
+        }
+    };
+    assert!(!reply.is_empty());
+    drop(silent);
+}
