@@ -390,108 +390,90 @@ fn a_click_that_keeps_the_window_mean_reaches_the_actions_only_through_the_curre
     assert!(moved(true) > 1e-4, "with the token: {}", moved(true));
 }
 
-/// A checkpoint of format 1 (before FACT's current-window token) reads with the token off, so
-/// its weights give the actions they were trained to give; a new one keeps the setting.
-#[test]
-fn a_format_1_checkpoint_reads_without_the_current_token() {
-    use fact_nn::params::{read_safetensors, write_safetensors};
-    use fact_policy::checkpoint::{Checkpoint, META_FORMAT, write_checkpoint};
-    let device = Device::flex();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
-    let model = PolicyModel::new(&cfg, 1, &device);
-    let dir = std::env::temp_dir().join(format!("fact-format1-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+/// A fresh checkpoint of `cfg` at `dir/ck.safetensors`, and a copy at `dir/<name>` written
+/// after `edit` changed its tensors and metadata (what another tool, an old version or an
+/// attacker might have written).
+fn edited_checkpoint(
+    cfg: &PolicyConfig,
+    dir: &std::path::Path,
+    name: &str,
+    edit: impl FnOnce(&mut fact_nn::params::Tensors, &mut fact_nn::params::Metadata),
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    use fact_nn::params::{TensorOut, read_safetensors, write_safetensors};
     let path = dir.join("ck.safetensors");
-    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
-    let token = |p: &std::path::Path| match Checkpoint::read(p).unwrap().policy.force.method {
-        ForceMethod::Fact(f) => f.current_token,
-        m => panic!("{m:?}"),
-    };
-    assert!(token(&path));
-    // The same file as format 1 wrote it: no `current_token` in the config, format "1".
-    let (tensors, mut meta) = read_safetensors(&path).unwrap();
-    meta.insert(META_FORMAT.into(), "1".into());
-    let policy = meta.get_mut("fact.policy").unwrap();
-    *policy = policy
-        .replace("\"current_token\":true,", "")
-        .replace(",\"current_token\":true", "");
-    assert!(!policy.contains("current_token"));
-    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
+    let model = PolicyModel::new(cfg, 1, &Device::flex());
+    fact_policy::checkpoint::write_checkpoint(&path, &model, &norm(cfg), vec![], BTreeMap::new())
+        .unwrap();
+    let (mut tensors, mut meta) = read_safetensors(&path).unwrap();
+    edit(&mut tensors, &mut meta);
+    let outs: Vec<TensorOut<'_>> = tensors
         .iter()
-        .map(|(name, t)| fact_nn::params::TensorOut {
-            name: name.clone(),
+        .map(|(n, t)| TensorOut {
+            name: n.clone(),
             shape: t.shape.clone(),
             values: &t.values,
         })
         .collect();
-    let old = dir.join("old.safetensors");
-    write_safetensors(&old, &outs, &meta).unwrap();
+    let edited = dir.join(name);
+    write_safetensors(&edited, &outs, &meta).unwrap();
+    (path, edited)
+}
+
+/// A checkpoint of format 1 (before FACT's current-window token) reads with the token off, so
+/// its weights give the actions they were trained to give; a new one keeps the setting.
+#[test]
+fn a_format_1_checkpoint_reads_without_the_current_token() {
+    use fact_policy::checkpoint::{Checkpoint, META_FORMAT};
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let dir = tempfile::tempdir().unwrap();
+    // The same file as format 1 wrote it: no `current_token` in the config, format "1".
+    let (new, old) = edited_checkpoint(&cfg, dir.path(), "old.safetensors", |_, meta| {
+        meta.insert(META_FORMAT.into(), "1".into());
+        let policy = meta.get_mut("fact.policy").unwrap();
+        *policy = policy
+            .replace("\"current_token\":true,", "")
+            .replace(",\"current_token\":true", "");
+        assert!(!policy.contains("current_token"));
+    });
+    let token = |p: &std::path::Path| match Checkpoint::read(p).unwrap().policy.force.method {
+        ForceMethod::Fact(f) => f.current_token,
+        m => panic!("{m:?}"),
+    };
+    assert!(token(&new));
     assert!(!token(&old));
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// A checkpoint holding a non-finite weight is refused at load, naming the tensor, so it is
 /// never sampled or served.
 #[test]
 fn a_checkpoint_with_a_non_finite_weight_is_refused_naming_the_tensor() {
-    use fact_nn::params::{read_safetensors, write_safetensors};
-    use fact_policy::checkpoint::write_checkpoint;
-    let device = Device::flex();
-    let cfg = PolicyConfig::tiny();
-    let model = PolicyModel::new(&cfg, 1, &device);
-    let dir = std::env::temp_dir().join(format!("fact-nan-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("ck.safetensors");
-    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
-    let (mut tensors, meta) = read_safetensors(&path).unwrap();
-    let name = tensors
-        .keys()
-        .find(|k| k.contains("expert"))
-        .unwrap()
-        .clone();
-    tensors.get_mut(&name).unwrap().values[3] = f32::NAN;
-    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
-        .iter()
-        .map(|(n, t)| fact_nn::params::TensorOut {
-            name: n.clone(),
-            shape: t.shape.clone(),
-            values: &t.values,
-        })
-        .collect();
-    write_safetensors(&path, &outs, &meta).unwrap();
-    let err = fact_policy::load_policy(&path, &device)
+    let dir = tempfile::tempdir().unwrap();
+    let mut name = String::new();
+    let (_, bad) = edited_checkpoint(
+        &PolicyConfig::tiny(),
+        dir.path(),
+        "nan.safetensors",
+        |t, _| {
+            name = t.keys().find(|k| k.contains("expert")).unwrap().clone();
+            t.get_mut(&name).unwrap().values[3] = f32::NAN;
+        },
+    );
+    let err = fact_policy::load_policy(&bad, &Device::flex())
         .err()
         .unwrap()
         .to_string();
     assert!(
-        err.contains(&name) && err.contains("NaN") && err.contains("ck.safetensors"),
+        err.contains(&name) && err.contains("NaN") && err.contains("nan.safetensors"),
         "{err}"
     );
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// Normalisation statistics shorter than the policy's widths (or empty) are refused at load,
 /// naming the entry and field, instead of panicking at the first request.
 #[test]
 fn short_normalisation_statistics_are_refused_at_load() {
-    use fact_nn::params::{read_safetensors, write_safetensors};
-    use fact_policy::checkpoint::write_checkpoint;
-    let device = Device::flex();
     let cfg = PolicyConfig::tiny();
-    let model = PolicyModel::new(&cfg, 1, &device);
-    let dir = std::env::temp_dir().join(format!("fact-norm-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let path = dir.join("ck.safetensors");
-    write_checkpoint(&path, &model, &norm(&cfg), vec![], BTreeMap::new()).unwrap();
-    let (tensors, meta) = read_safetensors(&path).unwrap();
-    let outs: Vec<fact_nn::params::TensorOut<'_>> = tensors
-        .iter()
-        .map(|(n, t)| fact_nn::params::TensorOut {
-            name: n.clone(),
-            shape: t.shape.clone(),
-            values: &t.values,
-        })
-        .collect();
+    let dir = tempfile::tempdir().unwrap();
     for (edit, want) in [
         (
             (|n: &mut NormStats| n.state.std.truncate(3)) as fn(&mut NormStats),
@@ -506,18 +488,17 @@ fn short_normalisation_statistics_are_refused_at_load() {
             "wrench.q99 has 5",
         ),
     ] {
-        let mut stats = norm(&cfg);
-        edit(&mut stats);
-        let mut m = meta.clone();
-        m.insert("fact.norm".into(), serde_json::to_string(&stats).unwrap());
-        write_safetensors(&path, &outs, &m).unwrap();
-        let err = fact_policy::load_policy(&path, &device)
+        let (_, bad) = edited_checkpoint(&cfg, dir.path(), "short.safetensors", |_, meta| {
+            let mut stats = norm(&cfg);
+            edit(&mut stats);
+            meta.insert("fact.norm".into(), serde_json::to_string(&stats).unwrap());
+        });
+        let err = fact_policy::load_policy(&bad, &Device::flex())
             .err()
             .unwrap()
             .to_string();
         assert!(err.contains("fact.norm") && err.contains(want), "{err}");
     }
-    std::fs::remove_dir_all(&dir).ok();
 }
 
 /// An observation whose image claims a shape whose byte count overflows is an error naming

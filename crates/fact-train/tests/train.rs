@@ -11,15 +11,20 @@ use fact_train::{
     read_metrics,
 };
 
-/// A new run of `cfg` in `dir`, trained to its last step.
-fn trained(cfg: &TrainConfig, dir: &std::path::Path) -> Trainer {
-    let mut t = Trainer::new(
+/// A new run of `cfg` in `dir`, not trained yet.
+fn fresh(cfg: &TrainConfig, dir: &std::path::Path) -> Trainer {
+    Trainer::new(
         cfg.clone(),
         build_source(cfg).unwrap(),
         dir,
         DeviceKind::Flex,
     )
-    .unwrap();
+    .unwrap()
+}
+
+/// A new run of `cfg` in `dir`, trained to its last step.
+fn trained(cfg: &TrainConfig, dir: &std::path::Path) -> Trainer {
+    let mut t = fresh(cfg, dir);
     t.run(&mut |_| {}).unwrap();
     t
 }
@@ -558,13 +563,7 @@ fn a_new_run_refuses_a_folder_that_holds_a_checkpoint() {
     // Removing the run on purpose lets a new one start.
     fact_train::remove_run(dir.path()).unwrap();
     assert!(!ck.exists());
-    Trainer::new(
-        cfg.clone(),
-        build_source(&cfg).unwrap(),
-        dir.path(),
-        DeviceKind::Flex,
-    )
-    .unwrap();
+    fresh(&cfg, dir.path());
 }
 
 #[test]
@@ -577,13 +576,7 @@ fn an_update_that_goes_non_finite_is_never_written() {
     cfg.optim.lr = 1e30;
     cfg.optim.weight_decay = 1e10;
     cfg.optim.warmup_steps = 0;
-    let mut t = Trainer::new(
-        cfg.clone(),
-        build_source(&cfg).unwrap(),
-        dir.path(),
-        DeviceKind::Flex,
-    )
-    .unwrap();
+    let mut t = fresh(&cfg, dir.path());
     let err = t.train_step().unwrap_err();
     match &err {
         TrainError::NonFinite {
