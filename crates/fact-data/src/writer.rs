@@ -194,6 +194,11 @@ impl DatasetWriter {
         std::fs::create_dir_all(&staging).map_err(io(&staging))?;
         let lock = staging.join(LOCK_FILE);
         take_lock(root, &lock)?;
+        // Temporary files of writes a killed collection left (the staging area's own
+        // `.parquet.tmp` files are rewritten whole when their episode is staged again).
+        for dir in [root.to_path_buf(), staging.clone(), root.join("meta")] {
+            fact_core::remove_stale_temps(&dir).map_err(io(&dir))?;
+        }
         // From here the writer owns the lock: an error below drops it, which releases it.
         let writer = Self {
             root: root.to_path_buf(),

@@ -208,10 +208,17 @@ fn a_killed_collection_resumes_and_the_bytes_are_reproducible() {
         )
         .unwrap();
     }
+    // A killed atomic write of the staging spec, too (pid 4e9 never runs on Linux).
+    let stale = a.path().join(".staging/spec.json.tmp4000000000");
+    std::fs::write(&stale, b"{").unwrap();
     let err = Dataset::open(a.path()).unwrap_err().to_string();
     assert!(err.contains("fact collect"), "{err}");
     let w = DatasetWriter::create(a.path(), spec()).unwrap();
     assert_eq!(w.staged().unwrap(), vec![0, 1]);
+    assert!(
+        !stale.exists(),
+        "the killed write's temporary file is removed"
+    );
     w.stage(2, &episode(2, 3)).unwrap();
     w.finalize().unwrap();
     let b = tempfile::tempdir().unwrap();

@@ -359,6 +359,10 @@ pub fn evaluate(
     // Rollouts of the log beyond `spec.rollouts`: kept in it, not returned.
     let mut beyond: Vec<RolloutRecord> = Vec::new();
     if let Some(p) = log {
+        // What killed writes of the summary or spec left beside the log.
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            fact_core::remove_stale_temps(dir).map_err(|e| EvalError::io(dir, e))?;
+        }
         check_spec(p, spec)?;
         for r in read_log(p, Some(spec))? {
             if r.index < spec.rollouts {

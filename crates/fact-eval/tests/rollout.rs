@@ -83,6 +83,9 @@ fn a_killed_evaluation_resumes_and_matches_an_uninterrupted_one() {
     let line = serde_json::to_string(&full[2]).unwrap();
     torn.push_str(&line[..line.len() / 2]);
     std::fs::write(&log, torn).unwrap();
+    // And a write of the spec killed before its rename (pid 4e9 never runs on Linux).
+    let stale = dir.path().join("log.jsonl.spec.json.tmp4000000000");
+    std::fs::write(&stale, "{").unwrap();
     let ran = std::sync::Mutex::new(Vec::new());
     let resumed = evaluate(&spec(3), 1, &make, Some(&log), &|r: &RolloutRecord| {
         ran.lock().unwrap().push(r.index)
@@ -92,6 +95,10 @@ fn a_killed_evaluation_resumes_and_matches_an_uninterrupted_one() {
     let mut ran = ran.into_inner().unwrap();
     ran.sort();
     assert_eq!(ran, vec![0, 2], "rollout 1 was kept, not rerun");
+    assert!(
+        !stale.exists(),
+        "the killed write's temporary file is removed"
+    );
     assert_eq!(read_log(&log, None).unwrap(), full);
 }
 
