@@ -107,6 +107,30 @@ impl Checkpoint {
         device: &Device,
         path: &Path,
     ) -> Result<PolicyModel, PolicyError> {
+        // Sizes come from the file: a config claiming more parameters than the file holds
+        // (a vocabulary of 2e9) would abort the process allocating them. The base model's
+        // parameters are all stored (LoRA adapters add to them).
+        let counts = PolicyModel::param_counts(&self.policy);
+        let needed = counts.iter().fold(0usize, |a, (_, n)| a.saturating_add(*n));
+        let stored = self
+            .tensors
+            .iter()
+            .filter(|(k, _)| k.starts_with(prefix))
+            .fold(0usize, |a, (_, t)| a.saturating_add(t.values.len()));
+        if needed > stored {
+            let (part, n) = counts
+                .iter()
+                .max_by_key(|(_, n)| *n)
+                .copied()
+                .unwrap_or(("?", 0));
+            return Err(PolicyError::Checkpoint {
+                path: path.display().to_string(),
+                field: META_POLICY.into(),
+                message: format!(
+                    "the config needs {needed} parameters ({part} alone {n}), the file holds {stored} under {prefix:?}: a config that does not fit its weights"
+                ),
+            });
+        }
         let mut model = PolicyModel::new(&self.policy, 0, device);
         if let Some(text) = self.meta.get(META_LORA) {
             let lora: LoraConfig =

@@ -514,3 +514,28 @@ fn an_image_whose_shape_overflows_is_an_error() {
     let err = policy.predict(&obs, 0).unwrap_err().to_string();
     assert!(err.contains("images[1]"), "{err}");
 }
+
+/// A checkpoint whose config claims far more parameters than its file holds (a vocabulary of
+/// 2e9) is refused before anything is allocated, naming the largest part.
+#[test]
+fn a_config_larger_than_its_weights_is_refused_before_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, bad) = edited_checkpoint(
+        &PolicyConfig::tiny(),
+        dir.path(),
+        "huge.safetensors",
+        |_, meta| {
+            let policy = meta.get_mut("fact.policy").unwrap();
+            *policy = policy.replace("\"vocab_size\":64", "\"vocab_size\":2000000000");
+            assert!(policy.contains("2000000000"));
+        },
+    );
+    let err = fact_policy::load_policy(&bad, &Device::flex())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("fact.policy") && err.contains("the file holds"),
+        "{err}"
+    );
+}

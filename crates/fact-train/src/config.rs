@@ -210,7 +210,30 @@ impl TrainConfig {
                 message,
             })
         };
-        self.policy_config()?;
+        let policy = self.policy_config()?;
+        // Sizes come from the file: what training would hold (weights, gradients, two Adam
+        // moments, EMA, one replica per further worker) must fit in the machine, or the
+        // process would abort allocating it.
+        let counts = fact_policy::PolicyModel::param_counts(&policy);
+        let params = counts
+            .iter()
+            .fold(0u64, |a, (_, n)| a.saturating_add(*n as u64));
+        let copies = 5 + self.workers.saturating_sub(1) as u64;
+        let needed = params.saturating_mul(4).saturating_mul(copies);
+        if let Some(mem) = fact_core::machine_memory_bytes()
+            && needed > mem
+        {
+            let (part, n) = counts
+                .iter()
+                .max_by_key(|(_, n)| *n)
+                .copied()
+                .unwrap_or(("?", 0));
+            return bad(format!(
+                "the policy has {params} parameters ({part} alone {n}; see its vocab_size, widths and layers): training it needs about {} GB, this machine has {} GB",
+                needed / 1_000_000_000,
+                mem / 1_000_000_000
+            ));
+        }
         if let Err(m) = self.schedule.validate() {
             return bad(m);
         }

@@ -644,3 +644,13 @@ fn non_finite_numbers_are_refused_in_every_config_field() {
     }
     assert!(TrainConfig::from_toml("steps = 10\n[optim]\neps = 1e-8\n").is_ok());
 }
+
+#[test]
+fn a_policy_that_cannot_fit_in_memory_is_refused_naming_its_size() {
+    let text = "steps = 10\n[policy]\nhorizon = 4\nstate_dim = 8\nimage_size = 16\n\
+        cnn_channels = [4, 8]\nimage_grid = 2\nvocab_size = 2000000000\nmax_text_tokens = 6\n\
+        d_backbone = 16\nd_expert = 16\nlayers = 2\nheads = 2\nkv_heads = 2\nhead_dim = 8\n\
+        mlp_backbone = 32\nmlp_expert = 32\n";
+    let err = TrainConfig::from_toml(text).unwrap_err().to_string();
+    assert!(err.contains("vocab_size") && err.contains("GB"), "{err}");
+}
