@@ -57,6 +57,15 @@ fn temp_pid(name: &str) -> Option<u32> {
     digits.parse().ok()
 }
 
+/// The machine's memory in bytes (`MemTotal` of `/proc/meminfo`), None where it cannot be
+/// read: the bound for sizes that come from files.
+pub fn machine_memory_bytes() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    kib.checked_mul(1024)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -95,13 +104,4 @@ mod tests {
         assert_eq!(remove_stale_temps(&dir.join("missing")).unwrap(), 0);
         std::fs::remove_dir_all(&dir).unwrap();
     }
-}
-
-/// The machine's memory in bytes (`MemTotal` of `/proc/meminfo`), None where it cannot be
-/// read: the bound for sizes that come from files.
-pub fn machine_memory_bytes() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemTotal:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    kib.checked_mul(1024)
 }
