@@ -262,11 +262,19 @@ pub fn read_safetensors(path: &Path) -> Result<(Tensors, Metadata), NnError> {
         path: p.clone(),
         source: e,
     })?;
-    let (_, header) = SafeTensors::read_metadata(&bytes).map_err(|e| NnError::Format {
+    parse_safetensors(&bytes, &p)
+}
+
+/// Every tensor and the metadata of safetensors `bytes`; errors name `p` (the file's path, or
+/// what the bytes are). The `safetensors` crate checks the header's offsets against the buffer
+/// before anything is sliced, so sizes cannot exceed the bytes given.
+pub fn parse_safetensors(bytes: &[u8], p: &str) -> Result<(Tensors, Metadata), NnError> {
+    let p = p.to_string();
+    let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| NnError::Format {
         path: p.clone(),
         message: e.to_string(),
     })?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| NnError::Format {
+    let st = SafeTensors::deserialize(bytes).map_err(|e| NnError::Format {
         path: p.clone(),
         message: e.to_string(),
     })?;

@@ -60,6 +60,21 @@ impl Checkpoint {
     /// Read a checkpoint; errors name the file and the entry.
     pub fn read(path: &Path) -> Result<Self, PolicyError> {
         let (tensors, meta) = params::read_safetensors(path)?;
+        Self::from_parts(tensors, meta, path)
+    }
+
+    /// A checkpoint from its bytes (`label` names them in errors): what [`Checkpoint::read`]
+    /// does after reading the file, and what the fuzz target drives.
+    pub fn from_bytes(bytes: &[u8], label: &str) -> Result<Self, PolicyError> {
+        let (tensors, meta) = params::parse_safetensors(bytes, label)?;
+        Self::from_parts(tensors, meta, Path::new(label))
+    }
+
+    fn from_parts(
+        tensors: BTreeMap<String, TensorIn>,
+        meta: BTreeMap<String, String>,
+        path: &Path,
+    ) -> Result<Self, PolicyError> {
         let mut policy: PolicyConfig = meta_json(&meta, META_POLICY, path)?;
         if meta.get(META_FORMAT).is_none_or(|f| f == "1")
             && let crate::force::ForceMethod::Fact(f) = &mut policy.force.method

@@ -539,3 +539,117 @@ fn a_config_larger_than_its_weights_is_refused_before_allocating() {
         "{err}"
     );
 }
+
+/// Checkpoint bytes mutated at random (bytes changed, cut, inserted, set to 0xff, metadata
+/// JSON edited) are read into a model or refused with an error, never a panic; the fuzz
+/// target `read_checkpoint` (`fuzz/`) searches further.
+#[test]
+fn mutated_checkpoints_never_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let (path, _) = edited_checkpoint(&cfg, dir.path(), "same.safetensors", |_, _| {});
+    let base = std::fs::read(&path).unwrap();
+    // Where the JSON header ends: mutations there hit the metadata and tensor table.
+    let header = 8 + u64::from_le_bytes(base[..8].try_into().unwrap()) as usize;
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let device = Device::flex();
+    let (mut refused, mut loaded) = (0, 0);
+    for round in 0..600 {
+        let mut b = base.clone();
+        // Half the mutations inside the header, where the sizes and shapes are.
+        let span = if round % 2 == 0 { header } else { b.len() };
+        match rng.random_range(0..5) {
+            0 => {
+                for _ in 0..rng.random_range(1..8) {
+                    let i = rng.random_range(0..span);
+                    b[i] = rng.random();
+                }
+            }
+            1 => b.truncate(rng.random_range(0..b.len())),
+            2 => {
+                let i = rng.random_range(0..span);
+                let junk: Vec<u8> = (0..rng.random_range(1..16)).map(|_| rng.random()).collect();
+                b.splice(i..i, junk);
+            }
+            3 => {
+                let i = rng.random_range(0..span);
+                b[i] = 0xff;
+            }
+            _ => {
+                // A digit of the header (a shape, an offset, a width) made a 9.
+                let digits: Vec<usize> = (8..header).filter(|&i| b[i].is_ascii_digit()).collect();
+                let i = digits[rng.random_range(0..digits.len())];
+                b[i] = b'9';
+            }
+        }
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            fact_policy::Checkpoint::from_bytes(&b, "mutated").and_then(|mut ck| {
+                let prefix = if ck.has_ema() { "ema." } else { "model." };
+                ck.model(prefix, &device, std::path::Path::new("mutated"))
+            })
+        }));
+        match outcome {
+            Ok(Ok(_)) => loaded += 1,
+            Ok(Err(e)) => {
+                assert!(e.to_string().contains("mutated"), "{e}");
+                refused += 1;
+            }
+            Err(_) => panic!("round {round}: reading mutated checkpoint bytes panicked"),
+        }
+    }
+    assert!(
+        refused > 300,
+        "only {refused} of 600 mutations were refused ({loaded} loaded)"
+    );
+}
+
+/// JSON observations mutated at random are parsed and sampled, or refused with an error,
+/// never a panic (the `fact sample --observation` path).
+#[test]
+fn mutated_json_observations_never_panic() {
+    let device = Device::flex();
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let policy = fact_policy::Policy::new(
+        randomized(PolicyModel::new(&cfg, 1, &device), 3),
+        norm(&cfg),
+        device,
+    );
+    let mut obs = observation(&cfg, -2.0, 4);
+    for img in &mut obs.images {
+        *img = fact_core::Image::black(4, 4);
+    }
+    let base = serde_json::to_string(&obs).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut refused = 0;
+    for round in 0..400 {
+        let mut b = base.clone().into_bytes();
+        match rng.random_range(0..3) {
+            0 => b.truncate(rng.random_range(0..b.len())),
+            1 => {
+                let digits: Vec<usize> = (0..b.len()).filter(|&i| b[i].is_ascii_digit()).collect();
+                for _ in 0..rng.random_range(1..4) {
+                    b[digits[rng.random_range(0..digits.len())]] = b'9';
+                }
+            }
+            _ => {
+                let i = rng.random_range(0..b.len());
+                b[i] = rng.random_range(b' '..b'~');
+            }
+        }
+        let text = String::from_utf8_lossy(&b).into_owned();
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            serde_json::from_str::<Observation>(&text)
+                .map_err(|e| e.to_string())
+                .and_then(|o| policy.predict(&o, 1).map_err(|e| e.to_string()))
+        }));
+        match outcome {
+            Ok(Ok(_)) => {}
+            Ok(Err(_)) => refused += 1,
+            Err(_) => panic!("round {round}: a mutated observation panicked: {text:.200}"),
+        }
+    }
+    assert!(
+        refused > 100,
+        "only {refused} of 400 mutations were refused"
+    );
+}
