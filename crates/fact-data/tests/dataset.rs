@@ -429,3 +429,59 @@ fn non_finite_values_are_refused_naming_feature_episode_and_frame() {
         );
     }
 }
+
+/// A dataset's `meta/info.json` and `meta/stats.json` mutated at random (digits made 9s,
+/// characters changed, text cut) open or are refused with an error, never a panic.
+#[test]
+fn mutated_dataset_metadata_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[3, 2]);
+    // A seeded LCG: the crate has no rand dependency, and the mutations need no better.
+    let mut state: u64 = 9;
+    let mut below = |n: usize| {
+        state = state
+            .wrapping_mul(6_364_136_223_846_793_005)
+            .wrapping_add(1_442_695_040_888_963_407);
+        ((state >> 33) as usize) % n.max(1)
+    };
+    let mut refused = 0;
+    for name in ["meta/info.json", "meta/stats.json"] {
+        let path = dir.path().join(name);
+        let base = std::fs::read(&path).unwrap();
+        for round in 0..150 {
+            let mut b = base.clone();
+            match below(3) {
+                0 => b.truncate(below(b.len())),
+                1 => {
+                    let digits: Vec<usize> =
+                        (0..b.len()).filter(|&i| b[i].is_ascii_digit()).collect();
+                    for _ in 0..1 + below(3) {
+                        b[digits[below(digits.len())]] = b'9';
+                    }
+                }
+                _ => {
+                    let i = below(b.len());
+                    b[i] = b' ' + below(94) as u8;
+                }
+            }
+            std::fs::write(&path, &b).unwrap();
+            let outcome = std::panic::catch_unwind(|| {
+                Dataset::open(dir.path()).map(|d| {
+                    // What training reads of it.
+                    let src = LeRobotSource::new(vec![std::sync::Arc::new(d)], 4);
+                    (0..src.len().min(3)).try_for_each(|i| src.get(i).map(|_| ()))
+                })
+            });
+            match outcome {
+                Ok(Ok(_)) => {}
+                Ok(Err(_)) => refused += 1,
+                Err(_) => panic!(
+                    "{name} round {round}: panicked on {:?}",
+                    String::from_utf8_lossy(&b)
+                ),
+            }
+        }
+        std::fs::write(&path, &base).unwrap();
+    }
+    assert!(refused > 50, "only {refused} of 300 mutations were refused");
+}
