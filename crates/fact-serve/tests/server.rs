@@ -491,3 +491,55 @@ fn idle_and_half_frame_clients_lose_their_slots_and_a_live_idle_one_stays() {
     assert!(!reply.is_empty());
     drop(silent);
 }
+
+/// This process's resident memory (kB, Linux `/proc/self/status`), None elsewhere.
+fn resident_kb() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines()
+        .find(|l| l.starts_with("VmRSS:"))?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+#[test]
+fn a_flood_of_bad_requests_leaves_the_server_serving_with_its_memory_flat() {
+    let server = serve(ServeConfig {
+        max_message_bytes: 64 << 10,
+        ..Default::default()
+    });
+    let p = policy();
+    let obs = episode(&p, 2, 1);
+    let mut steady = Client::connect(&server.url(), None).unwrap();
+    steady.infer(&obs[0], Some(1)).unwrap();
+    let bad = [
+        Message::binary(vec![0xc1, 0x00, 0x01]),
+        with(&p, "observation/state", None),
+        Message::binary(vec![0u8; 100 << 10]),
+        Message::text("{}"),
+    ];
+    let flood = |n: usize| {
+        for i in 0..n {
+            let (text, code) = refused(&server.url(), bad[i % bad.len()].clone());
+            assert!(!text.is_empty());
+            assert_eq!(code, Some(CloseCode::Error));
+        }
+    };
+    // Warm up (thread stacks, allocator arenas), then measure a flood ten times as long.
+    flood(40);
+    let before = resident_kb();
+    flood(400);
+    let after = resident_kb();
+    // Served throughout, with the same answers as in-process.
+    assert_eq!(
+        steady.infer(&obs[1], Some(2)).unwrap(),
+        p.predict(&obs[1], 2).unwrap()
+    );
+    if let (Some(b), Some(a)) = (before, after) {
+        assert!(
+            a < b + 32 * 1024,
+            "resident memory grew from {b} kB to {a} kB over 400 bad requests"
+        );
+    }
+}
