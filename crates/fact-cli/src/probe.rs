@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fact_core::{SampleSource, WINDOW_LEN, WRENCH_DIM};
+use fact_core::SampleSource;
 use fact_data::{Dataset, LeRobotSource};
 use fact_nn::DeviceKind;
 use fact_policy::{Policy, load_policy};
@@ -67,10 +67,6 @@ pub struct ForceProbe {
     pub variants: Vec<Variant>,
 }
 
-fn window_push(w: &[f32]) -> f32 {
-    (0..WINDOW_LEN).map(|i| w[i * WRENCH_DIM + 2]).sum::<f32>() / WINDOW_LEN as f32
-}
-
 fn dist_mm(a: &[f32], b: &[f32]) -> f64 {
     1e3 * (0..3)
         .map(|k| ((a[k] - b[k]) as f64).powi(2))
@@ -89,7 +85,7 @@ pub fn probe_force(
 ) -> Result<ForceProbe> {
     let src = LeRobotSource::new(vec![dataset.clone()], policy.config().horizon);
     let candidates: Vec<usize> = (0..dataset.len())
-        .filter(|&f| window_push(dataset.wrench(f)) > contact)
+        .filter(|&f| fact_core::window_mean(dataset.wrench(f))[2] > contact)
         .collect();
     let episodes: std::collections::BTreeSet<usize> = candidates
         .iter()

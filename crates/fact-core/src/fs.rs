@@ -20,17 +20,24 @@ pub fn atomic_write(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::rename(&tmp, path)
 }
 
+/// Whether process `pid` may be running: this process, or (on Linux) one listed in `/proc`.
+/// Elsewhere it cannot be told, and every pid counts as running, so nothing another process
+/// may still be writing is removed or taken over.
+pub fn process_running(pid: u32) -> bool {
+    pid == std::process::id()
+        || !cfg!(target_os = "linux")
+        || Path::new("/proc").join(pid.to_string()).exists()
+}
+
 /// Removes the temporary files [`atomic_write`] left in `dir` when a process was killed
-/// mid-write (`NAME.EXT.tmp<pid>`), those of processes no longer running (on Linux, checked
-/// in `/proc`; elsewhere every pid but this process's). Returns how many were removed. A
-/// missing folder holds none.
+/// mid-write (`NAME.EXT.tmp<pid>`), those of processes no longer running
+/// ([`process_running`]). Returns how many were removed. A missing folder holds none.
 pub fn remove_stale_temps(dir: &Path) -> std::io::Result<usize> {
     let entries = match std::fs::read_dir(dir) {
         Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
         Err(e) => return Err(e),
     };
-    let mine = std::process::id();
     let mut removed = 0;
     for entry in entries {
         let entry = entry?;
@@ -38,9 +45,7 @@ pub fn remove_stale_temps(dir: &Path) -> std::io::Result<usize> {
         let Some(pid) = name.to_str().and_then(temp_pid) else {
             continue;
         };
-        let alive = pid == mine
-            || (cfg!(target_os = "linux") && Path::new("/proc").join(pid.to_string()).exists());
-        if !alive && entry.file_type()?.is_file() {
+        if !process_running(pid) && entry.file_type()?.is_file() {
             std::fs::remove_file(entry.path())?;
             removed += 1;
         }

@@ -46,7 +46,6 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image, DataError> {
     }
     let size = reader
         .output_buffer_size()
-        .filter(|&n| n <= MAX_IMAGE_BYTES)
         .ok_or_else(|| err("image too large".into()))?;
     let mut buf = vec![0; size];
     let info = reader

@@ -123,14 +123,6 @@ fn lock_holder(lock: &Path) -> Option<u32> {
     std::fs::read_to_string(lock).ok()?.trim().parse().ok()
 }
 
-/// Whether process `pid` runs (on Linux, from `/proc`; elsewhere any other pid counts as
-/// running, so a stale lock must be removed by hand).
-fn running(pid: u32) -> bool {
-    pid == std::process::id()
-        || !cfg!(target_os = "linux")
-        || Path::new("/proc").join(pid.to_string()).exists()
-}
-
 /// Take the staging area's lock: refused while another live process holds it; a lock left by
 /// a killed collection is taken over.
 fn take_lock(root: &Path, lock: &Path) -> Result<(), DataError> {
@@ -146,7 +138,7 @@ fn take_lock(root: &Path, lock: &Path) -> Result<(), DataError> {
                 return write!(f, "{me}").map_err(io(lock));
             }
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(lock) {
-                Some(pid) if pid != me && running(pid) => {
+                Some(pid) if pid != me && fact_core::process_running(pid) => {
                     return Err(DataError::Dataset {
                         path: root.display().to_string(),
                         message: format!(

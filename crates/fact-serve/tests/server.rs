@@ -341,6 +341,14 @@ fn bad_requests_get_a_named_error_and_close_1011_and_disturb_no_one() {
     assert!(matches!(e, ServeError::Server(_)), "{e}");
 }
 
+/// Whether a read ended by its timeout (no data yet), not by the peer.
+fn timed_out(e: &std::io::Error) -> bool {
+    matches!(
+        e.kind(),
+        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+    )
+}
+
 /// Whether the server closed `s` within `within` (a read returns end of file or an error).
 fn closed_within(s: &mut TcpStream, within: std::time::Duration) -> bool {
     let t = std::time::Instant::now();
@@ -351,12 +359,7 @@ fn closed_within(s: &mut TcpStream, within: std::time::Duration) -> bool {
         match s.read(&mut buf) {
             Ok(0) => return true,
             Ok(_) => continue,
-            Err(e)
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) =>
-            {
+            Err(e) if timed_out(&e) => {
                 continue;
             }
             Err(_) => return true,
@@ -466,11 +469,7 @@ fn idle_and_half_frame_clients_lose_their_slots_and_a_live_idle_one_stays() {
     while t.elapsed() < ms(1500) {
         match live.read() {
             Ok(_) => {}
-            Err(tungstenite::Error::Io(e))
-                if matches!(
-                    e.kind(),
-                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
-                ) => {}
+            Err(tungstenite::Error::Io(e)) if timed_out(&e) => {}
             Err(e) => panic!("the live idle client was dropped: {e}"),
         }
     }
