@@ -419,17 +419,37 @@ fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
 }
 
 fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
+    read_parquet(path).map(|(_, batches)| batches)
+}
+
+/// A whole parquet file: its schema's key-value metadata and its record batches. The parquet
+/// crate's decoders index by lengths read from the file and some panic on a corrupt one (a
+/// dictionary index past the dictionary, measured in `mutated_parquet_files_never_panic`);
+/// such a panic is caught here and becomes an error naming the file, so a damaged dataset is
+/// refused and never aborts a training run or an inspection.
+pub(crate) fn read_parquet(
+    path: &Path,
+) -> Result<(std::collections::HashMap<String, String>, Vec<RecordBatch>), DataError> {
     let f = File::open(path).map_err(io(path))?;
-    let reader = ParquetRecordBatchReaderBuilder::try_new(f)
-        .map_err(pq(path))?
-        .build()
-        .map_err(pq(path))?;
-    reader
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| DataError::Parquet {
+    let decode = || -> Result<_, DataError> {
+        let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq(path))?;
+        let metadata = builder.schema().metadata().clone();
+        let batches = builder
+            .build()
+            .map_err(pq(path))?
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| DataError::Parquet {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            })?;
+        Ok((metadata, batches))
+    };
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(decode)).unwrap_or_else(|_| {
+        Err(DataError::Parquet {
             path: path.display().to_string(),
-            message: e.to_string(),
+            message: "the file is corrupt: the parquet decoder failed on its contents".into(),
         })
+    })
 }
 
 fn read_tasks(path: &Path) -> Result<Vec<String>, DataError> {

@@ -16,7 +16,6 @@ use arrow_array::{
 use arrow_buffer::OffsetBuffer;
 use arrow_schema::{DataType, Field, Schema};
 use parquet::arrow::ArrowWriter;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::basic::Compression;
 use parquet::file::properties::WriterProperties;
 use serde::{Deserialize, Serialize};
@@ -672,11 +671,8 @@ fn write_parquet(
 }
 
 fn read_staged(path: &Path) -> Result<(StagedMeta, RecordBatch), DataError> {
-    let f = File::open(path).map_err(io(path))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(f).map_err(pq(path))?;
-    let meta_text = builder
-        .schema()
-        .metadata()
+    let (metadata, batches) = crate::reader::read_parquet(path)?;
+    let meta_text = metadata
         .get(STAGED_META_KEY)
         .cloned()
         .ok_or_else(|| DataError::Dataset {
@@ -687,14 +683,6 @@ fn read_staged(path: &Path) -> Result<(StagedMeta, RecordBatch), DataError> {
         path: path.display().to_string(),
         message: e.to_string(),
     })?;
-    let reader = builder.build().map_err(pq(path))?;
-    let batches: Vec<RecordBatch> =
-        reader
-            .collect::<Result<_, _>>()
-            .map_err(|e| DataError::Parquet {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
     let schema = batches
         .first()
         .map(|b| b.schema())

@@ -430,43 +430,37 @@ fn non_finite_values_are_refused_naming_feature_episode_and_frame() {
     }
 }
 
-/// A dataset's `meta/info.json` and `meta/stats.json` mutated at random (digits made 9s,
-/// characters changed, text cut) open or are refused with an error, never a panic.
-#[test]
-fn mutated_dataset_metadata_never_panics() {
-    let dir = tempfile::tempdir().unwrap();
-    write(dir.path(), &[3, 2]);
-    // A seeded LCG: the crate has no rand dependency, and the mutations need no better.
-    let mut state: u64 = 9;
-    let mut below = |n: usize| {
-        state = state
+/// A seeded LCG: the crate has no rand dependency, and the mutations need no better.
+struct Lcg(u64);
+
+impl Lcg {
+    fn below(&mut self, n: usize) -> usize {
+        self.0 = self
+            .0
             .wrapping_mul(6_364_136_223_846_793_005)
             .wrapping_add(1_442_695_040_888_963_407);
-        ((state >> 33) as usize) % n.max(1)
-    };
+        ((self.0 >> 33) as usize) % n.max(1)
+    }
+}
+
+/// Each file of a dataset mutated `rounds` times (by `mutate`), opened and read as training
+/// reads it; returns how many were refused. Panics (the test fails) if one panicked.
+fn mutations_refused(
+    root: &Path,
+    names: &[&str],
+    rounds: usize,
+    mut mutate: impl FnMut(&mut Vec<u8>),
+) -> usize {
     let mut refused = 0;
-    for name in ["meta/info.json", "meta/stats.json"] {
-        let path = dir.path().join(name);
+    for name in names {
+        let path = root.join(name);
         let base = std::fs::read(&path).unwrap();
-        for round in 0..150 {
+        for round in 0..rounds {
             let mut b = base.clone();
-            match below(3) {
-                0 => b.truncate(below(b.len())),
-                1 => {
-                    let digits: Vec<usize> =
-                        (0..b.len()).filter(|&i| b[i].is_ascii_digit()).collect();
-                    for _ in 0..1 + below(3) {
-                        b[digits[below(digits.len())]] = b'9';
-                    }
-                }
-                _ => {
-                    let i = below(b.len());
-                    b[i] = b' ' + below(94) as u8;
-                }
-            }
+            mutate(&mut b);
             std::fs::write(&path, &b).unwrap();
             let outcome = std::panic::catch_unwind(|| {
-                Dataset::open(dir.path()).map(|d| {
+                Dataset::open(root).map(|d| {
                     // What training reads of it.
                     let src = LeRobotSource::new(vec![std::sync::Arc::new(d)], 4);
                     (0..src.len().min(3)).try_for_each(|i| src.get(i).map(|_| ()))
@@ -475,13 +469,83 @@ fn mutated_dataset_metadata_never_panics() {
             match outcome {
                 Ok(Ok(_)) => {}
                 Ok(Err(_)) => refused += 1,
-                Err(_) => panic!(
-                    "{name} round {round}: panicked on {:?}",
-                    String::from_utf8_lossy(&b)
-                ),
+                Err(_) => panic!("{name} round {round}: panicked ({} bytes)", b.len()),
             }
         }
         std::fs::write(&path, &base).unwrap();
     }
+    refused
+}
+
+/// A dataset's `meta/info.json` and `meta/stats.json` mutated at random (digits made 9s,
+/// characters changed, text cut) open or are refused with an error, never a panic.
+#[test]
+fn mutated_dataset_metadata_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[3, 2]);
+    let mut rng = Lcg(9);
+    let names = ["meta/info.json", "meta/stats.json"];
+    let refused = mutations_refused(dir.path(), &names, 150, |b| match rng.below(3) {
+        0 => b.truncate(rng.below(b.len())),
+        1 => {
+            let digits: Vec<usize> = (0..b.len()).filter(|&i| b[i].is_ascii_digit()).collect();
+            for _ in 0..1 + rng.below(3) {
+                b[digits[rng.below(digits.len())]] = b'9';
+            }
+        }
+        _ => {
+            let i = rng.below(b.len());
+            b[i] = b' ' + rng.below(94) as u8;
+        }
+    });
     assert!(refused > 50, "only {refused} of 300 mutations were refused");
+}
+
+/// The parquet files (frames, episodes, tasks) with bytes flipped, runs overwritten with 0xff
+/// (huge lengths and counts in the Thrift footer), or cut short open or are refused with an
+/// error, never a panic.
+#[test]
+fn mutated_parquet_files_never_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[3, 2]);
+    let mut rng = Lcg(17);
+    let names = [
+        "data/chunk-000/file-000.parquet",
+        "meta/episodes/chunk-000/file-000.parquet",
+        "meta/tasks.parquet",
+    ];
+    let refused = mutations_refused(dir.path(), &names, 120, |b| {
+        let n = b.len();
+        // Half of the mutations go to the footer (the last 8 bytes are its length and the
+        // magic), where the sizes and offsets are.
+        let at = |r: &mut Lcg| {
+            if r.below(2) == 0 {
+                n - 1 - r.below(n.min(400))
+            } else {
+                r.below(n)
+            }
+        };
+        match rng.below(4) {
+            0 => b.truncate(rng.below(n)),
+            1 => {
+                for _ in 0..1 + rng.below(4) {
+                    let i = at(&mut rng);
+                    b[i] ^= 1 << rng.below(8);
+                }
+            }
+            2 => {
+                let i = at(&mut rng);
+                let end = (i + 1 + rng.below(8)).min(n);
+                b[i..end].fill(0xff);
+            }
+            _ => {
+                let i = at(&mut rng);
+                b[i] = rng.below(256) as u8;
+            }
+        }
+    });
+    assert!(
+        refused > 120,
+        "only {refused} of 360 mutations were refused"
+    );
 }
