@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::Args;
 use fact_core::{Actor, ForceWindow, HISTORY_LEN, Image, Observation, TaskId};
-use fact_eval::run_episode;
+use fact_eval::run_episode_traced;
 use fact_nn::DeviceKind;
 use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel, load_policy};
 use fact_serve::runner::{self, Cameras, ForceSensor, Outcome, Robot, RunnerConfig, Spread};
@@ -173,6 +173,11 @@ pub struct RunArgs {
     /// Runner: force (N) that stops motion.
     #[arg(long, default_value_t = 60.0)]
     pub force_limit: f64,
+    /// Write a step-by-step CSV of the episode here: each action, the TCP's and the
+    /// reference's height, the push force and its fall within the window, and the ground truth
+    /// (contact force, progress). Step-by-step mode only.
+    #[arg(long, conflicts_with = "realtime")]
+    pub trace: Option<PathBuf>,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -232,7 +237,25 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let mut actor = actor;
-    let record = run_episode(&mut env, &mut actor, 0, a.episode.seed, a.episode.execute)?;
+    let mut rows = Vec::new();
+    let record = run_episode_traced(
+        &mut env,
+        &mut actor,
+        0,
+        a.episode.seed,
+        a.episode.execute,
+        a.trace.as_ref().map(|_| &mut rows),
+    )?;
+    if let Some(path) = &a.trace {
+        let mut text = String::from(fact_eval::STEP_CSV_HEADER);
+        text.push('\n');
+        for r in &rows {
+            text.push_str(&r.csv());
+            text.push('\n');
+        }
+        fact_core::atomic_write(path, text.as_bytes())
+            .with_context(|| format!("writing the trace {}", path.display()))?;
+    }
     if a.json {
         println!("{}", serde_json::to_string(&record)?);
     } else {

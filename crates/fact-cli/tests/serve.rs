@@ -96,6 +96,49 @@ fn a_remote_episode_ends_as_the_in_process_one_and_the_runner_drives_the_sim() {
     assert!(l["calls"].as_u64().unwrap() >= 3, "{l}");
     assert_eq!(l, r, "remote and in-process episodes differ");
 
+    // A step-by-step trace: one row per step, the chunk structure visible, the episode unchanged.
+    let trace = dir.path().join("trace.csv");
+    let (ok, traced, err) = fact(
+        &[
+            &[
+                "run",
+                "--checkpoint",
+                ck,
+                "--trace",
+                trace.to_str().unwrap(),
+            ][..],
+            &episode[..],
+            &["--execute", "3"][..],
+        ]
+        .concat(),
+    );
+    assert!(ok, "{err}");
+    let traced: serde_json::Value = serde_json::from_str(&traced).unwrap();
+    let text = std::fs::read_to_string(&trace).unwrap();
+    let mut lines = text.lines();
+    assert!(lines.next().unwrap().starts_with("step,time,call,h,dx_mm"));
+    let rows: Vec<Vec<f64>> = lines
+        .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+        .collect();
+    assert_eq!(rows.len() as u64, traced["steps"].as_u64().unwrap());
+    for (i, r) in rows.iter().enumerate() {
+        assert_eq!(r[0] as usize, i + 1);
+        assert_eq!((r[2] as usize, r[3] as usize), (i / 3, i % 3), "row {i}");
+    }
+    let (ok, untraced, err) = fact(
+        &[
+            &["run", "--checkpoint", ck][..],
+            &episode[..],
+            &["--execute", "3"][..],
+        ]
+        .concat(),
+    );
+    assert!(ok, "{err}");
+    assert_eq!(
+        serde_json::from_str::<serde_json::Value>(&untraced).unwrap(),
+        traced
+    );
+
     // The real-time runner, remote policy, simulated robot.
     let (ok, out, err) = fact(&[
         "run",

@@ -125,6 +125,85 @@ pub fn run_episode(
     seed: u64,
     execute: usize,
 ) -> Result<RolloutRecord, EvalError> {
+    run_episode_traced(env, actor, index, seed, execute, None)
+}
+
+/// One 15 Hz step of a rollout, for a step-by-step look at what a policy did: the action it
+/// sent, where that left the arm, what the F/T window showed and how far the task got.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct StepRow {
+    /// Policy step (1 for the first executed action).
+    pub step: usize,
+    /// Episode time after the step (s).
+    pub time: f64,
+    /// Policy call whose chunk this action came from (0 for the first).
+    pub call: usize,
+    /// Index of the action within its chunk (0: the step right after a replan).
+    pub h: usize,
+    /// Commanded translation (mm, relative to the measured pose, base frame).
+    pub action_mm: [f32; 3],
+    /// Tool centre point height after the step (mm).
+    pub tcp_z_mm: f64,
+    /// The controller's reference height after the step (mm): the commanded offset is its
+    /// difference to the TCP's.
+    pub reference_z_mm: f64,
+    /// Mean push force over the new F/T window (N, along the tool axis, positive pressing).
+    pub push_n: f64,
+    /// Largest fall of the push force within the new window (N): a click shows as a fall.
+    pub fall_n: f64,
+    /// True contact force on the tool (N; ground truth, not observable).
+    pub contact_n: f64,
+    /// Task progress in [0, 1] (ground truth).
+    pub progress: f64,
+}
+
+/// CSV header of [`StepRow`]s, one line per step with [`StepRow::csv`].
+pub const STEP_CSV_HEADER: &str =
+    "step,time,call,h,dx_mm,dy_mm,dz_mm,tcp_z_mm,reference_z_mm,push_n,fall_n,contact_n,progress";
+
+impl StepRow {
+    /// The row as one CSV line (no newline), in [`STEP_CSV_HEADER`]'s order.
+    pub fn csv(&self) -> String {
+        format!(
+            "{},{:.4},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.3},{:.3},{:.3},{:.4}",
+            self.step,
+            self.time,
+            self.call,
+            self.h,
+            self.action_mm[0],
+            self.action_mm[1],
+            self.action_mm[2],
+            self.tcp_z_mm,
+            self.reference_z_mm,
+            self.push_n,
+            self.fall_n,
+            self.contact_n,
+            self.progress
+        )
+    }
+}
+
+/// Largest fall of `fz` within a window: the highest sample minus the lowest one after it.
+fn window_fall_z(obs: &Observation) -> f64 {
+    let mut peak = f64::NEG_INFINITY;
+    let mut fall = 0.0f64;
+    for s in obs.wrench.0.chunks_exact(fact_core::WRENCH_DIM) {
+        let v = s[2] as f64;
+        peak = peak.max(v);
+        fall = fall.max(peak - v);
+    }
+    fall
+}
+
+/// [`run_episode`], appending one [`StepRow`] per executed step to `rows` when given.
+pub fn run_episode_traced(
+    env: &mut Env,
+    actor: &mut dyn Actor,
+    index: usize,
+    seed: u64,
+    execute: usize,
+    mut rows: Option<&mut Vec<StepRow>>,
+) -> Result<RolloutRecord, EvalError> {
     if execute == 0 {
         return Err(EvalError::Config("execute must be at least 1".into()));
     }
@@ -141,11 +220,15 @@ pub fn run_episode(
             return Err(EvalError::Actor("the actor returned an empty chunk".into()));
         }
         for h in 0..execute.min(chunk.horizon) {
-            match env.step(chunk.step(h)) {
+            let action = chunk.step(h);
+            match env.step(action) {
                 Ok((o, st)) => {
                     obs = o;
                     trace.push(&obs);
                     closest.update(env);
+                    if let Some(rows) = rows.as_deref_mut() {
+                        rows.push(step_row(env, &obs, action, rows.len() + 1, calls - 1, h));
+                    }
                     if st.done() {
                         break 'episode Some(st);
                     }
@@ -183,6 +266,31 @@ pub fn run_episode(
         closest_mm: closest.mm(),
         trace,
     })
+}
+
+fn step_row(
+    env: &Env,
+    obs: &Observation,
+    action: &[f32],
+    step: usize,
+    call: usize,
+    h: usize,
+) -> StepRow {
+    let info = env.info();
+    let (tcp, reference) = env.tcp_and_reference().unwrap_or(([0.0; 3], [0.0; 3]));
+    StepRow {
+        step,
+        time: info.map_or(0.0, |i| i.time),
+        call,
+        h,
+        action_mm: [action[0] * 1e3, action[1] * 1e3, action[2] * 1e3],
+        tcp_z_mm: tcp[2] * 1e3,
+        reference_z_mm: reference[2] * 1e3,
+        push_n: obs.wrench.mean()[2] as f64,
+        fall_n: window_fall_z(obs),
+        contact_n: info.map_or(0.0, |i| i.contact_force),
+        progress: info.map_or(0.0, |i| i.progress),
+    }
 }
 
 /// The smallest horizontal distance between the tool centre point and the goal's entry point.
