@@ -11,7 +11,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
 use fact_core::{Observation, TaskId};
 use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
-use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, expert_for};
+use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, demonstrator_for};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -108,17 +108,19 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
 /// Runs one demonstration; returns the record and the wall time.
 pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeRecord> {
     let mut obs: Observation = env.reset(seed)?;
-    let mut expert = expert_for(task, seed);
+    let mut expert = demonstrator_for(task, seed);
     let mut frames = Vec::new();
     let status = loop {
         let goal = env.goal().context("episode running")?.clone();
         let action = expert.act(&obs, &goal);
+        // Where the demonstrator slipped, the recording keeps what it meant (DART).
+        let recorded = expert.intended().unwrap_or(action);
         let (next, status) = env.step(&action)?;
         frames.push(Frame {
             images: std::mem::take(&mut obs.images),
             state: std::mem::take(&mut obs.state),
             wrench: obs.wrench.clone(),
-            action: action.to_vec(),
+            action: recorded.to_vec(),
         });
         obs = next;
         if status.done() {

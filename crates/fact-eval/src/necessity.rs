@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use fact_core::TaskId;
 use fact_sim::agents::{AgentSpec, Family, ForceFree};
 use fact_sim::experts::push_force;
-use fact_sim::{Env, EnvConfig, Status, expert_for};
+use fact_sim::{Env, EnvConfig, Status, demonstrator_for};
 
 use crate::EvalError;
 use crate::stats::{Counts, Z95, wilson};
@@ -172,7 +172,8 @@ const AFTER_RELEASE: usize = 23;
 /// One demonstration: whether it succeeded, and its release (force, depth, time) if it had one.
 fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, EvalError> {
     let mut obs = env.reset(seed)?;
-    let mut expert = expert_for(task, seed);
+    // The demonstrator as it records datasets, slips included.
+    let mut expert = demonstrator_for(task, seed);
     let mut start: Option<(f64, f64)> = None;
     let mut release = None;
     let mut t = 0.0;

@@ -1,5 +1,5 @@
 use fact_core::TaskId;
-use fact_sim::{Env, EnvConfig, expert_for};
+use fact_sim::{Env, EnvConfig, demonstrator_for, expert_for};
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let task: TaskId = args[1].parse().unwrap();
@@ -22,13 +22,20 @@ fn main() {
     for seed in 0..n {
         let t = std::time::Instant::now();
         let mut obs = env.reset(seed).unwrap();
-        let mut ex = expert_for(task, seed);
+        // PLAIN=1: the demonstrator without slips (what force-free agents are built on).
+        let mut ex = if std::env::var("PLAIN").is_ok() {
+            expert_for(task, seed)
+        } else {
+            demonstrator_for(task, seed)
+        };
+        let mut slipped = false;
         if verbose {
             eprintln!("goal {:?}", env.goal().unwrap());
         }
         let status = loop {
             let goal = env.goal().unwrap().clone();
             let a = ex.act(&obs, &goal);
+            slipped |= ex.intended().is_some();
             let (o, st) = env.step(&a).unwrap();
             obs = o;
             if verbose {
@@ -58,7 +65,8 @@ fn main() {
             ok += 1;
         }
         println!(
-            "seed {seed}: {status:?} t {:.2}s steps {} peak {:.1} N onset {:?} wall {:.2}s",
+            "seed {seed}: {status:?}{} t {:.2}s steps {} peak {:.1} N onset {:?} wall {:.2}s",
+            if slipped { " (slipped)" } else { "" },
             i.time,
             i.steps,
             i.peak_force,

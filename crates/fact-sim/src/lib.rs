@@ -19,5 +19,5 @@ pub mod tasks;
 
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;
-pub use experts::{Expert, expert_for};
+pub use experts::{Expert, SLIP_SHARE, Slip, demonstrator_for, expert_for};
 pub use tasks::{FailureMode, Goal, Status, Task, Workspace};

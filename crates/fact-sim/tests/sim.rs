@@ -203,7 +203,7 @@ fn every_demonstrator_solves_its_task() {
         let mut e = env(task, false);
         for seed in [11, 12] {
             let mut obs = e.reset(seed).unwrap();
-            let mut expert = fact_sim::expert_for(task, seed);
+            let mut expert = fact_sim::demonstrator_for(task, seed);
             let status = loop {
                 let goal = e.goal().unwrap().clone();
                 let (o, st) = e.step(&expert.act(&obs, &goal)).unwrap();
@@ -232,6 +232,83 @@ fn every_demonstrator_solves_its_task() {
                 "{task}: {info:?}"
             );
         }
+    }
+}
+
+/// One demonstration: per step the executed action and what the demonstrator meant.
+fn demonstration(
+    e: &mut Env,
+    task: TaskId,
+    seed: u64,
+    slips: bool,
+) -> (Vec<([f32; 7], Option<[f32; 7]>)>, fact_sim::Status) {
+    let mut obs = e.reset(seed).unwrap();
+    let mut expert = if slips {
+        fact_sim::demonstrator_for(task, seed)
+    } else {
+        fact_sim::expert_for(task, seed)
+    };
+    let mut steps = Vec::new();
+    loop {
+        let goal = e.goal().unwrap().clone();
+        let a = expert.act(&obs, &goal);
+        steps.push((a, expert.intended()));
+        let (o, st) = e.step(&a).unwrap();
+        obs = o;
+        if st.done() {
+            return (steps, st);
+        }
+    }
+}
+
+#[test]
+fn a_slip_executes_a_lift_while_the_push_it_meant_is_recorded() {
+    for task in [TaskId::Key, TaskId::Button] {
+        let mut e = env(task, false);
+        let mut found = 0;
+        for seed in 0..12 {
+            let (steps, status) = demonstration(&mut e, task, seed, true);
+            let slip: Vec<usize> = (0..steps.len()).filter(|&i| steps[i].1.is_some()).collect();
+            if slip.is_empty() {
+                continue;
+            }
+            found += 1;
+            // One contiguous slip of 3 to 13 steps: lifting, then still; what was meant is a
+            // push (down), never the lift.
+            assert_eq!(
+                slip.last().unwrap() - slip[0] + 1,
+                slip.len(),
+                "{task} {seed}"
+            );
+            assert!(
+                (3..=13).contains(&slip.len()),
+                "{task} {seed}: {}",
+                slip.len()
+            );
+            assert!(
+                steps[slip[0]].0[2] > 0.0,
+                "{task} {seed}: the slip starts lifting"
+            );
+            for &i in &slip {
+                let (done, meant) = steps[i];
+                assert!(done[2] >= 0.0, "{task} {seed} step {i}: executed {done:?}");
+                assert!(
+                    meant.unwrap()[2] < 0.0,
+                    "{task} {seed} step {i}: meant {meant:?}"
+                );
+            }
+            assert_eq!(status, fact_sim::Status::Success, "{task} seed {seed}");
+            // Without slips the same seed is the same demonstrator up to the slip.
+            let (plain, _) = demonstration(&mut e, task, seed, false);
+            assert!(plain.iter().all(|s| s.1.is_none()), "{task} {seed}");
+            assert_eq!(
+                plain[..slip[0]].iter().map(|s| s.0).collect::<Vec<_>>(),
+                steps[..slip[0]].iter().map(|s| s.0).collect::<Vec<_>>(),
+                "{task} {seed}"
+            );
+        }
+        // Half of the episodes slip (fact_sim::SLIP_SHARE); twelve seeds hold some.
+        assert!((2..=10).contains(&found), "{task}: {found} of 12 slipped");
     }
 }
 

@@ -5,16 +5,36 @@
 
 use fact_core::Observation;
 
-use super::{Expert, Reaction, action, approach, click, descend, push_force, tcp};
+use super::{Expert, Reaction, Slip, action, approach, click, descend, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
+
+/// The press's commanded offset at its start (m): about 0.75 N.
+const START_OFFSET: f64 = 0.0005;
+/// Steps after a slip's return onto the cap in which the force's swings are not read as the
+/// latch.
+const SETTLE_STEPS: u32 = 1;
+/// Growth of the press's offset per step (m): about 0.15 N.
+const PRESS_STEP: f64 = 0.0001;
+/// Growth per step while a press is built up again after a slip (m).
+const REBUILD_STEP: f64 = 0.0004;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Phase {
     Approach,
     Descend,
-    Press { offset: f64, peak: f64 },
-    Release { steps: usize },
+    Press {
+        offset: f64,
+        peak: f64,
+    },
+    /// Step `k` of a slip ([`Slip`]) in a press of `offset`; after it the demonstrator comes
+    /// down onto the cap again and presses on as hard as before.
+    Slip { offset: f64, peak: f64, k: u32 },
+    /// Coming down onto the cap after a slip, to take up a press of `offset`.
+    Return { offset: f64, peak: f64 },
+    Release {
+        steps: usize,
+    },
     Hold,
 }
 
@@ -24,15 +44,35 @@ pub struct ButtonExpert {
     err: V3,
     phase: Phase,
     reaction: Reaction,
+    /// The press's slip, if it has one.
+    slip: Option<Slip>,
+    /// Whether the slip has been taken.
+    slipped: bool,
+    /// Press steps so far.
+    presses: u32,
+    /// After a slip, the offset the press had reached (m): it is built up again to it fast,
+    /// and swings are not read as the latch until then and [`SETTLE_STEPS`] after.
+    regain: f64,
+    /// Steps after the press is built up again in which swings are not read as the latch.
+    settle: u32,
+    /// What the last step meant, where it executed a slip.
+    intended: Option<[f32; 7]>,
 }
 
 impl ButtonExpert {
-    /// With a perception error `err` (m), releasing `reaction` after the click.
-    pub(crate) fn new(err: V3, reaction: Reaction) -> Self {
+    /// With a perception error `err` (m), releasing `reaction` after the click, with `slip`
+    /// in the press if given.
+    pub(crate) fn new(err: V3, reaction: Reaction, slip: Option<Slip>) -> Self {
         Self {
             err,
             phase: Phase::Approach,
             reaction,
+            slip,
+            slipped: false,
+            presses: 0,
+            regain: 0.0,
+            settle: 0,
+            intended: None,
         }
     }
 }
@@ -41,8 +81,16 @@ impl Expert for ButtonExpert {
     fn pushing(&self) -> bool {
         matches!(
             self.phase,
-            Phase::Press { .. } | Phase::Release { .. } | Phase::Hold
+            Phase::Press { .. }
+                | Phase::Slip { .. }
+                | Phase::Return { .. }
+                | Phase::Release { .. }
+                | Phase::Hold
         )
+    }
+
+    fn intended(&self) -> Option<[f32; 7]> {
+        self.intended
     }
 
     fn released(&self) -> bool {
@@ -53,6 +101,7 @@ impl Expert for ButtonExpert {
         let p = tcp(obs);
         let entry = add(goal.entry, self.err);
         let f = push_force(obs, 6);
+        self.intended = None;
         match self.phase {
             Phase::Approach => {
                 let (a, arrived) = approach(p, entry);
@@ -64,7 +113,7 @@ impl Expert for ButtonExpert {
             Phase::Descend => {
                 if f > 0.3 {
                     self.phase = Phase::Press {
-                        offset: 0.0005,
+                        offset: START_OFFSET,
                         peak: f,
                     };
                     return action([0.0; 3]);
@@ -73,15 +122,71 @@ impl Expert for ButtonExpert {
             }
             Phase::Press { offset, peak } => {
                 let peak = peak.max(f);
-                if self.reaction.due(peak > 2.5 && click(obs, peak)) {
+                let rebuilding = offset < self.regain;
+                if rebuilding && offset + REBUILD_STEP >= self.regain {
+                    self.settle = SETTLE_STEPS;
+                }
+                let settling = rebuilding || self.settle > 0;
+                if !rebuilding {
+                    self.settle = self.settle.saturating_sub(1);
+                }
+                if self.reaction.due(!settling && peak > 2.5 && click(obs, peak)) {
                     self.phase = Phase::Release { steps: 0 };
                     return action([0.0, 0.0, 0.002]);
                 }
+                self.presses += 1;
+                if let Some(slip) = self.slip
+                    && !self.slipped
+                    && self.presses > 3 * slip.after
+                    && !self.reaction.felt()
+                {
+                    self.slipped = true;
+                    self.phase = Phase::Slip { offset, peak, k: 0 };
+                    return self.act(obs, goal);
+                }
+                let step = if rebuilding {
+                    REBUILD_STEP.min(self.regain - offset)
+                } else {
+                    PRESS_STEP
+                };
                 self.phase = Phase::Press {
-                    offset: offset + 0.0001,
+                    offset: offset + step,
                     peak,
                 };
                 action([0.0, 0.0, -offset])
+            }
+            Phase::Slip { offset, peak, k } => {
+                // The slip executes; the recording keeps what the demonstrator means to do
+                // from here: come down onto the cap again.
+                let meant = descend(p, entry);
+                match self.slip.and_then(|s| s.step(k, 0.002)) {
+                    Some(dx) => {
+                        self.phase = Phase::Slip {
+                            offset,
+                            peak,
+                            k: k + 1,
+                        };
+                        self.intended = Some(meant);
+                        action(dx)
+                    }
+                    None => {
+                        self.phase = Phase::Return { offset, peak };
+                        meant
+                    }
+                }
+            }
+            Phase::Return { offset, peak } => {
+                if f > 0.3 {
+                    // Back on the cap: build the press up again to what it was, four times as
+                    // fast as at first; that rise is not the latch.
+                    self.phase = Phase::Press {
+                        offset: START_OFFSET,
+                        peak,
+                    };
+                    self.regain = offset;
+                    return action([0.0, 0.0, -START_OFFSET]);
+                }
+                descend(p, entry)
             }
             Phase::Release { steps } => {
                 self.phase = if steps > 8 {

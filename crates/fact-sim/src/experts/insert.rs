@@ -10,9 +10,18 @@
 
 use fact_core::Observation;
 
-use super::{Expert, Reaction, action, approach, descend, push_force, tcp, window_fall};
+use super::{Expert, Reaction, Slip, action, approach, descend, push_force, tcp, window_fall};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
+
+/// After a slip, the push counts as taken up again within this of its depth before it (m).
+const REGAINED: f64 = 0.0003;
+/// Most push steps given to regain the depth of before a slip.
+const REGAIN_STEPS: u32 = 40;
+/// The push's commanded offset at its start (m): about 1.5 N.
+const START_OFFSET: f64 = 0.001;
+/// Steps after a slip's depth is regained in which falls are not read as the seat.
+const SETTLE_STEPS: u32 = 2;
 
 /// Pushing speed (m/s).
 const PUSH_SPEED: f64 = 0.005;
@@ -64,6 +73,11 @@ enum Phase {
     Push {
         offset: f64,
     },
+    /// Step `k` of a slip ([`Slip`]) in a push of `offset`, taken up again after it.
+    Slip {
+        offset: f64,
+        k: u32,
+    },
     Release,
     Hold,
 }
@@ -86,11 +100,26 @@ pub struct InsertExpert {
     sliding: f64,
     /// The release follows the felt seat after a person's reaction time.
     reaction: Reaction,
+    /// The push's slip, if it has one.
+    slip: Option<Slip>,
+    /// Whether the slip has been taken.
+    slipped: bool,
+    /// After a slip, the depth the push had reached before it (m) and the steps left to regain
+    /// it: until then falls are not read as the seat (the part slides back fast, and its
+    /// breakaway and the offset's own changes would read as clicks).
+    regain: Option<(f64, u32)>,
+    /// Steps after the depth is regained in which falls are not read as the seat.
+    settle: u32,
+    /// Push steps since the part began to slide under load.
+    slide_steps: u32,
+    /// What the last step meant, where it executed a slip.
+    intended: Option<[f32; 7]>,
 }
 
 impl InsertExpert {
-    /// With a perception error `err` (m), releasing `reaction` after the seat is felt.
-    pub(crate) fn new(err: V3, style: Style, reaction: Reaction) -> Self {
+    /// With a perception error `err` (m), releasing `reaction` after the seat is felt, with
+    /// `slip` in the push if given.
+    pub(crate) fn new(err: V3, style: Style, reaction: Reaction, slip: Option<Slip>) -> Self {
         Self {
             err,
             style,
@@ -101,7 +130,18 @@ impl InsertExpert {
             pushes: 0,
             sliding: 0.0,
             reaction,
+            slip,
+            slipped: false,
+            regain: None,
+            settle: 0,
+            slide_steps: 0,
+            intended: None,
         }
+    }
+
+    /// The executed translation of step `k` of the slip, `None` once it is over.
+    fn slip_step(&self, k: u32) -> Option<V3> {
+        self.slip.and_then(|s| s.step(k, 0.0015))
     }
 }
 
@@ -109,8 +149,12 @@ impl Expert for InsertExpert {
     fn pushing(&self) -> bool {
         matches!(
             self.phase,
-            Phase::Push { .. } | Phase::Release | Phase::Hold
+            Phase::Push { .. } | Phase::Slip { .. } | Phase::Release | Phase::Hold
         )
+    }
+
+    fn intended(&self) -> Option<[f32; 7]> {
+        self.intended
     }
 
     fn released(&self) -> bool {
@@ -122,6 +166,7 @@ impl Expert for InsertExpert {
         let entry = add(goal.entry, self.err);
         let f = push_force(obs, 6);
         let depth = entry[2] - p[2];
+        self.intended = None;
         match self.phase {
             Phase::Approach => {
                 let (a, arrived) = approach(p, entry);
@@ -140,19 +185,25 @@ impl Expert for InsertExpert {
                             sink: 0,
                         }
                     } else {
-                        Phase::Push { offset: 0.001 }
+                        Phase::Push {
+                            offset: START_OFFSET,
+                        }
                     };
                     return action([0.0; 3]);
                 }
                 if depth > 0.0025 {
-                    self.phase = Phase::Push { offset: 0.001 };
+                    self.phase = Phase::Push {
+                        offset: START_OFFSET,
+                    };
                 }
                 descend(p, entry)
             }
             Phase::Search { theta, sink } => {
                 let depth = self.surface.map_or(depth, |z| z - p[2]);
                 if depth > 0.001 {
-                    self.phase = Phase::Push { offset: 0.001 };
+                    self.phase = Phase::Push {
+                        offset: START_OFFSET,
+                    };
                     return action([0.0, 0.0, -0.001]);
                 }
                 if depth > 0.0004 && sink >= 0 {
@@ -195,6 +246,25 @@ impl Expert for InsertExpert {
                 } else {
                     0.0
                 };
+                // After a slip the push goes on; falls are not read as the seat until the
+                // depth of before the slip is regained, and for a few steps after (the part
+                // slides back fast and the push eases as it does).
+                let settling = match self.regain {
+                    Some((d, left)) if left > 0 && depth < d - REGAINED => {
+                        self.regain = Some((d, left - 1));
+                        true
+                    }
+                    Some(_) => {
+                        self.regain = None;
+                        self.settle = SETTLE_STEPS;
+                        true
+                    }
+                    None if self.settle > 0 => {
+                        self.settle -= 1;
+                        true
+                    }
+                    None => false,
+                };
                 let mut change = 0.6 * (PUSH_SPEED * super::DT - progress);
                 if f > FINE_FORCE {
                     change = change.min(FINE_STEP);
@@ -217,7 +287,8 @@ impl Expert for InsertExpert {
                 }
                 let seated = match self.style {
                     Style::ClickSeat => {
-                        self.sliding > 0.0
+                        !settling
+                            && self.sliding > 0.0
                             && window_fall(obs) > (CLICK_SHARE * self.sliding).max(0.4)
                     }
                     Style::FrictionFit => {
@@ -230,7 +301,38 @@ impl Expert for InsertExpert {
                     self.phase = Phase::Release;
                     return action([0.0; 3]);
                 }
+                if self.sliding > 0.0 {
+                    self.slide_steps += 1;
+                }
+                if let Some(slip) = self.slip
+                    && !self.slipped
+                    && self.slide_steps > slip.after
+                    && !self.reaction.felt()
+                {
+                    self.slipped = true;
+                    self.regain = Some((depth, REGAIN_STEPS));
+                    self.phase = Phase::Slip { offset, k: 0 };
+                    return self.act(obs, goal);
+                }
                 action([0.0, 0.0, -offset])
+            }
+            Phase::Slip { offset, k } => {
+                // The slip executes; the recording keeps what the demonstrator means to do
+                // from here: push on as hard as before.
+                let meant = action([0.0, 0.0, -offset]);
+                match self.slip_step(k) {
+                    Some(dx) => {
+                        self.phase = Phase::Slip { offset, k: k + 1 };
+                        self.intended = Some(meant);
+                        action(dx)
+                    }
+                    None => {
+                        // The depths of the slip are not progress.
+                        self.phase = Phase::Push { offset };
+                        self.pushes = 0;
+                        meant
+                    }
+                }
             }
             Phase::Release => {
                 if f < 0.3 {

@@ -30,26 +30,99 @@ pub trait Expert: Send {
     /// Whether the demonstrator has felt the task done and let go (it only releases and holds
     /// from now on).
     fn released(&self) -> bool;
+    /// The action the demonstrator meant on its last step, where what it executed was a slip
+    /// ([`Slip`]); `None` when it executed what it meant. A recording keeps this one (DART).
+    fn intended(&self) -> Option<[f32; 7]> {
+        None
+    }
 }
 
-/// The demonstrator of a task, its perception error drawn from `seed`.
+/// The demonstrator of a task, its perception error drawn from `seed`, without slips: the
+/// force-reading reference that force-free agents are built on and measured against.
 pub fn expert_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
+    build(task, seed, false)
+}
+
+/// The demonstrator that records datasets: [`expert_for`]'s, with a [`Slip`] in
+/// [`SLIP_SHARE`] of its key and button episodes (the same perception error and reaction time).
+pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
+    build(task, seed, true)
+}
+
+fn build(task: TaskId, seed: u64, slips: bool) -> Box<dyn Expert> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
     let err = perception_error(&mut rng);
     let reaction = Reaction::new(rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1));
+    let slip = Slip::draw(&mut rng, task).filter(|_| slips);
     match task {
         TaskId::Plug | TaskId::Usb => Box::new(insert::InsertExpert::new(
             err,
             insert::Style::FrictionFit,
             reaction,
+            None,
         )),
         TaskId::Key => Box::new(insert::InsertExpert::new(
             err,
             insert::Style::ClickSeat,
             reaction,
+            slip,
         )),
-        TaskId::Button => Box::new(button::ButtonExpert::new(err, reaction)),
+        TaskId::Button => Box::new(button::ButtonExpert::new(err, reaction, slip)),
         TaskId::Erase => Box::new(erase::EraseExpert::new(err)),
+    }
+}
+
+/// Share of key and button demonstrations with a slip.
+pub const SLIP_SHARE: f64 = 0.5;
+
+/// A slip of the demonstrator's hand in the middle of a push, before the seat or the latch is
+/// felt: it lets go (lifts for `lift` steps, then holds still for `pause`), then pushes on as
+/// hard as before (the key at once; the button after coming down onto its cap again, its press
+/// built back up four times as fast as at first), which is what a teleoperating person does
+/// who thought for an instant that the part had gone home. The recording keeps what the
+/// demonstrator means to do on those steps (push on; come down onto the cap), not the slip:
+/// this is DART (Laskey et al., "DART: Noise Injection for
+/// Robust Imitation Learning", CoRL 2017), perturbations executed and the supervisor's own
+/// actions recorded. Without it no demonstration ever stood off a part that is not home, so a
+/// learned policy that let go too early met states no demonstration held: deep in the lock,
+/// no force, the key not seated. Its F/T history then said "released", and it pushed no more
+/// than its own sensor reading, 0.3-0.5 N against tumblers of 2-5 N, until the time ran out
+/// (22 of FACT's 40 key rollouts at 2000 post-training steps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Slip {
+    /// Push steps once the key slides under load before the slip (2-14, so it comes at least
+    /// 2 mm short of the shallowest seat); the button's press slips after three times as many
+    /// (6-42 of its 22-75 steps of rising force).
+    pub after: u32,
+    /// Steps of lifting off (1.5-2 mm each).
+    pub lift: u32,
+    /// Steps of holding still after the lift.
+    pub pause: u32,
+}
+
+impl Slip {
+    /// With probability [`SLIP_SHARE`] on key and button, a slip at a uniform point of the push;
+    /// draws the same numbers from `rng` for every task, so what follows it does not change.
+    fn draw(rng: &mut ChaCha8Rng, task: TaskId) -> Option<Slip> {
+        let happens = rng.random_bool(SLIP_SHARE);
+        let slip = Slip {
+            after: rng.random_range(2..=14),
+            lift: rng.random_range(1..=3),
+            pause: rng.random_range(2..=10),
+        };
+        (happens && matches!(task, TaskId::Key | TaskId::Button)).then_some(slip)
+    }
+
+    /// The executed translation on step `k` of the slip (from 0) for a lift of `up` m per step,
+    /// or `None` once it is over.
+    pub(crate) fn step(&self, k: u32, up: f64) -> Option<V3> {
+        if k < self.lift {
+            Some([0.0, 0.0, up])
+        } else if k < self.lift + self.pause {
+            Some([0.0; 3])
+        } else {
+            None
+        }
     }
 }
 
@@ -74,6 +147,11 @@ impl Reaction {
     /// Respond `delay` steps after the event is felt (0: at once).
     pub(crate) fn new(delay: u32) -> Self {
         Self { delay, left: None }
+    }
+
+    /// Whether an event has been felt and the response is still to come or under way.
+    pub(crate) fn felt(&self) -> bool {
+        self.left.is_some()
     }
 
     /// Feed this step's detection; whether the response is due now. An event felt once
