@@ -19,7 +19,11 @@ fn main() {
     })
     .unwrap();
     let mut ok = 0;
-    for seed in 0..n {
+    // SEED0=2000000: start at another seed (the necessity bench's episodes start there).
+    let seed0: u64 = std::env::var("SEED0")
+        .map(|v| v.parse().unwrap())
+        .unwrap_or(0);
+    for seed in seed0..seed0 + n {
         let t = std::time::Instant::now();
         let mut obs = env.reset(seed).unwrap();
         // PLAIN=1: the demonstrator without slips (what force-free agents are built on).

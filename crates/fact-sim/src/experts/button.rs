@@ -29,9 +29,16 @@ enum Phase {
     },
     /// Step `k` of a slip ([`Slip`]) in a press of `offset`; after it the demonstrator comes
     /// down onto the cap again and presses on as hard as before.
-    Slip { offset: f64, peak: f64, k: u32 },
+    Slip {
+        offset: f64,
+        peak: f64,
+        k: u32,
+    },
     /// Coming down onto the cap after a slip, to take up a press of `offset`.
-    Return { offset: f64, peak: f64 },
+    Return {
+        offset: f64,
+        peak: f64,
+    },
     Release {
         steps: usize,
     },
@@ -130,7 +137,10 @@ impl Expert for ButtonExpert {
                 if !rebuilding {
                     self.settle = self.settle.saturating_sub(1);
                 }
-                if self.reaction.due(!settling && peak > 2.5 && click(obs, peak)) {
+                if self
+                    .reaction
+                    .due(!settling && peak > 2.5 && click(obs, peak))
+                {
                     self.phase = Phase::Release { steps: 0 };
                     return action([0.0, 0.0, 0.002]);
                 }

@@ -215,18 +215,32 @@ pub(crate) fn click(obs: &Observation, peak: f64) -> bool {
     hi - lo > 0.25 * peak
 }
 
-/// The largest fall of `fz` within the current window: the highest sample minus the lowest
-/// one after it (N). A click shows as a fall; a steady or rising push as none.
+/// The largest fall of `fz` into the current window: the highest sample minus the lowest one
+/// after it (N), the highest taken over the window and the last [`TAIL`] samples of the one
+/// before, so that a click that begins at the end of one window and bottoms out in the next
+/// is felt (within either window alone it shows as two small falls). A click shows as a fall;
+/// a steady or rising push as none. A previous window of exact zeros (the blinded observation
+/// of a force-free agent) is not read.
 pub(crate) fn window_fall(obs: &Observation) -> f64 {
+    let fz = |w: &fact_core::ForceWindow, i: usize| w.0[i * WRENCH_DIM + 2] as f64;
     let mut peak = f64::NEG_INFINITY;
+    if let Some(prev) = obs.history.last().filter(|w| w.0.iter().any(|&v| v != 0.0)) {
+        for i in WINDOW_LEN - TAIL..WINDOW_LEN {
+            peak = peak.max(fz(prev, i));
+        }
+    }
     let mut fall = 0.0f64;
     for i in 0..WINDOW_LEN {
-        let v = obs.wrench.0[i * WRENCH_DIM + 2] as f64;
+        let v = fz(&obs.wrench, i);
         peak = peak.max(v);
         fall = fall.max(peak - v);
     }
     fall
 }
+
+/// Samples of the previous window a fall may start in: 15 ms at 400 Hz, longer than the
+/// click's few milliseconds and shorter than the steps of a push.
+const TAIL: usize = 6;
 
 /// A step towards `target` at up to `vmax` (m/s), slowing in proportion to the distance
 /// (gain 1/s) so deltas shrink as the target nears, but never below [`MIN_STEP`] (or the whole
@@ -269,4 +283,44 @@ pub(crate) fn descend(p: V3, entry: V3) -> [f32; 7] {
 /// An action from a displacement (no rotation, gripper 0).
 pub(crate) fn action(dx: V3) -> [f32; 7] {
     [dx[0] as f32, dx[1] as f32, dx[2] as f32, 0.0, 0.0, 0.0, 0.0]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs_with(prev: &[f32], now: &[f32]) -> Observation {
+        let mut o = Observation::blank(0, 1, 3, "x");
+        let window = |fz: &[f32]| {
+            let mut w = fact_core::ForceWindow::zeros();
+            for (i, &v) in fz.iter().enumerate() {
+                w.0[i * WRENCH_DIM + 2] = v;
+            }
+            w
+        };
+        o.push_window(window(prev));
+        o.push_window(window(now));
+        o
+    }
+
+    #[test]
+    fn a_click_across_two_windows_is_one_fall_and_a_blinded_history_is_not_read() {
+        // A steady 3 N push whose click begins in the last samples of the previous window and
+        // bottoms out (1.9 N) at the start of this one, then recovers.
+        let mut prev = vec![3.0; WINDOW_LEN];
+        prev[WINDOW_LEN - 1] = 2.6;
+        let mut now = vec![2.9; WINDOW_LEN];
+        now[0] = 1.9;
+        now[1] = 2.4;
+        let o = obs_with(&prev, &now);
+        assert!((window_fall(&o) - 1.1).abs() < 1e-5, "{}", window_fall(&o));
+        // Within the current window alone the fall is 0: the lowest sample comes first.
+        let blind = obs_with(&[0.0; WINDOW_LEN], &now);
+        assert_eq!(window_fall(&blind), 0.0);
+        // A fall long before the window's end is not carried over.
+        let mut early = vec![3.0; WINDOW_LEN];
+        early[..WINDOW_LEN - TAIL].fill(5.0);
+        let o = obs_with(&early, &[3.0; WINDOW_LEN]);
+        assert_eq!(window_fall(&o), 0.0);
+    }
 }
