@@ -235,13 +235,16 @@ fn every_demonstrator_solves_its_task() {
     }
 }
 
-/// One demonstration: per step the executed action and what the demonstrator meant.
+/// One step of a demonstration: the executed action and what the demonstrator meant.
+type DemoStep = ([f32; 7], Option<[f32; 7]>);
+
+/// One demonstration, step by step, and how it ended.
 fn demonstration(
     e: &mut Env,
     task: TaskId,
     seed: u64,
     slips: bool,
-) -> (Vec<([f32; 7], Option<[f32; 7]>)>, fact_sim::Status) {
+) -> (Vec<DemoStep>, fact_sim::Status) {
     let mut obs = e.reset(seed).unwrap();
     let mut expert = if slips {
         fact_sim::demonstrator_for(task, seed)
