@@ -660,7 +660,9 @@ mod tests {
         assert_eq!(shown.experiment(), p.experiment());
         assert_eq!(shown.tables[0].paper["fact"], vec![60.0]);
         // A training change does.
-        let trained = Protocol::from_toml(&q.replace("steps = 500", "steps = 400")).unwrap();
+        let retrained = q.replace("steps = 2000", "steps = 1999");
+        assert_ne!(retrained, q, "the quickstart's post-training steps changed");
+        let trained = Protocol::from_toml(&retrained).unwrap();
         assert_ne!(trained.experiment(), p.experiment());
         // Paper values: one per task, in percent, of the table's methods.
         for (bad, named) in [
