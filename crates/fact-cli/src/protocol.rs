@@ -625,7 +625,15 @@ mod tests {
     #[test]
     fn every_shipped_protocol_parses_and_shards_cover_every_job_once() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
-        for name in ["smoke.toml", "paper.toml", "quickstart.toml"] {
+        for name in [
+            "smoke.toml",
+            "paper.toml",
+            "quickstart.toml",
+            "force-check.toml",
+            "force-check-button.toml",
+            "force-check-long.toml",
+            "force-check-long-button.toml",
+        ] {
             let p = Protocol::from_file(&dir.join(name)).unwrap();
             let jobs = p.jobs(&[]).unwrap();
             let mut seen: Vec<Job> = Vec::new();
