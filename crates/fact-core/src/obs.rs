@@ -74,6 +74,21 @@ impl ForceWindow {
     pub fn mean(&self) -> [f32; WRENCH_DIM] {
         window_mean(&self.0)
     }
+
+    /// The largest fall of component `axis` within the window: the highest value so far minus
+    /// a later sample, the highest starting at `peak` (`f64::NEG_INFINITY` for the window
+    /// alone, or the highest of what came before it). A click shows as a fall; a steady or
+    /// rising push as none.
+    pub fn largest_fall(&self, axis: usize, peak: f64) -> f64 {
+        let mut peak = peak;
+        let mut fall = 0.0f64;
+        for row in self.0.chunks_exact(WRENCH_DIM) {
+            let v = row[axis] as f64;
+            peak = peak.max(v);
+            fall = fall.max(peak - v);
+        }
+        fall
+    }
 }
 
 /// The mean wrench of a window given as rows of `WRENCH_DIM` values (a `ForceWindow`'s data,

@@ -183,18 +183,6 @@ impl StepRow {
     }
 }
 
-/// Largest fall of `fz` within a window: the highest sample minus the lowest one after it.
-fn window_fall_z(obs: &Observation) -> f64 {
-    let mut peak = f64::NEG_INFINITY;
-    let mut fall = 0.0f64;
-    for s in obs.wrench.0.chunks_exact(fact_core::WRENCH_DIM) {
-        let v = s[2] as f64;
-        peak = peak.max(v);
-        fall = fall.max(peak - v);
-    }
-    fall
-}
-
 /// [`run_episode`], appending one [`StepRow`] per executed step to `rows` when given.
 pub fn run_episode_traced(
     env: &mut Env,
@@ -287,7 +275,7 @@ fn step_row(
         tcp_z_mm: tcp[2] * 1e3,
         reference_z_mm: reference[2] * 1e3,
         push_n: obs.wrench.mean()[2] as f64,
-        fall_n: window_fall_z(obs),
+        fall_n: obs.wrench.largest_fall(2, f64::NEG_INFINITY),
         contact_n: info.map_or(0.0, |i| i.contact_force),
         progress: info.map_or(0.0, |i| i.progress),
     }

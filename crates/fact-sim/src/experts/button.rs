@@ -27,9 +27,10 @@ enum Phase {
         offset: f64,
         peak: f64,
     },
-    /// Step `k` of a slip ([`Slip`]) in a press of `offset`; after it the demonstrator comes
+    /// Step `k` of `slip` in a press of `offset`; after it the demonstrator comes
     /// down onto the cap again and presses on as hard as before.
     Slip {
+        slip: Slip,
         offset: f64,
         peak: f64,
         k: u32,
@@ -51,10 +52,8 @@ pub struct ButtonExpert {
     err: V3,
     phase: Phase,
     reaction: Reaction,
-    /// The press's slip, if it has one.
+    /// The press's slip, while it is still to come.
     slip: Option<Slip>,
-    /// Whether the slip has been taken.
-    slipped: bool,
     /// Press steps so far.
     presses: u32,
     /// After a slip, the offset the press had reached (m): it is built up again to it fast,
@@ -75,7 +74,6 @@ impl ButtonExpert {
             phase: Phase::Approach,
             reaction,
             slip,
-            slipped: false,
             presses: 0,
             regain: 0.0,
             settle: 0,
@@ -146,12 +144,16 @@ impl Expert for ButtonExpert {
                 }
                 self.presses += 1;
                 if let Some(slip) = self.slip
-                    && !self.slipped
                     && self.presses > 3 * slip.after
                     && !self.reaction.felt()
                 {
-                    self.slipped = true;
-                    self.phase = Phase::Slip { offset, peak, k: 0 };
+                    self.slip = None;
+                    self.phase = Phase::Slip {
+                        slip,
+                        offset,
+                        peak,
+                        k: 0,
+                    };
                     return self.act(obs, goal);
                 }
                 let step = if rebuilding {
@@ -165,13 +167,19 @@ impl Expert for ButtonExpert {
                 };
                 action([0.0, 0.0, -offset])
             }
-            Phase::Slip { offset, peak, k } => {
+            Phase::Slip {
+                slip,
+                offset,
+                peak,
+                k,
+            } => {
                 // The slip executes; the recording keeps what the demonstrator means to do
                 // from here: come down onto the cap again.
                 let meant = descend(p, entry);
-                match self.slip.and_then(|s| s.step(k, 0.002)) {
+                match slip.step(k, 0.002) {
                     Some(dx) => {
                         self.phase = Phase::Slip {
+                            slip,
                             offset,
                             peak,
                             k: k + 1,

@@ -73,8 +73,9 @@ enum Phase {
     Push {
         offset: f64,
     },
-    /// Step `k` of a slip ([`Slip`]) in a push of `offset`, taken up again after it.
+    /// Step `k` of `slip` in a push of `offset`, taken up again after it.
     Slip {
+        slip: Slip,
         offset: f64,
         k: u32,
     },
@@ -100,10 +101,8 @@ pub struct InsertExpert {
     sliding: f64,
     /// The release follows the felt seat after a person's reaction time.
     reaction: Reaction,
-    /// The push's slip, if it has one.
+    /// The push's slip, while it is still to come.
     slip: Option<Slip>,
-    /// Whether the slip has been taken.
-    slipped: bool,
     /// After a slip, the depth the push had reached before it (m) and the steps left to regain
     /// it: until then falls are not read as the seat (the part slides back fast, and its
     /// breakaway and the offset's own changes would read as clicks).
@@ -131,17 +130,11 @@ impl InsertExpert {
             sliding: 0.0,
             reaction,
             slip,
-            slipped: false,
             regain: None,
             settle: 0,
             slide_steps: 0,
             intended: None,
         }
-    }
-
-    /// The executed translation of step `k` of the slip, `None` once it is over.
-    fn slip_step(&self, k: u32) -> Option<V3> {
-        self.slip.and_then(|s| s.step(k, 0.0015))
     }
 }
 
@@ -305,24 +298,27 @@ impl Expert for InsertExpert {
                     self.slide_steps += 1;
                 }
                 if let Some(slip) = self.slip
-                    && !self.slipped
                     && self.slide_steps > slip.after
                     && !self.reaction.felt()
                 {
-                    self.slipped = true;
+                    self.slip = None;
                     self.regain = Some((depth, REGAIN_STEPS));
-                    self.phase = Phase::Slip { offset, k: 0 };
+                    self.phase = Phase::Slip { slip, offset, k: 0 };
                     return self.act(obs, goal);
                 }
                 action([0.0, 0.0, -offset])
             }
-            Phase::Slip { offset, k } => {
+            Phase::Slip { slip, offset, k } => {
                 // The slip executes; the recording keeps what the demonstrator means to do
                 // from here: push on as hard as before.
                 let meant = action([0.0, 0.0, -offset]);
-                match self.slip_step(k) {
+                match slip.step(k, 0.0015) {
                     Some(dx) => {
-                        self.phase = Phase::Slip { offset, k: k + 1 };
+                        self.phase = Phase::Slip {
+                            slip,
+                            offset,
+                            k: k + 1,
+                        };
                         self.intended = Some(meant);
                         action(dx)
                     }

@@ -222,20 +222,16 @@ pub(crate) fn click(obs: &Observation, peak: f64) -> bool {
 /// a steady or rising push as none. A previous window of exact zeros (the blinded observation
 /// of a force-free agent) is not read.
 pub(crate) fn window_fall(obs: &Observation) -> f64 {
-    let fz = |w: &fact_core::ForceWindow, i: usize| w.0[i * WRENCH_DIM + 2] as f64;
-    let mut peak = f64::NEG_INFINITY;
-    if let Some(prev) = obs.history.last().filter(|w| w.0.iter().any(|&v| v != 0.0)) {
-        for i in WINDOW_LEN - TAIL..WINDOW_LEN {
-            peak = peak.max(fz(prev, i));
-        }
-    }
-    let mut fall = 0.0f64;
-    for i in 0..WINDOW_LEN {
-        let v = fz(&obs.wrench, i);
-        peak = peak.max(v);
-        fall = fall.max(peak - v);
-    }
-    fall
+    let peak = obs
+        .history
+        .last()
+        .filter(|w| w.0.iter().any(|&v| v != 0.0))
+        .map_or(f64::NEG_INFINITY, |prev| {
+            (WINDOW_LEN - TAIL..WINDOW_LEN)
+                .map(|i| prev.0[i * WRENCH_DIM + 2] as f64)
+                .fold(f64::NEG_INFINITY, f64::max)
+        });
+    obs.wrench.largest_fall(2, peak)
 }
 
 /// Samples of the previous window a fall may start in: 15 ms at 400 Hz, longer than the
