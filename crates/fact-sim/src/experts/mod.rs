@@ -126,14 +126,21 @@ impl Slip {
     }
 }
 
-/// A person's reaction time to a felt event, in 15 Hz steps after the step whose F/T window
-/// shows it, uniform per episode: 1 to 3 steps (67-200 ms, 67-267 ms after the event itself,
-/// which may fall anywhere in its window), the range of simple reaction times to touch and of
-/// haptic teleoperation. The demonstrators keep doing what they did until then. Without it,
-/// every demonstration released on the very step its window showed the seat, so a learned
-/// policy never saw an event in its F/T history while it was still pushing: the states a
-/// policy that replans every few steps meets right after the event were in no demonstration.
-pub(crate) const REACTION_STEPS: (u32, u32) = (1, 3);
+/// A teleoperating person's reaction time to a felt event, in 15 Hz steps after the step whose
+/// F/T window shows it, uniform per episode: 1 to 8 steps (67-533 ms after that step, up to
+/// 600 ms after the event itself, which may fall anywhere in its window). Simple reaction to
+/// touch is 150-250 ms; a haptic teleoperation rig adds its force-feedback and command
+/// latency (tens to a few hundred ms), and a decision to stop takes longer than a simple
+/// reaction. The demonstrators keep doing what they did until then. Without a delay every
+/// demonstration released on the very step its window showed the seat, so a learned policy
+/// never saw an event in its F/T history while it was still pushing. With 1 to 3 steps (the
+/// first choice), no demonstration frame pushed on with the event more than 3 windows back,
+/// while a policy that executes 8 actions of each chunk before it replans meets the event up
+/// to 8 windows back at its first replan after it: FACT's history path then moved its actions
+/// less than its current window did (`fact probe force`: 0.20 mm against 0.76 mm) and it
+/// over-inserted the key in 32 of 40 rollouts (7/40 succeeded); with 1 to 8, 18/40 succeeded
+/// and the history's share doubled (0.38 mm against 0.74 mm), at the same seeds and sizes.
+pub(crate) const REACTION_STEPS: (u32, u32) = (1, 8);
 
 /// The delayed response to an event: [`Reaction::due`] turns true `delay` steps after the
 /// first step that felt it, and stays true.
