@@ -207,6 +207,11 @@ impl ServerHandle {
         self.shared.active.load(Ordering::SeqCst)
     }
 
+    /// Connections in their HTTP handshake now.
+    pub fn handshaking(&self) -> usize {
+        self.shared.handshaking.load(Ordering::SeqCst)
+    }
+
     /// Stop accepting clients (connected clients finish their connection).
     pub fn stop(mut self) {
         self.shutdown();

@@ -542,3 +542,166 @@ fn a_flood_of_bad_requests_leaves_the_server_serving_with_its_memory_flat() {
         );
     }
 }
+
+/// The handshake corpus (`fuzz/corpus/handshake`): HTTP request heads as clients send them.
+fn handshake_corpus() -> Vec<Vec<u8>> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/corpus/handshake");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    files.iter().map(|p| std::fs::read(p).unwrap()).collect()
+}
+
+/// One request head mutated the way a broken or hostile client would: bytes flipped or set,
+/// cut short, junk or a huge header inserted, line ends lost.
+fn mutate_head(rng: &mut ChaCha8Rng, base: &[u8]) -> Vec<u8> {
+    let mut b = base.to_vec();
+    match rng.random_range(0..6) {
+        0 => {
+            for _ in 0..rng.random_range(1..6) {
+                let i = rng.random_range(0..b.len());
+                b[i] ^= 1 << rng.random_range(0..8);
+            }
+        }
+        1 => b.truncate(rng.random_range(0..b.len())),
+        2 => {
+            let i = rng.random_range(0..b.len());
+            let junk: Vec<u8> = (0..rng.random_range(1..64)).map(|_| rng.random()).collect();
+            b.splice(i..i, junk);
+        }
+        3 => {
+            // A header line longer than any head the server reads.
+            let at = b.windows(2).position(|w| w == b"\r\n").map_or(0, |i| i + 2);
+            let mut line = b"X-Pad: ".to_vec();
+            line.extend(std::iter::repeat_n(b'a', rng.random_range(1..40_000)));
+            line.extend(b"\r\n");
+            b.splice(at..at, line);
+        }
+        4 => b.retain(|&c| c != b'\r'),
+        _ => {
+            let i = rng.random_range(0..b.len());
+            b[i] = [0, 0xff, b' ', b':', b'\n'][rng.random_range(0..5)];
+        }
+    }
+    b
+}
+
+/// What the server did with one connection's bytes: the first line it answered (empty if it
+/// closed without a word), or `None` if it held the connection past `within`.
+fn answer_to(
+    addr: std::net::SocketAddr,
+    bytes: &[u8],
+    within: std::time::Duration,
+) -> Option<String> {
+    let mut s = TcpStream::connect(addr).unwrap();
+    // The server may close before reading everything: a failed write is an answer too.
+    let _ = s.write_all(bytes);
+    let _ = s.shutdown(std::net::Shutdown::Write);
+    let t = std::time::Instant::now();
+    s.set_read_timeout(Some(std::time::Duration::from_millis(20)))
+        .unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    while t.elapsed() < within {
+        match s.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if timed_out(&e) => continue,
+            Err(_) => break,
+        }
+    }
+    if t.elapsed() >= within {
+        return None;
+    }
+    let end = got
+        .windows(2)
+        .position(|w| w == b"\r\n")
+        .unwrap_or(got.len());
+    Some(String::from_utf8_lossy(&got[..end]).into_owned())
+}
+
+/// Seeded mutations of the handshake corpus (the `handshake` fuzz target's inputs), sixteen
+/// connections at a time: each is answered or closed within its deadline, never held, while a
+/// connected client is served throughout; afterwards no handshake and no slot is left taken.
+#[test]
+fn mutated_handshakes_are_answered_or_closed_and_disturb_no_one() {
+    let ms = std::time::Duration::from_millis;
+    let server = serve(ServeConfig {
+        api_key: Some("s3cret".into()),
+        handshake_timeout: ms(250),
+        ..Default::default()
+    });
+    let p = policy();
+    let obs = episode(&p, 5, 2);
+    let mut honest = Client::connect(&server.url(), Some("s3cret")).unwrap();
+    let corpus = handshake_corpus();
+    assert!(corpus.len() >= 4, "the handshake corpus is missing files");
+    // The corpus itself: an upgrade without the key is refused, with it accepted, the health
+    // check answered.
+    let firsts: Vec<Option<String>> = corpus
+        .iter()
+        .map(|b| answer_to(server.addr(), b, ms(3000)))
+        .collect();
+    let seen = |code: &str| firsts.iter().flatten().any(|l| l.contains(code));
+    assert!(
+        seen(" 101 ") && seen(" 401 ") && seen(" 200 "),
+        "{firsts:?}"
+    );
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let inputs: Vec<Vec<u8>> = (0..320)
+        .map(|i| mutate_head(&mut rng, &corpus[i % corpus.len()]))
+        .collect();
+    let addr = server.addr();
+    let outcomes: Vec<Option<String>> = std::thread::scope(|scope| {
+        let workers: Vec<_> = inputs
+            .chunks(20)
+            .map(|part| {
+                scope.spawn(move || {
+                    part.iter()
+                        .map(|b| answer_to(addr, b, ms(3000)))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        // The connected client is served while they come.
+        while !workers.iter().all(|w| w.is_finished()) {
+            assert_eq!(
+                honest.infer(&obs[1], Some(2)).unwrap(),
+                p.predict(&obs[1], 2).unwrap()
+            );
+        }
+        workers
+            .into_iter()
+            .flat_map(|w| w.join().unwrap())
+            .collect()
+    });
+    let held: Vec<usize> = (0..outcomes.len())
+        .filter(|&i| outcomes[i].is_none())
+        .collect();
+    assert!(
+        held.is_empty(),
+        "connections held past their deadline: {held:?}"
+    );
+    let answered = outcomes
+        .iter()
+        .flatten()
+        .filter(|l| l.starts_with("HTTP/1.1 "))
+        .count();
+    assert!(
+        answered > 30,
+        "only {answered} of 320 got an HTTP answer: {outcomes:?}"
+    );
+    assert_eq!(
+        honest.infer(&obs[1], Some(2)).unwrap(),
+        p.predict(&obs[1], 2).unwrap()
+    );
+    let t = std::time::Instant::now();
+    while (server.handshaking() > 0 || server.active_clients() > 1) && t.elapsed() < ms(3000) {
+        std::thread::sleep(ms(20));
+    }
+    assert_eq!(server.handshaking(), 0, "handshakes left counted in");
+    assert_eq!(server.active_clients(), 1, "slots left taken");
+    assert!(http_get(server.addr(), "/healthz", "").contains("200 OK"));
+}
