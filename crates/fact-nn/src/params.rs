@@ -372,3 +372,55 @@ pub fn copy_matching<T: Module, S: Module>(target: T, source: &S) -> (T, Vec<Str
         .collect();
     (set_param_values(target, &values), unmatched)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A safetensors file: the 8-byte header length, the JSON header, the data.
+    fn file(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut b = (header.len() as u64).to_le_bytes().to_vec();
+        b.extend_from_slice(header.as_bytes());
+        b.extend_from_slice(data);
+        b
+    }
+
+    fn refused(bytes: &[u8]) -> String {
+        match parse_safetensors(bytes, "crafted.safetensors") {
+            Ok(_) => panic!("a crafted file was read"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn crafted_safetensors_headers_are_refused_before_any_allocation() {
+        let good = file(
+            r#"{"t":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+            &[0; 8],
+        );
+        let (t, _) = parse_safetensors(&good, "good").unwrap();
+        assert_eq!(t["t"].values, [0.0, 0.0]);
+        // A header length past the file's end, or that cannot be a length at all.
+        for claim in [u64::MAX, good.len() as u64, 1 << 40] {
+            let mut b = good.clone();
+            b[..8].copy_from_slice(&claim.to_le_bytes());
+            assert!(refused(&b).contains("crafted.safetensors"));
+        }
+        // Shapes whose element count overflows, or does not match the tensor's bytes.
+        for shape in ["[4294967296,4294967296,16]", "[3]", "[18446744073709551615]"] {
+            let h = format!(r#"{{"t":{{"dtype":"F32","shape":{shape},"data_offsets":[0,8]}}}}"#);
+            assert!(refused(&file(&h, &[0; 8])).contains("crafted.safetensors"));
+        }
+        // Offsets past the data, reversed, or overlapping another tensor.
+        for offsets in ["[0,16]", "[8,0]", "[0,18446744073709551615]"] {
+            let h = format!(r#"{{"t":{{"dtype":"F32","shape":[2],"data_offsets":{offsets}}}}}"#);
+            assert!(refused(&file(&h, &[0; 8])).contains("crafted.safetensors"));
+        }
+        let h = r#"{"a":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"b":{"dtype":"F32","shape":[2],"data_offsets":[4,12]}}"#;
+        assert!(refused(&file(h, &[0; 12])).contains("crafted.safetensors"));
+        // A header that is not JSON, and a dtype the checkpoints never hold.
+        assert!(refused(&file("{not json", &[])).contains("crafted.safetensors"));
+        let h = r#"{"t":{"dtype":"F64","shape":[1],"data_offsets":[0,8]}}"#;
+        assert!(refused(&file(h, &[0; 8])).contains("F64"));
+    }
+}
