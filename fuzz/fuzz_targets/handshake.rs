@@ -9,8 +9,6 @@ use std::net::{Shutdown, SocketAddr, TcpStream};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use fact_policy::force::{FactConfig, ForceMethod};
-use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel};
 use fact_serve::{ServeConfig, Server, ServerHandle};
 use libfuzzer_sys::fuzz_target;
 
@@ -19,10 +17,7 @@ const DEADLINE: Duration = Duration::from_millis(200);
 fn server() -> &'static ServerHandle {
     static SERVER: OnceLock<ServerHandle> = OnceLock::new();
     SERVER.get_or_init(|| {
-        let device = burn::tensor::Device::flex();
-        let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
-        let norm = NormStats::identity(cfg.state_dim, cfg.action_dim);
-        let policy = Policy::new(PolicyModel::new(&cfg, 1, &device), norm, device);
+        let policy = fact_fuzz::tiny_policy();
         let config = ServeConfig {
             api_key: Some("s3cret".into()),
             handshake_timeout: DEADLINE,

@@ -5,18 +5,12 @@
 
 use std::sync::OnceLock;
 
-use fact_policy::force::{FactConfig, ForceMethod};
-use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel};
+use fact_policy::Policy;
 use libfuzzer_sys::fuzz_target;
 
 fn policy() -> &'static Policy {
     static POLICY: OnceLock<Policy> = OnceLock::new();
-    POLICY.get_or_init(|| {
-        let device = burn::tensor::Device::flex();
-        let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
-        let norm = NormStats::identity(cfg.state_dim, cfg.action_dim);
-        Policy::new(PolicyModel::new(&cfg, 1, &device), norm, device)
-    })
+    POLICY.get_or_init(fact_fuzz::tiny_policy)
 }
 
 fuzz_target!(|data: &[u8]| {

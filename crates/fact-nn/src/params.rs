@@ -407,7 +407,11 @@ mod tests {
             assert!(refused(&b).contains("crafted.safetensors"));
         }
         // Shapes whose element count overflows, or does not match the tensor's bytes.
-        for shape in ["[4294967296,4294967296,16]", "[3]", "[18446744073709551615]"] {
+        for shape in [
+            "[4294967296,4294967296,16]",
+            "[3]",
+            "[18446744073709551615]",
+        ] {
             let h = format!(r#"{{"t":{{"dtype":"F32","shape":{shape},"data_offsets":[0,8]}}}}"#);
             assert!(refused(&file(&h, &[0; 8])).contains("crafted.safetensors"));
         }
