@@ -409,7 +409,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             .push(json!({"name": t.name, "title": t.title, "baseline": t.baseline, "rows": rows}));
     }
     // Failure modes and their diagnosis.
-    md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them. Closest: the failed rollouts' median closest horizontal approach to the entry point (centimetres: the policy never found the part).\n\n| Method | Task | failures | labels | diagnosis | agreement | closest (mm) |\n|---|---|---:|---|---|---:|---:|\n");
+    md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them. Closest: the failed rollouts' median closest horizontal approach to the entry point, in millimetres (tens of millimetres would mean the policy never found the part).\n\n| Method | Task | failures | labels | diagnosis | agreement | closest (mm) |\n|---|---|---:|---|---|---:|---:|\n");
     for ((m, task), s) in &r {
         let failed = s.rollouts - s.successes;
         if failed == 0 {
