@@ -349,23 +349,28 @@ fn timed_out(e: &std::io::Error) -> bool {
     )
 }
 
-/// Whether the server closed `s` within `within` (a read returns end of file or an error).
-fn closed_within(s: &mut TcpStream, within: std::time::Duration) -> bool {
+/// What the server sent on `s` until it closed the connection (end of file or an error), or
+/// `None` if it kept it open past `within`.
+fn read_until_closed(s: &mut TcpStream, within: std::time::Duration) -> Option<Vec<u8>> {
     let t = std::time::Instant::now();
     s.set_read_timeout(Some(std::time::Duration::from_millis(20)))
         .unwrap();
+    let mut got = Vec::new();
     let mut buf = [0u8; 4096];
     while t.elapsed() < within {
         match s.read(&mut buf) {
-            Ok(0) => return true,
-            Ok(_) => continue,
-            Err(e) if timed_out(&e) => {
-                continue;
-            }
-            Err(_) => return true,
+            Ok(0) => return Some(got),
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if timed_out(&e) => continue,
+            Err(_) => return Some(got),
         }
     }
-    false
+    None
+}
+
+/// Whether the server closed `s` within `within`.
+fn closed_within(s: &mut TcpStream, within: std::time::Duration) -> bool {
+    read_until_closed(s, within).is_some()
 }
 
 #[test]
@@ -543,17 +548,6 @@ fn a_flood_of_bad_requests_leaves_the_server_serving_with_its_memory_flat() {
     }
 }
 
-/// The handshake corpus (`fuzz/corpus/handshake`): HTTP request heads as clients send them.
-fn handshake_corpus() -> Vec<Vec<u8>> {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../fuzz/corpus/handshake");
-    let mut files: Vec<_> = std::fs::read_dir(&dir)
-        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
-        .map(|e| e.unwrap().path())
-        .collect();
-    files.sort();
-    files.iter().map(|p| std::fs::read(p).unwrap()).collect()
-}
-
 /// One request head mutated the way a broken or hostile client would: bytes flipped or set,
 /// cut short, junk or a huge header inserted, line ends lost.
 fn mutate_head(rng: &mut ChaCha8Rng, base: &[u8]) -> Vec<u8> {
@@ -599,22 +593,7 @@ fn answer_to(
     // The server may close before reading everything: a failed write is an answer too.
     let _ = s.write_all(bytes);
     let _ = s.shutdown(std::net::Shutdown::Write);
-    let t = std::time::Instant::now();
-    s.set_read_timeout(Some(std::time::Duration::from_millis(20)))
-        .unwrap();
-    let mut got = Vec::new();
-    let mut buf = [0u8; 4096];
-    while t.elapsed() < within {
-        match s.read(&mut buf) {
-            Ok(0) => break,
-            Ok(n) => got.extend_from_slice(&buf[..n]),
-            Err(e) if timed_out(&e) => continue,
-            Err(_) => break,
-        }
-    }
-    if t.elapsed() >= within {
-        return None;
-    }
+    let got = read_until_closed(&mut s, within)?;
     let end = got
         .windows(2)
         .position(|w| w == b"\r\n")
@@ -636,7 +615,10 @@ fn mutated_handshakes_are_answered_or_closed_and_disturb_no_one() {
     let p = policy();
     let obs = episode(&p, 5, 2);
     let mut honest = Client::connect(&server.url(), Some("s3cret")).unwrap();
-    let corpus = handshake_corpus();
+    let corpus: Vec<Vec<u8>> = common::fuzz_corpus("handshake")
+        .into_iter()
+        .map(|(_, b)| b)
+        .collect();
     assert!(corpus.len() >= 4, "the handshake corpus is missing files");
     // The corpus itself: an upgrade without the key is refused, with it accepted, the health
     // check answered.

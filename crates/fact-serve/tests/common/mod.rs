@@ -1,4 +1,5 @@
-//! Shared by the serving tests.
+//! Shared by the serving tests (each test binary uses a part of it).
+#![allow(dead_code)]
 
 use fact_nn::params::{param_values, set_param_values};
 use fact_policy::force::FactConfig;
@@ -22,4 +23,25 @@ pub fn policy() -> Policy {
         NormStats::identity(cfg.state_dim, cfg.action_dim),
         device,
     )
+}
+
+/// The files of a fuzz seed corpus (`fuzz/corpus/<target>`), sorted by name: (name, bytes).
+pub fn fuzz_corpus(target: &str) -> Vec<(String, Vec<u8>)> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../fuzz/corpus")
+        .join(target);
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
+    files.sort();
+    files
+        .into_iter()
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().into_owned(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect()
 }
