@@ -136,10 +136,10 @@ impl Slip {
 /// never saw an event in its F/T history while it was still pushing. With 1 to 3 steps (the
 /// first choice), no demonstration frame pushed on with the event more than 3 windows back,
 /// while a policy that executes 8 actions of each chunk before it replans meets the event up
-/// to 8 windows back at its first replan after it: FACT's history path then moved its actions
-/// less than its current window did (`fact probe force`: 0.20 mm against 0.76 mm) and it
-/// over-inserted the key in 32 of 40 rollouts (7/40 succeeded); with 1 to 8, 18/40 succeeded
-/// and the history's share doubled (0.38 mm against 0.74 mm), at the same seeds and sizes.
+/// to 8 windows back at its first replan after it. FACT's history path then moved its actions
+/// less than its current window did (`fact probe force`: 0.20 mm against 0.76 mm); with 1 to
+/// 8 its share doubled (0.38 mm against 0.74 mm) at the same seeds and sizes, though on the
+/// key FACT stayed close to pi0.5 + LN (63 and 57 of 160 rollouts).
 pub(crate) const REACTION_STEPS: (u32, u32) = (1, 8);
 
 /// The delayed response to an event: [`Reaction::due`] turns true `delay` steps after the
