@@ -16,8 +16,6 @@ use fact_train::{SourceConfig, SyntheticConfig, SyntheticSource, TrainConfig, Tr
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::commands::parse_force;
-
 /// `fact bench policy`.
 #[derive(Debug, clap::Args)]
 pub struct BenchPolicyArgs {
@@ -172,7 +170,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
     for name in methods.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         cases.push(Case {
             label: name.to_string(),
-            config: base.clone().with_force(parse_force(name)?, false),
+            config: base.clone().with_force(name.parse()?, false),
             raw_extra: 0,
         });
     }

@@ -7,10 +7,8 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use fact_core::Observation;
 use fact_nn::DeviceKind;
-use fact_policy::force::{FactConfig, ForceVlaConfig, TaVlaConfig};
 use fact_policy::{
-    Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, SamplingCost, Variant,
-    load_policy,
+    Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, SamplingCost, load_policy,
 };
 use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -190,40 +188,6 @@ enum ModelCommand {
         json: bool,
     },
 }
-
-/// A force method by its command-line name.
-pub fn parse_force(name: &str) -> Result<ForceMethod> {
-    let f = FactConfig::default();
-    Ok(match name {
-        "none" => ForceMethod::None,
-        "fact" => ForceMethod::Fact(f),
-        "fact-no-gate" => ForceMethod::Fact(FactConfig { gate: false, ..f }),
-        "fact-no-current" => ForceMethod::Fact(FactConfig {
-            current: false,
-            ..f
-        }),
-        "fact-no-history" => ForceMethod::Fact(FactConfig {
-            history: false,
-            ..f
-        }),
-        "tavla" | "ta-vla" => ForceMethod::TaVla(TaVlaConfig::default()),
-        "forcevla" => ForceMethod::ForceVla(ForceVlaConfig::default()),
-        _ => bail!(
-            "unknown force method {name:?}: use none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla or forcevla"
-        ),
-    })
-}
-
-/// Every force method name `parse_force` knows, plain first.
-pub const FORCE_METHODS: [&str; 7] = [
-    "none",
-    "fact",
-    "fact-no-gate",
-    "fact-no-current",
-    "fact-no-history",
-    "tavla",
-    "forcevla",
-];
 
 #[derive(Debug, Args)]
 struct TrainArgs {
@@ -416,10 +380,7 @@ fn parse_schedules(names: &[String]) -> Result<Vec<NoiseSchedule>> {
     } else {
         names.to_vec()
     };
-    names
-        .iter()
-        .map(|n| NoiseSchedule::parse(n).map_err(anyhow::Error::msg))
-        .collect()
+    names.iter().map(|n| Ok(NoiseSchedule::parse(n)?)).collect()
 }
 
 fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
@@ -507,24 +468,15 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn parse_variant(v: &str) -> Result<Variant> {
-    match v {
-        "pi05" => Ok(Variant::Pi05),
-        "pi0" => Ok(Variant::Pi0),
-        "pi0_adarms" | "pi0-adarms" => Ok(Variant::Pi0Adarms),
-        _ => bail!("unknown variant {v:?}: use pi05, pi0 or pi0_adarms"),
-    }
-}
-
 fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> Result<ExitCode> {
     let mut c = PolicyConfig::preset(preset)?;
     if let Some(v) = variant {
-        c.variant = parse_variant(v)?;
+        c.variant = v.parse()?;
     }
     if force == "all" {
         return added_params_table(&c, preset, json);
     }
-    c.force.method = parse_force(force)?;
+    c.force.method = force.parse()?;
     let counts = PolicyModel::param_counts(&c);
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     if json {
@@ -563,8 +515,8 @@ fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<E
     let base_cost = SamplingCost::of(base);
     let plain_macs = base_cost.total() as f64;
     let mut rows = Vec::new();
-    for name in FORCE_METHODS.iter().skip(1) {
-        let c = base.clone().with_force(parse_force(name)?, false);
+    for name in ForceMethod::NAMES.iter().skip(1) {
+        let c = base.clone().with_force(name.parse()?, false);
         let parts: Vec<(&str, usize)> = PolicyModel::param_counts(&c)
             .into_iter()
             .filter(|(k, _)| k.starts_with("force."))
@@ -674,7 +626,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
                 .unwrap_or_else(|| "run".into()),
         )
     });
-    let kind = DeviceKind::parse(&a.device)?;
+    let kind: DeviceKind = a.device.parse()?;
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }

@@ -19,35 +19,82 @@ use anyhow::{Context, Result, bail};
 use fact_core::TaskId;
 use fact_eval::{EVAL_SEED, EvalSpec, Summary};
 use fact_nn::DeviceKind;
-use fact_policy::{ForceConfig, NoiseSchedule, Variant};
+use fact_policy::{ForceConfig, ForceMethod, NoiseSchedule, Variant};
 use fact_sim::EnvConfig;
 use fact_train::{SourceConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::commands::{parse_force, run_training};
+use crate::commands::run_training;
 use crate::eval::run_eval;
 use crate::sim::collect_into;
 
-/// One method of the protocol: a backbone variant, a schedule and a force method.
+/// One method of the protocol: a backbone variant, a schedule and a force method, parsed when
+/// the protocol is read (a misspelt name is refused there, with the method's name).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "MethodFile", into = "MethodFile")]
 pub struct Method {
     /// Short name (folder names, table references).
     pub name: String,
     /// Name in tables and plots.
     pub label: String,
-    /// Backbone variant: pi05, pi0, pi0_adarms.
-    #[serde(default = "default_variant")]
+    /// Backbone variant.
     pub variant: Variant,
-    /// Post-training noise schedule: beta, ln, ln:M, ln:M,S, uniform, beta:A,B.
-    pub schedule: String,
-    /// Force method: none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla,
-    /// forcevla.
-    #[serde(default = "default_force")]
-    pub force: String,
+    /// Post-training noise schedule.
+    pub schedule: NoiseSchedule,
+    /// The schedule as the protocol file writes it (`ln`, `ln:0.5`, ...).
+    pub schedule_name: String,
+    /// Force method.
+    pub force: ForceMethod,
     /// Force-to-noise: N(0, 1) in place of the F/T stream.
-    #[serde(default)]
     pub noise: bool,
+}
+
+/// A `[[method]]` as written in a protocol file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MethodFile {
+    name: String,
+    label: String,
+    /// pi05, pi0, pi0_adarms.
+    #[serde(default = "default_variant")]
+    variant: Variant,
+    /// beta, ln, ln:M, ln:M,S, uniform, beta:A,B.
+    schedule: String,
+    /// One of [`ForceMethod::NAMES`].
+    #[serde(default = "default_force")]
+    force: String,
+    #[serde(default)]
+    noise: bool,
+}
+
+impl TryFrom<MethodFile> for Method {
+    type Error = String;
+    fn try_from(m: MethodFile) -> Result<Self, String> {
+        let at =
+            |what: &str, e: fact_policy::PolicyError| format!("method {:?}: {what}: {e}", m.name);
+        Ok(Self {
+            schedule: m.schedule.parse().map_err(|e| at("schedule", e))?,
+            force: m.force.parse().map_err(|e| at("force", e))?,
+            schedule_name: m.schedule,
+            name: m.name,
+            label: m.label,
+            variant: m.variant,
+            noise: m.noise,
+        })
+    }
+}
+
+impl From<Method> for MethodFile {
+    fn from(m: Method) -> Self {
+        Self {
+            force: m.force.to_string(),
+            name: m.name,
+            label: m.label,
+            variant: m.variant,
+            schedule: m.schedule_name,
+            noise: m.noise,
+        }
+    }
 }
 
 fn default_variant() -> Variant {
@@ -208,10 +255,6 @@ impl Protocol {
             if m.name.is_empty() || m.name.contains(['/', '\\', '.']) {
                 bail!("method name {:?} must be a plain folder name", m.name);
             }
-            NoiseSchedule::parse(&m.schedule)
-                .map_err(anyhow::Error::msg)
-                .with_context(|| format!("method {:?}: schedule", m.name))?;
-            parse_force(&m.force).with_context(|| format!("method {:?}: force", m.name))?;
         }
         for t in &self.tables {
             if let Some(b) = &t.baselines
@@ -353,11 +396,11 @@ impl Protocol {
         let mut p = c.policy_config()?.with_variant(m.variant);
         p.image_size = self.image_size;
         p.force = ForceConfig {
-            method: parse_force(&m.force)?,
+            method: m.force.clone(),
             noise: m.noise,
         };
         c.policy = Some(p);
-        c.schedule = NoiseSchedule::parse(&m.schedule).map_err(anyhow::Error::msg)?;
+        c.schedule = m.schedule;
         c.source = SourceConfig::Lerobot {
             paths: vec![dataset.display().to_string()],
         };
@@ -403,7 +446,7 @@ impl Layout {
     }
     /// A variant's base run.
     pub fn base(&self, variant: Variant) -> PathBuf {
-        self.0.join("base").join(variant_name(variant))
+        self.0.join("base").join(variant.to_string())
     }
     /// A job's training run.
     pub fn run(&self, method: &str, task: TaskId) -> PathBuf {
@@ -416,15 +459,6 @@ impl Layout {
     /// The report.
     pub fn report(&self) -> PathBuf {
         self.0.join("report")
-    }
-}
-
-/// A variant's folder name.
-pub fn variant_name(v: Variant) -> &'static str {
-    match v {
-        Variant::Pi05 => "pi05",
-        Variant::Pi0 => "pi0",
-        Variant::Pi0Adarms => "pi0_adarms",
     }
 }
 
@@ -534,7 +568,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
     for &v in &variants {
         let dir = layout.base(v);
         let cfg = p.base_config(v, &datasets)?;
-        train_cached(cfg, &dir, &format!("[base {}]", variant_name(v)))?;
+        train_cached(cfg, &dir, &format!("[base {v}]"))?;
     }
     // 3. Post-training and evaluation.
     let n = mine.len();
@@ -603,6 +637,36 @@ mod tests {
     }
 
     #[test]
+    fn a_misspelt_force_method_or_schedule_is_refused_naming_the_method() {
+        let q = crate::commands::QUICKSTART;
+        for (from, to, what) in [
+            ("force = \"fact\"", "force = \"fakt\"", "fakt"),
+            ("schedule = \"ln\"", "schedule = \"lnn\"", "lnn"),
+        ] {
+            let text = q.replacen(from, to, 1);
+            assert_ne!(text, q, "the quickstart has {from}");
+            let err = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
+            assert!(
+                err.contains("method \"fact\"") && err.contains(what),
+                "{err}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_protocol_file_is_written_back_as_it_names_things() {
+        let text = "name = \"x\"\nlabel = \"X\"\nschedule = \"ln:0.5\"\nforce = \"fact-no-gate\"\n";
+        let m: Method = toml::from_str(text).unwrap();
+        assert_eq!(m.schedule, NoiseSchedule::LogitNormal { m: 0.5, s: 1.0 });
+        assert!(matches!(&m.force, ForceMethod::Fact(f) if !f.gate && f.history));
+        let back = toml::to_string(&m).unwrap();
+        assert!(
+            back.contains("schedule = \"ln:0.5\"") && back.contains("force = \"fact-no-gate\""),
+            "{back}"
+        );
+    }
+
+    #[test]
     fn the_quickstart_protocol_is_the_issues_main_job() {
         let p = Protocol::from_toml(crate::commands::QUICKSTART).unwrap();
         // One force-critical task, pi0.5 against FACT, 40 rollouts each, with a p-value.
@@ -617,8 +681,14 @@ mod tests {
             panic!("{main:?}")
         };
         let (a, b) = (p.method(a).unwrap(), p.method(b).unwrap());
-        assert_eq!((a.schedule.as_str(), a.force.as_str()), ("beta", "none"));
-        assert_eq!((b.schedule.as_str(), b.force.as_str()), ("ln", "fact"));
+        assert_eq!(
+            (a.schedule, a.force.to_string()),
+            (NoiseSchedule::pi05(), "none".to_string())
+        );
+        assert_eq!(
+            (b.schedule, b.force.to_string()),
+            (NoiseSchedule::fact(), "fact".to_string())
+        );
         assert_eq!(main.baseline.as_deref(), Some(a.name.as_str()));
     }
 

@@ -479,9 +479,8 @@ pub fn render(out: &Path) -> Result<PathBuf> {
     let schedules: Vec<NoiseSchedule> = {
         let mut v: Vec<NoiseSchedule> = Vec::new();
         for m in &p.methods {
-            let s = NoiseSchedule::parse(&m.schedule).map_err(anyhow::Error::msg)?;
-            if !v.contains(&s) {
-                v.push(s);
+            if !v.contains(&m.schedule) {
+                v.push(m.schedule);
             }
         }
         v

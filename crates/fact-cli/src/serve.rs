@@ -414,8 +414,7 @@ pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
         Some(c) => load(c)?,
         None => {
             let device = fact_nn::device(DeviceKind::Flex, false);
-            let c = PolicyConfig::preset(&a.preset)?
-                .with_force(crate::commands::parse_force(&a.force)?, false);
+            let c = PolicyConfig::preset(&a.preset)?.with_force(a.force.parse()?, false);
             Policy::new(
                 PolicyModel::new(&c, 0, &device),
                 NormStats::identity(c.state_dim, c.action_dim),

@@ -18,9 +18,10 @@ const CHOICES: &str = " or cuda";
 #[cfg(not(feature = "cuda"))]
 const CHOICES: &str = " (build with --features cuda for cuda)";
 
-impl DeviceKind {
-    /// Parse `flex` or `cuda`.
-    pub fn parse(name: &str) -> Result<Self, NnError> {
+/// `flex` (also `cpu`) or, with the `cuda` feature, `cuda`.
+impl std::str::FromStr for DeviceKind {
+    type Err = NnError;
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
         match name {
             "flex" | "cpu" => Ok(Self::Flex),
             #[cfg(feature = "cuda")]
@@ -28,7 +29,16 @@ impl DeviceKind {
             _ => Err(NnError::Device(name.to_string(), CHOICES)),
         }
     }
+}
 
+/// The short name [`FromStr`](std::str::FromStr) reads back.
+impl std::fmt::Display for DeviceKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl DeviceKind {
     /// Every device kind compiled in.
     pub fn compiled() -> Vec<Self> {
         vec![
@@ -56,4 +66,19 @@ pub fn device(kind: DeviceKind, train: bool) -> Device {
         DeviceKind::Cuda => Device::cuda(0),
     };
     if train { d.autodiff() } else { d }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn device_names_read_back_and_unknown_ones_are_refused() {
+        for k in DeviceKind::compiled() {
+            assert_eq!(k.to_string().parse::<DeviceKind>().unwrap(), k);
+        }
+        assert_eq!("cpu".parse::<DeviceKind>().unwrap(), DeviceKind::Flex);
+        let err = "tpu".parse::<DeviceKind>().unwrap_err().to_string();
+        assert!(err.contains("tpu"), "{err}");
+    }
 }

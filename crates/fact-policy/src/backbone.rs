@@ -81,7 +81,7 @@ pub struct BackboneLayer {
     pub pre_norm: RmsNorm,
     /// Attention projections.
     pub attn: AttnWeights,
-    /// Pre-MLP norm.
+    /// Pre-MLP norm (Gemma's `post_attention_layernorm`, after which it is named).
     pub post_norm: RmsNorm,
     /// MLP.
     pub mlp: GatedMlp,

@@ -21,6 +21,34 @@ pub enum Variant {
     Pi0Adarms,
 }
 
+/// The variant's name, as in configs: `pi05`, `pi0`, `pi0_adarms`.
+impl std::fmt::Display for Variant {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Variant::Pi05 => "pi05",
+            Variant::Pi0 => "pi0",
+            Variant::Pi0Adarms => "pi0_adarms",
+        })
+    }
+}
+
+/// A variant by its name (`pi0-adarms` also accepted); the inverse of `Display`.
+impl std::str::FromStr for Variant {
+    type Err = PolicyError;
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        match name {
+            "pi05" => Ok(Variant::Pi05),
+            "pi0" => Ok(Variant::Pi0),
+            "pi0_adarms" | "pi0-adarms" => Ok(Variant::Pi0Adarms),
+            _ => Err(PolicyError::UnknownName {
+                kind: "variant",
+                name: name.to_string(),
+                choices: "pi05, pi0 or pi0_adarms",
+            }),
+        }
+    }
+}
+
 impl Variant {
     /// Whether the expert's norms are adaptive (time-conditioned).
     pub fn adarms(self) -> bool {
@@ -52,7 +80,7 @@ pub struct PolicyConfig {
     pub cnn_channels: Vec<usize>,
     /// Image tokens per side per camera (the CNN's map is average-pooled to this grid).
     pub image_grid: usize,
-    /// Hashing tokenizer vocabulary size (ids 0 and 1 are padding and unknown).
+    /// Hashing tokenizer vocabulary size (id 0 is padding; words hash into `1..vocab_size`).
     pub vocab_size: usize,
     /// Instruction tokens kept (padded or truncated).
     pub max_text_tokens: usize,
@@ -76,7 +104,7 @@ pub struct PolicyConfig {
     pub sample_steps: usize,
     /// Per-feature normalisation modes.
     pub normalization: NormConfig,
-    /// Force input: method (none, fact, ta_vla) and force-to-noise.
+    /// Force input: method (none, fact, ta_vla, force_vla) and force-to-noise.
     pub force: ForceConfig,
 }
 

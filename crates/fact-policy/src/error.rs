@@ -29,6 +29,19 @@ pub enum PolicyError {
         /// What is wrong.
         message: String,
     },
+    /// A name (force method, variant, schedule) that is not one of the known ones.
+    #[error("unknown {kind} {name:?}: use {choices}")]
+    UnknownName {
+        /// What was being named.
+        kind: &'static str,
+        /// The name given.
+        name: String,
+        /// The names known.
+        choices: &'static str,
+    },
+    /// A noise schedule's name or parameters are invalid.
+    #[error("{0}")]
+    Schedule(String),
     /// Weights file trouble (names file and tensor).
     #[error(transparent)]
     Weights(#[from] fact_nn::NnError),

@@ -124,7 +124,7 @@ pub struct ExpertLayer {
     pub pre_norm: ExpertNorm,
     /// Attention projections (into the shared attention).
     pub attn: AttnWeights,
-    /// Pre-MLP norm.
+    /// Pre-MLP norm (Gemma's `post_attention_layernorm`, after which it is named).
     pub post_norm: ExpertNorm,
     /// MLP.
     pub mlp: GatedMlp,

@@ -1,6 +1,17 @@
 //! A small deterministic tokenizer for instructions: lower-cased words, each hashed (FNV-1a)
 //! into the vocabulary. No vocabulary file, nothing to download; id 0 is padding.
 
+/// The 64-bit FNV-1a hash of `bytes` (Fowler, Noll and Vo; offset basis 0xcbf29ce484222325,
+/// prime 0x100000001b3): instruction words here, F/T windows in the force encoders' cache.
+pub(crate) fn fnv1a(bytes: impl IntoIterator<Item = u8>) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
 /// Padding id.
 pub const PAD: u32 = 0;
 
@@ -30,12 +41,7 @@ impl Tokenizer {
     }
 
     fn word_id(&self, word: &str) -> u32 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in word.bytes() {
-            h ^= b as u64;
-            h = h.wrapping_mul(0x0000_0100_0000_01b3);
-        }
-        1 + (h % (self.vocab_size as u64 - 1)) as u32
+        1 + (fnv1a(word.bytes()) % (self.vocab_size as u64 - 1)) as u32
     }
 
     /// Tokenise `text`: split on anything not alphanumeric, lower-case, hash, pad or truncate.

@@ -653,3 +653,40 @@ fn mutated_json_observations_never_panic() {
         "only {refused} of 400 mutations were refused"
     );
 }
+
+#[test]
+fn every_force_method_name_reads_back_as_itself_and_others_are_refused_with_the_choices() {
+    for name in ForceMethod::NAMES {
+        let m: ForceMethod = name.parse().unwrap();
+        assert_eq!(m.to_string(), name);
+    }
+    // Every contract-tested method, ablations combined, is named and read back.
+    for m in methods() {
+        let back: ForceMethod = m.to_string().parse().unwrap();
+        assert_eq!(back.to_string(), m.to_string());
+    }
+    let all: ForceMethod = "fact-no-gate-no-current-no-history".parse().unwrap();
+    assert!(matches!(all, ForceMethod::Fact(f) if !f.gate && !f.current && !f.history));
+    assert!(matches!("ta-vla".parse(), Ok(ForceMethod::TaVla(_))));
+    for bad in [
+        "fakt",
+        "fact-no-gate-no-gate",
+        "fact-no-history-no-gate",
+        "",
+        "FACT",
+    ] {
+        let err = bad.parse::<ForceMethod>().unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("{bad:?}")) && err.contains("forcevla"),
+            "{bad}: {err}"
+        );
+    }
+    for v in [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms] {
+        assert_eq!(v.to_string().parse::<Variant>().unwrap(), v);
+    }
+    let err = "pi1".parse::<Variant>().unwrap_err().to_string();
+    assert!(
+        err.contains("\"pi1\"") && err.contains("pi0_adarms"),
+        "{err}"
+    );
+}

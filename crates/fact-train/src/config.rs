@@ -234,8 +234,8 @@ impl TrainConfig {
                 mem / 1_000_000_000
             ));
         }
-        if let Err(m) = self.schedule.validate() {
-            return bad(m);
+        if let Err(e) = self.schedule.validate() {
+            return bad(e.to_string());
         }
         if self.steps == 0 {
             return bad("steps must be at least 1, got 0".into());

@@ -23,6 +23,7 @@ pub use fact::{FactConfig, FactEncoder};
 pub use forcevla::{ForceVlaConfig, ForceVlaEncoder};
 pub use tavla::{TaVlaConfig, TaVlaEncoder};
 
+use crate::PolicyError;
 use crate::config::PolicyConfig;
 use crate::model::ForceConditioning;
 use crate::normalize::NormStats;
@@ -77,15 +78,77 @@ impl ForceConfig {
         matches!(&self.method, ForceMethod::Fact(f) if f.history) && !self.noise
     }
 
-    /// A short name: `none`, `fact`, `tavla`, with `+noise`.
+    /// A short name: the method's ([`ForceMethod`]'s `Display`), with `+noise`.
     pub fn label(&self) -> String {
-        let m = match &self.method {
-            ForceMethod::None => "none".to_string(),
-            ForceMethod::Fact(f) => f.label(),
-            ForceMethod::TaVla(_) => "tavla".into(),
-            ForceMethod::ForceVla(_) => "forcevla".into(),
+        let m = &self.method;
+        if self.noise {
+            format!("{m}+noise")
+        } else {
+            m.to_string()
+        }
+    }
+}
+
+impl ForceMethod {
+    /// The name of every method with its default settings, the plain policy first: what
+    /// command lines and protocol files accept (with `ta-vla` for `tavla`, and the FACT
+    /// ablations' suffixes combined in this order, e.g. `fact-no-gate-no-history`).
+    pub const NAMES: [&'static str; 7] = [
+        "none",
+        "fact",
+        "fact-no-gate",
+        "fact-no-current",
+        "fact-no-history",
+        "tavla",
+        "forcevla",
+    ];
+}
+
+/// The method's name: `none`, `fact` (with its ablations' suffixes), `tavla`, `forcevla`.
+impl std::fmt::Display for ForceMethod {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ForceMethod::None => f.write_str("none"),
+            ForceMethod::Fact(c) => f.write_str(&c.label()),
+            ForceMethod::TaVla(_) => f.write_str("tavla"),
+            ForceMethod::ForceVla(_) => f.write_str("forcevla"),
+        }
+    }
+}
+
+/// A method by its name ([`ForceMethod::NAMES`]), with default settings; the inverse of
+/// `Display`.
+impl std::str::FromStr for ForceMethod {
+    type Err = PolicyError;
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        let unknown = || PolicyError::UnknownName {
+            kind: "force method",
+            name: name.to_string(),
+            choices: "none, fact, fact-no-gate, fact-no-current, fact-no-history, tavla or forcevla",
         };
-        if self.noise { format!("{m}+noise") } else { m }
+        Ok(match name {
+            "none" => ForceMethod::None,
+            "tavla" | "ta-vla" => ForceMethod::TaVla(TaVlaConfig::default()),
+            "forcevla" => ForceMethod::ForceVla(ForceVlaConfig::default()),
+            _ => {
+                let mut rest = name.strip_prefix("fact").ok_or_else(unknown)?;
+                let mut c = FactConfig::default();
+                let mut take = |suffix: &str| match rest.strip_prefix(suffix) {
+                    Some(r) => {
+                        rest = r;
+                        false
+                    }
+                    None => true,
+                };
+                c.gate = take("-no-gate");
+                c.current = take("-no-current");
+                c.history = take("-no-history");
+                if !rest.is_empty() {
+                    return Err(unknown());
+                }
+                ForceMethod::Fact(c)
+            }
+        })
     }
 }
 
@@ -129,14 +192,7 @@ const WINDOW_CACHE_CAPACITY: usize = 4 * HISTORY_LEN;
 impl WindowCache {
     /// FNV-1a over the window's f32 bit patterns.
     pub fn key(window: &[f32]) -> u64 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for v in window {
-            for b in v.to_bits().to_le_bytes() {
-                h ^= b as u64;
-                h = h.wrapping_mul(0x0000_0100_0000_01b3);
-            }
-        }
-        h
+        crate::tokenizer::fnv1a(window.iter().flat_map(|v| v.to_bits().to_le_bytes()))
     }
 
     /// The cached token of `key`.
@@ -255,7 +311,8 @@ pub fn wrench_input(
 
 /// What every force encoder does.
 pub trait ForceEncoder {
-    /// The conditioning for a batch. `layers`: the expert's depth (one attention gate each).
+    /// The conditioning for a batch: `input`'s wrench window, history and contact flags
+    /// encoded for the expert (attention gates: one per layer of `config.layers`).
     fn encode(&self, config: &PolicyConfig, input: &WrenchInput) -> ForceConditioning;
 }
 

@@ -6,6 +6,7 @@
 
 mod special;
 
+use crate::PolicyError;
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
@@ -78,17 +79,18 @@ impl NoiseSchedule {
     }
 
     /// Parse a short name: `beta`, `beta:A,B`, `ln`, `logit-normal`, `ln:M`, `ln:M,S`, `uniform`.
-    pub fn parse(text: &str) -> Result<Self, String> {
+    pub fn parse(text: &str) -> Result<Self, PolicyError> {
         let (name, args) = match text.split_once(':') {
             Some((n, a)) => (n, Some(a)),
             None => (text, None),
         };
-        let nums = |a: &str| -> Result<Vec<f64>, String> {
+        let bad = |m: String| PolicyError::Schedule(m);
+        let nums = |a: &str| -> Result<Vec<f64>, PolicyError> {
             a.split(',')
                 .map(|v| {
                     v.trim()
                         .parse::<f64>()
-                        .map_err(|_| format!("schedule {text:?}: {v:?} is not a number"))
+                        .map_err(|_| bad(format!("schedule {text:?}: {v:?} is not a number")))
                 })
                 .collect()
         };
@@ -101,21 +103,23 @@ impl NoiseSchedule {
                     scale: 0.999,
                     offset: 0.001,
                 },
-                _ => return Err(format!("schedule {text:?}: beta takes ALPHA,BETA")),
+                _ => return Err(bad(format!("schedule {text:?}: beta takes ALPHA,BETA"))),
             },
             ("ln" | "logit-normal" | "logit_normal" | "logitnormal", None) => Self::fact(),
             ("ln" | "logit-normal" | "logit_normal" | "logitnormal", Some(a)) => {
                 match nums(a)?.as_slice() {
                     [m] => Self::LogitNormal { m: *m, s: 1.0 },
                     [m, s] => Self::LogitNormal { m: *m, s: *s },
-                    _ => return Err(format!("schedule {text:?}: ln takes M or M,S")),
+                    _ => return Err(bad(format!("schedule {text:?}: ln takes M or M,S"))),
                 }
             }
             ("uniform", None) => Self::Uniform,
             _ => {
-                return Err(format!(
-                    "unknown schedule {text:?}: use beta, beta:A,B, ln, ln:M, ln:M,S or uniform"
-                ));
+                return Err(PolicyError::UnknownName {
+                    kind: "schedule",
+                    name: text.to_string(),
+                    choices: "beta, beta:A,B, ln, ln:M, ln:M,S or uniform",
+                });
             }
         };
         sched.validate()?;
@@ -123,7 +127,8 @@ impl NoiseSchedule {
     }
 
     /// Check parameters; the error names the field and value.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        let bad = |m: String| Err(PolicyError::Schedule(m));
         match *self {
             Self::Beta {
                 alpha,
@@ -132,23 +137,23 @@ impl NoiseSchedule {
                 offset,
             } => {
                 if !(alpha > 0.0 && alpha.is_finite()) {
-                    return Err(format!("schedule.alpha must be > 0, got {alpha}"));
+                    return bad(format!("schedule.alpha must be > 0, got {alpha}"));
                 }
                 if !(beta > 0.0 && beta.is_finite()) {
-                    return Err(format!("schedule.beta must be > 0, got {beta}"));
+                    return bad(format!("schedule.beta must be > 0, got {beta}"));
                 }
                 if !(scale > 0.0 && offset >= 0.0 && scale + offset <= 1.0 + 1e-12) {
-                    return Err(format!(
+                    return bad(format!(
                         "schedule.scale and offset must map [0, 1] into [0, 1], got scale {scale}, offset {offset}"
                     ));
                 }
             }
             Self::LogitNormal { m, s } => {
                 if !m.is_finite() {
-                    return Err(format!("schedule.m must be finite, got {m}"));
+                    return bad(format!("schedule.m must be finite, got {m}"));
                 }
                 if !(s > 0.0 && s.is_finite()) {
-                    return Err(format!("schedule.s must be > 0, got {s}"));
+                    return bad(format!("schedule.s must be > 0, got {s}"));
                 }
             }
             Self::Uniform => {}
@@ -280,6 +285,14 @@ impl NoiseSchedule {
     }
 }
 
+impl std::str::FromStr for NoiseSchedule {
+    type Err = PolicyError;
+    /// [`NoiseSchedule::parse`].
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::parse(s)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -389,8 +402,18 @@ mod tests {
         assert!(
             NoiseSchedule::parse("ln:1,-1")
                 .unwrap_err()
+                .to_string()
                 .contains("schedule.s")
         );
-        assert!(NoiseSchedule::parse("gamma").unwrap_err().contains("gamma"));
+        assert!(
+            NoiseSchedule::parse("gamma")
+                .unwrap_err()
+                .to_string()
+                .contains("gamma")
+        );
+        assert_eq!(
+            "ln:2".parse::<NoiseSchedule>().unwrap(),
+            NoiseSchedule::LogitNormal { m: 2.0, s: 1.0 }
+        );
     }
 }
