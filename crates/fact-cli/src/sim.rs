@@ -108,13 +108,13 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
 /// Runs one demonstration; returns the record and the wall time.
 pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeRecord> {
     let mut obs: Observation = env.reset(seed)?;
-    let mut expert = demonstrator_for(task, seed);
+    let mut demonstrator = demonstrator_for(task, seed);
     let mut frames = Vec::new();
     let status = loop {
         let goal = env.goal().context("episode running")?.clone();
-        let action = expert.act(&obs, &goal);
+        let action = demonstrator.act(&obs, &goal);
         // Where the demonstrator slipped, the recording keeps what it meant (DART).
-        let recorded = expert.intended().unwrap_or(action);
+        let recorded = demonstrator.intended().unwrap_or(action);
         let (next, status) = env.step(&action)?;
         frames.push(Frame {
             images: std::mem::take(&mut obs.images),

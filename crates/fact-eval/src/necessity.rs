@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use fact_core::TaskId;
 use fact_sim::agents::{AgentSpec, Family, ForceFree};
-use fact_sim::experts::push_force;
+use fact_sim::demonstrators::push_force;
 use fact_sim::{Env, EnvConfig, Status, demonstrator_for};
 
 use crate::EvalError;
@@ -173,7 +173,7 @@ const AFTER_RELEASE: usize = 23;
 fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, EvalError> {
     let mut obs = env.reset(seed)?;
     // The demonstrator as it records datasets, slips included.
-    let mut expert = demonstrator_for(task, seed);
+    let mut demonstrator = demonstrator_for(task, seed);
     let mut start: Option<(f64, f64)> = None;
     let mut release = None;
     let mut t = 0.0;
@@ -182,12 +182,12 @@ fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, Eval
             .goal()
             .cloned()
             .ok_or(EvalError::Config("no goal".into()))?;
-        let a = expert.act(&obs, &goal);
+        let a = demonstrator.act(&obs, &goal);
         let z = obs.state[2] as f64;
-        if expert.pushing() {
+        if demonstrator.pushing() {
             let (t0, z0) = *start.get_or_insert((t, z));
             // The step on which the demonstrator decided to let go, from what it felt then.
-            if release.is_none() && expert.released() {
+            if release.is_none() && demonstrator.released() {
                 release = Some([push_force(&obs, 6), z0 - z, t - t0, goal.entry[2] - z]);
             }
         }

@@ -17,25 +17,15 @@ use fact_policy::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Every force method but the plain policy's, by its name: a method added to
+/// `ForceMethod::NAMES` is under every contract test here.
 fn methods() -> Vec<ForceMethod> {
-    let f = FactConfig::default();
-    vec![
-        ForceMethod::Fact(f.clone()),
-        ForceMethod::Fact(FactConfig {
-            gate: false,
-            ..f.clone()
-        }),
-        ForceMethod::Fact(FactConfig {
-            current: false,
-            ..f.clone()
-        }),
-        ForceMethod::Fact(FactConfig {
-            history: false,
-            ..f
-        }),
-        ForceMethod::TaVla(TaVlaConfig::default()),
-        ForceMethod::ForceVla(ForceVlaConfig::default()),
-    ]
+    let all: Vec<ForceMethod> = ForceMethod::NAMES
+        .iter()
+        .map(|n| n.parse().unwrap())
+        .collect();
+    assert!(matches!(all[0], ForceMethod::None));
+    all[1..].to_vec()
 }
 
 /// An observation whose F/T reads `fz` newtons (plus a ramp in the history).

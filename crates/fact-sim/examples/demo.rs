@@ -1,5 +1,5 @@
 use fact_core::TaskId;
-use fact_sim::{Env, EnvConfig, demonstrator_for, expert_for};
+use fact_sim::{Env, EnvConfig, demonstrator_for, plain_demonstrator_for};
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let task: TaskId = args[1].parse().unwrap();
@@ -28,7 +28,7 @@ fn main() {
         let mut obs = env.reset(seed).unwrap();
         // PLAIN=1: the demonstrator without slips (what force-free agents are built on).
         let mut ex = if std::env::var("PLAIN").is_ok() {
-            expert_for(task, seed)
+            plain_demonstrator_for(task, seed)
         } else {
             demonstrator_for(task, seed)
         };

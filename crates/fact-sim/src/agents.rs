@@ -30,7 +30,7 @@ use fact_core::{ForceWindow, Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
 
 use serde::{Deserialize, Serialize};
 
-use crate::experts::{DT, Expert, expert_for, tcp};
+use crate::demonstrators::{DT, Demonstrator, plain_demonstrator_for, tcp};
 use crate::math::V3;
 use crate::tasks::Goal;
 
@@ -155,7 +155,7 @@ enum Phase {
 pub struct ForceFree {
     task: TaskId,
     spec: AgentSpec,
-    inner: Box<dyn Expert>,
+    inner: Box<dyn Demonstrator>,
     stiffness: f64,
     /// Observed position and commanded displacement of the previous step.
     last: Option<(V3, V3)>,
@@ -179,7 +179,7 @@ impl ForceFree {
         Self {
             task,
             spec,
-            inner: expert_for(task, seed),
+            inner: plain_demonstrator_for(task, seed),
             stiffness,
             last: None,
             phase: Phase::Demonstrator,

@@ -9,15 +9,15 @@
 
 pub mod agents;
 pub mod control;
+pub mod demonstrators;
 mod env;
 mod error;
-pub mod experts;
 pub mod math;
 pub mod robot;
 pub mod sensors;
 pub mod tasks;
 
+pub use demonstrators::{Demonstrator, SLIP_SHARE, Slip, demonstrator_for, plain_demonstrator_for};
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;
-pub use experts::{Expert, SLIP_SHARE, Slip, demonstrator_for, expert_for};
 pub use tasks::{FailureMode, Goal, Status, Task, Workspace};

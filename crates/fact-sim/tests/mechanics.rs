@@ -5,7 +5,7 @@
 use fact_core::{Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
 use fact_sim::agents::{AgentSpec, Family, ForceFree, blind};
 use fact_sim::robot::ArmConfig;
-use fact_sim::{Env, EnvConfig, FailureMode, Status, expert_for};
+use fact_sim::{Env, EnvConfig, FailureMode, Status, plain_demonstrator_for};
 
 fn env(task: TaskId, arm: ArmConfig) -> Env {
     Env::new(
@@ -32,7 +32,7 @@ fn fz(obs: &Observation) -> Vec<f64> {
 fn demonstrate(task: TaskId, seed: u64) -> (Vec<(Vec<f64>, f64)>, Status) {
     let mut e = env(task, ArmConfig::default());
     let mut obs = e.reset(seed).unwrap();
-    let mut ex = expert_for(task, seed);
+    let mut ex = plain_demonstrator_for(task, seed);
     let mut steps = Vec::new();
     loop {
         let goal = e.goal().unwrap().clone();

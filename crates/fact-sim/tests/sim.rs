@@ -203,10 +203,10 @@ fn every_demonstrator_solves_its_task() {
         let mut e = env(task, false);
         for seed in [11, 12] {
             let mut obs = e.reset(seed).unwrap();
-            let mut expert = fact_sim::demonstrator_for(task, seed);
+            let mut demonstrator = fact_sim::demonstrator_for(task, seed);
             let status = loop {
                 let goal = e.goal().unwrap().clone();
-                let (o, st) = e.step(&expert.act(&obs, &goal)).unwrap();
+                let (o, st) = e.step(&demonstrator.act(&obs, &goal)).unwrap();
                 // The state's quaternion is continuous: q and -q are the same rotation, and the
                 // tool pointing down (w = 0) must not flip between them from step to step.
                 let jump: f32 = (3..7).map(|k| (o.state[k] - obs.state[k]).abs()).sum();
@@ -246,16 +246,16 @@ fn demonstration(
     slips: bool,
 ) -> (Vec<DemoStep>, fact_sim::Status) {
     let mut obs = e.reset(seed).unwrap();
-    let mut expert = if slips {
+    let mut demonstrator = if slips {
         fact_sim::demonstrator_for(task, seed)
     } else {
-        fact_sim::expert_for(task, seed)
+        fact_sim::plain_demonstrator_for(task, seed)
     };
     let mut steps = Vec::new();
     loop {
         let goal = e.goal().unwrap().clone();
-        let a = expert.act(&obs, &goal);
-        steps.push((a, expert.intended()));
+        let a = demonstrator.act(&obs, &goal);
+        steps.push((a, demonstrator.intended()));
         let (o, st) = e.step(&a).unwrap();
         obs = o;
         if st.done() {

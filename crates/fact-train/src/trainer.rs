@@ -106,6 +106,49 @@ fn clean_temps(dir: &Path) -> Result<(), TrainError> {
     Ok(())
 }
 
+/// Where a run starts: what a new run sets up and a resumed one reads from its checkpoint.
+struct Start {
+    config: TrainConfig,
+    policy: PolicyConfig,
+    source: Arc<dyn SampleSource>,
+    device: Device,
+    dir: PathBuf,
+    norm: NormStats,
+    adam: AdamState,
+    ema: Option<Vec<Vec<f32>>>,
+    step: u64,
+    rng: ChaCha8Rng,
+    last_checkpoint: Option<u64>,
+    last_loss: f32,
+}
+
+impl Start {
+    /// The trainer over `model` (its parameters copied into one replica per worker).
+    fn trainer(self, model: PolicyModel) -> Trainer {
+        let info = param_info(&model);
+        let params = param_values(&model);
+        Trainer {
+            models: replicas(model, &params, self.config.workers),
+            info,
+            params,
+            config: self.config,
+            policy: self.policy,
+            source: self.source,
+            device: self.device,
+            adam: self.adam,
+            ema: self.ema,
+            norm: self.norm,
+            step: self.step,
+            rng: self.rng,
+            dir: self.dir,
+            last_checkpoint: self.last_checkpoint,
+            last_loss: self.last_loss,
+            interval_start: Instant::now(),
+            interval_steps: 0,
+        }
+    }
+}
+
 fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {
         path: path.display().to_string(),
@@ -152,36 +195,30 @@ impl Trainer {
             norm = stats;
         }
         let model = adapt(model, &config);
-        let info = param_info(&model);
         let params = param_values(&model);
-        let workers = config.workers;
         let sizes: Vec<usize> = params.iter().map(Vec::len).collect();
-        let ema = config.optim.ema.map(|_| params.clone());
+        let ema = config.optim.ema.map(|_| params);
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let metrics = dir.join(METRICS_FILE);
         fact_nn::params::atomic_write(&metrics, b"").map_err(|e| TrainError::Config {
             path: metrics.display().to_string(),
             message: e.to_string(),
         })?;
-        Ok(Self {
+        let start = Start {
             rng: ChaCha8Rng::seed_from_u64(config.seed ^ RNG_SALT),
             config,
             policy,
             source,
             device,
-            models: replicas(model, &params, workers),
-            info,
-            params,
+            dir: dir.to_path_buf(),
+            norm,
             adam: AdamState::zeros(&sizes),
             ema,
-            norm,
             step: 0,
-            dir: dir.to_path_buf(),
             last_checkpoint: None,
             last_loss: f32::NAN,
-            interval_start: Instant::now(),
-            interval_steps: 0,
-        })
+        };
+        Ok(start.trainer(model))
     }
 
     /// Resume the run in `dir` from its checkpoint. `config` must match the checkpoint's
@@ -207,9 +244,6 @@ impl Trainer {
             Some(_) => freeze_base(model),
             None => model,
         };
-        let info = param_info(&model);
-        let params = param_values(&model);
-        let workers = config.workers;
         let m = values_for(&model, &mut ck.tensors, "adam.m.", &path)?;
         let v = values_for(&model, &mut ck.tensors, "adam.v.", &path)?;
         let ema = if config.optim.ema.is_some() {
@@ -227,25 +261,21 @@ impl Trainer {
         })?;
         rng.set_word_pos(pos);
         truncate_metrics(&dir.join(METRICS_FILE), state.step)?;
-        Ok(Self {
+        let start = Start {
             config,
             policy,
             source,
             device,
-            models: replicas(model, &params, workers),
-            info,
-            params,
+            dir: dir.to_path_buf(),
+            norm: ck.norm,
             adam: AdamState { m, v },
             ema,
-            norm: ck.norm,
             step: state.step,
             rng,
-            dir: dir.to_path_buf(),
             last_checkpoint: Some(state.step),
             last_loss: state.last_loss,
-            interval_start: Instant::now(),
-            interval_steps: 0,
-        })
+        };
+        Ok(start.trainer(model))
     }
 
     /// Steps completed.

@@ -10,7 +10,9 @@
 
 use fact_core::Observation;
 
-use super::{Expert, Reaction, Slip, action, approach, descend, push_force, tcp, window_fall};
+use super::{
+    Demonstrator, Reaction, Slip, action, approach, descend, push_force, tcp, window_fall,
+};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -85,7 +87,7 @@ enum Phase {
 
 /// The insertion demonstrator.
 #[derive(Debug, Clone)]
-pub struct InsertExpert {
+pub struct InsertDemonstrator {
     err: V3,
     style: Style,
     phase: Phase,
@@ -115,7 +117,7 @@ pub struct InsertExpert {
     intended: Option<[f32; 7]>,
 }
 
-impl InsertExpert {
+impl InsertDemonstrator {
     /// With a perception error `err` (m), releasing `reaction` after the seat is felt, with
     /// `slip` in the push if given.
     pub(crate) fn new(err: V3, style: Style, reaction: Reaction, slip: Option<Slip>) -> Self {
@@ -138,7 +140,7 @@ impl InsertExpert {
     }
 }
 
-impl Expert for InsertExpert {
+impl Demonstrator for InsertDemonstrator {
     fn pushing(&self) -> bool {
         matches!(
             self.phase,

@@ -5,7 +5,7 @@
 
 use fact_core::Observation;
 
-use super::{Expert, Reaction, Slip, action, approach, click, descend, push_force, tcp};
+use super::{Demonstrator, Reaction, Slip, action, approach, click, descend, push_force, tcp};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -48,7 +48,7 @@ enum Phase {
 
 /// The button demonstrator.
 #[derive(Debug, Clone)]
-pub struct ButtonExpert {
+pub struct ButtonDemonstrator {
     err: V3,
     phase: Phase,
     reaction: Reaction,
@@ -65,7 +65,7 @@ pub struct ButtonExpert {
     intended: Option<[f32; 7]>,
 }
 
-impl ButtonExpert {
+impl ButtonDemonstrator {
     /// With a perception error `err` (m), releasing `reaction` after the click, with `slip`
     /// in the press if given.
     pub(crate) fn new(err: V3, reaction: Reaction, slip: Option<Slip>) -> Self {
@@ -82,7 +82,7 @@ impl ButtonExpert {
     }
 }
 
-impl Expert for ButtonExpert {
+impl Demonstrator for ButtonDemonstrator {
     fn pushing(&self) -> bool {
         matches!(
             self.phase,

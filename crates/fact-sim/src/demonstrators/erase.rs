@@ -3,7 +3,7 @@
 
 use fact_core::Observation;
 
-use super::{Expert, action, approach, descend, push_force, tcp, toward};
+use super::{Demonstrator, action, approach, descend, push_force, tcp, toward};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -22,12 +22,12 @@ enum Phase {
 
 /// The erasing demonstrator.
 #[derive(Debug, Clone)]
-pub struct EraseExpert {
+pub struct EraseDemonstrator {
     err: V3,
     phase: Phase,
 }
 
-impl EraseExpert {
+impl EraseDemonstrator {
     /// With a perception error `err` (m).
     pub fn new(err: V3) -> Self {
         Self {
@@ -37,7 +37,7 @@ impl EraseExpert {
     }
 }
 
-impl Expert for EraseExpert {
+impl Demonstrator for EraseDemonstrator {
     fn pushing(&self) -> bool {
         matches!(self.phase, Phase::Wipe { .. })
     }

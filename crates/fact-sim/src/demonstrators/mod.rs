@@ -21,7 +21,7 @@ use crate::tasks::Goal;
 pub(crate) const DT: f64 = 1.0 / 15.0;
 
 /// A demonstrator: one action `[dx, dy, dz, dax, day, daz, gripper]` per 15 Hz step.
-pub trait Expert: Send {
+pub trait Demonstrator: Send {
     /// The next action for an observation, given the privileged goal.
     fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7];
     /// Whether the demonstrator has reached its contact phase (pushing a part, pressing the
@@ -39,36 +39,36 @@ pub trait Expert: Send {
 
 /// The demonstrator of a task, its perception error drawn from `seed`, without slips: the
 /// force-reading reference that force-free agents are built on and measured against.
-pub fn expert_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
+pub fn plain_demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
     build(task, seed, false)
 }
 
-/// The demonstrator that records datasets: [`expert_for`]'s, with a [`Slip`] in
+/// The demonstrator that records datasets: [`plain_demonstrator_for`]'s, with a [`Slip`] in
 /// [`SLIP_SHARE`] of its key and button episodes (the same perception error and reaction time).
-pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Expert> {
+pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
     build(task, seed, true)
 }
 
-fn build(task: TaskId, seed: u64, slips: bool) -> Box<dyn Expert> {
+fn build(task: TaskId, seed: u64, slips: bool) -> Box<dyn Demonstrator> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
     let err = perception_error(&mut rng);
     let reaction = Reaction::new(rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1));
     let slip = Slip::draw(&mut rng, task).filter(|_| slips);
     match task {
-        TaskId::Plug | TaskId::Usb => Box::new(insert::InsertExpert::new(
+        TaskId::Plug | TaskId::Usb => Box::new(insert::InsertDemonstrator::new(
             err,
             insert::Style::FrictionFit,
             reaction,
             None,
         )),
-        TaskId::Key => Box::new(insert::InsertExpert::new(
+        TaskId::Key => Box::new(insert::InsertDemonstrator::new(
             err,
             insert::Style::ClickSeat,
             reaction,
             slip,
         )),
-        TaskId::Button => Box::new(button::ButtonExpert::new(err, reaction, slip)),
-        TaskId::Erase => Box::new(erase::EraseExpert::new(err)),
+        TaskId::Button => Box::new(button::ButtonDemonstrator::new(err, reaction, slip)),
+        TaskId::Erase => Box::new(erase::EraseDemonstrator::new(err)),
     }
 }
 
