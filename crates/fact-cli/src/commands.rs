@@ -85,6 +85,14 @@ enum Command {
     Run(crate::serve::RunArgs),
 }
 
+/// The compute device of a command that trains or runs a policy.
+#[derive(Debug, Clone, Copy, Args)]
+pub struct DeviceArgs {
+    /// Compute device: flex (CPU) or cuda (with the cuda feature).
+    #[arg(long, default_value = "flex")]
+    pub device: DeviceKind,
+}
+
 #[derive(Debug, Args)]
 struct QuickstartArgs {
     /// Output folder.
@@ -93,6 +101,8 @@ struct QuickstartArgs {
     /// Parallel rollouts and collection workers (default: one per core).
     #[arg(long)]
     workers: Option<usize>,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Debug, Args)]
@@ -118,6 +128,8 @@ struct BenchArgs {
     /// Parallel rollouts and collection workers (default: one per core).
     #[arg(long)]
     workers: Option<usize>,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -207,9 +219,8 @@ struct TrainArgs {
     /// Override the config's total steps.
     #[arg(long)]
     steps: Option<u64>,
-    /// Compute device: flex (CPU) or cuda (with the cuda feature).
-    #[arg(long, default_value = "flex")]
-    device: String,
+    #[command(flatten)]
+    device: DeviceArgs,
     /// Draw the loss curves to <out>/metrics.png at the end.
     #[arg(long)]
     plot: bool,
@@ -242,6 +253,8 @@ struct SampleArgs {
     /// Print JSON.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -327,6 +340,7 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
         only: a.only,
         shard,
         workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+        device: a.device.device,
     };
     let jobs = crate::protocol::run(&p, &text, &out, &opt)?;
     let md = crate::report::render(&out)?;
@@ -360,6 +374,7 @@ fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
         only: Vec::new(),
         shard: (0, 1),
         workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+        device: a.device.device,
     };
     crate::protocol::run(&p, QUICKSTART, &a.out, &opt)?;
     let md = crate::report::render(&a.out)?;
@@ -626,7 +641,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
                 .unwrap_or_else(|| "run".into()),
         )
     });
-    let kind: DeviceKind = a.device.parse()?;
+    let kind = a.device.device;
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }
@@ -735,7 +750,7 @@ fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
 }
 
 fn sample(a: SampleArgs) -> Result<ExitCode> {
-    let device = fact_nn::device(DeviceKind::Flex, false);
+    let device = fact_nn::device(a.device.device, false);
     let policy = load_policy(&a.checkpoint, &device)?;
     let obs: Observation = match (&a.observation, a.synthetic) {
         (Some(p), _) => {

@@ -69,6 +69,8 @@ pub struct EvalArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub device: crate::commands::DeviceArgs,
 }
 
 /// What a rollout log records it evaluated: the checkpoint's content hash
@@ -94,8 +96,11 @@ pub fn checkpoint_identity(checkpoint: &Path) -> Result<String> {
 }
 
 /// An in-process policy per worker, from a checkpoint.
-pub fn policy_actor(checkpoint: &Path) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
-    let device = fact_nn::device(DeviceKind::Flex, false);
+pub fn policy_actor(
+    checkpoint: &Path,
+    device: DeviceKind,
+) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
+    let device = fact_nn::device(device, false);
     let p = load_policy(checkpoint, &device)
         .map_err(|e| fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display())))?;
     Ok(Box::new(p))
@@ -130,6 +135,7 @@ pub fn run_eval(
     checkpoint: &Path,
     spec: &EvalSpec,
     workers: usize,
+    device: DeviceKind,
     out: &Path,
     label: &str,
 ) -> Result<Summary> {
@@ -148,7 +154,7 @@ pub fn run_eval(
     let records = fact_eval::evaluate(
         spec,
         workers,
-        &|| policy_actor(checkpoint),
+        &|| policy_actor(checkpoint, device),
         Some(&log),
         &|r| {
             use std::sync::atomic::Ordering::Relaxed;
@@ -290,7 +296,14 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         spec.env.timeout
     );
     let started = std::time::Instant::now();
-    let s = run_eval(&a.checkpoint, &spec, workers, &out, &format!("eval {task}"))?;
+    let s = run_eval(
+        &a.checkpoint,
+        &spec,
+        workers,
+        a.device.device,
+        &out,
+        &format!("eval {task}"),
+    )?;
     let baseline = a.baseline.as_deref().map(read_summary).transpose()?;
     if a.json {
         let mut v = serde_json::to_value(&s)?;

@@ -13,7 +13,6 @@ use anyhow::{Context, Result, bail};
 use clap::Args;
 use fact_core::SampleSource;
 use fact_data::{Dataset, LeRobotSource};
-use fact_nn::DeviceKind;
 use fact_policy::{Policy, load_policy};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -40,6 +39,8 @@ pub struct ProbeForceArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub device: crate::commands::DeviceArgs,
 }
 
 /// One variant of the F/T input, over the sampled frames (first action, translation, mm).
@@ -162,7 +163,7 @@ pub fn probe(a: ProbeForceArgs) -> Result<ExitCode> {
     if a.frames == 0 {
         bail!("--frames must be at least 1");
     }
-    let device = fact_nn::device(DeviceKind::Flex, false);
+    let device = fact_nn::device(a.device.device, false);
     let policy = load_policy(&a.checkpoint, &device)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let dataset = Arc::new(Dataset::open(&a.dataset)?);

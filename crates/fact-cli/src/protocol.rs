@@ -489,6 +489,8 @@ pub struct RunOptions {
     pub shard: (usize, usize),
     /// Parallel rollouts / collection workers.
     pub workers: usize,
+    /// Where training and rollouts run.
+    pub device: DeviceKind,
 }
 
 /// Run (or resume) a protocol into `out`; returns the jobs this shard finished.
@@ -568,7 +570,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
     for &v in &variants {
         let dir = layout.base(v);
         let cfg = p.base_config(v, &datasets)?;
-        train_cached(cfg, &dir, &format!("[base {v}]"))?;
+        train_cached(cfg, &dir, opt.device, &format!("[base {v}]"))?;
     }
     // 3. Post-training and evaluation.
     let n = mine.len();
@@ -582,9 +584,16 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         let tag = format!("[{}/{n}] {} {}", k + 1, m.name, j.task);
         let eval_dir = layout.eval(&m.name, j.task);
         let cached = eval_dir.join("summary.json").is_file();
-        let ck = train_cached(cfg, &run_dir, &format!("{tag} train"))?;
+        let ck = train_cached(cfg, &run_dir, opt.device, &format!("{tag} train"))?;
         let spec = p.eval_spec(j.task);
-        let s: Summary = run_eval(&ck, &spec, opt.workers, &eval_dir, &format!("{tag} eval"))?;
+        let s: Summary = run_eval(
+            &ck,
+            &spec,
+            opt.workers,
+            opt.device,
+            &eval_dir,
+            &format!("{tag} eval"),
+        )?;
         if !cached {
             ran += 1;
         }
@@ -610,13 +619,13 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
 
 /// Train into `dir` unless its checkpoint is complete; resume a partial one. Returns the
 /// checkpoint path.
-fn train_cached(cfg: TrainConfig, dir: &Path, label: &str) -> Result<PathBuf> {
+fn train_cached(cfg: TrainConfig, dir: &Path, device: DeviceKind, label: &str) -> Result<PathBuf> {
     let ck = dir.join("checkpoint.safetensors");
     if ck.is_file() && fact_train::trainer::checkpoint_step(&ck)?.unwrap_or(0) >= cfg.steps {
         return Ok(ck);
     }
     let resume = ck.is_file();
-    run_training(cfg, dir, DeviceKind::Flex, resume, label)?;
+    run_training(cfg, dir, device, resume, label)?;
     Ok(ck)
 }
 

@@ -65,16 +65,18 @@ pub struct ServeArgs {
     /// Seed of the sampler noise of requests without `noise_seed`.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub device: crate::commands::DeviceArgs,
 }
 
-fn load(checkpoint: &std::path::Path) -> Result<Policy> {
-    let device = fact_nn::device(DeviceKind::Flex, false);
+fn load(checkpoint: &std::path::Path, device: DeviceKind) -> Result<Policy> {
+    let device = fact_nn::device(device, false);
     load_policy(checkpoint, &device).with_context(|| format!("loading {}", checkpoint.display()))
 }
 
 /// `fact serve`.
 pub fn serve(a: ServeArgs) -> Result<ExitCode> {
-    let policy = load(&a.checkpoint)?;
+    let policy = load(&a.checkpoint, a.device.device)?;
     let c = policy.config().clone();
     let mut keys = ObservationKeys {
         state: a.state_key,
@@ -158,6 +160,8 @@ pub struct RunArgs {
     /// the 1 kHz loop paced by the wall clock, watchdog and limits) instead of step by step.
     #[arg(long)]
     pub realtime: bool,
+    #[command(flatten)]
+    pub device: crate::commands::DeviceArgs,
     /// Runner: seconds without a fresh chunk before holding the pose.
     #[arg(long, default_value_t = 0.5)]
     pub watchdog: f64,
@@ -200,7 +204,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
             }
             (None, Some(ck)) => {
                 let env = crate::eval::env_for(ck, a.episode.timeout)?;
-                (Box::new(load(ck)?), env.image_size, env)
+                (Box::new(load(ck, a.device.device)?), env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
         };
@@ -402,6 +406,8 @@ pub struct BenchServeArgs {
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub device: crate::commands::DeviceArgs,
 }
 
 /// `fact bench serve`: request-to-reply latency over loopback against the model's own
@@ -411,9 +417,9 @@ pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
         bail!("--requests and --clients must be at least 1");
     }
     let policy = match &a.checkpoint {
-        Some(c) => load(c)?,
+        Some(c) => load(c, a.device.device)?,
         None => {
-            let device = fact_nn::device(DeviceKind::Flex, false);
+            let device = fact_nn::device(a.device.device, false);
             let c = PolicyConfig::preset(&a.preset)?.with_force(a.force.parse()?, false);
             Policy::new(
                 PolicyModel::new(&c, 0, &device),

@@ -422,3 +422,29 @@ fn a_killed_collection_resumes() {
     let (ok, out, _) = fact(&["dataset", "inspect", d]);
     assert!(ok && out.contains("6 episodes"), "{out}");
 }
+
+#[test]
+fn every_command_that_runs_a_policy_takes_the_same_device_flag() {
+    let commands: [&[&str]; 9] = [
+        &["train", "--config", "x.toml"],
+        &["sample", "--checkpoint", "x"],
+        &["eval", "--checkpoint", "x"],
+        &["serve", "--checkpoint", "x"],
+        &["run", "--checkpoint", "x"],
+        &["bench", "--protocol", "x.toml"],
+        &["quickstart"],
+        &["probe", "force", "--checkpoint", "x", "--dataset", "d"],
+        &["bench", "serve"],
+    ];
+    for args in commands {
+        let mut with: Vec<&str> = args.to_vec();
+        with.extend(["--device", "tpu"]);
+        let (ok, _, err) = fact(&with);
+        assert!(
+            !ok && err.contains("--device") && err.contains("tpu"),
+            "{args:?}: {err}"
+        );
+        let (ok, help, _) = fact(&[args.to_vec(), vec!["--help"]].concat());
+        assert!(ok && help.contains("--device <DEVICE>"), "{args:?}: {help}");
+    }
+}
