@@ -95,20 +95,14 @@ pub fn prepare_input(
     }
     let wrench = if config.force.enabled() {
         let threshold = ForceModule::threshold(config);
-        Some(
-            wrench_input(
-                &config.force,
-                threshold,
-                norm,
-                observations,
-                noise_seeds,
-                device,
-            )
-            .map_err(|m| PolicyError::Observation {
-                field: "wrench".into(),
-                message: m,
-            })?,
-        )
+        Some(wrench_input(
+            &config.force,
+            threshold,
+            norm,
+            observations,
+            noise_seeds,
+            device,
+        )?)
     } else {
         None
     };

@@ -75,10 +75,10 @@ pub enum ServeError {
 
 impl ServeError {
     /// An observation error under `key`.
-    pub fn key(key: &str, message: impl Into<String>) -> Self {
+    pub fn key(key: &str, message: impl std::fmt::Display) -> Self {
         ServeError::Request {
             key: key.to_string(),
-            message: message.into(),
+            message: message.to_string(),
         }
     }
 

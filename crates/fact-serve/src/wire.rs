@@ -10,6 +10,12 @@ use rmpv::Value;
 
 use crate::ServeError;
 
+/// What is wrong with a msgpack-numpy value; the caller names the observation key it came from
+/// ([`crate::ServeError::Request`]).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct WireError(pub String);
+
 /// Deepest msgpack nesting accepted (an observation dict is 2 to 3 levels deep).
 pub const MAX_DEPTH: usize = 16;
 
@@ -49,7 +55,11 @@ impl DType {
     };
 
     /// Parse numpy's `dtype.str`; refuses objects, voids, complex, strings, dates and float16.
-    pub fn parse(s: &str) -> Result<DType, String> {
+    pub fn parse(s: &str) -> Result<DType, WireError> {
+        Self::parse_text(s).map_err(WireError)
+    }
+
+    fn parse_text(s: &str) -> Result<DType, String> {
         let b = s.as_bytes();
         if b.len() < 3 {
             return Err(format!(
@@ -172,12 +182,12 @@ impl NdArray {
     }
 
     /// Every element as f32 (booleans and integers converted); refuses non-finite values.
-    pub fn to_f32(&self) -> Result<Vec<f32>, String> {
+    pub fn to_f32(&self) -> Result<Vec<f32>, WireError> {
         let mut out = Vec::with_capacity(self.len());
         for (i, c) in self.data.chunks_exact(self.dtype.size).enumerate() {
             let v = self.dtype.value(c) as f32;
             if !v.is_finite() {
-                return Err(format!("element {i} is {v}"));
+                return Err(WireError(format!("element {i} is {v}")));
             }
             out.push(v);
         }
@@ -204,17 +214,19 @@ impl NdArray {
     }
 
     /// An array from its msgpack map; `None` when `v` is not an `__ndarray__` map.
-    pub fn from_value(v: &Value) -> Option<Result<NdArray, String>> {
+    pub fn from_value(v: &Value) -> Option<Result<NdArray, WireError>> {
         let Value::Map(m) = v else { return None };
         get(m, "__ndarray__")?;
-        Some(Self::parse_map(m))
+        Some(Self::parse_map(m).map_err(WireError))
     }
 
     fn parse_map(m: &[(Value, Value)]) -> Result<NdArray, String> {
         let dtype = match get(m, "dtype") {
-            Some(Value::String(s)) => DType::parse(s.as_str().ok_or("dtype is not valid UTF-8")?)?,
+            Some(Value::String(s)) => {
+                DType::parse_text(s.as_str().ok_or("dtype is not valid UTF-8")?)?
+            }
             Some(Value::Binary(b)) => {
-                DType::parse(std::str::from_utf8(b).map_err(|_| "dtype is not valid UTF-8")?)?
+                DType::parse_text(std::str::from_utf8(b).map_err(|_| "dtype is not valid UTF-8")?)?
             }
             Some(other) => return Err(format!("dtype must be a string, got {}", kind_of(other))),
             None => return Err("array without dtype".into()),
@@ -260,7 +272,11 @@ impl NdArray {
 }
 
 /// A scalar as f64: a plain msgpack number or bool, or a numpy scalar (`__npgeneric__`).
-pub fn scalar(v: &Value) -> Result<f64, String> {
+pub fn scalar(v: &Value) -> Result<f64, WireError> {
+    scalar_text(v).map_err(WireError)
+}
+
+fn scalar_text(v: &Value) -> Result<f64, String> {
     match v {
         Value::Boolean(b) => Ok(*b as u8 as f64),
         Value::Integer(i) => i
@@ -273,7 +289,7 @@ pub fn scalar(v: &Value) -> Result<f64, String> {
         Value::Map(m) if get(m, "__npgeneric__").is_some() => match get(m, "data") {
             Some(
                 inner @ (Value::Boolean(_) | Value::Integer(_) | Value::F32(_) | Value::F64(_)),
-            ) => scalar(inner),
+            ) => scalar_text(inner),
             _ => Err("numpy scalar without a numeric data field".into()),
         },
         other => Err(format!("expected a number, got {}", kind_of(other))),
@@ -281,7 +297,11 @@ pub fn scalar(v: &Value) -> Result<f64, String> {
 }
 
 /// An unsigned integer scalar (plain or numpy), exactly.
-pub fn uint(v: &Value) -> Result<u64, String> {
+pub fn uint(v: &Value) -> Result<u64, WireError> {
+    uint_text(v).map_err(WireError)
+}
+
+fn uint_text(v: &Value) -> Result<u64, String> {
     let inner = match v {
         Value::Map(m) if get(m, "__npgeneric__").is_some() => {
             get(m, "data").ok_or("numpy scalar without data")?
@@ -414,7 +434,7 @@ mod tests {
             ("<f2", "item size 2"),
             ("xf4", "byte order"),
         ] {
-            let err = DType::parse(dtype).unwrap_err();
+            let err = DType::parse(dtype).unwrap_err().to_string();
             assert!(err.contains(why), "{dtype}: {err}");
         }
         let arr = |shape: Vec<u64>, data: usize| {
@@ -433,15 +453,17 @@ mod tests {
         };
         let e = NdArray::from_value(&arr(vec![2, 2], 12))
             .unwrap()
-            .unwrap_err();
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("12 data bytes") && e.contains("16 bytes"), "{e}");
         let e = NdArray::from_value(&arr(vec![u64::MAX, 4], 0))
             .unwrap()
-            .unwrap_err();
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("overflows"), "{e}");
         assert!(NdArray::from_value(&map(vec![("x", Value::Nil)])).is_none());
         let nan = NdArray::from_f32(vec![2], &[1.0, f32::NAN]);
-        assert!(nan.to_f32().unwrap_err().contains("element 1"));
+        assert!(nan.to_f32().unwrap_err().0.contains("element 1"));
     }
 
     #[test]
@@ -458,7 +480,7 @@ mod tests {
         ]);
         assert_eq!(uint(&np).unwrap(), u64::MAX);
         assert!(uint(&Value::from(-1)).is_err());
-        assert!(scalar(&Value::from("x")).unwrap_err().contains("string"));
+        assert!(scalar(&Value::from("x")).unwrap_err().0.contains("string"));
     }
 
     #[test]

@@ -257,7 +257,11 @@ pub fn wrench_input(
     observations: &[&Observation],
     noise_seeds: &[u64],
     device: &Device,
-) -> Result<WrenchInput, String> {
+) -> Result<WrenchInput, PolicyError> {
+    let bad = |message: String| PolicyError::Observation {
+        field: "wrench".into(),
+        message,
+    };
     let b = observations.len();
     let w = WINDOW_LEN * WRENCH_DIM;
     let mut current = Vec::with_capacity(b * w);
@@ -265,16 +269,16 @@ pub fn wrench_input(
     let mut contact = Vec::with_capacity(b);
     for (i, o) in observations.iter().enumerate() {
         if o.wrench.0.len() != w {
-            return Err(format!(
+            return Err(bad(format!(
                 "wrench (sample {i}): {} values, expected 27 x 6",
                 o.wrench.0.len()
-            ));
+            )));
         }
         if o.history.len() != HISTORY_LEN || o.history.iter().any(|h| h.0.len() != w) {
-            return Err(format!(
+            return Err(bad(format!(
                 "history (sample {i}): expected {HISTORY_LEN} windows of 27 x 6, got {} windows",
                 o.history.len()
-            ));
+            )));
         }
         let mut cur = o.wrench.0.clone();
         let mut hist: Vec<f32> = o.history.iter().flat_map(|h| h.0.iter().copied()).collect();
