@@ -5,7 +5,10 @@
 
 use fact_core::Observation;
 
-use super::{Demonstrator, Reaction, Slip, action, approach, click, descend, push_force, tcp};
+use super::{
+    Demonstrator, Reaction, Slip, action, approach_then, click, descend, descend_until_touch,
+    push_force, tcp,
+};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -108,22 +111,13 @@ impl Demonstrator for ButtonDemonstrator {
         let f = push_force(obs, 6);
         self.intended = None;
         match self.phase {
-            Phase::Approach => {
-                let (a, arrived) = approach(p, entry);
-                if arrived {
-                    self.phase = Phase::Descend;
-                }
-                a
-            }
+            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, entry),
             Phase::Descend => {
-                if f > 0.3 {
-                    self.phase = Phase::Press {
-                        offset: START_OFFSET,
-                        peak: f,
-                    };
-                    return action([0.0; 3]);
-                }
-                descend(p, entry)
+                let press = Phase::Press {
+                    offset: START_OFFSET,
+                    peak: f,
+                };
+                descend_until_touch(&mut self.phase, press, f, p, entry)
             }
             Phase::Press { offset, peak } => {
                 let peak = peak.max(f);

@@ -3,7 +3,7 @@
 
 use fact_core::Observation;
 
-use super::{Demonstrator, action, approach, descend, push_force, tcp, toward};
+use super::{Demonstrator, action, approach_then, descend_until_touch, push_force, tcp, toward};
 use crate::math::{V3, add};
 use crate::tasks::Goal;
 
@@ -55,22 +55,13 @@ impl Demonstrator for EraseDemonstrator {
         );
         let f = push_force(obs, 6);
         match self.phase {
-            Phase::Approach => {
-                let (a, arrived) = approach(p, start);
-                if arrived {
-                    self.phase = Phase::Descend;
-                }
-                a
-            }
+            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, start),
             Phase::Descend => {
-                if f > 0.3 {
-                    self.phase = Phase::Wipe {
-                        offset: 0.0005,
-                        forward: true,
-                    };
-                    return action([0.0; 3]);
-                }
-                descend(p, start)
+                let wipe = Phase::Wipe {
+                    offset: 0.0005,
+                    forward: true,
+                };
+                descend_until_touch(&mut self.phase, wipe, f, p, start)
             }
             Phase::Wipe { offset, forward } => {
                 // Integral force regulation, its step limited so the push builds up gradually.

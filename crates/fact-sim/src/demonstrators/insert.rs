@@ -11,7 +11,7 @@
 use fact_core::Observation;
 
 use super::{
-    Demonstrator, Reaction, Slip, action, approach, descend, push_force, tcp, window_fall,
+    Demonstrator, Reaction, Slip, action, approach_then, descend, push_force, tcp, window_fall,
 };
 use crate::math::{V3, add};
 use crate::tasks::Goal;
@@ -163,13 +163,7 @@ impl Demonstrator for InsertDemonstrator {
         let depth = entry[2] - p[2];
         self.intended = None;
         match self.phase {
-            Phase::Approach => {
-                let (a, arrived) = approach(p, entry);
-                if arrived {
-                    self.phase = Phase::Descend;
-                }
-                a
-            }
+            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, entry),
             Phase::Descend => {
                 // The descent's 0.4 mm steps press about 0.6 N on whatever stops them.
                 if f > CONTACT_FORCE {

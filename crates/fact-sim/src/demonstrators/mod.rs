@@ -275,6 +275,29 @@ pub(crate) fn approach(p: V3, entry: V3) -> ([f32; 7], bool) {
     (action(toward(p, above, 0.12, 3.0)), arrived)
 }
 
+/// [`approach`] in a demonstrator's phase machine: the step, with `phase` set to `next` once
+/// the hover point is reached.
+pub(crate) fn approach_then<P>(phase: &mut P, next: P, p: V3, entry: V3) -> [f32; 7] {
+    let (a, arrived) = approach(p, entry);
+    if arrived {
+        *phase = next;
+    }
+    a
+}
+
+/// Push (N) at which a descent onto a surface has touched it.
+const TOUCH_FORCE: f64 = 0.3;
+
+/// [`descend`] until the push `f` shows the touch, then `phase` becomes `next` and the step
+/// is a still one.
+pub(crate) fn descend_until_touch<P>(phase: &mut P, next: P, f: f64, p: V3, entry: V3) -> [f32; 7] {
+    if f > TOUCH_FORCE {
+        *phase = next;
+        return action([0.0; 3]);
+    }
+    descend(p, entry)
+}
+
 /// One step of the descent onto `entry`: 30 mm/s down to 6 mm above it, then a careful
 /// 6 mm/s, holding the horizontal position on the entry point.
 pub(crate) fn descend(p: V3, entry: V3) -> [f32; 7] {
