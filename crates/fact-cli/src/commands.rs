@@ -6,12 +6,10 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 use fact_core::Observation;
-use fact_nn::DeviceKind;
 use fact_policy::{
     Checkpoint, ForceMethod, NoiseSchedule, PolicyConfig, PolicyModel, SamplingCost, load_policy,
 };
-use fact_train::{SourceConfig, SyntheticSource, TrainConfig, Trainer, read_metrics};
-use indicatif::{ProgressBar, ProgressStyle};
+use fact_train::{SourceConfig, SyntheticSource, TrainConfig, read_metrics};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -85,14 +83,6 @@ enum Command {
     Run(crate::serve::RunArgs),
 }
 
-/// The compute device of a command that trains or runs a policy.
-#[derive(Debug, Clone, Copy, Args)]
-pub struct DeviceArgs {
-    /// Compute device: flex (CPU) or cuda (with the cuda feature).
-    #[arg(long, default_value = "flex")]
-    pub device: DeviceKind,
-}
-
 #[derive(Debug, Args)]
 struct QuickstartArgs {
     /// Output folder.
@@ -102,7 +92,7 @@ struct QuickstartArgs {
     #[arg(long)]
     workers: Option<usize>,
     #[command(flatten)]
-    device: DeviceArgs,
+    device: crate::args::DeviceArgs,
 }
 
 #[derive(Debug, Args)]
@@ -129,7 +119,7 @@ struct BenchArgs {
     #[arg(long)]
     workers: Option<usize>,
     #[command(flatten)]
-    device: DeviceArgs,
+    device: crate::args::DeviceArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -220,7 +210,7 @@ struct TrainArgs {
     #[arg(long)]
     steps: Option<u64>,
     #[command(flatten)]
-    device: DeviceArgs,
+    device: crate::args::DeviceArgs,
     /// Draw the loss curves to <out>/metrics.png at the end.
     #[arg(long)]
     plot: bool,
@@ -254,7 +244,7 @@ struct SampleArgs {
     #[arg(long)]
     json: bool,
     #[command(flatten)]
-    device: DeviceArgs,
+    device: crate::args::DeviceArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -357,12 +347,9 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// The main job's protocol, embedded so that `fact quickstart` needs no file.
-pub const QUICKSTART: &str = include_str!("../../../configs/quickstart.toml");
-
 fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
-    let p =
-        crate::protocol::Protocol::from_toml(QUICKSTART).context("embedded quickstart protocol")?;
+    let p = crate::protocol::Protocol::from_toml(crate::protocol::QUICKSTART)
+        .context("embedded quickstart protocol")?;
     println!("fact quickstart: {}", p.notes.lines().next().unwrap_or(""));
     println!(
         "folder: {} (a killed run resumes; delete it to start over)",
@@ -376,7 +363,7 @@ fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
         workers: a.workers.unwrap_or_else(crate::sim::default_workers),
         device: a.device.device,
     };
-    crate::protocol::run(&p, QUICKSTART, &a.out, &opt)?;
+    crate::protocol::run(&p, crate::protocol::QUICKSTART, &a.out, &opt)?;
     let md = crate::report::render(&a.out)?;
     let text = std::fs::read_to_string(&md).unwrap_or_default();
     println!();
@@ -645,7 +632,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }
-    let trainer = run_training(config, &out, kind, a.resume, "train")?;
+    let trainer = crate::train::run_training(config, &out, kind, a.resume, "train")?;
     println!("checkpoint: {}", trainer.checkpoint_path().display());
     println!(
         "metrics:    {}",
@@ -657,42 +644,6 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         println!("plot:       {}", png.display());
     }
     Ok(ExitCode::SUCCESS)
-}
-
-/// Train `config` into the run folder `out` (continuing it with `resume`) with a progress
-/// bar labelled `label`; returns the finished trainer.
-pub fn run_training(
-    config: TrainConfig,
-    out: &Path,
-    kind: DeviceKind,
-    resume: bool,
-    label: &str,
-) -> Result<Trainer> {
-    let source = fact_train::build_source(&config)?;
-    tracing::info!("training data: {}", source.describe());
-    let steps = config.steps;
-    let mut trainer = if resume {
-        let t = Trainer::resume(config, source, out, kind)?;
-        tracing::info!("resumed {} at step {}", out.display(), t.step());
-        t
-    } else {
-        Trainer::new(config, source, out, kind)?
-    };
-    let bar = ProgressBar::new(steps);
-    bar.set_style(
-        ProgressStyle::with_template(
-            "{prefix} {bar:40.cyan/blue} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
-        )
-        .expect("valid template"),
-    );
-    bar.set_prefix(label.to_string());
-    bar.set_position(trainer.step());
-    trainer.run(&mut |r| {
-        bar.set_position(r.step);
-        bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
-    })?;
-    bar.finish_and_clear();
-    Ok(trainer)
 }
 
 fn plot_metrics(run: &Path, out: &Path) -> Result<()> {

@@ -70,7 +70,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
-    pub device: crate::commands::DeviceArgs,
+    pub device: crate::args::DeviceArgs,
 }
 
 /// What a rollout log records it evaluated: the checkpoint's content hash

@@ -1,5 +1,6 @@
 //! `fact`: train, evaluate and serve force-aware flow-matching policies (see the README).
 
+mod args;
 mod bench;
 mod commands;
 mod eval;
@@ -10,6 +11,7 @@ mod protocol;
 mod report;
 mod serve;
 mod sim;
+mod train;
 
 use std::process::ExitCode;
 

@@ -40,7 +40,7 @@ pub struct ProbeForceArgs {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
-    pub device: crate::commands::DeviceArgs,
+    pub device: crate::args::DeviceArgs,
 }
 
 /// One variant of the F/T input, over the sampled frames (first action, translation, mm).

@@ -24,9 +24,12 @@ use fact_sim::EnvConfig;
 use fact_train::{SourceConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
 
-use crate::commands::run_training;
 use crate::eval::run_eval;
 use crate::sim::collect_into;
+use crate::train::run_training;
+
+/// The main job's protocol, embedded so that `fact quickstart` needs no file.
+pub const QUICKSTART: &str = include_str!("../../../configs/quickstart.toml");
 
 /// One method of the protocol: a backbone variant, a schedule and a force method, parsed when
 /// the protocol is read (a misspelt name is refused there, with the method's name).
@@ -635,19 +638,15 @@ mod tests {
 
     #[test]
     fn a_protocol_with_a_non_finite_number_is_refused_naming_the_field() {
-        let text = crate::commands::QUICKSTART.replace("timeout = 60.0", "timeout = nan");
-        assert_ne!(
-            text,
-            crate::commands::QUICKSTART,
-            "the quickstart sets its timeout"
-        );
+        let text = QUICKSTART.replace("timeout = 60.0", "timeout = nan");
+        assert_ne!(text, QUICKSTART, "the quickstart sets its timeout");
         let err = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
         assert!(err.contains("timeout") && err.contains("finite"), "{err}");
     }
 
     #[test]
     fn a_misspelt_force_method_or_schedule_is_refused_naming_the_method() {
-        let q = crate::commands::QUICKSTART;
+        let q = QUICKSTART;
         for (from, to, what) in [
             ("force = \"fact\"", "force = \"fakt\"", "fakt"),
             ("schedule = \"ln\"", "schedule = \"lnn\"", "lnn"),
@@ -677,7 +676,7 @@ mod tests {
 
     #[test]
     fn the_quickstart_protocol_is_the_issues_main_job() {
-        let p = Protocol::from_toml(crate::commands::QUICKSTART).unwrap();
+        let p = Protocol::from_toml(QUICKSTART).unwrap();
         // One force-critical task, pi0.5 against FACT, 40 rollouts each, with a p-value.
         assert_eq!(p.tasks.len(), 1);
         assert!(matches!(
@@ -733,7 +732,7 @@ mod tests {
 
     #[test]
     fn presentation_is_not_the_experiment_and_paper_values_are_checked() {
-        let q = crate::commands::QUICKSTART;
+        let q = QUICKSTART;
         let p = Protocol::from_toml(q).unwrap();
         // Notes, labels and tables do not change what the jobs compute.
         let text = q
@@ -772,7 +771,7 @@ mod tests {
         for s in ["3/3", "x", "1/0", "a/b"] {
             assert!(parse_shard(s).unwrap_err().to_string().contains(s));
         }
-        let text = crate::commands::QUICKSTART.replace("baseline = \"pi05\"", "baseline = \"pi9\"");
+        let text = QUICKSTART.replace("baseline = \"pi05\"", "baseline = \"pi9\"");
         let e = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
         assert!(e.contains("pi9"), "{e}");
     }

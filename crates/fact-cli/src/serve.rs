@@ -66,7 +66,7 @@ pub struct ServeArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
-    pub device: crate::commands::DeviceArgs,
+    pub device: crate::args::DeviceArgs,
 }
 
 fn load(checkpoint: &std::path::Path, device: DeviceKind) -> Result<Policy> {
@@ -161,7 +161,7 @@ pub struct RunArgs {
     #[arg(long)]
     pub realtime: bool,
     #[command(flatten)]
-    pub device: crate::commands::DeviceArgs,
+    pub device: crate::args::DeviceArgs,
     /// Runner: seconds without a fresh chunk before holding the pose.
     #[arg(long, default_value_t = 0.5)]
     pub watchdog: f64,
@@ -407,7 +407,7 @@ pub struct BenchServeArgs {
     #[arg(long)]
     pub json: bool,
     #[command(flatten)]
-    pub device: crate::commands::DeviceArgs,
+    pub device: crate::args::DeviceArgs,
 }
 
 /// `fact bench serve`: request-to-reply latency over loopback against the model's own
