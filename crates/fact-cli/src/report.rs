@@ -351,42 +351,35 @@ fn profiles(p: &Protocol, layout: &Layout) -> Result<Profiles> {
     Ok(out)
 }
 
-/// Render the report of the bench folder `out` into `out/report`; returns the Markdown file.
-pub fn render(out: &Path) -> Result<PathBuf> {
-    let layout = Layout(out.to_path_buf());
-    let p = Protocol::from_file(&layout.protocol())
-        .with_context(|| format!("{} is not a bench folder", out.display()))?;
-    let r = load_results(&p, &layout)?;
-    let dir = layout.report();
-    std::fs::create_dir_all(dir.join("tables"))
-        .with_context(|| format!("creating {}", dir.display()))?;
-    let write = |name: &str, text: &str| -> Result<()> {
-        let f = dir.join(name);
+/// What every section of a report reads: the protocol, its results, the bench folder and the
+/// report folder.
+struct Cx<'a> {
+    p: &'a Protocol,
+    r: &'a Results,
+    layout: &'a Layout,
+    dir: PathBuf,
+}
+
+impl Cx<'_> {
+    /// Write `text` atomically to `name` in the report folder.
+    fn write(&self, name: &str, text: &str) -> Result<()> {
+        let f = self.dir.join(name);
         fact_core::atomic_write(&f, text.as_bytes())
             .with_context(|| format!("writing {}", f.display()))
-    };
-    // Tables.
-    let mut md = format!("# fact bench report: {}\n\n", p.name);
-    if !p.notes.is_empty() {
-        md.push_str(&p.notes);
-        md.push_str("\n\n");
     }
-    let expected = p.jobs(&[])?.len();
-    md.push_str(&format!(
-        "{} of {} (method, task) evaluations finished; {} demonstrations per task, {} rollouts per evaluation (seeds {}..), {} s timeout, {} actions executed per chunk.\n\n",
-        r.len(),
-        expected,
-        p.demos,
-        p.rollouts,
-        p.eval_seed,
-        p.timeout,
-        p.execute
-    ));
+}
+
+/// A figure of the report: its file and caption.
+type Figure = (String, &'static str);
+
+/// The tables in Markdown (appended to `md`), each as CSV; returns their JSON.
+fn tables_section(cx: &Cx<'_>, md: &mut String) -> Result<Vec<serde_json::Value>> {
+    let (p, r) = (cx.p, cx.r);
     let mut tables_json = Vec::new();
     for t in &p.tables {
-        md.push_str(&table_markdown(&p, t, &r));
-        write(&format!("tables/{}.csv", t.name), &table_csv(&p, t, &r))?;
-        let rows: Vec<serde_json::Value> = cells(&p, t, &r)
+        md.push_str(&table_markdown(p, t, r));
+        cx.write(&format!("tables/{}.csv", t.name), &table_csv(p, t, r))?;
+        let rows: Vec<serde_json::Value> = cells(p, t, r)
             .into_iter()
             .map(|(m, row, all)| {
                 let cells: Vec<serde_json::Value> = p
@@ -402,15 +395,20 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                         }
                     })
                     .collect();
-                json!({"method": m, "label": label_of(&p, &m), "cells": cells, "all": all})
+                json!({"method": m, "label": label_of(p, &m), "cells": cells, "all": all})
             })
             .collect();
         tables_json
             .push(json!({"name": t.name, "title": t.title, "baseline": t.baseline, "rows": rows}));
     }
-    // Failure modes and their diagnosis.
+    Ok(tables_json)
+}
+
+/// The failure modes and their diagnosis per (method, task), appended to `md`.
+fn failures_section(cx: &Cx<'_>, md: &mut String) {
+    let (p, r) = (cx.p, cx.r);
     md.push_str("### Failure modes\n\nGround-truth labels from the simulator, and the force-trace diagnosis (`fact diagnose`, which reads only the F/T stream) beside them. Closest: the failed rollouts' median closest horizontal approach to the entry point, in millimetres (tens of millimetres would mean the policy never found the part).\n\n| Method | Task | failures | labels | diagnosis | agreement | closest (mm) |\n|---|---|---:|---|---|---:|---:|\n");
-    for ((m, task), s) in &r {
+    for ((m, task), s) in r {
         let failed = s.rollouts - s.successes;
         if failed == 0 {
             continue;
@@ -425,7 +423,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         let _ = writeln!(
             md,
             "| {} | {task} | {failed} | {} | {} | {} | {} |",
-            label_of(&p, m),
+            label_of(p, m),
             labels.join(", "),
             diag.join(", "),
             s.diagnosis
@@ -438,11 +436,15 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         );
     }
     md.push('\n');
-    // All summaries.
+}
+
+/// Every summary as one CSV row (`results.csv`).
+fn results_csv(cx: &Cx<'_>) -> Result<()> {
+    let r = cx.r;
     let mut csv = String::from(
         "method,task,successes,rollouts,rate,ci95_low,ci95_high,mean_success_duration,mean_peak_force,failures_precision,failures_force,failures_approach,failures_timeout,diagnosis_agreement,median_closest_failed_mm\n",
     );
-    for ((m, task), s) in &r {
+    for ((m, task), s) in r {
         let f = |k: &str| s.failures.get(k).copied().unwrap_or(0);
         let _ = writeln!(
             csv,
@@ -469,13 +471,13 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                 .unwrap_or_default()
         );
     }
-    write("results.csv", &csv)?;
-    let summaries: Vec<serde_json::Value> = r
-        .iter()
-        .map(|((m, _), s)| json!({"method": m, "summary": s}))
-        .collect();
-    // Plots.
-    let mut figures = Vec::new();
+    cx.write("results.csv", &csv)?;
+    Ok(())
+}
+
+/// The densities of the protocol's schedules (`schedules.csv`, `schedules.png`).
+fn schedule_figure(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
+    let (p, dir) = (cx.p, &cx.dir);
     let schedules: Vec<NoiseSchedule> = {
         let mut v: Vec<NoiseSchedule> = Vec::new();
         for m in &p.methods {
@@ -498,7 +500,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         }
         sched_csv.push('\n');
     }
-    write("schedules.csv", &sched_csv)?;
+    cx.write("schedules.csv", &sched_csv)?;
     plot::draw(
         &dir.join("schedules.png"),
         &[Panel {
@@ -524,6 +526,12 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         "schedules.png".to_string(),
         "Noise-level densities (paper fig. 3a)",
     ));
+    Ok(())
+}
+
+/// Success rates with Wilson intervals, one panel per table (`success.png`).
+fn success_figure(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
+    let (p, r, dir) = (cx.p, cx.r, &cx.dir);
     let mut panels = Vec::new();
     for t in p.tables.iter().filter(|t| t.sweep.is_none()) {
         let tasks = p.table_tasks(t);
@@ -536,7 +544,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                 .iter()
                 .map(|m| {
                     (
-                        label_of(&p, m).to_string(),
+                        label_of(p, m).to_string(),
                         tasks
                             .iter()
                             .map(|&task| {
@@ -556,6 +564,12 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             "Success rates with Wilson 95 % intervals",
         ));
     }
+    Ok(())
+}
+
+/// Each sweep table as CSV and a plot; returns their points as JSON.
+fn sweep_figures(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<Vec<serde_json::Value>> {
+    let (p, r, dir) = (cx.p, cx.r, &cx.dir);
     let mut sweep_json = Vec::new();
     for t in p.tables.iter().filter(|t| t.sweep.is_some()) {
         let xs = t.sweep.as_ref().expect("filtered");
@@ -594,7 +608,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                 points: hi,
             });
         }
-        write(&format!("{}.csv", t.name), &sweep_csv)?;
+        cx.write(&format!("{}.csv", t.name), &sweep_csv)?;
         let file = format!("{}.png", t.name);
         plot::draw(
             &dir.join(&file),
@@ -609,7 +623,12 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         )?;
         figures.push((file, "Logit-Normal location sweep"));
     }
-    // Failure modes per method, over every task it ran.
+    Ok(sweep_json)
+}
+
+/// Outcomes per method over every task it ran (`failures.png`).
+fn outcome_figure(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
+    let (p, r, dir) = (cx.p, cx.r, &cx.dir);
     let methods: Vec<&str> = p
         .methods
         .iter()
@@ -636,7 +655,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
                         .iter()
                         .map(|m| {
                             let (mut k, mut n) = (0usize, 0usize);
-                            for ((x, _), s) in &r {
+                            for ((x, _), s) in r {
                                 if x == m {
                                     n += s.rollouts as usize;
                                     k += if *l == "success" {
@@ -658,14 +677,19 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             &StackPanel {
                 title: "Outcomes per method (share of all its rollouts; failure labels from the simulator)".into(),
                 y_label: "share of rollouts".into(),
-                categories: methods.iter().map(|m| label_of(&p, m).to_string()).collect(),
+                categories: methods.iter().map(|m| label_of(p, m).to_string()).collect(),
                 parts,
             },
         )?;
         figures.push(("failures.png".to_string(), "Failure modes per method"));
     }
-    // Force profiles.
-    let prof = profiles(&p, &layout)?;
+    Ok(())
+}
+
+/// Force profiles of a success, a precision and a force failure per task (`forces.png`).
+fn force_figure(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
+    let (p, dir) = (cx.p, &cx.dir);
+    let prof = profiles(p, cx.layout)?;
     if !prof.is_empty() {
         let mut prof_csv = String::from("task,case,seed,t,fx,fy,fz,magnitude\n");
         let panels: Vec<Panel> = prof
@@ -707,9 +731,56 @@ pub fn render(out: &Path) -> Result<PathBuf> {
             })
             .collect();
         plot::draw(&dir.join("forces.png"), &panels)?;
-        write("forces.csv", &prof_csv)?;
+        cx.write("forces.csv", &prof_csv)?;
         figures.push(("forces.png".to_string(), "Force profiles: a success, a precision failure and a force failure per task (paper fig. 2, A.3)"));
     }
+    Ok(())
+}
+
+/// Render the report of the bench folder `out` into `out/report`; returns the Markdown file.
+pub fn render(out: &Path) -> Result<PathBuf> {
+    let layout = Layout(out.to_path_buf());
+    let p = Protocol::from_file(&layout.protocol())
+        .with_context(|| format!("{} is not a bench folder", out.display()))?;
+    let r = load_results(&p, &layout)?;
+    let dir = layout.report();
+    std::fs::create_dir_all(dir.join("tables"))
+        .with_context(|| format!("creating {}", dir.display()))?;
+    let cx = Cx {
+        p: &p,
+        r: &r,
+        layout: &layout,
+        dir: dir.clone(),
+    };
+    let mut md = format!("# fact bench report: {}\n\n", p.name);
+    if !p.notes.is_empty() {
+        md.push_str(&p.notes);
+        md.push_str("\n\n");
+    }
+    let expected = p.jobs(&[])?.len();
+    md.push_str(&format!(
+        "{} of {} (method, task) evaluations finished; {} demonstrations per task, {} rollouts per evaluation (seeds {}..), {} s timeout, {} actions executed per chunk.\n\n",
+        r.len(),
+        expected,
+        p.demos,
+        p.rollouts,
+        p.eval_seed,
+        p.timeout,
+        p.execute
+    ));
+    let tables_json = tables_section(&cx, &mut md)?;
+    failures_section(&cx, &mut md);
+    results_csv(&cx)?;
+    let summaries: Vec<serde_json::Value> = r
+        .iter()
+        .map(|((m, _), s)| json!({"method": m, "summary": s}))
+        .collect();
+    let mut figures = Vec::new();
+    schedule_figure(&cx, &mut figures)?;
+    success_figure(&cx, &mut figures)?;
+    let sweep_json = sweep_figures(&cx, &mut figures)?;
+    outcome_figure(&cx, &mut figures)?;
+    force_figure(&cx, &mut figures)?;
     md.push_str("### Figures\n\n");
     for (f, caption) in &figures {
         let _ = writeln!(md, "**{caption}**\n\n![{caption}]({f})\n");
@@ -720,12 +791,12 @@ pub fn render(out: &Path) -> Result<PathBuf> {
         let _ = writeln!(md, "- {}", provenance_entry(line));
     }
     md.push_str(&format!("\nDiagnosis classes: {}.\n", CLASSES.join(", ")));
-    write("README.md", &md)?;
+    cx.write("README.md", &md)?;
     let report = json!({
         "protocol": p, "finished": r.len(), "expected": expected,
         "tables": tables_json, "sweeps": sweep_json, "summaries": summaries, "provenance": prov,
     });
-    write("report.json", &serde_json::to_string_pretty(&report)?)?;
+    cx.write("report.json", &serde_json::to_string_pretty(&report)?)?;
     Ok(dir.join("README.md"))
 }
 
