@@ -123,10 +123,10 @@ struct Start {
 }
 
 impl Start {
-    /// The trainer over `model` (its parameters copied into one replica per worker).
-    fn trainer(self, model: PolicyModel) -> Trainer {
+    /// The trainer over `model`, whose values are `params` (copied into one replica per
+    /// worker).
+    fn trainer(self, model: PolicyModel, params: Vec<Vec<f32>>) -> Trainer {
         let info = param_info(&model);
-        let params = param_values(&model);
         Trainer {
             models: replicas(model, &params, self.config.workers),
             info,
@@ -197,7 +197,7 @@ impl Trainer {
         let model = adapt(model, &config);
         let params = param_values(&model);
         let sizes: Vec<usize> = params.iter().map(Vec::len).collect();
-        let ema = config.optim.ema.map(|_| params);
+        let ema = config.optim.ema.map(|_| params.clone());
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let metrics = dir.join(METRICS_FILE);
         fact_nn::params::atomic_write(&metrics, b"").map_err(|e| TrainError::Config {
@@ -218,7 +218,7 @@ impl Trainer {
             last_checkpoint: None,
             last_loss: f32::NAN,
         };
-        Ok(start.trainer(model))
+        Ok(start.trainer(model, params))
     }
 
     /// Resume the run in `dir` from its checkpoint. `config` must match the checkpoint's
@@ -244,6 +244,7 @@ impl Trainer {
             Some(_) => freeze_base(model),
             None => model,
         };
+        let params = param_values(&model);
         let m = values_for(&model, &mut ck.tensors, "adam.m.", &path)?;
         let v = values_for(&model, &mut ck.tensors, "adam.v.", &path)?;
         let ema = if config.optim.ema.is_some() {
@@ -275,7 +276,7 @@ impl Trainer {
             last_checkpoint: Some(state.step),
             last_loss: state.last_loss,
         };
-        Ok(start.trainer(model))
+        Ok(start.trainer(model, params))
     }
 
     /// Steps completed.
