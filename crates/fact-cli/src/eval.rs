@@ -17,7 +17,7 @@ use fact_eval::{
 };
 use fact_nn::DeviceKind;
 use fact_policy::load_policy;
-use fact_sim::EnvConfig;
+use fact_sim::{EnvConfig, Workspace};
 
 use crate::sim::{bar, default_workers};
 
@@ -107,27 +107,62 @@ pub fn policy_actor(
 }
 
 /// The environment for a checkpoint: images at the policy's size; objects placed as in the
-/// first dataset it was trained on, when that dataset recorded its simulator settings.
+/// data it was trained on. The checkpoint records the data's simulator settings
+/// (`fact.simulator`); older checkpoints are looked up through their first dataset's folder.
+/// Where neither is found the paper's area is used, and a warning says so.
 pub fn env_for(checkpoint: &Path, timeout: f64) -> Result<EnvConfig> {
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
-    let trained: Option<fact_train::TrainConfig> = ck
-        .meta
-        .get("fact.train")
-        .and_then(|t| serde_json::from_str(t).ok());
-    let recorded = match trained.map(|t| t.source) {
-        Some(fact_train::SourceConfig::Lerobot { paths }) => match paths.first() {
-            Some(p) if Path::new(p).is_dir() => crate::sim::recorded_env(Path::new(p))?,
-            _ => None,
-        },
-        _ => None,
-    };
-    let workspace = recorded.map(|e| e.workspace).unwrap_or_default();
+    let workspace = recorded_workspace(&ck, checkpoint)?.unwrap_or_default();
     Ok(EnvConfig {
         image_size: ck.policy.image_size,
         timeout,
         workspace,
         ..Default::default()
     })
+}
+
+/// Where the checkpoint's training data placed objects, if that can be known.
+fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Option<Workspace>> {
+    if let Some(text) = ck.meta.get(fact_train::trainer::META_SIMULATOR) {
+        let v: serde_json::Value = serde_json::from_str(text).with_context(|| {
+            format!(
+                "{}: {} is not JSON",
+                path.display(),
+                fact_train::trainer::META_SIMULATOR
+            )
+        })?;
+        let env: EnvConfig = serde_json::from_value(v["env"].clone()).with_context(|| {
+            format!(
+                "{}: {} has no valid `env`",
+                path.display(),
+                fact_train::trainer::META_SIMULATOR
+            )
+        })?;
+        return Ok(Some(env.workspace));
+    }
+    let trained: Option<fact_train::TrainConfig> = ck
+        .meta
+        .get("fact.train")
+        .and_then(|t| serde_json::from_str(t).ok());
+    let Some(fact_train::SourceConfig::Lerobot { paths }) = trained.map(|t| t.source) else {
+        return Ok(None);
+    };
+    let Some(first) = paths.first() else {
+        return Ok(None);
+    };
+    if !Path::new(first).is_dir() {
+        let ws = Workspace::default();
+        tracing::warn!(
+            "{}: its training data {first} is not found from here, and the checkpoint does not \
+             record where objects were placed: using the paper's {:.0} x {:.0} cm (give \
+             --workspace X,Y to choose)",
+            path.display(),
+            100.0 * ws.size[0],
+            100.0 * ws.size[1]
+        );
+        return Ok(None);
+    }
+    Ok(crate::sim::recorded_env(Path::new(first))?.map(|e| e.workspace))
 }
 
 /// Run (or resume) an evaluation into `out`, with a progress bar; returns its summary.

@@ -367,6 +367,25 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     };
     assert_eq!(moved(""), 0.0);
     assert!(moved("[policy.force.method.fact]\n") > 0.0);
+    // The checkpoint records where its data placed objects: an evaluation places them the
+    // same way once the dataset has moved away.
+    let ck = dir.path().join("probe-run-0/checkpoint.safetensors");
+    std::fs::rename(d, dir.path().join("moved")).unwrap();
+    let (ok, _, err) = fact(&[
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--task",
+        "button",
+        "--rollouts",
+        "1",
+        "--timeout",
+        "0.2",
+        "--out",
+        dir.path().join("eval").to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    assert!(err.contains("objects over 4 x 0 cm"), "{err}");
 }
 
 #[test]

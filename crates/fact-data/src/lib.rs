@@ -19,7 +19,7 @@ mod writer;
 
 pub use error::DataError;
 pub use image::{decode_png, encode_png};
-pub use reader::{Dataset, EpisodeInfo};
+pub use reader::{Dataset, EpisodeInfo, read_simulator};
 pub use source::LeRobotSource;
 pub use writer::{DatasetSpec, DatasetSummary, DatasetWriter, EpisodeRecord, Frame};
 

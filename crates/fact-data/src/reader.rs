@@ -315,17 +315,7 @@ impl Dataset {
 
     /// The simulator settings recorded with the dataset (`meta/simulator.json`), if any.
     pub fn simulator(&self) -> Result<Option<serde_json::Value>, DataError> {
-        let p = format::simulator_file(&self.root);
-        match std::fs::read_to_string(&p) {
-            Ok(t) => serde_json::from_str(&t)
-                .map(Some)
-                .map_err(|e| DataError::Dataset {
-                    path: p.display().to_string(),
-                    message: e.to_string(),
-                }),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(io(&p)(e)),
-        }
+        read_simulator(&self.root)
     }
 
     /// The dataset folder.
@@ -507,4 +497,20 @@ fn read_episode_labels(root: &Path) -> Result<Vec<EpisodeLabel>, DataError> {
         }
     }
     Ok(out)
+}
+
+/// The simulator settings recorded with the dataset at `root` (`meta/simulator.json`), if
+/// any, without opening the rest of the dataset.
+pub fn read_simulator(root: &Path) -> Result<Option<serde_json::Value>, DataError> {
+    let p = format::simulator_file(root);
+    match std::fs::read_to_string(&p) {
+        Ok(t) => serde_json::from_str(&t)
+            .map(Some)
+            .map_err(|e| DataError::Dataset {
+                path: p.display().to_string(),
+                message: e.to_string(),
+            }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io(&p)(e)),
+    }
 }

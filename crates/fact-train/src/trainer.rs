@@ -38,6 +38,9 @@ const META_TRAIN: &str = "fact.train";
 /// Mixed into the seed of the trainer's stream so it differs from the weights' stream.
 const RNG_SALT: u64 = 0x5EED_0FAC_7000_0001;
 const META_STATE: &str = "fact.train_state";
+/// The simulator settings the training data was recorded with (its `meta/simulator.json`), so
+/// that an evaluation places objects as in training even where the data is not at hand.
+pub const META_SIMULATOR: &str = "fact.simulator";
 
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -90,6 +93,8 @@ pub struct Trainer {
     dir: PathBuf,
     last_checkpoint: Option<u64>,
     last_loss: f32,
+    /// [`META_SIMULATOR`]'s value, when the data recorded one.
+    simulator: Option<String>,
     interval_start: Instant,
     interval_steps: u64,
 }
@@ -127,6 +132,7 @@ impl Start {
     /// worker).
     fn trainer(self, model: PolicyModel, params: Vec<Vec<f32>>) -> Trainer {
         let info = param_info(&model);
+        let simulator = recorded_simulator(&self.config);
         Trainer {
             models: replicas(model, &params, self.config.workers),
             info,
@@ -143,6 +149,7 @@ impl Start {
             dir: self.dir,
             last_checkpoint: self.last_checkpoint,
             last_loss: self.last_loss,
+            simulator,
             interval_start: Instant::now(),
             interval_steps: 0,
         }
@@ -641,6 +648,9 @@ impl Trainer {
             META_STATE.to_string(),
             serde_json::to_string(&state).expect("state serialises"),
         );
+        if let Some(sim) = &self.simulator {
+            meta.insert(META_SIMULATOR.to_string(), sim.clone());
+        }
         if let Some(l) = &self.config.lora {
             meta.insert(
                 fact_policy::checkpoint::META_LORA.to_string(),
@@ -656,6 +666,21 @@ impl Trainer {
         )?;
         self.last_checkpoint = Some(self.step);
         Ok(())
+    }
+}
+
+/// The first dataset's recorded simulator settings as JSON text (none for synthetic data, for
+/// datasets recorded elsewhere, or where the file cannot be read, which is logged).
+fn recorded_simulator(config: &TrainConfig) -> Option<String> {
+    let crate::SourceConfig::Lerobot { paths } = &config.source else {
+        return None;
+    };
+    match fact_data::read_simulator(Path::new(paths.first()?)) {
+        Ok(v) => v.map(|v| v.to_string()),
+        Err(e) => {
+            tracing::warn!("the checkpoint will not record the simulator settings: {e}");
+            None
+        }
     }
 }
 
