@@ -9,7 +9,7 @@ use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use fact_core::{Observation, TaskId};
+use fact_core::{Image, Observation, TaskId};
 use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
 use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, demonstrator_for};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -91,6 +91,24 @@ pub enum DatasetCommand {
         /// Contact threshold on the window's mean force magnitude (N).
         #[arg(long, default_value_t = 1.0)]
         contact: f64,
+    },
+    /// A PNG contact sheet of what the cameras saw in one episode: evenly spaced frames from
+    /// first to last, the exterior camera above the wrist camera.
+    Frames {
+        /// The dataset folder.
+        dir: PathBuf,
+        /// Episode index.
+        #[arg(long, default_value_t = 0)]
+        episode: usize,
+        /// Frames shown (the first and the last among them).
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        /// Pixels per image pixel.
+        #[arg(long, default_value_t = 3)]
+        scale: usize,
+        /// Output file (.png); default DIR/frames-N.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -302,6 +320,24 @@ pub fn dataset(cmd: DatasetCommand) -> Result<ExitCode> {
             println!("wrote {}", out.display());
             Ok(ExitCode::SUCCESS)
         }
+        DatasetCommand::Frames {
+            dir,
+            episode,
+            frames,
+            scale,
+            out,
+        } => {
+            if frames == 0 || !(1..=16).contains(&scale) {
+                bail!(
+                    "--frames must be at least 1 and --scale in 1..=16, got {frames} and {scale}"
+                );
+            }
+            let out = out.unwrap_or_else(|| dir.join(format!("frames-{episode}.png")));
+            let sheet = contact_sheet(&dir, episode, frames, scale)?;
+            fact_core::atomic_write(&out, &fact_data::encode_png(&sheet)?)?;
+            println!("wrote {}", out.display());
+            Ok(ExitCode::SUCCESS)
+        }
     }
 }
 
@@ -362,9 +398,9 @@ fn contact_onset(ds: &Dataset, frames: std::ops::Range<usize>, threshold: f64) -
     })
 }
 
-fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Result<()> {
-    let ds = Dataset::open(dir)?;
-    let ep = ds
+/// Episode `episode` of `ds` (at `dir`), or an error naming what the dataset has.
+fn find_episode(ds: &Dataset, dir: &Path, episode: usize) -> Result<fact_data::EpisodeInfo> {
+    Ok(ds
         .episodes()
         .iter()
         .find(|e| e.index == episode)
@@ -375,7 +411,56 @@ fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Resul
                 ds.episodes().len()
             )
         })?
-        .clone();
+        .clone())
+}
+
+/// `frames` evenly spaced frames of one episode, one column each, the cameras one above the
+/// other, every pixel drawn `scale` x `scale`, on a white grid of 2-pixel gaps.
+fn contact_sheet(dir: &Path, episode: usize, frames: usize, scale: usize) -> Result<Image> {
+    const GAP: usize = 2;
+    let ds = Dataset::open(dir)?;
+    let ep = find_episode(&ds, dir, episode)?;
+    let n = ep.frames.len();
+    let picks: Vec<usize> = (0..frames.min(n))
+        .map(|k| ep.frames.start + k * (n - 1) / (frames.min(n) - 1).max(1))
+        .collect();
+    let cams = fact_data::format::CAMERAS.len();
+    let [h, w] = ds.image_shape();
+    let (ch, cw) = (h * scale, w * scale);
+    let height = cams * ch + (cams + 1) * GAP;
+    let width = picks.len() * cw + (picks.len() + 1) * GAP;
+    let mut sheet = Image {
+        height,
+        width,
+        rgb: vec![255; height * width * 3],
+    };
+    for (col, &f) in picks.iter().enumerate() {
+        for cam in 0..cams {
+            let what = format!("{}: frame {f}, camera {cam}", dir.display());
+            let img = fact_data::decode_png(ds.png(cam, f), &what)?;
+            if (img.height, img.width) != (h, w) {
+                bail!(
+                    "{what}: {} x {} pixels, the dataset says {h} x {w}",
+                    img.height,
+                    img.width
+                );
+            }
+            let (y0, x0) = (GAP + cam * (ch + GAP), GAP + col * (cw + GAP));
+            for y in 0..ch {
+                for x in 0..cw {
+                    let src = 3 * ((y / scale) * w + x / scale);
+                    let dst = 3 * ((y0 + y) * width + x0 + x);
+                    sheet.rgb[dst..dst + 3].copy_from_slice(&img.rgb[src..src + 3]);
+                }
+            }
+        }
+    }
+    Ok(sheet)
+}
+
+fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Result<()> {
+    let ds = Dataset::open(dir)?;
+    let ep = find_episode(&ds, dir, episode)?;
     let fps = ds.fps();
     let t = |k: usize| k as f64 / fps;
     let mut deltas: Vec<Series> = ["dx", "dy", "dz"]

@@ -6,7 +6,7 @@ use std::fs::File;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use arrow_array::{Array, BooleanArray, RecordBatch, StringArray};
+use arrow_array::{Array, BooleanArray, RecordBatch, StringArray, UInt64Array};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value;
 
@@ -30,6 +30,8 @@ pub struct EpisodeInfo {
     pub success: Option<bool>,
     /// Failure label, when recorded.
     pub failure: Option<String>,
+    /// The simulator seed that produced the episode, when recorded (fact's `seed` column).
+    pub seed: Option<u64>,
 }
 
 /// A loaded dataset.
@@ -276,11 +278,10 @@ impl Dataset {
             )));
         }
         // Episodes are contiguous runs of episode_index.
-        let labels: std::collections::BTreeMap<usize, (Option<bool>, Option<String>)> =
-            read_episode_labels(root)?
-                .into_iter()
-                .map(|(e, s, f)| (e, (s, f)))
-                .collect();
+        let labels: std::collections::BTreeMap<usize, EpisodeLabel> = read_episode_labels(root)?
+            .into_iter()
+            .map(|l| (l.index, l))
+            .collect();
         let mut start = 0;
         for i in 1..=episode_of_frame.len() {
             if i == episode_of_frame.len() || episode_of_frame[i] != episode_of_frame[start] {
@@ -291,15 +292,16 @@ impl Dataset {
                     feature: "task_index".into(),
                     message: format!("frame {start} uses task {t}, the table has {}", tasks.len()),
                 })?;
-                let (success, failure) = labels.get(&index).cloned().unwrap_or((None, None));
+                let label = labels.get(&index).cloned().unwrap_or_default();
                 ds.frame_episode
                     .extend(std::iter::repeat_n(ds.episodes.len(), i - start));
                 ds.episodes.push(EpisodeInfo {
                     index,
                     frames: start..i,
                     task,
-                    success,
-                    failure,
+                    success: label.success,
+                    failure: label.failure,
+                    seed: label.seed,
                 });
                 start = i;
             }
@@ -465,10 +467,16 @@ fn read_tasks(path: &Path) -> Result<Vec<String>, DataError> {
     Ok(out.into_iter().map(|(_, t)| t).collect())
 }
 
-/// `(episode_index, success, failure)`.
-type EpisodeLabel = (usize, Option<bool>, Option<String>);
+/// What the episodes tables say of one episode beyond LeRobot's columns.
+#[derive(Debug, Clone, Default)]
+struct EpisodeLabel {
+    index: usize,
+    success: Option<bool>,
+    failure: Option<String>,
+    seed: Option<u64>,
+}
 
-/// `(episode_index, success, failure)` from the episodes tables, where they carry them.
+/// Each episode's success, failure and seed from the episodes tables, where they carry them.
 fn read_episode_labels(root: &Path) -> Result<Vec<EpisodeLabel>, DataError> {
     let dir = root.join(format::META).join("episodes");
     if !dir.exists() {
@@ -485,14 +493,22 @@ fn read_episode_labels(root: &Path) -> Result<Vec<EpisodeLabel>, DataError> {
             let failure = batch
                 .column_by_name("failure")
                 .and_then(|c| c.as_any().downcast_ref::<StringArray>().cloned());
+            let seed = batch
+                .column_by_name("seed")
+                .and_then(|c| c.as_any().downcast_ref::<UInt64Array>().cloned());
             for (k, &e) in idx.iter().enumerate() {
-                let s = success
-                    .as_ref()
-                    .and_then(|a| (!a.is_null(k)).then(|| a.value(k)));
-                let f = failure
-                    .as_ref()
-                    .and_then(|a| (!a.is_null(k)).then(|| a.value(k).to_string()));
-                out.push((e as usize, s, f));
+                out.push(EpisodeLabel {
+                    index: e as usize,
+                    success: success
+                        .as_ref()
+                        .and_then(|a| (!a.is_null(k)).then(|| a.value(k))),
+                    failure: failure
+                        .as_ref()
+                        .and_then(|a| (!a.is_null(k)).then(|| a.value(k).to_string())),
+                    seed: seed
+                        .as_ref()
+                        .and_then(|a| (!a.is_null(k)).then(|| a.value(k))),
+                });
             }
         }
     }

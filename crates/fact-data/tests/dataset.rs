@@ -88,6 +88,13 @@ fn a_dataset_round_trips() {
         (ep1.success, ep1.failure.as_deref()),
         (Some(false), Some("force"))
     );
+    let seeds: Vec<_> = ds.episodes().iter().map(|e| e.seed).collect();
+    assert_eq!(
+        seeds,
+        (0..seeds.len())
+            .map(|e| Some(100 + e as u64))
+            .collect::<Vec<_>>()
+    );
     for (e, ep) in ds.episodes().iter().enumerate() {
         let rec = episode(e, ep.frames.len());
         for (f, frame) in ep.frames.clone().enumerate() {
