@@ -3,13 +3,13 @@
 //! Stand-in for pi0.5's PaliGemma, at a size a CPU can train.
 
 use burn::module::{Module, Param};
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, softmax};
 use burn::tensor::module::{adaptive_avg_pool2d, conv2d, embedding};
 use burn::tensor::ops::ConvOptions;
 use burn::tensor::{Int, Tensor};
 use fact_nn::{GatedMlp, Init, Linear, RmsNorm};
 
-use crate::config::PolicyConfig;
+use crate::config::{ImageEncoder, PolicyConfig};
 
 /// A 3 x 3, stride-2 convolution with bias.
 #[derive(Module, Debug)]
@@ -92,8 +92,11 @@ pub struct BackboneLayer {
 pub struct Backbone {
     /// Stride-2 convolutions shared by all cameras.
     pub cnn: Vec<Conv>,
-    /// CNN channels to backbone width.
+    /// CNN channels to backbone width (grid); a keypoint's x, y and features to backbone
+    /// width (keypoints).
     pub image_proj: Linear,
+    /// The keypoint encoder's 1 x 1 projection of the CNN's map to one logit map per keypoint.
+    pub keypoint_logits: Option<Linear>,
     /// `(cameras, d_backbone)`: which camera a token came from.
     pub camera_emb: Param<Tensor<2>>,
     /// `(image_grid^2, d_backbone)`: where in the image.
@@ -112,13 +115,19 @@ impl Backbone {
     /// Build from a validated config.
     pub fn new(init: &mut Init, c: &PolicyConfig) -> Self {
         let mut cnn = Vec::new();
-        let mut c_in = 3;
+        let mut c_in = c.image_channels();
         for &ch in &c.cnn_channels {
             cnn.push(Conv::new(init, c_in, ch));
             c_in = ch;
         }
         let d = c.d_backbone;
-        let image_proj = Linear::new(init, c_in, d, true);
+        let (image_proj, keypoint_logits) = match c.vision.encoder {
+            ImageEncoder::Grid => (Linear::new(init, c_in, d, true), None),
+            ImageEncoder::Keypoints => {
+                let logits = Linear::new(init, c_in, c.vision.keypoints, true);
+                (Linear::new(init, 2 + c_in, d, true), Some(logits))
+            }
+        };
         let camera_emb = init.normal([c.cameras, d], 0.02);
         let image_pos = init.normal([c.image_tokens(), d], 0.02);
         let text_emb = init.normal([c.vocab_size, d], 0.02);
@@ -138,6 +147,7 @@ impl Backbone {
         Self {
             cnn,
             image_proj,
+            keypoint_logits,
             camera_emb,
             image_pos,
             text_emb,
@@ -151,16 +161,22 @@ impl Backbone {
     pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
         let d = c.d_backbone;
         let mut cnn = 0;
-        let mut c_in = 3;
+        let mut c_in = c.image_channels();
         for &ch in &c.cnn_channels {
             cnn += Conv::count(c_in, ch);
             c_in = ch;
         }
+        let head = match c.vision.encoder {
+            ImageEncoder::Grid => Linear::count(c_in, d, true),
+            ImageEncoder::Keypoints => {
+                Linear::count(c_in, c.vision.keypoints, true) + Linear::count(2 + c_in, d, true)
+            }
+        };
         let layer = 2 * d + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_backbone);
         vec![
             (
                 "backbone.vision",
-                cnn + Linear::count(c_in, d, true) + (c.cameras + c.image_tokens()) * d,
+                cnn + head + (c.cameras + c.image_tokens()) * d,
             ),
             ("backbone.text", (c.vocab_size + c.max_text_tokens) * d),
             (
@@ -173,6 +189,39 @@ impl Backbone {
             ),
             ("backbone.layers", c.layers * layer),
         ]
+    }
+
+    /// Image tokens: `images` `(batch * cameras, 3, s, s)` in [-1, 1], sample-major, to
+    /// `(batch, cameras * image_tokens, d_backbone)`, camera by camera, each token with its
+    /// camera's and its position's (or keypoint's) embedding added.
+    pub fn image_tokens(&self, c: &PolicyConfig, images: Tensor<4>) -> Tensor<3> {
+        let d = c.d_backbone;
+        let [n, _, s, _] = images.dims();
+        let b = n / c.cameras;
+        let mut x = if c.vision.coords {
+            let coords = coordinate_channels(n, s, &images.device());
+            Tensor::cat(vec![images, coords], 1)
+        } else {
+            images
+        };
+        for conv in &self.cnn {
+            x = conv.forward(x);
+        }
+        let t = c.image_tokens();
+        let tokens = match &self.keypoint_logits {
+            None => {
+                let g = c.image_grid;
+                let x = adaptive_avg_pool2d(x, [g, g]);
+                let [n, ch, _, _] = x.dims();
+                self.image_proj
+                    .forward(x.reshape([n, ch, g * g]).swap_dims(1, 2))
+            }
+            Some(logits) => self.image_proj.forward(spatial_keypoints(x, logits)),
+        };
+        let tokens: Tensor<4> = tokens.reshape([b, c.cameras, t, d])
+            + self.camera_emb.val().reshape([1, c.cameras, 1, d])
+            + self.image_pos.val().reshape([1, 1, t, d]);
+        tokens.reshape([b, c.cameras * t, d])
     }
 
     /// Prefix embeddings.
@@ -188,20 +237,7 @@ impl Backbone {
     ) -> Tensor<3> {
         let [b, _] = state.dims();
         let d = c.d_backbone;
-        let g = c.image_grid;
-        let mut x = images;
-        for conv in &self.cnn {
-            x = conv.forward(x);
-        }
-        let x = adaptive_avg_pool2d(x, [g, g]);
-        let [n, ch, _, _] = x.dims();
-        let tokens = self
-            .image_proj
-            .forward(x.reshape([n, ch, g * g]).swap_dims(1, 2));
-        let tokens: Tensor<4> = tokens.reshape([b, c.cameras, g * g, d])
-            + self.camera_emb.val().reshape([1, c.cameras, 1, d])
-            + self.image_pos.val().reshape([1, 1, g * g, d]);
-        let image_tokens = tokens.reshape([b, c.cameras * g * g, d]);
+        let image_tokens = self.image_tokens(c, images);
         let t = c.max_text_tokens;
         let text_tokens =
             embedding(self.text_emb.val(), text) + self.text_pos.val().reshape([1, t, d]);
@@ -211,4 +247,60 @@ impl Backbone {
         }
         Tensor::cat(parts, 1)
     }
+}
+
+/// Spatial-softmax keypoints of a feature map `(n, ch, h, w)`: `logits` (`ch -> keypoints`)
+/// gives each keypoint a logit per position, a softmax over positions its distribution, and
+/// each keypoint is `(n, keypoints, 2 + ch)`: its expected x and y (in [-1, 1], x along the
+/// width) and the expected features under its distribution.
+pub fn spatial_keypoints(map: Tensor<4>, logits: &Linear) -> Tensor<3> {
+    let [n, ch, h, w] = map.dims();
+    // (n, h * w, ch): one row per position.
+    let f = map.reshape([n, ch, h * w]).swap_dims(1, 2);
+    // (n, keypoints, h * w): each keypoint's distribution over positions.
+    let p = softmax(logits.forward(f.clone()), 1).swap_dims(1, 2);
+    let k = p.dims()[1];
+    let grid = position_grid(h, w, &f.device())
+        .unsqueeze::<3>()
+        .expand([n, h * w, 2]);
+    let xy = p.clone().matmul(grid);
+    let at = p.matmul(f);
+    debug_assert_eq!(xy.dims(), [n, k, 2]);
+    Tensor::cat(vec![xy, at], 2)
+}
+
+/// `(n, 2, s, s)`: each pixel's x (channel 0) and y (channel 1), from -1 at the first pixel's
+/// centre to 1 at the last's.
+fn coordinate_channels(n: usize, s: usize, device: &burn::tensor::Device) -> Tensor<4> {
+    let at = |k: usize| {
+        if s > 1 {
+            2.0 * k as f32 / (s - 1) as f32 - 1.0
+        } else {
+            0.0
+        }
+    };
+    let mut v = Vec::with_capacity(2 * s * s);
+    v.extend((0..s * s).map(|i| at(i % s)));
+    v.extend((0..s * s).map(|i| at(i / s)));
+    Tensor::<1>::from_data(burn::tensor::TensorData::new(v, [2 * s * s]), device)
+        .reshape([1, 2, s, s])
+        .expand([n, 2, s, s])
+}
+
+/// `(h * w, 2)`: each map position's x and y in [-1, 1], row-major as the flattened map.
+fn position_grid(h: usize, w: usize, device: &burn::tensor::Device) -> Tensor<2> {
+    let at = |k: usize, len: usize| {
+        if len > 1 {
+            2.0 * k as f32 / (len - 1) as f32 - 1.0
+        } else {
+            0.0
+        }
+    };
+    let mut v = Vec::with_capacity(2 * h * w);
+    for i in 0..h * w {
+        v.push(at(i % w, w));
+        v.push(at(i / w, h));
+    }
+    Tensor::<1>::from_data(burn::tensor::TensorData::new(v, [h * w * 2]), device)
+        .reshape([h * w, 2])
 }

@@ -60,6 +60,79 @@ impl Variant {
     }
 }
 
+/// How a camera image becomes prefix tokens (after the CNN).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ImageEncoder {
+    /// The CNN's map average-pooled to an `image_grid x image_grid` grid, one token per cell
+    /// with a learned position embedding. Where in a cell a feature lies is averaged away.
+    #[default]
+    Grid,
+    /// Spatial-softmax keypoints (Levine et al., "End-to-End Training of Deep Visuomotor
+    /// Policies", 2016; as in Diffusion Policy's image encoder): a 1 x 1 projection of the
+    /// CNN's map to `keypoints` maps, a softmax over positions each, and one token per
+    /// keypoint from its expected image position (x, y in [-1, 1]) and the features there.
+    Keypoints,
+}
+
+/// The encoder's name, as in configs: `grid`, `keypoints`.
+impl std::fmt::Display for ImageEncoder {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ImageEncoder::Grid => "grid",
+            ImageEncoder::Keypoints => "keypoints",
+        })
+    }
+}
+
+/// An encoder by its name; the inverse of `Display`.
+impl std::str::FromStr for ImageEncoder {
+    type Err = PolicyError;
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        match name {
+            "grid" => Ok(ImageEncoder::Grid),
+            "keypoints" => Ok(ImageEncoder::Keypoints),
+            _ => Err(PolicyError::UnknownName {
+                kind: "image encoder",
+                name: name.to_string(),
+                choices: "grid or keypoints",
+            }),
+        }
+    }
+}
+
+/// The image encoder's settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VisionConfig {
+    /// How the CNN's map becomes tokens.
+    pub encoder: ImageEncoder,
+    /// Keypoints (tokens) per camera of the `keypoints` encoder.
+    pub keypoints: usize,
+    /// Append the pixel's x and y (in [-1, 1]) to the image as two more input channels
+    /// (Liu et al., "An intriguing failing of convolutional neural networks and the CoordConv
+    /// solution", 2018), so the CNN's features can say where they are.
+    pub coords: bool,
+}
+
+impl Default for VisionConfig {
+    fn default() -> Self {
+        Self {
+            encoder: ImageEncoder::Grid,
+            keypoints: 16,
+            coords: false,
+        }
+    }
+}
+
+impl VisionConfig {
+    /// Whether this is the default (left out of a stored config, so configs written before
+    /// this setting existed read and write back unchanged).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 /// Every size and switch of the policy. Unknown fields in a file are errors.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -78,8 +151,12 @@ pub struct PolicyConfig {
     pub image_size: usize,
     /// Channels of the CNN's stride-2 convolutions (one entry per layer).
     pub cnn_channels: Vec<usize>,
-    /// Image tokens per side per camera (the CNN's map is average-pooled to this grid).
+    /// Image tokens per side per camera of the `grid` encoder (the CNN's map is
+    /// average-pooled to this grid).
     pub image_grid: usize,
+    /// The image encoder after the CNN (default: the grid).
+    #[serde(skip_serializing_if = "VisionConfig::is_default")]
+    pub vision: VisionConfig,
     /// Hashing tokenizer vocabulary size (id 0 is padding; words hash into `1..vocab_size`).
     pub vocab_size: usize,
     /// Instruction tokens kept (padded or truncated).
@@ -126,6 +203,7 @@ impl PolicyConfig {
             image_size: 16,
             cnn_channels: vec![4, 8],
             image_grid: 2,
+            vision: VisionConfig::default(),
             vocab_size: 64,
             max_text_tokens: 6,
             d_backbone: 16,
@@ -153,6 +231,7 @@ impl PolicyConfig {
             image_size: 64,
             cnn_channels: vec![16, 32, 64],
             image_grid: 4,
+            vision: VisionConfig::default(),
             vocab_size: 512,
             max_text_tokens: 8,
             d_backbone: 128,
@@ -182,6 +261,7 @@ impl PolicyConfig {
             image_size: 224,
             cnn_channels: vec![64, 128, 256, 512],
             image_grid: 16,
+            vision: VisionConfig::default(),
             vocab_size: 257_152,
             max_text_tokens: 48,
             d_backbone: 2048,
@@ -264,7 +344,12 @@ impl PolicyConfig {
             );
         }
         let map = self.cnn_map_size();
-        if map == 0 || !map.is_multiple_of(self.image_grid) {
+        if self.vision.encoder == ImageEncoder::Keypoints && self.vision.keypoints == 0 {
+            return bad("vision.keypoints", "must be at least 1, got 0".into());
+        }
+        if self.vision.encoder == ImageEncoder::Grid
+            && (map == 0 || !map.is_multiple_of(self.image_grid))
+        {
             return bad(
                 "image_grid",
                 format!(
@@ -349,7 +434,15 @@ impl PolicyConfig {
 
     /// Image tokens per camera.
     pub fn image_tokens(&self) -> usize {
-        self.image_grid * self.image_grid
+        match self.vision.encoder {
+            ImageEncoder::Grid => self.image_grid * self.image_grid,
+            ImageEncoder::Keypoints => self.vision.keypoints,
+        }
+    }
+
+    /// Input channels of the first convolution: RGB, and x, y with `vision.coords`.
+    pub fn image_channels(&self) -> usize {
+        if self.vision.coords { 5 } else { 3 }
     }
 
     /// Prefix length: image tokens, text tokens, and the state token in pi0.5.

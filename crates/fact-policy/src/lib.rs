@@ -24,7 +24,7 @@ pub mod schedule;
 pub mod tokenizer;
 
 pub use checkpoint::{Checkpoint, load_policy, write_checkpoint};
-pub use config::{PolicyConfig, Variant};
+pub use config::{ImageEncoder, PolicyConfig, Variant, VisionConfig};
 pub use cost::SamplingCost;
 pub use error::PolicyError;
 pub use force::{ForceConfig, ForceMethod};
@@ -32,5 +32,5 @@ pub use inference::{InferenceWeights, SampleCache};
 pub use lora::LoraConfig;
 pub use model::{ForceConditioning, PolicyInput, PolicyModel};
 pub use normalize::{NormConfig, NormMode, NormStats};
-pub use policy::{Policy, prepare_input};
+pub use policy::{Policy, prepare_input, push_image};
 pub use schedule::NoiseSchedule;

@@ -17,7 +17,7 @@ use crate::tokenizer::Tokenizer;
 
 /// Resize an image to `size x size` (nearest neighbour) and map it to `(3, size, size)` floats
 /// in [-1, 1], appended to `out`.
-fn push_image(img: &Image, size: usize, out: &mut Vec<f32>) {
+pub fn push_image(img: &Image, size: usize, out: &mut Vec<f32>) {
     for ch in 0..3 {
         for y in 0..size {
             let sy = (y * img.height) / size;

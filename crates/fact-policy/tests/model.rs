@@ -6,7 +6,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use fact_nn::params::{param_info, param_values, set_param_values};
 use fact_nn::to_vec;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{InferenceWeights, PolicyConfig, PolicyModel, Variant};
+use fact_policy::{
+    ImageEncoder, InferenceWeights, PolicyConfig, PolicyModel, Variant, VisionConfig,
+};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -14,6 +16,28 @@ const VARIANTS: [Variant; 3] = [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms]
 
 fn dev() -> Device {
     Device::flex()
+}
+
+/// The image encoders: the grid (each preset's default), the grid on coordinate channels, and
+/// spatial-softmax keypoints without and with them.
+fn visions() -> Vec<VisionConfig> {
+    let mut out = Vec::new();
+    for encoder in [ImageEncoder::Grid, ImageEncoder::Keypoints] {
+        for coords in [false, true] {
+            out.push(VisionConfig {
+                encoder,
+                keypoints: 3,
+                coords,
+            });
+        }
+    }
+    out
+}
+
+/// A preset with another image encoder.
+fn with_vision(mut c: PolicyConfig, vision: &VisionConfig) -> PolicyConfig {
+    c.vision = vision.clone();
+    c
 }
 
 /// The model with every weight replaced by U(-0.3, 0.3), so zero-initialised gates are live.
@@ -43,10 +67,27 @@ fn with_delta_gamma(
 #[test]
 fn shapes_for_every_preset_and_variant() {
     for preset in ["tiny", "small"] {
-        for variant in VARIANTS {
-            let c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
+        for (variant, vision) in VARIANTS
+            .iter()
+            .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
+        {
+            let c = with_vision(
+                PolicyConfig::preset(preset).unwrap().with_variant(variant),
+                &vision,
+            );
             c.validate().unwrap();
             let m = PolicyModel::new(&c, 1, &dev());
+            assert_eq!(
+                c.prefix_len(),
+                c.cameras
+                    * if vision.encoder == ImageEncoder::Grid {
+                        c.image_grid * c.image_grid
+                    } else {
+                        3
+                    }
+                    + c.max_text_tokens
+                    + usize::from(variant == Variant::Pi05)
+            );
             for extra in [0, 3] {
                 let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.1);
                 let noisy = Tensor::<3>::zeros([2, c.horizon, c.action_dim], &dev());
@@ -54,7 +95,7 @@ fn shapes_for_every_preset_and_variant() {
                 assert_eq!(
                     out.dims(),
                     [2, c.horizon, c.action_dim],
-                    "{preset} {variant:?} extra {extra}"
+                    "{preset} {variant:?} {vision:?} extra {extra}"
                 );
                 assert!(to_vec(out).iter().all(|v| v.is_finite()));
             }
@@ -65,8 +106,14 @@ fn shapes_for_every_preset_and_variant() {
 #[test]
 fn parameter_counts_from_config_match_the_built_model() {
     for preset in ["tiny", "small"] {
-        for variant in VARIANTS {
-            let c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
+        for (variant, vision) in VARIANTS
+            .iter()
+            .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
+        {
+            let c = with_vision(
+                PolicyConfig::preset(preset).unwrap().with_variant(variant),
+                &vision,
+            );
             let m = PolicyModel::new(&c, 1, &dev());
             let mut actual: BTreeMap<String, usize> = BTreeMap::new();
             for p in param_info(&m) {
@@ -74,9 +121,10 @@ fn parameter_counts_from_config_match_the_built_model() {
                 let top = parts.next().unwrap();
                 let second = parts.next().unwrap();
                 let group = match (top, second) {
-                    ("backbone", "cnn" | "image_proj" | "camera_emb" | "image_pos") => {
-                        "backbone.vision"
-                    }
+                    (
+                        "backbone",
+                        "cnn" | "image_proj" | "keypoint_logits" | "camera_emb" | "image_pos",
+                    ) => "backbone.vision",
                     ("backbone", "text_emb" | "text_pos") => "backbone.text",
                     ("backbone", "state_proj") => "backbone.state",
                     ("backbone", "layers") => "backbone.layers",
@@ -91,7 +139,7 @@ fn parameter_counts_from_config_match_the_built_model() {
                 assert_eq!(
                     actual.get(group).copied().unwrap_or(0),
                     n,
-                    "{preset} {variant:?} {group}"
+                    "{preset} {variant:?} {vision:?} {group}"
                 );
             }
         }
@@ -113,8 +161,11 @@ fn parameter_counts_from_config_match_the_built_model() {
 
 #[test]
 fn cached_and_uncached_sampling_agree() {
-    for variant in VARIANTS {
-        let c = PolicyConfig::tiny().with_variant(variant);
+    for (variant, vision) in VARIANTS
+        .iter()
+        .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
+    {
+        let c = with_vision(PolicyConfig::tiny().with_variant(variant), &vision);
         let m = randomized(&c, 3);
         for extra in [0, 2] {
             let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.2);
@@ -130,7 +181,7 @@ fn cached_and_uncached_sampling_agree() {
                 .fold(0.0f32, f32::max);
             assert!(
                 worst < 1e-5,
-                "{variant:?} extra {extra}: cached and uncached differ by {worst}"
+                "{variant:?} {vision:?} extra {extra}: cached and uncached differ by {worst}"
             );
             // The prefix matters (the test is not vacuous): other images, other actions.
             let mut other = input.clone();
@@ -148,7 +199,10 @@ fn cached_and_uncached_sampling_agree() {
                 .zip(&c2)
                 .map(|(x, y)| (x - y).abs())
                 .fold(0.0f32, f32::max);
-            assert!(moved > 1e-4, "{variant:?}: images do not reach the actions");
+            assert!(
+                moved > 1e-4,
+                "{variant:?} {vision:?}: images do not reach the actions"
+            );
         }
     }
 }
@@ -261,4 +315,47 @@ fn lora_starts_as_the_base_and_merged_equals_unmerged() {
             .any(|(a, b)| (a - b).abs() > 1e-3),
         "adapters had no effect"
     );
+}
+
+#[test]
+fn a_spatial_softmax_keypoint_lands_on_the_brightest_spot_and_reads_its_features() {
+    use fact_policy::backbone::spatial_keypoints;
+    let (h, w) = (5, 7);
+    for (r, col) in [(0, 0), (2, 3), (4, 6), (1, 5)] {
+        // One channel, zero but at (r, col); the keypoint's logit is 40 x the channel.
+        let mut v = vec![0.0f32; h * w];
+        v[r * w + col] = 1.0;
+        let map = Tensor::<1>::from_data(TensorData::new(v, [h * w]), &dev()).reshape([1, 1, h, w]);
+        let mut init = fact_nn::Init::new(1, &dev());
+        let logits = fact_nn::Linear::zeros(&mut init, 1, 1, true);
+        let logits = set_param_values(logits, &[vec![40.0], vec![0.0]]);
+        let k = to_vec(spatial_keypoints(map, &logits));
+        let (x, y) = (2.0 * col as f32 / 6.0 - 1.0, 2.0 * r as f32 / 4.0 - 1.0);
+        assert!(
+            (k[0] - x).abs() < 1e-3 && (k[1] - y).abs() < 1e-3,
+            "({r}, {col}): {k:?}"
+        );
+        assert!((k[2] - 1.0).abs() < 1e-3, "the feature there: {k:?}");
+    }
+}
+
+#[test]
+fn a_config_without_a_vision_section_reads_as_the_grid_and_writes_back_without_one() {
+    let c = PolicyConfig::small();
+    let json = serde_json::to_string(&c).unwrap();
+    assert!(!json.contains("vision"), "{json}");
+    let back: PolicyConfig = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, c);
+    let mut k = c.clone();
+    k.vision.encoder = ImageEncoder::Keypoints;
+    let json = serde_json::to_string(&k).unwrap();
+    assert!(json.contains("\"keypoints\""), "{json}");
+    assert_eq!(serde_json::from_str::<PolicyConfig>(&json).unwrap(), k);
+    let bad = PolicyConfig::from_toml("[vision]\nencoder = \"keypoints\"\nkeypoints = 0\n");
+    assert!(
+        matches!(&bad, Err(fact_policy::PolicyError::Config { field, .. }) if field == "vision.keypoints"),
+        "{bad:?}"
+    );
+    let bad = PolicyConfig::from_toml("[vision]\nencoder = \"pixels\"\n");
+    assert!(format!("{bad:?}").contains("pixels"), "{bad:?}");
 }

@@ -110,6 +110,16 @@ pub struct TrainConfig {
     /// LoRA post-training: adapters on the attention and MLP projections, the base frozen,
     /// force modules trained fully. None trains every parameter.
     pub lora: Option<LoraConfig>,
+    /// Random-shift augmentation (DrQ, Kostrikov et al. 2020; Diffusion Policy's random
+    /// crop): every training image moved by a whole number of pixels drawn uniformly from
+    /// `-image_shift..=image_shift` in x and in y, each camera on its own, the edge pixels
+    /// repeated into the gap. 0 (the default) leaves images as recorded.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub image_shift: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl Default for TrainConfig {
@@ -130,6 +140,7 @@ impl Default for TrainConfig {
             source: SourceConfig::default(),
             init: None,
             lora: None,
+            image_shift: 0,
         }
     }
 }
@@ -242,6 +253,12 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size must be at least 1, got 0".into());
+        }
+        if self.image_shift >= policy.image_size {
+            return bad(format!(
+                "image_shift must be below the image size {}, got {}",
+                policy.image_size, self.image_shift
+            ));
         }
         if let Some(l) = &self.lora
             && l.rank == 0

@@ -2,6 +2,7 @@
 //! the paper's training-starvation diagnostic (loss and gradient share per tau bin), and
 //! checkpoints from which a killed run resumes bit for bit.
 
+pub mod augment;
 pub mod config;
 mod error;
 pub mod optim;

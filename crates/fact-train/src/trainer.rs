@@ -437,6 +437,16 @@ impl Trainer {
             self.check_sample(&s, i)?;
             samples.push(s);
         }
+        let shift = self.config.image_shift as i64;
+        if shift > 0 {
+            for s in &mut samples {
+                for img in &mut s.observation.images {
+                    let dx = self.rng.random_range(-shift..=shift);
+                    let dy = self.rng.random_range(-shift..=shift);
+                    *img = crate::augment::shift_image(img, dx, dy);
+                }
+            }
+        }
         let mut actions = Vec::with_capacity(b * c.horizon * c.action_dim);
         let mut valid = Vec::with_capacity(b * c.horizon);
         for s in &samples {
