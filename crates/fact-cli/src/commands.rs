@@ -128,6 +128,10 @@ enum ProbeCommand {
     /// frames: the first action with its own F/T and with another episode's (all of it, the
     /// current window, the history), against the demonstrator's.
     Force(crate::probe::ProbeForceArgs),
+    /// Whether an image encoder can tell where the object is: the encoder and a small head
+    /// trained to regress the tool-to-object offset from a dataset's first episodes, measured
+    /// on the held-out last ones (a cheap check before training a policy over a workspace).
+    Localise(crate::localise::ProbeLocaliseArgs),
 }
 
 #[derive(Debug, Subcommand)]
@@ -300,6 +304,9 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Probe {
             command: ProbeCommand::Force(a),
         } => crate::probe::probe(a),
+        Command::Probe {
+            command: ProbeCommand::Localise(a),
+        } => crate::localise::run(a),
         Command::Serve(a) => crate::serve::serve(a),
         Command::Run(a) => crate::serve::run(a),
     }

@@ -4,6 +4,7 @@ mod args;
 mod bench;
 mod commands;
 mod eval;
+mod localise;
 mod necessity;
 mod plot;
 mod probe;
