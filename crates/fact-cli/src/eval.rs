@@ -214,7 +214,41 @@ pub fn run_eval(
         serde_json::to_string_pretty(&summary)?.as_bytes(),
     )
     .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
+    let ws = spec.env.workspace;
+    if ws.size.iter().any(|&s| s > 0.0) {
+        crate::plot::draw_localisation(
+            &out.join(LOCALISATION_PLOT),
+            &[localisation_panel(label, &records, &ws)],
+        )?;
+    }
     Ok(summary)
+}
+
+/// The localisation plot an evaluation over a workspace with an area writes beside its
+/// summary.
+pub const LOCALISATION_PLOT: &str = "localisation.png";
+
+/// The rollouts of an evaluation on a localisation map (those whose object's place is known).
+pub fn localisation_panel(
+    title: &str,
+    records: &[fact_eval::RolloutRecord],
+    ws: &fact_sim::Workspace,
+) -> crate::plot::LocalisationPanel {
+    crate::plot::LocalisationPanel {
+        title: title.to_string(),
+        center: ws.center,
+        size: ws.size,
+        rollouts: records
+            .iter()
+            .filter_map(|r| {
+                r.object_xy.map(|xy| crate::plot::PlacedRollout {
+                    xy,
+                    success: r.success,
+                    closest_mm: r.closest_mm,
+                })
+            })
+            .collect(),
+    }
 }
 
 /// Read a summary.json (or the one in a folder).
@@ -363,6 +397,12 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
             out.join("rollouts.jsonl").display(),
             started.elapsed().as_secs_f64()
         );
+        if out.join(LOCALISATION_PLOT).exists() {
+            println!(
+                "localisation: {} (where each object stood, and how near failures came)",
+                out.join(LOCALISATION_PLOT).display()
+            );
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

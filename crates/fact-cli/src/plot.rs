@@ -378,3 +378,108 @@ where
     upper_right_legend(&mut chart)?;
     Ok(())
 }
+
+/// One rollout on a localisation map: where its object stood and how it ended.
+pub struct PlacedRollout {
+    /// The object's entry point (m, world x and y).
+    pub xy: [f64; 2],
+    /// Whether it succeeded.
+    pub success: bool,
+    /// Its closest horizontal approach to the entry point (mm), if recorded.
+    pub closest_mm: Option<f64>,
+}
+
+/// A localisation panel: the workspace seen from above, one marker per rollout at its
+/// object's place.
+pub struct LocalisationPanel {
+    /// Title.
+    pub title: String,
+    /// The area objects were placed over: centre and sides (m, x and y).
+    pub center: [f64; 2],
+    /// Side lengths (m, x and y).
+    pub size: [f64; 2],
+    /// The rollouts.
+    pub rollouts: Vec<PlacedRollout>,
+}
+
+/// Draw localisation panels side by side: per rollout, a green dot where the object stood
+/// when it succeeded, a red one labelled with its closest approach (mm) when it failed, over
+/// the workspace (the robot's y across, x up; cm from the area's centre). Failures that stay
+/// centimetres away are failures to localise; those at the object are precision or force
+/// failures.
+pub fn draw_localisation(path: &Path, panels: &[LocalisationPanel]) -> Result<()> {
+    let n = panels.len().max(1) as u32;
+    render!(path, (480 * n, 460), |root| localisation_on(&root, panels))
+}
+
+fn localisation_on<DB: DrawingBackend>(
+    root: &DrawingArea<DB, Shift>,
+    panels: &[LocalisationPanel],
+) -> Result<()>
+where
+    DB::ErrorType: 'static,
+{
+    root.fill(&WHITE).map_err(err)?;
+    let (ok, bad) = (RGBColor(44, 160, 44), RGBColor(214, 39, 40));
+    for (area, p) in root
+        .split_evenly((1, panels.len().max(1)))
+        .iter()
+        .zip(panels)
+    {
+        // Half-sides in cm, with a margin; a zero side still gets an axis.
+        let hy = (50.0 * p.size[1]).max(1.0) * 1.1;
+        let hx = (50.0 * p.size[0]).max(1.0) * 1.1;
+        let mut chart = ChartBuilder::on(area)
+            .caption(&p.title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(50)
+            .build_cartesian_2d(-hy..hy, -hx..hx)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("object y from the centre (cm)")
+            .y_desc("object x (cm)")
+            .draw()
+            .map_err(err)?;
+        let (ry, rx) = (50.0 * p.size[1], 50.0 * p.size[0]);
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                vec![(-ry, -rx), (ry, -rx), (ry, rx), (-ry, rx), (-ry, -rx)],
+                RGBColor(128, 128, 128).stroke_width(1),
+            )))
+            .map_err(err)?;
+        let at = |r: &PlacedRollout| {
+            (
+                100.0 * (r.xy[1] - p.center[1]),
+                100.0 * (r.xy[0] - p.center[0]),
+            )
+        };
+        let wins = p.rollouts.iter().filter(|r| r.success).count();
+        chart
+            .draw_series(
+                p.rollouts
+                    .iter()
+                    .filter(|r| r.success)
+                    .map(|r| Circle::new(at(r), 5, ok.filled())),
+            )
+            .map_err(err)?
+            .label(format!("succeeded ({wins})"))
+            .legend(move |(x, y)| Circle::new((x + 10, y), 5, ok.filled()));
+        chart
+            .draw_series(p.rollouts.iter().filter(|r| !r.success).map(|r| {
+                let label = r.closest_mm.map_or(String::new(), |mm| format!("{mm:.0}"));
+                EmptyElement::at(at(r))
+                    + Circle::new((0, 0), 5, bad.filled())
+                    + Text::new(label, (7, -6), ("sans-serif", 12).into_font())
+            }))
+            .map_err(err)?
+            .label(format!(
+                "failed ({}): closest approach, mm",
+                p.rollouts.len() - wins
+            ))
+            .legend(move |(x, y)| Circle::new((x + 10, y), 5, bad.filled()));
+        upper_right_legend(&mut chart)?;
+    }
+    Ok(())
+}

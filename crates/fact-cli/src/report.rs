@@ -737,6 +737,40 @@ fn force_figure(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
     Ok(())
 }
 
+/// Where each object stood and how each rollout ended, one panel per method, per task
+/// (`localisation-<task>.png`), when the protocol placed objects over an area.
+fn localisation_figures(cx: &Cx<'_>, figures: &mut Vec<Figure>) -> Result<()> {
+    let ws = cx.p.workspace;
+    if ws.size.iter().all(|&s| s == 0.0) {
+        return Ok(());
+    }
+    for &task in &cx.p.tasks {
+        let mut panels = Vec::new();
+        for m in &cx.p.methods {
+            let log = cx.layout.eval(&m.name, task).join("rollouts.jsonl");
+            if !log.is_file() {
+                continue;
+            }
+            let records = read_log(&log, None)?;
+            panels.push(crate::eval::localisation_panel(
+                &format!("{task}: {}", m.label),
+                &records,
+                &ws,
+            ));
+        }
+        if panels.is_empty() {
+            continue;
+        }
+        let file = format!("localisation-{task}.png");
+        plot::draw_localisation(&cx.dir.join(&file), &panels)?;
+        figures.push((
+            file,
+            "Localisation: where each object stood (green: succeeded; red: failed, with its closest approach in mm). Failures that stay centimetres away did not find the object",
+        ));
+    }
+    Ok(())
+}
+
 /// Render the report of the bench folder `out` into `out/report`; returns the Markdown file.
 pub fn render(out: &Path) -> Result<PathBuf> {
     let layout = Layout(out.to_path_buf());
@@ -781,6 +815,7 @@ pub fn render(out: &Path) -> Result<PathBuf> {
     let sweep_json = sweep_figures(&cx, &mut figures)?;
     outcome_figure(&cx, &mut figures)?;
     force_figure(&cx, &mut figures)?;
+    localisation_figures(&cx, &mut figures)?;
     md.push_str("### Figures\n\n");
     for (f, caption) in &figures {
         let _ = writeln!(md, "**{caption}**\n\n![{caption}]({f})\n");

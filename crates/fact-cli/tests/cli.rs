@@ -367,6 +367,45 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     };
     assert_eq!(moved(""), 0.0);
     assert!(moved("[policy.force.method.fact]\n") > 0.0);
+    // The localisation probe trains the image encoder on one episode and measures it on the
+    // other, beside a blind guess.
+    for encoder in ["grid", "keypoints"] {
+        let (ok, out, err) = fact(&[
+            "probe",
+            "localise",
+            "--dataset",
+            d,
+            "--encoder",
+            encoder,
+            "--coords",
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--every",
+            "20",
+            "--held-out",
+            "0.5",
+            "--json",
+        ]);
+        assert!(ok, "{err}");
+        let p: serde_json::Value = serde_json::from_str(&out).unwrap();
+        assert_eq!(p["episodes"], serde_json::json!([1, 1]), "{out}");
+        assert_eq!(p["vision"]["encoder"], encoder);
+        assert_eq!(p["rows"].as_array().unwrap().len(), 5, "{out}");
+        let start = &p["rows"][1];
+        assert_eq!(start["probe"]["frames"], 1, "{out}");
+        // At the first frame the tool is centimetres from the object.
+        assert!(
+            start["blind"]["median_xy_mm"].as_f64().unwrap() > 10.0,
+            "{out}"
+        );
+    }
+    let (ok, _, err) = fact(&["probe", "localise", "--dataset", d, "--encoder", "pixels"]);
+    assert!(
+        !ok && err.contains("pixels") && err.contains("grid or keypoints"),
+        "{err}"
+    );
     // The checkpoint records where its data placed objects: an evaluation places them the
     // same way once the dataset has moved away.
     let ck = dir.path().join("probe-run-0/checkpoint.safetensors");
@@ -386,6 +425,8 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     ]);
     assert!(ok, "{err}");
     assert!(err.contains("objects over 4 x 0 cm"), "{err}");
+    // Over an area, the evaluation maps where each object stood.
+    assert!(is_png(&dir.path().join("eval/localisation.png")));
 }
 
 #[test]

@@ -89,6 +89,10 @@ pub struct RolloutRecord {
     /// in logs written before it was recorded.
     #[serde(default)]
     pub closest_mm: Option<f64>,
+    /// Where the object stood: its entry point's x and y (m, world). None in logs written
+    /// before it was recorded.
+    #[serde(default)]
+    pub object_xy: Option<[f64; 2]>,
     /// The force the policy saw.
     pub trace: ForceTrace,
 }
@@ -196,6 +200,7 @@ pub fn run_episode_traced(
         return Err(EvalError::Config("execute must be at least 1".into()));
     }
     let mut obs = env.reset(seed)?;
+    let object_xy = env.goal().map(|g| [g.entry[0], g.entry[1]]);
     actor.reset()?;
     let mut trace = ForceTrace::new();
     trace.push(&obs);
@@ -252,6 +257,7 @@ pub fn run_episode_traced(
         steps: info.steps,
         calls,
         closest_mm: closest.mm(),
+        object_xy,
         trace,
     })
 }
