@@ -28,6 +28,15 @@ pub struct BenchPolicyArgs {
     /// layer the backbone only gives keys and values, which overstates the force methods' share).
     #[arg(long)]
     layers: Option<usize>,
+    /// Override the preset's image side (pixels).
+    #[arg(long)]
+    image_size: Option<usize>,
+    /// Image encoder after the CNN: grid or keypoints.
+    #[arg(long)]
+    encoder: Option<fact_policy::ImageEncoder>,
+    /// Add x, y coordinate channels to the images (CoordConv).
+    #[arg(long)]
+    coords: bool,
     /// Force methods to time (comma-separated; see `fact model info --help`).
     #[arg(long, default_value = "none,fact,tavla,forcevla")]
     methods: String,
@@ -164,6 +173,15 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
         anyhow::ensure!(l > 0, "--layers: 0 layers, expected at least 1");
         base.layers = l;
     }
+    if let Some(s) = a.image_size {
+        base.image_size = s;
+    }
+    if let Some(e) = a.encoder {
+        base.vision.encoder = e;
+    }
+    base.vision.coords |= a.coords;
+    base.validate()
+        .map_err(|e| anyhow::anyhow!("--image-size / --encoder: {e}"))?;
     let uncached_iters = a.uncached_iters.unwrap_or(iters.div_ceil(20).max(5));
     let plain_macs = SamplingCost::of(&base).total() as f64;
     let mut cases = Vec::new();
@@ -285,6 +303,8 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                 "device": kind.name(),
                 "preset": preset,
                 "layers": c.layers,
+                "image_size": c.image_size,
+                "vision": c.vision,
                 "method": case.label,
                 "sample_steps": c.sample_steps,
                 "cameras": c.cameras,
@@ -320,9 +340,12 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     println!(
-        "preset {preset}: {} layers, {} cameras ({} prefix tokens), {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
+        "preset {preset}: {} layers, {} cameras of {} px, image encoder {}{} ({} prefix tokens), {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
         base.layers,
         base.cameras,
+        base.image_size,
+        base.vision.encoder,
+        if base.vision.coords { " + coords" } else { "" },
         base.prefix_len(),
         base.sample_steps,
         base.horizon,

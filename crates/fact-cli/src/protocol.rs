@@ -19,7 +19,7 @@ use anyhow::{Context, Result, bail};
 use fact_core::TaskId;
 use fact_eval::{EVAL_SEED, EvalSpec, Summary};
 use fact_nn::DeviceKind;
-use fact_policy::{ForceConfig, ForceMethod, NoiseSchedule, Variant};
+use fact_policy::{ForceConfig, ForceMethod, NoiseSchedule, Variant, VisionConfig};
 use fact_sim::EnvConfig;
 use fact_train::{SourceConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
@@ -189,6 +189,10 @@ pub struct Protocol {
     /// Object placement, for demonstrations and rollouts (default the paper's 32 x 20 cm).
     #[serde(default)]
     pub workspace: fact_sim::Workspace,
+    /// The image encoder of every policy, base and post-trained alike (default the grid);
+    /// it replaces any `[base.policy.vision]` or `[post.policy.vision]`, as `image_size` does.
+    #[serde(default, skip_serializing_if = "VisionConfig::is_default")]
+    pub vision: VisionConfig,
     /// Base pretraining (its `source` is set by the bench; `schedule` should stay Beta).
     pub base: TrainConfig,
     /// Post-training (its `schedule` and force method are set per method).
@@ -383,6 +387,7 @@ impl Protocol {
         let mut c = self.base.clone();
         let mut p = c.policy_config()?.with_variant(variant);
         p.image_size = self.image_size;
+        p.vision = self.vision.clone();
         c.policy = Some(p);
         c.source = SourceConfig::Lerobot {
             paths: datasets.iter().map(|d| d.display().to_string()).collect(),
@@ -398,6 +403,7 @@ impl Protocol {
         let mut c = self.post.clone();
         let mut p = c.policy_config()?.with_variant(m.variant);
         p.image_size = self.image_size;
+        p.vision = self.vision.clone();
         p.force = ForceConfig {
             method: m.force.clone(),
             noise: m.noise,
@@ -698,6 +704,32 @@ mod tests {
             (NoiseSchedule::fact(), "fact".to_string())
         );
         assert_eq!(main.baseline.as_deref(), Some(a.name.as_str()));
+    }
+
+    #[test]
+    fn the_protocols_image_encoder_reaches_the_base_and_every_post_training() {
+        let q = QUICKSTART;
+        let plain = Protocol::from_toml(q).unwrap();
+        let text = q.replacen(
+            "[base]",
+            "[vision]\nencoder = \"keypoints\"\nkeypoints = 8\ncoords = true\n\n[base]",
+            1,
+        );
+        let p = Protocol::from_toml(&text).unwrap();
+        assert_eq!(p.vision.keypoints, 8);
+        let base = p.base_config(Variant::Pi05, &[PathBuf::from("d")]).unwrap();
+        let post = p
+            .post_config(&p.methods[1], Path::new("d"), Path::new("b"))
+            .unwrap();
+        for c in [base.policy.unwrap(), post.policy.unwrap()] {
+            assert_eq!(c.vision, p.vision);
+            assert_eq!(c.image_tokens(), 8);
+        }
+        // Without a [vision] table the policies keep the grid, and nothing new is written.
+        let base = plain.base_config(Variant::Pi05, &[]).unwrap();
+        assert!(base.policy.unwrap().vision.is_default());
+        assert!(!toml::to_string(&plain).unwrap().contains("[vision]"));
+        assert!(toml::to_string(&p).unwrap().contains("[vision]"));
     }
 
     #[test]
