@@ -433,17 +433,14 @@ fn dataset_cases(dir: &Path) -> Result<Vec<Case>> {
     let ds = Dataset::open(dir)?;
     let mut out = Vec::new();
     for ep in ds.episodes() {
-        let task = TaskId::ALL
-            .into_iter()
-            .find(|t| t.instruction() == ep.task)
-            .with_context(|| {
-                format!(
-                    "{}: episode {} has task {:?}, not one of the simulator's instructions",
-                    dir.display(),
-                    ep.index,
-                    ep.task
-                )
-            })?;
+        let task = TaskId::from_instruction(&ep.task).with_context(|| {
+            format!(
+                "{}: episode {} has task {:?}, not one of the simulator's instructions",
+                dir.display(),
+                ep.index,
+                ep.task
+            )
+        })?;
         let mut trace = ForceTrace {
             hz: ds.fps(),
             force: Vec::with_capacity(ep.frames.len()),

@@ -198,15 +198,12 @@ fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec
         .episodes()
         .first()
         .with_context(|| format!("{root}: no episodes"))?;
-    let task = TaskId::ALL
-        .into_iter()
-        .find(|t| t.instruction() == first.task)
-        .with_context(|| {
-            format!(
-                "{root}: episode 0's task {:?} is none of fact's",
-                first.task
-            )
-        })?;
+    let task = TaskId::from_instruction(&first.task).with_context(|| {
+        format!(
+            "{root}: episode 0's task {:?} is none of fact's",
+            first.task
+        )
+    })?;
     let mut sim = Env::new(
         task,
         EnvConfig {

@@ -41,6 +41,13 @@ impl TaskId {
         }
     }
 
+    /// The task whose [`TaskId::instruction`] this is (how a dataset names its task).
+    pub fn from_instruction(instruction: &str) -> Option<TaskId> {
+        TaskId::ALL
+            .into_iter()
+            .find(|t| t.instruction() == instruction)
+    }
+
     /// The language instruction given to the policy.
     pub fn instruction(self) -> &'static str {
         match self {

@@ -34,10 +34,17 @@ fn visions() -> Vec<VisionConfig> {
     out
 }
 
-/// A preset with another image encoder.
-fn with_vision(mut c: PolicyConfig, vision: &VisionConfig) -> PolicyConfig {
-    c.vision = vision.clone();
-    c
+/// The preset under every variant and image encoder.
+fn configs(preset: &str) -> Vec<(Variant, VisionConfig, PolicyConfig)> {
+    let mut out = Vec::new();
+    for variant in VARIANTS {
+        for vision in visions() {
+            let mut c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
+            c.vision = vision.clone();
+            out.push((variant, vision, c));
+        }
+    }
+    out
 }
 
 /// The model with every weight replaced by U(-0.3, 0.3), so zero-initialised gates are live.
@@ -67,14 +74,7 @@ fn with_delta_gamma(
 #[test]
 fn shapes_for_every_preset_and_variant() {
     for preset in ["tiny", "small"] {
-        for (variant, vision) in VARIANTS
-            .iter()
-            .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
-        {
-            let c = with_vision(
-                PolicyConfig::preset(preset).unwrap().with_variant(variant),
-                &vision,
-            );
+        for (variant, vision, c) in configs(preset) {
             c.validate().unwrap();
             let m = PolicyModel::new(&c, 1, &dev());
             assert_eq!(
@@ -106,14 +106,7 @@ fn shapes_for_every_preset_and_variant() {
 #[test]
 fn parameter_counts_from_config_match_the_built_model() {
     for preset in ["tiny", "small"] {
-        for (variant, vision) in VARIANTS
-            .iter()
-            .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
-        {
-            let c = with_vision(
-                PolicyConfig::preset(preset).unwrap().with_variant(variant),
-                &vision,
-            );
+        for (variant, vision, c) in configs(preset) {
             let m = PolicyModel::new(&c, 1, &dev());
             let mut actual: BTreeMap<String, usize> = BTreeMap::new();
             for p in param_info(&m) {
@@ -161,11 +154,7 @@ fn parameter_counts_from_config_match_the_built_model() {
 
 #[test]
 fn cached_and_uncached_sampling_agree() {
-    for (variant, vision) in VARIANTS
-        .iter()
-        .flat_map(|v| visions().into_iter().map(|w| (*v, w)))
-    {
-        let c = with_vision(PolicyConfig::tiny().with_variant(variant), &vision);
+    for (variant, vision, c) in configs("tiny") {
         let m = randomized(&c, 3);
         for extra in [0, 2] {
             let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.2);
