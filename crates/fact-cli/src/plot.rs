@@ -429,8 +429,14 @@ where
         // Half-sides in cm, with a margin; a zero side still gets an axis.
         let hy = (50.0 * p.size[1]).max(1.0) * 1.1;
         let hx = (50.0 * p.size[0]).max(1.0) * 1.1;
+        let wins = p.rollouts.iter().filter(|r| r.success).count();
+        let caption = format!(
+            "{}: {wins}/{} succeeded (green); failed (red): closest approach, mm",
+            p.title,
+            p.rollouts.len()
+        );
         let mut chart = ChartBuilder::on(area)
-            .caption(&p.title, ("sans-serif", 18))
+            .caption(caption, ("sans-serif", 15))
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(50)
@@ -455,7 +461,6 @@ where
                 100.0 * (r.xy[0] - p.center[0]),
             )
         };
-        let wins = p.rollouts.iter().filter(|r| r.success).count();
         chart
             .draw_series(
                 p.rollouts
@@ -463,9 +468,7 @@ where
                     .filter(|r| r.success)
                     .map(|r| Circle::new(at(r), 5, ok.filled())),
             )
-            .map_err(err)?
-            .label(format!("succeeded ({wins})"))
-            .legend(move |(x, y)| Circle::new((x + 10, y), 5, ok.filled()));
+            .map_err(err)?;
         chart
             .draw_series(p.rollouts.iter().filter(|r| !r.success).map(|r| {
                 let label = r.closest_mm.map_or(String::new(), |mm| format!("{mm:.0}"));
@@ -473,13 +476,7 @@ where
                     + Circle::new((0, 0), 5, bad.filled())
                     + Text::new(label, (7, -6), ("sans-serif", 12).into_font())
             }))
-            .map_err(err)?
-            .label(format!(
-                "failed ({}): closest approach, mm",
-                p.rollouts.len() - wins
-            ))
-            .legend(move |(x, y)| Circle::new((x + 10, y), 5, bad.filled()));
-        upper_right_legend(&mut chart)?;
+            .map_err(err)?;
     }
     Ok(())
 }

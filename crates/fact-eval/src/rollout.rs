@@ -71,8 +71,8 @@ pub struct RolloutRecord {
     pub task: TaskId,
     /// Whether the task was achieved.
     pub success: bool,
-    /// Ground-truth failure label from the simulator (`precision`, `force`, `approach`,
-    /// `timeout`, or `unstable` if the physics diverged); none on success.
+    /// Ground-truth failure label from the simulator (`precision`, `force`, `approach`: never
+    /// touched the part, `timeout`, or `unstable` if the physics diverged); none on success.
     pub failure: Option<String>,
     /// Episode duration (s).
     pub duration: f64,

@@ -104,6 +104,11 @@ fn the_button_click_shows_in_the_force_stream_not_in_the_pose() {
 }
 
 fn push_agent(task: TaskId, offset: f64) -> Status {
+    push_agent_beside(task, offset, 0.0)
+}
+
+/// [`push_agent`] aiming `beside` metres to the side of the object (y).
+fn push_agent_beside(task: TaskId, offset: f64, beside: f64) -> Status {
     let mut e = env(task, ArmConfig::default());
     let seed = 9;
     let mut obs = e.reset(seed).unwrap();
@@ -114,7 +119,8 @@ fn push_agent(task: TaskId, offset: f64) -> Status {
     };
     let mut agent = ForceFree::new(task, spec, seed, e.config().control.stiffness_pos);
     loop {
-        let goal = e.goal().unwrap().clone();
+        let mut goal = e.goal().unwrap().clone();
+        goal.entry[1] += beside;
         let (o, st) = e.step(&agent.act(&obs, &goal)).unwrap();
         obs = o;
         if st.done() {
@@ -131,6 +137,18 @@ fn pushing_hard_breaks_the_key_and_the_button() {
         assert_eq!(
             push_agent(task, 0.008),
             Status::Failed(FailureMode::Force),
+            "{task}"
+        );
+    }
+}
+
+#[test]
+fn pushing_hard_beside_the_object_is_a_failure_to_find_it_not_a_force_failure() {
+    // The same push aimed 8 cm to the side: it presses on the table, never on the part.
+    for task in [TaskId::Key, TaskId::Button] {
+        assert_eq!(
+            push_agent_beside(task, 0.03, 0.08),
+            Status::Failed(FailureMode::Approach),
             "{task}"
         );
     }

@@ -22,7 +22,8 @@ use super::geometry::{Rect, box_geom, housing};
 use super::insertion::{ADAPTOR, SEAT_STIFFNESS};
 use super::mechanism::{MOUNT_LIFT, Mount, Stop};
 use super::{
-    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, sample_target, timeout_label,
+    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, over_force_label,
+    sample_target, timeout_label,
 };
 use crate::SimError;
 use crate::math::V3;
@@ -228,7 +229,7 @@ impl Task for Button {
         }
         let f = contact.magnitude();
         if contact.sustained > self.max_force {
-            self.status = Status::Failed(FailureMode::Force);
+            self.status = Status::Failed(over_force_label(self.touched));
             return;
         }
         if !self.latched {

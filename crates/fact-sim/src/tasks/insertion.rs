@@ -11,7 +11,10 @@ use fact_mujoco::{Data, Model, ObjKind};
 
 use super::geometry::{Rect, box_geom, housing};
 use super::mechanism::{MOUNT_LIFT, Mount, StickSlip, Stop};
-use super::{FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, timeout_label};
+use super::{
+    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, over_force_label,
+    timeout_label,
+};
 use crate::SimError;
 use crate::math::V3;
 use crate::robot::Tool;
@@ -269,7 +272,7 @@ impl Task for Insertion {
             .seat_click
             .is_some_and(|o| q >= self.spec.travel + o);
         if over || contact.sustained > self.spec.break_force {
-            self.status = Status::Failed(FailureMode::Force);
+            self.status = Status::Failed(over_force_label(self.touched));
             return;
         }
         // Friction-fit parts succeed on seating; the key also needs the push to stop.

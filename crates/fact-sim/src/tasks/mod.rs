@@ -35,7 +35,7 @@ pub enum FailureMode {
     Precision,
     /// Entered or touched but under-inserted, over-pushed, over-forced, or not latched.
     Force,
-    /// Never reached contact.
+    /// Never reached contact with the object (it may have pressed on the table beside it).
     Approach,
     /// Ran out of time for another reason.
     Timeout,
@@ -131,6 +131,17 @@ pub(crate) fn timeout_label(touched: bool, engaged: bool) -> FailureMode {
         (false, _) => FailureMode::Approach,
         (true, false) => FailureMode::Precision,
         (true, true) => FailureMode::Force,
+    }
+}
+
+/// The label of a rollout whose push broke the limit: `force` once the tool has touched the
+/// task's object, `approach` when it never has (it pressed on the table beside it: a failure to
+/// find the object, not to regulate force on it).
+pub(crate) fn over_force_label(touched_object: bool) -> FailureMode {
+    if touched_object {
+        FailureMode::Force
+    } else {
+        FailureMode::Approach
     }
 }
 
