@@ -654,3 +654,39 @@ fn a_policy_that_cannot_fit_in_memory_is_refused_naming_its_size() {
     let err = TrainConfig::from_toml(text).unwrap_err().to_string();
     assert!(err.contains("vocab_size") && err.contains("GB"), "{err}");
 }
+
+#[test]
+fn random_image_shifts_change_training_and_still_resume_bit_for_bit() {
+    let (a, b, c) = (
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+        tempfile::tempdir().unwrap(),
+    );
+    let mut cfg = tiny_config(20);
+    cfg.image_shift = 3;
+    let full = trained(&cfg, a.path());
+    let mut half = cfg.clone();
+    half.steps = 10;
+    drop(trained(&half, b.path()));
+    let mut second = Trainer::resume(
+        cfg.clone(),
+        build_source(&cfg).unwrap(),
+        b.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    second.run(&mut |_| {}).unwrap();
+    assert_eq!(
+        full.params(),
+        second.params(),
+        "a resumed shifted run differs"
+    );
+    // The shifts reach the model: without them the same seed trains other weights.
+    let plain = trained(&tiny_config(20), c.path());
+    assert_ne!(full.params(), plain.params());
+    // A shift as large as the image is refused, naming the field.
+    let mut bad = tiny_config(20);
+    bad.image_shift = 16;
+    let err = bad.validate().unwrap_err().to_string();
+    assert!(err.contains("image_shift") && err.contains("16"), "{err}");
+}
