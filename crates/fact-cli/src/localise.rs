@@ -312,10 +312,10 @@ pub fn probe_localise(a: &ProbeLocaliseArgs) -> Result<LocaliseProbe> {
     })?;
     let (task, episodes) = load(&dataset, &env, a.every)?;
     let n = episodes.len();
-    let test_n = ((n as f64 * a.held_out).round() as usize).clamp(1, n.saturating_sub(1));
     if n < 2 {
         bail!("{root}: needs at least 2 episodes, has {n}");
     }
+    let test_n = ((n as f64 * a.held_out).round() as usize).clamp(1, n - 1);
     let (train_eps, test_eps) = episodes.split_at(n - test_n);
     let train: Vec<&Item> = train_eps.iter().flatten().collect();
     let test: Vec<&Item> = test_eps.iter().flatten().collect();

@@ -99,7 +99,7 @@ pub struct Backbone {
     pub keypoint_logits: Option<Linear>,
     /// `(cameras, d_backbone)`: which camera a token came from.
     pub camera_emb: Param<Tensor<2>>,
-    /// `(image_grid^2, d_backbone)`: where in the image.
+    /// `(image_tokens, d_backbone)`: where in the image (grid cell, or which keypoint).
     pub image_pos: Param<Tensor<2>>,
     /// `(vocab_size, d_backbone)`.
     pub text_emb: Param<Tensor<2>>,
