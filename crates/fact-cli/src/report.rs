@@ -91,6 +91,23 @@ fn label_of<'a>(p: &'a Protocol, m: &'a str) -> &'a str {
     p.method(m).map(|x| x.label.as_str()).unwrap_or(m)
 }
 
+/// A method's row label in table `t`: its label, and in a sweep that does not name the
+/// method's sweep value already, that value (the sweep's m = 1.5 row is FACT itself, and reads
+/// "FACT, LN location m = 1.5").
+fn row_label(p: &Protocol, t: &Table, m: &str) -> String {
+    let label = label_of(p, m);
+    let value = t.sweep.as_ref().and_then(|xs| {
+        t.methods
+            .iter()
+            .position(|x| x == m)
+            .and_then(|i| xs.get(i))
+    });
+    match (value, &t.sweep_label) {
+        (Some(v), Some(name)) if !label.contains('=') => format!("{label}, {name} = {v}"),
+        _ => label.to_string(),
+    }
+}
+
 /// A table as Markdown.
 fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
     let tasks = p.table_tasks(t);
@@ -115,7 +132,7 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
     s.push('\n');
     let has_paper = !t.paper.is_empty();
     for (m, row, all) in &rows {
-        let _ = write!(s, "| {} |", label_of(p, m));
+        let _ = write!(s, "| {} |", row_label(p, t, m));
         let paper = t.paper.get(m);
         let bracket = |i: Option<usize>| -> String {
             match (paper, i) {
@@ -204,7 +221,7 @@ fn table_csv(p: &Protocol, t: &Table, r: &Results) -> String {
             let _ = writeln!(
                 s,
                 "{m},{:?},{task},{},{},{:.4},{:.4},{:.4},{p1},{p2},{paper}",
-                label_of(p, m),
+                row_label(p, t, m),
                 x.successes,
                 x.rollouts,
                 x.rate,
@@ -395,7 +412,7 @@ fn tables_section(cx: &Cx<'_>, md: &mut String) -> Result<Vec<serde_json::Value>
                         }
                     })
                     .collect();
-                json!({"method": m, "label": label_of(p, &m), "cells": cells, "all": all})
+                json!({"method": m, "label": row_label(p, t, &m), "cells": cells, "all": all})
             })
             .collect();
         tables_json
@@ -897,8 +914,20 @@ pub fn merge(out: &Path, shards: &[PathBuf]) -> Result<PathBuf> {
 
 #[cfg(test)]
 mod tests {
-    use super::provenance_entry;
+    use super::{provenance_entry, row_label};
     use serde_json::json;
+
+    #[test]
+    fn the_sweeps_fact_row_is_labelled_with_its_location() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/paper.toml");
+        let p = crate::protocol::Protocol::from_file(&path).unwrap();
+        let table = |name: &str| p.tables.iter().find(|t| t.name == name).unwrap();
+        let sweep = table("sweep");
+        assert_eq!(row_label(&p, sweep, "fact"), "FACT, LN location m = 1.5");
+        assert_eq!(row_label(&p, sweep, "fact_m_neg15"), "FACT, LN m = -1.5");
+        assert_eq!(row_label(&p, table("table1"), "fact"), "FACT");
+    }
 
     #[test]
     fn provenance_names_build_and_checkout_and_reads_old_records_as_checkouts() {
