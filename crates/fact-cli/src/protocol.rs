@@ -238,7 +238,7 @@ impl Protocol {
     /// Parse and check TOML text.
     pub fn from_toml(text: &str) -> Result<Self> {
         let raw: toml::Table = toml::from_str(text)?;
-        fact_train::reject_non_finite(&raw).map_err(anyhow::Error::msg)?;
+        fact_train::reject_non_finite(&raw)?;
         let p: Self = toml::from_str(text)?;
         p.validate()?;
         Ok(p)

@@ -88,10 +88,10 @@ impl Checkpoint {
         })?;
         let norm: NormStats = meta_json(&meta, META_NORM, path)?;
         norm.validate(policy.state_dim, policy.action_dim)
-            .map_err(|message| PolicyError::Checkpoint {
+            .map_err(|e| PolicyError::Checkpoint {
                 path: path.display().to_string(),
                 field: META_NORM.into(),
-                message,
+                message: e.to_string(),
             })?;
         // A non-finite weight would be sampled and served as NaN actions.
         for (name, t) in &tensors {

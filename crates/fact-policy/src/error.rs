@@ -39,6 +39,14 @@ pub enum PolicyError {
         /// The names known.
         choices: &'static str,
     },
+    /// Normalisation statistics that do not fit the policy or are not finite.
+    #[error("{field} {message}")]
+    Stats {
+        /// Feature and field (`state.std`, `action.q01[3]`).
+        field: String,
+        /// What is wrong.
+        message: String,
+    },
     /// A noise schedule's name or parameters are invalid.
     #[error("{0}")]
     Schedule(String),

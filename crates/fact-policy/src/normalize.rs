@@ -1,6 +1,7 @@
 //! Per-feature normalisation with statistics stored in the checkpoint, so inference uses the
 //! training statistics.
 
+use crate::PolicyError;
 use fact_core::{Sample, WRENCH_DIM};
 use serde::{Deserialize, Serialize};
 
@@ -243,7 +244,8 @@ impl NormStats {
     /// Check that every statistic has the policy's widths (state `state_dim`, actions
     /// `action_dim`, F/T 6) and is finite: the normalisers index them by dimension. The error
     /// names the feature and field (`state.std has 3 values, the policy's state has 14`).
-    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), String> {
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<(), PolicyError> {
+        let bad = |field: String, message: String| Err(PolicyError::Stats { field, message });
         for (name, f, dim) in [
             ("state", &self.state, state_dim),
             ("action", &self.action, action_dim),
@@ -256,24 +258,30 @@ impl NormStats {
                 ("q99", &f.q99),
             ] {
                 if v.len() != dim {
-                    return Err(format!(
-                        "{name}.{field} has {} values, the policy's {name} has {dim}",
-                        v.len()
-                    ));
+                    return bad(
+                        format!("{name}.{field}"),
+                        format!("has {} values, the policy's {name} has {dim}", v.len()),
+                    );
                 }
                 if let Some(i) = v.iter().position(|x| !x.is_finite()) {
-                    return Err(format!("{name}.{field}[{i}] is {}", v[i]));
+                    return bad(format!("{name}.{field}[{i}]"), format!("is {}", v[i]));
                 }
             }
             if let Some(i) = f.std.iter().position(|x| *x < 0.0) {
-                return Err(format!("{name}.std[{i}] is negative ({})", f.std[i]));
+                return bad(
+                    format!("{name}.std[{i}]"),
+                    format!("is negative ({})", f.std[i]),
+                );
             }
         }
         if !(self.config.state_min_scale.is_finite() && self.config.state_min_scale >= 0.0) {
-            return Err(format!(
-                "config.state_min_scale is {}, expected a finite value >= 0",
-                self.config.state_min_scale
-            ));
+            return bad(
+                "config.state_min_scale".into(),
+                format!(
+                    "is {}, expected a finite value >= 0",
+                    self.config.state_min_scale
+                ),
+            );
         }
         Ok(())
     }

@@ -148,12 +148,13 @@ impl Default for TrainConfig {
 /// The first float in a TOML document that is NaN or infinite, as an error naming its field
 /// (`optim.eps is nan: every number must be finite`). TOML spells them `nan` and `inf`; no
 /// setting of fact means either.
-pub fn reject_non_finite(table: &toml::Table) -> Result<(), String> {
-    fn walk(at: &str, v: &toml::Value) -> Result<(), String> {
+pub fn reject_non_finite(table: &toml::Table) -> Result<(), NonFiniteField> {
+    fn walk(at: &str, v: &toml::Value) -> Result<(), NonFiniteField> {
         match v {
-            toml::Value::Float(x) if !x.is_finite() => {
-                Err(format!("{at} is {x}: every number must be finite"))
-            }
+            toml::Value::Float(x) if !x.is_finite() => Err(NonFiniteField {
+                field: at.to_string(),
+                value: *x,
+            }),
             toml::Value::Table(t) => t.iter().try_for_each(|(k, v)| {
                 walk(
                     &if at.is_empty() {
@@ -172,6 +173,16 @@ pub fn reject_non_finite(table: &toml::Table) -> Result<(), String> {
         }
     }
     table.iter().try_for_each(|(k, v)| walk(k, v))
+}
+
+/// A TOML number that is NaN or infinite, with its dotted field name.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field} is {value}: every number must be finite")]
+pub struct NonFiniteField {
+    /// Dotted field name (`optim.eps`, `sweep[2]`).
+    pub field: String,
+    /// The value (NaN or infinite).
+    pub value: f64,
 }
 
 impl TrainConfig {
@@ -197,7 +208,7 @@ impl TrainConfig {
             message,
         };
         let raw: toml::Table = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
-        reject_non_finite(&raw).map_err(bad)?;
+        reject_non_finite(&raw).map_err(|e| bad(e.to_string()))?;
         let c: Self = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
         c.validate()?;
         Ok(c)

@@ -9,7 +9,7 @@ pub mod optim;
 pub mod synthetic;
 pub mod trainer;
 
-pub use config::{OptimConfig, SourceConfig, TrainConfig, reject_non_finite};
+pub use config::{NonFiniteField, OptimConfig, SourceConfig, TrainConfig, reject_non_finite};
 pub use error::TrainError;
 pub use synthetic::{SyntheticConfig, SyntheticSource};
 pub use trainer::{StepReport, Trainer, read_metrics, remove_run};
