@@ -131,14 +131,12 @@ fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Optio
                 fact_train::trainer::META_SIMULATOR
             )
         })?;
-        let env: EnvConfig = serde_json::from_value(v["env"].clone()).with_context(|| {
-            format!(
-                "{}: {} has no valid `env`",
-                path.display(),
-                fact_train::trainer::META_SIMULATOR
-            )
-        })?;
-        return Ok(Some(env.workspace));
+        let what = format!(
+            "{}: {}",
+            path.display(),
+            fact_train::trainer::META_SIMULATOR
+        );
+        return Ok(Some(crate::sim::env_of(&v, &what)?.workspace));
     }
     let trained: Option<fact_train::TrainConfig> = ck
         .meta

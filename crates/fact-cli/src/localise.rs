@@ -165,28 +165,27 @@ impl Item {
     }
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
+/// The `q` quantile of `v` (the project's one definition, [`fact_core::quantile_sorted`]);
+/// NaN (JSON null) for no values.
+fn quantile(mut v: Vec<f32>, q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
+    v.sort_by(f32::total_cmp);
+    fact_core::quantile_sorted(&v, q)
 }
 
 fn errors(pairs: &[([f32; 3], [f32; 3])]) -> Errors {
-    let mut xy: Vec<f64> = pairs
+    let xy: Vec<f32> = pairs
         .iter()
-        .map(|(p, t)| (((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2)) as f64).sqrt())
+        .map(|(p, t)| ((p[0] - t[0]).powi(2) + (p[1] - t[1]).powi(2)).sqrt())
         .collect();
-    let mut z: Vec<f64> = pairs
-        .iter()
-        .map(|(p, t)| (p[2] - t[2]).abs() as f64)
-        .collect();
+    let z: Vec<f32> = pairs.iter().map(|(p, t)| (p[2] - t[2]).abs()).collect();
     Errors {
         frames: pairs.len(),
-        median_xy_mm: percentile(&mut xy, 0.5),
-        p90_xy_mm: percentile(&mut xy, 0.9),
-        median_z_mm: percentile(&mut z, 0.5),
+        median_xy_mm: quantile(xy.clone(), 0.5),
+        p90_xy_mm: quantile(xy, 0.9),
+        median_z_mm: quantile(z, 0.5),
     }
 }
 
@@ -403,7 +402,10 @@ pub fn probe_localise(a: &ProbeLocaliseArgs) -> Result<LocaliseProbe> {
             &g,
         );
         model = set_param_values(model, &params);
-        trained = g.iter().flatten().map(Vec::len).sum();
+        if step == 0 {
+            // The parameters the probe's loss reaches (the text and state embeddings do not).
+            trained = g.iter().flatten().map(Vec::len).sum();
+        }
         pb.inc(1);
     }
     pb.finish_and_clear();

@@ -175,13 +175,14 @@ pub fn recorded_env(dataset: &Path) -> Result<Option<EnvConfig>> {
     let Some(v) = Dataset::open(dataset)?.simulator()? else {
         return Ok(None);
     };
-    let env = serde_json::from_value(v["env"].clone()).with_context(|| {
-        format!(
-            "{}: meta/simulator.json has no valid `env`",
-            dataset.display()
-        )
-    })?;
-    Ok(Some(env))
+    env_of(&v, &format!("{}: meta/simulator.json", dataset.display())).map(Some)
+}
+
+/// The `env` of recorded simulator settings (a dataset's `meta/simulator.json`, a checkpoint's
+/// `fact.simulator`); `what` names where they were read.
+pub fn env_of(simulator: &serde_json::Value, what: &str) -> Result<EnvConfig> {
+    serde_json::from_value(simulator["env"].clone())
+        .with_context(|| format!("{what} has no valid `env`"))
 }
 
 pub fn default_workers() -> usize {

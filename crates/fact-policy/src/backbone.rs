@@ -269,19 +269,21 @@ pub fn spatial_keypoints(map: Tensor<4>, logits: &Linear) -> Tensor<3> {
     Tensor::cat(vec![xy, at], 2)
 }
 
-/// `(n, 2, s, s)`: each pixel's x (channel 0) and y (channel 1), from -1 at the first pixel's
-/// centre to 1 at the last's.
+/// Position `k` of `len` in [-1, 1]: -1 at the first pixel's centre, 1 at the last's (0 when
+/// there is one).
+fn unit_coord(k: usize, len: usize) -> f32 {
+    if len > 1 {
+        2.0 * k as f32 / (len - 1) as f32 - 1.0
+    } else {
+        0.0
+    }
+}
+
+/// `(n, 2, s, s)`: each pixel's x (channel 0) and y (channel 1) in [-1, 1].
 fn coordinate_channels(n: usize, s: usize, device: &burn::tensor::Device) -> Tensor<4> {
-    let at = |k: usize| {
-        if s > 1 {
-            2.0 * k as f32 / (s - 1) as f32 - 1.0
-        } else {
-            0.0
-        }
-    };
     let mut v = Vec::with_capacity(2 * s * s);
-    v.extend((0..s * s).map(|i| at(i % s)));
-    v.extend((0..s * s).map(|i| at(i / s)));
+    v.extend((0..s * s).map(|i| unit_coord(i % s, s)));
+    v.extend((0..s * s).map(|i| unit_coord(i / s, s)));
     Tensor::<1>::from_data(burn::tensor::TensorData::new(v, [2 * s * s]), device)
         .reshape([1, 2, s, s])
         .expand([n, 2, s, s])
@@ -289,18 +291,9 @@ fn coordinate_channels(n: usize, s: usize, device: &burn::tensor::Device) -> Ten
 
 /// `(h * w, 2)`: each map position's x and y in [-1, 1], row-major as the flattened map.
 fn position_grid(h: usize, w: usize, device: &burn::tensor::Device) -> Tensor<2> {
-    let at = |k: usize, len: usize| {
-        if len > 1 {
-            2.0 * k as f32 / (len - 1) as f32 - 1.0
-        } else {
-            0.0
-        }
-    };
-    let mut v = Vec::with_capacity(2 * h * w);
-    for i in 0..h * w {
-        v.push(at(i % w, w));
-        v.push(at(i / w, h));
-    }
+    let v: Vec<f32> = (0..h * w)
+        .flat_map(|i| [unit_coord(i % w, w), unit_coord(i / w, h)])
+        .collect();
     Tensor::<1>::from_data(burn::tensor::TensorData::new(v, [h * w * 2]), device)
         .reshape([h * w, 2])
 }
