@@ -106,13 +106,17 @@ pub fn policy_actor(
     Ok(Box::new(p))
 }
 
-/// The environment for a checkpoint: images at the policy's size; objects placed as in the
-/// data it was trained on. The checkpoint records the data's simulator settings
-/// (`fact.simulator`); older checkpoints are looked up through their first dataset's folder.
-/// Where neither is found the paper's area is used, and a warning says so.
-pub fn env_for(checkpoint: &Path, timeout: f64) -> Result<EnvConfig> {
+/// The environment for a checkpoint: images at the policy's size; objects placed over
+/// `workspace` (a `--workspace X,Y` flag) when given, else as in the data it was trained on.
+/// The checkpoint records the data's simulator settings (`fact.simulator`); older checkpoints
+/// are looked up through their first dataset's folder. Where neither is found the paper's area
+/// is used, and a warning says so.
+pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<&str>) -> Result<EnvConfig> {
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
-    let workspace = recorded_workspace(&ck, checkpoint)?.unwrap_or_default();
+    let workspace = match workspace {
+        Some(w) => crate::sim::parse_workspace(Some(w))?,
+        None => recorded_workspace(&ck, checkpoint)?.unwrap_or_default(),
+    };
     Ok(EnvConfig {
         image_size: ck.policy.image_size,
         timeout,
@@ -124,18 +128,13 @@ pub fn env_for(checkpoint: &Path, timeout: f64) -> Result<EnvConfig> {
 /// Where the checkpoint's training data placed objects, if that can be known.
 fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Option<Workspace>> {
     if let Some(text) = ck.meta.get(fact_train::trainer::META_SIMULATOR) {
-        let v: serde_json::Value = serde_json::from_str(text).with_context(|| {
-            format!(
-                "{}: {} is not JSON",
-                path.display(),
-                fact_train::trainer::META_SIMULATOR
-            )
-        })?;
         let what = format!(
             "{}: {}",
             path.display(),
             fact_train::trainer::META_SIMULATOR
         );
+        let v: serde_json::Value =
+            serde_json::from_str(text).with_context(|| format!("{what} is not JSON"))?;
         return Ok(Some(crate::sim::env_of(&v, &what)?.workspace));
     }
     let trained: Option<fact_train::TrainConfig> = ck
@@ -332,16 +331,11 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         rollouts: a.rollouts,
         seed: a.episode.seed,
         execute: a.episode.execute,
-        env: {
-            let env = env_for(&a.checkpoint, a.episode.timeout)?;
-            match a.episode.workspace.as_deref() {
-                Some(w) => EnvConfig {
-                    workspace: crate::sim::parse_workspace(Some(w))?,
-                    ..env
-                },
-                None => env,
-            }
-        },
+        env: env_for(
+            &a.checkpoint,
+            a.episode.timeout,
+            a.episode.workspace.as_deref(),
+        )?,
         evaluated: None,
     };
     let out = a.out.clone().unwrap_or_else(|| {

@@ -203,7 +203,8 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 (Box::new(client), size, EnvConfig::default())
             }
             (None, Some(ck)) => {
-                let env = crate::eval::env_for(ck, a.episode.timeout)?;
+                let env =
+                    crate::eval::env_for(ck, a.episode.timeout, a.episode.workspace.as_deref())?;
                 (Box::new(load(ck, a.device.device)?), env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
