@@ -221,6 +221,10 @@ struct TrainArgs {
     /// Start from this base checkpoint (matching weights copied, base statistics kept).
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Start the image encoder from this file (`fact probe localise --save-encoder`), the rest
+    /// from the config's seed.
+    #[arg(long, conflicts_with = "init")]
+    init_vision: Option<PathBuf>,
     /// LoRA rank for post-training (alpha = 2 x rank): the base frozen, adapters and force
     /// modules trained.
     #[arg(long)]
@@ -604,6 +608,9 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
     let mut config = TrainConfig::from_file(&a.config)?;
     if let Some(s) = a.steps {
         config.steps = s;
+    }
+    if let Some(p) = &a.init_vision {
+        config.init_vision = Some(p.display().to_string());
     }
     if let Some(p) = &a.init {
         config.init = Some(p.display().to_string());

@@ -36,9 +36,11 @@ const NEAR_MM: f64 = 20.0;
 #[derive(Debug, Args)]
 pub struct ProbeLocaliseArgs {
     /// LeRobot dataset recorded by `fact collect` over a workspace: its episodes' seeds and
-    /// `meta/simulator.json` give each episode's object place.
-    #[arg(long)]
-    pub dataset: PathBuf,
+    /// `meta/simulator.json` give each episode's object place. Repeat it for several tasks
+    /// (one encoder for all of them, as a multi-task base has): each dataset's last episodes
+    /// are held out.
+    #[arg(long, required = true)]
+    pub dataset: Vec<PathBuf>,
     /// Image encoder after the CNN: grid or keypoints.
     #[arg(long, default_value = "grid")]
     pub encoder: ImageEncoder,
@@ -66,6 +68,10 @@ pub struct ProbeLocaliseArgs {
     /// Seed of the weights and the batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Save the trained image encoder here (safetensors), for a policy's training to start
+    /// from (`init_vision` in a training config, `fact train --init-vision`).
+    #[arg(long)]
+    pub save_encoder: Option<PathBuf>,
     /// Write the result as JSON to this file too.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -92,9 +98,9 @@ pub struct Errors {
 /// What `fact probe localise` measures.
 #[derive(Debug, Clone, Serialize)]
 pub struct LocaliseProbe {
-    /// The dataset.
+    /// The datasets.
     pub dataset: String,
-    /// The task.
+    /// Their tasks.
     pub task: String,
     /// Object placement area (m, x and y).
     pub workspace: [f64; 2],
@@ -247,6 +253,15 @@ fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec
     Ok((task, out))
 }
 
+/// One dataset's frames, grouped by episode, and what they were recorded with.
+struct Loaded {
+    root: String,
+    task: TaskId,
+    episodes: Vec<Vec<Item>>,
+    env: EnvConfig,
+    size: usize,
+}
+
 /// The images of `batch`, each camera shifted by the given pixels, as `(n * cameras, 3, s, s)`.
 fn image_tensor(
     batch: &[&Item],
@@ -296,31 +311,73 @@ fn predict(
     out
 }
 
-/// Train the probe and measure it.
-pub fn probe_localise(a: &ProbeLocaliseArgs) -> Result<LocaliseProbe> {
+/// Train the probe on the image encoder of `policy` (its CNN and widths; the image size comes
+/// from the data, the token head from `a`) and measure it.
+pub fn probe_localise(a: &ProbeLocaliseArgs, policy: &PolicyConfig) -> Result<LocaliseProbe> {
     if a.steps == 0 || a.batch_size == 0 || a.every == 0 {
         bail!("--steps, --batch-size and --every must be at least 1");
     }
     if !(a.held_out > 0.0 && a.held_out < 1.0) {
         bail!("--held-out must be between 0 and 1, got {}", a.held_out);
     }
-    let dataset = Dataset::open(&a.dataset)?;
-    let root = a.dataset.display().to_string();
-    let env = crate::sim::recorded_env(&a.dataset)?.with_context(|| {
-        format!("{root}: no meta/simulator.json, so the objects' places are unknown (record it with `fact collect`)")
-    })?;
-    let (task, episodes) = load(&dataset, &env, a.every)?;
-    let n = episodes.len();
-    if n < 2 {
-        bail!("{root}: needs at least 2 episodes, has {n}");
+    let mut train: Vec<&Item> = Vec::new();
+    let mut test: Vec<&Item> = Vec::new();
+    let mut loaded: Vec<Loaded> = Vec::new();
+    for path in &a.dataset {
+        let dataset = Dataset::open(path)?;
+        let root = path.display().to_string();
+        let env = crate::sim::recorded_env(path)?.with_context(|| {
+            format!("{root}: no meta/simulator.json, so the objects' places are unknown (record it with `fact collect`)")
+        })?;
+        let (task, episodes) = load(&dataset, &env, a.every)?;
+        let n = episodes.len();
+        if n < 2 {
+            bail!("{root}: needs at least 2 episodes, has {n}");
+        }
+        let [size, _] = dataset.image_shape();
+        if let Some(first) = loaded.first()
+            && (size != first.size || env.workspace.size != first.env.workspace.size)
+        {
+            bail!(
+                "{root}: {size} px over {:?} m, where {} has {} px over {:?} m: one encoder is probed on one image size and area",
+                env.workspace.size,
+                first.root,
+                first.size,
+                first.env.workspace.size
+            );
+        }
+        loaded.push(Loaded {
+            root,
+            task,
+            episodes,
+            env,
+            size,
+        });
     }
-    let test_n = ((n as f64 * a.held_out).round() as usize).clamp(1, n - 1);
-    let (train_eps, test_eps) = episodes.split_at(n - test_n);
-    let train: Vec<&Item> = train_eps.iter().flatten().collect();
-    let test: Vec<&Item> = test_eps.iter().flatten().collect();
+    let mut train_eps = 0;
+    let mut test_eps = 0;
+    for l in &loaded {
+        let n = l.episodes.len();
+        let test_n = ((n as f64 * a.held_out).round() as usize).clamp(1, n - 1);
+        let (tr, te) = l.episodes.split_at(n - test_n);
+        train.extend(tr.iter().flatten());
+        test.extend(te.iter().flatten());
+        train_eps += tr.len();
+        test_eps += te.len();
+    }
+    let (env, size) = (loaded[0].env.clone(), loaded[0].size);
+    let root = loaded
+        .iter()
+        .map(|l| l.root.as_str())
+        .collect::<Vec<_>>()
+        .join(", ");
+    let tasks = loaded
+        .iter()
+        .map(|l| l.task.name())
+        .collect::<Vec<_>>()
+        .join(", ");
 
-    let [size, _] = dataset.image_shape();
-    let mut c = PolicyConfig::small();
+    let mut c = policy.clone();
     c.image_size = size;
     c.vision = VisionConfig {
         encoder: a.encoder,
@@ -438,25 +495,33 @@ pub fn probe_localise(a: &ProbeLocaliseArgs) -> Result<LocaliseProbe> {
         row("  within 20 mm", &held, &test, &|i| i.near()),
         row("trained on", &fit, &train, &|_| true),
     ];
-    Ok(LocaliseProbe {
+    let result = LocaliseProbe {
         dataset: root,
-        task: task.name().to_string(),
+        task: tasks,
         workspace: env.workspace.size,
         image_size: size,
         vision: c.vision.clone(),
         image_shift: a.image_shift,
         steps: a.steps,
         batch_size: a.batch_size,
-        episodes: [train_eps.len(), test_eps.len()],
+        episodes: [train_eps, test_eps],
         parameters: trained,
         train_s,
         rows,
-    })
+    };
+    if let Some(path) = &a.save_encoder {
+        let meta = std::collections::BTreeMap::from([(
+            "fact.probe".to_string(),
+            serde_json::to_string(&result)?,
+        )]);
+        fact_policy::write_image_encoder(path, &model.backbone, &c, meta)?;
+    }
+    Ok(result)
 }
 
 /// `fact probe localise`.
 pub fn run(a: ProbeLocaliseArgs) -> Result<ExitCode> {
-    let r = probe_localise(&a)?;
+    let r = probe_localise(&a, &PolicyConfig::small())?;
     let json = serde_json::to_string_pretty(&r)?;
     if let Some(out) = &a.out {
         fact_core::atomic_write(out, json.as_bytes())?;
@@ -465,6 +530,12 @@ pub fn run(a: ProbeLocaliseArgs) -> Result<ExitCode> {
         println!("{json}");
         return Ok(ExitCode::SUCCESS);
     }
+    print(&r);
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The probe's result as a table on stdout.
+pub fn print(r: &LocaliseProbe) {
     let v = &r.vision;
     println!(
         "{}: {} over {:.0} x {:.0} cm, {} px; encoder {}{}{}, shift {} px; {} steps x {} frames in {:.0} s ({} parameters); {} episodes trained, {} held out",
@@ -504,5 +575,4 @@ pub fn run(a: ProbeLocaliseArgs) -> Result<ExitCode> {
             b.p90_xy_mm
         );
     }
-    Ok(ExitCode::SUCCESS)
 }

@@ -193,6 +193,11 @@ pub struct Protocol {
     /// it replaces any `[base.policy.vision]` or `[post.policy.vision]`, as `image_size` does.
     #[serde(default, skip_serializing_if = "VisionConfig::is_default")]
     pub vision: VisionConfig,
+    /// Pretrain the image encoder to localise the objects before the base (`[vision_pretrain]`;
+    /// none by default): the stand-in for the web-scale pretraining of pi0.5's vision-language
+    /// backbone, which includes object localisation. See [`VisionPretrain`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub vision_pretrain: Option<VisionPretrain>,
     /// Base pretraining (its `source` is set by the bench; `schedule` should stay Beta).
     pub base: TrainConfig,
     /// Post-training (its `schedule` and force method are set per method).
@@ -207,6 +212,33 @@ pub struct Protocol {
 
 fn default_image() -> usize {
     64
+}
+
+/// Localisation pretraining of the image encoder (`fact probe localise` on every task's
+/// demonstrations, the objects' places read from the simulator): the CNN and its token head
+/// learn to regress the offset from the tool to the object, and the bases start from that
+/// encoder (`init_vision`). A flow-matching loss alone teaches a CPU-sized encoder to find an
+/// object slowly (most of a base's budget), and a LoRA post-training never changes it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionPretrain {
+    /// Optimizer steps.
+    #[serde(default = "default_pretrain_steps")]
+    pub steps: u64,
+    /// Frames per step.
+    #[serde(default = "default_pretrain_batch")]
+    pub batch_size: usize,
+    /// Seed of the weights and the batches.
+    #[serde(default)]
+    pub seed: u64,
+}
+
+fn default_pretrain_steps() -> u64 {
+    1500
+}
+
+fn default_pretrain_batch() -> usize {
+    32
 }
 fn default_eval_seed() -> u64 {
     EVAL_SEED
@@ -382,8 +414,14 @@ impl Protocol {
         Ok(out)
     }
 
-    /// The base training config of a variant, reading `datasets`.
-    pub fn base_config(&self, variant: Variant, datasets: &[PathBuf]) -> Result<TrainConfig> {
+    /// The base training config of a variant, reading `datasets`, its image encoder started
+    /// from `encoder` when given (the localisation pretraining's).
+    pub fn base_config(
+        &self,
+        variant: Variant,
+        datasets: &[PathBuf],
+        encoder: Option<&Path>,
+    ) -> Result<TrainConfig> {
         let mut c = self.base.clone();
         let mut p = c.policy_config()?.with_variant(variant);
         p.image_size = self.image_size;
@@ -393,6 +431,7 @@ impl Protocol {
             paths: datasets.iter().map(|d| d.display().to_string()).collect(),
         };
         c.init = None;
+        c.init_vision = encoder.map(|e| e.display().to_string());
         c.lora = None;
         c.validate()?;
         Ok(c)
@@ -452,6 +491,10 @@ impl Layout {
     /// A task's demonstrations.
     pub fn data(&self, task: TaskId) -> PathBuf {
         self.0.join("data").join(task.name())
+    }
+    /// The image encoder of the localisation pretraining.
+    pub fn encoder(&self) -> PathBuf {
+        self.0.join("base").join("encoder.safetensors")
     }
     /// A variant's base run.
     pub fn base(&self, variant: Variant) -> PathBuf {
@@ -575,10 +618,14 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         }
         datasets.push(dir);
     }
-    // 2. Bases.
+    // 2. The image encoder's localisation pretraining, then the bases.
+    let encoder = match &p.vision_pretrain {
+        Some(v) => Some(pretrain_encoder(p, v, &datasets, &layout, opt.device)?),
+        None => None,
+    };
     for &v in &variants {
         let dir = layout.base(v);
-        let cfg = p.base_config(v, &datasets)?;
+        let cfg = p.base_config(v, &datasets, encoder.as_deref())?;
         train_cached(cfg, &dir, opt.device, &format!("[base {v}]"))?;
     }
     // 3. Post-training and evaluation.
@@ -624,6 +671,51 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         );
     }
     Ok(mine)
+}
+
+/// The localisation pretraining's encoder file, trained unless it is there (minutes: a kill
+/// starts it again; the file is written at the end, atomically).
+fn pretrain_encoder(
+    p: &Protocol,
+    v: &VisionPretrain,
+    datasets: &[PathBuf],
+    layout: &Layout,
+    device: DeviceKind,
+) -> Result<PathBuf> {
+    let path = layout.encoder();
+    if path.is_file() {
+        return Ok(path);
+    }
+    eprintln!(
+        "[encoder] localisation pretraining: {} steps on {} tasks",
+        v.steps,
+        datasets.len()
+    );
+    let args = crate::localise::ProbeLocaliseArgs {
+        dataset: datasets.to_vec(),
+        encoder: p.vision.encoder,
+        keypoints: p.vision.keypoints,
+        coords: p.vision.coords,
+        image_shift: 0,
+        steps: v.steps,
+        batch_size: v.batch_size,
+        every: 3,
+        held_out: 0.2,
+        seed: v.seed,
+        save_encoder: Some(path.clone()),
+        out: Some(layout.0.join("base").join("encoder-probe.json")),
+        json: false,
+        device: crate::args::DeviceArgs { device },
+    };
+    std::fs::create_dir_all(layout.0.join("base"))?;
+    let policy = p.base.policy_config()?;
+    let r = crate::localise::probe_localise(&args, &policy)?;
+    fact_core::atomic_write(
+        args.out.as_ref().expect("set above"),
+        serde_json::to_string_pretty(&r)?.as_bytes(),
+    )?;
+    crate::localise::print(&r);
+    Ok(path)
 }
 
 /// Train into `dir` unless its checkpoint is complete; resume a partial one. Returns the
@@ -717,7 +809,9 @@ mod tests {
         );
         let p = Protocol::from_toml(&text).unwrap();
         assert_eq!(p.vision.keypoints, 8);
-        let base = p.base_config(Variant::Pi05, &[PathBuf::from("d")]).unwrap();
+        let base = p
+            .base_config(Variant::Pi05, &[PathBuf::from("d")], None)
+            .unwrap();
         let post = p
             .post_config(&p.methods[1], Path::new("d"), Path::new("b"))
             .unwrap();
@@ -726,10 +820,45 @@ mod tests {
             assert_eq!(c.image_tokens(), 8);
         }
         // Without a [vision] table the policies keep the grid, and nothing new is written.
-        let base = plain.base_config(Variant::Pi05, &[]).unwrap();
+        let base = plain.base_config(Variant::Pi05, &[], None).unwrap();
         assert!(base.policy.unwrap().vision.is_default());
         assert!(!toml::to_string(&plain).unwrap().contains("[vision]"));
         assert!(toml::to_string(&p).unwrap().contains("[vision]"));
+    }
+
+    #[test]
+    fn a_localisation_pretraining_starts_the_bases_from_its_encoder() {
+        let mut plain = Protocol::from_toml(QUICKSTART).unwrap();
+        plain.vision_pretrain = None;
+        let text = toml::to_string(&plain).unwrap();
+        assert!(!text.contains("vision_pretrain"), "{text}");
+        let base = plain.base_config(Variant::Pi05, &[], None).unwrap();
+        assert_eq!(base.init_vision, None);
+        let p = Protocol::from_toml(&format!("{text}\n[vision_pretrain]\nsteps = 10\n")).unwrap();
+        assert_eq!(
+            p.vision_pretrain,
+            Some(VisionPretrain {
+                steps: 10,
+                batch_size: 32,
+                seed: 0
+            })
+        );
+        let layout = Layout(PathBuf::from("out"));
+        let base = p
+            .base_config(Variant::Pi05, &[], Some(&layout.encoder()))
+            .unwrap();
+        assert_eq!(
+            base.init_vision.as_deref(),
+            Some(Path::new("out/base/encoder.safetensors").to_str().unwrap())
+        );
+        // The post-trainings start from the base, which carries the encoder.
+        let post = p
+            .post_config(&p.methods[0], Path::new("d"), Path::new("b"))
+            .unwrap();
+        assert_eq!(post.init_vision, None);
+        let err =
+            Protocol::from_toml(&format!("{text}\n[vision_pretrain]\nstep = 10\n")).unwrap_err();
+        assert!(format!("{err:#}").contains("step"), "{err:#}");
     }
 
     #[test]

@@ -401,6 +401,54 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
             "{out}"
         );
     }
+    // The probe's encoder is where a policy's training can start: a policy with its image
+    // encoder takes it, one with another (coordinate channels) is refused naming the file.
+    let enc = dir.path().join("encoder.safetensors");
+    let (ok, _, err) = fact(&[
+        "probe",
+        "localise",
+        "--dataset",
+        d,
+        "--steps",
+        "2",
+        "--batch-size",
+        "2",
+        "--every",
+        "20",
+        "--save-encoder",
+        enc.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    for (k, vision) in ["", "[policy.vision]\ncoords = true\n"].iter().enumerate() {
+        let cfg = dir.path().join(format!("enc-{k}.toml"));
+        std::fs::write(&cfg, format!(
+            "steps = 1\nbatch_size = 2\nstats_samples = 32\nlog_every = 1\n[policy]\nimage_size = 32\n{vision}[source]\nkind = \"lerobot\"\npaths = [{d:?}]\n"
+        )).unwrap();
+        let (ok, _, err) = fact(&[
+            "train",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--out",
+            dir.path().join(format!("enc-run-{k}")).to_str().unwrap(),
+            "--init-vision",
+            enc.to_str().unwrap(),
+        ]);
+        if vision.is_empty() {
+            assert!(ok, "{err}");
+            // The run records where its encoder came from.
+            let ck = dir.path().join("enc-run-0/checkpoint.safetensors");
+            let (_, meta) = fact_nn::params::read_safetensors(&ck).unwrap();
+            assert!(
+                meta["fact.train"].contains("encoder.safetensors"),
+                "{meta:?}"
+            );
+        } else {
+            assert!(
+                !ok && err.contains("encoder.safetensors") && err.contains("fact.encoder"),
+                "{err}"
+            );
+        }
+    }
     let (ok, _, err) = fact(&["probe", "localise", "--dataset", d, "--encoder", "pixels"]);
     assert!(
         !ok && err.contains("pixels") && err.contains("grid or keypoints"),

@@ -214,3 +214,144 @@ pub fn load_policy(path: &Path, device: &Device) -> Result<Policy, PolicyError> 
     let model = ck.model(prefix, device, path)?;
     Ok(Policy::new(model, ck.norm, device.clone()))
 }
+
+/// Metadata key of an image-encoder file's [`EncoderSpec`] (JSON).
+pub const META_ENCODER: &str = "fact.encoder";
+
+/// The policy settings an image-encoder file was trained with: a policy takes the file's
+/// weights only when its own are the same, so that a CNN is never read at another image size
+/// or with another token head than it learned.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EncoderSpec {
+    /// Image side (pixels).
+    pub image_size: usize,
+    /// Cameras.
+    pub cameras: usize,
+    /// CNN channels per stage.
+    pub cnn_channels: Vec<usize>,
+    /// Token width.
+    pub d_backbone: usize,
+    /// The token head.
+    pub vision: crate::config::VisionConfig,
+}
+
+impl EncoderSpec {
+    /// The image-encoder settings of `c`.
+    pub fn of(c: &PolicyConfig) -> Self {
+        Self {
+            image_size: c.image_size,
+            cameras: c.cameras,
+            cnn_channels: c.cnn_channels.clone(),
+            d_backbone: c.d_backbone,
+            vision: c.vision.clone(),
+        }
+    }
+}
+
+/// Whether the policy parameter `name` belongs to the image encoder: the CNN, its token head
+/// and the camera and position embeddings of the image tokens.
+pub fn is_image_encoder_param(name: &str) -> bool {
+    [
+        "backbone.cnn.",
+        "backbone.image_proj.",
+        "backbone.keypoint_logits.",
+        "backbone.camera_emb",
+        "backbone.image_pos",
+    ]
+    .iter()
+    .any(|p| name.starts_with(p))
+}
+
+/// Write the image encoder of `backbone` (built from `c`) to `path` atomically, with `c`'s
+/// [`EncoderSpec`] and `extra_meta`: weights a policy's training can start from
+/// ([`load_image_encoder`]).
+pub fn write_image_encoder(
+    path: &Path,
+    backbone: &crate::backbone::Backbone,
+    c: &PolicyConfig,
+    extra_meta: BTreeMap<String, String>,
+) -> Result<(), PolicyError> {
+    let info = params::param_info(backbone);
+    let values = params::param_values(backbone);
+    let named: Vec<(String, &fact_nn::params::ParamInfo, &Vec<f32>)> = info
+        .iter()
+        .zip(&values)
+        .map(|(i, v)| (format!("backbone.{}", i.name), i, v))
+        .filter(|(name, _, _)| is_image_encoder_param(name))
+        .collect();
+    let tensors: Vec<TensorOut<'_>> = named
+        .iter()
+        .map(|(name, i, v)| TensorOut {
+            name: name.clone(),
+            shape: i.shape.clone(),
+            values: v,
+        })
+        .collect();
+    let mut meta = extra_meta;
+    meta.insert(META_FORMAT.into(), FORMAT.into());
+    meta.insert(
+        META_ENCODER.into(),
+        serde_json::to_string(&EncoderSpec::of(c)).expect("spec serialises"),
+    );
+    params::write_safetensors(path, &tensors, &meta)?;
+    Ok(())
+}
+
+/// Replace the image encoder of `model` with the one in the file at `path` (written by
+/// [`write_image_encoder`]); every image-encoder parameter must be there with its shape, the
+/// file must hold nothing else, and it must have been trained with this policy's
+/// [`EncoderSpec`]. Returns the model and the number of values loaded.
+pub fn load_image_encoder(
+    model: PolicyModel,
+    path: &Path,
+) -> Result<(PolicyModel, usize), PolicyError> {
+    let p = path.display().to_string();
+    let (mut tensors, meta) = params::read_safetensors(path)?;
+    let spec: EncoderSpec = meta_json(&meta, META_ENCODER, path)?;
+    let own = EncoderSpec::of(&model.config);
+    if spec != own {
+        return Err(PolicyError::Checkpoint {
+            path: p,
+            field: META_ENCODER.into(),
+            message: format!(
+                "the encoder was trained for {}, this policy is {}",
+                serde_json::to_string(&spec).expect("spec serialises"),
+                serde_json::to_string(&own).expect("spec serialises")
+            ),
+        });
+    }
+    let mut loaded = 0;
+    let values = params::param_info(&model)
+        .into_iter()
+        .zip(params::param_values(&model))
+        .map(|(info, v)| {
+            if !is_image_encoder_param(&info.name) {
+                return Ok(v);
+            }
+            let t = tensors
+                .remove(&info.name)
+                .ok_or_else(|| fact_nn::NnError::Missing {
+                    path: p.clone(),
+                    name: info.name.clone(),
+                })?;
+            if t.shape != info.shape {
+                return Err(fact_nn::NnError::Shape {
+                    path: p.clone(),
+                    name: info.name,
+                    expected: info.shape,
+                    got: t.shape,
+                });
+            }
+            loaded += t.values.len();
+            Ok(t.values)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    if let Some(name) = tensors.keys().next() {
+        return Err(fact_nn::NnError::Unexpected {
+            path: p,
+            name: name.clone(),
+        }
+        .into());
+    }
+    Ok((params::set_param_values(model, &values), loaded))
+}

@@ -23,7 +23,9 @@ pub mod policy;
 pub mod schedule;
 pub mod tokenizer;
 
-pub use checkpoint::{Checkpoint, load_policy, write_checkpoint};
+pub use checkpoint::{
+    Checkpoint, EncoderSpec, load_image_encoder, load_policy, write_checkpoint, write_image_encoder,
+};
 pub use config::{ImageEncoder, PolicyConfig, Variant, VisionConfig};
 pub use cost::SamplingCost;
 pub use error::PolicyError;

@@ -348,3 +348,111 @@ fn a_config_without_a_vision_section_reads_as_the_grid_and_writes_back_without_o
     let bad = PolicyConfig::from_toml("[vision]\nencoder = \"pixels\"\n");
     assert!(format!("{bad:?}").contains("pixels"), "{bad:?}");
 }
+
+/// An image encoder written from one model goes into another in full and in nothing else; a
+/// policy of another image size, or a file with a stray or missing tensor, is refused naming it.
+#[test]
+fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
+    use fact_policy::checkpoint::is_image_encoder_param;
+    use fact_policy::{load_image_encoder, write_image_encoder};
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("encoder.safetensors");
+    for (_, vision, cfg) in configs("tiny") {
+        let source = PolicyModel::new(&cfg, 1, &dev());
+        write_image_encoder(&path, &source.backbone, &cfg, BTreeMap::new()).unwrap();
+        let target = PolicyModel::new(&cfg, 2, &dev());
+        let before = param_values(&target);
+        let (loaded, n) = load_image_encoder(target, &path).unwrap();
+        let after = param_values(&loaded);
+        let src = param_values(&source);
+        let mut encoder_values = 0;
+        for (k, info) in param_info(&loaded).iter().enumerate() {
+            if is_image_encoder_param(&info.name) {
+                assert_eq!(after[k], src[k], "{} ({vision:?}) not taken", info.name);
+                encoder_values += after[k].len();
+            } else {
+                assert_eq!(after[k], before[k], "{} changed", info.name);
+            }
+        }
+        assert_eq!(n, encoder_values);
+        assert!(
+            n > 0
+                && param_info(&loaded)
+                    .iter()
+                    .any(|i| i.name.starts_with("backbone.cnn."))
+        );
+
+        // Another image size: refused, naming the file and the entry.
+        let mut other = cfg.clone();
+        other.image_size *= 2;
+        let err = load_image_encoder(PolicyModel::new(&other, 2, &dev()), &path)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("encoder.safetensors") && err.contains("fact.encoder"),
+            "{err}"
+        );
+    }
+    // A checkpoint is not an encoder file: it has no spec.
+    let cfg = PolicyConfig::tiny();
+    let model = PolicyModel::new(&cfg, 1, &dev());
+    let ck = dir.path().join("checkpoint.safetensors");
+    fact_policy::write_checkpoint(
+        &ck,
+        &model,
+        &fact_policy::NormStats::identity(cfg.state_dim, cfg.action_dim),
+        Vec::new(),
+        BTreeMap::new(),
+    )
+    .unwrap();
+    let err = load_image_encoder(PolicyModel::new(&cfg, 2, &dev()), &ck)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("fact.encoder"), "{err}");
+
+    // An encoder file with one more tensor (the text embedding), or one fewer.
+    write_image_encoder(&path, &model.backbone, &cfg, BTreeMap::new()).unwrap();
+    let (tensors, meta) = fact_nn::params::read_safetensors(&path).unwrap();
+    let text = to_vec(model.backbone.text_emb.val());
+    let mut out: Vec<fact_nn::params::TensorOut<'_>> = tensors
+        .iter()
+        .map(|(name, t)| fact_nn::params::TensorOut {
+            name: name.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    let dropped = out.pop().unwrap().name;
+    let fewer = dir.path().join("fewer.safetensors");
+    fact_nn::params::write_safetensors(&fewer, &out, &meta).unwrap();
+    let err = load_image_encoder(PolicyModel::new(&cfg, 2, &dev()), &fewer)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains(&dropped) && err.contains("fewer.safetensors"),
+        "{err}"
+    );
+    let shape = model.backbone.text_emb.val().dims().to_vec();
+    let mut more: Vec<_> = tensors
+        .iter()
+        .map(|(name, t)| fact_nn::params::TensorOut {
+            name: name.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    more.push(fact_nn::params::TensorOut {
+        name: "backbone.text_emb".into(),
+        shape,
+        values: &text,
+    });
+    let stray = dir.path().join("stray.safetensors");
+    fact_nn::params::write_safetensors(&stray, &more, &meta).unwrap();
+    let err = load_image_encoder(PolicyModel::new(&cfg, 2, &dev()), &stray)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("backbone.text_emb") && err.contains("stray.safetensors"),
+        "{err}"
+    );
+}

@@ -107,6 +107,13 @@ pub struct TrainConfig {
     /// parameter of matching name and shape is copied, new modules (force encoders) are
     /// initialised from `seed`, and the base's normalisation statistics are kept.
     pub init: Option<String>,
+    /// Start the image encoder (CNN, token head, image-token embeddings) from this file,
+    /// written by `fact probe localise --save-encoder`: an encoder pretrained to find the
+    /// objects, as pi0.5's vision-language backbone comes pretrained on web data that includes
+    /// object localisation. The rest of the policy starts from `seed`, and everything is
+    /// trained. Not with `init` (a base brings its own encoder).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_vision: Option<String>,
     /// LoRA post-training: adapters on the attention and MLP projections, the base frozen,
     /// force modules trained fully. None trains every parameter.
     pub lora: Option<LoraConfig>,
@@ -139,6 +146,7 @@ impl Default for TrainConfig {
             stats_samples: 2048,
             source: SourceConfig::default(),
             init: None,
+            init_vision: None,
             lora: None,
             image_shift: 0,
         }
@@ -264,6 +272,11 @@ impl TrainConfig {
         }
         if self.batch_size == 0 {
             return bad("batch_size must be at least 1, got 0".into());
+        }
+        if let (Some(base), Some(vision)) = (&self.init, &self.init_vision) {
+            return bad(format!(
+                "init_vision = {vision:?} with init = {base:?}: a run initialised from a base takes the base's image encoder"
+            ));
         }
         if self.image_shift >= policy.image_size {
             return bad(format!(

@@ -196,6 +196,11 @@ impl Trainer {
         }
         let mut norm = compute_stats(&*source, &config, &policy)?;
         let mut model = PolicyModel::new(&policy, config.seed, &device);
+        if let Some(vision) = &config.init_vision {
+            let (m, n) = fact_policy::load_image_encoder(model, Path::new(vision))?;
+            tracing::info!("image encoder from {vision} ({n} values)");
+            model = m;
+        }
         if let Some(base) = &config.init {
             let (m, stats) = from_base(model, Path::new(base), &device)?;
             model = m;

@@ -690,3 +690,49 @@ fn random_image_shifts_change_training_and_still_resume_bit_for_bit() {
     let err = bad.validate().unwrap_err().to_string();
     assert!(err.contains("image_shift") && err.contains("16"), "{err}");
 }
+
+/// A run started from a pretrained image encoder begins with that encoder and the rest from
+/// its seed; it cannot also start from a base, which brings its own.
+#[test]
+fn a_run_can_start_from_a_pretrained_image_encoder_and_nothing_else_changes() {
+    use fact_nn::params::{param_info, param_values};
+    use fact_policy::checkpoint::is_image_encoder_param;
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let cfg = tiny_config(1);
+    let policy = cfg.policy_config().unwrap();
+    let source =
+        fact_policy::PolicyModel::new(&policy, 99, &fact_nn::device(DeviceKind::Flex, true));
+    let enc = a.path().join("encoder.safetensors");
+    fact_policy::write_image_encoder(&enc, &source.backbone, &policy, Default::default()).unwrap();
+    let mut with = cfg.clone();
+    with.init_vision = Some(enc.display().to_string());
+    let started = Trainer::new(
+        with.clone(),
+        build_source(&with).unwrap(),
+        b.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    let plain =
+        fact_policy::PolicyModel::new(&policy, cfg.seed, &fact_nn::device(DeviceKind::Flex, true));
+    let (got, src, own) = (
+        started.params(),
+        param_values(&source),
+        param_values(&plain),
+    );
+    for (k, info) in param_info(&plain).iter().enumerate() {
+        let want = if is_image_encoder_param(&info.name) {
+            &src[k]
+        } else {
+            &own[k]
+        };
+        assert_eq!(&got[k], want, "{}", info.name);
+    }
+    let mut both = with.clone();
+    both.init = Some("base.safetensors".into());
+    let err = both.validate().unwrap_err().to_string();
+    assert!(
+        err.contains("init_vision") && err.contains("base.safetensors"),
+        "{err}"
+    );
+}
