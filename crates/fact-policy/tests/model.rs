@@ -375,6 +375,13 @@ fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
             }
         }
         assert_eq!(n, encoder_values);
+        // Every parameter the encoder counts as its own is in the file.
+        let counted = PolicyModel::param_counts(&cfg)
+            .into_iter()
+            .find(|(part, _)| *part == "backbone.vision")
+            .unwrap()
+            .1;
+        assert_eq!(n, counted, "{vision:?}");
         assert!(
             n > 0
                 && param_info(&loaded)
