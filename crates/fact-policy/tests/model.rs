@@ -421,14 +421,17 @@ fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
     write_image_encoder(&path, &model.backbone, &cfg, BTreeMap::new()).unwrap();
     let (tensors, meta) = fact_nn::params::read_safetensors(&path).unwrap();
     let text = to_vec(model.backbone.text_emb.val());
-    let mut out: Vec<fact_nn::params::TensorOut<'_>> = tensors
-        .iter()
-        .map(|(name, t)| fact_nn::params::TensorOut {
-            name: name.clone(),
-            shape: t.shape.clone(),
-            values: &t.values,
-        })
-        .collect();
+    let stored = || -> Vec<fact_nn::params::TensorOut<'_>> {
+        tensors
+            .iter()
+            .map(|(name, t)| fact_nn::params::TensorOut {
+                name: name.clone(),
+                shape: t.shape.clone(),
+                values: &t.values,
+            })
+            .collect()
+    };
+    let mut out = stored();
     let dropped = out.pop().unwrap().name;
     let fewer = dir.path().join("fewer.safetensors");
     fact_nn::params::write_safetensors(&fewer, &out, &meta).unwrap();
@@ -439,18 +442,10 @@ fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
         err.contains(&dropped) && err.contains("fewer.safetensors"),
         "{err}"
     );
-    let shape = model.backbone.text_emb.val().dims().to_vec();
-    let mut more: Vec<_> = tensors
-        .iter()
-        .map(|(name, t)| fact_nn::params::TensorOut {
-            name: name.clone(),
-            shape: t.shape.clone(),
-            values: &t.values,
-        })
-        .collect();
+    let mut more = stored();
     more.push(fact_nn::params::TensorOut {
         name: "backbone.text_emb".into(),
-        shape,
+        shape: model.backbone.text_emb.val().dims().to_vec(),
         values: &text,
     });
     let stray = dir.path().join("stray.safetensors");
