@@ -155,6 +155,20 @@ fn pushing_hard_beside_the_object_is_a_failure_to_find_it_not_a_force_failure() 
 }
 
 #[test]
+fn pushing_hard_on_the_housing_beside_the_part_is_a_precision_failure() {
+    // The same push aimed 2 cm to the side: on the button's housing beside the cap, on the
+    // lock's face beside the keyway. It touched the object and never engaged the part: a miss,
+    // not a failure to regulate the force on it.
+    for task in [TaskId::Key, TaskId::Button] {
+        assert_eq!(
+            push_agent_beside(task, 0.03, 0.02),
+            Status::Failed(FailureMode::Precision),
+            "{task}"
+        );
+    }
+}
+
+#[test]
 fn a_force_free_agent_sees_nothing_of_the_sensor() {
     // The same agent given the real observation and the blinded one acts identically.
     let task = TaskId::Key;

@@ -22,8 +22,7 @@ use super::geometry::{Rect, box_geom, housing};
 use super::insertion::{ADAPTOR, SEAT_STIFFNESS};
 use super::mechanism::{MOUNT_LIFT, Mount, Stop};
 use super::{
-    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, over_force_label,
-    sample_target, timeout_label,
+    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, failure_label, sample_target,
 };
 use crate::SimError;
 use crate::math::V3;
@@ -229,7 +228,7 @@ impl Task for Button {
         }
         let f = contact.magnitude();
         if contact.sustained > self.max_force {
-            self.status = Status::Failed(over_force_label(self.touched));
+            self.status = Status::Failed(failure_label(self.touched, self.touched_cap));
             return;
         }
         if !self.latched {
@@ -253,7 +252,7 @@ impl Task for Button {
     }
 
     fn timeout_failure(&self) -> FailureMode {
-        timeout_label(self.touched, self.touched_cap)
+        failure_label(self.touched, self.touched_cap)
     }
 
     fn goal(&self) -> &Goal {

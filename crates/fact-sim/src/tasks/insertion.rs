@@ -11,10 +11,7 @@ use fact_mujoco::{Data, Model, ObjKind};
 
 use super::geometry::{Rect, box_geom, housing};
 use super::mechanism::{MOUNT_LIFT, Mount, StickSlip, Stop};
-use super::{
-    FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, over_force_label,
-    timeout_label,
-};
+use super::{FailureMode, Goal, Release, Status, Task, ToolContact, body_geoms, failure_label};
 use crate::SimError;
 use crate::math::V3;
 use crate::robot::Tool;
@@ -272,7 +269,7 @@ impl Task for Insertion {
             .seat_click
             .is_some_and(|o| q >= self.spec.travel + o);
         if over || contact.sustained > self.spec.break_force {
-            self.status = Status::Failed(over_force_label(self.touched));
+            self.status = Status::Failed(failure_label(self.touched, self.entered));
             return;
         }
         // Friction-fit parts succeed on seating; the key also needs the push to stop.
@@ -289,7 +286,7 @@ impl Task for Insertion {
     /// Label at timeout: never touched, never entered, or entered but not seated (or seated
     /// and never released).
     fn timeout_failure(&self) -> FailureMode {
-        timeout_label(self.touched, self.entered)
+        failure_label(self.touched, self.entered)
     }
 
     /// The goal.

@@ -123,25 +123,16 @@ impl Release {
     }
 }
 
-/// The label of a rollout that ran out of time, from how far it got: never touched anything
-/// (`approach`), touched but never engaged the part (`precision`: pressed on the rim, missed the
-/// cap), or engaged without finishing (`force`: under-inserted, not latched).
-pub(crate) fn timeout_label(touched: bool, engaged: bool) -> FailureMode {
+/// The label of a failed rollout (out of time, or a push past the limit), from how far it got:
+/// never touched the task's object (`approach`: it pressed on the table beside it, or stopped
+/// short: a failure to find the object), touched it but never engaged the part (`precision`:
+/// pressed on the rim or the housing, missed the hole or the cap), or engaged it without
+/// finishing (`force`: under-inserted, not latched, or pushed through the limit on the part).
+pub(crate) fn failure_label(touched: bool, engaged: bool) -> FailureMode {
     match (touched, engaged) {
         (false, _) => FailureMode::Approach,
         (true, false) => FailureMode::Precision,
         (true, true) => FailureMode::Force,
-    }
-}
-
-/// The label of a rollout whose push broke the limit: `force` once the tool has touched the
-/// task's object, `approach` when it never has (it pressed on the table beside it: a failure to
-/// find the object, not to regulate force on it).
-pub(crate) fn over_force_label(touched_object: bool) -> FailureMode {
-    if touched_object {
-        FailureMode::Force
-    } else {
-        FailureMode::Approach
     }
 }
 
