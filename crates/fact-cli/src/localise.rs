@@ -68,6 +68,14 @@ pub struct ProbeLocaliseArgs {
     /// Seed of the weights and the batches.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Start the encoder from this policy checkpoint's (its EMA weights when it has them):
+    /// with `--frozen`, what a trained policy's encoder still tells of the object's place.
+    #[arg(long)]
+    pub from: Option<PathBuf>,
+    /// Train only the MLP on the encoder's tokens, the encoder kept as it starts (random, or
+    /// `--from`'s): a linear-probe-style measure of what the encoder already carries.
+    #[arg(long)]
+    pub frozen: bool,
     /// Save the trained image encoder here (safetensors), for a policy's training to start
     /// from (`init_vision` in a training config, `fact train --init-vision`).
     #[arg(long)]
@@ -108,6 +116,10 @@ pub struct LocaliseProbe {
     pub image_size: usize,
     /// The encoder probed.
     pub vision: VisionConfig,
+    /// The checkpoint the encoder started from (none: random).
+    pub from: Option<String>,
+    /// Whether the encoder was kept as it started (only the MLP trained).
+    pub frozen: bool,
     /// Random shift of the training images (pixels).
     pub image_shift: usize,
     /// Training steps, frames per step.
@@ -394,14 +406,36 @@ pub fn probe_localise(a: &ProbeLocaliseArgs, policy: &PolicyConfig) -> Result<Lo
     let device = fact_nn::device(a.device.device, true);
     let mut init = Init::new(a.seed, &device);
     let width = c.cameras * c.image_tokens() * c.d_backbone;
+    let mut backbone = Backbone::new(
+        &mut init,
+        &PolicyConfig {
+            layers: 0,
+            ..c.clone()
+        },
+    );
+    if let Some(path) = &a.from {
+        let mut ck = fact_policy::Checkpoint::read(path)?;
+        let (theirs, ours) = (
+            fact_policy::EncoderSpec::of(&ck.policy),
+            fact_policy::EncoderSpec::of(&c),
+        );
+        if theirs != ours {
+            bail!(
+                "{}: its image encoder is {}, the probe's (from the data and the flags) {}",
+                path.display(),
+                serde_json::to_string(&theirs)?,
+                serde_json::to_string(&ours)?
+            );
+        }
+        let prefix = if ck.has_ema() { "ema." } else { "model." };
+        let policy = ck.model(prefix, &device, path)?.merge_lora();
+        backbone = fact_nn::params::copy_matching(backbone, &policy.backbone).0;
+    }
+    if a.frozen {
+        backbone = fact_nn::params::freeze_except(backbone, &|_| false);
+    }
     let model = Probe {
-        backbone: Backbone::new(
-            &mut init,
-            &PolicyConfig {
-                layers: 0,
-                ..c.clone()
-            },
-        ),
+        backbone,
         hidden: Linear::new(&mut init, width, 128, true),
         out: Linear::new(&mut init, 128, 3, true),
     };
@@ -501,6 +535,8 @@ pub fn probe_localise(a: &ProbeLocaliseArgs, policy: &PolicyConfig) -> Result<Lo
         workspace: env.workspace.size,
         image_size: size,
         vision: c.vision.clone(),
+        from: a.from.as_ref().map(|p| p.display().to_string()),
+        frozen: a.frozen,
         image_shift: a.image_shift,
         steps: a.steps,
         batch_size: a.batch_size,
@@ -538,7 +574,7 @@ pub fn run(a: ProbeLocaliseArgs) -> Result<ExitCode> {
 pub fn print(r: &LocaliseProbe) {
     let v = &r.vision;
     println!(
-        "{}: {} over {:.0} x {:.0} cm, {} px; encoder {}{}{}, shift {} px; {} steps x {} frames in {:.0} s ({} parameters); {} episodes trained, {} held out",
+        "{}: {} over {:.0} x {:.0} cm, {} px; encoder {}{}{}{}, shift {} px; {} steps x {} frames in {:.0} s ({} parameters); {} episodes trained, {} held out",
         r.dataset,
         r.task,
         100.0 * r.workspace[0],
@@ -551,6 +587,12 @@ pub fn print(r: &LocaliseProbe) {
             String::new()
         },
         if v.coords { " + coords" } else { "" },
+        match (&r.from, r.frozen) {
+            (Some(f), true) => format!(" from {f}, frozen"),
+            (Some(f), false) => format!(" from {f}"),
+            (None, true) => " (random, frozen)".to_string(),
+            (None, false) => String::new(),
+        },
         r.image_shift,
         r.steps,
         r.batch_size,

@@ -702,6 +702,8 @@ fn pretrain_encoder(
         every: 3,
         held_out: 0.2,
         seed: v.seed,
+        from: None,
+        frozen: false,
         save_encoder: Some(path.clone()),
         out: Some(layout.0.join("base").join("encoder-probe.json")),
         json: false,

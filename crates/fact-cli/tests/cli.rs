@@ -449,6 +449,36 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
             );
         }
     }
+    // A trained policy's encoder, frozen: only the MLP learns. A policy of another encoder
+    // is refused, naming its checkpoint.
+    let probe_from = |ck: &Path| {
+        fact(&[
+            "probe",
+            "localise",
+            "--dataset",
+            d,
+            "--steps",
+            "2",
+            "--batch-size",
+            "2",
+            "--every",
+            "20",
+            "--from",
+            ck.to_str().unwrap(),
+            "--frozen",
+            "--json",
+        ])
+    };
+    let (ok, out, err) = probe_from(&dir.path().join("enc-run-0/checkpoint.safetensors"));
+    assert!(ok, "{err}");
+    let p: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(p["frozen"], true);
+    // The MLP alone: its two layers' weights and biases.
+    let width = 2 * 16 * 128;
+    assert_eq!(p["parameters"], width * 128 + 128 + 128 * 3 + 3, "{out}");
+    let other = dir.path().join("probe-run-0/checkpoint.safetensors");
+    let (ok, _, err) = probe_from(&other);
+    assert!(!ok && err.contains("probe-run-0"), "{err}");
     let (ok, _, err) = fact(&["probe", "localise", "--dataset", d, "--encoder", "pixels"]);
     assert!(
         !ok && err.contains("pixels") && err.contains("grid or keypoints"),
