@@ -369,21 +369,27 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     assert!(moved("[policy.force.method.fact]\n") > 0.0);
     // The localisation probe trains the image encoder on one episode and measures it on the
     // other, beside a blind guess.
-    for encoder in ["grid", "keypoints"] {
-        let (ok, out, err) = fact(&[
+    let probe = |extra: &[&str]| {
+        let mut args = vec![
             "probe",
             "localise",
             "--dataset",
             d,
-            "--encoder",
-            encoder,
-            "--coords",
             "--steps",
             "2",
             "--batch-size",
             "2",
             "--every",
             "20",
+        ];
+        args.extend_from_slice(extra);
+        fact(&args)
+    };
+    for encoder in ["grid", "keypoints"] {
+        let (ok, out, err) = probe(&[
+            "--encoder",
+            encoder,
+            "--coords",
             "--held-out",
             "0.5",
             "--json",
@@ -404,20 +410,7 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     // The probe's encoder is where a policy's training can start: a policy with its image
     // encoder takes it, one with another (coordinate channels) is refused naming the file.
     let enc = dir.path().join("encoder.safetensors");
-    let (ok, _, err) = fact(&[
-        "probe",
-        "localise",
-        "--dataset",
-        d,
-        "--steps",
-        "2",
-        "--batch-size",
-        "2",
-        "--every",
-        "20",
-        "--save-encoder",
-        enc.to_str().unwrap(),
-    ]);
+    let (ok, _, err) = probe(&["--save-encoder", enc.to_str().unwrap()]);
     assert!(ok, "{err}");
     for (k, vision) in ["", "[policy.vision]\ncoords = true\n"].iter().enumerate() {
         let cfg = dir.path().join(format!("enc-{k}.toml"));
@@ -451,24 +444,7 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     }
     // A trained policy's encoder, frozen: only the MLP learns. A policy of another encoder
     // is refused, naming its checkpoint.
-    let probe_from = |ck: &Path| {
-        fact(&[
-            "probe",
-            "localise",
-            "--dataset",
-            d,
-            "--steps",
-            "2",
-            "--batch-size",
-            "2",
-            "--every",
-            "20",
-            "--from",
-            ck.to_str().unwrap(),
-            "--frozen",
-            "--json",
-        ])
-    };
+    let probe_from = |ck: &Path| probe(&["--from", ck.to_str().unwrap(), "--frozen", "--json"]);
     let (ok, out, err) = probe_from(&dir.path().join("enc-run-0/checkpoint.safetensors"));
     assert!(ok, "{err}");
     let p: serde_json::Value = serde_json::from_str(&out).unwrap();
