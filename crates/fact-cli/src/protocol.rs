@@ -705,7 +705,7 @@ fn pretrain_encoder(
         from: None,
         frozen: false,
         save_encoder: Some(path.clone()),
-        out: Some(layout.0.join("base").join("encoder-probe.json")),
+        out: None,
         json: false,
         device: crate::args::DeviceArgs { device },
     };
@@ -713,7 +713,7 @@ fn pretrain_encoder(
     let policy = p.base.policy_config()?;
     let r = crate::localise::probe_localise(&args, &policy)?;
     fact_core::atomic_write(
-        args.out.as_ref().expect("set above"),
+        &layout.0.join("base").join("encoder-probe.json"),
         serde_json::to_string_pretty(&r)?.as_bytes(),
     )?;
     crate::localise::print(&r);
