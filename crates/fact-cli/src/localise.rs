@@ -207,9 +207,9 @@ fn errors(pairs: &[([f32; 3], [f32; 3])]) -> Errors {
     }
 }
 
-/// The frames of `dataset`, every `every`-th of each episode, with each episode's offsets from
-/// the tool centre point to the entry point of the object its seed placed; grouped by episode.
-fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec<Vec<Item>>)> {
+/// The task of `dataset` and the entry point (world frame, m) of the object each episode's
+/// seed placed, in episode order: the simulator `env` reset for every seed.
+pub fn episode_goals(dataset: &Dataset, env: &EnvConfig) -> Result<(TaskId, Vec<[f64; 3]>)> {
     let root = dataset.root().display().to_string();
     let first = dataset
         .episodes()
@@ -228,7 +228,7 @@ fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec
             ..env.clone()
         },
     )?;
-    let mut out = Vec::new();
+    let mut goals = Vec::with_capacity(dataset.episodes().len());
     for ep in dataset.episodes() {
         let seed = ep.seed.with_context(|| {
             format!(
@@ -244,7 +244,31 @@ fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec
             );
         }
         sim.reset(seed)?;
-        let entry = sim.goal().context("a reset episode has a goal")?.entry;
+        goals.push(sim.goal().context("a reset episode has a goal")?.entry);
+    }
+    Ok((task, goals))
+}
+
+/// [`episode_goals`] of a dataset recorded by `fact collect`, with the simulator settings it
+/// recorded (`meta/simulator.json`): the objects' places for localisation co-training.
+pub fn recorded_goals(dataset: &Dataset) -> Result<Vec<[f64; 3]>> {
+    let root = dataset.root();
+    let env = crate::sim::recorded_env(root)?.with_context(|| {
+        format!(
+            "{}: no meta/simulator.json, so the objects' places are unknown (record it with `fact collect`)",
+            root.display()
+        )
+    })?;
+    Ok(episode_goals(dataset, &env)?.1)
+}
+
+/// The frames of `dataset`, every `every`-th of each episode, with each episode's offsets from
+/// the tool centre point to the entry point of the object its seed placed; grouped by episode.
+fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec<Vec<Item>>)> {
+    let root = dataset.root().display().to_string();
+    let (task, goals) = episode_goals(dataset, env)?;
+    let mut out = Vec::new();
+    for (ep, entry) in dataset.episodes().iter().zip(goals) {
         let mut items = Vec::new();
         for f in ep.frames.clone().step_by(every) {
             let s = dataset.state(f);

@@ -16,7 +16,10 @@ pub fn run_training(
     resume: bool,
     label: &str,
 ) -> Result<Trainer> {
-    let source = fact_train::build_source(&config)?;
+    let goals =
+        |d: &fact_data::Dataset| crate::localise::recorded_goals(d).map_err(|e| format!("{e:#}"));
+    let goals: Option<fact_train::GoalsOf<'_>> = config.localise.map(|_| &goals as _);
+    let source = fact_train::build_source_with_goals(&config, goals)?;
     tracing::info!("training data: {}", source.describe());
     let steps = config.steps;
     let mut trainer = if resume {

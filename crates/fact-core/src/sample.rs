@@ -9,6 +9,10 @@ pub struct Sample {
     pub actions: ActionChunk,
     /// Which chunk steps are real (false where the episode had ended and the chunk was padded).
     pub action_valid: Vec<bool>,
+    /// From the tool centre point to the entry point of the object the episode placed (m),
+    /// where the data knows the object's place (simulated demonstrations): the target of
+    /// localisation co-training. None elsewhere.
+    pub goal_offset: Option<[f32; 3]>,
 }
 
 /// A set of samples a trainer draws batches from, by index.

@@ -356,6 +356,10 @@ impl Dataset {
     pub fn episode_of(&self, frame: usize) -> &EpisodeInfo {
         &self.episodes[self.frame_episode[frame]]
     }
+    /// Position in [`Dataset::episodes`] of the episode a frame belongs to.
+    pub fn episode_position(&self, frame: usize) -> usize {
+        self.frame_episode[frame]
+    }
     /// State of a frame.
     pub fn state(&self, frame: usize) -> &[f32] {
         &self.state[frame * self.state_dim..(frame + 1) * self.state_dim]

@@ -21,6 +21,9 @@ pub struct LeRobotSource {
     /// First sample index of each dataset, and the total at the end.
     starts: Vec<usize>,
     horizon: usize,
+    /// Per dataset, the entry point of each episode's object (world frame, m), in the order
+    /// of [`Dataset::episodes`], where known ([`LeRobotSource::with_goals`]).
+    goals: Vec<Option<Vec<[f64; 3]>>>,
 }
 
 impl LeRobotSource {
@@ -30,11 +33,46 @@ impl LeRobotSource {
         for d in &datasets {
             starts.push(starts.last().copied().unwrap_or(0) + d.len());
         }
+        let goals = vec![None; datasets.len()];
         Self {
             datasets,
             starts,
             horizon,
+            goals,
         }
+    }
+
+    /// The same samples, each with its offset from the tool centre point (the state's first
+    /// three values) to its episode's object ([`Sample::goal_offset`]): `goals` holds, per
+    /// dataset, each episode's object entry point (world frame, m) in episode order, as the
+    /// simulator placed it for the episode's seed. Refused when a list's length is not the
+    /// dataset's episode count.
+    pub fn with_goals(mut self, goals: Vec<Vec<[f64; 3]>>) -> Result<Self, CoreError> {
+        if goals.len() != self.datasets.len() {
+            return Err(CoreError::Source {
+                source_name: self.describe(),
+                message: format!(
+                    "{} goal lists for {} datasets",
+                    goals.len(),
+                    self.datasets.len()
+                ),
+            });
+        }
+        for (d, g) in self.datasets.iter().zip(&goals) {
+            if g.len() != d.episodes().len() || d.state_dim() < 3 {
+                return Err(CoreError::Source {
+                    source_name: d.root().display().to_string(),
+                    message: format!(
+                        "{} goals for {} episodes (state width {})",
+                        g.len(),
+                        d.episodes().len(),
+                        d.state_dim()
+                    ),
+                });
+            }
+        }
+        self.goals = goals.into_iter().map(Some).collect();
+        Ok(self)
     }
 
     /// The datasets.
@@ -59,6 +97,10 @@ impl SampleSource for LeRobotSource {
         let d = &*self.datasets[which];
         let index = index - self.starts[which];
         let ep = d.episode_of(index);
+        let goal_offset = self.goals[which].as_ref().map(|g| {
+            let (goal, s) = (g[d.episode_position(index)], d.state(index));
+            [0, 1, 2].map(|k| (goal[k] - f64::from(s[k])) as f32)
+        });
         let start = ep.frames.start;
         let window = |f: usize| ForceWindow(d.wrench(f).to_vec());
         let history: Vec<ForceWindow> = (0..HISTORY_LEN)
@@ -94,6 +136,7 @@ impl SampleSource for LeRobotSource {
             },
             actions: ActionChunk::new(self.horizon, a, data)?,
             action_valid: valid,
+            goal_offset,
         })
     }
 

@@ -387,6 +387,33 @@ fn several_datasets_make_one_source() {
 }
 
 #[test]
+fn samples_carry_the_offset_to_their_episodes_object_when_its_place_is_given() {
+    let a = tempfile::tempdir().unwrap();
+    let b = tempfile::tempdir().unwrap();
+    write(a.path(), &[3]);
+    write(b.path(), &[2, 2]);
+    let open = |p: &Path| std::sync::Arc::new(Dataset::open(p).unwrap());
+    let src = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2);
+    assert_eq!(src.get(0).unwrap().goal_offset, None);
+    let goals = vec![
+        vec![[1.0, 2.0, 3.0]],
+        vec![[10.0, 20.0, 30.0], [2000.0, 1000.0, 0.0]],
+    ];
+    let src = src.with_goals(goals.clone()).unwrap();
+    // Frame f of episode e has the state (v, v + 0.5, -v), v = 1000 e + f.
+    assert_eq!(src.get(2).unwrap().goal_offset, Some([-1.0, -0.5, 5.0]));
+    assert_eq!(src.get(4).unwrap().goal_offset, Some([9.0, 18.5, 31.0]));
+    assert_eq!(src.get(6).unwrap().goal_offset, Some([999.0, -1.5, 1001.0]));
+    let mut short = goals;
+    short[1].pop();
+    let err = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2)
+        .with_goals(short)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("1 goals for 2 episodes"), "{err}");
+}
+
+#[test]
 fn simulator_settings_are_recorded_and_a_resume_must_match_them() {
     let a = tempfile::tempdir().unwrap();
     let sim = serde_json::json!({"env": {"timeout": 60.0, "workspace": {"size": [0.0, 0.0]}}});

@@ -183,6 +183,12 @@ pub struct PolicyConfig {
     pub normalization: NormConfig,
     /// Force input: method (none, fact, ta_vla, force_vla) and force-to-noise.
     pub force: ForceConfig,
+    /// A localisation head on the backbone for co-training (`localise` in a training config):
+    /// a linear map from the mean of the image tokens' hidden states, as the backbone's last
+    /// layer reads them, to the offset from the tool to the object. Used in training only;
+    /// sampling never runs it. Left out of a stored config when off.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub localise_head: bool,
 }
 
 impl Default for PolicyConfig {
@@ -217,6 +223,7 @@ impl PolicyConfig {
             sample_steps: 10,
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
+            localise_head: false,
         }
     }
 
@@ -245,6 +252,7 @@ impl PolicyConfig {
             sample_steps: 10,
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
+            localise_head: false,
         }
     }
 
@@ -275,6 +283,7 @@ impl PolicyConfig {
             sample_steps: 10,
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
+            localise_head: false,
         }
     }
 

@@ -78,6 +78,17 @@ pub fn flow_loss(
     input: &PolicyInput,
     t: &FlowTargets,
 ) -> (Tensor<1>, Tensor<1>) {
+    let (loss, per_sample, _) = flow_loss_and_localise(model, input, t);
+    (loss, per_sample)
+}
+
+/// [`flow_loss`], and the localisation head's prediction `(batch, 3)` from the same forward
+/// pass when the model has the head ([`PolicyModel::forward_with_localise`]).
+pub fn flow_loss_and_localise(
+    model: &PolicyModel,
+    input: &PolicyInput,
+    t: &FlowTargets,
+) -> (Tensor<1>, Tensor<1>, Option<Tensor<2>>) {
     let c = &model.config;
     let (b, h, a) = (input.batch, c.horizon, c.action_dim);
     let device = input.state.device();
@@ -87,7 +98,7 @@ pub fn flow_loss(
     let tau = Tensor::<1>::from_floats(t.tau.as_slice(), &device).reshape([b, 1, 1]);
     let noisy = eps.clone() * tau.clone() + a0.clone() * tau.neg().add_scalar(1.0);
     let target = eps - a0;
-    let v = model.forward(input, noisy, &t.tau);
+    let (v, localised) = model.forward_with_localise(input, noisy, &t.tau);
     let valid = Tensor::<2>::from_data(TensorData::new(t.valid.clone(), [b, h]), &device);
     let counts: Vec<f32> = t
         .valid
@@ -97,7 +108,7 @@ pub fn flow_loss(
     let counts = Tensor::<1>::from_floats(counts.as_slice(), &device);
     let sq = (v - target).square().sum_dim(2).reshape([b, h]) * valid;
     let per_sample = sq.sum_dim(1).reshape([b]) / counts;
-    (per_sample.clone().mean(), per_sample)
+    (per_sample.clone().mean(), per_sample, localised)
 }
 
 /// Standard normal noise for `batch` chunks, from `rng`.

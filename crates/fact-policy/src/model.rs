@@ -15,7 +15,7 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{Init, attention_bias, sdpa};
+use fact_nn::{Init, Linear, attention_bias, sdpa};
 
 use crate::backbone::{AttnWeights, Backbone};
 use crate::config::PolicyConfig;
@@ -74,6 +74,8 @@ pub struct PolicyModel {
     pub expert: Expert,
     /// Force encoder (none for the plain policy).
     pub force: Option<ForceModule>,
+    /// Localisation co-training head ([`PolicyConfig::localise_head`]).
+    pub localise: Option<Linear>,
 }
 
 /// Biases of the cache pass (see [`PolicyModel::cache_biases`]).
@@ -178,11 +180,16 @@ impl PolicyModel {
         let backbone = Backbone::new(&mut init, config);
         let expert = Expert::new(&mut init, config);
         let force = ForceModule::new(&mut init, config);
+        // Drawn last, so that every other weight is the same with and without it.
+        let localise = config
+            .localise_head
+            .then(|| Linear::new(&mut init, config.d_backbone, 3, true));
         Self {
             config: config.clone(),
             backbone,
             expert,
             force,
+            localise,
         }
     }
 
@@ -192,6 +199,9 @@ impl PolicyModel {
         let mut v = Backbone::counts(c);
         v.extend(Expert::counts(c));
         v.extend(ForceModule::counts(c));
+        if c.localise_head {
+            v.push(("localise", c.d_backbone * 3 + 3));
+        }
         v
     }
 
@@ -280,6 +290,18 @@ impl PolicyModel {
     /// suffix, as in training. `noisy`: `(batch, horizon, action_dim)`; `tau`: `batch` times.
     /// Returns `(batch, horizon, action_dim)`.
     pub fn forward(&self, input: &PolicyInput, noisy: Tensor<3>, tau: &[f32]) -> Tensor<3> {
+        self.forward_with_localise(input, noisy, tau).0
+    }
+
+    /// [`PolicyModel::forward`], and the localisation head's prediction `(batch, 3)` when the
+    /// model has the head: read from the mean over the image tokens of the prefix's hidden
+    /// states as the last layer reads them (after every layer for ForceVLA).
+    pub fn forward_with_localise(
+        &self,
+        input: &PolicyInput,
+        noisy: Tensor<3>,
+        tau: &[f32],
+    ) -> (Tensor<3>, Option<Tensor<2>>) {
         let c = &self.config;
         let device = noisy.device();
         let force = self.conditioning(input);
@@ -348,8 +370,13 @@ impl PolicyModel {
                 p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
             }
         }
+        let localised = self.localise.as_ref().map(|head| {
+            let n = c.cameras * c.image_tokens();
+            let [b, _, d] = p.dims();
+            head.forward(p.clone().narrow(1, 0, n).mean_dim(1).reshape([b, d]))
+        });
         let offset = self.action_offset(input, p);
-        self.expert.head(c, s, cond, dg, offset.as_ref())
+        (self.expert.head(c, s, cond, dg, offset.as_ref()), localised)
     }
 
     /// ForceVLA's offset from the final prefix output (None for every other method).

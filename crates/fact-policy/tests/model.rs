@@ -458,3 +458,47 @@ fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
         "{err}"
     );
 }
+
+#[test]
+fn the_localisation_head_adds_three_outputs_and_changes_nothing_else() {
+    for variant in VARIANTS {
+        let plain_c = PolicyConfig::tiny().with_variant(variant);
+        let c = PolicyConfig {
+            localise_head: true,
+            ..plain_c.clone()
+        };
+        c.validate().unwrap();
+        let (plain, with) = (
+            PolicyModel::new(&plain_c, 4, &dev()),
+            PolicyModel::new(&c, 4, &dev()),
+        );
+        let (pi, wi) = (param_info(&plain), param_info(&with));
+        let extra: Vec<&str> = wi
+            .iter()
+            .filter(|p| !pi.iter().any(|q| q.name == p.name))
+            .map(|p| p.name.as_str())
+            .collect();
+        assert_eq!(extra, ["localise.weight", "localise.bias"], "{variant:?}");
+        let built: usize = wi.iter().map(|p| p.shape.iter().product::<usize>()).sum();
+        let counted: usize = PolicyModel::param_counts(&c).iter().map(|(_, n)| n).sum();
+        assert_eq!(built, counted, "{variant:?}");
+        // Every other weight is drawn as without the head.
+        let (pv, wv) = (param_values(&plain), param_values(&with));
+        for (k, p) in pi.iter().enumerate() {
+            let j = wi.iter().position(|q| q.name == p.name).unwrap();
+            assert_eq!(pv[k], wv[j], "{variant:?} {}", p.name);
+        }
+        let input = plain.fake_input(2, 0, &dev());
+        let noisy = Tensor::<3>::ones([2, c.horizon, c.action_dim], &dev());
+        let (a, none) = plain.forward_with_localise(&input, noisy.clone(), &[0.3, 0.8]);
+        let (b, head) = with.forward_with_localise(&input, noisy, &[0.3, 0.8]);
+        assert!(none.is_none());
+        assert_eq!(to_vec(a), to_vec(b), "{variant:?}");
+        assert_eq!(head.expect("the head's output").dims(), [2, 3]);
+        // Stored configs say so only when it is on (checkpoints store them as JSON).
+        let json = serde_json::to_string(&plain_c).unwrap();
+        assert!(!json.contains("localise_head"), "{json}");
+        let json = serde_json::to_string(&c).unwrap();
+        assert_eq!(serde_json::from_str::<PolicyConfig>(&json).unwrap(), c);
+    }
+}

@@ -123,6 +123,16 @@ pub struct TrainConfig {
     /// repeated into the gap. 0 (the default) leaves images as recorded.
     #[serde(skip_serializing_if = "is_zero")]
     pub image_shift: usize,
+    /// Localisation co-training: the weight of a second loss beside the flow loss, the mean
+    /// squared error of the backbone's localisation head
+    /// ([`PolicyConfig::localise_head`](fact_policy::PolicyConfig::localise_head), added to the
+    /// policy) against each frame's offset from the tool to the object, in units of 10 cm.
+    /// pi0.5's backbone is co-trained on web data that includes pointing at and boxing
+    /// objects; this stands in for it on simulated data, which knows every object's place.
+    /// The datasets must record their simulator (`meta/simulator.json`) and seeds. Not with
+    /// LoRA (the head would stay frozen). None (the default) trains the flow loss alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub localise: Option<f32>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -149,6 +159,7 @@ impl Default for TrainConfig {
             init_vision: None,
             lora: None,
             image_shift: 0,
+            localise: None,
         }
     }
 }
@@ -228,6 +239,8 @@ impl TrainConfig {
             Some(p) => p.clone(),
             None => PolicyConfig::preset(&self.preset)?,
         };
+        let mut p = p;
+        p.localise_head |= self.localise.is_some();
         p.validate()?;
         Ok(p)
     }
@@ -283,6 +296,16 @@ impl TrainConfig {
                 "image_shift must be below the image size {}, got {}",
                 policy.image_size, self.image_shift
             ));
+        }
+        if let Some(w) = self.localise {
+            if !(w > 0.0 && w.is_finite()) {
+                return bad(format!("localise must be > 0 (a loss weight), got {w}"));
+            }
+            if self.lora.is_some() {
+                return bad(format!(
+                    "localise = {w} with lora: LoRA post-training freezes the localisation head; co-train the base"
+                ));
+            }
         }
         if let Some(l) = &self.lora
             && l.rank == 0

@@ -12,18 +12,32 @@ pub mod trainer;
 pub use config::{NonFiniteField, OptimConfig, SourceConfig, TrainConfig, reject_non_finite};
 pub use error::TrainError;
 pub use synthetic::{SyntheticConfig, SyntheticSource};
-pub use trainer::{StepReport, Trainer, read_metrics, remove_run};
+pub use trainer::{LOCALISE_SCALE_M, StepReport, Trainer, read_metrics, remove_run};
 
 use std::sync::Arc;
 
 use fact_core::SampleSource;
 
+/// Each episode's object entry point (world frame, m) of a dataset, in episode order, or why
+/// they are unknown: what localisation co-training needs from outside the dataset (the
+/// simulator that recorded it).
+pub type GoalsOf<'a> = &'a dyn Fn(&fact_data::Dataset) -> Result<Vec<[f64; 3]>, String>;
+
 /// Build the sample source a config names, shaped for its policy.
 pub fn build_source(config: &TrainConfig) -> Result<Arc<dyn SampleSource>, TrainError> {
+    build_source_with_goals(config, None)
+}
+
+/// [`build_source`], with the objects' places from `goals` on every LeRobot sample
+/// ([`fact_core::Sample::goal_offset`]) when given.
+pub fn build_source_with_goals(
+    config: &TrainConfig,
+    goals: Option<GoalsOf<'_>>,
+) -> Result<Arc<dyn SampleSource>, TrainError> {
     let policy = config.policy_config()?;
     Ok(match &config.source {
         SourceConfig::Synthetic(s) => Arc::new(SyntheticSource::new(s.clone(), &policy)),
-        SourceConfig::Lerobot { paths } => lerobot_source(paths, &policy)?,
+        SourceConfig::Lerobot { paths } => lerobot_source(paths, &policy, goals)?,
     })
 }
 
@@ -31,6 +45,7 @@ pub fn build_source(config: &TrainConfig) -> Result<Arc<dyn SampleSource>, Train
 fn lerobot_source(
     paths: &[String],
     policy: &fact_policy::PolicyConfig,
+    goals: Option<GoalsOf<'_>>,
 ) -> Result<Arc<dyn SampleSource>, TrainError> {
     if paths.is_empty() {
         return Err(TrainError::Config {
@@ -62,8 +77,20 @@ fn lerobot_source(
         }
         datasets.push(Arc::new(ds));
     }
-    Ok(Arc::new(fact_data::LeRobotSource::new(
-        datasets,
-        policy.horizon,
-    )))
+    let source = fact_data::LeRobotSource::new(datasets.clone(), policy.horizon);
+    let Some(goals) = goals else {
+        return Ok(Arc::new(source));
+    };
+    let mut all = Vec::with_capacity(datasets.len());
+    for (d, p) in datasets.iter().zip(paths) {
+        all.push(goals(d).map_err(|message| TrainError::Config {
+            path: p.clone(),
+            message,
+        })?);
+    }
+    let source = source.with_goals(all).map_err(|e| TrainError::Config {
+        path: paths.join(" + "),
+        message: e.to_string(),
+    })?;
+    Ok(Arc::new(source))
 }

@@ -194,6 +194,7 @@ impl SampleSource for SyntheticSource {
         Ok(Sample {
             observation,
             action_valid: vec![true; self.horizon],
+            goal_offset: None,
             actions,
         })
     }

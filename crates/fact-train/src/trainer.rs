@@ -8,14 +8,14 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor, TensorData};
 use fact_core::{Sample, SampleSource};
 use fact_nn::DeviceKind;
 use fact_nn::params::{
     ParamInfo, TensorOut, copy_matching, freeze_except, param_grads, param_info, param_values,
     set_param_values, values_for,
 };
-use fact_policy::flow::{FlowTargets, flow_loss};
+use fact_policy::flow::{FlowTargets, flow_loss_and_localise};
 use fact_policy::{
     Checkpoint, NormStats, PolicyConfig, PolicyModel, prepare_input, write_checkpoint,
 };
@@ -62,6 +62,10 @@ pub struct StepReport {
     /// On diagnostic steps: each bin's share of the gradient norm, `|g_k| / sum_j |g_j|`,
     /// where `g_k` is the gradient of the batch loss restricted to the samples of bin k.
     pub grad_share: Option<Vec<f32>>,
+    /// Localisation co-training: the batch's mean squared error of the localisation head
+    /// (in units of [`LOCALISE_SCALE_M`]), before its weight.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub localise_loss: Option<f32>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -72,8 +76,14 @@ struct TrainState {
     last_loss: f32,
 }
 
-/// Batch loss, per-sample losses and per-parameter gradients.
-type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>);
+/// Batch flow loss, per-sample flow losses, per-parameter gradients (of the flow loss and,
+/// when co-training, the weighted localisation loss) and the localisation loss's sum over
+/// the samples divided by the batch size (0 without co-training).
+type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>, f32);
+
+/// Unit of the localisation head's outputs (m): offsets of up to a few tenths of a metre
+/// become numbers of order one.
+pub const LOCALISE_SCALE_M: f32 = 0.1;
 
 /// A training run in a folder.
 pub struct Trainer {
@@ -351,11 +361,21 @@ impl Trainer {
                 ),
             });
         }
+        if self.config.localise.is_some() && s.goal_offset.is_none() {
+            return Err(TrainError::Config {
+                path: self.source.describe(),
+                message: format!(
+                    "sample {index} has no object place, which localisation co-training (localise) needs: train on datasets recorded by `fact collect` (meta/simulator.json and episode seeds)"
+                ),
+            });
+        }
         Ok(())
     }
 
     /// Loss (and per-sample losses) and gradients for a subset of the batch; the loss is
     /// the subset's sum divided by `full` so that subset gradients add up to the batch's.
+    /// `co_train`: add the localisation loss (when the config asks for it) to what the
+    /// gradients are of; the gradient-share diagnostic leaves it out.
     fn loss_and_grads(
         &self,
         model: &PolicyModel,
@@ -363,16 +383,39 @@ impl Trainer {
         seeds: &[u64],
         targets: &FlowTargets,
         full: usize,
+        co_train: bool,
     ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, seeds, &self.device)?;
-        let (_, per_sample) = flow_loss(model, &input, targets);
+        let (_, per_sample, localised) = flow_loss_and_localise(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
         let per = fact_nn::to_vec(per_sample.clone().detach());
-        let mut grads = loss.clone().backward();
+        let value = fact_nn::to_vec(loss.clone().detach())[0];
+        let (total, aux) = match (self.config.localise, localised) {
+            (Some(weight), Some(pred)) if co_train => {
+                let goal: Vec<f32> = samples
+                    .iter()
+                    .flat_map(|s| {
+                        s.goal_offset
+                            .unwrap_or([f32::NAN; 3])
+                            .map(|v| v / LOCALISE_SCALE_M)
+                    })
+                    .collect();
+                let goal =
+                    Tensor::<2>::from_data(TensorData::new(goal, [samples.len(), 3]), &self.device);
+                let aux = (pred - goal)
+                    .square()
+                    .mean_dim(1)
+                    .sum()
+                    .div_scalar(full as f64);
+                let aux_value = fact_nn::to_vec(aux.clone().detach())[0];
+                (loss + aux.mul_scalar(f64::from(weight)), aux_value)
+            }
+            _ => (loss, 0.0),
+        };
+        let mut grads = total.backward();
         let g = param_grads(model, &mut grads);
-        let value = fact_nn::to_vec(loss.detach())[0];
-        Ok((value, per, g))
+        Ok((value, per, g, aux))
     }
 
     /// Loss and gradients of the whole batch, split into `workers` fixed contiguous shards
@@ -392,7 +435,14 @@ impl Trainer {
             let (lo, hi) = bounds[k];
             let idx: Vec<usize> = (lo..hi).collect();
             let t = targets.subset(&idx, c.horizon, c.action_dim);
-            self.loss_and_grads(&self.models[k], &samples[lo..hi], &seeds[lo..hi], &t, b)
+            self.loss_and_grads(
+                &self.models[k],
+                &samples[lo..hi],
+                &seeds[lo..hi],
+                &t,
+                b,
+                true,
+            )
         };
         let results: Vec<Result<LossAndGrads, TrainError>> = std::thread::scope(|scope| {
             let handles: Vec<_> = (1..w).map(|k| scope.spawn(move || run(k))).collect();
@@ -408,11 +458,13 @@ impl Trainer {
             out
         });
         let mut loss = 0.0f32;
+        let mut aux = 0.0f32;
         let mut per_sample = Vec::with_capacity(b);
         let mut grads: Vec<Option<Vec<f32>>> = Vec::new();
         for r in results {
-            let (l, p, g) = r?;
+            let (l, p, g, a) = r?;
             loss += l;
+            aux += a;
             per_sample.extend(p);
             if grads.is_empty() {
                 grads = g;
@@ -426,7 +478,7 @@ impl Trainer {
                 }
             }
         }
-        Ok((loss, per_sample, grads))
+        Ok((loss, per_sample, grads, aux))
     }
 
     /// One optimizer step.
@@ -463,7 +515,8 @@ impl Trainer {
         let refs: Vec<&Sample> = samples.iter().collect();
         // Per-sample seeds of force-to-noise.
         let seeds: Vec<u64> = (0..b).map(|_| self.rng.random::<u64>()).collect();
-        let (loss, per_sample, grads) = self.batch_loss_and_grads(&refs, &seeds, &targets)?;
+        let (loss, per_sample, grads, localise_loss) =
+            self.batch_loss_and_grads(&refs, &seeds, &targets)?;
         if !loss.is_finite() {
             return Err(self.non_finite(format!("loss became {loss}")));
         }
@@ -528,6 +581,7 @@ impl Trainer {
             bin_loss,
             tau_share,
             grad_share,
+            localise_loss: self.config.localise.map(|_| localise_loss),
         };
         if self.step.is_multiple_of(self.config.log_every) || diag || self.step == self.config.steps
         {
@@ -562,7 +616,8 @@ impl Trainer {
             let sub: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
             let t = targets.subset(&idx, c.horizon, c.action_dim);
             let sub_seeds: Vec<u64> = idx.iter().map(|&i| seeds[i]).collect();
-            let (_, _, g) = self.loss_and_grads(&self.models[0], &sub, &sub_seeds, &t, b)?;
+            let (_, _, g, _) =
+                self.loss_and_grads(&self.models[0], &sub, &sub_seeds, &t, b, false)?;
             *norm = global_norm(&g);
         }
         let total: f64 = norms.iter().sum();

@@ -736,3 +736,109 @@ fn a_run_can_start_from_a_pretrained_image_encoder_and_nothing_else_changes() {
         "{err}"
     );
 }
+
+/// The synthetic source with an object place on every sample: a known function of the state,
+/// which reaches the backbone's prefix (the tiny preset is pi0.5).
+struct WithGoals(SyntheticSource);
+
+impl SampleSource for WithGoals {
+    fn len(&self) -> usize {
+        self.0.len()
+    }
+    fn get(&self, i: usize) -> Result<Sample, CoreError> {
+        let mut s = self.0.get(i)?;
+        let x = &s.observation.state;
+        s.goal_offset = Some([0.1 * x[0], -0.1 * x[1], 0.05]);
+        Ok(s)
+    }
+    fn describe(&self) -> String {
+        "synthetic with goals".into()
+    }
+}
+
+#[test]
+fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(150);
+    cfg.localise = Some(1.0);
+    cfg.diag_every = 25;
+    cfg.optim.lr = 3e-3;
+    cfg.optim.warmup_steps = 10;
+    let source = |cfg: &TrainConfig| {
+        Arc::new(WithGoals(SyntheticSource::new(
+            SyntheticConfig {
+                samples: 512,
+                seed: 11,
+            },
+            &cfg.policy_config().unwrap(),
+        )))
+    };
+    let mut t = Trainer::new(cfg.clone(), source(&cfg), dir.path(), DeviceKind::Flex).unwrap();
+    assert!(t.policy_config().localise_head);
+    t.run(&mut |_| {}).unwrap();
+    let m = read_metrics(&dir.path().join("metrics.jsonl")).unwrap();
+    let aux: Vec<f32> = m.iter().map(|r| r.localise_loss.unwrap()).collect();
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let (first, last) = (mean(&aux[..3]), mean(&aux[aux.len() - 3..]));
+    assert!(last < 0.25 * first, "localisation loss {aux:?}");
+    // The head is the only parameter the plain policy lacks, and the checkpoint samples.
+    let plain = fact_policy::PolicyModel::new(
+        &PolicyConfig::tiny(),
+        0,
+        &fact_nn::device(DeviceKind::Flex, true),
+    );
+    let names = |m: &fact_policy::PolicyModel| -> Vec<String> {
+        fact_nn::params::param_info(m)
+            .into_iter()
+            .map(|p| p.name)
+            .collect()
+    };
+    let policy = load_policy(&t.checkpoint_path(), &burn::tensor::Device::flex()).unwrap();
+    let mut want = names(&plain);
+    want.extend(["localise.weight".to_string(), "localise.bias".to_string()]);
+    let mut got = names(&policy.model);
+    let o = source(&cfg).get(3).unwrap().observation;
+    assert!(
+        policy
+            .predict(&o, 0)
+            .unwrap()
+            .data
+            .iter()
+            .all(|v| v.is_finite())
+    );
+    got.sort();
+    want.sort();
+    assert_eq!(got, want);
+    // A run resumes with its head.
+    let mut longer = cfg.clone();
+    longer.steps = 155;
+    let mut r = Trainer::resume(
+        longer.clone(),
+        source(&longer),
+        dir.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    r.run(&mut |_| {}).unwrap();
+    assert_eq!(r.step(), 155);
+
+    // Data without object places is refused at the first step, naming the setting.
+    let other = tempfile::tempdir().unwrap();
+    let mut plain_data = fresh(&cfg, other.path());
+    let err = plain_data.train_step().unwrap_err().to_string();
+    assert!(err.contains("localise") && err.contains("sample"), "{err}");
+    // So are a weight that is not positive and LoRA beside it.
+    for w in [0.0, -1.0] {
+        let mut c = cfg.clone();
+        c.localise = Some(w);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("localise must be > 0"), "{err}");
+    }
+    let mut c = cfg.clone();
+    c.lora = Some(fact_policy::LoraConfig {
+        rank: 2,
+        alpha: 4.0,
+    });
+    let err = c.validate().unwrap_err().to_string();
+    assert!(err.contains("localise") && err.contains("lora"), "{err}");
+}
