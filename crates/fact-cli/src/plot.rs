@@ -430,8 +430,9 @@ where
         let hy = (50.0 * p.size[1]).max(1.0) * 1.1;
         let hx = (50.0 * p.size[0]).max(1.0) * 1.1;
         let wins = p.rollouts.iter().filter(|r| r.success).count();
+        // The legend goes under the axis, so a long title (an evaluation's label) still fits.
         let caption = format!(
-            "{}: {wins}/{} succeeded (green); failed (red): closest approach, mm",
+            "{}: {wins}/{} succeeded (green)",
             p.title,
             p.rollouts.len()
         );
@@ -444,7 +445,7 @@ where
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("object y from the centre (cm)")
+            .x_desc("object y from the centre (cm); red: failed, closest approach in mm")
             .y_desc("object x (cm)")
             .draw()
             .map_err(err)?;
