@@ -431,11 +431,7 @@ where
         let hx = (50.0 * p.size[0]).max(1.0) * 1.1;
         let wins = p.rollouts.iter().filter(|r| r.success).count();
         // The legend goes under the axis, so a long title (an evaluation's label) still fits.
-        let caption = format!(
-            "{}: {wins}/{} succeeded (green)",
-            p.title,
-            p.rollouts.len()
-        );
+        let caption = format!("{}: {wins}/{} succeeded (green)", p.title, p.rollouts.len());
         let mut chart = ChartBuilder::on(area)
             .caption(caption, ("sans-serif", 15))
             .margin(12)

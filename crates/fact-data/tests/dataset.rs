@@ -370,14 +370,20 @@ fn bad_datasets_give_errors_naming_file_and_feature() {
     );
 }
 
+/// One source over two small datasets (one episode of 3 frames; two of 2), with the
+/// folders that must outlive it.
+fn two_datasets() -> ([tempfile::TempDir; 2], LeRobotSource) {
+    let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+    write(dirs[0].path(), &[3]);
+    write(dirs[1].path(), &[2, 2]);
+    let open = |p: &Path| std::sync::Arc::new(Dataset::open(p).unwrap());
+    let src = LeRobotSource::new(vec![open(dirs[0].path()), open(dirs[1].path())], 2);
+    (dirs, src)
+}
+
 #[test]
 fn several_datasets_make_one_source() {
-    let a = tempfile::tempdir().unwrap();
-    let b = tempfile::tempdir().unwrap();
-    write(a.path(), &[3]);
-    write(b.path(), &[2, 2]);
-    let open = |p: &Path| std::sync::Arc::new(Dataset::open(p).unwrap());
-    let src = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2);
+    let (_dirs, src) = two_datasets();
     assert_eq!(src.len(), 7);
     assert_eq!(src.get(2).unwrap().observation.state[0], 2.0);
     assert_eq!(src.get(3).unwrap().observation.state[0], 0.0);
@@ -388,12 +394,7 @@ fn several_datasets_make_one_source() {
 
 #[test]
 fn samples_carry_the_offset_to_their_episodes_object_when_its_place_is_given() {
-    let a = tempfile::tempdir().unwrap();
-    let b = tempfile::tempdir().unwrap();
-    write(a.path(), &[3]);
-    write(b.path(), &[2, 2]);
-    let open = |p: &Path| std::sync::Arc::new(Dataset::open(p).unwrap());
-    let src = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2);
+    let (_dirs, src) = two_datasets();
     assert_eq!(src.get(0).unwrap().goal_offset, None);
     let goals = vec![
         vec![[1.0, 2.0, 3.0]],
@@ -406,10 +407,7 @@ fn samples_carry_the_offset_to_their_episodes_object_when_its_place_is_given() {
     assert_eq!(src.get(6).unwrap().goal_offset, Some([999.0, -1.5, 1001.0]));
     let mut short = goals;
     short[1].pop();
-    let err = LeRobotSource::new(vec![open(a.path()), open(b.path())], 2)
-        .with_goals(short)
-        .unwrap_err()
-        .to_string();
+    let err = two_datasets().1.with_goals(short).unwrap_err().to_string();
     assert!(err.contains("1 goals for 2 episodes"), "{err}");
 }
 
