@@ -765,7 +765,12 @@ fn from_base(
     let prefix = if ck.has_ema() { "ema." } else { "model." };
     let base = ck.model(prefix, device, path)?.merge_lora();
     let (model, unmatched) = copy_matching(model, &base);
-    if let Some(name) = unmatched.iter().find(|n| !n.starts_with("force.")) {
+    // New modules: force encoders, and a localisation head for co-training from a base
+    // without one.
+    if let Some(name) = unmatched
+        .iter()
+        .find(|n| !n.starts_with("force.") && !n.starts_with("localise."))
+    {
         return Err(TrainError::Config {
             path: path.display().to_string(),
             message: format!(

@@ -822,6 +822,21 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     r.run(&mut |_| {}).unwrap();
     assert_eq!(r.step(), 155);
 
+    // A base without the head can be co-trained further (full training from it): the head
+    // is the one new module.
+    let (base, from) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let plain_base = trained(&tiny_config(2), base.path());
+    let mut onward = cfg.clone();
+    onward.init = Some(plain_base.checkpoint_path().display().to_string());
+    let mut t = Trainer::new(
+        onward.clone(),
+        source(&onward),
+        from.path(),
+        DeviceKind::Flex,
+    )
+    .unwrap();
+    assert!(t.train_step().unwrap().localise_loss.is_some());
+
     // Data without object places is refused at the first step, naming the setting.
     let other = tempfile::tempdir().unwrap();
     let mut plain_data = fresh(&cfg, other.path());
