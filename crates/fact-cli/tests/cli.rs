@@ -170,7 +170,7 @@ fn bad_input_fails_cleanly_naming_the_problem() {
 
 #[test]
 fn quickstart_refuses_a_folder_of_another_protocol() {
-    // The quickstart itself takes about 30 minutes (not a test); its protocol is checked by
+    // The quickstart itself takes about 35 minutes (not a test); its protocol is checked by
     // the unit tests of `protocol.rs`. A folder holding another bench is refused by name.
     let dir = tempfile::tempdir().unwrap();
     let smoke = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/smoke.toml");
