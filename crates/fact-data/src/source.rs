@@ -22,8 +22,8 @@ pub struct LeRobotSource {
     starts: Vec<usize>,
     horizon: usize,
     /// Per dataset, the entry point of each episode's object (world frame, m), in the order
-    /// of [`Dataset::episodes`], where known ([`LeRobotSource::with_goals`]).
-    goals: Vec<Option<Vec<[f64; 3]>>>,
+    /// of [`Dataset::episodes`], when given ([`LeRobotSource::with_goals`]).
+    goals: Option<Vec<Vec<[f64; 3]>>>,
 }
 
 impl LeRobotSource {
@@ -33,12 +33,11 @@ impl LeRobotSource {
         for d in &datasets {
             starts.push(starts.last().copied().unwrap_or(0) + d.len());
         }
-        let goals = vec![None; datasets.len()];
         Self {
             datasets,
             starts,
             horizon,
-            goals,
+            goals: None,
         }
     }
 
@@ -59,19 +58,22 @@ impl LeRobotSource {
             });
         }
         for (d, g) in self.datasets.iter().zip(&goals) {
-            if g.len() != d.episodes().len() || d.state_dim() < 3 {
-                return Err(CoreError::Source {
-                    source_name: d.root().display().to_string(),
-                    message: format!(
-                        "{} goals for {} episodes (state width {})",
-                        g.len(),
-                        d.episodes().len(),
-                        d.state_dim()
-                    ),
-                });
-            }
+            let message = if g.len() != d.episodes().len() {
+                format!("{} goals for {} episodes", g.len(), d.episodes().len())
+            } else if d.state_dim() < 3 {
+                format!(
+                    "state width {}: the tool's position (the first three values) is needed",
+                    d.state_dim()
+                )
+            } else {
+                continue;
+            };
+            return Err(CoreError::Source {
+                source_name: d.root().display().to_string(),
+                message,
+            });
         }
-        self.goals = goals.into_iter().map(Some).collect();
+        self.goals = Some(goals);
         Ok(self)
     }
 
@@ -97,8 +99,8 @@ impl SampleSource for LeRobotSource {
         let d = &*self.datasets[which];
         let index = index - self.starts[which];
         let ep = d.episode_of(index);
-        let goal_offset = self.goals[which].as_ref().map(|g| {
-            let (goal, s) = (g[d.episode_position(index)], d.state(index));
+        let goal_offset = self.goals.as_ref().map(|g| {
+            let (goal, s) = (g[which][d.episode_position(index)], d.state(index));
             [0, 1, 2].map(|k| (goal[k] - f64::from(s[k])) as f32)
         });
         let start = ep.frames.start;

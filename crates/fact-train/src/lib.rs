@@ -77,18 +77,26 @@ fn lerobot_source(
         }
         datasets.push(Arc::new(ds));
     }
-    let source = fact_data::LeRobotSource::new(datasets.clone(), policy.horizon);
-    let Some(goals) = goals else {
+    let places = match goals {
+        Some(goals) => Some(
+            datasets
+                .iter()
+                .zip(paths)
+                .map(|(d, p)| {
+                    goals(d).map_err(|message| TrainError::Config {
+                        path: p.clone(),
+                        message,
+                    })
+                })
+                .collect::<Result<Vec<_>, _>>()?,
+        ),
+        None => None,
+    };
+    let source = fact_data::LeRobotSource::new(datasets, policy.horizon);
+    let Some(places) = places else {
         return Ok(Arc::new(source));
     };
-    let mut all = Vec::with_capacity(datasets.len());
-    for (d, p) in datasets.iter().zip(paths) {
-        all.push(goals(d).map_err(|message| TrainError::Config {
-            path: p.clone(),
-            message,
-        })?);
-    }
-    let source = source.with_goals(all).map_err(|e| TrainError::Config {
+    let source = source.with_goals(places).map_err(|e| TrainError::Config {
         path: paths.join(" + "),
         message: e.to_string(),
     })?;
