@@ -13,7 +13,7 @@ use fact_train::{SourceConfig, SyntheticSource, TrainConfig, read_metrics};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::plot::{self, Panel, Series};
+use fact_bench::plot::{self, Panel, Series};
 
 /// fact: force-aware flow-matching policies for contact-rich manipulation.
 #[derive(Debug, Parser)]
@@ -295,8 +295,8 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Bench(a) => bench(a),
         Command::Report { command } => {
             let md = match command {
-                ReportCommand::Render { dir } => crate::report::render(&dir)?,
-                ReportCommand::Merge { out, shards } => crate::report::merge(&out, &shards)?,
+                ReportCommand::Render { dir } => fact_bench::report::render(&dir)?,
+                ReportCommand::Merge { out, shards } => fact_bench::report::merge(&out, &shards)?,
             };
             println!("report: {}", md.display());
             Ok(ExitCode::SUCCESS)
@@ -325,7 +325,7 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     };
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("reading protocol {}", path.display()))?;
-    let p = crate::protocol::Protocol::from_toml(&text)
+    let p = fact_bench::protocol::Protocol::from_toml(&text)
         .with_context(|| format!("protocol {}", path.display()))?;
     let out = a
         .out
@@ -333,18 +333,20 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
     let shard = a
         .shard
         .as_deref()
-        .map(crate::protocol::parse_shard)
+        .map(parse_shard)
         .transpose()?
         .unwrap_or((0, 1));
-    crate::report::record_provenance(&out)?;
-    let opt = crate::protocol::RunOptions {
+    fact_bench::report::record_provenance(&out)?;
+    let opt = fact_bench::protocol::RunOptions {
         only: a.only,
         shard,
-        workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+        workers: a
+            .workers
+            .unwrap_or_else(fact_bench::collect::default_workers),
         device: a.device.device,
     };
-    let jobs = crate::protocol::run(&p, &text, &out, &opt)?;
-    let md = crate::report::render(&out)?;
+    let jobs = fact_bench::protocol::run(&p, &text, &out, &opt)?;
+    let md = fact_bench::report::render(&out)?;
     println!("{} jobs run in {}", jobs.len(), out.display());
     print!(
         "{}",
@@ -359,7 +361,7 @@ fn bench(a: BenchArgs) -> Result<ExitCode> {
 }
 
 fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
-    let p = crate::protocol::Protocol::from_toml(crate::protocol::QUICKSTART)
+    let p = fact_bench::protocol::Protocol::from_toml(fact_bench::protocol::QUICKSTART)
         .context("embedded quickstart protocol")?;
     println!("fact quickstart: {}", p.notes.lines().next().unwrap_or(""));
     println!(
@@ -367,15 +369,17 @@ fn quickstart(a: QuickstartArgs) -> Result<ExitCode> {
         a.out.display()
     );
     let started = std::time::Instant::now();
-    crate::report::record_provenance(&a.out)?;
-    let opt = crate::protocol::RunOptions {
+    fact_bench::report::record_provenance(&a.out)?;
+    let opt = fact_bench::protocol::RunOptions {
         only: Vec::new(),
         shard: (0, 1),
-        workers: a.workers.unwrap_or_else(crate::sim::default_workers),
+        workers: a
+            .workers
+            .unwrap_or_else(fact_bench::collect::default_workers),
         device: a.device.device,
     };
-    crate::protocol::run(&p, crate::protocol::QUICKSTART, &a.out, &opt)?;
-    let md = crate::report::render(&a.out)?;
+    fact_bench::protocol::run(&p, fact_bench::protocol::QUICKSTART, &a.out, &opt)?;
+    let md = fact_bench::report::render(&a.out)?;
     let text = std::fs::read_to_string(&md).unwrap_or_default();
     println!();
     print!("{}", text.split("### Figures").next().unwrap_or(""));
@@ -646,7 +650,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }
-    let trainer = crate::train::run_training(config, &out, kind, a.resume, "train")?;
+    let trainer = fact_bench::train::run_training(config, &out, kind, a.resume, "train")?;
     println!("checkpoint: {}", trainer.checkpoint_path().display());
     println!(
         "metrics:    {}",
@@ -691,7 +695,7 @@ fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
             .filter_map(|r| r.bin_loss[0].map(|l| (r.step as f64, l as f64)))
             .collect(),
     };
-    plot::draw(
+    Ok(plot::draw(
         out,
         &[
             Panel {
@@ -711,7 +715,7 @@ fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
                 log_y: false,
             },
         ],
-    )
+    )?)
 }
 
 fn sample(a: SampleArgs) -> Result<ExitCode> {
@@ -760,4 +764,36 @@ fn sample(a: SampleArgs) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Parse `--shard i/N`.
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let (i, n) = s
+        .split_once('/')
+        .with_context(|| format!("--shard {s:?}: write it as i/N, e.g. 0/4"))?;
+    let (i, n): (usize, usize) = (
+        i.trim()
+            .parse()
+            .with_context(|| format!("--shard {s:?}: i"))?,
+        n.trim()
+            .parse()
+            .with_context(|| format!("--shard {s:?}: N"))?,
+    );
+    if n == 0 || i >= n {
+        bail!("--shard {s:?}: need 0 <= i < N");
+    }
+    Ok((i, n))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_bad_shard_is_refused_naming_it() {
+        assert_eq!(parse_shard("1/3").unwrap(), (1, 3));
+        for s in ["3/3", "x", "1/0", "a/b"] {
+            assert!(parse_shard(s).unwrap_err().to_string().contains(s));
+        }
+    }
 }

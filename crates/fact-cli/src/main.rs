@@ -6,13 +6,9 @@ mod commands;
 mod eval;
 mod localise;
 mod necessity;
-mod plot;
 mod probe;
-mod protocol;
-mod report;
 mod serve;
 mod sim;
-mod train;
 
 use std::process::ExitCode;
 

@@ -13,7 +13,7 @@ use fact_core::TaskId;
 use fact_eval::necessity::{NecessityConfig, TaskResult, check_task, episode_count, rate_interval};
 use fact_sim::agents::Family;
 
-use crate::plot::{IntervalPanel, draw_intervals};
+use fact_bench::plot::{IntervalPanel, draw_intervals};
 
 /// Target of the force-critical tasks: the best force-free agent at most this share.
 const FORCE_FREE_TARGET: f64 = 0.40;
@@ -114,7 +114,7 @@ pub fn run(a: NecessityArgs) -> Result<ExitCode> {
         timeout: a.timeout,
     };
     let total: usize = tasks.iter().map(|&t| episode_count(t, &cfg)).sum();
-    let bar = crate::sim::bar(total as u64, "necessity");
+    let bar = fact_bench::collect::bar(total as u64, "necessity");
     let started = Instant::now();
     let mut results = Vec::new();
     for &task in &tasks {

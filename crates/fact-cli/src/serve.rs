@@ -203,8 +203,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 (Box::new(client), size, EnvConfig::default())
             }
             (None, Some(ck)) => {
-                let env =
-                    crate::eval::env_for(ck, a.episode.timeout, a.episode.workspace.as_deref())?;
+                let env = fact_bench::eval::env_for(ck, a.episode.timeout, a.episode.workspace()?)?;
                 (Box::new(load(ck, a.device.device)?), env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
@@ -214,8 +213,8 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         timeout: a.episode.timeout,
         ..env_base
     };
-    if let Some(w) = a.episode.workspace.as_deref() {
-        env_cfg.workspace = crate::sim::parse_workspace(Some(w))?;
+    if let Some(w) = a.episode.workspace()? {
+        env_cfg.workspace = w;
     }
     let mut env = Env::new(task, env_cfg)?;
     if a.realtime {

@@ -3,26 +3,17 @@
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
 use clap::{Args, Subcommand};
-use fact_core::{Image, Observation, TaskId};
-use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
-use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, demonstrator_for};
-use indicatif::{ProgressBar, ProgressStyle};
+use fact_core::{Image, TaskId};
+use fact_data::Dataset;
+use fact_sim::{Env, EnvConfig};
 use serde::Serialize;
 
-use crate::plot::{self, Panel, Series};
-
-/// Names of the state dimensions the simulator writes.
-pub const STATE_NAMES: [&str; 14] = [
-    "x", "y", "z", "qw", "qx", "qy", "qz", "q1", "q2", "q3", "q4", "q5", "q6", "q7",
-];
-/// Names of the action dimensions.
-pub const ACTION_NAMES: [&str; ACTION_DIM] = ["dx", "dy", "dz", "dax", "day", "daz", "gripper"];
+use fact_bench::collect::{collect_into, default_workers, demonstrate};
+use fact_bench::plot::{self, Panel, Series};
 
 /// Collection settings.
 #[derive(Debug, Args)]
@@ -110,153 +101,6 @@ pub enum DatasetCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
-}
-
-pub fn bar(len: u64, what: &str) -> ProgressBar {
-    let b = ProgressBar::new(len);
-    b.set_style(
-        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    b.set_message(what.to_string());
-    b
-}
-
-/// Runs one demonstration; returns the record and the wall time.
-pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeRecord> {
-    let mut obs: Observation = env.reset(seed)?;
-    let mut demonstrator = demonstrator_for(task, seed);
-    let mut frames = Vec::new();
-    let status = loop {
-        let goal = env.goal().context("episode running")?.clone();
-        let action = demonstrator.act(&obs, &goal);
-        // Where the demonstrator slipped, the recording keeps what it meant (DART).
-        let recorded = demonstrator.intended().unwrap_or(action);
-        let (next, status) = env.step(&action)?;
-        frames.push(Frame {
-            images: std::mem::take(&mut obs.images),
-            state: std::mem::take(&mut obs.state),
-            wrench: obs.wrench.clone(),
-            action: recorded.to_vec(),
-        });
-        obs = next;
-        if status.done() {
-            break status;
-        }
-    };
-    let (success, failure) = match status {
-        Status::Success => (true, None),
-        Status::Failed(f) => (false, Some(f.name().to_string())),
-        Status::Running => unreachable!("loop ends when done"),
-    };
-    Ok(EpisodeRecord {
-        task: task.instruction().to_string(),
-        frames,
-        success,
-        failure,
-        seed,
-    })
-}
-
-fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
-    DatasetSpec {
-        recording: Some(serde_json::json!({ "task": task.name(), "seed": seed })),
-        fps: fact_core::POLICY_HZ as u32,
-        image_size: [cfg.image_size, cfg.image_size],
-        state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
-        action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
-        simulator: Some(serde_json::json!({ "env": cfg })),
-    }
-}
-
-/// The simulator settings a dataset was recorded with (none for other datasets).
-pub fn recorded_env(dataset: &Path) -> Result<Option<EnvConfig>> {
-    let Some(v) = Dataset::open(dataset)?.simulator()? else {
-        return Ok(None);
-    };
-    env_of(&v, &format!("{}: meta/simulator.json", dataset.display())).map(Some)
-}
-
-/// The `env` of recorded simulator settings (a dataset's `meta/simulator.json`, a checkpoint's
-/// `fact.simulator`); `what` names where they were read.
-pub fn env_of(simulator: &serde_json::Value, what: &str) -> Result<EnvConfig> {
-    serde_json::from_value(simulator["env"].clone())
-        .with_context(|| format!("{what} has no valid `env`"))
-}
-
-pub fn default_workers() -> usize {
-    std::thread::available_parallelism().map_or(2, |n| n.get())
-}
-
-/// Records `episodes` demonstrations into `out` with `workers` threads; resumes a staged run.
-/// Returns the wall time and the outcomes.
-pub fn collect_into(
-    task: TaskId,
-    episodes: usize,
-    seed: u64,
-    out: &Path,
-    workers: usize,
-    cfg: EnvConfig,
-    quiet: bool,
-) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
-    cfg.validate()?;
-    let writer = DatasetWriter::create(out, spec(&cfg, task, seed))?;
-    let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
-    let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
-    if !done.is_empty() && !quiet {
-        eprintln!(
-            "resuming: {} of {episodes} episodes already recorded in {}",
-            done.len(),
-            out.display()
-        );
-    }
-    let started = Instant::now();
-    let pb = if quiet {
-        ProgressBar::hidden()
-    } else {
-        bar(episodes as u64, &format!("collect {task}"))
-    };
-    pb.set_position(done.len() as u64);
-    let next = AtomicUsize::new(0);
-    let failed: Mutex<Option<anyhow::Error>> = Mutex::new(None);
-    std::thread::scope(|s| {
-        for _ in 0..workers.max(1) {
-            s.spawn(|| {
-                let mut env = match Env::new(task, cfg.clone()) {
-                    Ok(e) => e,
-                    Err(e) => {
-                        *failed.lock().expect("lock") = Some(e.into());
-                        return;
-                    }
-                };
-                loop {
-                    if failed.lock().expect("lock").is_some() {
-                        return;
-                    }
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(&i) = todo.get(k) else { return };
-                    let result = demonstrate(&mut env, task, seed + i as u64)
-                        .and_then(|ep| writer.stage(i, &ep).map_err(Into::into));
-                    match result {
-                        Ok(()) => pb.inc(1),
-                        Err(e) => {
-                            *failed.lock().expect("lock") =
-                                Some(e.context(format!("episode {i} (seed {})", seed + i as u64)));
-                            return;
-                        }
-                    }
-                }
-            });
-        }
-    });
-    pb.finish_and_clear();
-    if let Some(e) = failed.into_inner().expect("lock") {
-        return Err(e);
-    }
-    writer.finalize()?;
-    let wall = started.elapsed().as_secs_f64();
-    Ok((wall, Dataset::open(out)?.episodes().to_vec()))
 }
 
 /// `fact collect`.
@@ -503,7 +347,7 @@ fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Resul
         (_, Some(f)) => format!("failed: {f}"),
         _ => "unlabelled".into(),
     };
-    plot::draw(
+    Ok(plot::draw(
         out,
         &[
             Panel {
@@ -528,7 +372,7 @@ fn plot_episode(dir: &Path, episode: usize, out: &Path, threshold: f64) -> Resul
                 log_y: false,
             },
         ],
-    )
+    )?)
 }
 
 /// `fact bench sim` settings.

@@ -79,7 +79,7 @@ fn smoke_protocol_runs_every_stage_resumes_and_shards() {
     // Provenance names the commit the binary was built from, and the checkout it ran in.
     let prov = std::fs::read_to_string(a.join("provenance.jsonl")).unwrap();
     let first: serde_json::Value = serde_json::from_str(prov.lines().next().unwrap()).unwrap();
-    let built = env!("FACT_BUILD_COMMIT");
+    let built = fact_bench::BUILD_COMMIT;
     if !built.is_empty() {
         assert_eq!(first["commit"], built, "{prov}");
     }

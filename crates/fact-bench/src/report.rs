@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use crate::{Context, Result};
 use fact_core::TaskId;
 use fact_eval::diagnose::CLASSES;
 use fact_eval::rollout::read_log;
@@ -281,7 +281,7 @@ pub fn record_provenance(out: &Path) -> Result<()> {
             .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
     };
     let checkout = git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into());
-    let built = env!("FACT_BUILD_COMMIT");
+    let built = crate::BUILD_COMMIT;
     let (commit, dirty) = if built.is_empty() {
         // Built outside a git checkout: the folder's commit is the best guess.
         let dirty =

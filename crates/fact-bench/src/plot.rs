@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use anyhow::{Context, Result, bail};
+use crate::{BenchError, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -69,8 +69,8 @@ fn backend_for(path: &Path) -> Result<String> {
     Ok(ext)
 }
 
-fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
-    anyhow::anyhow!("{e:?}")
+fn err<E: std::fmt::Debug>(e: E) -> BenchError {
+    BenchError::Plot(format!("{e:?}"))
 }
 
 /// Draw into `path` with the PNG or SVG backend, chosen by its extension.
@@ -81,11 +81,11 @@ macro_rules! render {
         if backend_for(path)? == "png" {
             let $root = BitMapBackend::new(path, $size).into_drawing_area();
             $body?;
-            $root.present().with_context(what)
+            $root.present().map_err(err).with_context(what)
         } else {
             let $root = SVGBackend::new(path, $size).into_drawing_area();
             $body?;
-            $root.present().with_context(what)
+            $root.present().map_err(err).with_context(what)
         }
     }};
 }

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use anyhow::Result;
+use crate::Result;
 use fact_nn::DeviceKind;
 use fact_train::{TrainConfig, Trainer};
 use indicatif::{ProgressBar, ProgressStyle};

@@ -15,7 +15,7 @@
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, Result, bail};
+use crate::{BenchError, Context, Result};
 use fact_core::TaskId;
 use fact_eval::{EVAL_SEED, EvalSpec, Summary};
 use fact_nn::DeviceKind;
@@ -24,8 +24,8 @@ use fact_sim::EnvConfig;
 use fact_train::{SourceConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::collect::collect_into;
 use crate::eval::run_eval;
-use crate::sim::collect_into;
 use crate::train::run_training;
 
 /// The main job's protocol, embedded so that `fact quickstart` needs no file.
@@ -270,7 +270,7 @@ impl Protocol {
     /// Parse and check TOML text.
     pub fn from_toml(text: &str) -> Result<Self> {
         let raw: toml::Table = toml::from_str(text)?;
-        fact_train::reject_non_finite(&raw)?;
+        fact_train::reject_non_finite(&raw).map_err(|e| BenchError::Invalid(e.to_string()))?;
         let p: Self = toml::from_str(text)?;
         p.validate()?;
         Ok(p)
@@ -514,25 +514,6 @@ impl Layout {
     }
 }
 
-/// Parse `i/N`.
-pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
-    let (i, n) = s
-        .split_once('/')
-        .with_context(|| format!("--shard {s:?}: write it as i/N, e.g. 0/4"))?;
-    let (i, n): (usize, usize) = (
-        i.trim()
-            .parse()
-            .with_context(|| format!("--shard {s:?}: i"))?,
-        n.trim()
-            .parse()
-            .with_context(|| format!("--shard {s:?}: N"))?,
-    );
-    if n == 0 || i >= n {
-        bail!("--shard {s:?}: need 0 <= i < N");
-    }
-    Ok((i, n))
-}
-
 /// What to run of a protocol.
 pub struct RunOptions {
     /// Tables to run (empty: all); `base` alone runs only the data and bases.
@@ -691,7 +672,7 @@ fn pretrain_encoder(
         v.steps,
         datasets.len()
     );
-    let args = crate::localise::ProbeLocaliseArgs {
+    let args = crate::localise::ProbeConfig {
         dataset: datasets.to_vec(),
         encoder: p.vision.encoder,
         keypoints: p.vision.keypoints,
@@ -705,9 +686,7 @@ fn pretrain_encoder(
         from: None,
         frozen: false,
         save_encoder: Some(path.clone()),
-        out: None,
-        json: false,
-        device: crate::args::DeviceArgs { device },
+        device,
     };
     std::fs::create_dir_all(layout.0.join("base"))?;
     let policy = p.base.policy_config()?;
@@ -716,7 +695,7 @@ fn pretrain_encoder(
         &layout.0.join("base").join("encoder-probe.json"),
         serde_json::to_string_pretty(&r)?.as_bytes(),
     )?;
-    crate::localise::print(&r);
+    print!("{}", crate::localise::table(&r));
     Ok(path)
 }
 
@@ -929,11 +908,7 @@ mod tests {
     }
 
     #[test]
-    fn bad_references_and_shards_are_named() {
-        assert!(parse_shard("1/3").is_ok());
-        for s in ["3/3", "x", "1/0", "a/b"] {
-            assert!(parse_shard(s).unwrap_err().to_string().contains(s));
-        }
+    fn a_bad_reference_is_named() {
         let text = QUICKSTART.replace("baseline = \"pi05\"", "baseline = \"pi9\"");
         let e = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
         assert!(e.contains("pi9"), "{e}");

@@ -1,0 +1,202 @@
+//! Closed-loop evaluation of a checkpoint in simulation (`fact eval`, a protocol's evaluation
+//! stage): the environment it was trained for, resumable rollouts with a progress bar, the
+//! summary and the localisation plot.
+
+use std::path::Path;
+
+use fact_eval::rollout::read_log;
+use fact_eval::{Actor, DiagnoseConfig, EvalSpec, Summary};
+use fact_nn::DeviceKind;
+use fact_policy::load_policy;
+use fact_sim::{EnvConfig, Workspace};
+
+use crate::collect::bar;
+use crate::{Context, Result};
+
+/// What a rollout log records it evaluated: the checkpoint's content hash
+/// (`checkpoint sha256:<hex>`), so a log is never resumed against a retrained checkpoint.
+pub fn checkpoint_identity(checkpoint: &Path) -> Result<String> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut f = std::fs::File::open(checkpoint)
+        .with_context(|| format!("reading {}", checkpoint.display()))?;
+    let mut h = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f
+            .read(&mut buf)
+            .with_context(|| format!("reading {}", checkpoint.display()))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
+    Ok(format!("checkpoint sha256:{hex}"))
+}
+
+/// An in-process policy per worker, from a checkpoint.
+pub fn policy_actor(
+    checkpoint: &Path,
+    device: DeviceKind,
+) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
+    let device = fact_nn::device(device, false);
+    let p = load_policy(checkpoint, &device)
+        .map_err(|e| fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display())))?;
+    Ok(Box::new(p))
+}
+
+/// The environment for a checkpoint: images at the policy's size; objects placed over
+/// `workspace` when given, else as in the data it was trained on.
+/// The checkpoint records the data's simulator settings (`fact.simulator`); older checkpoints
+/// are looked up through their first dataset's folder. Where neither is found the paper's area
+/// is used, and a warning says so.
+pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) -> Result<EnvConfig> {
+    let ck = fact_policy::Checkpoint::read(checkpoint)?;
+    let workspace = match workspace {
+        Some(w) => w,
+        None => recorded_workspace(&ck, checkpoint)?.unwrap_or_default(),
+    };
+    Ok(EnvConfig {
+        image_size: ck.policy.image_size,
+        timeout,
+        workspace,
+        ..Default::default()
+    })
+}
+
+/// Where the checkpoint's training data placed objects, if that can be known.
+fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Option<Workspace>> {
+    if let Some(text) = ck.meta.get(fact_train::trainer::META_SIMULATOR) {
+        let what = format!(
+            "{}: {}",
+            path.display(),
+            fact_train::trainer::META_SIMULATOR
+        );
+        let v: serde_json::Value =
+            serde_json::from_str(text).with_context(|| format!("{what} is not JSON"))?;
+        return Ok(Some(crate::collect::env_of(&v, &what)?.workspace));
+    }
+    let trained: Option<fact_train::TrainConfig> = ck
+        .meta
+        .get("fact.train")
+        .and_then(|t| serde_json::from_str(t).ok());
+    let Some(fact_train::SourceConfig::Lerobot { paths }) = trained.map(|t| t.source) else {
+        return Ok(None);
+    };
+    let Some(first) = paths.first() else {
+        return Ok(None);
+    };
+    if !Path::new(first).is_dir() {
+        let ws = Workspace::default();
+        tracing::warn!(
+            "{}: its training data {first} is not found from here, and the checkpoint does not \
+             record where objects were placed: using the paper's {:.0} x {:.0} cm (give \
+             --workspace X,Y to choose)",
+            path.display(),
+            100.0 * ws.size[0],
+            100.0 * ws.size[1]
+        );
+        return Ok(None);
+    }
+    Ok(crate::collect::recorded_env(Path::new(first))?.map(|e| e.workspace))
+}
+
+/// Run (or resume) an evaluation into `out`, with a progress bar; returns its summary.
+pub fn run_eval(
+    checkpoint: &Path,
+    spec: &EvalSpec,
+    workers: usize,
+    device: DeviceKind,
+    out: &Path,
+    label: &str,
+) -> Result<Summary> {
+    let log = out.join("rollouts.jsonl");
+    let spec = &EvalSpec {
+        evaluated: Some(checkpoint_identity(checkpoint)?),
+        ..spec.clone()
+    };
+    let pb = bar(spec.rollouts as u64, label);
+    let done = read_log(&log, Some(spec))?
+        .iter()
+        .filter(|r| r.index < spec.rollouts)
+        .count();
+    pb.set_position(done as u64);
+    let successes = std::sync::atomic::AtomicUsize::new(0);
+    let records = fact_eval::evaluate(
+        spec,
+        workers,
+        &|| policy_actor(checkpoint, device),
+        Some(&log),
+        &|r| {
+            use std::sync::atomic::Ordering::Relaxed;
+            let ok = if r.success {
+                successes.fetch_add(1, Relaxed) + 1
+            } else {
+                successes.load(Relaxed)
+            };
+            // Successes among the rollouts run now (resumed ones are not counted).
+            pb.set_message(format!("{label} ({ok} new successes)"));
+            pb.inc(1);
+        },
+    )?;
+    pb.finish_and_clear();
+    let cfg = DiagnoseConfig {
+        time_limit: Some(spec.env.timeout),
+        ..Default::default()
+    };
+    let summary = Summary::new(spec.task, &records, &cfg);
+    fact_core::atomic_write(
+        &out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?.as_bytes(),
+    )
+    .with_context(|| format!("writing {}", out.join("summary.json").display()))?;
+    let ws = spec.env.workspace;
+    if ws.size.iter().any(|&s| s > 0.0) {
+        crate::plot::draw_localisation(
+            &out.join(LOCALISATION_PLOT),
+            &[localisation_panel(label, &records, &ws)],
+        )?;
+    }
+    Ok(summary)
+}
+
+/// The localisation plot an evaluation over a workspace with an area writes beside its
+/// summary.
+pub const LOCALISATION_PLOT: &str = "localisation.png";
+
+/// The rollouts of an evaluation on a localisation map (those whose object's place is known).
+pub fn localisation_panel(
+    title: &str,
+    records: &[fact_eval::RolloutRecord],
+    ws: &fact_sim::Workspace,
+) -> crate::plot::LocalisationPanel {
+    crate::plot::LocalisationPanel {
+        title: title.to_string(),
+        center: ws.center,
+        size: ws.size,
+        rollouts: records
+            .iter()
+            .filter_map(|r| {
+                r.object_xy.map(|xy| crate::plot::PlacedRollout {
+                    xy,
+                    success: r.success,
+                    closest_mm: r.closest_mm,
+                })
+            })
+            .collect(),
+    }
+}
+
+/// Read a summary.json (or the one in a folder).
+pub fn read_summary(path: &Path) -> Result<Summary> {
+    let file = if path.is_dir() {
+        path.join("summary.json")
+    } else {
+        path.to_path_buf()
+    };
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    serde_json::from_str(&text)
+        .with_context(|| format!("{}: not an evaluation summary", file.display()))
+}
