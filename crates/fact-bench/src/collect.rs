@@ -94,6 +94,7 @@ pub fn env_of(simulator: &serde_json::Value, what: &str) -> Result<EnvConfig> {
         .with_context(|| format!("{what} has no valid `env`"))
 }
 
+/// Parallel workers by default: one per core.
 pub fn default_workers() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }

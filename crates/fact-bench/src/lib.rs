@@ -15,6 +15,8 @@
 //!
 //! The `fact` command (crate `fact-cli`) is argument handling and printing over these.
 
+#![warn(missing_docs)]
+
 /// Return early with [`BenchError::Invalid`] and a formatted message.
 macro_rules! bail {
     ($($t:tt)*) => {
