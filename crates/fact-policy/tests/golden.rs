@@ -1,0 +1,223 @@
+//! The policy's numbers, recorded: for the `tiny` and `small` presets under every variant and
+//! force method, on fixed seeds, the flow loss of a fixed batch, the norm of its gradient and the
+//! actions the cached sampler gives are compared with `tests/golden/values.json`, written by the
+//! code as it was when the file was last blessed. A change to the model's code that moves any of
+//! them by more than 1e-6 (relative to the value, or absolute below 1) fails here; a change
+//! meant to move them is blessed again with `FACT_BLESS=1 cargo test --release --workspace
+//! --test golden` and says so in its commit. (The `pi05_base` preset, 300 M parameters, is left
+//! out: minutes per case on 2 cores.)
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use burn::tensor::Device;
+use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
+use fact_nn::params::{param_grads, param_values, set_param_values};
+use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
+use fact_policy::{
+    ForceMethod, InferenceWeights, NoiseSchedule, NormStats, PolicyConfig, PolicyModel, Variant,
+    prepare_input,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// What is recorded of one (preset, variant, force method).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Case {
+    /// The batch's mean flow loss.
+    loss: f32,
+    /// Each sample's loss.
+    per_sample: Vec<f32>,
+    /// The L2 norm of the gradient of the mean loss over every parameter.
+    grad_norm: f32,
+    /// The cached sampler's action chunks (batch x horizon x action_dim, flat).
+    actions: Vec<f32>,
+}
+
+fn golden_file() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden/values.json")
+}
+
+/// An observation whose F/T pushes `fz` newtons (a ramp in the history), with seeded state and
+/// pixels.
+fn observation(c: &PolicyConfig, fz: f32, seed: u64) -> Observation {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "insert the key");
+    o.state = (0..c.state_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    for img in &mut o.images {
+        img.rgb
+            .iter_mut()
+            .for_each(|p| *p = rng.random_range(0..=255));
+    }
+    let mut window = |level: f32| {
+        ForceWindow(
+            (0..WINDOW_LEN * WRENCH_DIM)
+                .map(|i| {
+                    let f = if i % WRENCH_DIM == 2 { fz * level } else { 0.0 };
+                    f + rng.random_range(-0.05..0.05)
+                })
+                .collect(),
+        )
+    };
+    o.history = (0..HISTORY_LEN)
+        .map(|h| window(h as f32 / HISTORY_LEN as f32))
+        .collect();
+    o.wrench = window(1.0);
+    o
+}
+
+/// Every weight replaced by U(-0.3, 0.3), so that zero-initialised paths are live.
+fn randomized(m: PolicyModel, seed: u64) -> PolicyModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<Vec<f32>> = param_values(&m)
+        .into_iter()
+        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
+        .collect();
+    set_param_values(m, &v)
+}
+
+fn measure(cfg: &PolicyConfig) -> Case {
+    let obs = [
+        observation(cfg, 6.0, 11),
+        observation(cfg, 0.2, 12),
+        observation(cfg, 2.0, 13),
+    ];
+    let refs: Vec<&Observation> = obs.iter().collect();
+    let norm = NormStats::identity(cfg.state_dim, cfg.action_dim);
+    let b = obs.len();
+    // The loss and its gradient, on the autodiff device.
+    let ad = Device::flex().autodiff();
+    let m = randomized(PolicyModel::new(cfg, 1, &ad), 2);
+    let input = prepare_input(cfg, &norm, &refs, &[0, 1, 2], &ad).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let actions: Vec<f32> = (0..b * cfg.horizon * cfg.action_dim)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let targets = FlowTargets::draw(
+        actions,
+        vec![1.0; b * cfg.horizon],
+        b,
+        &NoiseSchedule::pi05(),
+        &mut rng,
+    );
+    let (loss, per) = flow_loss(&m, &input, &targets);
+    let per_sample = fact_nn::to_vec(per);
+    let loss_value = fact_nn::to_vec(loss.clone())[0];
+    let mut grads = loss.backward();
+    let grad_norm = param_grads(&m, &mut grads)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .map(|g| (g as f64) * (g as f64))
+        .sum::<f64>()
+        .sqrt() as f32;
+    // The cached sampler, on the plain device, with the same weights.
+    let dev = Device::flex();
+    let m = randomized(PolicyModel::new(cfg, 1, &dev), 2);
+    let input = prepare_input(cfg, &norm, &refs, &[0, 1, 2], &dev).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let noise = draw_noise(&mut rng, b, cfg.horizon, cfg.action_dim);
+    let actions = sample(&m, &InferenceWeights::new(&m), &input, noise, 5);
+    Case {
+        loss: loss_value,
+        per_sample,
+        grad_norm,
+        actions,
+    }
+}
+
+fn cases() -> BTreeMap<String, Case> {
+    let mut out = BTreeMap::new();
+    for preset in ["tiny", "small"] {
+        for variant in [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms] {
+            for name in ForceMethod::NAMES {
+                let method: ForceMethod = name.parse().unwrap();
+                let cfg = PolicyConfig::preset(preset)
+                    .unwrap()
+                    .with_variant(variant)
+                    .with_force(method, false);
+                out.insert(format!("{preset} {variant} {name}"), measure(&cfg));
+            }
+        }
+    }
+    out
+}
+
+fn close(a: f32, b: f32) -> bool {
+    (a - b).abs() <= 1e-6 * b.abs().max(1.0)
+}
+
+#[test]
+fn losses_gradients_and_sampled_actions_are_the_recorded_ones() {
+    let now = cases();
+    let path = golden_file();
+    if std::env::var_os("FACT_BLESS").is_some() {
+        let text = serde_json::to_string_pretty(&now).unwrap();
+        std::fs::write(&path, text + "\n").unwrap();
+        eprintln!("blessed {} ({} cases)", path.display(), now.len());
+        return;
+    }
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("{}: {e} (write it with FACT_BLESS=1)", path.display()));
+    let recorded: BTreeMap<String, Case> = serde_json::from_str(&text).unwrap();
+    let names = |m: &BTreeMap<String, Case>| m.keys().cloned().collect::<Vec<_>>();
+    assert_eq!(
+        names(&now),
+        names(&recorded),
+        "the cases measured are not the recorded ones: bless again if a preset, variant or force method was added"
+    );
+    let mut wrong = Vec::new();
+    for (name, got) in &now {
+        let want = &recorded[name];
+        let mut check = |what: &str, a: &[f32], b: &[f32]| {
+            if a.len() != b.len() {
+                wrong.push(format!(
+                    "{name}: {what} has {} values, recorded {}",
+                    a.len(),
+                    b.len()
+                ));
+            } else if let Some((i, (x, y))) = a
+                .iter()
+                .zip(b)
+                .enumerate()
+                .find(|(_, (x, y))| !close(**x, **y))
+            {
+                wrong.push(format!("{name}: {what}[{i}] is {x}, recorded {y}"));
+            }
+        };
+        check("loss", &[got.loss], &[want.loss]);
+        check("per-sample loss", &got.per_sample, &want.per_sample);
+        check("gradient norm", &[got.grad_norm], &[want.grad_norm]);
+        check("actions", &got.actions, &want.actions);
+    }
+    assert!(wrong.is_empty(), "{}", wrong.join("\n"));
+}
+
+/// The recorded numbers are not vacuous: the force methods move the loss and the actions away
+/// from the plain policy's, and every case's values are finite.
+#[test]
+fn the_recorded_cases_differ_between_force_methods_and_are_finite() {
+    if std::env::var_os("FACT_BLESS").is_some() {
+        return; // the file is being written by the other test
+    }
+    let text = std::fs::read_to_string(golden_file()).unwrap();
+    let recorded: BTreeMap<String, Case> = serde_json::from_str(&text).unwrap();
+    for (name, c) in &recorded {
+        let all = [c.loss, c.grad_norm]
+            .into_iter()
+            .chain(c.per_sample.iter().copied())
+            .chain(c.actions.iter().copied());
+        assert!(all.into_iter().all(f32::is_finite), "{name}");
+        if name.ends_with(" none") {
+            continue;
+        }
+        let plain = &recorded[&format!("{} none", name.rsplit_once(' ').unwrap().0)];
+        assert!(
+            c.loss != plain.loss && c.actions != plain.actions,
+            "{name}: the same numbers as the plain policy"
+        );
+    }
+}
