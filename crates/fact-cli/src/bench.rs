@@ -150,8 +150,8 @@ fn rollout_latency(
         let input = policy.prepare(&[&obs], 0)?;
         let t = Instant::now();
         std::hint::black_box(sample(
-            &policy.model,
-            &policy.inference,
+            policy.model(),
+            policy.inference(),
             &input,
             noise.to_vec(),
             c.sample_steps,

@@ -123,19 +123,21 @@ pub fn prepare_input(
     })
 }
 
-/// A trained policy: network, normalisation statistics, device.
+/// A trained policy: network, normalisation statistics, device. Its fields are private, so the
+/// sampler's weights ([`InferenceWeights`], built once from the merged model) can never drift
+/// from the model they were built from.
 #[derive(Debug)]
 pub struct Policy {
-    /// The network.
-    pub model: PolicyModel,
+    /// The network (LoRA adapters merged).
+    model: PolicyModel,
     /// Its weights rearranged for the sampler.
-    pub inference: InferenceWeights,
+    inference: InferenceWeights,
     /// Encoded F/T history windows kept across calls (FACT); cleared by [`Policy::reset`].
-    pub window_cache: WindowCache,
+    window_cache: WindowCache,
     /// The statistics it was trained with.
-    pub norm: NormStats,
+    norm: NormStats,
     /// Where it runs.
-    pub device: Device,
+    device: Device,
 }
 
 impl Policy {
@@ -167,6 +169,31 @@ impl Policy {
     /// The policy's config.
     pub fn config(&self) -> &PolicyConfig {
         &self.model.config
+    }
+
+    /// The network (its LoRA adapters merged).
+    pub fn model(&self) -> &PolicyModel {
+        &self.model
+    }
+
+    /// The sampler's arrangement of the network's weights.
+    pub fn inference(&self) -> &InferenceWeights {
+        &self.inference
+    }
+
+    /// The encoded F/T history windows kept since the last [`Policy::reset`].
+    pub fn window_cache(&self) -> &WindowCache {
+        &self.window_cache
+    }
+
+    /// The normalisation statistics it was trained with.
+    pub fn norm(&self) -> &NormStats {
+        &self.norm
+    }
+
+    /// Where it runs.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 
     /// Tensors for a batch of observations (force-to-noise draws from `seed`).

@@ -290,7 +290,7 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
         // The current window is encoded too (its token), and reused when it enters the
         // history at the next step: one new window per step.
         assert_eq!(
-            warm.window_cache.len(),
+            warm.window_cache().len(),
             HISTORY_LEN + 1 + step,
             "step {step}: one new window per step"
         );
@@ -301,7 +301,7 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
         }
     }
     warm.reset();
-    assert!(warm.window_cache.is_empty());
+    assert!(warm.window_cache().is_empty());
 }
 
 /// The sampler's fast path (prefix cache, fused weights) gives the actions of the plain joint

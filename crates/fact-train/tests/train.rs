@@ -221,7 +221,7 @@ fn nan_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint() {
     )
     .unwrap();
     assert!(
-        fact_nn::params::param_values(&p.model)
+        fact_nn::params::param_values(p.model())
             .iter()
             .flatten()
             .all(|v| v.is_finite())
@@ -431,7 +431,7 @@ fn every_force_method_and_ablation_trains_and_its_loss_falls() {
             &burn::tensor::Device::flex(),
         )
         .unwrap();
-        assert!(p.model.force.is_some());
+        assert!(p.model().force.is_some());
         let (o, _) = SyntheticSource::new(
             SyntheticConfig {
                 samples: 512,
@@ -455,10 +455,10 @@ fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
     let base_ck = base_dir.path().join("checkpoint.safetensors");
     let base = load_policy(&base_ck, &burn::tensor::Device::flex()).unwrap();
     let base_values: std::collections::BTreeMap<String, Vec<f32>> =
-        fact_nn::params::param_info(&base.model)
+        fact_nn::params::param_info(base.model())
             .into_iter()
             .map(|i| i.name)
-            .zip(fact_nn::params::param_values(&base.model))
+            .zip(fact_nn::params::param_values(base.model()))
             .collect();
 
     let mut post = tiny_config(8);
@@ -513,7 +513,7 @@ fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
         &burn::tensor::Device::flex(),
     )
     .unwrap();
-    assert!(!p.model.has_lora() && p.model.force.is_some());
+    assert!(!p.model().has_lora() && p.model().force.is_some());
     let mut more = post.clone();
     more.steps = 10;
     let mut r = Trainer::resume(
@@ -796,7 +796,7 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     let policy = load_policy(&t.checkpoint_path(), &burn::tensor::Device::flex()).unwrap();
     let mut want = names(&plain);
     want.extend(["localise.weight".to_string(), "localise.bias".to_string()]);
-    let mut got = names(&policy.model);
+    let mut got = names(policy.model());
     let o = source(&cfg).get(3).unwrap().observation;
     assert!(
         policy
