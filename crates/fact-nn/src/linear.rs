@@ -69,6 +69,16 @@ impl Linear {
         self
     }
 
+    /// The weight this layer applies, `(d_in, d_out)`: `W`, plus `(alpha / r) A B` while an
+    /// adapter is unmerged (what [`Linear::forward`] computes, as one matrix, for callers that
+    /// fuse several layers' weights).
+    pub fn effective_weight(&self) -> Tensor<2> {
+        match &self.lora {
+            Some(l) => self.weight.val() + l.a.val().matmul(l.b.val()).mul_scalar(l.scale),
+            None => self.weight.val(),
+        }
+    }
+
     /// Parameter count of a `Linear(d_in, d_out)`, without building it.
     pub fn count(d_in: usize, d_out: usize, bias: bool) -> usize {
         d_in * d_out + if bias { d_out } else { 0 }

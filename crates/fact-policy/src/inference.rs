@@ -47,17 +47,22 @@ struct FusedLayer {
 }
 
 impl FusedLayer {
+    /// The layer's projections fused, each with its LoRA adapter when one is unmerged (the
+    /// others, `o` and `down`, run through their own LoRA-aware `forward`).
     fn new(attn: &AttnWeights, mlp: &GatedMlp) -> Self {
         Self {
             qkv: Tensor::cat(
                 vec![
-                    attn.q.weight.val(),
-                    attn.k.weight.val(),
-                    attn.v.weight.val(),
+                    attn.q.effective_weight(),
+                    attn.k.effective_weight(),
+                    attn.v.effective_weight(),
                 ],
                 1,
             ),
-            gate_up: Tensor::cat(vec![mlp.gate.weight.val(), mlp.up.weight.val()], 1),
+            gate_up: Tensor::cat(
+                vec![mlp.gate.effective_weight(), mlp.up.effective_weight()],
+                1,
+            ),
         }
     }
 

@@ -306,6 +306,63 @@ fn lora_starts_as_the_base_and_merged_equals_unmerged() {
     );
 }
 
+/// The cached sampler on a model whose LoRA adapters are not merged gives the actions of the
+/// joint network and of the merged model: its fused projections carry the adapters too.
+#[test]
+fn the_cached_sampler_of_an_unmerged_lora_model_is_the_merged_models() {
+    let device = dev();
+    for variant in VARIANTS {
+        let c = PolicyConfig::tiny().with_variant(variant);
+        let lora = fact_policy::LoraConfig {
+            rank: 4,
+            alpha: 8.0,
+        };
+        let adapted = randomized(&c, 31).with_lora(&lora, 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(32);
+        let values: Vec<Vec<f32>> = param_info(&adapted)
+            .iter()
+            .zip(param_values(&adapted))
+            .map(|(i, v)| {
+                if i.name.contains(".lora.") {
+                    v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect()
+                } else {
+                    v
+                }
+            })
+            .collect();
+        let adapted = set_param_values(adapted, &values);
+        let input = adapted.fake_input(2, 0, &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(33);
+        let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
+        let cached = sample(
+            &adapted,
+            &InferenceWeights::new(&adapted),
+            &input,
+            noise.clone(),
+            6,
+        );
+        let joint = sample_uncached(&adapted, &input, noise.clone(), 6);
+        let merged = adapted.clone().merge_lora();
+        let of_merged = sample(&merged, &InferenceWeights::new(&merged), &input, noise, 6);
+        let worst = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max)
+        };
+        assert!(
+            worst(&cached, &joint) < 1e-4,
+            "{variant:?}: cached and joint differ by {}",
+            worst(&cached, &joint)
+        );
+        assert!(
+            worst(&cached, &of_merged) < 1e-4,
+            "{variant:?}: unmerged and merged differ by {}",
+            worst(&cached, &of_merged)
+        );
+    }
+}
+
 #[test]
 fn a_spatial_softmax_keypoint_lands_on_the_brightest_spot_and_reads_its_features() {
     use fact_policy::backbone::spatial_keypoints;
