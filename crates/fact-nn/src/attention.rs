@@ -52,3 +52,42 @@ pub struct KvCache {
     /// Prefix length.
     pub len: usize,
 }
+
+/// Split `(batch, len, heads * dh)` into `(batch, heads, len, dh)`.
+pub fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
+    let [b, l, _] = x.dims();
+    x.reshape([b, l, heads, dh]).swap_dims(1, 2)
+}
+
+/// Merge `(batch, heads, len, dh)` into `(batch, len, heads * dh)`.
+pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+    let [b, h, l, dh] = x.dims();
+    x.swap_dims(1, 2).reshape([b, l, h * dh])
+}
+
+/// burn's fused attention kernel, for the inference path (the training path uses
+/// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
+/// that both agree).
+pub fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>) -> Tensor<4> {
+    let [b, h, lq, _] = q.dims();
+    let lk = k.dims()[2];
+    burn::tensor::module::attention(
+        q,
+        k,
+        v,
+        None,
+        bias.map(|bias| bias.clone().expand([b, h, lq, lk])),
+        burn::tensor::ops::AttentionModuleOptions::default(),
+    )
+}
+
+/// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
+pub fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
+    let [b, kv, l, dh] = x.dims();
+    if kv == heads {
+        return x;
+    }
+    let rep = heads / kv;
+    let x: Tensor<5> = x.reshape([b, kv, 1, l, dh]).repeat_dim(2, rep);
+    x.reshape([b, heads, l, dh])
+}

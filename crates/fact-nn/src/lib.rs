@@ -16,7 +16,9 @@ pub mod params;
 mod tcn;
 mod time;
 
-pub use attention::{KvCache, LayerKv, attention_bias, sdpa};
+pub use attention::{
+    KvCache, LayerKv, attention_bias, fused_sdpa, merge_heads, repeat_kv, sdpa, split_heads,
+};
 pub use device::{DeviceKind, device};
 pub use error::NnError;
 pub use gate::contact_gate;

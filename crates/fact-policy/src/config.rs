@@ -426,6 +426,18 @@ impl PolicyConfig {
         Ok(())
     }
 
+    /// The sizes the force modules are built against.
+    pub fn force_dims(&self) -> crate::force::ForceDims {
+        crate::force::ForceDims {
+            d_backbone: self.d_backbone,
+            d_expert: self.d_expert,
+            layers: self.layers,
+            heads: self.heads,
+            head_dim: self.head_dim,
+            horizon: self.horizon,
+        }
+    }
+
     /// The same config with another force method.
     pub fn with_force(mut self, method: ForceMethod, noise: bool) -> Self {
         self.force = ForceConfig { method, noise };

@@ -12,6 +12,7 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 
 use crate::inference::InferenceWeights;
+pub use crate::inference::step_times;
 use crate::model::{PolicyInput, PolicyModel};
 use crate::schedule::NoiseSchedule;
 
@@ -174,11 +175,4 @@ fn integrate(
         x = x + v.mul_scalar(dt);
     }
     to_vec(x)
-}
-
-/// The flow times at which an `steps`-step Euler sampler evaluates the velocity:
-/// `1 + i dt` with `dt = -1/steps`, i = 0..steps (computed in f32 exactly as the sampler does).
-pub fn step_times(steps: usize) -> Vec<f32> {
-    let dt = -1.0 / steps as f32;
-    (0..steps).map(|i| 1.0 + i as f32 * dt).collect()
 }

@@ -10,14 +10,16 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
-use fact_nn::{GatedMlp, KvCache, LayerKv, gelu_tanh, rms_normalize};
+use fact_nn::{
+    GatedMlp, KvCache, LayerKv, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, rms_normalize,
+    split_heads,
+};
 
 use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
 use crate::expert::{ExpertNorm, gated_residual};
-use crate::model::{
-    ForceConditioning, PolicyInput, PolicyModel, fused_sdpa, merge_heads, repeat_kv, split_heads,
-};
+use crate::force::ForceConditioning;
+use crate::model::{PolicyInput, PolicyModel};
 
 /// What the sampler keeps per observation: the keys and values of prefix and pi0's state
 /// token, those of the extra (force) tokens, and the force conditioning.
@@ -162,7 +164,7 @@ impl InferenceWeights {
             (!weights.is_empty()).then(|| (Tensor::cat(weights, 1), Tensor::cat(biases, 0)));
         let c = &model.config;
         let per_step = match &modulation {
-            Some((wm, bm)) if c.variant.adarms() => crate::flow::step_times(c.sample_steps)
+            Some((wm, bm)) if c.variant.adarms() => step_times(c.sample_steps)
                 .into_iter()
                 .map(|tau| {
                     let device = wm.device();
@@ -432,4 +434,11 @@ impl PolicyModel {
             None => self.expert.action_out.forward(y),
         }
     }
+}
+
+/// The flow times at which an `steps`-step Euler sampler evaluates the velocity:
+/// `1 + i dt` with `dt = -1/steps`, i = 0..steps (computed in f32 exactly as the sampler does).
+pub fn step_times(steps: usize) -> Vec<f32> {
+    let dt = -1.0 / steps as f32;
+    (0..steps).map(|i| 1.0 + i as f32 * dt).collect()
 }

@@ -29,10 +29,10 @@ pub use checkpoint::{
 pub use config::{ImageEncoder, PolicyConfig, Variant, VisionConfig};
 pub use cost::SamplingCost;
 pub use error::PolicyError;
-pub use force::{ForceConfig, ForceMethod};
+pub use force::{ForceConditioning, ForceConfig, ForceMethod};
 pub use inference::{InferenceWeights, SampleCache};
 pub use lora::LoraConfig;
-pub use model::{ForceConditioning, PolicyInput, PolicyModel};
+pub use model::{PolicyInput, PolicyModel};
 pub use normalize::{NormConfig, NormMode, NormStats};
 pub use policy::{Policy, prepare_input, push_image};
 pub use schedule::NoiseSchedule;

@@ -15,32 +15,14 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{Init, Linear, attention_bias, sdpa};
+use fact_nn::{
+    Init, Linear, attention_bias, fused_sdpa, merge_heads, repeat_kv, sdpa, split_heads,
+};
 
 use crate::backbone::{AttnWeights, Backbone};
 use crate::config::PolicyConfig;
 use crate::expert::{Expert, gated_residual};
-use crate::force::{ForceEncoder, ForceModule, WrenchInput};
-
-/// What a force encoder hands the policy (FACT's extension point). Without it the model is
-/// exactly the plain policy.
-#[derive(Debug, Clone, Default)]
-pub struct ForceConditioning {
-    /// `(batch, n, d_expert)` tokens placed before the action tokens.
-    pub extra_tokens: Option<Tensor<3>>,
-    /// `(batch, d_expert)` added to every expert norm's scale.
-    pub delta_gamma: Option<Tensor<2>>,
-    /// `(batch or 1, layers, heads * head_dim)`: per layer, the gate on the action tokens'
-    /// attention to the extra tokens (ones when absent). Encoders zero-initialise it.
-    pub extra_gates: Option<Tensor<3>>,
-}
-
-impl ForceConditioning {
-    /// Number of extra suffix tokens.
-    pub fn extra_len(&self) -> usize {
-        self.extra_tokens.as_ref().map_or(0, |t| t.dims()[1])
-    }
-}
+use crate::force::{ForceConditioning, ForceEncoder, ForceModule, WrenchInput};
 
 /// A batch of observations as tensors.
 #[derive(Debug, Clone)]
@@ -91,39 +73,6 @@ struct Masks {
     joint: Tensor<4>,
 }
 
-/// Split `(batch, len, heads * dh)` into `(batch, heads, len, dh)`.
-pub(crate) fn split_heads(x: Tensor<3>, heads: usize, dh: usize) -> Tensor<4> {
-    let [b, l, _] = x.dims();
-    x.reshape([b, l, heads, dh]).swap_dims(1, 2)
-}
-
-/// Merge `(batch, heads, len, dh)` into `(batch, len, heads * dh)`.
-pub(crate) fn merge_heads(x: Tensor<4>) -> Tensor<3> {
-    let [b, h, l, dh] = x.dims();
-    x.swap_dims(1, 2).reshape([b, l, h * dh])
-}
-
-/// burn's fused attention kernel, for the inference path (the training path uses
-/// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
-/// that both agree).
-pub(crate) fn fused_sdpa(
-    q: Tensor<4>,
-    k: Tensor<4>,
-    v: Tensor<4>,
-    bias: Option<&Tensor<4>>,
-) -> Tensor<4> {
-    let [b, h, lq, _] = q.dims();
-    let lk = k.dims()[2];
-    burn::tensor::module::attention(
-        q,
-        k,
-        v,
-        None,
-        bias.map(|bias| bias.clone().expand([b, h, lq, lk])),
-        burn::tensor::ops::AttentionModuleOptions::default(),
-    )
-}
-
 /// The action tokens' attention to the extra (force) tokens, scaled per channel by layer
 /// `layer`'s gate: `q`: `(batch, heads, horizon, dh)`, `k`, `v`: `(batch, heads, n, dh)`;
 /// returns `(batch, horizon, heads * dh)`. A separate softmax, so that with a zero gate the
@@ -152,17 +101,6 @@ pub(crate) fn extra_attention(
     }
 }
 
-/// Repeat key/value heads for grouped-query attention: `(b, kv, l, dh)` -> `(b, heads, l, dh)`.
-pub(crate) fn repeat_kv(x: Tensor<4>, heads: usize) -> Tensor<4> {
-    let [b, kv, l, dh] = x.dims();
-    if kv == heads {
-        return x;
-    }
-    let rep = heads / kv;
-    let x: Tensor<5> = x.reshape([b, kv, 1, l, dh]).repeat_dim(2, rep);
-    x.reshape([b, heads, l, dh])
-}
-
 fn qkv(w: &AttnWeights, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
     let q = split_heads(w.q.forward(x.clone()), c.heads, c.head_dim);
     let k = repeat_kv(
@@ -179,7 +117,7 @@ impl PolicyModel {
         let mut init = Init::new(seed, device);
         let backbone = Backbone::new(&mut init, config);
         let expert = Expert::new(&mut init, config);
-        let force = ForceModule::new(&mut init, config);
+        let force = ForceModule::new(&mut init, &config.force, &config.force_dims());
         // Drawn last, so that every other weight is the same with and without it.
         let localise = config
             .localise_head
@@ -198,7 +136,7 @@ impl PolicyModel {
     pub fn param_counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
         let mut v = Backbone::counts(c);
         v.extend(Expert::counts(c));
-        v.extend(ForceModule::counts(c));
+        v.extend(ForceModule::counts(&c.force, &c.force_dims()));
         if c.localise_head {
             v.push(("localise", c.d_backbone * 3 + 3));
         }
@@ -209,7 +147,7 @@ impl PolicyModel {
     /// carries F/T, else whatever the input brings.
     pub fn conditioning(&self, input: &PolicyInput) -> ForceConditioning {
         match (&self.force, &input.wrench) {
-            (Some(enc), Some(w)) => enc.encode(&self.config, w),
+            (Some(enc), Some(w)) => enc.encode(&self.config.force_dims(), w),
             _ => input.force.clone(),
         }
     }
@@ -386,7 +324,7 @@ impl PolicyModel {
         prefix: Tensor<3>,
     ) -> Option<Tensor<3>> {
         match (&self.force, &input.wrench) {
-            (Some(f), Some(w)) => f.action_offset(&self.config, prefix, w),
+            (Some(f), Some(w)) => f.action_offset(&self.config.force_dims(), prefix, w),
             _ => None,
         }
     }

@@ -9,9 +9,10 @@ use rand_chacha::ChaCha8Rng;
 use crate::PolicyError;
 use crate::config::PolicyConfig;
 use crate::flow;
+use crate::force::ForceConditioning;
 use crate::force::{ForceModule, WindowCache, wrench_input};
 use crate::inference::InferenceWeights;
-use crate::model::{ForceConditioning, PolicyInput, PolicyModel};
+use crate::model::{PolicyInput, PolicyModel};
 use crate::normalize::NormStats;
 use crate::tokenizer::Tokenizer;
 
@@ -94,7 +95,7 @@ pub fn prepare_input(
         valid.extend(t.valid);
     }
     let wrench = if config.force.enabled() {
-        let threshold = ForceModule::threshold(config);
+        let threshold = ForceModule::threshold(&config.force);
         Some(wrench_input(
             &config.force,
             threshold,

@@ -21,8 +21,8 @@ use fact_nn::{CausalTcn, Init, Linear, contact_gate};
 use serde::{Deserialize, Serialize};
 
 use super::{ForceEncoder, WrenchInput, zero_gates};
-use crate::config::PolicyConfig;
-use crate::model::ForceConditioning;
+use crate::force::ForceConditioning;
+use crate::force::ForceDims;
 
 /// FACT's settings, with the paper's ablation switches (table 3).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -91,7 +91,7 @@ impl FactConfig {
         }
     }
 
-    fn hidden(&self, c: &PolicyConfig) -> usize {
+    fn hidden(&self, c: &ForceDims) -> usize {
         if self.mlp_hidden == 0 {
             c.d_expert
         } else {
@@ -124,7 +124,7 @@ pub struct FactEncoder {
 
 impl FactEncoder {
     /// Build from the policy config.
-    pub fn new(init: &mut Init, f: &FactConfig, c: &PolicyConfig) -> Self {
+    pub fn new(init: &mut Init, f: &FactConfig, c: &ForceDims) -> Self {
         let h = f.hidden(c);
         let (state1, state2, w_gamma) = if f.current {
             (
@@ -163,7 +163,7 @@ impl FactEncoder {
     }
 
     /// Parameter counts per part.
-    pub fn counts(f: &FactConfig, c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+    pub fn counts(f: &FactConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
         let h = f.hidden(c);
         let mut v = Vec::new();
         if f.current {
@@ -242,7 +242,7 @@ impl FactEncoder {
 }
 
 impl ForceEncoder for FactEncoder {
-    fn encode(&self, c: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
+    fn encode(&self, c: &ForceDims, input: &WrenchInput) -> ForceConditioning {
         let [b, _, _] = input.current.dims();
         let open = vec![1.0f32; b];
         let mask = if self.gate { &input.contact } else { &open };

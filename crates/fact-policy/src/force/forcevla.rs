@@ -16,8 +16,8 @@ use fact_nn::{GatedMlp, Init, Linear, RmsNorm, sdpa};
 use serde::{Deserialize, Serialize};
 
 use super::WrenchInput;
-use crate::config::PolicyConfig;
-use crate::model::{merge_heads, split_heads};
+use crate::force::ForceDims;
+use fact_nn::{merge_heads, split_heads};
 
 /// ForceVLA's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -40,7 +40,7 @@ impl Default for ForceVlaConfig {
 }
 
 impl ForceVlaConfig {
-    fn hidden(&self, c: &PolicyConfig) -> usize {
+    fn hidden(&self, c: &ForceDims) -> usize {
         if self.expert_hidden == 0 {
             (c.d_backbone / 2).max(1)
         } else {
@@ -72,7 +72,7 @@ pub struct ForceVlaEncoder {
 
 impl ForceVlaEncoder {
     /// Build from the policy config.
-    pub fn new(init: &mut Init, f: &ForceVlaConfig, c: &PolicyConfig) -> Self {
+    pub fn new(init: &mut Init, f: &ForceVlaConfig, c: &ForceDims) -> Self {
         let d = c.d_backbone;
         let hd = c.heads * c.head_dim;
         Self {
@@ -90,7 +90,7 @@ impl ForceVlaEncoder {
     }
 
     /// Parameter counts.
-    pub fn counts(f: &ForceVlaConfig, c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+    pub fn counts(f: &ForceVlaConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
         let d = c.d_backbone;
         let hd = c.heads * c.head_dim;
         vec![
@@ -111,7 +111,7 @@ impl ForceVlaEncoder {
     /// d_expert)`, from the prefix output `(batch, prefix_len, d_backbone)`.
     pub fn action_offset(
         &self,
-        c: &PolicyConfig,
+        c: &ForceDims,
         prefix: Tensor<3>,
         input: &WrenchInput,
     ) -> Tensor<3> {

@@ -24,9 +24,27 @@ pub use forcevla::{ForceVlaConfig, ForceVlaEncoder};
 pub use tavla::{TaVlaConfig, TaVlaEncoder};
 
 use crate::PolicyError;
-use crate::config::PolicyConfig;
-use crate::model::ForceConditioning;
 use crate::normalize::NormStats;
+
+/// What a force encoder hands the policy (FACT's extension point). Without it the model is
+/// exactly the plain policy.
+#[derive(Debug, Clone, Default)]
+pub struct ForceConditioning {
+    /// `(batch, n, d_expert)` tokens placed before the action tokens.
+    pub extra_tokens: Option<Tensor<3>>,
+    /// `(batch, d_expert)` added to every expert norm's scale.
+    pub delta_gamma: Option<Tensor<2>>,
+    /// `(batch or 1, layers, heads * head_dim)`: per layer, the gate on the action tokens'
+    /// attention to the extra tokens (ones when absent). Encoders zero-initialise it.
+    pub extra_gates: Option<Tensor<3>>,
+}
+
+impl ForceConditioning {
+    /// Number of extra suffix tokens.
+    pub fn extra_len(&self) -> usize {
+        self.extra_tokens.as_ref().map_or(0, |t| t.dims()[1])
+    }
+}
 
 /// Which force method a policy uses. In TOML: `method = "none"`, or a table
 /// `[policy.force.method.fact]` / `[policy.force.method.ta_vla]` with the method's settings.
@@ -313,11 +331,30 @@ pub fn wrench_input(
     })
 }
 
+/// The policy's sizes a force method is built against
+/// ([`PolicyConfig::force_dims`](crate::PolicyConfig::force_dims)): the force modules see these,
+/// not the whole policy config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ForceDims {
+    /// Backbone width.
+    pub d_backbone: usize,
+    /// Action expert width.
+    pub d_expert: usize,
+    /// Transformer layers (one attention gate each).
+    pub layers: usize,
+    /// Attention heads.
+    pub heads: usize,
+    /// Width of each head.
+    pub head_dim: usize,
+    /// Action chunk length.
+    pub horizon: usize,
+}
+
 /// What every force encoder does.
 pub trait ForceEncoder {
     /// The conditioning for a batch: `input`'s wrench window, history and contact flags
     /// encoded for the expert (attention gates: one per layer of `config.layers`).
-    fn encode(&self, config: &PolicyConfig, input: &WrenchInput) -> ForceConditioning;
+    fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning;
 }
 
 /// The force encoder of a policy, one variant per method.
@@ -334,9 +371,9 @@ pub enum ForceModule {
 }
 
 impl ForceModule {
-    /// Build the encoder a config names (None for the plain policy).
-    pub fn new(init: &mut fact_nn::Init, c: &PolicyConfig) -> Option<Self> {
-        match &c.force.method {
+    /// Build the encoder `force` names (None for the plain policy) for a policy of sizes `c`.
+    pub fn new(init: &mut fact_nn::Init, force: &ForceConfig, c: &ForceDims) -> Option<Self> {
+        match &force.method {
             ForceMethod::None => None,
             ForceMethod::Fact(f) => Some(Self::Fact(FactEncoder::new(init, f, c))),
             ForceMethod::TaVla(t) => Some(Self::TaVla(TaVlaEncoder::new(init, t, c))),
@@ -348,7 +385,7 @@ impl ForceModule {
     /// `(batch, prefix_len, d_backbone)`; None for the other methods.
     pub fn action_offset(
         &self,
-        c: &PolicyConfig,
+        c: &ForceDims,
         prefix: Tensor<3>,
         input: &WrenchInput,
     ) -> Option<Tensor<3>> {
@@ -363,9 +400,9 @@ impl ForceModule {
         matches!(self, Self::ForceVla(_))
     }
 
-    /// Parameter counts per part, from the config alone.
-    pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
-        match &c.force.method {
+    /// Parameter counts per part, from the configs alone.
+    pub fn counts(force: &ForceConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
+        match &force.method {
             ForceMethod::None => Vec::new(),
             ForceMethod::Fact(f) => FactEncoder::counts(f, c),
             ForceMethod::TaVla(t) => TaVlaEncoder::counts(t, c),
@@ -375,8 +412,8 @@ impl ForceModule {
 
     /// The contact threshold the method gates on (N); methods without a gate report 0.5 for
     /// the contact flags they do not use.
-    pub fn threshold(c: &PolicyConfig) -> f32 {
-        match &c.force.method {
+    pub fn threshold(force: &ForceConfig) -> f32 {
+        match &force.method {
             ForceMethod::Fact(f) => f.contact_threshold,
             _ => 0.5,
         }
@@ -384,7 +421,7 @@ impl ForceModule {
 }
 
 impl ForceEncoder for ForceModule {
-    fn encode(&self, config: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
+    fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning {
         match self {
             Self::Fact(e) => e.encode(config, input),
             Self::TaVla(e) => e.encode(config, input),
@@ -400,7 +437,7 @@ impl ForceEncoder for ForceModule {
 /// Zero-initialised attention gates `(layers, heads * head_dim)` for extra tokens.
 pub(crate) fn zero_gates(
     init: &mut fact_nn::Init,
-    c: &PolicyConfig,
+    c: &ForceDims,
 ) -> burn::module::Param<Tensor<2>> {
     init.zeros([c.layers, c.heads * c.head_dim])
 }

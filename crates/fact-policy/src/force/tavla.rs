@@ -10,8 +10,8 @@ use fact_nn::{Init, Linear};
 use serde::{Deserialize, Serialize};
 
 use super::{ForceEncoder, WrenchInput, zero_gates};
-use crate::config::PolicyConfig;
-use crate::model::ForceConditioning;
+use crate::force::ForceConditioning;
+use crate::force::ForceDims;
 
 /// TA-VLA's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -42,7 +42,7 @@ pub struct TaVlaEncoder {
 
 impl TaVlaEncoder {
     /// Build from the policy config.
-    pub fn new(init: &mut Init, t: &TaVlaConfig, c: &PolicyConfig) -> Self {
+    pub fn new(init: &mut Init, t: &TaVlaConfig, c: &ForceDims) -> Self {
         let w = c.d_expert;
         Self {
             l1: Linear::new(init, t.frames * WRENCH_DIM, 2 * w, true),
@@ -53,7 +53,7 @@ impl TaVlaEncoder {
     }
 
     /// Parameter counts.
-    pub fn counts(t: &TaVlaConfig, c: &PolicyConfig) -> Vec<(&'static str, usize)> {
+    pub fn counts(t: &TaVlaConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
         let w = c.d_expert;
         vec![(
             "force.tavla",
@@ -65,7 +65,7 @@ impl TaVlaEncoder {
 }
 
 impl ForceEncoder for TaVlaEncoder {
-    fn encode(&self, c: &PolicyConfig, input: &WrenchInput) -> ForceConditioning {
+    fn encode(&self, c: &ForceDims, input: &WrenchInput) -> ForceConditioning {
         let [b, _, _] = input.current.dims();
         // (b * 30, 27, 6) -> per-window means (b, 30, 6) -> frames evenly spaced, newest last.
         let means: Tensor<3> =
