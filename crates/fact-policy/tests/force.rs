@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
-use fact_nn::params::{copy_matching, param_grads, param_info, param_values, set_param_values};
+use fact_nn::params::{copy_matching, param_grads, param_info};
 use fact_nn::to_vec;
 use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
 use fact_policy::force::{
@@ -17,6 +17,9 @@ use fact_policy::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+mod common;
+use common::{observation, randomized};
+
 /// Every force method but the plain policy's, by its name: a method added to
 /// `ForceMethod::NAMES` is under every contract test here.
 fn methods() -> Vec<ForceMethod> {
@@ -26,41 +29,6 @@ fn methods() -> Vec<ForceMethod> {
         .collect();
     assert!(matches!(all[0], ForceMethod::None));
     all[1..].to_vec()
-}
-
-/// An observation whose F/T reads `fz` newtons (plus a ramp in the history).
-fn observation(c: &PolicyConfig, fz: f32, seed: u64) -> Observation {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "push the button");
-    o.state = (0..c.state_dim)
-        .map(|_| rng.random_range(-1.0..1.0))
-        .collect();
-    for img in &mut o.images {
-        img.rgb
-            .iter_mut()
-            .for_each(|p| *p = rng.random_range(0..=255));
-    }
-    let window = |level: f32, rng: &mut ChaCha8Rng| {
-        ForceWindow(
-            (0..WINDOW_LEN * WRENCH_DIM)
-                .map(|i| if i % WRENCH_DIM == 2 { fz * level } else { 0.0 } + rng.random_range(-0.02..0.02))
-                .collect(),
-        )
-    };
-    o.history = (0..HISTORY_LEN)
-        .map(|h| window(h as f32 / HISTORY_LEN as f32, &mut rng))
-        .collect();
-    o.wrench = window(1.0, &mut rng);
-    o
-}
-
-fn randomized(m: PolicyModel, seed: u64) -> PolicyModel {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let v: Vec<Vec<f32>> = param_values(&m)
-        .into_iter()
-        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
-        .collect();
-    set_param_values(m, &v)
 }
 
 fn norm(c: &PolicyConfig) -> NormStats {

@@ -11,8 +11,8 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use burn::tensor::Device;
-use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
-use fact_nn::params::{param_grads, param_values, set_param_values};
+use fact_core::Observation;
+use fact_nn::params::param_grads;
 use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
 use fact_policy::{
     ForceMethod, InferenceWeights, NoiseSchedule, NormStats, PolicyConfig, PolicyModel, Variant,
@@ -21,6 +21,9 @@ use fact_policy::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+
+mod common;
+use common::{observation, randomized};
 
 /// What is recorded of one (preset, variant, force method).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,46 +40,6 @@ struct Case {
 
 fn golden_file() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/golden/values.json")
-}
-
-/// An observation whose F/T pushes `fz` newtons (a ramp in the history), with seeded state and
-/// pixels.
-fn observation(c: &PolicyConfig, fz: f32, seed: u64) -> Observation {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "insert the key");
-    o.state = (0..c.state_dim)
-        .map(|_| rng.random_range(-1.0..1.0))
-        .collect();
-    for img in &mut o.images {
-        img.rgb
-            .iter_mut()
-            .for_each(|p| *p = rng.random_range(0..=255));
-    }
-    let mut window = |level: f32| {
-        ForceWindow(
-            (0..WINDOW_LEN * WRENCH_DIM)
-                .map(|i| {
-                    let f = if i % WRENCH_DIM == 2 { fz * level } else { 0.0 };
-                    f + rng.random_range(-0.05..0.05)
-                })
-                .collect(),
-        )
-    };
-    o.history = (0..HISTORY_LEN)
-        .map(|h| window(h as f32 / HISTORY_LEN as f32))
-        .collect();
-    o.wrench = window(1.0);
-    o
-}
-
-/// Every weight replaced by U(-0.3, 0.3), so that zero-initialised paths are live.
-fn randomized(m: PolicyModel, seed: u64) -> PolicyModel {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let v: Vec<Vec<f32>> = param_values(&m)
-        .into_iter()
-        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
-        .collect();
-    set_param_values(m, &v)
 }
 
 fn measure(cfg: &PolicyConfig) -> Case {
