@@ -62,9 +62,10 @@ impl Linear {
 
     /// Fold the adapter into the weight, `W + (alpha / r) A B`, and drop it.
     pub fn merge_lora(mut self) -> Self {
-        if let Some(l) = self.lora.take() {
-            let delta = l.a.val().matmul(l.b.val()).mul_scalar(l.scale);
-            self.weight = self.weight.map(|w| w + delta);
+        if self.lora.is_some() {
+            let merged = self.effective_weight();
+            self.lora = None;
+            self.weight = self.weight.map(|_| merged);
         }
         self
     }

@@ -254,6 +254,24 @@ fn same_seed_same_weights() {
     assert_ne!(a, other);
 }
 
+/// The model with every LoRA adapter weight drawn from U(-`bound`, `bound`) (B is zero when
+/// added, so the adapters would otherwise change nothing).
+fn random_adapters(m: PolicyModel, bound: f32, seed: u64) -> PolicyModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let values: Vec<Vec<f32>> = param_info(&m)
+        .iter()
+        .zip(param_values(&m))
+        .map(|(i, v)| {
+            if i.name.contains(".lora.") {
+                v.iter().map(|_| rng.random_range(-bound..bound)).collect()
+            } else {
+                v
+            }
+        })
+        .collect();
+    set_param_values(m, &values)
+}
+
 #[test]
 fn lora_starts_as_the_base_and_merged_equals_unmerged() {
     let device = dev();
@@ -274,19 +292,7 @@ fn lora_starts_as_the_base_and_merged_equals_unmerged() {
         want
     );
     // Random adapters: merged and unmerged agree to 1e-5.
-    let mut rng = ChaCha8Rng::seed_from_u64(22);
-    let values: Vec<Vec<f32>> = param_info(&adapted)
-        .iter()
-        .zip(param_values(&adapted))
-        .map(|(i, v)| {
-            if i.name.contains(".lora.") {
-                v.iter().map(|_| rng.random_range(-0.2f32..0.2)).collect()
-            } else {
-                v
-            }
-        })
-        .collect();
-    let adapted = set_param_values(adapted, &values);
+    let adapted = random_adapters(adapted, 0.2, 22);
     let unmerged = to_vec(adapted.forward(&input, noisy.clone(), &[0.2, 0.7]));
     let merged_model = adapted.merge_lora();
     assert!(!merged_model.has_lora());
@@ -318,19 +324,7 @@ fn the_cached_sampler_of_an_unmerged_lora_model_is_the_merged_models() {
             alpha: 8.0,
         };
         let adapted = randomized(&c, 31).with_lora(&lora, 3);
-        let mut rng = ChaCha8Rng::seed_from_u64(32);
-        let values: Vec<Vec<f32>> = param_info(&adapted)
-            .iter()
-            .zip(param_values(&adapted))
-            .map(|(i, v)| {
-                if i.name.contains(".lora.") {
-                    v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect()
-                } else {
-                    v
-                }
-            })
-            .collect();
-        let adapted = set_param_values(adapted, &values);
+        let adapted = random_adapters(adapted, 0.3, 32);
         let input = adapted.fake_input(2, 0, &device);
         let mut rng = ChaCha8Rng::seed_from_u64(33);
         let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
