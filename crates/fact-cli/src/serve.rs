@@ -190,6 +190,7 @@ pub struct RunArgs {
 /// `fact run`.
 pub fn run(a: RunArgs) -> Result<ExitCode> {
     let task: TaskId = a.episode.task.parse()?;
+    let workspace = a.episode.workspace()?;
     let (actor, image_size, env_base): (Box<dyn Actor + Send>, usize, EnvConfig) =
         match (&a.server, &a.checkpoint) {
             (Some(url), None) => {
@@ -203,7 +204,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
                 (Box::new(client), size, EnvConfig::default())
             }
             (None, Some(ck)) => {
-                let env = fact_bench::eval::env_for(ck, a.episode.timeout, a.episode.workspace()?)?;
+                let env = fact_bench::eval::env_for(ck, a.episode.timeout, workspace)?;
                 (Box::new(load(ck, a.device.device)?), env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
@@ -213,7 +214,7 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         timeout: a.episode.timeout,
         ..env_base
     };
-    if let Some(w) = a.episode.workspace()? {
+    if let Some(w) = workspace {
         env_cfg.workspace = w;
     }
     let mut env = Env::new(task, env_cfg)?;
