@@ -119,20 +119,21 @@ impl TcnBlock {
     }
 
     /// The block's outputs at positions `plan.out` only, from its input `x` at positions
-    /// `plan.input` (`(n, plan.input.len(), c_in)`): the same sums as [`TcnBlock::forward`]
-    /// at those positions, without computing the others.
+    /// `plan.input`, both time-major (`(plan.input.len(), n, c_in)` -> `(plan.out.len(), n,
+    /// c_out)`): the same sums as [`TcnBlock::forward`] at those positions, without computing
+    /// the others. Time-major, every row a tap reads is one contiguous `n * c` slab.
     fn forward_at(&self, x: Tensor<3>, w: BlockWeights, plan: &BlockPlan) -> Tensor<3> {
-        let [n, _, c_in] = x.dims();
+        let [_, n, c_in] = x.dims();
         // One zero row stands for the causal padding.
-        let x = Tensor::cat(vec![x.clone(), Tensor::zeros([n, 1, c_in], &x.device())], 1);
+        let x = Tensor::cat(vec![x.clone(), Tensor::zeros([1, n, c_in], &x.device())], 0);
         let h = relu(self.gathered(x.clone(), &plan.input, &plan.mid, w.conv1, w.conv1_b));
         let [_, _, c_mid] = h.dims();
         let h = Tensor::cat(
-            vec![h.clone(), Tensor::zeros([n, 1, c_mid], &h.device())],
-            1,
+            vec![h.clone(), Tensor::zeros([1, n, c_mid], &h.device())],
+            0,
         );
         let h = relu(self.gathered(h, &plan.mid, &plan.out, w.conv2, w.conv2_b));
-        let at_out = select(x, &index_of(&plan.input, &plan.out, 0));
+        let at_out = select_steps(x, &index_of(&plan.input, &plan.out, 0));
         let skip = match w.skip {
             Some(s) => at_out.matmul(s.transpose().unsqueeze()),
             None => at_out,
@@ -140,8 +141,8 @@ impl TcnBlock {
         relu(h + skip)
     }
 
-    /// A causal convolution's outputs at `out` from an input known at `have` (plus a last
-    /// zero row for the padding).
+    /// A causal convolution's outputs at `out` from a time-major input known at `have` (plus
+    /// a last zero row for the padding).
     fn gathered(
         &self,
         x: Tensor<3>,
@@ -153,7 +154,7 @@ impl TcnBlock {
         let taps: Vec<Tensor<3>> = (0..self.kernel)
             .map(|j| {
                 let shift = (self.kernel - 1 - j) * self.dilation;
-                select(x.clone(), &index_of(have, out, shift))
+                select_steps(x.clone(), &index_of(have, out, shift))
             })
             .collect();
         linear(Tensor::cat(taps, 2), weight, Some(bias))
@@ -179,14 +180,20 @@ fn index_of(have: &[usize], want: &[usize], shift: usize) -> Vec<i64> {
         .collect()
 }
 
-/// Rows `idx` of `x` on the time axis.
-fn select(x: Tensor<3>, idx: &[i64]) -> Tensor<3> {
-    let [_, t, _] = x.dims();
+/// Steps `idx` of a time-major `x` (`(t, n, c)` -> `(idx.len(), n, c)`).
+///
+/// The select runs on the 2-D view `(t, n * c)`: burn-flex's `select_add` (the select's
+/// backward) adds whole rows of a 2-D tensor but computes every element's coordinates of a
+/// 3-D one, which made a select on the time axis of `(n, t, c)` an eighth of FACT's training
+/// time (perf).
+fn select_steps(x: Tensor<3>, idx: &[i64]) -> Tensor<3> {
+    let [t, n, c] = x.dims();
     if idx.len() == t && idx.iter().enumerate().all(|(i, &v)| v == i as i64) {
         return x;
     }
-    let idx = Tensor::<1, Int>::from_data(TensorData::new(idx.to_vec(), [idx.len()]), &x.device());
-    x.select(1, idx)
+    let k = idx.len();
+    let idx = Tensor::<1, Int>::from_data(TensorData::new(idx.to_vec(), [k]), &x.device());
+    x.reshape([t, n * c]).select(0, idx).reshape([k, n, c])
 }
 
 /// One block's weights laid out for the matmul form (see [`TcnBlock::causal`]).
@@ -293,9 +300,10 @@ impl CausalTcn {
             out = input;
         }
         plans.reverse();
-        // The first block's input is the whole window; keep the rows it reads.
-        let x = select(
-            x,
+        // Time-major from here (see `forward_at`); the first block's input is the whole
+        // window: keep the rows it reads.
+        let x = select_steps(
+            x.swap_dims(0, 1),
             &index_of(&(0..t).collect::<Vec<_>>(), &plans[0].input, 0),
         );
         let y = self
