@@ -32,13 +32,76 @@ impl RmsNorm {
 
     /// `x`: `(batch, len, d)`; `delta_gamma`: `(batch, d)` added to the scale.
     pub fn forward(&self, x: Tensor<3>, delta_gamma: Option<&Tensor<2>>) -> Tensor<3> {
+        self.modulation(delta_gamma).apply(x).0
+    }
+
+    /// The norm's scale `1 + w (+ delta_gamma)`, `(1 or batch, 1, d)`; no shift, no gate.
+    pub fn modulation(&self, delta_gamma: Option<&Tensor<2>>) -> Modulation {
         let d = self.weight.shape().dims::<1>()[0];
         let mut scale: Tensor<3> = self.weight.val().add_scalar(1.0).reshape([1, 1, d]);
         if let Some(dg) = delta_gamma {
             let [b, _] = dg.dims();
             scale = scale + dg.clone().reshape([b, 1, d]);
         }
-        rms_normalize(x) * scale
+        Modulation {
+            scale,
+            shift: None,
+            gate: None,
+        }
+    }
+}
+
+/// What a norm does to a group of rows: `y = rms(x) * scale + shift`, and the gate its
+/// sublayer's residual takes (`x + gate * sublayer(y)`; none means 1). Each of `scale`,
+/// `shift`, `gate` is `(1 or batch, 1, d)`, broadcast over the rows. The one place the norms'
+/// arithmetic is written: [`RmsNorm`] and [`AdaRmsNorm`] give their modulation, and the
+/// policy's fused sampler builds the same from its one-matmul modulation of every norm.
+#[derive(Debug, Clone)]
+pub struct Modulation {
+    /// The multiplier of `rms(x)`, one included.
+    pub scale: Tensor<3>,
+    /// Added after the scale.
+    pub shift: Option<Tensor<3>>,
+    /// The residual gate.
+    pub gate: Option<Tensor<3>>,
+}
+
+impl Modulation {
+    /// `x`: `(batch, len, d)` -> `y` and the gate.
+    pub fn apply(&self, x: Tensor<3>) -> (Tensor<3>, Option<Tensor<3>>) {
+        let y = rms_normalize(x) * self.scale.clone();
+        let y = match &self.shift {
+            Some(s) => y + s.clone(),
+            None => y,
+        };
+        (y, self.gate.clone())
+    }
+
+    /// `x`'s rows in consecutive groups, each under its own modulation (`groups`: row count
+    /// and modulation, the counts summing to `x`'s length). The gate is `(batch, len, d)`
+    /// when there are several groups and every one has a gate.
+    pub fn apply_groups(
+        groups: &[(usize, Modulation)],
+        x: Tensor<3>,
+    ) -> (Tensor<3>, Option<Tensor<3>>) {
+        if let [(_, m)] = groups {
+            return m.apply(x);
+        }
+        let [b, _, d] = x.dims();
+        let mut ys = Vec::with_capacity(groups.len());
+        let mut gates = Vec::with_capacity(groups.len());
+        let mut start = 0;
+        for (n, m) in groups {
+            let (y, g) = m.apply(x.clone().narrow(1, start, *n));
+            ys.push(y);
+            gates.push(g.map(|g| g.expand([b, *n, d])));
+            start += n;
+        }
+        let gate = gates
+            .into_iter()
+            .collect::<Option<Vec<_>>>()
+            .map(|g| Tensor::cat(g, 1));
+        (Tensor::cat(ys, 1), gate)
     }
 }
 
@@ -73,16 +136,8 @@ impl AdaRmsNorm {
         cond: &Tensor<2>,
         delta_gamma: Option<&Tensor<2>>,
     ) -> (Tensor<3>, Tensor<3>) {
-        let [b, _] = cond.dims();
-        let d = self.modulation.d_out() / 3;
-        let m = self.modulation.forward(cond.clone()).reshape([b, 1, 3 * d]);
-        let mut scale = m.clone().narrow(2, 0, d);
-        let shift = m.clone().narrow(2, d, d);
-        let gate = m.narrow(2, 2 * d, d);
-        if let Some(dg) = delta_gamma {
-            scale = scale + dg.clone().reshape([b, 1, d]);
-        }
-        (rms_normalize(x) * scale.add_scalar(1.0) + shift, gate)
+        let (y, g) = self.modulation(Some(cond), delta_gamma).apply(x);
+        (y, g.expect("adaptive norms gate"))
     }
 
     /// The norm without a time condition, for time-independent context tokens: only the
@@ -93,10 +148,27 @@ impl AdaRmsNorm {
         x: Tensor<3>,
         delta_gamma: Option<&Tensor<2>>,
     ) -> (Tensor<3>, Tensor<3>) {
+        let (y, g) = self.modulation(None, delta_gamma).apply(x);
+        (y, g.expect("adaptive norms gate"))
+    }
+
+    /// Scale `1 + scale + delta_gamma`, shift and gate from `cond` `(batch, cond_dim)`, or
+    /// from the bias alone without a condition (`(1 or batch, 1, d)` each).
+    pub fn modulation(
+        &self,
+        cond: Option<&Tensor<2>>,
+        delta_gamma: Option<&Tensor<2>>,
+    ) -> Modulation {
         let d = self.modulation.d_out() / 3;
-        let m: Tensor<3> = match &self.modulation.bias {
-            Some(b) => b.val().reshape([1, 1, 3 * d]),
-            None => Tensor::zeros([1, 1, 3 * d], &x.device()),
+        let m: Tensor<3> = match cond {
+            Some(cond) => {
+                let [b, _] = cond.dims();
+                self.modulation.forward(cond.clone()).reshape([b, 1, 3 * d])
+            }
+            None => match &self.modulation.bias {
+                Some(b) => b.val().reshape([1, 1, 3 * d]),
+                None => Tensor::zeros([1, 1, 3 * d], &self.modulation.weight.device()),
+            },
         };
         let mut scale = m.clone().narrow(2, 0, d);
         let shift = m.clone().narrow(2, d, d);
@@ -105,6 +177,10 @@ impl AdaRmsNorm {
             let [b, _] = dg.dims();
             scale = scale + dg.clone().reshape([b, 1, d]);
         }
-        (rms_normalize(x) * scale.add_scalar(1.0) + shift, gate)
+        Modulation {
+            scale: scale.add_scalar(1.0),
+            shift: Some(shift),
+            gate: Some(gate),
+        }
     }
 }

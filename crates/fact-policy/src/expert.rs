@@ -5,7 +5,7 @@
 use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 use burn::tensor::activation::silu;
-use fact_nn::{AdaRmsNorm, GatedMlp, Init, Linear, RmsNorm, sincos_time_embedding};
+use fact_nn::{AdaRmsNorm, GatedMlp, Init, Linear, Modulation, RmsNorm, sincos_time_embedding};
 
 use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
@@ -43,77 +43,39 @@ impl ExpertNorm {
         }
     }
 
-    /// Norm for action tokens. `x`: `(batch, len, d)`; `cond`: `(batch, d)` (needed for the
-    /// adaptive norm); `delta_gamma`: `(batch, d)`. Returns `y` and the residual gate
-    /// `(batch, 1, d)` (None for a plain norm, meaning gate 1).
-    pub fn forward(
+    /// The norm's modulation of action tokens (`cond` `(batch, d)`, the time condition the
+    /// adaptive norm needs) or, with `cond` None, of time-independent context tokens (force
+    /// history, pi0's state: the adaptive norm's bias alone, so their keys and values can be
+    /// cached with the prefix). FACT's `delta_gamma` `(batch, d)` is added to the scale.
+    pub fn modulation(
         &self,
-        x: Tensor<3>,
         cond: Option<&Tensor<2>>,
         delta_gamma: Option<&Tensor<2>>,
-    ) -> (Tensor<3>, Option<Tensor<3>>) {
-        match (&self.ada, &self.plain, cond) {
-            (Some(ada), _, Some(cond)) => {
-                let (y, g) = ada.forward(x, cond, delta_gamma);
-                (y, Some(g))
-            }
-            (_, Some(plain), _) => (plain.forward(x, delta_gamma), None),
-            _ => unreachable!("adaptive expert norm without a time condition"),
-        }
-    }
-
-    /// Norm for time-independent context tokens (force history, pi0's state): the adaptive
-    /// norm without its time condition (bias only), so their keys and values can be cached
-    /// with the prefix. Returns `y` and the gate `(1, 1, d)` (None for a plain norm).
-    pub fn forward_context(
-        &self,
-        x: Tensor<3>,
-        delta_gamma: Option<&Tensor<2>>,
-    ) -> (Tensor<3>, Option<Tensor<3>>) {
+    ) -> Modulation {
         match (&self.ada, &self.plain) {
-            (Some(ada), _) => {
-                let (y, g) = ada.forward_static(x, delta_gamma);
-                (y, Some(g))
-            }
-            (_, Some(plain)) => (plain.forward(x, delta_gamma), None),
+            (Some(ada), _) => ada.modulation(cond, delta_gamma),
+            (_, Some(plain)) => plain.modulation(delta_gamma),
             _ => unreachable!("expert norm without weights"),
         }
     }
 
-    /// Norm over a whole suffix `(batch, n_ctx + n_act, d)`: context rows as in
-    /// [`forward_context`](Self::forward_context), action rows as in [`forward`](Self::forward).
-    /// The gate is `(batch, n_ctx + n_act, d)` when adaptive.
-    pub fn forward_suffix(
+    /// The norm over a suffix of `n_ctx` context tokens then `n_act` action tokens, as row
+    /// groups for [`Modulation::apply_groups`].
+    pub fn groups(
         &self,
-        x: Tensor<3>,
         n_ctx: usize,
+        n_act: usize,
         cond: Option<&Tensor<2>>,
         delta_gamma: Option<&Tensor<2>>,
-    ) -> (Tensor<3>, Option<Tensor<3>>) {
-        if n_ctx == 0 {
-            return self.forward(x, cond, delta_gamma);
+    ) -> Vec<(usize, Modulation)> {
+        let mut g = Vec::with_capacity(2);
+        if n_ctx > 0 {
+            g.push((n_ctx, self.modulation(None, delta_gamma)));
         }
-        let [b, len, d] = x.dims();
-        let n_act = len - n_ctx;
-        let (yc, gc) = self.forward_context(x.clone().narrow(1, 0, n_ctx), delta_gamma);
-        let (ya, ga) = self.forward(x.narrow(1, n_ctx, n_act), cond, delta_gamma);
-        let y = Tensor::cat(vec![yc, ya], 1);
-        let gate = match (gc, ga) {
-            (Some(gc), Some(ga)) => Some(Tensor::cat(
-                vec![gc.expand([b, n_ctx, d]), ga.expand([b, n_act, d])],
-                1,
-            )),
-            _ => None,
-        };
-        (y, gate)
-    }
-}
-
-/// `x + gate * y`, or `x + y` without a gate.
-pub fn gated_residual(x: Tensor<3>, y: Tensor<3>, gate: Option<Tensor<3>>) -> Tensor<3> {
-    match gate {
-        Some(g) => x + y * g,
-        None => x + y,
+        if n_act > 0 {
+            g.push((n_act, self.modulation(cond, delta_gamma)));
+        }
+        g
     }
 }
 
@@ -307,9 +269,26 @@ impl Expert {
         delta_gamma: Option<&Tensor<2>>,
         offset: Option<&Tensor<3>>,
     ) -> Tensor<3> {
+        self.head_with(
+            c,
+            suffix,
+            &self.final_norm.modulation(cond, delta_gamma),
+            offset,
+        )
+    }
+
+    /// [`Expert::head`] with the final norm's modulation given (the sampler's comes from its
+    /// fused modulation of every norm).
+    pub fn head_with(
+        &self,
+        c: &PolicyConfig,
+        suffix: Tensor<3>,
+        norm: &Modulation,
+        offset: Option<&Tensor<3>>,
+    ) -> Tensor<3> {
         let [_, len, _] = suffix.dims();
         let actions = suffix.narrow(1, len - c.horizon, c.horizon);
-        let (y, _) = self.final_norm.forward(actions, cond, delta_gamma);
+        let (y, _) = norm.apply(actions);
         match offset {
             Some(o) => self.action_out.forward(y + o.clone()),
             None => self.action_out.forward(y),

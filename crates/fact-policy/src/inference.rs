@@ -1,24 +1,20 @@
-//! The sampler's fast path. Weights are rearranged once per loaded policy so that each Euler
-//! step issues few, larger operations: query, key and value projections in one matmul, the
-//! MLP's gate and up projections in one matmul, and the modulation of every adaptive expert
-//! norm (all layers, pre-attention, pre-MLP and final) in one matmul of the time condition.
-//! On burn's eager CPU backend each operation costs a few microseconds whatever its size, so
-//! at the small preset's widths the operation count, not the arithmetic, bounds latency.
-//!
-//! The training path (`PolicyModel::forward`) keeps the plain weights; the cache-equivalence
-//! test checks that both give the same actions.
+//! The sampler's fast path: the cache pass and the Euler steps, both calls of the one joint
+//! layer ([`crate::layer::joint_layer`]). The layer weights ([`LayerWeights`], query, key and
+//! value in one matmul, gate and up in another) are built once per loaded policy instead of
+//! per forward as in training, and the modulation of every adaptive expert norm (all layers,
+//! pre-attention, pre-MLP and final) is one matmul of the time condition, precomputed for the
+//! sampler's flow times. On burn's eager CPU backend each operation costs a few microseconds
+//! whatever its size, so at the small preset's widths the operation count, not the
+//! arithmetic, bounds latency. The cache-equivalence test checks that the cached and the
+//! uncached (training) paths give the same actions.
 
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
-use fact_nn::{
-    GatedMlp, KvCache, LayerKv, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, rms_normalize,
-    split_heads,
-};
+use fact_nn::{KvCache, LayerKv, Modulation};
 
-use crate::backbone::AttnWeights;
-use crate::config::PolicyConfig;
-use crate::expert::{ExpertNorm, gated_residual};
+use crate::expert::ExpertNorm;
 use crate::force::ForceConditioning;
+use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
 use crate::model::{PolicyInput, PolicyModel};
 
 /// What the sampler keeps per observation: the keys and values of prefix and pi0's state
@@ -39,58 +35,6 @@ pub struct SampleCache {
     pub dg_modulation: Option<Tensor<3>>,
 }
 
-/// One layer's fused projections.
-#[derive(Debug, Clone)]
-struct FusedLayer {
-    /// `(d, (heads + 2 kv_heads) head_dim)`: `[q | k | v]`.
-    qkv: Tensor<2>,
-    /// `(d, 2 hidden)`: `[gate | up]`.
-    gate_up: Tensor<2>,
-}
-
-impl FusedLayer {
-    /// The layer's projections fused, each with its LoRA adapter when one is unmerged (the
-    /// others, `o` and `down`, run through their own LoRA-aware `forward`).
-    fn new(attn: &AttnWeights, mlp: &GatedMlp) -> Self {
-        Self {
-            qkv: Tensor::cat(
-                vec![
-                    attn.q.effective_weight(),
-                    attn.k.effective_weight(),
-                    attn.v.effective_weight(),
-                ],
-                1,
-            ),
-            gate_up: Tensor::cat(
-                vec![mlp.gate.effective_weight(), mlp.up.effective_weight()],
-                1,
-            ),
-        }
-    }
-
-    fn qkv(&self, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let (hq, hk) = (c.heads * c.head_dim, c.kv_heads * c.head_dim);
-        let y = linear(x, self.qkv.clone(), None);
-        let q = split_heads(y.clone().narrow(2, 0, hq), c.heads, c.head_dim);
-        let k = repeat_kv(
-            split_heads(y.clone().narrow(2, hq, hk), c.kv_heads, c.head_dim),
-            c.heads,
-        );
-        let v = repeat_kv(
-            split_heads(y.narrow(2, hq + hk, hk), c.kv_heads, c.head_dim),
-            c.heads,
-        );
-        (q, k, v)
-    }
-
-    fn mlp(&self, mlp: &GatedMlp, x: Tensor<3>) -> Tensor<3> {
-        let gu = linear(x, self.gate_up.clone(), None);
-        let m = gu.dims()[2] / 2;
-        mlp.down
-            .forward(gelu_tanh(gu.clone().narrow(2, 0, m)) * gu.narrow(2, m, m))
-    }
-}
-
 /// How an expert norm gets its scale and shift in a step.
 #[derive(Debug, Clone)]
 enum NormPlan {
@@ -103,8 +47,8 @@ enum NormPlan {
 /// Weights rearranged for sampling; build once per model with [`InferenceWeights::new`].
 #[derive(Debug, Clone)]
 pub struct InferenceWeights {
-    backbone: Vec<FusedLayer>,
-    expert: Vec<FusedLayer>,
+    backbone: Vec<LayerWeights>,
+    expert: Vec<LayerWeights>,
     /// Per expert layer: pre-attention and pre-MLP norm plans; then the final norm's.
     norms: Vec<(NormPlan, NormPlan)>,
     final_norm: NormPlan,
@@ -123,13 +67,13 @@ impl InferenceWeights {
             .backbone
             .layers
             .iter()
-            .map(|l| FusedLayer::new(&l.attn, &l.mlp))
+            .map(|l| LayerWeights::new(&l.attn, &l.mlp))
             .collect();
         let expert = model
             .expert
             .layers
             .iter()
-            .map(|l| FusedLayer::new(&l.attn, &l.mlp))
+            .map(|l| LayerWeights::new(&l.attn, &l.mlp))
             .collect();
         let d = model.config.d_expert;
         let mut weights = Vec::new();
@@ -203,14 +147,15 @@ impl InferenceWeights {
     }
 }
 
-/// Apply a norm plan: `y = rms(x) * scale + shift`, gate for the residual.
-fn apply(
+/// A norm plan's modulation in one step: from slot `i` of the fused modulation `m`, or the
+/// plain norm's scale; `delta_gamma` `(batch, 1, d)` added to the scale when it is not in `m`
+/// already. The one row group of an action-only suffix.
+fn plan_modulation(
     plan: &NormPlan,
-    x: Tensor<3>,
     m: Option<&Tensor<3>>,
     d: usize,
     delta_gamma: Option<&Tensor<3>>,
-) -> (Tensor<3>, Option<Tensor<3>>) {
+) -> Vec<(usize, Modulation)> {
     let (scale, shift, gate) = match plan {
         NormPlan::Ada(i) => {
             let m = m.expect("adaptive norms need the modulation");
@@ -227,14 +172,7 @@ fn apply(
         Some(dg) => scale + dg.clone(),
         None => scale,
     };
-    let y = rms_normalize(x) * scale;
-    (
-        match shift {
-            Some(s) => y + s,
-            None => y,
-        },
-        gate,
-    )
+    vec![(0, Modulation { scale, shift, gate })]
 }
 
 impl PolicyModel {
@@ -250,6 +188,27 @@ impl PolicyModel {
         let lp = c.prefix_len();
         let dg = force.delta_gamma.as_ref();
         let biases = self.cache_biases(input, &force, &device);
+        // The prefix over itself; the extras over the prefix and themselves; pi0's state
+        // token over the prefix and itself.
+        let mut groups = vec![AttnGroup {
+            queries: 0..lp,
+            keys: vec![(0, lp)],
+            bias: &biases.prefix,
+        }];
+        if let Some(b) = &biases.extras {
+            groups.push(AttnGroup {
+                queries: lp..lp + extra,
+                keys: vec![(0, lp), (lp, extra)],
+                bias: b,
+            });
+        }
+        if let Some(b) = &biases.state {
+            groups.push(AttnGroup {
+                queries: lp + extra..lp + n_ctx,
+                keys: vec![(0, lp), (lp + extra, n_ctx - extra)],
+                bias: b,
+            });
+        }
         let mut p = self
             .backbone
             .embed(c, input.images.clone(), input.text.clone(), &input.state);
@@ -267,74 +226,66 @@ impl PolicyModel {
             .zip(&self.expert.layers)
             .enumerate()
         {
-            let hp = bl.pre_norm.forward(p.clone(), None);
-            let (q, k, v) = w.backbone[l].qkv(hp, c);
-            let (k_main, v_main) = match ctx.take() {
-                Some(s) => {
-                    let (hs, gate_a) = el.pre_norm.forward_context(s.clone(), dg);
-                    let (qc, kc, vc) = w.expert[l].qkv(hs, c);
-                    // Extras and pi0's state token attend separately: each sees the prefix
-                    // and its own group only.
-                    let group = |start: usize, len: usize, bias: &Tensor<4>| {
-                        let k_all =
-                            Tensor::cat(vec![k.clone(), kc.clone().narrow(2, start, len)], 2);
-                        let v_all =
-                            Tensor::cat(vec![v.clone(), vc.clone().narrow(2, start, len)], 2);
-                        fused_sdpa(qc.clone().narrow(2, start, len), k_all, v_all, Some(bias))
-                    };
-                    let mut parts = Vec::new();
-                    if let Some(bx) = &biases.extras {
-                        parts.push(group(0, extra, bx));
-                    }
-                    if let Some(bs) = &biases.state {
-                        parts.push(group(extra, n_ctx - extra, bs));
-                    }
-                    let att = merge_heads(Tensor::cat(parts, 2));
-                    let s = gated_residual(s, el.attn.o.forward(att), gate_a);
-                    let (hs, gate_m) = el.post_norm.forward_context(s.clone(), dg);
-                    ctx = Some(gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m));
-                    if extra > 0 {
-                        // The gate scales the merged attention output per feature, which is
-                        // the same as scaling each head's values: done once here instead of
-                        // at every Euler step.
-                        let v_extra = vc.clone().narrow(2, 0, extra);
-                        let v_extra = match &force.extra_gates {
-                            Some(g) => {
-                                let gb = g.dims()[0];
-                                v_extra
-                                    * g.clone()
-                                        .narrow(1, l, 1)
-                                        .reshape([gb, c.heads, 1, c.head_dim])
-                            }
-                            None => v_extra,
-                        };
-                        // Stored contiguous: the attention kernel would otherwise copy these
-                        // strided views at every Euler step.
-                        extras.push(LayerKv {
-                            k: contiguous(kc.clone().narrow(2, 0, extra)),
-                            v: contiguous(v_extra),
-                        });
-                    }
-                    if n_ctx > extra {
-                        (
-                            Tensor::cat(vec![k.clone(), kc.narrow(2, extra, n_ctx - extra)], 2),
-                            Tensor::cat(vec![v.clone(), vc.narrow(2, extra, n_ctx - extra)], 2),
+            let out = joint_layer(
+                c,
+                LayerCall {
+                    prefix: Some(Stream {
+                        x: p.clone(),
+                        weights: &w.backbone[l],
+                        pre: vec![(lp, bl.pre_norm.modulation(None))],
+                        post: vec![(lp, bl.post_norm.modulation(None))],
+                    }),
+                    suffix: ctx.take().map(|s| Stream {
+                        x: s,
+                        weights: &w.expert[l],
+                        pre: el.pre_norm.groups(n_ctx, 0, None, dg),
+                        post: el.post_norm.groups(n_ctx, 0, None, dg),
+                    }),
+                    past: None,
+                    groups: groups.clone(),
+                    extras: Extras::Leading {
+                        n: extra,
+                        gates: force.layer_gates(l),
+                    },
+                    actions: 0,
+                    prefix_out: l < last,
+                    fused: true,
+                },
+            );
+            ctx = out.suffix;
+            if let Some(next) = out.prefix {
+                p = next;
+            }
+            if let Some(x) = out.extras {
+                // Stored contiguous: the attention kernel would otherwise copy these strided
+                // views at every Euler step.
+                extras.push(LayerKv {
+                    k: contiguous(x.k),
+                    v: contiguous(x.v),
+                });
+            }
+            // What the steps attend in the main softmax: the prefix and pi0's state token
+            // (the extras have their own).
+            let LayerKv { k, v } = out.kv;
+            layers.push(if extra > 0 {
+                let rest = n_ctx - extra;
+                let keep = |x: Tensor<4>| {
+                    if rest > 0 {
+                        Tensor::cat(
+                            vec![x.clone().narrow(2, 0, lp), x.narrow(2, lp + extra, rest)],
+                            2,
                         )
                     } else {
-                        (k.clone(), v.clone())
+                        x.narrow(2, 0, lp)
                     }
+                };
+                LayerKv {
+                    k: keep(k),
+                    v: keep(v),
                 }
-                None => (k.clone(), v.clone()),
-            };
-            layers.push(LayerKv {
-                k: k_main,
-                v: v_main,
+            } else {
+                LayerKv { k, v }
             });
-            if l < last {
-                let att = merge_heads(fused_sdpa(q, k, v, Some(&biases.prefix)));
-                p = p + bl.attn.o.forward(att);
-                p = p.clone() + w.backbone[l].mlp(&bl.mlp, bl.post_norm.forward(p, None));
-            }
         }
         let dg_modulation = match (&force.delta_gamma, &w.modulation) {
             (Some(g), Some(_)) if w.all_adaptive() => {
@@ -412,27 +363,33 @@ impl PolicyModel {
             (Some(m), Some(g)) => Some(m + g.clone()),
             (m, _) => m,
         };
-        for (l, (el, kv)) in self.expert.layers.iter().zip(&cache.kv.layers).enumerate() {
+        let hz = c.horizon;
+        for (l, kv) in cache.kv.layers.iter().enumerate() {
             let (pre, post) = &w.norms[l];
-            let (hs, gate_a) = apply(pre, s.clone(), m.as_ref(), d, dg.as_ref());
-            let (q, k, v) = w.expert[l].qkv(hs, c);
-            let k = Tensor::cat(vec![kv.k.clone(), k], 2);
-            let v = Tensor::cat(vec![kv.v.clone(), v], 2);
-            let mut att = fused_sdpa(q.clone(), k, v, Some(bias));
-            if let Some(x) = cache.extra.get(l) {
-                // The extras' own softmax; their gates are already in their values.
-                att = att + fused_sdpa(q, x.k.clone(), x.v.clone(), None);
-            }
-            let att = merge_heads(att);
-            s = gated_residual(s, el.attn.o.forward(att), gate_a);
-            let (hs, gate_m) = apply(post, s.clone(), m.as_ref(), d, dg.as_ref());
-            s = gated_residual(s, w.expert[l].mlp(&el.mlp, hs), gate_m);
+            let out = joint_layer(
+                c,
+                LayerCall {
+                    prefix: None,
+                    suffix: Some(Stream {
+                        x: s,
+                        weights: &w.expert[l],
+                        pre: plan_modulation(pre, m.as_ref(), d, dg.as_ref()),
+                        post: plan_modulation(post, m.as_ref(), d, dg.as_ref()),
+                    }),
+                    past: Some(kv),
+                    groups: AttnGroup::all(hz, cache.kv.len + hz, bias),
+                    // The extras' own softmax; their gates are already in their values.
+                    extras: cache.extra.get(l).map_or(Extras::None, Extras::Cached),
+                    actions: hz,
+                    prefix_out: false,
+                    fused: true,
+                },
+            );
+            s = out.suffix.expect("the suffix was carried");
         }
-        let (y, _) = apply(&w.final_norm, s, m.as_ref(), d, dg.as_ref());
-        match &cache.offset {
-            Some(o) => self.expert.action_out.forward(y + o.clone()),
-            None => self.expert.action_out.forward(y),
-        }
+        let final_norm = plan_modulation(&w.final_norm, m.as_ref(), d, dg.as_ref());
+        self.expert
+            .head_with(c, s, &final_norm[0].1, cache.offset.as_ref())
     }
 }
 

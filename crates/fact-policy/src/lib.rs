@@ -16,6 +16,7 @@ pub mod expert;
 pub mod flow;
 pub mod force;
 pub mod inference;
+pub mod layer;
 pub mod lora;
 pub mod model;
 pub mod normalize;

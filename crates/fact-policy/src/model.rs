@@ -15,14 +15,13 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{
-    Init, Linear, attention_bias, fused_sdpa, merge_heads, repeat_kv, sdpa, split_heads,
-};
+use fact_nn::{Init, Linear, attention_bias};
 
-use crate::backbone::{AttnWeights, Backbone};
+use crate::backbone::Backbone;
 use crate::config::PolicyConfig;
-use crate::expert::{Expert, gated_residual};
+use crate::expert::Expert;
 use crate::force::{ForceConditioning, ForceEncoder, ForceModule, WrenchInput};
+use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
 
 /// A batch of observations as tensors.
 #[derive(Debug, Clone)]
@@ -71,44 +70,6 @@ pub(crate) struct CacheBiases {
 struct Masks {
     /// `(batch, 1, L, L)` over prefix + suffix.
     joint: Tensor<4>,
-}
-
-/// The action tokens' attention to the extra (force) tokens, scaled per channel by layer
-/// `layer`'s gate: `q`: `(batch, heads, horizon, dh)`, `k`, `v`: `(batch, heads, n, dh)`;
-/// returns `(batch, horizon, heads * dh)`. A separate softmax, so that with a zero gate the
-/// extra tokens change nothing (Flamingo-style gated attention); `gates`
-/// `(batch or 1, layers, heads * dh)` absent means gate 1.
-pub(crate) fn extra_attention(
-    q: Tensor<4>,
-    k: Tensor<4>,
-    v: Tensor<4>,
-    gates: Option<&Tensor<3>>,
-    layer: usize,
-    fused: bool,
-) -> Tensor<3> {
-    let att = if fused {
-        fused_sdpa(q, k, v, None)
-    } else {
-        sdpa(q, k, v, None)
-    };
-    let out = merge_heads(att);
-    match gates {
-        Some(g) => {
-            let [gb, _, w] = g.dims();
-            out * g.clone().narrow(1, layer, 1).reshape([gb, 1, w])
-        }
-        None => out,
-    }
-}
-
-fn qkv(w: &AttnWeights, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-    let q = split_heads(w.q.forward(x.clone()), c.heads, c.head_dim);
-    let k = repeat_kv(
-        split_heads(w.k.forward(x.clone()), c.kv_heads, c.head_dim),
-        c.heads,
-    );
-    let v = repeat_kv(split_heads(w.v.forward(x), c.kv_heads, c.head_dim), c.heads);
-    (q, k, v)
 }
 
 impl PolicyModel {
@@ -260,8 +221,6 @@ impl PolicyModel {
             None => emb.tokens,
         };
         let cond = emb.cond.as_ref();
-        let lp = c.prefix_len();
-        let ls = c.suffix_len(extra);
         let full_prefix = self.force.as_ref().is_some_and(|f| f.needs_prefix_output());
         let last = if full_prefix { c.layers } else { c.layers - 1 };
         for (l, (bl, el)) in self
@@ -271,41 +230,43 @@ impl PolicyModel {
             .zip(&self.expert.layers)
             .enumerate()
         {
-            let hp = bl.pre_norm.forward(p.clone(), None);
-            let (hs, gate_a) = el.pre_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
-            let (qp, kp, vp) = qkv(&bl.attn, hp, c);
-            let (qs, ks, vs) = qkv(&el.attn, hs, c);
-            let q = Tensor::cat(vec![qp, qs.clone()], 2);
-            let k = Tensor::cat(vec![kp, ks.clone()], 2);
-            let v = Tensor::cat(vec![vp, vs.clone()], 2);
-            let att = sdpa(q, k, v, Some(&masks.joint));
-            let ap = merge_heads(att.clone().narrow(2, 0, lp));
-            let mut as_ = merge_heads(att.narrow(2, lp, ls));
-            if extra > 0 {
-                let qa = qs.narrow(2, ls - hz, hz);
-                let ax = extra_attention(
-                    qa,
-                    ks.narrow(2, 0, extra),
-                    vs.narrow(2, 0, extra),
-                    force.extra_gates.as_ref(),
-                    l,
-                    false,
-                );
-                as_ = Tensor::cat(
-                    vec![
-                        as_.clone().narrow(1, 0, ls - hz),
-                        as_.narrow(1, ls - hz, hz) + ax,
-                    ],
-                    1,
-                );
-            }
-            s = gated_residual(s, el.attn.o.forward(as_), gate_a);
-            let (hs, gate_m) = el.post_norm.forward_suffix(s.clone(), n_ctx, cond, dg);
-            s = gated_residual(s, el.mlp.forward(hs), gate_m);
-            if l < last {
-                // The prefix output of the last layer feeds nothing (but ForceVLA): skip its MLP.
-                p = p + bl.attn.o.forward(ap);
-                p = p.clone() + bl.mlp.forward(bl.post_norm.forward(p, None));
+            // The weights as views of this step's parameters: autodiff reaches them through it.
+            let wp = LayerWeights::new(&bl.attn, &bl.mlp);
+            let ws = LayerWeights::new(&el.attn, &el.mlp);
+            let out = joint_layer(
+                c,
+                LayerCall {
+                    prefix: Some(Stream {
+                        x: p.clone(),
+                        weights: &wp,
+                        pre: vec![(0, bl.pre_norm.modulation(None))],
+                        post: vec![(0, bl.post_norm.modulation(None))],
+                    }),
+                    suffix: Some(Stream {
+                        x: s,
+                        weights: &ws,
+                        pre: el.pre_norm.groups(n_ctx, hz, cond, dg),
+                        post: el.post_norm.groups(n_ctx, hz, cond, dg),
+                    }),
+                    past: None,
+                    groups: AttnGroup::all(
+                        c.prefix_len() + c.suffix_len(extra),
+                        c.prefix_len() + c.suffix_len(extra),
+                        &masks.joint,
+                    ),
+                    extras: Extras::Leading {
+                        n: extra,
+                        gates: force.layer_gates(l),
+                    },
+                    actions: hz,
+                    // The prefix output of the last layer feeds nothing (but ForceVLA).
+                    prefix_out: l < last,
+                    fused: false,
+                },
+            );
+            s = out.suffix.expect("the suffix was carried");
+            if let Some(next) = out.prefix {
+                p = next;
             }
         }
         let localised = self.localise.as_ref().map(|head| {
@@ -362,7 +323,7 @@ impl PolicyModel {
         let ls = self.config.suffix_len(extra);
         let start = lp + ls - self.config.horizon;
         // The cache holds the prefix and pi0's state token, not the extras (see
-        // `extra_attention`); then the action tokens.
+        // `layer::Extras`); then the action tokens.
         let keys: Vec<usize> = (0..lp).chain(lp + extra..lp + ls).collect();
         self.bias(input, extra, start..lp + ls, &keys, &input.state.device())
     }

@@ -44,6 +44,14 @@ impl ForceConditioning {
     pub fn extra_len(&self) -> usize {
         self.extra_tokens.as_ref().map_or(0, |t| t.dims()[1])
     }
+
+    /// Layer `layer`'s gates on the extra tokens, `(batch or 1, heads * head_dim)`.
+    pub fn layer_gates(&self, layer: usize) -> Option<Tensor<2>> {
+        self.extra_gates.as_ref().map(|g| {
+            let [gb, _, w] = g.dims();
+            g.clone().narrow(1, layer, 1).reshape([gb, w])
+        })
+    }
 }
 
 /// Which force method a policy uses. In TOML: `method = "none"`, or a table

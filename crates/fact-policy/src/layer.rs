@@ -1,0 +1,352 @@
+//! The joint transformer layer, written once (as openpi's `Block`): training, the sampler's
+//! cache pass and each Euler step are calls of [`joint_layer`] that differ only in which token
+//! streams they carry, the keys and values they attend besides their own, and their mask.
+//!
+//! - Training ([`PolicyModel::forward`](crate::PolicyModel::forward)): the prefix (backbone
+//!   weights) and the whole suffix (expert weights: context tokens, then actions) under the
+//!   joint block mask, nothing cached.
+//! - The cache pass ([`PolicyModel::prefix_cache`](crate::PolicyModel::prefix_cache)): the
+//!   prefix and the suffix's context tokens (FACT's force history, pi0's state), which never
+//!   see the actions; their keys and values are what the steps attend.
+//! - An Euler step ([`PolicyModel::forward_cached`](crate::PolicyModel::forward_cached)): the
+//!   action tokens alone, against the cached keys and values.
+//!
+//! In every call the action tokens attend the extra (force) tokens through a separate,
+//! gated softmax ([`Extras`]), so that with zero gates the extras change nothing.
+//! The weights are a [`LayerWeights`] view of the layer's parameters, LoRA adapters folded in:
+//! built per forward in training (autodiff reaches the parameters through it) and once per
+//! policy for sampling.
+
+use std::ops::Range;
+
+use burn::tensor::Tensor;
+use burn::tensor::module::linear;
+use fact_nn::{
+    GatedMlp, LayerKv, Modulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, sdpa, split_heads,
+};
+
+use crate::backbone::AttnWeights;
+use crate::config::PolicyConfig;
+
+/// One stream's projections in one layer, each the effective weight of its parameters (LoRA
+/// included): query, key and value in one `(d, (heads + 2 kv_heads) head_dim)` matrix, the
+/// MLP's gate and up in one `(d, 2 hidden)`, then the output and down projections.
+#[derive(Debug, Clone)]
+pub struct LayerWeights {
+    qkv: Tensor<2>,
+    gate_up: Tensor<2>,
+    o: Tensor<2>,
+    down: Tensor<2>,
+}
+
+impl LayerWeights {
+    /// The view of a stream's attention and MLP parameters (no biases: Gemma's projections
+    /// have none, and the constructors make none).
+    pub fn new(attn: &AttnWeights, mlp: &GatedMlp) -> Self {
+        Self {
+            qkv: Tensor::cat(
+                vec![
+                    attn.q.effective_weight(),
+                    attn.k.effective_weight(),
+                    attn.v.effective_weight(),
+                ],
+                1,
+            ),
+            gate_up: Tensor::cat(
+                vec![mlp.gate.effective_weight(), mlp.up.effective_weight()],
+                1,
+            ),
+            o: attn.o.effective_weight(),
+            down: mlp.down.effective_weight(),
+        }
+    }
+
+    /// Queries `(b, heads, len, dh)`, and keys and values repeated to the query heads.
+    fn qkv(&self, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let (hq, hk) = (c.heads * c.head_dim, c.kv_heads * c.head_dim);
+        let y = linear(x, self.qkv.clone(), None);
+        let q = split_heads(y.clone().narrow(2, 0, hq), c.heads, c.head_dim);
+        let k = repeat_kv(
+            split_heads(y.clone().narrow(2, hq, hk), c.kv_heads, c.head_dim),
+            c.heads,
+        );
+        let v = repeat_kv(
+            split_heads(y.narrow(2, hq + hk, hk), c.kv_heads, c.head_dim),
+            c.heads,
+        );
+        (q, k, v)
+    }
+
+    /// Gemma's gated MLP, `down(gelu_tanh(gate x) * up x)`.
+    fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
+        let gu = linear(x, self.gate_up.clone(), None);
+        let m = gu.dims()[2] / 2;
+        linear(
+            gelu_tanh(gu.clone().narrow(2, 0, m)) * gu.narrow(2, m, m),
+            self.down.clone(),
+            None,
+        )
+    }
+}
+
+/// One stream's input to a layer: its hidden states, its weights, and its two norms (each a
+/// list of row groups with their modulation, see [`Modulation::apply_groups`]).
+pub struct Stream<'a> {
+    /// `(batch, len, d)`.
+    pub x: Tensor<3>,
+    /// The stream's projections in this layer.
+    pub weights: &'a LayerWeights,
+    /// The pre-attention norm.
+    pub pre: Vec<(usize, Modulation)>,
+    /// The pre-MLP norm.
+    pub post: Vec<(usize, Modulation)>,
+}
+
+/// The extra (force) tokens the action tokens attend through their own softmax.
+// Built once per layer call and moved into it: the size difference costs nothing.
+#[allow(clippy::large_enum_variant)]
+pub enum Extras<'a> {
+    /// None.
+    None,
+    /// The suffix's first `n` tokens, with this layer's gates `(1 or batch, heads * dh)`
+    /// (none: gate 1).
+    Leading {
+        /// How many.
+        n: usize,
+        /// This layer's gates.
+        gates: Option<Tensor<2>>,
+    },
+    /// Their keys and gated values from the cache pass.
+    Cached(&'a LayerKv),
+}
+
+/// One call of [`joint_layer`].
+pub struct LayerCall<'a> {
+    /// The prefix (backbone weights), if this call carries it.
+    pub prefix: Option<Stream<'a>>,
+    /// The suffix (expert weights), if this call carries it.
+    pub suffix: Option<Stream<'a>>,
+    /// Keys and values earlier calls computed, attended before this call's own.
+    pub past: Option<&'a LayerKv>,
+    /// The attention, as groups of queries each over the keys it may see (one group of every
+    /// query over every key in training and in the steps; in the cache pass the prefix, the
+    /// extras and pi0's state each over the prefix and their own, so that adding extras leaves
+    /// the others' arithmetic exactly as without them).
+    pub groups: Vec<AttnGroup<'a>>,
+    /// The extra tokens.
+    pub extras: Extras<'a>,
+    /// How many of the suffix's last tokens are action tokens (the extras' queries).
+    pub actions: usize,
+    /// Whether the prefix's output is needed (the last layer's feeds nothing but ForceVLA).
+    pub prefix_out: bool,
+    /// burn's fused attention kernel (sampling) or the differentiable [`sdpa`] (training).
+    pub fused: bool,
+}
+
+/// Queries `queries` (rows of the call's prefix then suffix) over the keys in `keys` (spans
+/// `(start, len)` of positions in `past`, then the call's prefix, then its suffix), under `bias`
+/// `(batch, 1, queries, keys)`. The groups' queries are consecutive and in order.
+#[derive(Debug, Clone)]
+pub struct AttnGroup<'a> {
+    /// Query rows.
+    pub queries: Range<usize>,
+    /// Key positions, as `(start, len)` spans in order.
+    pub keys: Vec<(usize, usize)>,
+    /// Which of those keys each query sees.
+    pub bias: &'a Tensor<4>,
+}
+
+impl<'a> AttnGroup<'a> {
+    /// One group: all `queries` over all `keys` positions.
+    pub fn all(queries: usize, keys: usize, bias: &'a Tensor<4>) -> Vec<Self> {
+        vec![Self {
+            queries: 0..queries,
+            keys: vec![(0, keys)],
+            bias,
+        }]
+    }
+}
+
+/// What [`joint_layer`] returns.
+pub struct LayerOut {
+    /// The prefix's hidden states after the layer (when carried and asked for).
+    pub prefix: Option<Tensor<3>>,
+    /// The suffix's.
+    pub suffix: Option<Tensor<3>>,
+    /// This call's keys and values, prefix then suffix rows, `(batch, heads, len, dh)`.
+    pub kv: LayerKv,
+    /// With [`Extras::Leading`]: the extras' keys and gated values, for a cache.
+    pub extras: Option<LayerKv>,
+}
+
+fn attend(
+    fused: bool,
+    q: Tensor<4>,
+    k: Tensor<4>,
+    v: Tensor<4>,
+    bias: Option<&Tensor<4>>,
+) -> Tensor<4> {
+    if fused {
+        fused_sdpa(q, k, v, bias)
+    } else {
+        sdpa(q, k, v, bias)
+    }
+}
+
+/// `x + gate * y`, or `x + y` without a gate.
+fn gated_residual(x: Tensor<3>, y: Tensor<3>, gate: Option<Tensor<3>>) -> Tensor<3> {
+    match gate {
+        Some(g) => x + y * g,
+        None => x + y,
+    }
+}
+
+/// A stream's attention output projected and added, then its MLP: the layer's arithmetic
+/// after the attention.
+fn finish(s: Stream<'_>, att: Tensor<4>, gate_a: Option<Tensor<3>>) -> Tensor<3> {
+    let x = gated_residual(
+        s.x,
+        linear(merge_heads(att), s.weights.o.clone(), None),
+        gate_a,
+    );
+    let (h, gate_m) = Modulation::apply_groups(&s.post, x.clone());
+    gated_residual(x, s.weights.mlp(h), gate_m)
+}
+
+/// One joint layer: each carried stream normed and projected with its own weights, one
+/// attention over all of them (after `past`), the action tokens' gated attention to the
+/// extras, then each stream's output projection and MLP.
+pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
+    let LayerCall {
+        prefix,
+        suffix,
+        past,
+        groups,
+        extras,
+        actions,
+        prefix_out,
+        fused,
+    } = call;
+    let project = |s: &Stream<'_>| {
+        let (h, gate) = Modulation::apply_groups(&s.pre, s.x.clone());
+        let (q, k, v) = s.weights.qkv(h, c);
+        (q, k, v, gate)
+    };
+    let p = prefix.as_ref().map(project);
+    let s = suffix.as_ref().map(project);
+    let lp = p.as_ref().map_or(0, |p| p.0.dims()[2]);
+    let own: Vec<&(Tensor<4>, Tensor<4>, Tensor<4>, Option<Tensor<3>>)> =
+        p.iter().chain(s.iter()).collect();
+    let cat = |parts: Vec<Tensor<4>>| {
+        if parts.len() == 1 {
+            parts.into_iter().next().expect("one part")
+        } else {
+            Tensor::cat(parts, 2)
+        }
+    };
+    let q = cat(own.iter().map(|t| t.0.clone()).collect());
+    let kv = LayerKv {
+        k: cat(own.iter().map(|t| t.1.clone()).collect()),
+        v: cat(own.iter().map(|t| t.2.clone()).collect()),
+    };
+    let (k_all, v_all) = match past {
+        Some(past) => (
+            Tensor::cat(vec![past.k.clone(), kv.k.clone()], 2),
+            Tensor::cat(vec![past.v.clone(), kv.v.clone()], 2),
+        ),
+        None => (kv.k.clone(), kv.v.clone()),
+    };
+    let n_keys = k_all.dims()[2];
+    let pick = |x: &Tensor<4>, spans: &[(usize, usize)]| -> Tensor<4> {
+        let parts: Vec<Tensor<4>> = spans
+            .iter()
+            .map(|&(start, len)| {
+                if start == 0 && len == n_keys {
+                    x.clone()
+                } else {
+                    x.clone().narrow(2, start, len)
+                }
+            })
+            .collect();
+        cat(parts)
+    };
+    let n_queries = q.dims()[2];
+    let mut att = cat(groups
+        .iter()
+        .map(|g| {
+            let q = if g.queries.len() == n_queries {
+                q.clone()
+            } else {
+                q.clone().narrow(2, g.queries.start, g.queries.len())
+            };
+            attend(
+                fused,
+                q,
+                pick(&k_all, &g.keys),
+                pick(&v_all, &g.keys),
+                Some(g.bias),
+            )
+        })
+        .collect());
+    // The extras' keys and gated values (the gate scales the merged output per feature, the
+    // same as scaling each head's values).
+    let extra_kv = match (&extras, &s) {
+        (Extras::Leading { n, gates }, Some((_, k, v, _))) if *n > 0 => {
+            let v = v.clone().narrow(2, 0, *n);
+            let v = match gates {
+                Some(g) => {
+                    let gb = g.dims()[0];
+                    v * g.clone().reshape([gb, c.heads, 1, c.head_dim])
+                }
+                None => v,
+            };
+            Some(LayerKv {
+                k: k.clone().narrow(2, 0, *n),
+                v,
+            })
+        }
+        _ => None,
+    };
+    let seen = match &extras {
+        Extras::Cached(kv) => Some(*kv),
+        _ => extra_kv.as_ref(),
+    };
+    if let (Some(x), Some((qs, _, _, _))) = (seen, &s)
+        && actions > 0
+    {
+        let ls = qs.dims()[2];
+        let qa = qs.clone().narrow(2, ls - actions, actions);
+        let ax = attend(fused, qa, x.k.clone(), x.v.clone(), None);
+        let total = att.dims()[2];
+        att = if total == actions {
+            att + ax
+        } else {
+            Tensor::cat(
+                vec![
+                    att.clone().narrow(2, 0, total - actions),
+                    att.narrow(2, total - actions, actions) + ax,
+                ],
+                2,
+            )
+        };
+    }
+    let total = att.dims()[2];
+    let prefix = match (prefix, p) {
+        (Some(stream), Some((_, _, _, gate))) if prefix_out => {
+            Some(finish(stream, att.clone().narrow(2, 0, lp), gate))
+        }
+        _ => None,
+    };
+    let suffix = match (suffix, s) {
+        (Some(stream), Some((_, _, _, gate))) => {
+            Some(finish(stream, att.narrow(2, lp, total - lp), gate))
+        }
+        _ => None,
+    };
+    LayerOut {
+        prefix,
+        suffix,
+        kv,
+        extras: extra_kv,
+    }
+}
