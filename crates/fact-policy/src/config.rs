@@ -384,44 +384,10 @@ impl PolicyConfig {
                 ),
             );
         }
-        match &self.force.method {
-            ForceMethod::TaVla(t) if t.frames == 0 || t.frames > fact_core::HISTORY_LEN => {
-                return bad(
-                    "force.frames",
-                    format!(
-                        "must be between 1 and {}, got {}",
-                        fact_core::HISTORY_LEN,
-                        t.frames
-                    ),
-                );
-            }
-            ForceMethod::Fact(f) if f.tcn_blocks == 0 || f.tcn_hidden == 0 || f.tcn_kernel == 0 => {
-                return bad(
-                    "force.tcn_*",
-                    format!(
-                        "tcn_blocks, tcn_hidden and tcn_kernel must be at least 1, got {}, {}, {}",
-                        f.tcn_blocks, f.tcn_hidden, f.tcn_kernel
-                    ),
-                );
-            }
-            ForceMethod::ForceVla(f) if f.experts == 0 || self.horizon > self.prefix_len() + 1 => {
-                return bad(
-                    "force.experts",
-                    format!(
-                        "ForceVLA needs at least one expert and horizon <= prefix + 1 = {}, got {} experts, horizon {}",
-                        self.prefix_len() + 1,
-                        f.experts,
-                        self.horizon
-                    ),
-                );
-            }
-            ForceMethod::Fact(f) if f.contact_threshold.is_nan() || f.contact_threshold < 0.0 => {
-                return bad(
-                    "force.contact_threshold",
-                    format!("must be >= 0, got {}", f.contact_threshold),
-                );
-            }
-            _ => {}
+        if let Some(m) = self.force.method.spec()
+            && let Err((field, message)) = m.validate(&self.force_dims())
+        {
+            return bad(field, message);
         }
         Ok(())
     }
@@ -435,6 +401,7 @@ impl PolicyConfig {
             heads: self.heads,
             head_dim: self.head_dim,
             horizon: self.horizon,
+            prefix_len: self.prefix_len(),
         }
     }
 

@@ -9,11 +9,9 @@
 //! run openpi's widths at all; these counts say what a force method adds at any preset,
 //! `pi05_base` included (`fact model info --force all`).
 
-use fact_core::{WINDOW_LEN, WRENCH_DIM};
 use serde::Serialize;
 
 use crate::config::PolicyConfig;
-use crate::force::ForceMethod;
 
 /// MACs of one sampling call, by part.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
@@ -43,8 +41,9 @@ impl SamplingCost {
         let lp = u(c.prefix_len());
         let h = u(c.horizon);
         let state = u64::from(!c.variant.state_in_prefix());
-        let extra = u(extra_tokens(&c.force.method));
-        let forcevla = matches!(c.force.method, ForceMethod::ForceVla(_));
+        let spec = c.force.method.spec();
+        let extra = u(spec.map_or(0, |m| m.extra_tokens()));
+        let forcevla = spec.is_some_and(|m| m.reads_prefix_output());
 
         // Every backbone layer but the last runs fully; the last only gives the expert its
         // keys and values, unless ForceVLA reads the final prefix output.
@@ -74,61 +73,7 @@ impl SamplingCost {
             + time_mlp;
         let steps = u(c.sample_steps) * step;
 
-        let encoder = match &c.force.method {
-            ForceMethod::None => 0,
-            ForceMethod::Fact(f) => {
-                let hidden = u(if f.mlp_hidden == 0 {
-                    c.d_expert
-                } else {
-                    f.mlp_hidden
-                });
-                let current = if f.current {
-                    u(WRENCH_DIM) * hidden + hidden * hidden + hidden * de
-                } else {
-                    0
-                };
-                let history = if f.history {
-                    let (t, k, th) = (u(WINDOW_LEN), u(f.tcn_kernel), u(f.tcn_hidden));
-                    let tcn: u64 = (0..f.tcn_blocks)
-                        .map(|i| {
-                            let cin = if i == 0 { u(WRENCH_DIM) } else { th };
-                            let skip = if cin != th { cin * th } else { 0 };
-                            t * (k * cin * th + k * th * th + skip)
-                        })
-                        .sum();
-                    // One new window per call (the current one, or the newest history window
-                    // without the current token), the others from the window cache;
-                    // force-to-noise draws fresh windows each call, so all of them run.
-                    let windows = if c.force.method_uses_history() {
-                        1
-                    } else {
-                        u(f.tokens())
-                    };
-                    windows * (tcn + th * de)
-                } else {
-                    0
-                };
-                current + history
-            }
-            ForceMethod::TaVla(t) => {
-                let w = de;
-                u(t.frames * WRENCH_DIM) * 2 * w + 2 * w * w
-            }
-            ForceMethod::ForceVla(f) => {
-                let l = lp + 1;
-                let eh = u(if f.expert_hidden == 0 {
-                    (c.d_backbone / 2).max(1)
-                } else {
-                    f.expert_hidden
-                });
-                let hq = heads * hd;
-                // Every expert runs on every token (the top-1 choice is a mask).
-                u(WRENCH_DIM) * db
-                    + l * (3 * db * hq + hq * db + db * u(f.experts) + u(f.experts) * mlp(db, eh))
-                    + 2 * l * l * hq
-                    + l * db * de
-            }
-        };
+        let encoder = spec.map_or(0, |m| m.encoder_macs(&c.force_dims(), !c.force.noise));
         Self {
             prefix,
             context,
@@ -143,19 +88,10 @@ impl SamplingCost {
     }
 }
 
-/// Tokens a method adds to the expert's context: FACT's history tokens, TA-VLA's one.
-fn extra_tokens(m: &ForceMethod) -> usize {
-    match m {
-        ForceMethod::Fact(f) => f.tokens(),
-        ForceMethod::TaVla(_) => 1,
-        _ => 0,
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::force::FactConfig;
+    use crate::force::{FactConfig, ForceMethod};
 
     fn fact(f: FactConfig) -> ForceMethod {
         ForceMethod::Fact(f)

@@ -20,7 +20,7 @@ use fact_core::{HISTORY_LEN, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::{CausalTcn, Init, Linear, contact_gate};
 use serde::{Deserialize, Serialize};
 
-use super::{ForceEncoder, WrenchInput, zero_gates};
+use super::{ForceEncoder, ForceModule, MethodSpec, WrenchInput, zero_gates};
 use crate::force::ForceConditioning;
 use crate::force::ForceDims;
 
@@ -66,21 +66,6 @@ impl Default for FactConfig {
 }
 
 impl FactConfig {
-    /// `fact`, or `fact-no-gate`, `fact-no-current`, `fact-no-history`.
-    pub fn label(&self) -> String {
-        let mut s = "fact".to_string();
-        if !self.gate {
-            s += "-no-gate";
-        }
-        if !self.current {
-            s += "-no-current";
-        }
-        if !self.history {
-            s += "-no-history";
-        }
-        s
-    }
-
     /// Tokens the history path adds to the expert's context: 30, or 31 with the current
     /// window's; 0 without history.
     pub fn tokens(&self) -> usize {
@@ -97,6 +82,91 @@ impl FactConfig {
         } else {
             self.mlp_hidden
         }
+    }
+}
+
+impl MethodSpec for FactConfig {
+    /// `fact`, or `fact-no-gate`, `fact-no-current`, `fact-no-history`.
+    fn label(&self) -> String {
+        let mut s = "fact".to_string();
+        if !self.gate {
+            s += "-no-gate";
+        }
+        if !self.current {
+            s += "-no-current";
+        }
+        if !self.history {
+            s += "-no-history";
+        }
+        s
+    }
+
+    fn build(&self, init: &mut Init, dims: &ForceDims) -> ForceModule {
+        ForceModule::Fact(FactEncoder::new(init, self, dims))
+    }
+
+    fn counts(&self, dims: &ForceDims) -> Vec<(&'static str, usize)> {
+        FactEncoder::counts(self, dims)
+    }
+
+    fn extra_tokens(&self) -> usize {
+        self.tokens()
+    }
+
+    fn contact_threshold(&self) -> f32 {
+        self.contact_threshold
+    }
+
+    fn encodes_windows(&self) -> bool {
+        self.history
+    }
+
+    fn validate(&self, _dims: &ForceDims) -> Result<(), (&'static str, String)> {
+        if self.tcn_blocks == 0 || self.tcn_hidden == 0 || self.tcn_kernel == 0 {
+            return Err((
+                "force.tcn_*",
+                format!(
+                    "tcn_blocks, tcn_hidden and tcn_kernel must be at least 1, got {}, {}, {}",
+                    self.tcn_blocks, self.tcn_hidden, self.tcn_kernel
+                ),
+            ));
+        }
+        if self.contact_threshold.is_nan() || self.contact_threshold < 0.0 {
+            return Err((
+                "force.contact_threshold",
+                format!("must be >= 0, got {}", self.contact_threshold),
+            ));
+        }
+        Ok(())
+    }
+
+    fn encoder_macs(&self, dims: &ForceDims, window_cache: bool) -> u64 {
+        let u = |x: usize| x as u64;
+        let de = u(dims.d_expert);
+        let hidden = u(self.hidden(dims));
+        let current = if self.current {
+            u(WRENCH_DIM) * hidden + hidden * hidden + hidden * de
+        } else {
+            0
+        };
+        let history = if self.history {
+            let (t, k, th) = (u(WINDOW_LEN), u(self.tcn_kernel), u(self.tcn_hidden));
+            let tcn: u64 = (0..self.tcn_blocks)
+                .map(|i| {
+                    let cin = if i == 0 { u(WRENCH_DIM) } else { th };
+                    let skip = if cin != th { cin * th } else { 0 };
+                    t * (k * cin * th + k * th * th + skip)
+                })
+                .sum();
+            // One new window per call (the current one, or the newest history window without
+            // the current token), the others from the window cache; force-to-noise draws
+            // fresh windows each call, so all of them run.
+            let windows = if window_cache { 1 } else { u(self.tokens()) };
+            windows * (tcn + th * de)
+        } else {
+            0
+        };
+        current + history
     }
 }
 

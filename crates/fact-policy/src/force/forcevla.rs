@@ -15,7 +15,7 @@ use fact_core::WRENCH_DIM;
 use fact_nn::{GatedMlp, Init, Linear, RmsNorm, sdpa};
 use serde::{Deserialize, Serialize};
 
-use super::WrenchInput;
+use super::{ForceEncoder, ForceModule, MethodSpec, WrenchInput};
 use crate::force::ForceDims;
 use fact_nn::{merge_heads, split_heads};
 
@@ -46,6 +46,53 @@ impl ForceVlaConfig {
         } else {
             self.expert_hidden
         }
+    }
+}
+
+impl MethodSpec for ForceVlaConfig {
+    fn label(&self) -> String {
+        "forcevla".into()
+    }
+
+    fn build(&self, init: &mut Init, dims: &ForceDims) -> ForceModule {
+        ForceModule::ForceVla(ForceVlaEncoder::new(init, self, dims))
+    }
+
+    fn counts(&self, dims: &ForceDims) -> Vec<(&'static str, usize)> {
+        ForceVlaEncoder::counts(self, dims)
+    }
+
+    fn reads_prefix_output(&self) -> bool {
+        true
+    }
+
+    fn validate(&self, dims: &ForceDims) -> Result<(), (&'static str, String)> {
+        if self.experts == 0 || dims.horizon > dims.prefix_len + 1 {
+            return Err((
+                "force.experts",
+                format!(
+                    "ForceVLA needs at least one expert and horizon <= prefix + 1 = {}, got {} experts, horizon {}",
+                    dims.prefix_len + 1,
+                    self.experts,
+                    dims.horizon
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    fn encoder_macs(&self, dims: &ForceDims, _window_cache: bool) -> u64 {
+        let u = |x: usize| x as u64;
+        let (db, de) = (u(dims.d_backbone), u(dims.d_expert));
+        let l = u(dims.prefix_len) + 1;
+        let eh = u(self.hidden(dims));
+        let hq = u(dims.heads * dims.head_dim);
+        let mlp = 3 * db * eh;
+        // Every expert runs on every token (the top-1 choice is a mask).
+        u(WRENCH_DIM) * db
+            + l * (3 * db * hq + hq * db + db * u(self.experts) + u(self.experts) * mlp)
+            + 2 * l * l * hq
+            + l * db * de
     }
 }
 
@@ -106,15 +153,18 @@ impl ForceVlaEncoder {
             ),
         ]
     }
+}
 
+/// ForceVLA acts after the expert, through the offset; it gives no conditioning.
+impl ForceEncoder for ForceVlaEncoder {
     /// The offset added to the expert's output before the action head, `(batch, horizon,
     /// d_expert)`, from the prefix output `(batch, prefix_len, d_backbone)`.
-    pub fn action_offset(
+    fn action_offset(
         &self,
         c: &ForceDims,
         prefix: Tensor<3>,
         input: &WrenchInput,
-    ) -> Tensor<3> {
+    ) -> Option<Tensor<3>> {
         let [b, lp, d] = prefix.dims();
         let reading: Tensor<2> = input.current.clone().mean_dim(1).reshape([b, WRENCH_DIM]);
         let token = self.token.forward(reading).reshape([b, 1, d]);
@@ -148,6 +198,10 @@ impl ForceVlaEncoder {
         }
         let x = x + moe;
         let out = self.to_expert.forward(x);
-        out.narrow(1, l - c.horizon, c.horizon)
+        Some(out.narrow(1, l - c.horizon, c.horizon))
+    }
+
+    fn reads_prefix_output(&self) -> bool {
+        true
     }
 }

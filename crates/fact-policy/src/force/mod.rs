@@ -1,5 +1,9 @@
-//! Force encoders: how F/T readings reach the policy. Each method is one file behind the
-//! [`ForceEncoder`] trait and one [`ForceMethod`] variant; a `match` builds it.
+//! Force encoders: how F/T readings reach the policy. Each method is one file: its settings
+//! implement [`MethodSpec`] (what the config, the cost count and the builder need: its label,
+//! token count, contact threshold, checks, parameter and multiply-add counts) and its modules
+//! [`ForceEncoder`] (what the model and the sampler call: the conditioning, and a head-side
+//! offset from the prefix output). The methods are listed once, in [`ForceMethod`],
+//! [`ForceMethod::spec`] and [`ForceModule::encoder`]; nothing else matches on them.
 //!
 //! Every encoder hands the model a [`ForceConditioning`](crate::ForceConditioning): a
 //! delta-gamma added to every expert norm's scale, extra context tokens, or both. Extra tokens
@@ -101,7 +105,7 @@ impl ForceConfig {
     /// Whether the method encodes the history windows one by one (FACT with history), so a
     /// rollout can reuse them from call to call.
     pub fn method_uses_history(&self) -> bool {
-        matches!(&self.method, ForceMethod::Fact(f) if f.history) && !self.noise
+        self.method.spec().is_some_and(|m| m.encodes_windows()) && !self.noise
     }
 
     /// A short name: the method's ([`ForceMethod`]'s `Display`), with `+noise`.
@@ -116,6 +120,16 @@ impl ForceConfig {
 }
 
 impl ForceMethod {
+    /// The method's settings as a [`MethodSpec`]; None for the plain policy.
+    pub fn spec(&self) -> Option<&dyn MethodSpec> {
+        match self {
+            ForceMethod::None => None,
+            ForceMethod::Fact(c) => Some(c),
+            ForceMethod::TaVla(c) => Some(c),
+            ForceMethod::ForceVla(c) => Some(c),
+        }
+    }
+
     /// The name of every method with its default settings, the plain policy first: what
     /// command lines and protocol files accept (with `ta-vla` for `tavla`, and the FACT
     /// ablations' suffixes combined in this order, e.g. `fact-no-gate-no-history`).
@@ -133,11 +147,9 @@ impl ForceMethod {
 /// The method's name: `none`, `fact` (with its ablations' suffixes), `tavla`, `forcevla`.
 impl std::fmt::Display for ForceMethod {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            ForceMethod::None => f.write_str("none"),
-            ForceMethod::Fact(c) => f.write_str(&c.label()),
-            ForceMethod::TaVla(_) => f.write_str("tavla"),
-            ForceMethod::ForceVla(_) => f.write_str("forcevla"),
+        match self.spec() {
+            None => f.write_str("none"),
+            Some(m) => f.write_str(&m.label()),
         }
     }
 }
@@ -356,13 +368,75 @@ pub struct ForceDims {
     pub head_dim: usize,
     /// Action chunk length.
     pub horizon: usize,
+    /// Prefix tokens (images, text, pi0.5's state).
+    pub prefix_len: usize,
+}
+
+/// A force method's settings, as the rest of the policy sees them. Implemented by each
+/// method's config type ([`FactConfig`], [`TaVlaConfig`], [`ForceVlaConfig`]).
+pub trait MethodSpec {
+    /// The method's name (`fact` with its ablations' suffixes, `tavla`, `forcevla`).
+    fn label(&self) -> String;
+    /// Its modules for a policy of sizes `dims`.
+    fn build(&self, init: &mut fact_nn::Init, dims: &ForceDims) -> ForceModule;
+    /// Parameter counts per part, from the settings alone.
+    fn counts(&self, dims: &ForceDims) -> Vec<(&'static str, usize)>;
+    /// Tokens it adds to the expert's context.
+    fn extra_tokens(&self) -> usize {
+        0
+    }
+    /// The contact threshold it gates on (N); methods without a gate report 0.5 for the
+    /// contact flags they do not use.
+    fn contact_threshold(&self) -> f32 {
+        0.5
+    }
+    /// Whether it encodes the history windows one by one, so that a rollout can reuse them
+    /// from call to call ([`WindowCache`]).
+    fn encodes_windows(&self) -> bool {
+        false
+    }
+    /// Whether it reads the backbone's final prefix output (so the last backbone layer must
+    /// run in full).
+    fn reads_prefix_output(&self) -> bool {
+        false
+    }
+    /// Its settings checked against the policy's sizes: on error the field and what is wrong.
+    fn validate(&self, dims: &ForceDims) -> Result<(), (&'static str, String)> {
+        let _ = dims;
+        Ok(())
+    }
+    /// The multiply-adds its modules add to one sampler call (`window_cache`: windows seen
+    /// in an earlier call are reused, as in a rollout).
+    fn encoder_macs(&self, dims: &ForceDims, window_cache: bool) -> u64;
 }
 
 /// What every force encoder does.
 pub trait ForceEncoder {
     /// The conditioning for a batch: `input`'s wrench window, history and contact flags
-    /// encoded for the expert (attention gates: one per layer of `config.layers`).
-    fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning;
+    /// encoded for the expert (attention gates: one per layer of `config.layers`). None by
+    /// default (a method acting only after the expert).
+    fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning {
+        let _ = (config, input);
+        ForceConditioning::default()
+    }
+
+    /// An offset added to the expert's output before the action head, `(batch, horizon,
+    /// d_expert)`, from the final prefix hidden states `(batch, prefix_len, d_backbone)`
+    /// (ForceVLA's LIMoE); None by default.
+    fn action_offset(
+        &self,
+        config: &ForceDims,
+        prefix: Tensor<3>,
+        input: &WrenchInput,
+    ) -> Option<Tensor<3>> {
+        let _ = (config, prefix, input);
+        None
+    }
+
+    /// Whether [`ForceEncoder::action_offset`] reads the prefix output.
+    fn reads_prefix_output(&self) -> bool {
+        false
+    }
 }
 
 /// The force encoder of a policy, one variant per method.
@@ -379,66 +453,50 @@ pub enum ForceModule {
 }
 
 impl ForceModule {
-    /// Build the encoder `force` names (None for the plain policy) for a policy of sizes `c`.
-    pub fn new(init: &mut fact_nn::Init, force: &ForceConfig, c: &ForceDims) -> Option<Self> {
-        match &force.method {
-            ForceMethod::None => None,
-            ForceMethod::Fact(f) => Some(Self::Fact(FactEncoder::new(init, f, c))),
-            ForceMethod::TaVla(t) => Some(Self::TaVla(TaVlaEncoder::new(init, t, c))),
-            ForceMethod::ForceVla(f) => Some(Self::ForceVla(ForceVlaEncoder::new(init, f, c))),
+    /// The method's modules behind their trait.
+    pub fn encoder(&self) -> &dyn ForceEncoder {
+        match self {
+            Self::Fact(e) => e,
+            Self::TaVla(e) => e,
+            Self::ForceVla(e) => e,
         }
     }
 
-    /// ForceVLA's offset to the expert output, from the final prefix hidden states
-    /// `(batch, prefix_len, d_backbone)`; None for the other methods.
+    /// Build the encoder `force` names (None for the plain policy) for a policy of sizes `c`.
+    pub fn new(init: &mut fact_nn::Init, force: &ForceConfig, c: &ForceDims) -> Option<Self> {
+        force.method.spec().map(|m| m.build(init, c))
+    }
+
+    /// The method's offset to the expert output (see [`ForceEncoder::action_offset`]).
     pub fn action_offset(
         &self,
         c: &ForceDims,
         prefix: Tensor<3>,
         input: &WrenchInput,
     ) -> Option<Tensor<3>> {
-        match self {
-            Self::ForceVla(e) => Some(e.action_offset(c, prefix, input)),
-            _ => None,
-        }
+        self.encoder().action_offset(c, prefix, input)
     }
 
     /// Whether the method reads the backbone's final prefix output.
     pub fn needs_prefix_output(&self) -> bool {
-        matches!(self, Self::ForceVla(_))
+        self.encoder().reads_prefix_output()
     }
 
     /// Parameter counts per part, from the configs alone.
     pub fn counts(force: &ForceConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
-        match &force.method {
-            ForceMethod::None => Vec::new(),
-            ForceMethod::Fact(f) => FactEncoder::counts(f, c),
-            ForceMethod::TaVla(t) => TaVlaEncoder::counts(t, c),
-            ForceMethod::ForceVla(f) => ForceVlaEncoder::counts(f, c),
-        }
+        force.method.spec().map_or_else(Vec::new, |m| m.counts(c))
     }
 
     /// The contact threshold the method gates on (N); methods without a gate report 0.5 for
     /// the contact flags they do not use.
     pub fn threshold(force: &ForceConfig) -> f32 {
-        match &force.method {
-            ForceMethod::Fact(f) => f.contact_threshold,
-            _ => 0.5,
-        }
+        force.method.spec().map_or(0.5, |m| m.contact_threshold())
     }
 }
 
 impl ForceEncoder for ForceModule {
     fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning {
-        match self {
-            Self::Fact(e) => e.encode(config, input),
-            Self::TaVla(e) => e.encode(config, input),
-            // ForceVLA acts after the prefix (see `action_offset`), not through conditioning.
-            Self::ForceVla(_) => {
-                let _ = (config, input);
-                ForceConditioning::default()
-            }
-        }
+        self.encoder().encode(config, input)
     }
 }
 

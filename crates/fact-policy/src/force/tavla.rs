@@ -9,7 +9,7 @@ use fact_core::{HISTORY_LEN, WRENCH_DIM};
 use fact_nn::{Init, Linear};
 use serde::{Deserialize, Serialize};
 
-use super::{ForceEncoder, WrenchInput, zero_gates};
+use super::{ForceEncoder, ForceModule, MethodSpec, WrenchInput, zero_gates};
 use crate::force::ForceConditioning;
 use crate::force::ForceDims;
 
@@ -24,6 +24,39 @@ pub struct TaVlaConfig {
 impl Default for TaVlaConfig {
     fn default() -> Self {
         Self { frames: 10 }
+    }
+}
+
+impl MethodSpec for TaVlaConfig {
+    fn label(&self) -> String {
+        "tavla".into()
+    }
+
+    fn build(&self, init: &mut Init, dims: &ForceDims) -> ForceModule {
+        ForceModule::TaVla(TaVlaEncoder::new(init, self, dims))
+    }
+
+    fn counts(&self, dims: &ForceDims) -> Vec<(&'static str, usize)> {
+        TaVlaEncoder::counts(self, dims)
+    }
+
+    fn extra_tokens(&self) -> usize {
+        1
+    }
+
+    fn validate(&self, _dims: &ForceDims) -> Result<(), (&'static str, String)> {
+        if self.frames == 0 || self.frames > HISTORY_LEN {
+            return Err((
+                "force.frames",
+                format!("must be between 1 and {HISTORY_LEN}, got {}", self.frames),
+            ));
+        }
+        Ok(())
+    }
+
+    fn encoder_macs(&self, dims: &ForceDims, _window_cache: bool) -> u64 {
+        let w = dims.d_expert as u64;
+        (self.frames * WRENCH_DIM) as u64 * 2 * w + 2 * w * w
     }
 }
 
