@@ -1,11 +1,18 @@
 //! The policy's numbers, recorded: for the `tiny` and `small` presets under every variant and
 //! force method, on fixed seeds, the flow loss of a fixed batch, the norm of its gradient and the
 //! actions the cached sampler gives are compared with `tests/golden/values.json`, written by the
-//! code as it was when the file was last blessed. A change to the model's code that moves any of
-//! them by more than 1e-6 (relative to the value, or absolute below 1) fails here; a change
-//! meant to move them is blessed again with `FACT_BLESS=1 cargo test --release --workspace
-//! --test golden` and says so in its commit. (The `pi05_base` preset, 300 M parameters, is left
-//! out: minutes per case on 2 cores.)
+//! code as it was when the file was last blessed. A change to the model's code that moves a loss
+//! or gradient norm by more than 1e-6 (relative to the value, or absolute below 1), or a sampled
+//! action by more than 3e-5, fails here; a change meant to move them is blessed again with
+//! `FACT_BLESS=1 cargo test --release --workspace --test golden` and says so in its commit.
+//! (The `pi05_base` preset, 300 M parameters, is left out: minutes per case on 2 cores.)
+//!
+//! The matmuls run gemm's AVX-512 kernels where the CPU has them and its AVX2 ones where not
+//! (chosen at run time), which sum in another order: losses and gradients agree to 3e-7, the
+//! actions after ten Euler steps to 8.5e-6 (measured on this file's cases, 2026-12-21). Hence the
+//! actions' wider tolerance, so that the file holds on both kinds of CPU: as committed it was
+//! recorded by the AVX2 kernels, so on an AVX-512 machine this test is also the check that
+//! both give the same numbers.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -109,8 +116,9 @@ fn cases() -> BTreeMap<String, Case> {
     out
 }
 
-fn close(a: f32, b: f32) -> bool {
-    (a - b).abs() <= 1e-6 * b.abs().max(1.0)
+/// Within `tol` relative to the value, or absolute below 1.
+fn close(a: f32, b: f32, tol: f32) -> bool {
+    (a - b).abs() <= tol * b.abs().max(1.0)
 }
 
 #[test]
@@ -135,7 +143,7 @@ fn losses_gradients_and_sampled_actions_are_the_recorded_ones() {
     let mut wrong = Vec::new();
     for (name, got) in &now {
         let want = &recorded[name];
-        let mut check = |what: &str, a: &[f32], b: &[f32]| {
+        let mut check = |what: &str, a: &[f32], b: &[f32], tol: f32| {
             if a.len() != b.len() {
                 wrong.push(format!(
                     "{name}: {what} has {} values, recorded {}",
@@ -146,15 +154,15 @@ fn losses_gradients_and_sampled_actions_are_the_recorded_ones() {
                 .iter()
                 .zip(b)
                 .enumerate()
-                .find(|(_, (x, y))| !close(**x, **y))
+                .find(|(_, (x, y))| !close(**x, **y, tol))
             {
                 wrong.push(format!("{name}: {what}[{i}] is {x}, recorded {y}"));
             }
         };
-        check("loss", &[got.loss], &[want.loss]);
-        check("per-sample loss", &got.per_sample, &want.per_sample);
-        check("gradient norm", &[got.grad_norm], &[want.grad_norm]);
-        check("actions", &got.actions, &want.actions);
+        check("loss", &[got.loss], &[want.loss], 1e-6);
+        check("per-sample loss", &got.per_sample, &want.per_sample, 1e-6);
+        check("gradient norm", &[got.grad_norm], &[want.grad_norm], 1e-6);
+        check("actions", &got.actions, &want.actions, 3e-5);
     }
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
