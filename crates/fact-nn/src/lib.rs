@@ -25,7 +25,7 @@ pub use gate::contact_gate;
 pub use init::Init;
 pub use linear::{Linear, Lora};
 pub use mlp::{GatedMlp, gelu_tanh};
-pub use norm::{AdaRmsNorm, Modulation, RmsNorm, rms_normalize};
+pub use norm::{AdaRmsNorm, Modulation, RmsNorm, RowModulation, rms_normalize};
 pub use tcn::{CausalTcn, PreparedTcn, TcnBlock};
 pub use time::sincos_time_embedding;
 

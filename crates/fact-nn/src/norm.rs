@@ -76,32 +76,45 @@ impl Modulation {
         };
         (y, self.gate.clone())
     }
+}
 
-    /// `x`'s rows in consecutive groups, each under its own modulation (`groups`: row count
-    /// and modulation, the counts summing to `x`'s length). The gate is `(batch, len, d)`
-    /// when there are several groups and every one has a gate.
-    pub fn apply_groups(
-        groups: &[(usize, Modulation)],
-        x: Tensor<3>,
-    ) -> (Tensor<3>, Option<Tensor<3>>) {
-        if let [(_, m)] = groups {
-            return m.apply(x);
+/// A norm over a sequence whose first rows take another modulation than the rest: the
+/// policy's suffix, whose context tokens (force history, pi0's state) take no time condition
+/// while its action tokens do.
+#[derive(Debug, Clone)]
+pub struct RowModulation {
+    /// The first `lead.0` rows' modulation, if they differ.
+    pub lead: Option<(usize, Modulation)>,
+    /// Every other row's.
+    pub rest: Modulation,
+}
+
+impl RowModulation {
+    /// One modulation for every row.
+    pub fn all(m: Modulation) -> Self {
+        Self {
+            lead: None,
+            rest: m,
         }
-        let [b, _, d] = x.dims();
-        let mut ys = Vec::with_capacity(groups.len());
-        let mut gates = Vec::with_capacity(groups.len());
-        let mut start = 0;
-        for (n, m) in groups {
-            let (y, g) = m.apply(x.clone().narrow(1, start, *n));
-            ys.push(y);
-            gates.push(g.map(|g| g.expand([b, *n, d])));
-            start += n;
-        }
-        let gate = gates
-            .into_iter()
-            .collect::<Option<Vec<_>>>()
-            .map(|g| Tensor::cat(g, 1));
-        (Tensor::cat(ys, 1), gate)
+    }
+
+    /// `x`: `(batch, len, d)` -> `y` and the gate; with a lead the gate is `(batch, len, d)`
+    /// (when both parts have one).
+    pub fn apply(&self, x: Tensor<3>) -> (Tensor<3>, Option<Tensor<3>>) {
+        let Some((n, lead)) = &self.lead else {
+            return self.rest.apply(x);
+        };
+        let [b, len, d] = x.dims();
+        let (yl, gl) = lead.apply(x.clone().narrow(1, 0, *n));
+        let (yr, gr) = self.rest.apply(x.narrow(1, *n, len - n));
+        let gate = match (gl, gr) {
+            (Some(gl), Some(gr)) => Some(Tensor::cat(
+                vec![gl.expand([b, *n, d]), gr.expand([b, len - n, d])],
+                1,
+            )),
+            _ => None,
+        };
+        (Tensor::cat(vec![yl, yr], 1), gate)
     }
 }
 
@@ -137,18 +150,6 @@ impl AdaRmsNorm {
         delta_gamma: Option<&Tensor<2>>,
     ) -> (Tensor<3>, Tensor<3>) {
         let (y, g) = self.modulation(Some(cond), delta_gamma).apply(x);
-        (y, g.expect("adaptive norms gate"))
-    }
-
-    /// The norm without a time condition, for time-independent context tokens: only the
-    /// modulation's bias acts (as for a zero condition vector), plus `delta_gamma`.
-    /// `x`: `(batch, len, d)`; returns `y` and the gate `(1 or batch, 1, d)`.
-    pub fn forward_static(
-        &self,
-        x: Tensor<3>,
-        delta_gamma: Option<&Tensor<2>>,
-    ) -> (Tensor<3>, Tensor<3>) {
-        let (y, g) = self.modulation(None, delta_gamma).apply(x);
         (y, g.expect("adaptive norms gate"))
     }
 

@@ -5,7 +5,9 @@
 use burn::module::{Module, Param};
 use burn::tensor::Tensor;
 use burn::tensor::activation::silu;
-use fact_nn::{AdaRmsNorm, GatedMlp, Init, Linear, Modulation, RmsNorm, sincos_time_embedding};
+use fact_nn::{
+    AdaRmsNorm, GatedMlp, Init, Linear, Modulation, RmsNorm, RowModulation, sincos_time_embedding,
+};
 
 use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
@@ -59,23 +61,23 @@ impl ExpertNorm {
         }
     }
 
-    /// The norm over a suffix of `n_ctx` context tokens then `n_act` action tokens, as row
-    /// groups for [`Modulation::apply_groups`].
-    pub fn groups(
+    /// The norm over a suffix of `n_ctx` context tokens followed by `n_act` action tokens.
+    pub fn rows(
         &self,
         n_ctx: usize,
         n_act: usize,
         cond: Option<&Tensor<2>>,
         delta_gamma: Option<&Tensor<2>>,
-    ) -> Vec<(usize, Modulation)> {
-        let mut g = Vec::with_capacity(2);
-        if n_ctx > 0 {
-            g.push((n_ctx, self.modulation(None, delta_gamma)));
+    ) -> RowModulation {
+        let context = || self.modulation(None, delta_gamma);
+        match (n_ctx, n_act) {
+            (_, 0) => RowModulation::all(context()),
+            (0, _) => RowModulation::all(self.modulation(cond, delta_gamma)),
+            _ => RowModulation {
+                lead: Some((n_ctx, context())),
+                rest: self.modulation(cond, delta_gamma),
+            },
         }
-        if n_act > 0 {
-            g.push((n_act, self.modulation(cond, delta_gamma)));
-        }
-        g
     }
 }
 

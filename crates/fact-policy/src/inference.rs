@@ -10,7 +10,7 @@
 
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
-use fact_nn::{KvCache, LayerKv, Modulation};
+use fact_nn::{KvCache, LayerKv, Modulation, RowModulation};
 
 use crate::expert::ExpertNorm;
 use crate::force::ForceConditioning;
@@ -149,13 +149,13 @@ impl InferenceWeights {
 
 /// A norm plan's modulation in one step: from slot `i` of the fused modulation `m`, or the
 /// plain norm's scale; `delta_gamma` `(batch, 1, d)` added to the scale when it is not in `m`
-/// already. The one row group of an action-only suffix.
+/// already.
 fn plan_modulation(
     plan: &NormPlan,
     m: Option<&Tensor<3>>,
     d: usize,
     delta_gamma: Option<&Tensor<3>>,
-) -> Vec<(usize, Modulation)> {
+) -> Modulation {
     let (scale, shift, gate) = match plan {
         NormPlan::Ada(i) => {
             let m = m.expect("adaptive norms need the modulation");
@@ -172,7 +172,7 @@ fn plan_modulation(
         Some(dg) => scale + dg.clone(),
         None => scale,
     };
-    vec![(0, Modulation { scale, shift, gate })]
+    Modulation { scale, shift, gate }
 }
 
 impl PolicyModel {
@@ -215,7 +215,7 @@ impl PolicyModel {
         let mut ctx = self
             .expert
             .embed_context(c, &input.state, force.extra_tokens.as_ref());
-        let full_prefix = self.force.as_ref().is_some_and(|f| f.needs_prefix_output());
+        let full_prefix = self.reads_prefix_output();
         let last = if full_prefix { c.layers } else { c.layers - 1 };
         let mut layers = Vec::with_capacity(c.layers);
         let mut extras = Vec::new();
@@ -232,17 +232,17 @@ impl PolicyModel {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &w.backbone[l],
-                        pre: vec![(lp, bl.pre_norm.modulation(None))],
-                        post: vec![(lp, bl.post_norm.modulation(None))],
+                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
+                        post: RowModulation::all(bl.post_norm.modulation(None)),
                     }),
                     suffix: ctx.take().map(|s| Stream {
                         x: s,
                         weights: &w.expert[l],
-                        pre: el.pre_norm.groups(n_ctx, 0, None, dg),
-                        post: el.post_norm.groups(n_ctx, 0, None, dg),
+                        pre: el.pre_norm.rows(n_ctx, 0, None, dg),
+                        post: el.post_norm.rows(n_ctx, 0, None, dg),
                     }),
                     past: None,
-                    groups: groups.clone(),
+                    groups: &groups,
                     extras: Extras::Leading {
                         n: extra,
                         gates: force.layer_gates(l),
@@ -364,6 +364,7 @@ impl PolicyModel {
             (m, _) => m,
         };
         let hz = c.horizon;
+        let everything = [AttnGroup::all(hz, cache.kv.len + hz, bias)];
         for (l, kv) in cache.kv.layers.iter().enumerate() {
             let (pre, post) = &w.norms[l];
             let out = joint_layer(
@@ -373,11 +374,11 @@ impl PolicyModel {
                     suffix: Some(Stream {
                         x: s,
                         weights: &w.expert[l],
-                        pre: plan_modulation(pre, m.as_ref(), d, dg.as_ref()),
-                        post: plan_modulation(post, m.as_ref(), d, dg.as_ref()),
+                        pre: RowModulation::all(plan_modulation(pre, m.as_ref(), d, dg.as_ref())),
+                        post: RowModulation::all(plan_modulation(post, m.as_ref(), d, dg.as_ref())),
                     }),
                     past: Some(kv),
-                    groups: AttnGroup::all(hz, cache.kv.len + hz, bias),
+                    groups: &everything,
                     // The extras' own softmax; their gates are already in their values.
                     extras: cache.extra.get(l).map_or(Extras::None, Extras::Cached),
                     actions: hz,
@@ -389,7 +390,7 @@ impl PolicyModel {
         }
         let final_norm = plan_modulation(&w.final_norm, m.as_ref(), d, dg.as_ref());
         self.expert
-            .head_with(c, s, &final_norm[0].1, cache.offset.as_ref())
+            .head_with(c, s, &final_norm, cache.offset.as_ref())
     }
 }
 

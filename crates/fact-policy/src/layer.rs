@@ -22,7 +22,8 @@ use std::ops::Range;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{
-    GatedMlp, LayerKv, Modulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, sdpa, split_heads,
+    GatedMlp, LayerKv, RowModulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, sdpa,
+    split_heads,
 };
 
 use crate::backbone::AttnWeights;
@@ -89,17 +90,16 @@ impl LayerWeights {
     }
 }
 
-/// One stream's input to a layer: its hidden states, its weights, and its two norms (each a
-/// list of row groups with their modulation, see [`Modulation::apply_groups`]).
+/// One stream's input to a layer: its hidden states, its weights, and its two norms.
 pub struct Stream<'a> {
     /// `(batch, len, d)`.
     pub x: Tensor<3>,
     /// The stream's projections in this layer.
     pub weights: &'a LayerWeights,
     /// The pre-attention norm.
-    pub pre: Vec<(usize, Modulation)>,
+    pub pre: RowModulation,
     /// The pre-MLP norm.
-    pub post: Vec<(usize, Modulation)>,
+    pub post: RowModulation,
 }
 
 /// The extra (force) tokens the action tokens attend through their own softmax.
@@ -132,7 +132,7 @@ pub struct LayerCall<'a> {
     /// query over every key in training and in the steps; in the cache pass the prefix, the
     /// extras and pi0's state each over the prefix and their own, so that adding extras leaves
     /// the others' arithmetic exactly as without them).
-    pub groups: Vec<AttnGroup<'a>>,
+    pub groups: &'a [AttnGroup<'a>],
     /// The extra tokens.
     pub extras: Extras<'a>,
     /// How many of the suffix's last tokens are action tokens (the extras' queries).
@@ -157,13 +157,13 @@ pub struct AttnGroup<'a> {
 }
 
 impl<'a> AttnGroup<'a> {
-    /// One group: all `queries` over all `keys` positions.
-    pub fn all(queries: usize, keys: usize, bias: &'a Tensor<4>) -> Vec<Self> {
-        vec![Self {
+    /// All `queries` over all `keys` positions.
+    pub fn all(queries: usize, keys: usize, bias: &'a Tensor<4>) -> Self {
+        Self {
             queries: 0..queries,
             keys: vec![(0, keys)],
             bias,
-        }]
+        }
     }
 }
 
@@ -209,7 +209,7 @@ fn finish(s: Stream<'_>, att: Tensor<4>, gate_a: Option<Tensor<3>>) -> Tensor<3>
         linear(merge_heads(att), s.weights.o.clone(), None),
         gate_a,
     );
-    let (h, gate_m) = Modulation::apply_groups(&s.post, x.clone());
+    let (h, gate_m) = s.post.apply(x.clone());
     gated_residual(x, s.weights.mlp(h), gate_m)
 }
 
@@ -228,7 +228,7 @@ pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
         fused,
     } = call;
     let project = |s: &Stream<'_>| {
-        let (h, gate) = Modulation::apply_groups(&s.pre, s.x.clone());
+        let (h, gate) = s.pre.apply(s.x.clone());
         let (q, k, v) = s.weights.qkv(h, c);
         (q, k, v, gate)
     };

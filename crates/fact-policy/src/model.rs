@@ -15,7 +15,7 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{Init, Linear, attention_bias};
+use fact_nn::{Init, Linear, RowModulation, attention_bias};
 
 use crate::backbone::Backbone;
 use crate::config::PolicyConfig;
@@ -221,8 +221,13 @@ impl PolicyModel {
             None => emb.tokens,
         };
         let cond = emb.cond.as_ref();
-        let full_prefix = self.force.as_ref().is_some_and(|f| f.needs_prefix_output());
-        let last = if full_prefix { c.layers } else { c.layers - 1 };
+        let last = if self.reads_prefix_output() {
+            c.layers
+        } else {
+            c.layers - 1
+        };
+        let len = c.prefix_len() + c.suffix_len(extra);
+        let everything = [AttnGroup::all(len, len, &masks.joint)];
         for (l, (bl, el)) in self
             .backbone
             .layers
@@ -239,21 +244,17 @@ impl PolicyModel {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &wp,
-                        pre: vec![(0, bl.pre_norm.modulation(None))],
-                        post: vec![(0, bl.post_norm.modulation(None))],
+                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
+                        post: RowModulation::all(bl.post_norm.modulation(None)),
                     }),
                     suffix: Some(Stream {
                         x: s,
                         weights: &ws,
-                        pre: el.pre_norm.groups(n_ctx, hz, cond, dg),
-                        post: el.post_norm.groups(n_ctx, hz, cond, dg),
+                        pre: el.pre_norm.rows(n_ctx, hz, cond, dg),
+                        post: el.post_norm.rows(n_ctx, hz, cond, dg),
                     }),
                     past: None,
-                    groups: AttnGroup::all(
-                        c.prefix_len() + c.suffix_len(extra),
-                        c.prefix_len() + c.suffix_len(extra),
-                        &masks.joint,
-                    ),
+                    groups: &everything,
                     extras: Extras::Leading {
                         n: extra,
                         gates: force.layer_gates(l),
@@ -276,6 +277,16 @@ impl PolicyModel {
         });
         let offset = self.action_offset(input, p);
         (self.expert.head(c, s, cond, dg, offset.as_ref()), localised)
+    }
+
+    /// Whether the force method reads the final prefix output (ForceVLA), so the last
+    /// backbone layer runs in full.
+    pub(crate) fn reads_prefix_output(&self) -> bool {
+        self.config
+            .force
+            .method
+            .spec()
+            .is_some_and(|m| m.reads_prefix_output())
     }
 
     /// ForceVLA's offset from the final prefix output (None for every other method).

@@ -200,8 +200,4 @@ impl ForceEncoder for ForceVlaEncoder {
         let out = self.to_expert.forward(x);
         Some(out.narrow(1, l - c.horizon, c.horizon))
     }
-
-    fn reads_prefix_output(&self) -> bool {
-        true
-    }
 }

@@ -395,8 +395,8 @@ pub trait MethodSpec {
     fn encodes_windows(&self) -> bool {
         false
     }
-    /// Whether it reads the backbone's final prefix output (so the last backbone layer must
-    /// run in full).
+    /// Whether its modules read the backbone's final prefix output
+    /// ([`ForceEncoder::action_offset`]), so the last backbone layer must run in full.
     fn reads_prefix_output(&self) -> bool {
         false
     }
@@ -432,11 +432,6 @@ pub trait ForceEncoder {
         let _ = (config, prefix, input);
         None
     }
-
-    /// Whether [`ForceEncoder::action_offset`] reads the prefix output.
-    fn reads_prefix_output(&self) -> bool {
-        false
-    }
 }
 
 /// The force encoder of a policy, one variant per method.
@@ -467,21 +462,6 @@ impl ForceModule {
         force.method.spec().map(|m| m.build(init, c))
     }
 
-    /// The method's offset to the expert output (see [`ForceEncoder::action_offset`]).
-    pub fn action_offset(
-        &self,
-        c: &ForceDims,
-        prefix: Tensor<3>,
-        input: &WrenchInput,
-    ) -> Option<Tensor<3>> {
-        self.encoder().action_offset(c, prefix, input)
-    }
-
-    /// Whether the method reads the backbone's final prefix output.
-    pub fn needs_prefix_output(&self) -> bool {
-        self.encoder().reads_prefix_output()
-    }
-
     /// Parameter counts per part, from the configs alone.
     pub fn counts(force: &ForceConfig, c: &ForceDims) -> Vec<(&'static str, usize)> {
         force.method.spec().map_or_else(Vec::new, |m| m.counts(c))
@@ -497,6 +477,15 @@ impl ForceModule {
 impl ForceEncoder for ForceModule {
     fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning {
         self.encoder().encode(config, input)
+    }
+
+    fn action_offset(
+        &self,
+        config: &ForceDims,
+        prefix: Tensor<3>,
+        input: &WrenchInput,
+    ) -> Option<Tensor<3>> {
+        self.encoder().action_offset(config, prefix, input)
     }
 }
 
