@@ -12,6 +12,8 @@ use fact_policy::{
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+mod common;
+
 const VARIANTS: [Variant; 3] = [Variant::Pi05, Variant::Pi0, Variant::Pi0Adarms];
 
 fn dev() -> Device {
@@ -47,15 +49,10 @@ fn configs(preset: &str) -> Vec<(Variant, VisionConfig, PolicyConfig)> {
     out
 }
 
-/// The model with every weight replaced by U(-0.3, 0.3), so zero-initialised gates are live.
+/// A model built from `seed` with every weight replaced by U(-0.3, 0.3) drawn from `seed`, so
+/// zero-initialised gates are live.
 fn randomized(config: &PolicyConfig, seed: u64) -> PolicyModel {
-    let m = PolicyModel::new(config, seed, &dev());
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let values: Vec<Vec<f32>> = param_values(&m)
-        .into_iter()
-        .map(|v| v.iter().map(|_| rng.random_range(-0.3f32..0.3)).collect())
-        .collect();
-    set_param_values(m, &values)
+    common::randomized(PolicyModel::new(config, seed, &dev()), seed)
 }
 
 fn with_delta_gamma(

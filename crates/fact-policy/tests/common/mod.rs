@@ -1,4 +1,6 @@
 //! Helpers shared by the policy's test files: seeded observations and randomised weights.
+// Each test file compiles this module on its own and uses part of it.
+#![allow(dead_code)]
 
 use fact_core::{ForceWindow, HISTORY_LEN, Observation, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::params::{param_values, set_param_values};
