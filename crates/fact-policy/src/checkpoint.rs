@@ -24,8 +24,26 @@ pub const META_LORA: &str = "fact.lora";
 /// Metadata key of the format version.
 pub const META_FORMAT: &str = "fact.format";
 /// Current format version. 2: FACT's `current_token` is written; format 1 files (which lack
-/// it) were trained without the current window's token and read with it off.
-pub const FORMAT: &str = "2";
+/// it) were trained without the current window's token and read with it off. 3: the expert
+/// norms' parameters are named after the norm's kind (`pre_norm.Ada.*`, `pre_norm.Plain.*`);
+/// earlier files named them `ada` and `plain` and are renamed as they are read.
+pub const FORMAT: &str = "3";
+
+/// The name a tensor of a format 1 or 2 file has in format 3: an expert norm's `ada` or
+/// `plain` segment becomes `Ada` or `Plain` (under any prefix: `model.`, `ema.`, `adam.m.`).
+fn format_3_name(name: &str) -> String {
+    let mut out = Vec::new();
+    let mut after_norm = false;
+    for seg in name.split('.') {
+        out.push(match seg {
+            "ada" if after_norm => "Ada",
+            "plain" if after_norm => "Plain",
+            s => s,
+        });
+        after_norm = seg.ends_with("_norm");
+    }
+    out.join(".")
+}
 
 /// A checkpoint file read into memory.
 #[derive(Debug)]
@@ -71,12 +89,28 @@ impl Checkpoint {
     }
 
     fn from_parts(
-        tensors: BTreeMap<String, TensorIn>,
+        mut tensors: BTreeMap<String, TensorIn>,
         meta: BTreeMap<String, String>,
         path: &Path,
     ) -> Result<Self, PolicyError> {
+        let format = meta.get(META_FORMAT).map_or("1", String::as_str);
+        if !["1", "2", FORMAT].contains(&format) {
+            return Err(PolicyError::Checkpoint {
+                path: path.display().to_string(),
+                field: META_FORMAT.into(),
+                message: format!(
+                    "format {format:?} is not one this fact reads (1 to {FORMAT}): written by a newer fact?"
+                ),
+            });
+        }
+        if format == "1" || format == "2" {
+            tensors = tensors
+                .into_iter()
+                .map(|(k, v)| (format_3_name(&k), v))
+                .collect();
+        }
         let mut policy: PolicyConfig = meta_json(&meta, META_POLICY, path)?;
-        if meta.get(META_FORMAT).is_none_or(|f| f == "1")
+        if format == "1"
             && let crate::force::ForceMethod::Fact(f) = &mut policy.force.method
         {
             f.current_token = false;
@@ -354,4 +388,31 @@ pub fn load_image_encoder(
         .into());
     }
     Ok((params::set_param_values(model, &values), loaded))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::format_3_name;
+
+    #[test]
+    fn format_3_renames_only_the_expert_norms_kind() {
+        for (old, new) in [
+            (
+                "model.expert.layers.0.pre_norm.ada.modulation.weight",
+                "model.expert.layers.0.pre_norm.Ada.modulation.weight",
+            ),
+            (
+                "adam.m.model.expert.final_norm.plain.weight",
+                "adam.m.model.expert.final_norm.Plain.weight",
+            ),
+            // Not after a norm: left alone.
+            ("model.force.ada.weight", "model.force.ada.weight"),
+            (
+                "ema.backbone.layers.1.pre_norm.weight",
+                "ema.backbone.layers.1.pre_norm.weight",
+            ),
+        ] {
+            assert_eq!(format_3_name(old), new);
+        }
+    }
 }

@@ -13,27 +13,26 @@ use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
 
 /// An expert norm: adaptive (pi0.5, modified pi0) or plain (pi0). Either way FACT's
-/// delta-gamma, when given, is added to its scale.
+/// delta-gamma, when given, is added to its scale. (Its parameters are named after the variant:
+/// `pre_norm.Ada.*`, `pre_norm.Plain.*`; checkpoints before format 3 named them `ada` and
+/// `plain` and are renamed on load.)
 #[derive(Module, Debug)]
-pub struct ExpertNorm {
+// Two or three per layer: the plain variant's unused bytes do not matter, and burn's derive
+// takes no boxed variant.
+#[allow(clippy::large_enum_variant)]
+pub enum ExpertNorm {
     /// Adaptive RMSNorm (time-conditioned scale, shift, gate).
-    pub ada: Option<AdaRmsNorm>,
+    Ada(AdaRmsNorm),
     /// Plain RMSNorm.
-    pub plain: Option<RmsNorm>,
+    Plain(RmsNorm),
 }
 
 impl ExpertNorm {
     fn new(init: &mut Init, c: &PolicyConfig) -> Self {
         if c.variant.adarms() {
-            Self {
-                ada: Some(AdaRmsNorm::new(init, c.d_expert, c.d_expert)),
-                plain: None,
-            }
+            Self::Ada(AdaRmsNorm::new(init, c.d_expert, c.d_expert))
         } else {
-            Self {
-                ada: None,
-                plain: Some(RmsNorm::new(init, c.d_expert)),
-            }
+            Self::Plain(RmsNorm::new(init, c.d_expert))
         }
     }
 
@@ -54,10 +53,9 @@ impl ExpertNorm {
         cond: Option<&Tensor<2>>,
         delta_gamma: Option<&Tensor<2>>,
     ) -> Modulation {
-        match (&self.ada, &self.plain) {
-            (Some(ada), _) => ada.modulation(cond, delta_gamma),
-            (_, Some(plain)) => plain.modulation(delta_gamma),
-            _ => unreachable!("expert norm without weights"),
+        match self {
+            Self::Ada(ada) => ada.modulation(cond, delta_gamma),
+            Self::Plain(plain) => plain.modulation(delta_gamma),
         }
     }
 

@@ -79,8 +79,8 @@ impl InferenceWeights {
         let mut weights = Vec::new();
         let mut biases = Vec::new();
         let mut plan = |n: &ExpertNorm| -> NormPlan {
-            match (&n.ada, &n.plain) {
-                (Some(ada), _) => {
+            match n {
+                ExpertNorm::Ada(ada) => {
                     weights.push(ada.modulation.weight.val());
                     let b = match &ada.modulation.bias {
                         Some(b) => b.val(),
@@ -91,10 +91,9 @@ impl InferenceWeights {
                     biases.push(b + Tensor::cat(vec![one, zeros], 0));
                     NormPlan::Ada(weights.len() - 1)
                 }
-                (_, Some(plain)) => NormPlan::Plain(Box::new(
+                ExpertNorm::Plain(plain) => NormPlan::Plain(Box::new(
                     plain.weight.val().add_scalar(1.0).reshape([1, 1, d]),
                 )),
-                _ => unreachable!("expert norm without weights"),
             }
         };
         let norms: Vec<(NormPlan, NormPlan)> = model
