@@ -476,6 +476,7 @@ impl Protocol {
             execute: self.execute,
             env: self.env(),
             evaluated: None,
+            force_input: Default::default(),
         }
     }
 }

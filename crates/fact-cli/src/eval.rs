@@ -77,6 +77,11 @@ pub struct EvalArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// What the policy is given of the F/T sensor: `sensor`, or `zero` (zeros in place of every
+    /// window, as if the sensor were unplugged: does a force-aware policy's success rest on
+    /// what it reads?). A log is resumed only with the same setting.
+    #[arg(long, default_value = "sensor")]
+    pub force_input: String,
     #[command(flatten)]
     pub device: crate::args::DeviceArgs,
 }
@@ -153,6 +158,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         execute: a.episode.execute,
         env: env_for(&a.checkpoint, a.episode.timeout, a.episode.workspace()?)?,
         evaluated: None,
+        force_input: a.force_input.parse()?,
     };
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint
@@ -172,6 +178,9 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         ws.center[1],
         spec.env.timeout
     );
+    if spec.force_input == fact_eval::ForceInput::Zero {
+        eprintln!("the policy is given zeros in place of the F/T sensor's windows");
+    }
     let started = std::time::Instant::now();
     let s = run_eval(
         &a.checkpoint,

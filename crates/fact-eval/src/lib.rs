@@ -13,8 +13,8 @@ pub mod summary;
 pub use diagnose::{Agreement, DiagnoseConfig, diagnose};
 pub use error::EvalError;
 pub use rollout::{
-    Actor, EVAL_SEED, EvalSpec, ForceTrace, RolloutRecord, STEP_CSV_HEADER, StepRow, evaluate,
-    run_episode, run_episode_traced,
+    Actor, EVAL_SEED, EvalSpec, ForceInput, ForceTrace, RolloutRecord, STEP_CSV_HEADER, StepRow,
+    evaluate, run_episode, run_episode_traced,
 };
 pub use stats::{Counts, Z95, fisher_one_sided, fisher_two_sided, wilson};
 pub use summary::Summary;

@@ -97,6 +97,94 @@ pub struct RolloutRecord {
     pub trace: ForceTrace,
 }
 
+/// What the policy is given of the F/T sensor during an evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ForceInput {
+    /// The sensor's windows, as a robot records them.
+    #[default]
+    Sensor,
+    /// Zeros in place of the current window and every history window, as if the sensor were
+    /// unplugged: a test-time ablation that tells whether a force-aware policy's success rests
+    /// on what it reads. (The rollout's force trace and failure diagnosis still see the sensor.)
+    Zero,
+}
+
+impl ForceInput {
+    /// Whether this is the sensor (left out of a stored spec, so specs written before this
+    /// setting existed read and write back unchanged).
+    pub fn is_sensor(&self) -> bool {
+        *self == Self::Sensor
+    }
+}
+
+/// The setting's name, as on the command line: `sensor`, `zero`.
+impl std::fmt::Display for ForceInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ForceInput::Sensor => "sensor",
+            ForceInput::Zero => "zero",
+        })
+    }
+}
+
+/// A setting by its name; the inverse of `Display`.
+impl std::str::FromStr for ForceInput {
+    type Err = EvalError;
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        match name {
+            "sensor" => Ok(ForceInput::Sensor),
+            "zero" => Ok(ForceInput::Zero),
+            _ => Err(EvalError::Config(format!(
+                "unknown force input {name:?}: use sensor or zero"
+            ))),
+        }
+    }
+}
+
+/// An actor given zeros in place of the F/T windows ([`ForceInput::Zero`]).
+struct ZeroForce {
+    inner: Box<dyn Actor>,
+    /// The observation as passed on, reused across calls.
+    seen: Option<Observation>,
+}
+
+impl Actor for ZeroForce {
+    fn reset(&mut self) -> Result<(), fact_core::ActorError> {
+        self.inner.reset()
+    }
+
+    fn act(
+        &mut self,
+        obs: &Observation,
+        seed: u64,
+    ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
+        let seen = match &mut self.seen {
+            Some(o) => {
+                o.clone_from(obs);
+                o
+            }
+            None => self.seen.insert(obs.clone()),
+        };
+        seen.wrench.0.fill(0.0);
+        for w in &mut seen.history {
+            w.0.fill(0.0);
+        }
+        self.inner.act(seen, seed)
+    }
+}
+
+/// `actor` as the evaluation gives it the sensor: unchanged, or behind [`ZeroForce`].
+fn with_force_input(actor: Box<dyn Actor>, input: ForceInput) -> Box<dyn Actor> {
+    match input {
+        ForceInput::Sensor => actor,
+        ForceInput::Zero => Box::new(ZeroForce {
+            inner: actor,
+            seen: None,
+        }),
+    }
+}
+
 /// What to evaluate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalSpec {
@@ -115,6 +203,9 @@ pub struct EvalSpec {
     /// a log is never resumed against another policy.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub evaluated: Option<String>,
+    /// What the policy is given of the F/T sensor (the sensor by default).
+    #[serde(default, skip_serializing_if = "ForceInput::is_sensor")]
+    pub force_input: ForceInput,
 }
 
 /// Default first evaluation seed: far from the demonstrations' 0, 1, 2, ...
@@ -512,7 +603,7 @@ pub fn evaluate(
                 pool.install(|| {
                     let (mut env, mut actor) = match Env::new(spec.task, spec.env.clone())
                         .map_err(EvalError::from)
-                        .and_then(|e| Ok((e, make_actor()?)))
+                        .and_then(|e| Ok((e, with_force_input(make_actor()?, spec.force_input))))
                     {
                         Ok(x) => x,
                         Err(e) => return fail(e),

@@ -41,6 +41,7 @@ fn spec(rollouts: usize) -> EvalSpec {
             ..Default::default()
         },
         evaluated: None,
+        force_input: Default::default(),
     }
 }
 
@@ -222,4 +223,59 @@ fn a_log_of_another_policy_is_refused_and_an_unnamed_one_adopted() {
     let spec_text = std::fs::read_to_string(spec_path(&old)).unwrap();
     assert!(spec_text.contains("sha256:cccc"), "{spec_text}");
     assert!(evaluate(&named("dddd"), 1, &make, Some(&old), &|_| {}).is_err());
+}
+
+/// With `force_input = zero` the actor reads zeros in every F/T window while the rollout's own
+/// trace still records the sensor; a log run with the sensor is not resumed without it.
+#[test]
+fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
+    use fact_eval::ForceInput;
+    use std::sync::{Arc, Mutex};
+    /// [`Descend`], keeping the largest F/T value it was shown.
+    struct Reads(Arc<Mutex<f32>>);
+    impl Actor for Reads {
+        fn reset(&mut self) -> Result<(), ActorError> {
+            Ok(())
+        }
+        fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, ActorError> {
+            let most = obs
+                .history
+                .iter()
+                .chain([&obs.wrench])
+                .flat_map(|w| w.0.iter())
+                .fold(0.0f32, |m, v| m.max(v.abs()));
+            let mut seen = self.0.lock().unwrap();
+            *seen = seen.max(most);
+            Descend.act(obs, seed)
+        }
+    }
+    let run = |input: ForceInput, log: &std::path::Path| {
+        let seen = Arc::new(Mutex::new(0.0f32));
+        let s = seen.clone();
+        let make = move || Ok(Box::new(Reads(s.clone())) as Box<dyn Actor>);
+        let spec = EvalSpec {
+            force_input: input,
+            ..spec(2)
+        };
+        let r = evaluate(&spec, 1, &make, Some(log), &|_| {});
+        (r, *seen.lock().unwrap())
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (sensor_log, zero_log) = (dir.path().join("s.jsonl"), dir.path().join("z.jsonl"));
+    let (sensor, sensor_seen) = run(ForceInput::Sensor, &sensor_log);
+    let (zero, zero_seen) = run(ForceInput::Zero, &zero_log);
+    let (sensor, zero) = (sensor.unwrap(), zero.unwrap());
+    assert!(sensor_seen > 1.0, "{sensor_seen}");
+    assert_eq!(zero_seen, 0.0);
+    // The same episodes (the actor ignores the force), and the traces still see the contact.
+    assert_eq!(sensor, zero);
+    assert!(zero[0].trace.magnitude().iter().any(|&f| f > 1.0));
+    // The setting is part of the log's spec.
+    let err = run(ForceInput::Sensor, &zero_log)
+        .0
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("force_input"), "{err}");
+    assert_eq!("zero".parse::<ForceInput>().unwrap(), ForceInput::Zero);
+    assert!("none".parse::<ForceInput>().is_err());
 }
