@@ -1,15 +1,39 @@
-//! The prefix side: a small CNN per camera image (shared weights plus a camera embedding), the
-//! hashed instruction tokens, the state token in pi0.5, and the backbone's transformer weights.
-//! Stand-in for pi0.5's PaliGemma, at a size a CPU can train.
+//! The prefix side. [`Prefix`] is what any backbone gives the joint model (pi0's "prefix"): its
+//! tokens for a batch, which of them are real, and per layer the weights and norms with which
+//! the joint layer runs them beside the action expert's tokens. [`Backbone`] is the first
+//! implementation: a small CNN per camera image (shared weights plus a camera embedding), the
+//! hashed instruction tokens, the state token in pi0.5, and its transformer weights; a stand-in
+//! for pi0.5's PaliGemma at a size a CPU can train. The model and the sampler reach the
+//! backbone only through the trait.
 
 use burn::module::{Module, Param};
+use burn::tensor::Tensor;
 use burn::tensor::activation::{relu, softmax};
 use burn::tensor::module::{adaptive_avg_pool2d, conv2d, embedding};
 use burn::tensor::ops::ConvOptions;
-use burn::tensor::{Int, Tensor};
-use fact_nn::{GatedMlp, Init, Linear, RmsNorm};
+use fact_nn::{GatedMlp, Init, Linear, Modulation, RmsNorm};
 
 use crate::config::{ImageEncoder, PolicyConfig};
+use crate::input::PolicyInput;
+use crate::layer::{AttnWeights, LayerWeights};
+
+/// What a backbone gives the joint model. The prefix's length and width are the config's
+/// ([`PolicyConfig::prefix_len`], `d_backbone`); its layers are as many as the expert's, and
+/// layer `l` of both runs as one joint attention ([`crate::layer::joint_layer`]).
+pub trait Prefix {
+    /// The prefix tokens of a batch, `(batch, prefix_len, d_backbone)`.
+    fn embed(&self, c: &PolicyConfig, input: &PolicyInput) -> Tensor<3>;
+    /// `batch * prefix_len` flags, sample-major: whether each prefix position holds a real
+    /// token (padding is masked out of every attention).
+    fn mask(&self, c: &PolicyConfig, input: &PolicyInput) -> Vec<bool>;
+    /// The prefix positions of the image tokens (what the localisation head averages).
+    fn image_positions(&self, c: &PolicyConfig) -> std::ops::Range<usize>;
+    /// Layer `l`'s attention and MLP weights: a view of its parameters, LoRA adapters folded
+    /// in (autodiff reaches the parameters through it).
+    fn layer_weights(&self, l: usize) -> LayerWeights;
+    /// Layer `l`'s pre-attention and pre-MLP norms.
+    fn layer_norms(&self, l: usize) -> (Modulation, Modulation);
+}
 
 /// A 3 x 3, stride-2 convolution with bias.
 #[derive(Module, Debug)]
@@ -41,36 +65,6 @@ impl Conv {
             Some(self.bias.val()),
             ConvOptions::new([2, 2], [1, 1], [1, 1], 1),
         ))
-    }
-}
-
-/// Query, key and value projections plus the output projection of one stream.
-#[derive(Module, Debug)]
-pub struct AttnWeights {
-    /// `(d, heads * head_dim)`.
-    pub q: Linear,
-    /// `(d, kv_heads * head_dim)`.
-    pub k: Linear,
-    /// `(d, kv_heads * head_dim)`.
-    pub v: Linear,
-    /// `(heads * head_dim, d)`.
-    pub o: Linear,
-}
-
-impl AttnWeights {
-    /// Projections for a stream of width `d`.
-    pub fn new(init: &mut Init, d: usize, c: &PolicyConfig) -> Self {
-        Self {
-            q: Linear::new(init, d, c.heads * c.head_dim, false),
-            k: Linear::new(init, d, c.kv_heads * c.head_dim, false),
-            v: Linear::new(init, d, c.kv_heads * c.head_dim, false),
-            o: Linear::new(init, c.heads * c.head_dim, d, false),
-        }
-    }
-
-    /// Parameter count, without building it.
-    pub fn count(d: usize, c: &PolicyConfig) -> usize {
-        2 * d * c.heads * c.head_dim + 2 * d * c.kv_heads * c.head_dim
     }
 }
 
@@ -223,29 +217,57 @@ impl Backbone {
             + self.image_pos.val().reshape([1, 1, t, d]);
         tokens.reshape([b, c.cameras * t, d])
     }
+}
 
-    /// Prefix embeddings.
-    /// `images`: `(batch * cameras, 3, s, s)` in [-1, 1], sample-major; `text`: `(batch, T)`;
-    /// `state`: `(batch, state_dim)` normalised. Returns `(batch, prefix_len, d_backbone)` in the
-    /// order images (camera by camera), text, state.
-    pub fn embed(
-        &self,
-        c: &PolicyConfig,
-        images: Tensor<4>,
-        text: Tensor<2, Int>,
-        state: &Tensor<2>,
-    ) -> Tensor<3> {
-        let [b, _] = state.dims();
+impl Prefix for Backbone {
+    /// Images (camera by camera), text, and in pi0.5 the state.
+    fn embed(&self, c: &PolicyConfig, input: &PolicyInput) -> Tensor<3> {
+        let [b, _] = input.state.dims();
         let d = c.d_backbone;
-        let image_tokens = self.image_tokens(c, images);
+        let image_tokens = self.image_tokens(c, input.images.clone());
         let t = c.max_text_tokens;
-        let text_tokens =
-            embedding(self.text_emb.val(), text) + self.text_pos.val().reshape([1, t, d]);
+        let text_tokens = embedding(self.text_emb.val(), input.text.clone())
+            + self.text_pos.val().reshape([1, t, d]);
         let mut parts = vec![image_tokens, text_tokens];
         if let Some(sp) = &self.state_proj {
-            parts.push(sp.forward(state.clone()).reshape([b, 1, d]));
+            parts.push(sp.forward(input.state.clone()).reshape([b, 1, d]));
         }
         Tensor::cat(parts, 1)
+    }
+
+    /// Images and the state are always real; text tokens as the tokenizer padded them.
+    fn mask(&self, c: &PolicyConfig, input: &PolicyInput) -> Vec<bool> {
+        let lp = c.prefix_len();
+        let t = c.max_text_tokens;
+        let img = self.image_positions(c).end;
+        let mut valid = Vec::with_capacity(input.batch * lp);
+        for s in 0..input.batch {
+            valid.extend((0..lp).map(|i| {
+                if (img..img + t).contains(&i) {
+                    input.text_valid[s * t + (i - img)]
+                } else {
+                    true
+                }
+            }));
+        }
+        valid
+    }
+
+    fn image_positions(&self, c: &PolicyConfig) -> std::ops::Range<usize> {
+        0..c.cameras * c.image_tokens()
+    }
+
+    fn layer_weights(&self, l: usize) -> LayerWeights {
+        let layer = &self.layers[l];
+        LayerWeights::new(&layer.attn, &layer.mlp)
+    }
+
+    fn layer_norms(&self, l: usize) -> (Modulation, Modulation) {
+        let layer = &self.layers[l];
+        (
+            layer.pre_norm.modulation(None),
+            layer.post_norm.modulation(None),
+        )
     }
 }
 

@@ -9,8 +9,8 @@ use fact_nn::{
     AdaRmsNorm, GatedMlp, Init, Linear, Modulation, RmsNorm, RowModulation, sincos_time_embedding,
 };
 
-use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
+use crate::layer::AttnWeights;
 
 /// An expert norm: adaptive (pi0.5, modified pi0) or plain (pi0). Either way FACT's
 /// delta-gamma, when given, is added to its scale. (Its parameters are named after the variant:

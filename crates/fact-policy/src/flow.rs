@@ -13,7 +13,8 @@ use rand_distr::{Distribution, StandardNormal};
 
 use crate::inference::InferenceWeights;
 pub use crate::inference::step_times;
-use crate::model::{PolicyInput, PolicyModel};
+use crate::input::PolicyInput;
+use crate::model::PolicyModel;
 use crate::schedule::NoiseSchedule;
 
 /// One training batch for the flow loss, everything already normalised.

@@ -12,10 +12,12 @@ use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{KvCache, LayerKv, Modulation, RowModulation};
 
+use crate::backbone::Prefix;
 use crate::expert::ExpertNorm;
 use crate::force::ForceConditioning;
+use crate::input::PolicyInput;
 use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
-use crate::model::{PolicyInput, PolicyModel};
+use crate::model::PolicyModel;
 
 /// What the sampler keeps per observation: the keys and values of prefix and pi0's state
 /// token, those of the extra (force) tokens, and the force conditioning.
@@ -63,11 +65,8 @@ pub struct InferenceWeights {
 impl InferenceWeights {
     /// Rearrange `model`'s weights (a copy: later changes to the model are not seen).
     pub fn new(model: &PolicyModel) -> Self {
-        let backbone = model
-            .backbone
-            .layers
-            .iter()
-            .map(|l| LayerWeights::new(&l.attn, &l.mlp))
+        let backbone = (0..model.config.layers)
+            .map(|l| model.backbone.layer_weights(l))
             .collect();
         let expert = model
             .expert
@@ -208,9 +207,7 @@ impl PolicyModel {
                 bias: b,
             });
         }
-        let mut p = self
-            .backbone
-            .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let mut p = self.backbone.embed(c, input);
         let mut ctx = self
             .expert
             .embed_context(c, &input.state, force.extra_tokens.as_ref());
@@ -218,21 +215,16 @@ impl PolicyModel {
         let last = if full_prefix { c.layers } else { c.layers - 1 };
         let mut layers = Vec::with_capacity(c.layers);
         let mut extras = Vec::new();
-        for (l, (bl, el)) in self
-            .backbone
-            .layers
-            .iter()
-            .zip(&self.expert.layers)
-            .enumerate()
-        {
+        for (l, el) in self.expert.layers.iter().enumerate() {
+            let (pre, post) = self.backbone.layer_norms(l);
             let out = joint_layer(
                 c,
                 LayerCall {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &w.backbone[l],
-                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
-                        post: RowModulation::all(bl.post_norm.modulation(None)),
+                        pre: RowModulation::all(pre),
+                        post: RowModulation::all(post),
                     }),
                     suffix: ctx.take().map(|s| Stream {
                         x: s,

@@ -19,15 +19,45 @@
 
 use std::ops::Range;
 
+use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{
-    GatedMlp, LayerKv, RowModulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv, sdpa,
-    split_heads,
+    GatedMlp, Init, LayerKv, Linear, RowModulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv,
+    sdpa, split_heads,
 };
 
-use crate::backbone::AttnWeights;
 use crate::config::PolicyConfig;
+
+/// Query, key and value projections plus the output projection of one stream.
+#[derive(Module, Debug)]
+pub struct AttnWeights {
+    /// `(d, heads * head_dim)`.
+    pub q: Linear,
+    /// `(d, kv_heads * head_dim)`.
+    pub k: Linear,
+    /// `(d, kv_heads * head_dim)`.
+    pub v: Linear,
+    /// `(heads * head_dim, d)`.
+    pub o: Linear,
+}
+
+impl AttnWeights {
+    /// Projections for a stream of width `d`.
+    pub fn new(init: &mut Init, d: usize, c: &PolicyConfig) -> Self {
+        Self {
+            q: Linear::new(init, d, c.heads * c.head_dim, false),
+            k: Linear::new(init, d, c.kv_heads * c.head_dim, false),
+            v: Linear::new(init, d, c.kv_heads * c.head_dim, false),
+            o: Linear::new(init, c.heads * c.head_dim, d, false),
+        }
+    }
+
+    /// Parameter count, without building it.
+    pub fn count(d: usize, c: &PolicyConfig) -> usize {
+        2 * d * c.heads * c.head_dim + 2 * d * c.kv_heads * c.head_dim
+    }
+}
 
 /// One stream's projections in one layer, each the effective weight of its parameters (LoRA
 /// included): query, key and value in one `(d, (heads + 2 kv_heads) head_dim)` matrix, the

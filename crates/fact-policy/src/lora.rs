@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::backbone::AttnWeights;
+use crate::layer::AttnWeights;
 use crate::model::PolicyModel;
 use fact_nn::{GatedMlp, Init};
 

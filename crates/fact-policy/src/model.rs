@@ -17,31 +17,12 @@ use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use fact_nn::{Init, Linear, RowModulation, attention_bias};
 
-use crate::backbone::Backbone;
+use crate::backbone::{Backbone, Prefix};
 use crate::config::PolicyConfig;
 use crate::expert::Expert;
-use crate::force::{ForceConditioning, ForceEncoder, ForceModule, WrenchInput};
+use crate::force::{ForceConditioning, ForceEncoder, ForceModule};
+use crate::input::PolicyInput;
 use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
-
-/// A batch of observations as tensors.
-#[derive(Debug, Clone)]
-pub struct PolicyInput {
-    /// Batch size.
-    pub batch: usize,
-    /// `(batch * cameras, 3, s, s)` in [-1, 1], sample-major.
-    pub images: Tensor<4>,
-    /// `(batch, max_text_tokens)` token ids.
-    pub text: Tensor<2, Int>,
-    /// `batch * max_text_tokens` flags: real token or padding.
-    pub text_valid: Vec<bool>,
-    /// `(batch, state_dim)`, normalised.
-    pub state: Tensor<2>,
-    /// Force conditioning given directly (tests, benchmarks); a model with a force encoder
-    /// computes its own from `wrench` instead.
-    pub force: ForceConditioning,
-    /// F/T input for the model's force encoder.
-    pub wrench: Option<WrenchInput>,
-}
 
 /// The policy network: backbone and action expert.
 #[derive(Module, Debug)]
@@ -114,7 +95,7 @@ impl PolicyModel {
     }
 
     /// Block id of every position (prefix 0, extras 1, pi0 state 2, actions 3) and whether
-    /// it is a real token, for sample `s`.
+    /// it is a real token, `batch * (prefix_len + suffix_len)` sample-major.
     fn blocks(&self, input: &PolicyInput, extra: usize) -> (Vec<u8>, Vec<bool>) {
         let c = &self.config;
         let lp = c.prefix_len();
@@ -130,18 +111,11 @@ impl PolicyModel {
                 3
             };
         }
+        let prefix = self.backbone.mask(c, input);
         let mut valid = Vec::with_capacity(input.batch * (lp + ls));
-        let t = c.max_text_tokens;
-        let img = c.cameras * c.image_tokens();
         for s in 0..input.batch {
-            for i in 0..lp + ls {
-                let ok = if i >= img && i < img + t {
-                    input.text_valid[s * t + (i - img)]
-                } else {
-                    true
-                };
-                valid.push(ok);
-            }
+            valid.extend_from_slice(&prefix[s * lp..(s + 1) * lp]);
+            valid.extend(std::iter::repeat_n(true, ls));
         }
         (block, valid)
     }
@@ -208,9 +182,7 @@ impl PolicyModel {
         let n_ctx = self.context_len(&force);
         let dg = force.delta_gamma.as_ref();
         let masks = self.masks(input, extra, &device);
-        let mut p = self
-            .backbone
-            .embed(c, input.images.clone(), input.text.clone(), &input.state);
+        let mut p = self.backbone.embed(c, input);
         let emb = self.expert.embed_actions(c, noisy, tau);
         let ctx = self
             .expert
@@ -228,24 +200,19 @@ impl PolicyModel {
         };
         let len = c.prefix_len() + c.suffix_len(extra);
         let everything = [AttnGroup::all(len, len, &masks.joint)];
-        for (l, (bl, el)) in self
-            .backbone
-            .layers
-            .iter()
-            .zip(&self.expert.layers)
-            .enumerate()
-        {
+        for (l, el) in self.expert.layers.iter().enumerate() {
             // The weights as views of this step's parameters: autodiff reaches them through it.
-            let wp = LayerWeights::new(&bl.attn, &bl.mlp);
+            let wp = self.backbone.layer_weights(l);
             let ws = LayerWeights::new(&el.attn, &el.mlp);
+            let (pre, post) = self.backbone.layer_norms(l);
             let out = joint_layer(
                 c,
                 LayerCall {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &wp,
-                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
-                        post: RowModulation::all(bl.post_norm.modulation(None)),
+                        pre: RowModulation::all(pre),
+                        post: RowModulation::all(post),
                     }),
                     suffix: Some(Stream {
                         x: s,
@@ -271,9 +238,14 @@ impl PolicyModel {
             }
         }
         let localised = self.localise.as_ref().map(|head| {
-            let n = c.cameras * c.image_tokens();
+            let images = self.backbone.image_positions(c);
             let [b, _, d] = p.dims();
-            head.forward(p.clone().narrow(1, 0, n).mean_dim(1).reshape([b, d]))
+            head.forward(
+                p.clone()
+                    .narrow(1, images.start, images.len())
+                    .mean_dim(1)
+                    .reshape([b, d]),
+            )
         });
         let offset = self.action_offset(input, p);
         (self.expert.head(c, s, cond, dg, offset.as_ref()), localised)

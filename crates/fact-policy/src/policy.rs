@@ -12,7 +12,8 @@ use crate::flow;
 use crate::force::ForceConditioning;
 use crate::force::{ForceModule, WindowCache, wrench_input};
 use crate::inference::InferenceWeights;
-use crate::model::{PolicyInput, PolicyModel};
+use crate::input::PolicyInput;
+use crate::model::PolicyModel;
 use crate::normalize::NormStats;
 use crate::tokenizer::Tokenizer;
 
