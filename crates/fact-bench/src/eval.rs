@@ -58,7 +58,7 @@ pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) ->
         None => recorded_workspace(&ck, checkpoint)?.unwrap_or_default(),
     };
     Ok(EnvConfig {
-        image_size: ck.policy.image_size,
+        image_size: ck.policy.vision.image_size,
         timeout,
         workspace,
         ..Default::default()

@@ -15,7 +15,7 @@ use fact_data::Dataset;
 use fact_nn::params::{param_grads, param_values, set_param_values};
 use fact_nn::{Init, Linear, Tensor, TensorData};
 use fact_policy::backbone::Backbone;
-use fact_policy::{ImageEncoder, PolicyConfig, VisionConfig};
+use fact_policy::{AttentionConfig, ImageEncoder, ImageHead, PolicyConfig};
 use fact_sim::{Env, EnvConfig};
 use fact_train::OptimConfig;
 use fact_train::optim::{AdamState, global_norm, learning_rate};
@@ -91,7 +91,7 @@ pub struct LocaliseProbe {
     /// Image side (pixels).
     pub image_size: usize,
     /// The encoder probed.
-    pub vision: VisionConfig,
+    pub vision: ImageHead,
     /// The checkpoint the encoder started from (none: random).
     pub from: Option<String>,
     /// Whether the encoder was kept as it started (only the MLP trained).
@@ -312,7 +312,7 @@ fn predict(
     for chunk in items.chunks(64) {
         let p = fact_nn::to_vec(
             model
-                .forward(c, image_tensor(chunk, &[], c.image_size, device))
+                .forward(c, image_tensor(chunk, &[], c.vision.image_size, device))
                 .detach(),
         );
         for (k, item) in chunk.iter().enumerate() {
@@ -390,12 +390,12 @@ pub fn probe_localise(a: &ProbeConfig, policy: &PolicyConfig) -> Result<Localise
         .join(", ");
 
     let mut c = policy.clone();
-    c.image_size = size;
-    c.vision = VisionConfig {
+    c.vision.image_size = size;
+    c.vision.set_head(&ImageHead {
         encoder: a.encoder,
         keypoints: a.keypoints,
         coords: a.coords,
-    };
+    });
     c.validate()?;
     if a.image_shift >= size {
         bail!(
@@ -405,11 +405,14 @@ pub fn probe_localise(a: &ProbeConfig, policy: &PolicyConfig) -> Result<Localise
     }
     let device = fact_nn::device(a.device, true);
     let mut init = Init::new(a.seed, &device);
-    let width = c.cameras * c.image_tokens() * c.d_backbone;
+    let width = c.vision.cameras * c.vision.tokens() * c.backbone.width;
     let mut backbone = Backbone::new(
         &mut init,
         &PolicyConfig {
-            layers: 0,
+            attention: AttentionConfig {
+                layers: 0,
+                ..c.attention.clone()
+            },
             ..c.clone()
         },
     );
@@ -456,7 +459,7 @@ pub fn probe_localise(a: &ProbeConfig, policy: &PolicyConfig) -> Result<Localise
         let batch: Vec<&Item> = (0..a.batch_size)
             .map(|_| train[rng.random_range(0..train.len())])
             .collect();
-        let shifts: Vec<(i64, i64)> = (0..batch.len() * c.cameras)
+        let shifts: Vec<(i64, i64)> = (0..batch.len() * c.vision.cameras)
             .map(|_| {
                 if shift > 0 {
                     (
@@ -534,7 +537,7 @@ pub fn probe_localise(a: &ProbeConfig, policy: &PolicyConfig) -> Result<Localise
         task: tasks,
         workspace: env.workspace.size,
         image_size: size,
-        vision: c.vision.clone(),
+        vision: c.vision.head(),
         from: a.from.as_ref().map(|p| p.display().to_string()),
         frozen: a.frozen,
         image_shift: a.image_shift,

@@ -19,7 +19,7 @@ use crate::{BenchError, Context, Result};
 use fact_core::TaskId;
 use fact_eval::{EVAL_SEED, EvalSpec, Summary};
 use fact_nn::DeviceKind;
-use fact_policy::{ForceConfig, ForceMethod, NoiseSchedule, Variant, VisionConfig};
+use fact_policy::{ForceConfig, ForceMethod, ImageHead, NoiseSchedule, Variant};
 use fact_sim::EnvConfig;
 use fact_train::{SourceConfig, TrainConfig};
 use serde::{Deserialize, Serialize};
@@ -191,8 +191,8 @@ pub struct Protocol {
     pub workspace: fact_sim::Workspace,
     /// The image encoder of every policy, base and post-trained alike (default the grid);
     /// it replaces any `[base.policy.vision]` or `[post.policy.vision]`, as `image_size` does.
-    #[serde(default, skip_serializing_if = "VisionConfig::is_default")]
-    pub vision: VisionConfig,
+    #[serde(default, skip_serializing_if = "ImageHead::is_default")]
+    pub vision: ImageHead,
     /// Pretrain the image encoder to localise the objects before the base (`[vision_pretrain]`;
     /// none by default): the stand-in for the web-scale pretraining of pi0.5's vision-language
     /// backbone, which includes object localisation. See [`VisionPretrain`].
@@ -424,8 +424,8 @@ impl Protocol {
     ) -> Result<TrainConfig> {
         let mut c = self.base.clone();
         let mut p = c.policy_config()?.with_variant(variant);
-        p.image_size = self.image_size;
-        p.vision = self.vision.clone();
+        p.vision.image_size = self.image_size;
+        p.vision.set_head(&self.vision);
         c.policy = Some(p);
         c.source = SourceConfig::Lerobot {
             paths: datasets.iter().map(|d| d.display().to_string()).collect(),
@@ -441,8 +441,8 @@ impl Protocol {
     pub fn post_config(&self, m: &Method, dataset: &Path, base: &Path) -> Result<TrainConfig> {
         let mut c = self.post.clone();
         let mut p = c.policy_config()?.with_variant(m.variant);
-        p.image_size = self.image_size;
-        p.vision = self.vision.clone();
+        p.vision.image_size = self.image_size;
+        p.vision.set_head(&self.vision);
         p.force = ForceConfig {
             method: m.force.clone(),
             noise: m.noise,
@@ -798,12 +798,12 @@ mod tests {
             .post_config(&p.methods[1], Path::new("d"), Path::new("b"))
             .unwrap();
         for c in [base.policy.unwrap(), post.policy.unwrap()] {
-            assert_eq!(c.vision, p.vision);
-            assert_eq!(c.image_tokens(), 8);
+            assert_eq!(c.vision.head(), p.vision);
+            assert_eq!(c.vision.tokens(), 8);
         }
         // Without a [vision] table the policies keep the grid, and nothing new is written.
         let base = plain.base_config(Variant::Pi05, &[], None).unwrap();
-        assert!(base.policy.unwrap().vision.is_default());
+        assert!(base.policy.unwrap().vision.head().is_default());
         assert!(!toml::to_string(&plain).unwrap().contains("[vision]"));
         assert!(toml::to_string(&p).unwrap().contains("[vision]"));
     }

@@ -171,10 +171,10 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
     let mut base = PolicyConfig::preset(preset)?;
     if let Some(l) = a.layers {
         anyhow::ensure!(l > 0, "--layers: 0 layers, expected at least 1");
-        base.layers = l;
+        base.attention.layers = l;
     }
     if let Some(s) = a.image_size {
-        base.image_size = s;
+        base.vision.image_size = s;
     }
     if let Some(e) = a.encoder {
         base.vision.encoder = e;
@@ -302,12 +302,12 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
             rows.push(serde_json::json!({
                 "device": kind.name(),
                 "preset": preset,
-                "layers": c.layers,
-                "image_size": c.image_size,
+                "layers": c.attention.layers,
+                "image_size": c.vision.image_size,
                 "vision": c.vision,
                 "method": case.label,
                 "sample_steps": c.sample_steps,
-                "cameras": c.cameras,
+                "cameras": c.vision.cameras,
                 "sample_p50_ms": p50,
                 "sample_p99_ms": p99,
                 "sample_mean_ms": mean,
@@ -341,9 +341,9 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
     }
     println!(
         "preset {preset}: {} layers, {} cameras of {} px, image encoder {}{} ({} prefix tokens), {} Euler steps, horizon {}; sampling on 1 thread with the KV cache, training on {} threads at batch {batch}",
-        base.layers,
-        base.cameras,
-        base.image_size,
+        base.attention.layers,
+        base.vision.cameras,
+        base.vision.image_size,
         base.vision.encoder,
         if base.vision.coords { " + coords" } else { "" },
         base.prefix_len(),

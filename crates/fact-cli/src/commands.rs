@@ -511,9 +511,9 @@ fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> R
         println!(
             "preset {preset} ({:?}): backbone width {}, expert width {}, {} layers, prefix {} tokens, horizon {}",
             c.variant,
-            c.d_backbone,
-            c.d_expert,
-            c.layers,
+            c.backbone.width,
+            c.expert.width,
+            c.attention.layers,
             c.prefix_len(),
             c.horizon
         );

@@ -433,7 +433,7 @@ pub fn bench_serve(a: BenchServeArgs) -> Result<ExitCode> {
     // A rollout-like stream: one new window per request, as a 15 Hz client sends.
     let stream: Vec<Observation> = {
         let mut o = Observation {
-            images: vec![Image::black(a.image, a.image); c.cameras],
+            images: vec![Image::black(a.image, a.image); c.vision.cameras],
             state: vec![0.1; c.state_dim],
             wrench: ForceWindow::zeros(),
             history: vec![ForceWindow::zeros(); HISTORY_LEN],

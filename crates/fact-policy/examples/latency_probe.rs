@@ -32,7 +32,7 @@ fn main() {
             // The prompt's token ids only index the embedding: a small vocabulary times the
             // same sampling and spares the 2 GB table.
             let mut c = PolicyConfig::pi05_base();
-            c.vocab_size = 1024;
+            c.language.vocab_size = 1024;
             c
         }
         Some(p) => {
@@ -41,7 +41,7 @@ fn main() {
         }
     };
     if let Some(l) = args.get(4).and_then(|l| l.parse().ok()) {
-        c.layers = l;
+        c.attention.layers = l;
     }
     match method.as_str() {
         "none" => {}
@@ -64,7 +64,12 @@ fn main() {
         NormStats::identity(c.state_dim, c.action_dim),
         device,
     );
-    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "push the button");
+    let mut o = Observation::blank(
+        c.vision.cameras,
+        c.vision.image_size,
+        c.state_dim,
+        "push the button",
+    );
     for i in 0..calls {
         o.push_window(ForceWindow(vec![-0.1 * i as f32; ForceWindow::LEN]));
         std::hint::black_box(p.predict(&o, i as u64).expect("a blank observation fits"));

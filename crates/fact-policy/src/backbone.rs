@@ -109,12 +109,12 @@ impl Backbone {
     /// Build from a validated config.
     pub fn new(init: &mut Init, c: &PolicyConfig) -> Self {
         let mut cnn = Vec::new();
-        let mut c_in = c.image_channels();
-        for &ch in &c.cnn_channels {
+        let mut c_in = c.vision.channels();
+        for &ch in &c.vision.cnn_channels {
             cnn.push(Conv::new(init, c_in, ch));
             c_in = ch;
         }
-        let d = c.d_backbone;
+        let d = c.backbone.width;
         let (image_proj, keypoint_logits) = match c.vision.encoder {
             ImageEncoder::Grid => (Linear::new(init, c_in, d, true), None),
             ImageEncoder::Keypoints => {
@@ -122,20 +122,20 @@ impl Backbone {
                 (Linear::new(init, 2 + c_in, d, true), Some(logits))
             }
         };
-        let camera_emb = init.normal([c.cameras, d], 0.02);
-        let image_pos = init.normal([c.image_tokens(), d], 0.02);
-        let text_emb = init.normal([c.vocab_size, d], 0.02);
-        let text_pos = init.normal([c.max_text_tokens, d], 0.02);
+        let camera_emb = init.normal([c.vision.cameras, d], 0.02);
+        let image_pos = init.normal([c.vision.tokens(), d], 0.02);
+        let text_emb = init.normal([c.language.vocab_size, d], 0.02);
+        let text_pos = init.normal([c.language.max_tokens, d], 0.02);
         let state_proj = c
             .variant
             .state_in_prefix()
             .then(|| Linear::new(init, c.state_dim, d, true));
-        let layers = (0..c.layers)
+        let layers = (0..c.attention.layers)
             .map(|_| BackboneLayer {
                 pre_norm: RmsNorm::new(init, d),
                 attn: AttnWeights::new(init, d, c),
                 post_norm: RmsNorm::new(init, d),
-                mlp: GatedMlp::new(init, d, c.mlp_backbone),
+                mlp: GatedMlp::new(init, d, c.backbone.mlp),
             })
             .collect();
         Self {
@@ -153,10 +153,10 @@ impl Backbone {
 
     /// Parameter counts per part, without building anything.
     pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
-        let d = c.d_backbone;
+        let d = c.backbone.width;
         let mut cnn = 0;
-        let mut c_in = c.image_channels();
-        for &ch in &c.cnn_channels {
+        let mut c_in = c.vision.channels();
+        for &ch in &c.vision.cnn_channels {
             cnn += Conv::count(c_in, ch);
             c_in = ch;
         }
@@ -166,13 +166,16 @@ impl Backbone {
                 Linear::count(c_in, c.vision.keypoints, true) + Linear::count(2 + c_in, d, true)
             }
         };
-        let layer = 2 * d + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_backbone);
+        let layer = 2 * d + AttnWeights::count(d, c) + GatedMlp::count(d, c.backbone.mlp);
         vec![
             (
                 "backbone.vision",
-                cnn + head + (c.cameras + c.image_tokens()) * d,
+                cnn + head + (c.vision.cameras + c.vision.tokens()) * d,
             ),
-            ("backbone.text", (c.vocab_size + c.max_text_tokens) * d),
+            (
+                "backbone.text",
+                (c.language.vocab_size + c.language.max_tokens) * d,
+            ),
             (
                 "backbone.state",
                 if c.variant.state_in_prefix() {
@@ -181,7 +184,7 @@ impl Backbone {
                     0
                 },
             ),
-            ("backbone.layers", c.layers * layer),
+            ("backbone.layers", c.attention.layers * layer),
         ]
     }
 
@@ -189,9 +192,9 @@ impl Backbone {
     /// `(batch, cameras * image_tokens, d_backbone)`, camera by camera, each token with its
     /// camera's and its position's (or keypoint's) embedding added.
     pub fn image_tokens(&self, c: &PolicyConfig, images: Tensor<4>) -> Tensor<3> {
-        let d = c.d_backbone;
+        let d = c.backbone.width;
         let [n, _, s, _] = images.dims();
-        let b = n / c.cameras;
+        let b = n / c.vision.cameras;
         let mut x = if c.vision.coords {
             let coords = coordinate_channels(n, s, &images.device());
             Tensor::cat(vec![images, coords], 1)
@@ -201,10 +204,10 @@ impl Backbone {
         for conv in &self.cnn {
             x = conv.forward(x);
         }
-        let t = c.image_tokens();
+        let t = c.vision.tokens();
         let tokens = match &self.keypoint_logits {
             None => {
-                let g = c.image_grid;
+                let g = c.vision.grid;
                 let x = adaptive_avg_pool2d(x, [g, g]);
                 let [n, ch, _, _] = x.dims();
                 self.image_proj
@@ -212,10 +215,10 @@ impl Backbone {
             }
             Some(logits) => self.image_proj.forward(spatial_keypoints(x, logits)),
         };
-        let tokens: Tensor<4> = tokens.reshape([b, c.cameras, t, d])
-            + self.camera_emb.val().reshape([1, c.cameras, 1, d])
+        let tokens: Tensor<4> = tokens.reshape([b, c.vision.cameras, t, d])
+            + self.camera_emb.val().reshape([1, c.vision.cameras, 1, d])
             + self.image_pos.val().reshape([1, 1, t, d]);
-        tokens.reshape([b, c.cameras * t, d])
+        tokens.reshape([b, c.vision.cameras * t, d])
     }
 }
 
@@ -223,9 +226,9 @@ impl Prefix for Backbone {
     /// Images (camera by camera), text, and in pi0.5 the state.
     fn embed(&self, c: &PolicyConfig, input: &PolicyInput) -> Tensor<3> {
         let [b, _] = input.state.dims();
-        let d = c.d_backbone;
+        let d = c.backbone.width;
         let image_tokens = self.image_tokens(c, input.images.clone());
-        let t = c.max_text_tokens;
+        let t = c.language.max_tokens;
         let text_tokens = embedding(self.text_emb.val(), input.text.clone())
             + self.text_pos.val().reshape([1, t, d]);
         let mut parts = vec![image_tokens, text_tokens];
@@ -238,7 +241,7 @@ impl Prefix for Backbone {
     /// Images and the state are always real; text tokens as the tokenizer padded them.
     fn mask(&self, c: &PolicyConfig, input: &PolicyInput) -> Vec<bool> {
         let lp = c.prefix_len();
-        let t = c.max_text_tokens;
+        let t = c.language.max_tokens;
         let img = self.image_positions(c).end;
         let mut valid = Vec::with_capacity(input.batch * lp);
         for s in 0..input.batch {
@@ -254,7 +257,7 @@ impl Prefix for Backbone {
     }
 
     fn image_positions(&self, c: &PolicyConfig) -> std::ops::Range<usize> {
-        0..c.cameras * c.image_tokens()
+        0..c.vision.cameras * c.vision.tokens()
     }
 
     fn layer_weights(&self, l: usize) -> LayerWeights {

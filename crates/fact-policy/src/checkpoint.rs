@@ -25,8 +25,10 @@ pub const META_LORA: &str = "fact.lora";
 pub const META_FORMAT: &str = "fact.format";
 /// Current format version. 2: FACT's `current_token` is written; format 1 files (which lack
 /// it) were trained without the current window's token and read with it off. 3: the expert
-/// norms' parameters are named after the norm's kind (`pre_norm.Ada.*`, `pre_norm.Plain.*`);
-/// earlier files named them `ada` and `plain` and are renamed as they are read.
+/// norms' parameters are named after the norm's kind (`pre_norm.Ada.*`, `pre_norm.Plain.*`;
+/// earlier files named them `ada` and `plain` and are renamed as they are read), and the
+/// policy config is stored by part (`vision`, `language`, `attention`, `backbone`,
+/// `expert`; earlier files' flat configs read into the same [`PolicyConfig`]).
 pub const FORMAT: &str = "3";
 
 /// The name a tensor of a format 1 or 2 file has in format 3: an expert norm's `ada` or
@@ -266,18 +268,18 @@ pub struct EncoderSpec {
     /// Token width.
     pub d_backbone: usize,
     /// The token head.
-    pub vision: crate::config::VisionConfig,
+    pub vision: crate::config::ImageHead,
 }
 
 impl EncoderSpec {
     /// The image-encoder settings of `c`.
     pub fn of(c: &PolicyConfig) -> Self {
         Self {
-            image_size: c.image_size,
-            cameras: c.cameras,
-            cnn_channels: c.cnn_channels.clone(),
-            d_backbone: c.d_backbone,
-            vision: c.vision.clone(),
+            image_size: c.vision.image_size,
+            cameras: c.vision.cameras,
+            cnn_channels: c.vision.cnn_channels.clone(),
+            d_backbone: c.backbone.width,
+            vision: c.vision.head(),
         }
     }
 }

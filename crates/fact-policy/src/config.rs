@@ -101,12 +101,49 @@ impl std::str::FromStr for ImageEncoder {
     }
 }
 
-/// The image encoder's settings.
+/// How the CNN's map becomes tokens: the part of [`VisionConfig`] that an image-encoder file
+/// records and a protocol's `[vision]` table sets for every policy.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImageHead {
+    /// How the CNN's map becomes tokens.
+    pub encoder: ImageEncoder,
+    /// Keypoints (tokens) per camera of the `keypoints` encoder.
+    pub keypoints: usize,
+    /// The CoordConv channels ([`VisionConfig::coords`]).
+    pub coords: bool,
+}
+
+impl Default for ImageHead {
+    fn default() -> Self {
+        let v = VisionConfig::default();
+        v.head()
+    }
+}
+
+impl ImageHead {
+    /// Whether this is the default (left out of a stored protocol, so protocols written before
+    /// this setting existed read and write back unchanged).
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
+/// The prefix's images: cameras, the CNN and how its map becomes tokens.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VisionConfig {
+    /// Number of cameras (exterior, wrist).
+    pub cameras: usize,
+    /// Square image side in pixels the CNN expects.
+    pub image_size: usize,
+    /// Channels of the CNN's stride-2 convolutions (one entry per layer).
+    pub cnn_channels: Vec<usize>,
     /// How the CNN's map becomes tokens.
     pub encoder: ImageEncoder,
+    /// Image tokens per side per camera of the `grid` encoder (the CNN's map is
+    /// average-pooled to this grid).
+    pub grid: usize,
     /// Keypoints (tokens) per camera of the `keypoints` encoder.
     pub keypoints: usize,
     /// Append the pixel's x and y (in [-1, 1]) to the image as two more input channels
@@ -116,9 +153,14 @@ pub struct VisionConfig {
 }
 
 impl Default for VisionConfig {
+    /// The `small` preset's.
     fn default() -> Self {
         Self {
+            cameras: 2,
+            image_size: 64,
+            cnn_channels: vec![16, 32, 64],
             encoder: ImageEncoder::Grid,
+            grid: 4,
             keypoints: 16,
             coords: false,
         }
@@ -126,16 +168,197 @@ impl Default for VisionConfig {
 }
 
 impl VisionConfig {
-    /// Whether this is the default (left out of a stored config, so configs written before
-    /// this setting existed read and write back unchanged).
-    pub fn is_default(&self) -> bool {
-        *self == Self::default()
+    /// Check every field; the error names it (`vision.<field>`) and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        for (field, v) in [("cameras", self.cameras), ("image_size", self.image_size)] {
+            if v == 0 {
+                return config_error(format!("vision.{field}"), "must be at least 1, got 0");
+            }
+        }
+        if self.cnn_channels.is_empty() || self.cnn_channels.contains(&0) {
+            return config_error(
+                "vision.cnn_channels",
+                format!(
+                    "needs at least one non-zero entry, got {:?}",
+                    self.cnn_channels
+                ),
+            );
+        }
+        let map = self.map_size();
+        match self.encoder {
+            ImageEncoder::Keypoints if self.keypoints == 0 => {
+                config_error("vision.keypoints", "must be at least 1, got 0")
+            }
+            ImageEncoder::Grid if self.grid == 0 => {
+                config_error("vision.grid", "must be at least 1, got 0")
+            }
+            ImageEncoder::Grid if map == 0 || !map.is_multiple_of(self.grid) => config_error(
+                "vision.grid",
+                format!(
+                    "{} does not divide the CNN's {map} x {map} map (image_size {} halved {} times)",
+                    self.grid,
+                    self.image_size,
+                    self.cnn_channels.len()
+                ),
+            ),
+            _ => Ok(()),
+        }
+    }
+
+    /// Side of the CNN's output map: the image halved once per conv layer (rounding up).
+    pub fn map_size(&self) -> usize {
+        let mut s = self.image_size;
+        for _ in &self.cnn_channels {
+            s = s.div_ceil(2);
+        }
+        s
+    }
+
+    /// Image tokens per camera.
+    pub fn tokens(&self) -> usize {
+        match self.encoder {
+            ImageEncoder::Grid => self.grid * self.grid,
+            ImageEncoder::Keypoints => self.keypoints,
+        }
+    }
+
+    /// Input channels of the first convolution: RGB, and x, y with `coords`.
+    pub fn channels(&self) -> usize {
+        if self.coords { 5 } else { 3 }
+    }
+
+    /// How its map becomes tokens.
+    pub fn head(&self) -> ImageHead {
+        ImageHead {
+            encoder: self.encoder,
+            keypoints: self.keypoints,
+            coords: self.coords,
+        }
+    }
+
+    /// Take `head`'s way to tokens.
+    pub fn set_head(&mut self, head: &ImageHead) {
+        self.encoder = head.encoder;
+        self.keypoints = head.keypoints;
+        self.coords = head.coords;
     }
 }
 
-/// Every size and switch of the policy. Unknown fields in a file are errors.
+/// The prefix's instruction: the hashing tokenizer's sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
+pub struct LanguageConfig {
+    /// Vocabulary size (id 0 is padding; words hash into `1..vocab_size`).
+    pub vocab_size: usize,
+    /// Instruction tokens kept (padded or truncated).
+    pub max_tokens: usize,
+}
+
+impl Default for LanguageConfig {
+    /// The `small` preset's.
+    fn default() -> Self {
+        Self {
+            vocab_size: 512,
+            max_tokens: 8,
+        }
+    }
+}
+
+impl LanguageConfig {
+    /// Check every field; the error names it (`language.<field>`) and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        if self.vocab_size < 3 {
+            return config_error(
+                "language.vocab_size",
+                format!("must be at least 3, got {}", self.vocab_size),
+            );
+        }
+        if self.max_tokens == 0 {
+            return config_error("language.max_tokens", "must be at least 1, got 0");
+        }
+        Ok(())
+    }
+}
+
+/// The attention both streams share layer by layer (their attention is joint): depth and heads.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AttentionConfig {
+    /// Transformer layers (backbone and expert have the same depth).
+    pub layers: usize,
+    /// Query heads.
+    pub heads: usize,
+    /// Key/value heads (grouped-query attention when fewer than `heads`).
+    pub kv_heads: usize,
+    /// Width of one head.
+    pub head_dim: usize,
+}
+
+impl Default for AttentionConfig {
+    /// The `small` preset's.
+    fn default() -> Self {
+        Self {
+            layers: 4,
+            heads: 2,
+            kv_heads: 2,
+            head_dim: 32,
+        }
+    }
+}
+
+impl AttentionConfig {
+    /// Check every field; the error names it (`attention.<field>`) and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        for (field, v) in [
+            ("layers", self.layers),
+            ("heads", self.heads),
+            ("kv_heads", self.kv_heads),
+            ("head_dim", self.head_dim),
+        ] {
+            if v == 0 {
+                return config_error(format!("attention.{field}"), "must be at least 1, got 0");
+            }
+        }
+        if !self.heads.is_multiple_of(self.kv_heads) {
+            return config_error(
+                "attention.kv_heads",
+                format!("{} does not divide heads = {}", self.kv_heads, self.heads),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// One stream's widths (the backbone's or the action expert's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StreamConfig {
+    /// Hidden width.
+    pub width: usize,
+    /// MLP hidden width.
+    pub mlp: usize,
+}
+
+impl StreamConfig {
+    /// Check every field; the error names it (`<name>.<field>`) and its value.
+    pub fn validate(&self, name: &str) -> Result<(), PolicyError> {
+        for (field, v) in [("width", self.width), ("mlp", self.mlp)] {
+            if v == 0 {
+                return config_error(format!("{name}.{field}"), "must be at least 1, got 0");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Every size and switch of the policy, by part: the action interface and the sampler at the
+/// top, then the images, the instruction, the shared attention, the two streams' widths,
+/// normalisation and the force method. Unknown fields in a file are errors; fields left out
+/// take the `small` preset's values. Configs written before the parts existed (every size at
+/// the top: `d_backbone`, `image_size`, ...; checkpoints before format 3) still read, into the
+/// same config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "PolicyRepr")]
 pub struct PolicyConfig {
     /// Backbone / time-conditioning variant.
     pub variant: Variant,
@@ -145,40 +368,18 @@ pub struct PolicyConfig {
     pub action_dim: usize,
     /// Proprioceptive state width.
     pub state_dim: usize,
-    /// Number of cameras (exterior, wrist).
-    pub cameras: usize,
-    /// Square image side in pixels the CNN expects.
-    pub image_size: usize,
-    /// Channels of the CNN's stride-2 convolutions (one entry per layer).
-    pub cnn_channels: Vec<usize>,
-    /// Image tokens per side per camera of the `grid` encoder (the CNN's map is
-    /// average-pooled to this grid).
-    pub image_grid: usize,
-    /// The image encoder after the CNN (default: the grid).
-    #[serde(skip_serializing_if = "VisionConfig::is_default")]
-    pub vision: VisionConfig,
-    /// Hashing tokenizer vocabulary size (id 0 is padding; words hash into `1..vocab_size`).
-    pub vocab_size: usize,
-    /// Instruction tokens kept (padded or truncated).
-    pub max_text_tokens: usize,
-    /// Backbone (VLM stand-in) width.
-    pub d_backbone: usize,
-    /// Action-expert width.
-    pub d_expert: usize,
-    /// Transformer layers (backbone and expert have the same depth; attention is joint).
-    pub layers: usize,
-    /// Query heads.
-    pub heads: usize,
-    /// Key/value heads (grouped-query attention when fewer than `heads`).
-    pub kv_heads: usize,
-    /// Width of one head.
-    pub head_dim: usize,
-    /// Backbone MLP hidden width.
-    pub mlp_backbone: usize,
-    /// Expert MLP hidden width.
-    pub mlp_expert: usize,
     /// Euler steps of the sampler.
     pub sample_steps: usize,
+    /// Cameras, CNN and image tokens.
+    pub vision: VisionConfig,
+    /// The instruction's tokenizer.
+    pub language: LanguageConfig,
+    /// Depth and heads, shared by both streams.
+    pub attention: AttentionConfig,
+    /// The backbone's (VLM stand-in's) widths.
+    pub backbone: StreamConfig,
+    /// The action expert's widths.
+    pub expert: StreamConfig,
     /// Per-feature normalisation modes.
     pub normalization: NormConfig,
     /// Force input: method (none, fact, ta_vla, force_vla) and force-to-noise.
@@ -189,6 +390,202 @@ pub struct PolicyConfig {
     /// sampling never runs it. Left out of a stored config when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub localise_head: bool,
+}
+
+fn config_error(field: impl Into<String>, message: impl Into<String>) -> Result<(), PolicyError> {
+    Err(PolicyError::Config {
+        field: field.into(),
+        message: message.into(),
+    })
+}
+
+/// A policy config as a file holds it: the parts, and the flat fields of configs written
+/// before the parts existed (each, when given, sets its part's field).
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct PolicyRepr {
+    variant: Variant,
+    horizon: usize,
+    action_dim: usize,
+    state_dim: usize,
+    sample_steps: usize,
+    vision: VisionRepr,
+    language: Option<LanguageConfig>,
+    attention: Option<AttentionConfig>,
+    backbone: Option<StreamConfig>,
+    expert: Option<StreamConfig>,
+    normalization: NormConfig,
+    force: ForceConfig,
+    localise_head: bool,
+    // The flat fields of old configs.
+    cameras: Option<usize>,
+    image_size: Option<usize>,
+    cnn_channels: Option<Vec<usize>>,
+    image_grid: Option<usize>,
+    vocab_size: Option<usize>,
+    max_text_tokens: Option<usize>,
+    d_backbone: Option<usize>,
+    d_expert: Option<usize>,
+    layers: Option<usize>,
+    heads: Option<usize>,
+    kv_heads: Option<usize>,
+    head_dim: Option<usize>,
+    mlp_backbone: Option<usize>,
+    mlp_expert: Option<usize>,
+}
+
+/// [`VisionConfig`] as read: every field optional, so that the part and the fields an old
+/// config gave at the top level can be told apart.
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+struct VisionRepr {
+    cameras: Option<usize>,
+    image_size: Option<usize>,
+    cnn_channels: Option<Vec<usize>>,
+    encoder: Option<ImageEncoder>,
+    grid: Option<usize>,
+    keypoints: Option<usize>,
+    coords: Option<bool>,
+}
+
+impl Default for PolicyRepr {
+    fn default() -> Self {
+        let small = PolicyConfig::small();
+        Self {
+            variant: small.variant,
+            horizon: small.horizon,
+            action_dim: small.action_dim,
+            state_dim: small.state_dim,
+            sample_steps: small.sample_steps,
+            vision: VisionRepr::default(),
+            language: None,
+            attention: None,
+            backbone: None,
+            expert: None,
+            normalization: small.normalization,
+            force: small.force,
+            localise_head: small.localise_head,
+            cameras: None,
+            image_size: None,
+            cnn_channels: None,
+            image_grid: None,
+            vocab_size: None,
+            max_text_tokens: None,
+            d_backbone: None,
+            d_expert: None,
+            layers: None,
+            heads: None,
+            kv_heads: None,
+            head_dim: None,
+            mlp_backbone: None,
+            mlp_expert: None,
+        }
+    }
+}
+
+/// `new` from the part or `old` from the flat layout (the small preset's `default` when
+/// neither); both given is ambiguous and refused, naming both.
+fn either<T>(new: Option<T>, old: Option<T>, names: (&str, &str), default: T) -> Result<T, String> {
+    match (new, old) {
+        (Some(_), Some(_)) => Err(format!(
+            "{} and {} (its name in the old flat layout) both given: keep {}",
+            names.0, names.1, names.0
+        )),
+        (Some(v), None) | (None, Some(v)) => Ok(v),
+        (None, None) => Ok(default),
+    }
+}
+
+impl TryFrom<PolicyRepr> for PolicyConfig {
+    type Error = String;
+    fn try_from(r: PolicyRepr) -> Result<Self, String> {
+        let small = PolicyConfig::small();
+        let v = r.vision;
+        let vision = VisionConfig {
+            cameras: either(
+                v.cameras,
+                r.cameras,
+                ("vision.cameras", "cameras"),
+                small.vision.cameras,
+            )?,
+            image_size: either(
+                v.image_size,
+                r.image_size,
+                ("vision.image_size", "image_size"),
+                small.vision.image_size,
+            )?,
+            cnn_channels: either(
+                v.cnn_channels,
+                r.cnn_channels,
+                ("vision.cnn_channels", "cnn_channels"),
+                small.vision.cnn_channels,
+            )?,
+            encoder: v.encoder.unwrap_or(small.vision.encoder),
+            grid: either(
+                v.grid,
+                r.image_grid,
+                ("vision.grid", "image_grid"),
+                small.vision.grid,
+            )?,
+            keypoints: v.keypoints.unwrap_or(small.vision.keypoints),
+            coords: v.coords.unwrap_or(small.vision.coords),
+        };
+        let flat_language =
+            (r.vocab_size.is_some() || r.max_text_tokens.is_some()).then(|| LanguageConfig {
+                vocab_size: r.vocab_size.unwrap_or(small.language.vocab_size),
+                max_tokens: r.max_text_tokens.unwrap_or(small.language.max_tokens),
+            });
+        let flat_attention = [r.layers, r.heads, r.kv_heads, r.head_dim]
+            .iter()
+            .any(Option::is_some)
+            .then(|| AttentionConfig {
+                layers: r.layers.unwrap_or(small.attention.layers),
+                heads: r.heads.unwrap_or(small.attention.heads),
+                kv_heads: r.kv_heads.unwrap_or(small.attention.kv_heads),
+                head_dim: r.head_dim.unwrap_or(small.attention.head_dim),
+            });
+        let flat_stream = |width: Option<usize>, mlp: Option<usize>, default: &StreamConfig| {
+            (width.is_some() || mlp.is_some()).then(|| StreamConfig {
+                width: width.unwrap_or(default.width),
+                mlp: mlp.unwrap_or(default.mlp),
+            })
+        };
+        Ok(Self {
+            variant: r.variant,
+            horizon: r.horizon,
+            action_dim: r.action_dim,
+            state_dim: r.state_dim,
+            sample_steps: r.sample_steps,
+            vision,
+            language: either(
+                r.language,
+                flat_language,
+                ("[language]", "vocab_size / max_text_tokens"),
+                small.language,
+            )?,
+            attention: either(
+                r.attention,
+                flat_attention,
+                ("[attention]", "layers / heads / kv_heads / head_dim"),
+                small.attention,
+            )?,
+            backbone: either(
+                r.backbone,
+                flat_stream(r.d_backbone, r.mlp_backbone, &small.backbone),
+                ("[backbone]", "d_backbone / mlp_backbone"),
+                small.backbone.clone(),
+            )?,
+            expert: either(
+                r.expert,
+                flat_stream(r.d_expert, r.mlp_expert, &small.expert),
+                ("[expert]", "d_expert / mlp_expert"),
+                small.expert.clone(),
+            )?,
+            normalization: r.normalization,
+            force: r.force,
+            localise_head: r.localise_head,
+        })
+    }
 }
 
 impl Default for PolicyConfig {
@@ -205,22 +602,26 @@ impl PolicyConfig {
             horizon: 4,
             action_dim: 7,
             state_dim: 8,
-            cameras: 2,
-            image_size: 16,
-            cnn_channels: vec![4, 8],
-            image_grid: 2,
-            vision: VisionConfig::default(),
-            vocab_size: 64,
-            max_text_tokens: 6,
-            d_backbone: 16,
-            d_expert: 16,
-            layers: 2,
-            heads: 2,
-            kv_heads: 2,
-            head_dim: 8,
-            mlp_backbone: 32,
-            mlp_expert: 32,
             sample_steps: 10,
+            vision: VisionConfig {
+                cameras: 2,
+                image_size: 16,
+                cnn_channels: vec![4, 8],
+                grid: 2,
+                ..VisionConfig::default()
+            },
+            language: LanguageConfig {
+                vocab_size: 64,
+                max_tokens: 6,
+            },
+            attention: AttentionConfig {
+                layers: 2,
+                heads: 2,
+                kv_heads: 2,
+                head_dim: 8,
+            },
+            backbone: StreamConfig { width: 16, mlp: 32 },
+            expert: StreamConfig { width: 16, mlp: 32 },
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
             localise_head: false,
@@ -234,22 +635,18 @@ impl PolicyConfig {
             horizon: fact_core::DEFAULT_HORIZON,
             action_dim: fact_core::DEFAULT_ACTION_DIM,
             state_dim: 14,
-            cameras: 2,
-            image_size: 64,
-            cnn_channels: vec![16, 32, 64],
-            image_grid: 4,
-            vision: VisionConfig::default(),
-            vocab_size: 512,
-            max_text_tokens: 8,
-            d_backbone: 128,
-            d_expert: 64,
-            layers: 4,
-            heads: 2,
-            kv_heads: 2,
-            head_dim: 32,
-            mlp_backbone: 256,
-            mlp_expert: 128,
             sample_steps: 10,
+            vision: VisionConfig::default(),
+            language: LanguageConfig::default(),
+            attention: AttentionConfig::default(),
+            backbone: StreamConfig {
+                width: 128,
+                mlp: 256,
+            },
+            expert: StreamConfig {
+                width: 64,
+                mlp: 128,
+            },
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
             localise_head: false,
@@ -265,22 +662,32 @@ impl PolicyConfig {
             horizon: 50,
             action_dim: 32,
             state_dim: 32,
-            cameras: 2,
-            image_size: 224,
-            cnn_channels: vec![64, 128, 256, 512],
-            image_grid: 16,
-            vision: VisionConfig::default(),
-            vocab_size: 257_152,
-            max_text_tokens: 48,
-            d_backbone: 2048,
-            d_expert: 1024,
-            layers: 18,
-            heads: 8,
-            kv_heads: 1,
-            head_dim: 256,
-            mlp_backbone: 16_384,
-            mlp_expert: 4096,
             sample_steps: 10,
+            vision: VisionConfig {
+                cameras: 2,
+                image_size: 224,
+                cnn_channels: vec![64, 128, 256, 512],
+                grid: 16,
+                ..VisionConfig::default()
+            },
+            language: LanguageConfig {
+                vocab_size: 257_152,
+                max_tokens: 48,
+            },
+            attention: AttentionConfig {
+                layers: 18,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 256,
+            },
+            backbone: StreamConfig {
+                width: 2048,
+                mlp: 16_384,
+            },
+            expert: StreamConfig {
+                width: 1024,
+                mlp: 4096,
+            },
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
             localise_head: false,
@@ -306,88 +713,37 @@ impl PolicyConfig {
         self
     }
 
-    /// Check every field; the error names the field and its value.
+    /// Check every part and field; the error names the field (`vision.grid`, `horizon`) and
+    /// its value.
     pub fn validate(&self) -> Result<(), PolicyError> {
-        let bad = |field: &str, message: String| {
-            Err(PolicyError::Config {
-                field: field.into(),
-                message,
-            })
-        };
-        let positive = [
+        for (field, v) in [
             ("horizon", self.horizon),
             ("action_dim", self.action_dim),
             ("state_dim", self.state_dim),
-            ("cameras", self.cameras),
-            ("image_size", self.image_size),
-            ("image_grid", self.image_grid),
-            ("max_text_tokens", self.max_text_tokens),
-            ("d_backbone", self.d_backbone),
-            ("d_expert", self.d_expert),
-            ("layers", self.layers),
-            ("heads", self.heads),
-            ("kv_heads", self.kv_heads),
-            ("head_dim", self.head_dim),
-            ("mlp_backbone", self.mlp_backbone),
-            ("mlp_expert", self.mlp_expert),
             ("sample_steps", self.sample_steps),
-        ];
-        for (field, v) in positive {
+        ] {
             if v == 0 {
-                return bad(field, "must be at least 1, got 0".into());
+                return config_error(field, "must be at least 1, got 0");
             }
         }
-        if self.vocab_size < 3 {
-            return bad(
-                "vocab_size",
-                format!("must be at least 3, got {}", self.vocab_size),
-            );
-        }
-        if self.cnn_channels.is_empty() || self.cnn_channels.contains(&0) {
-            return bad(
-                "cnn_channels",
-                format!(
-                    "needs at least one non-zero entry, got {:?}",
-                    self.cnn_channels
-                ),
-            );
-        }
-        let map = self.cnn_map_size();
-        if self.vision.encoder == ImageEncoder::Keypoints && self.vision.keypoints == 0 {
-            return bad("vision.keypoints", "must be at least 1, got 0".into());
-        }
-        if self.vision.encoder == ImageEncoder::Grid
-            && (map == 0 || !map.is_multiple_of(self.image_grid))
-        {
-            return bad(
-                "image_grid",
-                format!(
-                    "{} does not divide the CNN's {map} x {map} map (image_size {} halved {} times)",
-                    self.image_grid,
-                    self.image_size,
-                    self.cnn_channels.len()
-                ),
-            );
-        }
-        if !self.heads.is_multiple_of(self.kv_heads) {
-            return bad(
-                "kv_heads",
-                format!("{} does not divide heads = {}", self.kv_heads, self.heads),
-            );
-        }
-        if !self.d_expert.is_multiple_of(2) {
-            return bad(
-                "d_expert",
+        self.vision.validate()?;
+        self.language.validate()?;
+        self.attention.validate()?;
+        self.backbone.validate("backbone")?;
+        self.expert.validate("expert")?;
+        if !self.expert.width.is_multiple_of(2) {
+            return config_error(
+                "expert.width",
                 format!(
                     "must be even for the sin-cos time embedding, got {}",
-                    self.d_expert
+                    self.expert.width
                 ),
             );
         }
         if let Some(m) = self.force.method.spec()
             && let Err((field, message)) = m.validate(&self.force_dims())
         {
-            return bad(field, message);
+            return config_error(field, message);
         }
         Ok(())
     }
@@ -395,11 +751,11 @@ impl PolicyConfig {
     /// The sizes the force modules are built against.
     pub fn force_dims(&self) -> crate::force::ForceDims {
         crate::force::ForceDims {
-            d_backbone: self.d_backbone,
-            d_expert: self.d_expert,
-            layers: self.layers,
-            heads: self.heads,
-            head_dim: self.head_dim,
+            d_backbone: self.backbone.width,
+            d_expert: self.expert.width,
+            layers: self.attention.layers,
+            heads: self.attention.heads,
+            head_dim: self.attention.head_dim,
             horizon: self.horizon,
             prefix_len: self.prefix_len(),
         }
@@ -411,32 +767,10 @@ impl PolicyConfig {
         self
     }
 
-    /// Side of the CNN's output map: the image halved once per conv layer (rounding up).
-    pub fn cnn_map_size(&self) -> usize {
-        let mut s = self.image_size;
-        for _ in &self.cnn_channels {
-            s = s.div_ceil(2);
-        }
-        s
-    }
-
-    /// Image tokens per camera.
-    pub fn image_tokens(&self) -> usize {
-        match self.vision.encoder {
-            ImageEncoder::Grid => self.image_grid * self.image_grid,
-            ImageEncoder::Keypoints => self.vision.keypoints,
-        }
-    }
-
-    /// Input channels of the first convolution: RGB, and x, y with `vision.coords`.
-    pub fn image_channels(&self) -> usize {
-        if self.vision.coords { 5 } else { 3 }
-    }
-
     /// Prefix length: image tokens, text tokens, and the state token in pi0.5.
     pub fn prefix_len(&self) -> usize {
-        self.cameras * self.image_tokens()
-            + self.max_text_tokens
+        self.vision.cameras * self.vision.tokens()
+            + self.language.max_tokens
             + usize::from(self.variant.state_in_prefix())
     }
 

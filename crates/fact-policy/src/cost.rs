@@ -30,14 +30,18 @@ impl SamplingCost {
     /// Count the config's sampler.
     pub fn of(c: &PolicyConfig) -> Self {
         let u = |x: usize| x as u64;
-        let (heads, kv, hd) = (u(c.heads), u(c.kv_heads), u(c.head_dim));
-        let layers = u(c.layers);
+        let (heads, kv, hd) = (
+            u(c.attention.heads),
+            u(c.attention.kv_heads),
+            u(c.attention.head_dim),
+        );
+        let layers = u(c.attention.layers);
         // q, k, v and o projections of one token at width d.
         let proj = |d: u64| d * heads * hd + 2 * d * kv * hd + heads * hd * d;
         let mlp = |d: u64, m: u64| 3 * d * m;
         // Scores and weighted values of `q` queries over `k` keys, all heads.
         let attn = |q: u64, k: u64| 2 * q * k * heads * hd;
-        let (db, de) = (u(c.d_backbone), u(c.d_expert));
+        let (db, de) = (u(c.backbone.width), u(c.expert.width));
         let lp = u(c.prefix_len());
         let h = u(c.horizon);
         let state = u64::from(!c.variant.state_in_prefix());
@@ -48,13 +52,13 @@ impl SamplingCost {
         // Every backbone layer but the last runs fully; the last only gives the expert its
         // keys and values, unless ForceVLA reads the final prefix output.
         let full = if forcevla { layers } else { layers - 1 };
-        let mut prefix = full * (lp * (proj(db) + mlp(db, u(c.mlp_backbone))) + attn(lp, lp));
+        let mut prefix = full * (lp * (proj(db) + mlp(db, u(c.backbone.mlp))) + attn(lp, lp));
         if !forcevla {
             prefix += lp * 2 * db * kv * hd;
         }
 
         // Extras and pi0's state token attend to the prefix and their own group.
-        let per_token = proj(de) + mlp(de, u(c.mlp_expert));
+        let per_token = proj(de) + mlp(de, u(c.expert.mlp));
         let context = layers
             * ((extra + state) * per_token + attn(extra, lp + extra) + attn(state, lp + state))
             + state * u(c.state_dim) * de;
@@ -101,20 +105,20 @@ mod tests {
     fn counts_one_layer_by_hand() {
         // tiny widths, one layer: the prefix's only layer gives keys and values alone.
         let mut c = PolicyConfig::tiny();
-        c.layers = 1;
+        c.attention.layers = 1;
         let lp = c.prefix_len() as u64;
-        let kvw = (c.d_backbone * c.kv_heads * c.head_dim) as u64;
+        let kvw = (c.backbone.width * c.attention.kv_heads * c.attention.head_dim) as u64;
         let plain = SamplingCost::of(&c);
         assert_eq!(plain.prefix, lp * 2 * kvw);
         assert_eq!(plain.encoder, 0);
         let (de, hq, hk) = (
-            c.d_expert as u64,
-            (c.heads * c.head_dim) as u64,
-            (c.kv_heads * c.head_dim) as u64,
+            c.expert.width as u64,
+            (c.attention.heads * c.attention.head_dim) as u64,
+            (c.attention.kv_heads * c.attention.head_dim) as u64,
         );
         let h = c.horizon as u64;
         let state = u64::from(!c.variant.state_in_prefix());
-        let token = 2 * de * hq + 2 * de * hk + 3 * de * c.mlp_expert as u64;
+        let token = 2 * de * hq + 2 * de * hk + 3 * de * c.expert.mlp as u64;
         let step = h * token
             + 2 * h * (lp + state + h) * hq
             + 2 * h * c.action_dim as u64 * de
@@ -142,17 +146,17 @@ mod tests {
             (current.prefix, current.context, current.steps),
             (plain.prefix, plain.context, plain.steps)
         );
-        let d = c.d_expert as u64;
+        let d = c.expert.width as u64;
         assert_eq!(current.encoder, 6 * d + d * d + d * d);
         // The history adds 31 context tokens (30 past windows and the current one) and, at
         // every step and layer, the actions' attention to them.
         assert_eq!(FactConfig::default().tokens(), 31);
         let full = SamplingCost::of(&c.clone().with_force(fact(FactConfig::default()), false));
-        let hq = (c.heads * c.head_dim) as u64;
+        let hq = (c.attention.heads * c.attention.head_dim) as u64;
         let extra_attn = 2 * c.horizon as u64 * 31 * hq;
         assert_eq!(
             full.steps - plain.steps,
-            (c.sample_steps * c.layers) as u64 * extra_attn
+            (c.sample_steps * c.attention.layers) as u64 * extra_attn
         );
         assert!(full.context > plain.context);
         assert_eq!(full.prefix, plain.prefix);

@@ -30,17 +30,17 @@ pub enum ExpertNorm {
 impl ExpertNorm {
     fn new(init: &mut Init, c: &PolicyConfig) -> Self {
         if c.variant.adarms() {
-            Self::Ada(AdaRmsNorm::new(init, c.d_expert, c.d_expert))
+            Self::Ada(AdaRmsNorm::new(init, c.expert.width, c.expert.width))
         } else {
-            Self::Plain(RmsNorm::new(init, c.d_expert))
+            Self::Plain(RmsNorm::new(init, c.expert.width))
         }
     }
 
     fn count(c: &PolicyConfig) -> usize {
         if c.variant.adarms() {
-            AdaRmsNorm::count(c.d_expert, c.d_expert)
+            AdaRmsNorm::count(c.expert.width, c.expert.width)
         } else {
-            c.d_expert
+            c.expert.width
         }
     }
 
@@ -131,7 +131,7 @@ pub struct ActionEmbedding {
 impl Expert {
     /// Build from a validated config.
     pub fn new(init: &mut Init, c: &PolicyConfig) -> Self {
-        let d = c.d_expert;
+        let d = c.expert.width;
         let action_in = Linear::new(init, c.action_dim, d, true);
         let action_pos = init.normal([c.horizon, d], 0.02);
         let time = TimeMlp {
@@ -140,12 +140,12 @@ impl Expert {
         };
         let state_proj =
             (!c.variant.state_in_prefix()).then(|| Linear::new(init, c.state_dim, d, true));
-        let layers = (0..c.layers)
+        let layers = (0..c.attention.layers)
             .map(|_| ExpertLayer {
                 pre_norm: ExpertNorm::new(init, c),
                 attn: AttnWeights::new(init, d, c),
                 post_norm: ExpertNorm::new(init, c),
-                mlp: GatedMlp::new(init, d, c.mlp_expert),
+                mlp: GatedMlp::new(init, d, c.expert.mlp),
             })
             .collect();
         let final_norm = ExpertNorm::new(init, c);
@@ -163,10 +163,10 @@ impl Expert {
 
     /// Parameter counts per part, without building anything.
     pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
-        let d = c.d_expert;
+        let d = c.expert.width;
         let t_in = if c.variant.adarms() { d } else { 2 * d };
         let layer =
-            2 * ExpertNorm::count(c) + AttnWeights::count(d, c) + GatedMlp::count(d, c.mlp_expert);
+            2 * ExpertNorm::count(c) + AttnWeights::count(d, c) + GatedMlp::count(d, c.expert.mlp);
         vec![
             (
                 "expert.embed",
@@ -180,7 +180,7 @@ impl Expert {
                         Linear::count(c.state_dim, d, true)
                     },
             ),
-            ("expert.layers", c.layers * layer),
+            ("expert.layers", c.attention.layers * layer),
             (
                 "expert.head",
                 ExpertNorm::count(c) + Linear::count(d, c.action_dim, true),
@@ -203,7 +203,7 @@ impl Expert {
             parts.push(e.clone());
         }
         if let Some(sp) = &self.state_proj {
-            parts.push(sp.forward(state.clone()).reshape([b, 1, c.d_expert]));
+            parts.push(sp.forward(state.clone()).reshape([b, 1, c.expert.width]));
         }
         (!parts.is_empty()).then(|| Tensor::cat(parts, 1))
     }
@@ -224,7 +224,7 @@ impl Expert {
         tau: &[f32],
         device: &burn::tensor::Device,
     ) -> Tensor<2> {
-        let temb = sincos_time_embedding(tau, c.d_expert, device);
+        let temb = sincos_time_embedding(tau, c.expert.width, device);
         silu(self.time.l2.forward(silu(self.time.l1.forward(temb))))
     }
 
@@ -236,7 +236,7 @@ impl Expert {
         tau: &[f32],
     ) -> ActionEmbedding {
         let [b, h, _] = noisy.dims();
-        let d = c.d_expert;
+        let d = c.expert.width;
         let device = noisy.device();
         let actions = self.action_tokens(noisy);
         if c.variant.adarms() {

@@ -65,7 +65,7 @@ pub struct InferenceWeights {
 impl InferenceWeights {
     /// Rearrange `model`'s weights (a copy: later changes to the model are not seen).
     pub fn new(model: &PolicyModel) -> Self {
-        let backbone = (0..model.config.layers)
+        let backbone = (0..model.config.attention.layers)
             .map(|l| model.backbone.layer_weights(l))
             .collect();
         let expert = model
@@ -74,7 +74,7 @@ impl InferenceWeights {
             .iter()
             .map(|l| LayerWeights::new(&l.attn, &l.mlp))
             .collect();
-        let d = model.config.d_expert;
+        let d = model.config.expert.width;
         let mut weights = Vec::new();
         let mut biases = Vec::new();
         let mut plan = |n: &ExpertNorm| -> NormPlan {
@@ -212,8 +212,12 @@ impl PolicyModel {
             .expert
             .embed_context(c, &input.state, force.extra_tokens.as_ref());
         let full_prefix = self.reads_prefix_output();
-        let last = if full_prefix { c.layers } else { c.layers - 1 };
-        let mut layers = Vec::with_capacity(c.layers);
+        let last = if full_prefix {
+            c.attention.layers
+        } else {
+            c.attention.layers - 1
+        };
+        let mut layers = Vec::with_capacity(c.attention.layers);
         let mut extras = Vec::new();
         for (l, el) in self.expert.layers.iter().enumerate() {
             let (pre, post) = self.backbone.layer_norms(l);
@@ -281,7 +285,7 @@ impl PolicyModel {
         let dg_modulation = match (&force.delta_gamma, &w.modulation) {
             (Some(g), Some(_)) if w.all_adaptive() => {
                 let b = g.dims()[0];
-                let d = c.d_expert;
+                let d = c.expert.width;
                 let g = g.clone().reshape([b, 1, d]);
                 let zeros = Tensor::<3>::zeros([b, 1, 2 * d], &device);
                 let n = 2 * w.norms.len() + 1;
@@ -322,7 +326,7 @@ impl PolicyModel {
         tau: &[f32],
     ) -> Tensor<3> {
         let c = &self.config;
-        let d = c.d_expert;
+        let d = c.expert.width;
         let b = input.batch;
         // The force conditioning is the cache's (the encoder's, from the wrench), as in the
         // joint network: `input.force` only carries conditioning set by hand.

@@ -46,16 +46,17 @@ impl AttnWeights {
     /// Projections for a stream of width `d`.
     pub fn new(init: &mut Init, d: usize, c: &PolicyConfig) -> Self {
         Self {
-            q: Linear::new(init, d, c.heads * c.head_dim, false),
-            k: Linear::new(init, d, c.kv_heads * c.head_dim, false),
-            v: Linear::new(init, d, c.kv_heads * c.head_dim, false),
-            o: Linear::new(init, c.heads * c.head_dim, d, false),
+            q: Linear::new(init, d, c.attention.heads * c.attention.head_dim, false),
+            k: Linear::new(init, d, c.attention.kv_heads * c.attention.head_dim, false),
+            v: Linear::new(init, d, c.attention.kv_heads * c.attention.head_dim, false),
+            o: Linear::new(init, c.attention.heads * c.attention.head_dim, d, false),
         }
     }
 
     /// Parameter count, without building it.
     pub fn count(d: usize, c: &PolicyConfig) -> usize {
-        2 * d * c.heads * c.head_dim + 2 * d * c.kv_heads * c.head_dim
+        2 * d * c.attention.heads * c.attention.head_dim
+            + 2 * d * c.attention.kv_heads * c.attention.head_dim
     }
 }
 
@@ -94,16 +95,31 @@ impl LayerWeights {
 
     /// Queries `(b, heads, len, dh)`, and keys and values repeated to the query heads.
     fn qkv(&self, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let (hq, hk) = (c.heads * c.head_dim, c.kv_heads * c.head_dim);
+        let (hq, hk) = (
+            c.attention.heads * c.attention.head_dim,
+            c.attention.kv_heads * c.attention.head_dim,
+        );
         let y = linear(x, self.qkv.clone(), None);
-        let q = split_heads(y.clone().narrow(2, 0, hq), c.heads, c.head_dim);
+        let q = split_heads(
+            y.clone().narrow(2, 0, hq),
+            c.attention.heads,
+            c.attention.head_dim,
+        );
         let k = repeat_kv(
-            split_heads(y.clone().narrow(2, hq, hk), c.kv_heads, c.head_dim),
-            c.heads,
+            split_heads(
+                y.clone().narrow(2, hq, hk),
+                c.attention.kv_heads,
+                c.attention.head_dim,
+            ),
+            c.attention.heads,
         );
         let v = repeat_kv(
-            split_heads(y.narrow(2, hq + hk, hk), c.kv_heads, c.head_dim),
-            c.heads,
+            split_heads(
+                y.narrow(2, hq + hk, hk),
+                c.attention.kv_heads,
+                c.attention.head_dim,
+            ),
+            c.attention.heads,
         );
         (q, k, v)
     }
@@ -326,7 +342,9 @@ pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
             let v = match gates {
                 Some(g) => {
                     let gb = g.dims()[0];
-                    v * g.clone().reshape([gb, c.heads, 1, c.head_dim])
+                    v * g
+                        .clone()
+                        .reshape([gb, c.attention.heads, 1, c.attention.head_dim])
                 }
                 None => v,
             };

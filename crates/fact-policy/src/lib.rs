@@ -28,7 +28,10 @@ pub mod tokenizer;
 pub use checkpoint::{
     Checkpoint, EncoderSpec, load_image_encoder, load_policy, write_checkpoint, write_image_encoder,
 };
-pub use config::{ImageEncoder, PolicyConfig, Variant, VisionConfig};
+pub use config::{
+    AttentionConfig, ImageEncoder, ImageHead, LanguageConfig, PolicyConfig, StreamConfig, Variant,
+    VisionConfig,
+};
 pub use cost::SamplingCost;
 pub use error::PolicyError;
 pub use force::{ForceConditioning, ForceConfig, ForceMethod};

@@ -63,7 +63,7 @@ impl PolicyModel {
         // Drawn last, so that every other weight is the same with and without it.
         let localise = config
             .localise_head
-            .then(|| Linear::new(&mut init, config.d_backbone, 3, true));
+            .then(|| Linear::new(&mut init, config.backbone.width, 3, true));
         Self {
             config: config.clone(),
             backbone,
@@ -80,7 +80,7 @@ impl PolicyModel {
         v.extend(Expert::counts(c));
         v.extend(ForceModule::counts(&c.force, &c.force_dims()));
         if c.localise_head {
-            v.push(("localise", c.d_backbone * 3 + 3));
+            v.push(("localise", c.backbone.width * 3 + 3));
         }
         v
     }
@@ -194,9 +194,9 @@ impl PolicyModel {
         };
         let cond = emb.cond.as_ref();
         let last = if self.reads_prefix_output() {
-            c.layers
+            c.attention.layers
         } else {
-            c.layers - 1
+            c.attention.layers - 1
         };
         let len = c.prefix_len() + c.suffix_len(extra);
         let everything = [AttnGroup::all(len, len, &masks.joint)];
@@ -315,9 +315,9 @@ impl PolicyModel {
     /// fixed instruction, zero state, and `extra` random extra suffix tokens.
     pub fn fake_input(&self, batch: usize, extra: usize, device: &Device) -> PolicyInput {
         let c = &self.config;
-        let s = c.image_size;
-        let images = Tensor::<4>::zeros([batch * c.cameras, 3, s, s], device);
-        let tok = crate::tokenizer::Tokenizer::new(c.vocab_size, c.max_text_tokens)
+        let s = c.vision.image_size;
+        let images = Tensor::<4>::zeros([batch * c.vision.cameras, 3, s, s], device);
+        let tok = crate::tokenizer::Tokenizer::new(c.language.vocab_size, c.language.max_tokens)
             .encode("insert the plug into the socket");
         let mut ids = Vec::new();
         let mut valid = Vec::new();
@@ -325,15 +325,17 @@ impl PolicyModel {
             ids.extend(tok.ids.iter().map(|&i| i as i64));
             valid.extend(tok.valid.iter().copied());
         }
-        let text =
-            Tensor::<2, Int>::from_data(TensorData::new(ids, [batch, c.max_text_tokens]), device);
+        let text = Tensor::<2, Int>::from_data(
+            TensorData::new(ids, [batch, c.language.max_tokens]),
+            device,
+        );
         let state = Tensor::<2>::zeros([batch, c.state_dim], device);
         let extra_tokens = (extra > 0).then(|| {
-            let n = batch * extra * c.d_expert;
+            let n = batch * extra * c.expert.width;
             let v: Vec<f32> = (0..n)
                 .map(|i| ((i * 7919) % 200) as f32 / 100.0 - 1.0)
                 .collect();
-            Tensor::<3>::from_data(TensorData::new(v, [batch, extra, c.d_expert]), device)
+            Tensor::<3>::from_data(TensorData::new(v, [batch, extra, c.expert.width]), device)
         });
         PolicyInput {
             batch,

@@ -43,19 +43,19 @@ pub fn prepare_input(
     device: &Device,
 ) -> Result<PolicyInput, PolicyError> {
     let b = observations.len();
-    let s = config.image_size;
-    let tok = Tokenizer::new(config.vocab_size, config.max_text_tokens);
-    let mut images = Vec::with_capacity(b * config.cameras * 3 * s * s);
-    let mut ids = Vec::with_capacity(b * config.max_text_tokens);
-    let mut valid = Vec::with_capacity(b * config.max_text_tokens);
+    let s = config.vision.image_size;
+    let tok = Tokenizer::new(config.language.vocab_size, config.language.max_tokens);
+    let mut images = Vec::with_capacity(b * config.vision.cameras * 3 * s * s);
+    let mut ids = Vec::with_capacity(b * config.language.max_tokens);
+    let mut valid = Vec::with_capacity(b * config.language.max_tokens);
     let mut state = Vec::with_capacity(b * config.state_dim);
     for (i, o) in observations.iter().enumerate() {
-        if o.images.len() != config.cameras {
+        if o.images.len() != config.vision.cameras {
             return Err(PolicyError::Observation {
                 field: format!("images (sample {i})"),
                 message: format!(
                     "the model expects {} cameras, got {}",
-                    config.cameras,
+                    config.vision.cameras,
                     o.images.len()
                 ),
             });
@@ -111,11 +111,11 @@ pub fn prepare_input(
     Ok(PolicyInput {
         batch: b,
         images: Tensor::from_data(
-            TensorData::new(images, [b * config.cameras, 3, s, s]),
+            TensorData::new(images, [b * config.vision.cameras, 3, s, s]),
             device,
         ),
         text: Tensor::<2, Int>::from_data(
-            TensorData::new(ids, [b, config.max_text_tokens]),
+            TensorData::new(ids, [b, config.language.max_tokens]),
             device,
         ),
         text_valid: valid,

@@ -6,9 +6,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use fact_nn::params::{param_info, param_values, set_param_values};
 use fact_nn::to_vec;
 use fact_policy::flow::{draw_noise, sample, sample_uncached};
-use fact_policy::{
-    ImageEncoder, InferenceWeights, PolicyConfig, PolicyModel, Variant, VisionConfig,
-};
+use fact_policy::{ImageEncoder, ImageHead, InferenceWeights, PolicyConfig, PolicyModel, Variant};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -22,11 +20,11 @@ fn dev() -> Device {
 
 /// The image encoders: the grid (each preset's default), the grid on coordinate channels, and
 /// spatial-softmax keypoints without and with them.
-fn visions() -> Vec<VisionConfig> {
+fn visions() -> Vec<ImageHead> {
     let mut out = Vec::new();
     for encoder in [ImageEncoder::Grid, ImageEncoder::Keypoints] {
         for coords in [false, true] {
-            out.push(VisionConfig {
+            out.push(ImageHead {
                 encoder,
                 keypoints: 3,
                 coords,
@@ -37,12 +35,12 @@ fn visions() -> Vec<VisionConfig> {
 }
 
 /// The preset under every variant and image encoder.
-fn configs(preset: &str) -> Vec<(Variant, VisionConfig, PolicyConfig)> {
+fn configs(preset: &str) -> Vec<(Variant, ImageHead, PolicyConfig)> {
     let mut out = Vec::new();
     for variant in VARIANTS {
         for vision in visions() {
             let mut c = PolicyConfig::preset(preset).unwrap().with_variant(variant);
-            c.vision = vision.clone();
+            c.vision.set_head(&vision);
             out.push((variant, vision, c));
         }
     }
@@ -76,17 +74,17 @@ fn shapes_for_every_preset_and_variant() {
             let m = PolicyModel::new(&c, 1, &dev());
             assert_eq!(
                 c.prefix_len(),
-                c.cameras
+                c.vision.cameras
                     * if vision.encoder == ImageEncoder::Grid {
-                        c.image_grid * c.image_grid
+                        c.vision.grid * c.vision.grid
                     } else {
                         3
                     }
-                    + c.max_text_tokens
+                    + c.language.max_tokens
                     + usize::from(variant == Variant::Pi05)
             );
             for extra in [0, 3] {
-                let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.1);
+                let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.expert.width, 0.1);
                 let noisy = Tensor::<3>::zeros([2, c.horizon, c.action_dim], &dev());
                 let out = m.forward(&input, noisy, &[0.5, 0.25]);
                 assert_eq!(
@@ -154,7 +152,7 @@ fn cached_and_uncached_sampling_agree() {
     for (variant, vision, c) in configs("tiny") {
         let m = randomized(&c, 3);
         for extra in [0, 2] {
-            let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.d_expert, 0.2);
+            let input = with_delta_gamma(m.fake_input(2, extra, &dev()), c.expert.width, 0.2);
             let mut rng = ChaCha8Rng::seed_from_u64(4);
             let noise = draw_noise(&mut rng, 2, c.horizon, c.action_dim);
             let w = InferenceWeights::new(&m);
@@ -228,11 +226,11 @@ fn zero_delta_gamma_is_the_plain_policy_and_nonzero_changes_it() {
         let noisy = Tensor::<3>::ones([1, c.horizon, c.action_dim], &dev());
         let a = to_vec(m.forward(&plain, noisy.clone(), &[0.4]));
         let b = to_vec(m.forward(
-            &with_delta_gamma(plain.clone(), c.d_expert, 0.0),
+            &with_delta_gamma(plain.clone(), c.expert.width, 0.0),
             noisy.clone(),
             &[0.4],
         ));
-        let d = to_vec(m.forward(&with_delta_gamma(plain, c.d_expert, 0.5), noisy, &[0.4]));
+        let d = to_vec(m.forward(&with_delta_gamma(plain, c.expert.width, 0.5), noisy, &[0.4]));
         assert_eq!(a, b, "{variant:?}");
         assert!(
             a.iter().zip(&d).any(|(x, y)| (x - y).abs() > 1e-4),
@@ -376,25 +374,86 @@ fn a_spatial_softmax_keypoint_lands_on_the_brightest_spot_and_reads_its_features
     }
 }
 
+/// The config's parts: left out, each takes the small preset's values; written and read back,
+/// the same config; every size named by its part in errors; and the old flat layout (every
+/// size at the top, as configs and checkpoints before format 3 hold it) reads into the same
+/// config, a size given both ways refused naming both.
 #[test]
-fn a_config_without_a_vision_section_reads_as_the_grid_and_writes_back_without_one() {
-    let c = PolicyConfig::small();
-    let json = serde_json::to_string(&c).unwrap();
-    assert!(!json.contains("vision"), "{json}");
-    let back: PolicyConfig = serde_json::from_str(&json).unwrap();
-    assert_eq!(back, c);
-    let mut k = c.clone();
-    k.vision.encoder = ImageEncoder::Keypoints;
-    let json = serde_json::to_string(&k).unwrap();
-    assert!(json.contains("\"keypoints\""), "{json}");
-    assert_eq!(serde_json::from_str::<PolicyConfig>(&json).unwrap(), k);
-    let bad = PolicyConfig::from_toml("[vision]\nencoder = \"keypoints\"\nkeypoints = 0\n");
-    assert!(
-        matches!(&bad, Err(fact_policy::PolicyError::Config { field, .. }) if field == "vision.keypoints"),
-        "{bad:?}"
+fn policy_configs_read_by_part_and_in_the_old_flat_layout() {
+    let small = PolicyConfig::small();
+    assert_eq!(PolicyConfig::from_toml("").unwrap(), small);
+    assert_eq!(
+        PolicyConfig::from_toml("[vision]\nimage_size = 32\n")
+            .unwrap()
+            .vision
+            .cnn_channels,
+        small.vision.cnn_channels
     );
-    let bad = PolicyConfig::from_toml("[vision]\nencoder = \"pixels\"\n");
-    assert!(format!("{bad:?}").contains("pixels"), "{bad:?}");
+    let tiny = PolicyConfig::tiny();
+    let mut k = tiny.clone();
+    k.vision.encoder = ImageEncoder::Keypoints;
+    k.vision.keypoints = 3;
+    for c in [&small, &tiny, &k] {
+        let json = serde_json::to_string(c).unwrap();
+        assert_eq!(&serde_json::from_str::<PolicyConfig>(&json).unwrap(), c);
+        let text = toml::to_string(c).unwrap();
+        assert!(
+            [
+                "[vision]",
+                "[language]",
+                "[attention]",
+                "[backbone]",
+                "[expert]"
+            ]
+            .iter()
+            .all(|p| text.contains(p))
+                && !text.contains("d_backbone"),
+            "{text}"
+        );
+        assert_eq!(&PolicyConfig::from_toml(&text).unwrap(), c);
+    }
+    // The tiny preset as a flat config of before the parts, with its image head in [vision].
+    let flat = "horizon = 4\nstate_dim = 8\nimage_size = 16\ncnn_channels = [4, 8]\nimage_grid = 2\n\
+        vocab_size = 64\nmax_text_tokens = 6\nd_backbone = 16\nd_expert = 16\nlayers = 2\n\
+        heads = 2\nkv_heads = 2\nhead_dim = 8\nmlp_backbone = 32\nmlp_expert = 32\n\
+        [vision]\nencoder = \"keypoints\"\nkeypoints = 3\n";
+    assert_eq!(PolicyConfig::from_toml(flat).unwrap(), k);
+    let both = PolicyConfig::from_toml("image_size = 16\n[vision]\nimage_size = 32\n");
+    let msg = format!("{both:?}");
+    assert!(
+        msg.contains("vision.image_size") && msg.contains("image_size"),
+        "{msg}"
+    );
+    let both = PolicyConfig::from_toml("d_expert = 16\n[expert]\nwidth = 16\nmlp = 8\n");
+    assert!(format!("{both:?}").contains("d_expert"), "{both:?}");
+    for (text, field) in [
+        (
+            "[vision]\nencoder = \"keypoints\"\nkeypoints = 0\n",
+            "vision.keypoints",
+        ),
+        ("[vision]\ngrid = 3\n", "vision.grid"),
+        ("[attention]\nheads = 3\n", "attention.kv_heads"),
+        ("[expert]\nwidth = 63\nmlp = 8\n", "expert.width"),
+        ("[language]\nvocab_size = 2\n", "language.vocab_size"),
+    ] {
+        let bad = PolicyConfig::from_toml(text);
+        assert!(
+            matches!(&bad, Err(fact_policy::PolicyError::Config { field: f, .. }) if f == field),
+            "{text}: {bad:?}"
+        );
+    }
+    for text in [
+        "[vision]\nencoder = \"pixels\"\n",
+        "[attention]\ndepth = 2\n",
+    ] {
+        let bad = PolicyConfig::from_toml(text);
+        let word = if text.contains("pixels") {
+            "pixels"
+        } else {
+            "depth"
+        };
+        assert!(format!("{bad:?}").contains(word), "{bad:?}");
+    }
 }
 
 /// An image encoder written from one model goes into another in full and in nothing else; a
@@ -439,7 +498,7 @@ fn an_image_encoder_file_moves_exactly_the_encoder_between_policies() {
 
         // Another image size: refused, naming the file and the entry.
         let mut other = cfg.clone();
-        other.image_size *= 2;
+        other.vision.image_size *= 2;
         let err = load_image_encoder(PolicyModel::new(&other, 2, &dev()), &path)
             .unwrap_err()
             .to_string();

@@ -147,8 +147,8 @@ impl ModelSpec {
     #[cfg(feature = "server")]
     pub fn of(c: &fact_policy::PolicyConfig) -> Self {
         Self {
-            cameras: c.cameras,
-            image_size: c.image_size,
+            cameras: c.vision.cameras,
+            image_size: c.vision.image_size,
             state_dim: c.state_dim,
             horizon: c.horizon,
             action_dim: c.action_dim,

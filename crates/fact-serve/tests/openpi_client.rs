@@ -83,7 +83,7 @@ fn the_pypi_openpi_client_drives_the_server_unchanged() {
     // The same observation in-process: black 224 x 224 images, zero state and force.
     let c = local.config();
     let obs = Observation {
-        images: vec![Image::black(224, 224); c.cameras],
+        images: vec![Image::black(224, 224); c.vision.cameras],
         state: vec![0.0; c.state_dim],
         wrench: ForceWindow::zeros(),
         history: vec![ForceWindow::zeros(); HISTORY_LEN],

@@ -36,7 +36,7 @@ fn window(rng: &mut ChaCha8Rng, fz: f32) -> ForceWindow {
 fn episode(p: &Policy, seed: u64, steps: usize) -> Vec<Observation> {
     let c = p.config();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut o = Observation::blank(c.cameras, 20, c.state_dim, "insert the plug");
+    let mut o = Observation::blank(c.vision.cameras, 20, c.state_dim, "insert the plug");
     let w = window(&mut rng, 0.0);
     o.history = vec![w.clone(); fact_core::HISTORY_LEN];
     o.wrench = w;

@@ -291,10 +291,10 @@ impl TrainConfig {
                 "init_vision = {vision:?} with init = {base:?}: a run initialised from a base takes the base's image encoder"
             ));
         }
-        if self.image_shift >= policy.image_size {
+        if self.image_shift >= policy.vision.image_size {
             return bad(format!(
                 "image_shift must be below the image size {}, got {}",
-                policy.image_size, self.image_shift
+                policy.vision.image_size, self.image_shift
             ));
         }
         if let Some(w) = self.localise {

@@ -63,15 +63,15 @@ fn lerobot_source(
         let want = (
             policy.state_dim,
             policy.action_dim,
-            [policy.image_size, policy.image_size],
+            [policy.vision.image_size, policy.vision.image_size],
         );
         let got = (ds.state_dim(), ds.action_dim(), ds.image_shape());
-        if want != got || policy.cameras != fact_data::format::CAMERAS.len() {
+        if want != got || policy.vision.cameras != fact_data::format::CAMERAS.len() {
             return Err(TrainError::Config {
                 path: p.clone(),
                 message: format!(
                     "the dataset has state {}, action {}, images {:?} x 2, the policy expects state {}, action {}, images {:?} x {}",
-                    got.0, got.1, got.2, want.0, want.1, want.2, policy.cameras
+                    got.0, got.1, got.2, want.0, want.1, want.2, policy.vision.cameras
                 ),
             });
         }

@@ -75,8 +75,8 @@ impl SyntheticSource {
             state_dim: policy.state_dim,
             horizon: policy.horizon,
             action_dim: policy.action_dim,
-            cameras: policy.cameras,
-            image_size: policy.image_size,
+            cameras: policy.vision.cameras,
+            image_size: policy.vision.image_size,
             m,
         }
     }

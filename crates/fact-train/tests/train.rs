@@ -264,7 +264,7 @@ fn bad_inputs_give_errors_naming_file_and_field() {
     // A checkpoint whose config does not match its weights: rewrite the metadata.
     let mut ckpt = fact_policy::Checkpoint::read(&ck).unwrap();
     let mut wider = ckpt.policy.clone();
-    wider.d_expert = 24;
+    wider.expert.width = 24;
     ckpt.meta
         .insert("fact.policy".into(), serde_json::to_string(&wider).unwrap());
     let tensors: Vec<fact_nn::params::TensorOut> = ckpt

@@ -11,7 +11,12 @@ use rand_chacha::ChaCha8Rng;
 /// An observation whose F/T reads `fz` newtons (plus a ramp in the history).
 pub fn observation(c: &PolicyConfig, fz: f32, seed: u64) -> Observation {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut o = Observation::blank(c.cameras, c.image_size, c.state_dim, "push the button");
+    let mut o = Observation::blank(
+        c.vision.cameras,
+        c.vision.image_size,
+        c.state_dim,
+        "push the button",
+    );
     o.state = (0..c.state_dim)
         .map(|_| rng.random_range(-1.0..1.0))
         .collect();
