@@ -49,31 +49,3 @@ fn format_2_checkpoints_load_and_sample_as_they_did() {
         }
     }
 }
-
-/// A file of a format this fact does not know (a newer fact's) is refused naming the format,
-/// not read as the current one.
-#[test]
-fn a_checkpoint_of_an_unknown_format_is_refused_naming_it() {
-    use fact_nn::params::{TensorOut, write_safetensors};
-    let src = fixtures().join("format2-pi0-tavla.safetensors");
-    let ck = Checkpoint::read(&src).unwrap();
-    let mut meta = ck.meta.clone();
-    meta.insert(META_FORMAT.into(), "9".into());
-    let outs: Vec<TensorOut<'_>> = ck
-        .tensors
-        .iter()
-        .map(|(n, t)| TensorOut {
-            name: n.clone(),
-            shape: t.shape.clone(),
-            values: &t.values,
-        })
-        .collect();
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("future.safetensors");
-    write_safetensors(&path, &outs, &meta).unwrap();
-    let err = Checkpoint::read(&path).unwrap_err().to_string();
-    assert!(
-        err.contains("future.safetensors") && err.contains("\"9\"") && err.contains("fact.format"),
-        "{err}"
-    );
-}

@@ -401,6 +401,27 @@ fn a_format_1_checkpoint_reads_without_the_current_token() {
     assert!(!token(&old));
 }
 
+/// A file of a format this fact does not know (a newer fact's) is refused naming the format,
+/// not read as the current one.
+#[test]
+fn a_checkpoint_of_an_unknown_format_is_refused_naming_it() {
+    use fact_policy::checkpoint::{Checkpoint, META_FORMAT};
+    let dir = tempfile::tempdir().unwrap();
+    let (_, future) = edited_checkpoint(
+        &PolicyConfig::tiny(),
+        dir.path(),
+        "future.safetensors",
+        |_, meta| {
+            meta.insert(META_FORMAT.into(), "9".into());
+        },
+    );
+    let err = Checkpoint::read(&future).unwrap_err().to_string();
+    assert!(
+        err.contains("future.safetensors") && err.contains("\"9\"") && err.contains("fact.format"),
+        "{err}"
+    );
+}
+
 /// A checkpoint holding a non-finite weight is refused at load, naming the tensor, so it is
 /// never sampled or served.
 #[test]
