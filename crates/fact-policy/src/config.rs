@@ -170,11 +170,10 @@ impl Default for VisionConfig {
 impl VisionConfig {
     /// Check every field; the error names it (`vision.<field>`) and its value.
     pub fn validate(&self) -> Result<(), PolicyError> {
-        for (field, v) in [("cameras", self.cameras), ("image_size", self.image_size)] {
-            if v == 0 {
-                return config_error(format!("vision.{field}"), "must be at least 1, got 0");
-            }
-        }
+        positive(
+            "vision",
+            &[("cameras", self.cameras), ("image_size", self.image_size)],
+        )?;
         if self.cnn_channels.is_empty() || self.cnn_channels.contains(&0) {
             return config_error(
                 "vision.cnn_channels",
@@ -273,10 +272,7 @@ impl LanguageConfig {
                 format!("must be at least 3, got {}", self.vocab_size),
             );
         }
-        if self.max_tokens == 0 {
-            return config_error("language.max_tokens", "must be at least 1, got 0");
-        }
-        Ok(())
+        positive("language", &[("max_tokens", self.max_tokens)])
     }
 }
 
@@ -309,16 +305,15 @@ impl Default for AttentionConfig {
 impl AttentionConfig {
     /// Check every field; the error names it (`attention.<field>`) and its value.
     pub fn validate(&self) -> Result<(), PolicyError> {
-        for (field, v) in [
-            ("layers", self.layers),
-            ("heads", self.heads),
-            ("kv_heads", self.kv_heads),
-            ("head_dim", self.head_dim),
-        ] {
-            if v == 0 {
-                return config_error(format!("attention.{field}"), "must be at least 1, got 0");
-            }
-        }
+        positive(
+            "attention",
+            &[
+                ("layers", self.layers),
+                ("heads", self.heads),
+                ("kv_heads", self.kv_heads),
+                ("head_dim", self.head_dim),
+            ],
+        )?;
         if !self.heads.is_multiple_of(self.kv_heads) {
             return config_error(
                 "attention.kv_heads",
@@ -342,12 +337,7 @@ pub struct StreamConfig {
 impl StreamConfig {
     /// Check every field; the error names it (`<name>.<field>`) and its value.
     pub fn validate(&self, name: &str) -> Result<(), PolicyError> {
-        for (field, v) in [("width", self.width), ("mlp", self.mlp)] {
-            if v == 0 {
-                return config_error(format!("{name}.{field}"), "must be at least 1, got 0");
-            }
-        }
-        Ok(())
+        positive(name, &[("width", self.width), ("mlp", self.mlp)])
     }
 }
 
@@ -390,6 +380,15 @@ pub struct PolicyConfig {
     /// sampling never runs it. Left out of a stored config when off.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub localise_head: bool,
+}
+
+/// Each of `fields` of part `part` (`""`: the top level) at least 1, else an error naming it.
+fn positive(part: &str, fields: &[(&str, usize)]) -> Result<(), PolicyError> {
+    match fields.iter().find(|(_, v)| *v == 0) {
+        Some((field, _)) if part.is_empty() => config_error(*field, "must be at least 1, got 0"),
+        Some((field, _)) => config_error(format!("{part}.{field}"), "must be at least 1, got 0"),
+        None => Ok(()),
+    }
 }
 
 fn config_error(field: impl Into<String>, message: impl Into<String>) -> Result<(), PolicyError> {
@@ -716,16 +715,15 @@ impl PolicyConfig {
     /// Check every part and field; the error names the field (`vision.grid`, `horizon`) and
     /// its value.
     pub fn validate(&self) -> Result<(), PolicyError> {
-        for (field, v) in [
-            ("horizon", self.horizon),
-            ("action_dim", self.action_dim),
-            ("state_dim", self.state_dim),
-            ("sample_steps", self.sample_steps),
-        ] {
-            if v == 0 {
-                return config_error(field, "must be at least 1, got 0");
-            }
-        }
+        positive(
+            "",
+            &[
+                ("horizon", self.horizon),
+                ("action_dim", self.action_dim),
+                ("state_dim", self.state_dim),
+                ("sample_steps", self.sample_steps),
+            ],
+        )?;
         self.vision.validate()?;
         self.language.validate()?;
         self.attention.validate()?;
