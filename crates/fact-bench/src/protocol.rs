@@ -513,6 +513,85 @@ impl Layout {
     pub fn report(&self) -> PathBuf {
         self.0.join("report")
     }
+    /// The wall time of each stage that ran, one [`StageTime`] a line, over every invocation.
+    pub fn timings(&self) -> PathBuf {
+        self.0.join("timings.jsonl")
+    }
+}
+
+/// The stages of a protocol, in the order they run.
+pub const STAGES: [&str; 5] = ["collection", "encoder", "base", "post-training", "rollouts"];
+
+/// One stage's wall time in one invocation: a line of [`Layout::timings`]. A stage found done
+/// writes none; one killed midway writes none either (its time up to the kill is lost, the
+/// invocation that finishes it writes the rest).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageTime {
+    /// One of [`STAGES`].
+    pub stage: String,
+    /// What it was: a task, a variant, `method task`.
+    pub what: String,
+    /// Seconds.
+    pub seconds: f64,
+}
+
+/// Append `stage`'s time since `t` to the folder's timings.
+fn log_time(layout: &Layout, stage: &str, what: &str, t: std::time::Instant) -> Result<()> {
+    use std::io::Write as _;
+    let line = serde_json::to_string(&StageTime {
+        stage: stage.into(),
+        what: what.into(),
+        seconds: t.elapsed().as_secs_f64(),
+    })? + "\n";
+    let path = layout.timings();
+    std::fs::OpenOptions::new()
+        .append(true)
+        .create(true)
+        .open(&path)
+        .and_then(|mut f| f.write_all(line.as_bytes()))
+        .with_context(|| format!("appending to {}", path.display()))
+}
+
+/// Every stage time recorded in `layout` (a torn last line, from a kill while it was
+/// written, is skipped).
+pub fn stage_times(layout: &Layout) -> Result<Vec<StageTime>> {
+    let path = layout.timings();
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect())
+}
+
+/// The wall time per stage of every invocation into `layout`, one line per stage that ran
+/// and the total, e.g. `post-training   3.2 h (64 runs)`.
+pub fn breakdown(layout: &Layout) -> Result<String> {
+    use std::fmt::Write as _;
+    let times = stage_times(layout)?;
+    let fmt = |s: f64| {
+        if s >= 5400.0 {
+            format!("{:.1} h", s / 3600.0)
+        } else {
+            format!("{:.1} min", s / 60.0)
+        }
+    };
+    let mut out = String::new();
+    let mut total = 0.0;
+    for stage in STAGES {
+        let of: Vec<&StageTime> = times.iter().filter(|t| t.stage == stage).collect();
+        if of.is_empty() {
+            continue;
+        }
+        let s: f64 = of.iter().map(|t| t.seconds).sum();
+        total += s;
+        let _ = writeln!(out, "  {stage:<14} {:>9} ({} runs)", fmt(s), of.len());
+    }
+    let _ = writeln!(out, "  {:<14} {:>9}", "total", fmt(total));
+    Ok(out)
 }
 
 /// What to run of a protocol.
@@ -588,6 +667,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         let dir = layout.data(task);
         if !fact_data::format::info_file(&dir).is_file() {
             eprintln!("[data] {task}: {} demonstrations", p.demos);
+            let t = std::time::Instant::now();
             collect_into(
                 task,
                 p.demos,
@@ -597,18 +677,29 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
                 p.env(),
                 false,
             )?;
+            log_time(&layout, "collection", task.name(), t)?;
         }
         datasets.push(dir);
     }
     // 2. The image encoder's localisation pretraining, then the bases.
     let encoder = match &p.vision_pretrain {
-        Some(v) => Some(pretrain_encoder(p, v, &datasets, &layout, opt.device)?),
+        Some(v) => {
+            let (t, done) = (std::time::Instant::now(), layout.encoder().is_file());
+            let path = pretrain_encoder(p, v, &datasets, &layout, opt.device)?;
+            if !done {
+                log_time(&layout, "encoder", "localisation pretraining", t)?;
+            }
+            Some(path)
+        }
         None => None,
     };
     for &v in &variants {
         let dir = layout.base(v);
         let cfg = p.base_config(v, &datasets, encoder.as_deref())?;
-        train_cached(cfg, &dir, opt.device, &format!("[base {v}]"))?;
+        let t = std::time::Instant::now();
+        if train_cached(cfg, &dir, opt.device, &format!("[base {v}]"))?.1 {
+            log_time(&layout, "base", &v.to_string(), t)?;
+        }
     }
     // 3. Post-training and evaluation.
     let n = mine.len();
@@ -622,8 +713,14 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         let tag = format!("[{}/{n}] {} {}", k + 1, m.name, j.task);
         let eval_dir = layout.eval(&m.name, j.task);
         let cached = eval_dir.join("summary.json").is_file();
-        let ck = train_cached(cfg, &run_dir, opt.device, &format!("{tag} train"))?;
+        let what = format!("{} {}", m.name, j.task);
+        let t = std::time::Instant::now();
+        let (ck, trained) = train_cached(cfg, &run_dir, opt.device, &format!("{tag} train"))?;
+        if trained {
+            log_time(&layout, "post-training", &what, t)?;
+        }
         let spec = p.eval_spec(j.task);
+        let t = std::time::Instant::now();
         let s: Summary = run_eval(
             &ck,
             &spec,
@@ -633,6 +730,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
             &format!("{tag} eval"),
         )?;
         if !cached {
+            log_time(&layout, "rollouts", &what, t)?;
             ran += 1;
         }
         // The rest at this invocation's pace so far (FACT's history jobs train slower than the
@@ -652,6 +750,11 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
             started.elapsed().as_secs_f64() / 60.0
         );
     }
+    eprintln!(
+        "wall time by stage, every run into {}:\n{}",
+        out.display(),
+        breakdown(&layout)?
+    );
     Ok(mine)
 }
 
@@ -702,14 +805,20 @@ fn pretrain_encoder(
 
 /// Train into `dir` unless its checkpoint is complete; resume a partial one. Returns the
 /// checkpoint path.
-fn train_cached(cfg: TrainConfig, dir: &Path, device: DeviceKind, label: &str) -> Result<PathBuf> {
+/// The run's checkpoint, trained (or resumed) unless it has its steps; and whether it trained.
+fn train_cached(
+    cfg: TrainConfig,
+    dir: &Path,
+    device: DeviceKind,
+    label: &str,
+) -> Result<(PathBuf, bool)> {
     let ck = dir.join("checkpoint.safetensors");
     if ck.is_file() && fact_train::trainer::checkpoint_step(&ck)?.unwrap_or(0) >= cfg.steps {
-        return Ok(ck);
+        return Ok((ck, false));
     }
     let resume = ck.is_file();
     run_training(cfg, dir, device, resume, label)?;
-    Ok(ck)
+    Ok((ck, true))
 }
 
 #[cfg(test)]

@@ -136,6 +136,37 @@ fn a_protocol_runs_every_stage_and_a_rerun_redoes_only_what_was_removed() {
         .map(|e| std::fs::read_to_string(e.join("summary.json")).unwrap())
         .collect();
     let (base_t, post_t) = (modified(&base), modified(&post));
+    // Every stage that ran logged its wall time; the breakdown sums them by stage.
+    let stages = |layout: &Layout| -> Vec<(String, String)> {
+        fact_bench::protocol::stage_times(layout)
+            .unwrap()
+            .into_iter()
+            .map(|t| {
+                assert!(t.seconds > 0.0, "{t:?}");
+                (t.stage, t.what)
+            })
+            .collect()
+    };
+    let pair = |a: &str, b: &str| (a.to_string(), b.to_string());
+    assert_eq!(
+        stages(&layout),
+        [
+            pair("collection", "plug"),
+            pair("base", "pi05"),
+            pair("post-training", "pi05 plug"),
+            pair("rollouts", "pi05 plug"),
+            pair("post-training", "fact plug"),
+            pair("rollouts", "fact plug"),
+        ]
+    );
+    let table = fact_bench::protocol::breakdown(&layout).unwrap();
+    for line in ["collection", "base", "post-training", "rollouts", "total"] {
+        assert!(table.contains(line), "{table}");
+    }
+    assert!(
+        table.contains("(2 runs)") && !table.contains("encoder"),
+        "{table}"
+    );
     // Remove one evaluation's summary and half its rollout log: the rerun trains nothing,
     // finishes the rollouts and writes the same summary.
     let log = evals[1].join("rollouts.jsonl");
@@ -148,6 +179,9 @@ fn a_protocol_runs_every_stage_and_a_rerun_redoes_only_what_was_removed() {
     std::fs::write(&log, kept).unwrap();
     std::fs::remove_file(evals[1].join("summary.json")).unwrap();
     fact_bench::protocol::run(&p, &text, &out, &opt).unwrap();
+    // Only the rollouts that ran again added a time.
+    assert_eq!(stages(&layout).len(), 7);
+    assert_eq!(stages(&layout)[6], pair("rollouts", "fact plug"));
     assert_eq!(modified(&base), base_t, "the base was trained again");
     assert_eq!(modified(&post), post_t, "the post-training ran again");
     for (e, before) in evals.iter().zip(&first) {
