@@ -324,20 +324,70 @@ impl AttentionConfig {
     }
 }
 
-/// One stream's widths (the backbone's or the action expert's).
+/// Which backbone makes the prefix (an implementation of [`crate::backbone::Prefix`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneKind {
+    /// [`crate::backbone::Backbone`]: a small CNN per camera, the hashed instruction and, in
+    /// pi0.5, the state, then the transformer layers; a stand-in for PaliGemma a CPU trains.
+    #[default]
+    Cnn,
+}
+
+/// The backbone: which one, and its widths.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StreamConfig {
+#[serde(deny_unknown_fields, default)]
+pub struct BackboneConfig {
+    /// Which backbone (`cnn`, the only one so far).
+    pub kind: BackboneKind,
     /// Hidden width.
     pub width: usize,
     /// MLP hidden width.
     pub mlp: usize,
 }
 
-impl StreamConfig {
-    /// Check every field; the error names it (`<name>.<field>`) and its value.
-    pub fn validate(&self, name: &str) -> Result<(), PolicyError> {
-        positive(name, &[("width", self.width), ("mlp", self.mlp)])
+impl Default for BackboneConfig {
+    /// The `small` preset's.
+    fn default() -> Self {
+        Self {
+            kind: BackboneKind::Cnn,
+            width: 128,
+            mlp: 256,
+        }
+    }
+}
+
+impl BackboneConfig {
+    /// Check every field; the error names it (`backbone.<field>`) and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        positive("backbone", &[("width", self.width), ("mlp", self.mlp)])
+    }
+}
+
+/// The action expert's widths.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ExpertConfig {
+    /// Hidden width.
+    pub width: usize,
+    /// MLP hidden width.
+    pub mlp: usize,
+}
+
+impl Default for ExpertConfig {
+    /// The `small` preset's.
+    fn default() -> Self {
+        Self {
+            width: 64,
+            mlp: 128,
+        }
+    }
+}
+
+impl ExpertConfig {
+    /// Check every field; the error names it (`expert.<field>`) and its value.
+    pub fn validate(&self) -> Result<(), PolicyError> {
+        positive("expert", &[("width", self.width), ("mlp", self.mlp)])
     }
 }
 
@@ -366,10 +416,10 @@ pub struct PolicyConfig {
     pub language: LanguageConfig,
     /// Depth and heads, shared by both streams.
     pub attention: AttentionConfig,
-    /// The backbone's (VLM stand-in's) widths.
-    pub backbone: StreamConfig,
+    /// The backbone (the VLM's stand-in): which one and its widths.
+    pub backbone: BackboneConfig,
     /// The action expert's widths.
-    pub expert: StreamConfig,
+    pub expert: ExpertConfig,
     /// Per-feature normalisation modes.
     pub normalization: NormConfig,
     /// Force input: method (none, fact, ta_vla, force_vla) and force-to-noise.
@@ -411,8 +461,8 @@ struct PolicyRepr {
     vision: VisionRepr,
     language: Option<LanguageConfig>,
     attention: Option<AttentionConfig>,
-    backbone: Option<StreamConfig>,
-    expert: Option<StreamConfig>,
+    backbone: Option<BackboneConfig>,
+    expert: Option<ExpertConfig>,
     normalization: NormConfig,
     force: ForceConfig,
     localise_head: bool,
@@ -543,8 +593,8 @@ impl TryFrom<PolicyRepr> for PolicyConfig {
                 kv_heads: r.kv_heads.unwrap_or(small.attention.kv_heads),
                 head_dim: r.head_dim.unwrap_or(small.attention.head_dim),
             });
-        let flat_stream = |width: Option<usize>, mlp: Option<usize>, default: &StreamConfig| {
-            (width.is_some() || mlp.is_some()).then(|| StreamConfig {
+        let flat_stream = |width: Option<usize>, mlp: Option<usize>, default: &ExpertConfig| {
+            (width.is_some() || mlp.is_some()).then(|| ExpertConfig {
                 width: width.unwrap_or(default.width),
                 mlp: mlp.unwrap_or(default.mlp),
             })
@@ -570,7 +620,11 @@ impl TryFrom<PolicyRepr> for PolicyConfig {
             )?,
             backbone: either(
                 r.backbone,
-                flat_stream(r.d_backbone, r.mlp_backbone, &small.backbone),
+                (r.d_backbone.is_some() || r.mlp_backbone.is_some()).then(|| BackboneConfig {
+                    kind: BackboneKind::Cnn,
+                    width: r.d_backbone.unwrap_or(small.backbone.width),
+                    mlp: r.mlp_backbone.unwrap_or(small.backbone.mlp),
+                }),
                 ("[backbone]", "d_backbone / mlp_backbone"),
                 small.backbone.clone(),
             )?,
@@ -619,8 +673,12 @@ impl PolicyConfig {
                 kv_heads: 2,
                 head_dim: 8,
             },
-            backbone: StreamConfig { width: 16, mlp: 32 },
-            expert: StreamConfig { width: 16, mlp: 32 },
+            backbone: BackboneConfig {
+                kind: BackboneKind::Cnn,
+                width: 16,
+                mlp: 32,
+            },
+            expert: ExpertConfig { width: 16, mlp: 32 },
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
             localise_head: false,
@@ -638,11 +696,12 @@ impl PolicyConfig {
             vision: VisionConfig::default(),
             language: LanguageConfig::default(),
             attention: AttentionConfig::default(),
-            backbone: StreamConfig {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Cnn,
                 width: 128,
                 mlp: 256,
             },
-            expert: StreamConfig {
+            expert: ExpertConfig {
                 width: 64,
                 mlp: 128,
             },
@@ -679,11 +738,12 @@ impl PolicyConfig {
                 kv_heads: 1,
                 head_dim: 256,
             },
-            backbone: StreamConfig {
+            backbone: BackboneConfig {
+                kind: BackboneKind::Cnn,
                 width: 2048,
                 mlp: 16_384,
             },
-            expert: StreamConfig {
+            expert: ExpertConfig {
                 width: 1024,
                 mlp: 4096,
             },
@@ -727,8 +787,8 @@ impl PolicyConfig {
         self.vision.validate()?;
         self.language.validate()?;
         self.attention.validate()?;
-        self.backbone.validate("backbone")?;
-        self.expert.validate("expert")?;
+        self.backbone.validate()?;
+        self.expert.validate()?;
         if !self.expert.width.is_multiple_of(2) {
             return config_error(
                 "expert.width",

@@ -29,8 +29,8 @@ pub use checkpoint::{
     Checkpoint, EncoderSpec, load_image_encoder, load_policy, write_checkpoint, write_image_encoder,
 };
 pub use config::{
-    AttentionConfig, ImageEncoder, ImageHead, LanguageConfig, PolicyConfig, StreamConfig, Variant,
-    VisionConfig,
+    AttentionConfig, BackboneConfig, BackboneKind, ExpertConfig, ImageEncoder, ImageHead,
+    LanguageConfig, PolicyConfig, Variant, VisionConfig,
 };
 pub use cost::SamplingCost;
 pub use error::PolicyError;

@@ -18,7 +18,7 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use fact_nn::{Init, Linear, RowModulation, attention_bias};
 
 use crate::backbone::{Backbone, Prefix};
-use crate::config::PolicyConfig;
+use crate::config::{BackboneKind, PolicyConfig};
 use crate::expert::Expert;
 use crate::force::{ForceConditioning, ForceEncoder, ForceModule};
 use crate::input::PolicyInput;
@@ -57,7 +57,10 @@ impl PolicyModel {
     /// Build a model from a config, every weight drawn from `seed`.
     pub fn new(config: &PolicyConfig, seed: u64, device: &Device) -> Self {
         let mut init = Init::new(seed, device);
-        let backbone = Backbone::new(&mut init, config);
+        // The config names the backbone; each kind is an implementation of `Prefix`.
+        let backbone = match config.backbone.kind {
+            BackboneKind::Cnn => Backbone::new(&mut init, config),
+        };
         let expert = Expert::new(&mut init, config);
         let force = ForceModule::new(&mut init, &config.force, &config.force_dims());
         // Drawn last, so that every other weight is the same with and without it.

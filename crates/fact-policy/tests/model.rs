@@ -424,6 +424,11 @@ fn policy_configs_read_by_part_and_in_the_old_flat_layout() {
         msg.contains("vision.image_size") && msg.contains("image_size"),
         "{msg}"
     );
+    // A part given in part takes the rest from the small preset.
+    let wide = PolicyConfig::from_toml("[expert]\nwidth = 96\n").unwrap();
+    assert_eq!((wide.expert.width, wide.expert.mlp), (96, small.expert.mlp));
+    let kind = PolicyConfig::from_toml("[backbone]\nkind = \"paligemma\"\n");
+    assert!(format!("{kind:?}").contains("paligemma"), "{kind:?}");
     let both = PolicyConfig::from_toml("d_expert = 16\n[expert]\nwidth = 16\nmlp = 8\n");
     assert!(format!("{both:?}").contains("d_expert"), "{both:?}");
     for (text, field) in [
