@@ -6,7 +6,9 @@ use std::fs::File;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
 
-use arrow_array::{Array, BooleanArray, RecordBatch, StringArray, UInt64Array};
+use arrow_array::{
+    Array, BooleanArray, LargeStringArray, RecordBatch, StringArray, StringViewArray, UInt64Array,
+};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use serde_json::Value;
 
@@ -448,24 +450,61 @@ pub(crate) fn read_parquet(
     })
 }
 
+/// `meta/tasks.parquet`'s task strings by `task_index`, as LeRobot 0.4-0.6 and pandas write
+/// them: in a `task` column, or as the pandas index (named in the file's `pandas` metadata, or
+/// `__index_level_0__` when unnamed), as `string`, `large_string` or `string_view`.
 fn read_tasks(path: &Path) -> Result<Vec<String>, DataError> {
+    let p = path.display().to_string();
+    let (metadata, batches) = read_parquet(path)?;
+    let mut names = vec!["task".to_string()];
+    if let Some(pandas) = metadata.get("pandas")
+        && let Ok(v) = serde_json::from_str::<Value>(pandas)
+        && let Some(index) = v.get("index_columns").and_then(Value::as_array)
+    {
+        names.extend(index.iter().filter_map(Value::as_str).map(str::to_string));
+    }
+    names.push("__index_level_0__".into());
     let mut out: Vec<(i64, String)> = Vec::new();
-    for batch in read_batches(path)? {
-        let p = path.display().to_string();
+    for batch in batches {
         let idx = columns::read_i64(&batch, "task_index", &p)?;
-        let col = columns::column(&batch, "task", &p)?;
-        let s = col
-            .as_any()
-            .downcast_ref::<StringArray>()
-            .ok_or_else(|| DataError::Feature {
+        let Some((name, col)) = names
+            .iter()
+            .find_map(|n| batch.column_by_name(n).map(|c| (n, c)))
+        else {
+            return Err(DataError::Feature {
                 path: p.clone(),
                 feature: "task".into(),
+                message: format!(
+                    "no task strings: none of the columns {names:?} (found {:?})",
+                    batch
+                        .schema()
+                        .fields()
+                        .iter()
+                        .map(|f| f.name().as_str())
+                        .collect::<Vec<_>>()
+                ),
+            });
+        };
+        let strings: Vec<String> = if let Some(a) = col.as_any().downcast_ref::<StringArray>() {
+            a.iter()
+                .map(|v| v.unwrap_or_default().to_string())
+                .collect()
+        } else if let Some(a) = col.as_any().downcast_ref::<LargeStringArray>() {
+            a.iter()
+                .map(|v| v.unwrap_or_default().to_string())
+                .collect()
+        } else if let Some(a) = col.as_any().downcast_ref::<StringViewArray>() {
+            a.iter()
+                .map(|v| v.unwrap_or_default().to_string())
+                .collect()
+        } else {
+            return Err(DataError::Feature {
+                path: p.clone(),
+                feature: name.clone(),
                 message: format!("expected strings, found {}", col.data_type()),
-            })?;
-        out.extend(
-            idx.into_iter()
-                .zip((0..s.len()).map(|i| s.value(i).to_string())),
-        );
+            });
+        };
+        out.extend(idx.into_iter().zip(strings));
     }
     out.sort();
     Ok(out.into_iter().map(|(_, t)| t).collect())

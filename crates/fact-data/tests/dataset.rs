@@ -581,3 +581,77 @@ fn mutated_parquet_files_never_panic() {
         "only {refused} of 360 mutations were refused"
     );
 }
+
+/// `meta/tasks.parquet` as pandas and LeRobot write it: the task strings in a `task` column or
+/// as the pandas index (named in the file's `pandas` metadata, or `__index_level_0__`), as
+/// `string`, `large_string` or `string_view`; a table without them is refused naming the file.
+#[test]
+fn task_tables_read_in_every_layout_pandas_writes() {
+    use arrow_array::{ArrayRef, Int64Array, LargeStringArray, RecordBatch, StringViewArray};
+    use arrow_schema::{DataType, Field, Schema};
+    use std::sync::Arc;
+    let dir = tempfile::tempdir().unwrap();
+    write(dir.path(), &[2, 3]);
+    let tasks_file = dir.path().join("meta/tasks.parquet");
+    let want: Vec<String> = (0..2).map(|e| episode(e, 1).task).collect();
+    // Task index 1 first: the reader orders by task_index, not by row.
+    let order = [1usize, 0];
+    let rewrite = |name: &str, strings: ArrayRef, pandas_index: Option<&str>| {
+        let mut md = std::collections::HashMap::new();
+        if let Some(i) = pandas_index {
+            md.insert(
+                "pandas".to_string(),
+                serde_json::json!({"index_columns": [i]}).to_string(),
+            );
+        }
+        let schema = Arc::new(Schema::new_with_metadata(
+            vec![
+                Field::new("task_index", DataType::Int64, true),
+                Field::new(name, strings.data_type().clone(), true),
+            ],
+            md,
+        ));
+        let idx: ArrayRef = Arc::new(Int64Array::from_iter_values(
+            order.iter().map(|&i| i as i64),
+        ));
+        let batch = RecordBatch::try_new(schema.clone(), vec![idx, strings]).unwrap();
+        let f = std::fs::File::create(&tasks_file).unwrap();
+        let mut w = parquet::arrow::ArrowWriter::try_new(f, schema, None).unwrap();
+        w.write(&batch).unwrap();
+        w.close().unwrap();
+    };
+    let rows = || order.iter().map(|&i| want[i].clone()).collect::<Vec<_>>();
+    let layouts: Vec<(&str, ArrayRef, Option<&str>)> = vec![
+        (
+            "__index_level_0__",
+            Arc::new(LargeStringArray::from_iter_values(rows())),
+            None,
+        ),
+        (
+            "description",
+            Arc::new(StringViewArray::from_iter_values(rows())),
+            Some("description"),
+        ),
+        (
+            "task",
+            Arc::new(LargeStringArray::from_iter_values(rows())),
+            None,
+        ),
+    ];
+    for (name, strings, pandas_index) in layouts {
+        rewrite(name, strings, pandas_index);
+        let ds = Dataset::open(dir.path()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let got: Vec<&str> = ds.episodes().iter().map(|e| e.task.as_str()).collect();
+        assert_eq!(got, [want[0].as_str(), want[1].as_str()], "{name}");
+    }
+    rewrite(
+        "words",
+        Arc::new(LargeStringArray::from_iter_values(rows())),
+        None,
+    );
+    let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("tasks.parquet") && err.contains("words") && err.contains("__index_level_0__"),
+        "{err}"
+    );
+}
