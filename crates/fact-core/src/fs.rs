@@ -110,3 +110,71 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
+
+/// A lock file naming the pid of the process that holds it, so that two processes never write
+/// one folder at once (a collection's staging area, an evaluation's rollout log). Removed when
+/// dropped, if it is still this process's. A lock whose process is gone (killed) is taken over.
+#[derive(Debug)]
+pub struct PidLock {
+    path: std::path::PathBuf,
+}
+
+/// Why a [`PidLock`] was not taken.
+#[derive(Debug)]
+pub enum LockError {
+    /// Another live process holds it.
+    Held {
+        /// Its pid.
+        pid: u32,
+    },
+    /// The lock file could not be read, written or removed.
+    Io(std::io::Error),
+}
+
+impl PidLock {
+    /// Take the lock at `path` (its folder must exist).
+    pub fn take(path: &Path) -> Result<Self, LockError> {
+        let me = std::process::id();
+        loop {
+            match std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(path)
+            {
+                Ok(mut f) => {
+                    write!(f, "{me}").map_err(LockError::Io)?;
+                    return Ok(Self {
+                        path: path.to_path_buf(),
+                    });
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    match Self::holder(path) {
+                        Some(pid) if pid != me && process_running(pid) => {
+                            return Err(LockError::Held { pid });
+                        }
+                        // Ours, or stale (its process was killed, or it is half written).
+                        _ => match std::fs::remove_file(path) {
+                            Ok(()) => {}
+                            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                            Err(e) => return Err(LockError::Io(e)),
+                        },
+                    }
+                }
+                Err(e) => return Err(LockError::Io(e)),
+            }
+        }
+    }
+
+    /// The pid a lock file names.
+    pub fn holder(path: &Path) -> Option<u32> {
+        std::fs::read_to_string(path).ok()?.trim().parse().ok()
+    }
+}
+
+impl Drop for PidLock {
+    fn drop(&mut self) {
+        if Self::holder(&self.path) == Some(std::process::id()) {
+            let _ = std::fs::remove_file(&self.path);
+        }
+    }
+}

@@ -14,7 +14,9 @@ mod task;
 
 pub use actor::{Actor, ActorError, call_seed};
 pub use error::CoreError;
-pub use fs::{atomic_write, machine_memory_bytes, process_running, remove_stale_temps};
+pub use fs::{
+    LockError, PidLock, atomic_write, machine_memory_bytes, process_running, remove_stale_temps,
+};
 pub use settings::json_differences;
 
 /// The `q` quantile of sorted values, interpolating linearly between ranks (numpy's default);

@@ -104,54 +104,24 @@ const LOCK_FILE: &str = "lock";
 pub struct DatasetWriter {
     root: PathBuf,
     spec: DatasetSpec,
-    /// The staging area's lock, removed when the writer goes.
-    lock: PathBuf,
-}
-
-impl Drop for DatasetWriter {
-    fn drop(&mut self) {
-        // Only our own lock (finalize removed the staging area with it).
-        if lock_holder(&self.lock) == Some(std::process::id()) {
-            let _ = std::fs::remove_file(&self.lock);
-        }
-    }
-}
-
-/// The pid a lock file names.
-fn lock_holder(lock: &Path) -> Option<u32> {
-    std::fs::read_to_string(lock).ok()?.trim().parse().ok()
+    /// The staging area's lock, removed when the writer goes (finalize removes the staging
+    /// area with it).
+    _lock: fact_core::PidLock,
 }
 
 /// Take the staging area's lock: refused while another live process holds it; a lock left by
 /// a killed collection is taken over.
-fn take_lock(root: &Path, lock: &Path) -> Result<(), DataError> {
-    let me = std::process::id();
-    loop {
-        match std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(lock)
-        {
-            Ok(mut f) => {
-                use std::io::Write;
-                return write!(f, "{me}").map_err(io(lock));
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => match lock_holder(lock) {
-                Some(pid) if pid != me && fact_core::process_running(pid) => {
-                    return Err(DataError::Dataset {
-                        path: root.display().to_string(),
-                        message: format!(
-                            "another collection (pid {pid}) is writing here ({}); wait for it to end or stop it",
-                            lock.display()
-                        ),
-                    });
-                }
-                // Ours, or stale (its writer was killed, or it is half written): take it over.
-                _ => std::fs::remove_file(lock).map_err(io(lock))?,
-            },
-            Err(e) => return Err(io(lock)(e)),
-        }
-    }
+fn take_lock(root: &Path, lock: &Path) -> Result<fact_core::PidLock, DataError> {
+    fact_core::PidLock::take(lock).map_err(|e| match e {
+        fact_core::LockError::Held { pid } => DataError::Dataset {
+            path: root.display().to_string(),
+            message: format!(
+                "another collection (pid {pid}) is writing here ({}); wait for it to end or stop it",
+                lock.display()
+            ),
+        },
+        fact_core::LockError::Io(e) => io(lock)(e),
+    })
 }
 
 /// What `finalize` wrote.
@@ -183,8 +153,7 @@ impl DatasetWriter {
         }
         let staging = root.join(STAGING);
         std::fs::create_dir_all(&staging).map_err(io(&staging))?;
-        let lock = staging.join(LOCK_FILE);
-        take_lock(root, &lock)?;
+        let lock = take_lock(root, &staging.join(LOCK_FILE))?;
         // Temporary files of writes a killed collection left (the staging area's own
         // `.parquet.tmp` files are rewritten whole when their episode is staged again).
         for dir in [root.to_path_buf(), staging.clone(), root.join("meta")] {
@@ -194,7 +163,7 @@ impl DatasetWriter {
         let writer = Self {
             root: root.to_path_buf(),
             spec,
-            lock,
+            _lock: lock,
         };
         let spec_path = staging.join(SPEC_FILE);
         let text = serde_json::to_string_pretty(&writer.spec).expect("spec serialises");

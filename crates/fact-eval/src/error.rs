@@ -23,6 +23,16 @@ pub enum EvalError {
         /// What is wrong.
         message: String,
     },
+    /// Another live process is evaluating into the same log.
+    #[error(
+        "{path}: another evaluation (pid {pid}) is writing these rollouts; wait for it to end or stop it"
+    )]
+    Busy {
+        /// The log.
+        path: String,
+        /// The other process.
+        pid: u32,
+    },
     /// A bad setting.
     #[error("config: {0}")]
     Config(String),

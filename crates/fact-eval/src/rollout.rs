@@ -529,6 +529,21 @@ pub fn write_log(path: &Path, records: &[RolloutRecord]) -> Result<(), EvalError
     fact_core::atomic_write(path, text.as_bytes()).map_err(|e| EvalError::io(path, e))
 }
 
+/// The lock of rollout log `log` (`<log>.lock`), taken for the whole evaluation.
+fn take_log_lock(log: &Path) -> Result<fact_core::PidLock, EvalError> {
+    if let Some(dir) = log.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
+    }
+    let lock = log.with_extension("jsonl.lock");
+    fact_core::PidLock::take(&lock).map_err(|e| match e {
+        fact_core::LockError::Held { pid } => EvalError::Busy {
+            path: log.display().to_string(),
+            pid,
+        },
+        fact_core::LockError::Io(e) => EvalError::io(&lock, e),
+    })
+}
+
 /// Run `spec.rollouts` rollouts on `workers` threads, each with its own environment and an
 /// actor from `make_actor`. With `log`, rollouts already in it are skipped (resume) and each
 /// new one is appended as it finishes; at the end the log is rewritten sorted by index. A log
@@ -551,6 +566,12 @@ pub fn evaluate(
     let mut done: BTreeMap<usize, RolloutRecord> = BTreeMap::new();
     // Rollouts of the log beyond `spec.rollouts`: kept in it, not returned.
     let mut beyond: Vec<RolloutRecord> = Vec::new();
+    // One process at a time per log: two appending to it would mix their rollouts, and the
+    // spec beside it could name the other one's policy.
+    let _lock = match log {
+        Some(p) => Some(take_log_lock(p)?),
+        None => None,
+    };
     if let Some(p) = log {
         // What killed writes of the summary or spec left beside the log.
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {

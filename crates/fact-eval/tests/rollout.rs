@@ -279,3 +279,29 @@ fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
     assert_eq!("zero".parse::<ForceInput>().unwrap(), ForceInput::Zero);
     assert!("none".parse::<ForceInput>().is_err());
 }
+
+/// One process at a time per rollout log: a lock held by another live process refuses the
+/// evaluation, naming it; one left by a killed process is taken over; none is left behind.
+#[test]
+fn an_evaluation_is_refused_while_another_process_writes_its_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("rollouts.jsonl");
+    let lock = dir.path().join("rollouts.jsonl.lock");
+    // pid 1 (init) is always running on Linux.
+    if cfg!(target_os = "linux") {
+        std::fs::write(&lock, "1").unwrap();
+        let err = evaluate(&spec(1), 1, &make, Some(&log), &|_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("pid 1") && err.contains("rollouts.jsonl"),
+            "{err}"
+        );
+        assert!(!log.exists(), "nothing was written");
+    }
+    // A pid no process has: a killed evaluation's lock.
+    std::fs::write(&lock, "4000000000").unwrap();
+    evaluate(&spec(1), 1, &make, Some(&log), &|_| {}).unwrap();
+    assert!(!lock.exists());
+    assert_eq!(std::fs::read_to_string(&log).unwrap().lines().count(), 1);
+}
