@@ -450,22 +450,23 @@ fn config_error(field: impl Into<String>, message: impl Into<String>) -> Result<
 
 /// A policy config as a file holds it: the parts, and the flat fields of configs written
 /// before the parts existed (each, when given, sets its part's field).
-#[derive(Deserialize)]
+/// Every field is optional: what a file leaves out takes the small preset's value.
+#[derive(Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 struct PolicyRepr {
-    variant: Variant,
-    horizon: usize,
-    action_dim: usize,
-    state_dim: usize,
-    sample_steps: usize,
+    variant: Option<Variant>,
+    horizon: Option<usize>,
+    action_dim: Option<usize>,
+    state_dim: Option<usize>,
+    sample_steps: Option<usize>,
     vision: VisionRepr,
     language: Option<LanguageConfig>,
     attention: Option<AttentionConfig>,
     backbone: Option<BackboneConfig>,
     expert: Option<ExpertConfig>,
-    normalization: NormConfig,
-    force: ForceConfig,
-    localise_head: bool,
+    normalization: Option<NormConfig>,
+    force: Option<ForceConfig>,
+    localise_head: Option<bool>,
     // The flat fields of old configs.
     cameras: Option<usize>,
     image_size: Option<usize>,
@@ -495,41 +496,6 @@ struct VisionRepr {
     grid: Option<usize>,
     keypoints: Option<usize>,
     coords: Option<bool>,
-}
-
-impl Default for PolicyRepr {
-    fn default() -> Self {
-        let small = PolicyConfig::small();
-        Self {
-            variant: small.variant,
-            horizon: small.horizon,
-            action_dim: small.action_dim,
-            state_dim: small.state_dim,
-            sample_steps: small.sample_steps,
-            vision: VisionRepr::default(),
-            language: None,
-            attention: None,
-            backbone: None,
-            expert: None,
-            normalization: small.normalization,
-            force: small.force,
-            localise_head: small.localise_head,
-            cameras: None,
-            image_size: None,
-            cnn_channels: None,
-            image_grid: None,
-            vocab_size: None,
-            max_text_tokens: None,
-            d_backbone: None,
-            d_expert: None,
-            layers: None,
-            heads: None,
-            kv_heads: None,
-            head_dim: None,
-            mlp_backbone: None,
-            mlp_expert: None,
-        }
-    }
 }
 
 /// `new` from the part or `old` from the flat layout (the small preset's `default` when
@@ -593,18 +559,12 @@ impl TryFrom<PolicyRepr> for PolicyConfig {
                 kv_heads: r.kv_heads.unwrap_or(small.attention.kv_heads),
                 head_dim: r.head_dim.unwrap_or(small.attention.head_dim),
             });
-        let flat_stream = |width: Option<usize>, mlp: Option<usize>, default: &ExpertConfig| {
-            (width.is_some() || mlp.is_some()).then(|| ExpertConfig {
-                width: width.unwrap_or(default.width),
-                mlp: mlp.unwrap_or(default.mlp),
-            })
-        };
         Ok(Self {
-            variant: r.variant,
-            horizon: r.horizon,
-            action_dim: r.action_dim,
-            state_dim: r.state_dim,
-            sample_steps: r.sample_steps,
+            variant: r.variant.unwrap_or(small.variant),
+            horizon: r.horizon.unwrap_or(small.horizon),
+            action_dim: r.action_dim.unwrap_or(small.action_dim),
+            state_dim: r.state_dim.unwrap_or(small.state_dim),
+            sample_steps: r.sample_steps.unwrap_or(small.sample_steps),
             vision,
             language: either(
                 r.language,
@@ -630,13 +590,16 @@ impl TryFrom<PolicyRepr> for PolicyConfig {
             )?,
             expert: either(
                 r.expert,
-                flat_stream(r.d_expert, r.mlp_expert, &small.expert),
+                (r.d_expert.is_some() || r.mlp_expert.is_some()).then(|| ExpertConfig {
+                    width: r.d_expert.unwrap_or(small.expert.width),
+                    mlp: r.mlp_expert.unwrap_or(small.expert.mlp),
+                }),
                 ("[expert]", "d_expert / mlp_expert"),
                 small.expert.clone(),
             )?,
-            normalization: r.normalization,
-            force: r.force,
-            localise_head: r.localise_head,
+            normalization: r.normalization.unwrap_or(small.normalization),
+            force: r.force.unwrap_or(small.force),
+            localise_head: r.localise_head.unwrap_or(small.localise_head),
         })
     }
 }
@@ -693,18 +656,12 @@ impl PolicyConfig {
             action_dim: fact_core::DEFAULT_ACTION_DIM,
             state_dim: 14,
             sample_steps: 10,
+            // Each part's default is the small preset's.
             vision: VisionConfig::default(),
             language: LanguageConfig::default(),
             attention: AttentionConfig::default(),
-            backbone: BackboneConfig {
-                kind: BackboneKind::Cnn,
-                width: 128,
-                mlp: 256,
-            },
-            expert: ExpertConfig {
-                width: 64,
-                mlp: 128,
-            },
+            backbone: BackboneConfig::default(),
+            expert: ExpertConfig::default(),
             normalization: NormConfig::default(),
             force: ForceConfig::default(),
             localise_head: false,

@@ -20,7 +20,7 @@ use fact_nn::{Init, Linear, RowModulation, attention_bias};
 use crate::backbone::{Backbone, Prefix};
 use crate::config::{BackboneKind, PolicyConfig};
 use crate::expert::Expert;
-use crate::force::{ForceConditioning, ForceEncoder, ForceModule};
+use crate::force::{ForceConditioning, ForceModule};
 use crate::input::PolicyInput;
 use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
 
@@ -92,7 +92,7 @@ impl PolicyModel {
     /// carries F/T, else whatever the input brings.
     pub fn conditioning(&self, input: &PolicyInput) -> ForceConditioning {
         match (&self.force, &input.wrench) {
-            (Some(enc), Some(w)) => enc.encode(&self.config.force_dims(), w),
+            (Some(enc), Some(w)) => enc.encoder().encode(&self.config.force_dims(), w),
             _ => input.force.clone(),
         }
     }
@@ -271,7 +271,9 @@ impl PolicyModel {
         prefix: Tensor<3>,
     ) -> Option<Tensor<3>> {
         match (&self.force, &input.wrench) {
-            (Some(f), Some(w)) => f.action_offset(&self.config.force_dims(), prefix, w),
+            (Some(f), Some(w)) => f
+                .encoder()
+                .action_offset(&self.config.force_dims(), prefix, w),
             _ => None,
         }
     }

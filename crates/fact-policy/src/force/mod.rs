@@ -474,21 +474,6 @@ impl ForceModule {
     }
 }
 
-impl ForceEncoder for ForceModule {
-    fn encode(&self, config: &ForceDims, input: &WrenchInput) -> ForceConditioning {
-        self.encoder().encode(config, input)
-    }
-
-    fn action_offset(
-        &self,
-        config: &ForceDims,
-        prefix: Tensor<3>,
-        input: &WrenchInput,
-    ) -> Option<Tensor<3>> {
-        self.encoder().action_offset(config, prefix, input)
-    }
-}
-
 /// Zero-initialised attention gates `(layers, heads * head_dim)` for extra tokens.
 pub(crate) fn zero_gates(
     init: &mut fact_nn::Init,
