@@ -137,9 +137,8 @@ pub fn sample(
     steps: usize,
 ) -> Vec<f32> {
     let cache = model.prefix_cache(weights, input);
-    let bias = model.suffix_bias(input, &cache.force);
     integrate(model, input, noise, steps, |x, tau| {
-        model.forward_cached(weights, input, &cache, &bias, x, tau)
+        model.forward_cached(weights, input, &cache, x, tau)
     })
 }
 

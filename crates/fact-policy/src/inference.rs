@@ -31,6 +31,9 @@ pub struct SampleCache {
     pub force: ForceConditioning,
     /// ForceVLA's offset to the expert output before the action head, `(batch, horizon, d)`.
     pub offset: Option<Tensor<3>>,
+    /// The steps' attention bias: the action tokens over the cache and themselves, `(batch, 1,
+    /// horizon, cache + horizon)`.
+    pub actions_bias: Tensor<4>,
     /// FACT's delta-gamma laid into the scale slots of the fused modulation, `(batch, 1, 3 d
     /// n)`: added to each step's modulation in one operation instead of once per norm. Only
     /// when every expert norm is adaptive.
@@ -50,6 +53,8 @@ enum NormPlan {
 #[derive(Debug, Clone)]
 pub struct InferenceWeights {
     backbone: Vec<LayerWeights>,
+    /// Per backbone layer: the pre-attention and pre-MLP norms (they take no condition).
+    backbone_norms: Vec<(Modulation, Modulation)>,
     expert: Vec<LayerWeights>,
     /// Per expert layer: pre-attention and pre-MLP norm plans; then the final norm's.
     norms: Vec<(NormPlan, NormPlan)>,
@@ -67,6 +72,9 @@ impl InferenceWeights {
     pub fn new(model: &PolicyModel) -> Self {
         let backbone = (0..model.config.attention.layers)
             .map(|l| model.backbone.layer_weights(l))
+            .collect();
+        let backbone_norms = (0..model.config.attention.layers)
+            .map(|l| model.backbone.layer_norms(l))
             .collect();
         let expert = model
             .expert
@@ -122,6 +130,7 @@ impl InferenceWeights {
         };
         Self {
             backbone,
+            backbone_norms,
             expert,
             norms,
             final_norm,
@@ -220,7 +229,7 @@ impl PolicyModel {
         let mut layers = Vec::with_capacity(c.attention.layers);
         let mut extras = Vec::new();
         for (l, el) in self.expert.layers.iter().enumerate() {
-            let (pre, post) = self.backbone.layer_norms(l);
+            let (pre, post) = w.backbone_norms[l].clone();
             let out = joint_layer(
                 c,
                 LayerCall {
@@ -299,6 +308,7 @@ impl PolicyModel {
             _ => None,
         };
         SampleCache {
+            actions_bias: biases.actions,
             kv: KvCache {
                 layers,
                 len: lp + n_ctx - extra,
@@ -321,7 +331,6 @@ impl PolicyModel {
         w: &InferenceWeights,
         input: &PolicyInput,
         cache: &SampleCache,
-        bias: &Tensor<4>,
         noisy: Tensor<3>,
         tau: &[f32],
     ) -> Tensor<3> {
@@ -359,7 +368,7 @@ impl PolicyModel {
             (m, _) => m,
         };
         let hz = c.horizon;
-        let everything = [AttnGroup::all(hz, cache.kv.len + hz, bias)];
+        let everything = [AttnGroup::all(hz, cache.kv.len + hz, &cache.actions_bias)];
         for (l, kv) in cache.kv.layers.iter().enumerate() {
             let (pre, post) = &w.norms[l];
             let out = joint_layer(

@@ -40,17 +40,45 @@ pub struct PolicyModel {
     pub localise: Option<Linear>,
 }
 
-/// Biases of the cache pass (see [`PolicyModel::cache_biases`]).
+/// Biases of the cache pass and of the steps after it (see [`PolicyModel::cache_biases`]).
 pub(crate) struct CacheBiases {
     pub prefix: Tensor<4>,
     pub extras: Option<Tensor<4>>,
     pub state: Option<Tensor<4>>,
+    /// The action tokens over the cache and themselves, `(batch, 1, horizon, cache +
+    /// horizon)`.
+    pub actions: Tensor<4>,
 }
 
-/// Attention bookkeeping for one batch: which key each query may see.
-struct Masks {
-    /// `(batch, 1, L, L)` over prefix + suffix.
-    joint: Tensor<4>,
+/// Which joint position may see which, for one batch: the block of every position (prefix
+/// 0, extras 1, pi0 state 2, actions 3) and whether it is a real token, built once per
+/// forward or cache pass and read by each of its attention biases.
+struct Blocks {
+    batch: usize,
+    /// `prefix_len + suffix_len` block ids.
+    block: Vec<u8>,
+    /// `batch * (prefix_len + suffix_len)` flags, sample-major.
+    valid: Vec<bool>,
+}
+
+impl Blocks {
+    /// Attention bias for queries `q_range` over the joint positions `keys`.
+    fn bias(&self, q_range: std::ops::Range<usize>, keys: &[usize], device: &Device) -> Tensor<4> {
+        let (block, l) = (&self.block, self.block.len());
+        let lq = q_range.len();
+        let mut allowed = Vec::with_capacity(self.batch * lq * keys.len());
+        for s in 0..self.batch {
+            for i in q_range.clone() {
+                for &j in keys {
+                    // Extra tokens (block 1) are seen only by each other: the action tokens
+                    // reach them through the gated attention.
+                    let extra_key = block[j] == 1 && block[i] != 1;
+                    allowed.push(self.valid[s * l + j] && block[j] <= block[i] && !extra_key);
+                }
+            }
+        }
+        attention_bias(&allowed, self.batch, lq, keys.len(), device)
+    }
 }
 
 impl PolicyModel {
@@ -97,9 +125,8 @@ impl PolicyModel {
         }
     }
 
-    /// Block id of every position (prefix 0, extras 1, pi0 state 2, actions 3) and whether
-    /// it is a real token, `batch * (prefix_len + suffix_len)` sample-major.
-    fn blocks(&self, input: &PolicyInput, extra: usize) -> (Vec<u8>, Vec<bool>) {
+    /// The batch's [`Blocks`] with `extra` extra tokens.
+    fn blocks(&self, input: &PolicyInput, extra: usize) -> Blocks {
         let c = &self.config;
         let lp = c.prefix_len();
         let ls = c.suffix_len(extra);
@@ -120,40 +147,10 @@ impl PolicyModel {
             valid.extend_from_slice(&prefix[s * lp..(s + 1) * lp]);
             valid.extend(std::iter::repeat_n(true, ls));
         }
-        (block, valid)
-    }
-
-    /// Attention bias for queries `q_range` over the joint positions `keys`.
-    pub(crate) fn bias(
-        &self,
-        input: &PolicyInput,
-        extra: usize,
-        q_range: std::ops::Range<usize>,
-        keys: &[usize],
-        device: &Device,
-    ) -> Tensor<4> {
-        let (block, valid) = self.blocks(input, extra);
-        let l = block.len();
-        let lq = q_range.len();
-        let mut allowed = Vec::with_capacity(input.batch * lq * keys.len());
-        for s in 0..input.batch {
-            for i in q_range.clone() {
-                for &j in keys {
-                    // Extra tokens (block 1) are seen only by each other: the action tokens
-                    // reach them through the gated attention.
-                    let extra_key = block[j] == 1 && block[i] != 1;
-                    allowed.push(valid[s * l + j] && block[j] <= block[i] && !extra_key);
-                }
-            }
-        }
-        attention_bias(&allowed, input.batch, lq, keys.len(), device)
-    }
-
-    fn masks(&self, input: &PolicyInput, extra: usize, device: &Device) -> Masks {
-        let l = self.config.prefix_len() + self.config.suffix_len(extra);
-        let keys: Vec<usize> = (0..l).collect();
-        Masks {
-            joint: self.bias(input, extra, 0..l, &keys, device),
+        Blocks {
+            batch: input.batch,
+            block,
+            valid,
         }
     }
 
@@ -184,7 +181,9 @@ impl PolicyModel {
         let extra = force.extra_len();
         let n_ctx = self.context_len(&force);
         let dg = force.delta_gamma.as_ref();
-        let masks = self.masks(input, extra, &device);
+        let len = c.prefix_len() + c.suffix_len(extra);
+        let keys: Vec<usize> = (0..len).collect();
+        let joint = self.blocks(input, extra).bias(0..len, &keys, &device);
         let mut p = self.backbone.embed(c, input);
         let emb = self.expert.embed_actions(c, noisy, tau);
         let ctx = self
@@ -201,8 +200,7 @@ impl PolicyModel {
         } else {
             c.attention.layers - 1
         };
-        let len = c.prefix_len() + c.suffix_len(extra);
-        let everything = [AttnGroup::all(len, len, &masks.joint)];
+        let everything = [AttnGroup::all(len, len, &joint)];
         for (l, el) in self.expert.layers.iter().enumerate() {
             // The weights as views of this step's parameters: autodiff reaches them through it.
             let wp = self.backbone.layer_weights(l);
@@ -281,7 +279,9 @@ impl PolicyModel {
     /// Attention biases of the cache pass: prefix queries over the prefix
     /// `(batch, 1, prefix, prefix)`; extra tokens over prefix and extras; pi0's state token
     /// over prefix and itself (each group attends only the keys it may see, so that adding
-    /// extras leaves the state token's arithmetic exactly as in the base model).
+    /// extras leaves the state token's arithmetic exactly as in the base model); and the
+    /// steps' action tokens over the cache and themselves (the cache holds the prefix and
+    /// pi0's state token, not the extras: see `layer::Extras`).
     pub(crate) fn cache_biases(
         &self,
         input: &PolicyInput,
@@ -291,29 +291,19 @@ impl PolicyModel {
         let extra = force.extra_len();
         let n_ctx = self.context_len(force);
         let lp = self.config.prefix_len();
+        let ls = self.config.suffix_len(extra);
+        let blocks = self.blocks(input, extra);
         let prefix: Vec<usize> = (0..lp).collect();
         let with_extras: Vec<usize> = (0..lp + extra).collect();
         let with_state: Vec<usize> = (0..lp).chain(lp + extra..lp + n_ctx).collect();
+        let cached: Vec<usize> = (0..lp).chain(lp + extra..lp + ls).collect();
         CacheBiases {
-            prefix: self.bias(input, extra, 0..lp, &prefix, device),
-            extras: (extra > 0)
-                .then(|| self.bias(input, extra, lp..lp + extra, &with_extras, device)),
+            prefix: blocks.bias(0..lp, &prefix, device),
+            extras: (extra > 0).then(|| blocks.bias(lp..lp + extra, &with_extras, device)),
             state: (n_ctx > extra)
-                .then(|| self.bias(input, extra, lp + extra..lp + n_ctx, &with_state, device)),
+                .then(|| blocks.bias(lp + extra..lp + n_ctx, &with_state, device)),
+            actions: blocks.bias(lp + ls - self.config.horizon..lp + ls, &cached, device),
         }
-    }
-
-    /// The action tokens' attention bias against the cache: `(batch, 1, horizon, cache + horizon)`.
-    /// `force` is the batch's [`conditioning`](Self::conditioning).
-    pub fn suffix_bias(&self, input: &PolicyInput, force: &ForceConditioning) -> Tensor<4> {
-        let extra = force.extra_len();
-        let lp = self.config.prefix_len();
-        let ls = self.config.suffix_len(extra);
-        let start = lp + ls - self.config.horizon;
-        // The cache holds the prefix and pi0's state token, not the extras (see
-        // `layer::Extras`); then the action tokens.
-        let keys: Vec<usize> = (0..lp).chain(lp + extra..lp + ls).collect();
-        self.bias(input, extra, start..lp + ls, &keys, &input.state.device())
     }
 
     /// A dummy input of the right shapes, for shape tests and benchmarks: grey images, a
