@@ -143,15 +143,11 @@ impl std::str::FromStr for ForceInput {
 }
 
 /// An actor given zeros in place of the F/T windows ([`ForceInput::Zero`]).
-struct ZeroForce {
-    inner: Box<dyn Actor>,
-    /// The observation as passed on, reused across calls.
-    seen: Option<Observation>,
-}
+struct ZeroForce(Box<dyn Actor>);
 
 impl Actor for ZeroForce {
     fn reset(&mut self) -> Result<(), fact_core::ActorError> {
-        self.inner.reset()
+        self.0.reset()
     }
 
     fn act(
@@ -159,18 +155,13 @@ impl Actor for ZeroForce {
         obs: &Observation,
         seed: u64,
     ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
-        let seen = match &mut self.seen {
-            Some(o) => {
-                o.clone_from(obs);
-                o
-            }
-            None => self.seen.insert(obs.clone()),
-        };
+        // Once per policy call, not per control tick: a copy costs nothing beside the call.
+        let mut seen = obs.clone();
         seen.wrench.0.fill(0.0);
         for w in &mut seen.history {
             w.0.fill(0.0);
         }
-        self.inner.act(seen, seed)
+        self.0.act(&seen, seed)
     }
 }
 
@@ -178,10 +169,7 @@ impl Actor for ZeroForce {
 fn with_force_input(actor: Box<dyn Actor>, input: ForceInput) -> Box<dyn Actor> {
     match input {
         ForceInput::Sensor => actor,
-        ForceInput::Zero => Box::new(ZeroForce {
-            inner: actor,
-            seen: None,
-        }),
+        ForceInput::Zero => Box::new(ZeroForce(actor)),
     }
 }
 
