@@ -39,9 +39,12 @@ pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeReco
     let mut frames = Vec::new();
     let status = loop {
         let goal = env.goal().context("episode running")?.clone();
-        let action = demonstrator.act(&obs, &goal);
+        let mut action = demonstrator.act(&obs, &goal);
         // Where the demonstrator slipped, the recording keeps what it meant (DART).
-        let recorded = demonstrator.intended().unwrap_or(action);
+        let mut recorded = demonstrator.intended().unwrap_or(action);
+        // Both in the dataset's action frame, converted before the step (from the same pose).
+        env.from_measured(&mut action)?;
+        env.from_measured(&mut recorded)?;
         let (next, status) = env.step(&action)?;
         frames.push(Frame {
             images: std::mem::take(&mut obs.images),

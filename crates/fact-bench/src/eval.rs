@@ -53,20 +53,31 @@ pub fn policy_actor(
 /// is used, and a warning says so.
 pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) -> Result<EnvConfig> {
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
-    let workspace = match workspace {
-        Some(w) => w,
-        None => recorded_workspace(&ck, checkpoint)?.unwrap_or_default(),
-    };
+    let recorded = recorded_env_of(&ck, checkpoint, workspace.is_none())?;
+    let workspace = workspace
+        .or(recorded.as_ref().map(|e| e.workspace))
+        .unwrap_or_default();
+    // The policy's actions mean what they meant in its training data.
+    let action_frame = recorded.map(|e| e.control.action_frame).unwrap_or_default();
     Ok(EnvConfig {
         image_size: ck.policy.vision.image_size,
         timeout,
         workspace,
+        control: fact_sim::ControlConfig {
+            action_frame,
+            ..Default::default()
+        },
         ..Default::default()
     })
 }
 
-/// Where the checkpoint's training data placed objects, if that can be known.
-fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Option<Workspace>> {
+/// The simulator settings of the checkpoint's training data, if they can be known; `warn`:
+/// say so where they cannot (and the paper's area is used).
+fn recorded_env_of(
+    ck: &fact_policy::Checkpoint,
+    path: &Path,
+    warn: bool,
+) -> Result<Option<EnvConfig>> {
     if let Some(text) = ck.meta.get(fact_train::trainer::META_SIMULATOR) {
         let what = format!(
             "{}: {}",
@@ -75,7 +86,7 @@ fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Optio
         );
         let v: serde_json::Value =
             serde_json::from_str(text).with_context(|| format!("{what} is not JSON"))?;
-        return Ok(Some(crate::collect::env_of(&v, &what)?.workspace));
+        return Ok(Some(crate::collect::env_of(&v, &what)?));
     }
     let trained: Option<fact_train::TrainConfig> = ck
         .meta
@@ -89,6 +100,9 @@ fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Optio
     };
     if !Path::new(first).is_dir() {
         let ws = Workspace::default();
+        if !warn {
+            return Ok(None);
+        }
         tracing::warn!(
             "{}: its training data {first} is not found from here, and the checkpoint does not \
              record where objects were placed: using the paper's {:.0} x {:.0} cm (give \
@@ -99,7 +113,7 @@ fn recorded_workspace(ck: &fact_policy::Checkpoint, path: &Path) -> Result<Optio
         );
         return Ok(None);
     }
-    Ok(crate::collect::recorded_env(Path::new(first))?.map(|e| e.workspace))
+    crate::collect::recorded_env(Path::new(first))
 }
 
 /// Run (or resume) an evaluation into `out`, with a progress bar; returns its summary.

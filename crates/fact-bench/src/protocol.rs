@@ -189,6 +189,10 @@ pub struct Protocol {
     /// Object placement, for demonstrations and rollouts (default the paper's 32 x 20 cm).
     #[serde(default)]
     pub workspace: fact_sim::Workspace,
+    /// What the actions' translation is relative to, in demonstrations and rollouts (default
+    /// the measured pose; see [`fact_sim::ActionFrame`]).
+    #[serde(default, skip_serializing_if = "fact_sim::ActionFrame::is_measured")]
+    pub action_frame: fact_sim::ActionFrame,
     /// The image encoder of every policy, base and post-trained alike (default the grid);
     /// it replaces any `[base.policy.vision]` or `[post.policy.vision]`, as `image_size` does.
     #[serde(default, skip_serializing_if = "ImageHead::is_default")]
@@ -463,6 +467,10 @@ impl Protocol {
             image_size: self.image_size,
             timeout: self.timeout,
             workspace: self.workspace,
+            control: fact_sim::ControlConfig {
+                action_frame: self.action_frame,
+                ..Default::default()
+            },
             ..Default::default()
         }
     }

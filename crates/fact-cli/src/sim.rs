@@ -40,6 +40,10 @@ pub struct CollectArgs {
     /// 0.20,0.32 (32 x 20 cm).
     #[arg(long)]
     workspace: Option<String>,
+    /// What the recorded actions' translation is relative to: `measured` (the tool's measured
+    /// pose) or `reference` (the controller's reference: a delta of the commanded target).
+    #[arg(long, default_value_t = fact_sim::ActionFrame::Measured)]
+    action_frame: fact_sim::ActionFrame,
 }
 
 /// `X,Y` in metres to a workspace centred where the paper's is (none: the paper's).
@@ -119,6 +123,10 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
         EnvConfig {
             image_size: a.image_size,
             workspace: parse_workspace(a.workspace.as_deref())?,
+            control: fact_sim::ControlConfig {
+                action_frame: a.action_frame,
+                ..Default::default()
+            },
             ..Default::default()
         },
         false,

@@ -182,7 +182,7 @@ fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, Eval
             .goal()
             .cloned()
             .ok_or(EvalError::Config("no goal".into()))?;
-        let a = demonstrator.act(&obs, &goal);
+        let mut a = demonstrator.act(&obs, &goal);
         let z = obs.state[2] as f64;
         if demonstrator.pushing() {
             let (t0, z0) = *start.get_or_insert((t, z));
@@ -191,6 +191,7 @@ fn demonstration(env: &mut Env, task: TaskId, seed: u64) -> Result<Outcome, Eval
                 release = Some([push_force(&obs, 6), z0 - z, t - t0, goal.entry[2] - z]);
             }
         }
+        env.from_measured(&mut a)?;
         let (o, st) = env.step(&a)?;
         obs = o;
         t += 1.0 / fact_core::POLICY_HZ;
@@ -215,7 +216,8 @@ fn agent_episode(
             .goal()
             .cloned()
             .ok_or(EvalError::Config("no goal".into()))?;
-        let a = agent.act(&obs, &goal);
+        let mut a = agent.act(&obs, &goal);
+        env.from_measured(&mut a)?;
         let (o, st) = env.step(&a)?;
         obs = o;
         if st.done() {

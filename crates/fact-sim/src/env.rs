@@ -221,7 +221,8 @@ impl Env {
     }
 
     /// One 15 Hz step with `action = [dx, dy, dz, dax, day, daz, (gripper)]` (m, rad; base frame,
-    /// relative to the measured pose). Returns the next observation and the status; the episode
+    /// the translation relative to the measured pose or the reference, as
+    /// `control.action_frame` says). Returns the next observation and the status; the episode
     /// ends on success, failure or the time limit.
     pub fn step(&mut self, action: &[f32]) -> Result<(Observation, Status), SimError> {
         let (dx, da) = parse_action(action)?;
@@ -248,8 +249,25 @@ impl Env {
         Ok(out)
     }
 
+    /// Expresses `action`, a command in the measured frame (what the scripted demonstrators and
+    /// agents compute), in this environment's action frame (`control.action_frame`), in place:
+    /// [`Env::step`] then executes it as the measured-frame command would have been. The
+    /// identity in the measured frame.
+    pub fn from_measured(&self, action: &mut [f32]) -> Result<(), SimError> {
+        let (dx, _) = parse_action(action)?;
+        let ep = self
+            .ep
+            .as_ref()
+            .ok_or(SimError::State("action before reset"))?;
+        let d = ep.controller.from_measured(&ep.data, dx);
+        for (a, v) in action.iter_mut().zip(d) {
+            *a = v as f32;
+        }
+        Ok(())
+    }
+
     /// The 1 kHz interface of a real-time runner, part 1: command a move by `action` (as in
-    /// [`Env::step`], relative to the measured pose) that the controller's trajectory spreads
+    /// [`Env::step`]) that the controller's trajectory spreads
     /// over `duration` seconds. Physics advances only through [`Env::tick`].
     pub fn command(&mut self, action: &[f32], duration: f64) -> Result<(), SimError> {
         let (dx, da) = parse_action(action)?;

@@ -17,6 +17,7 @@ pub mod robot;
 pub mod sensors;
 pub mod tasks;
 
+pub use control::{ActionFrame, ControlConfig};
 pub use demonstrators::{Demonstrator, SLIP_SHARE, Slip, demonstrator_for, plain_demonstrator_for};
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;

@@ -393,3 +393,113 @@ fn ticking_at_1khz_reproduces_the_15hz_step() {
         Err(SimError::Action(_))
     ));
 }
+
+fn framed_env(task: TaskId, frame: fact_sim::ActionFrame) -> Env {
+    Env::new(
+        task,
+        EnvConfig {
+            cameras: false,
+            image_size: 32,
+            control: fact_sim::ControlConfig {
+                action_frame: frame,
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .unwrap()
+}
+
+/// A demonstration's tool positions (m) and how it ended, its measured-frame commands expressed
+/// in the environment's frame.
+fn framed_demonstration(e: &mut Env, task: TaskId, seed: u64) -> (Vec<[f32; 3]>, fact_sim::Status) {
+    let mut obs = e.reset(seed).unwrap();
+    let mut demonstrator = fact_sim::demonstrator_for(task, seed);
+    let mut path = Vec::new();
+    loop {
+        let goal = e.goal().unwrap().clone();
+        let mut a = demonstrator.act(&obs, &goal);
+        e.from_measured(&mut a).unwrap();
+        let (o, st) = e.step(&a).unwrap();
+        path.push([o.state[0], o.state[1], o.state[2]]);
+        obs = o;
+        if st.done() {
+            return (path, st);
+        }
+    }
+}
+
+#[test]
+fn the_reference_frame_executes_a_demonstration_as_the_measured_frame_does() {
+    use fact_sim::ActionFrame::{Measured, Reference};
+    for task in [TaskId::Key, TaskId::Button, TaskId::Plug] {
+        let (a, sa) = framed_demonstration(&mut framed_env(task, Measured), task, 11);
+        let (b, sb) = framed_demonstration(&mut framed_env(task, Reference), task, 11);
+        assert_eq!(
+            (sa, sb),
+            (fact_sim::Status::Success, fact_sim::Status::Success),
+            "{task}"
+        );
+        // The commands differ only by the f32 rounding of their conversion; contact amplifies
+        // that to some 0.04 mm, and the release can fall a step apart (the click is a
+        // threshold), so the paths are compared up to the last ten steps.
+        let n = a.len().min(b.len()).saturating_sub(10);
+        let worst = a[..n]
+            .iter()
+            .zip(&b[..n])
+            .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+            .fold(0.0f32, f32::max);
+        assert!(worst < 2e-4, "{task}: paths {worst} m apart");
+        assert!(
+            a.len().abs_diff(b.len()) <= 3,
+            "{task}: {} and {} steps",
+            a.len(),
+            b.len()
+        );
+    }
+}
+
+#[test]
+fn a_zero_action_holds_a_push_in_the_reference_frame_and_lets_go_in_the_measured_one() {
+    use fact_sim::ActionFrame::{Measured, Reference};
+    let push = |frame| {
+        let mut e = framed_env(TaskId::Erase, frame);
+        e.reset(5).unwrap();
+        // Down until the board is felt, then 2 mm further (about 3 N at 1.5 kN/m).
+        let mut steps = 0;
+        while e.info().unwrap().contact_force < 0.5 {
+            e.step(&[0.0, 0.0, -0.004, 0.0, 0.0, 0.0]).unwrap();
+            steps += 1;
+            assert!(steps < 100, "{frame}: no contact");
+        }
+        let mut down = [0.0, 0.0, -0.002, 0.0, 0.0, 0.0, 0.0];
+        e.from_measured(&mut down).unwrap();
+        e.step(&down).unwrap();
+        for _ in 0..10 {
+            e.step(&[0.0; 6]).unwrap();
+        }
+        e.info().unwrap().contact_force
+    };
+    let (held, released) = (push(Reference), push(Measured));
+    assert!(
+        held > 1.5,
+        "reference frame: {held} N after ten zero actions"
+    );
+    assert!(
+        released < 0.5,
+        "measured frame: {released} N after ten zero actions"
+    );
+}
+
+#[test]
+fn action_frames_parse_and_bad_names_are_refused() {
+    use fact_sim::ActionFrame;
+    for f in [ActionFrame::Measured, ActionFrame::Reference] {
+        assert_eq!(f.name().parse::<ActionFrame>().unwrap(), f);
+    }
+    let err = "target".parse::<ActionFrame>().unwrap_err().to_string();
+    assert!(
+        err.contains("action_frame") && err.contains("target"),
+        "{err}"
+    );
+}

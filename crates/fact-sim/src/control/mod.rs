@@ -7,5 +7,5 @@
 mod osc;
 mod trajectory;
 
-pub use osc::{ControlConfig, Controller};
+pub use osc::{ActionFrame, ControlConfig, Controller};
 pub use trajectory::{Reference, Segment};

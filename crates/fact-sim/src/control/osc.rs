@@ -44,6 +44,77 @@ pub struct ControlConfig {
     pub max_step_rot: f64,
     /// Damping added to `J M^-1 J^T` before inverting it (robust near singularities).
     pub lambda_damping: f64,
+    /// What a command's translation is relative to (see [`ActionFrame`]).
+    #[serde(skip_serializing_if = "ActionFrame::is_measured")]
+    pub action_frame: ActionFrame,
+    /// In the [`ActionFrame::Reference`] frame, the largest gap kept between the position
+    /// reference and the measured position (m): a push held against a wall winds the reference
+    /// up to at most the stiffness times this (30 N at the defaults, the force of the largest
+    /// single command in the measured frame).
+    pub max_windup_pos: f64,
+}
+
+/// What the translation of a policy command is relative to.
+///
+/// - `Measured` (the default, as every dataset before it was recorded): from the tool's
+///   measured position, so in contact a command is a push whose force is the stiffness times
+///   its `dx`, and holding a push means commanding the same offset again each step. The F/T
+///   reading is then the stiffness times the last command, and "push what the sensor reads"
+///   fits every demonstration frame (the copycat shortcut of behaviour cloning from observation
+///   histories).
+/// - `Reference`: from the controller's current reference (where the last command was going),
+///   as a delta of the commanded target pose. Holding a push is a zero action and pushing
+///   harder a positive one; the force a command makes is not in the command, so a policy must
+///   read it. The controller executes the same trajectory either way: only the command's
+///   parametrisation differs, and [`Controller::from_measured`] converts a measured-frame
+///   command (what the scripted demonstrators compute) into this frame exactly.
+///
+/// Rotations are always relative to the reference orientation (see [`Controller::command`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionFrame {
+    /// From the measured position.
+    #[default]
+    Measured,
+    /// From the controller's reference position.
+    Reference,
+}
+
+impl ActionFrame {
+    /// Whether this is the measured frame (the default).
+    pub fn is_measured(&self) -> bool {
+        *self == Self::Measured
+    }
+
+    /// The frame's name in configs and on the command line.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::Measured => "measured",
+            Self::Reference => "reference",
+        }
+    }
+}
+
+impl std::fmt::Display for ActionFrame {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for ActionFrame {
+    type Err = SimError;
+
+    fn from_str(s: &str) -> Result<Self, SimError> {
+        match s {
+            "measured" => Ok(Self::Measured),
+            "reference" => Ok(Self::Reference),
+            _ => Err(SimError::Config {
+                field: "control.action_frame",
+                value: s.to_string(),
+                reason: "must be `measured` or `reference`".into(),
+            }),
+        }
+    }
 }
 
 impl Default for ControlConfig {
@@ -58,6 +129,8 @@ impl Default for ControlConfig {
             max_step_pos: 0.02,
             max_step_rot: 0.2,
             lambda_damping: 1e-4,
+            action_frame: ActionFrame::Measured,
+            max_windup_pos: 0.02,
         }
     }
 }
@@ -72,6 +145,7 @@ impl ControlConfig {
             ("control.kv_rot", self.kv_rot),
             ("control.max_step_pos", self.max_step_pos),
             ("control.max_step_rot", self.max_step_rot),
+            ("control.max_windup_pos", self.max_windup_pos),
         ])?;
         require_non_negative(&[
             ("control.kp_null", self.kp_null),
@@ -126,24 +200,34 @@ impl Controller {
         self.segment.at(t)
     }
 
-    /// A new policy command: move by `dx` (m) from the tool's measured position and rotate by
-    /// `dalpha` (axis-angle, rad, world frame) from the reference orientation, over `duration`
-    /// seconds (one policy period). Commands longer than the per-step limits are scaled down.
+    /// A new policy command: move by `dx` (m) from the tool's measured position (or, in the
+    /// [`ActionFrame::Reference`] frame, from the position reference) and rotate by `dalpha`
+    /// (axis-angle, rad, world frame) from the reference orientation, over `duration` seconds
+    /// (one policy period). Commands longer than the per-step limits are scaled down (in
+    /// either frame, the goal's distance from the measured position is what is limited).
     ///
-    /// Position goals start from the measured pose, so in contact a command is a push whose
-    /// force is the stiffness times `dx`. Orientation goals start from the reference: from the
-    /// measured orientation, every step's small rotational tracking error became the next goal
-    /// and the tool's yaw drifted about 2 mrad per step under `dalpha = 0` (10 degrees in an
-    /// approach, enough to jam a key). If the reference strays more than `MAX_ROT_WINDUP` from
-    /// the measured orientation (a tool held in contact), it restarts from the measured one.
+    /// In the measured frame position goals start from the measured pose, so in contact a
+    /// command is a push whose force is the stiffness times `dx`. Orientation goals start from
+    /// the reference: from the measured orientation, every step's small rotational tracking
+    /// error became the next goal and the tool's yaw drifted about 2 mrad per step under
+    /// `dalpha = 0` (10 degrees in an approach, enough to jam a key). If the reference strays
+    /// more than `MAX_ROT_WINDUP` from the measured orientation (a tool held in contact), it
+    /// restarts from the measured one; a position reference (in the reference frame) is kept
+    /// within `max_windup_pos` of the measured position the same way.
     pub fn command(&mut self, data: &Data, dx: V3, dalpha: V3, duration: f64) {
         let t = data.time();
         let from = self.segment.at(t);
-        let dx = clamp_norm(dx, self.cfg.max_step_pos);
         let dalpha = clamp_norm(dalpha, self.cfg.max_step_rot);
         let p_meas = data.site_pos(self.ids.tcp);
         let r_meas = data.site_mat(self.ids.tcp);
-        let p1 = add(p_meas, dx);
+        // The goal's offset from the measured position, within the per-step limit.
+        let step = match self.cfg.action_frame {
+            ActionFrame::Measured => dx,
+            ActionFrame::Reference => sub(add(self.position_base(&from.p, &p_meas), dx), p_meas),
+        };
+        let step = clamp_norm(step, self.cfg.max_step_pos);
+        let p1 = add(p_meas, step);
+        let cmd = scale(step, 1.0 / duration);
         let windup = norm(log_so3(&mat_mul(&from.r, &transpose(&r_meas))));
         let base = if windup > MAX_ROT_WINDUP {
             r_meas
@@ -161,7 +245,6 @@ impl Controller {
         // they disagree in sign), so a tool that runs ahead of its reference cannot feed back
         // into ever larger end velocities.
         let disp = scale(sub(p1, from.p), 1.0 / duration);
-        let cmd = scale(dx, 1.0 / duration);
         let v1 = [0, 1, 2].map(|k| {
             if disp[k] * cmd[k] <= 0.0 {
                 0.0
@@ -172,6 +255,30 @@ impl Controller {
             }
         });
         self.segment = Segment::new(t, &from, p1, v1, rotvec, duration);
+    }
+
+    /// Where a reference-frame command's translation starts: the position reference, pulled
+    /// to within `max_windup_pos` of the measured position.
+    fn position_base(&self, reference: &V3, measured: &V3) -> V3 {
+        add(
+            *measured,
+            clamp_norm(sub(*reference, *measured), self.cfg.max_windup_pos),
+        )
+    }
+
+    /// The translation `dx` of a measured-frame command expressed in this controller's frame,
+    /// now: the command [`Controller::command`] then executes exactly as the measured-frame one
+    /// would have.
+    pub fn from_measured(&self, data: &Data, dx: V3) -> V3 {
+        match self.cfg.action_frame {
+            ActionFrame::Measured => dx,
+            ActionFrame::Reference => {
+                let p_meas = data.site_pos(self.ids.tcp);
+                let goal = add(p_meas, dx);
+                let from = self.segment.at(data.time());
+                sub(goal, self.position_base(&from.p, &p_meas))
+            }
+        }
     }
 
     /// Computes and writes the joint torques (to `ctrl`) for the current state. Call between
