@@ -71,6 +71,15 @@ pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) ->
     })
 }
 
+/// What the checkpoint's actions are relative to: the frame of its training data (the
+/// measured pose where that is not recorded: every dataset before the reference frame was).
+pub fn action_frame_of(checkpoint: &Path) -> Result<fact_sim::ActionFrame> {
+    let ck = fact_policy::Checkpoint::read(checkpoint)?;
+    Ok(recorded_env_of(&ck, checkpoint, false)?
+        .map(|e| e.control.action_frame)
+        .unwrap_or_default())
+}
+
 /// The simulator settings of the checkpoint's training data, if they can be known; `warn`:
 /// say so where they cannot (and the paper's area is used).
 fn recorded_env_of(

@@ -105,6 +105,9 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
             std::time::Duration::from_secs_f64(a.idle_timeout)
         },
         max_handshakes: a.max_handshakes.max(1),
+        action_frame: fact_bench::eval::action_frame_of(&a.checkpoint)?
+            .name()
+            .to_string(),
         ..ServeConfig::default()
     };
     let addr = format!("{}:{}", a.host, a.port);
@@ -195,13 +198,30 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
         match (&a.server, &a.checkpoint) {
             (Some(url), None) => {
                 let client = Client::connect(url, a.api_key.as_deref())?;
-                let size = match client.metadata() {
-                    rmpv::Value::Map(m) => fact_serve::wire::get(m, "image_size")
-                        .and_then(rmpv::Value::as_u64)
-                        .unwrap_or(64) as usize,
-                    _ => 64,
+                let (size, frame) = match client.metadata() {
+                    rmpv::Value::Map(m) => (
+                        fact_serve::wire::get(m, "image_size")
+                            .and_then(rmpv::Value::as_u64)
+                            .unwrap_or(64) as usize,
+                        fact_serve::wire::get(m, "action_frame").and_then(rmpv::Value::as_str),
+                    ),
+                    _ => (64, None),
                 };
-                (Box::new(client), size, EnvConfig::default())
+                // A server that does not say (openpi's) is taken to mean the measured frame.
+                let action_frame = match frame {
+                    Some(f) => f
+                        .parse()
+                        .with_context(|| format!("{url}: the metadata's action_frame"))?,
+                    None => fact_sim::ActionFrame::Measured,
+                };
+                let env = EnvConfig {
+                    control: fact_sim::ControlConfig {
+                        action_frame,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                };
+                (Box::new(client), size, env)
             }
             (None, Some(ck)) => {
                 let env = fact_bench::eval::env_for(ck, a.episode.timeout, workspace)?;

@@ -164,6 +164,7 @@ pub fn metadata(
     keys: &ObservationKeys,
     prompt: Option<&str>,
     max_message_bytes: usize,
+    action_frame: &str,
 ) -> Value {
     let shape = |dims: &[Option<usize>]| {
         Value::Array(
@@ -221,11 +222,18 @@ pub fn metadata(
         ("action_dim", Value::from(spec.action_dim as u64)),
         (
             "action_space",
-            text(
+            text(&format!(
                 "per 15 Hz step: dx dy dz (m) and d-alpha (axis-angle, rad) in the robot base \
-                 frame relative to the measured pose, then gripper",
-            ),
+                 frame, the translation relative to the {}, the rotation to the reference \
+                 orientation, then gripper",
+                if action_frame == "reference" {
+                    "commanded reference (a delta of the target pose)"
+                } else {
+                    "measured pose"
+                }
+            )),
         ),
+        ("action_frame", text(action_frame)),
         ("observation", map(obs)),
         (
             "keys",

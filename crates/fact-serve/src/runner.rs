@@ -44,8 +44,10 @@ pub trait Robot {
     /// Wait for (real robot) or compute (simulator) the next 1 ms control period. Returns the
     /// episode's outcome once it is decided.
     fn tick(&mut self) -> Result<Option<Outcome>, ServeError>;
-    /// Move by `action` (dx, dy, dz in m, d-alpha in rad, base frame, relative to the measured
-    /// pose; then a gripper value) spread over `duration` seconds.
+    /// Move by `action` (dx, dy, dz in m, d-alpha in rad, base frame, the translation relative
+    /// to the measured pose or to the controller's reference, in the frame the policy was
+    /// trained in: the server metadata's `action_frame`; then a gripper value) spread over
+    /// `duration` seconds.
     fn command(&mut self, action: &[f32], duration: f64) -> Result<(), ServeError>;
     /// Stop and hold the measured pose.
     fn hold(&mut self) -> Result<(), ServeError>;

@@ -70,6 +70,10 @@ fn remote_actions_equal_in_process_actions_with_the_server_keeping_the_history()
         panic!("metadata is not a map")
     };
     assert_eq!(wire::get(meta, "uses_force"), Some(&Value::Boolean(true)));
+    assert_eq!(
+        wire::get(meta, "action_frame"),
+        Some(&Value::from("measured"))
+    );
     let obs = episode(&local, 3, 12);
     for run in 0..2 {
         // Calls every 1, 3 or 4 steps: the client sends only the windows since its last call.
@@ -686,4 +690,36 @@ fn mutated_handshakes_are_answered_or_closed_and_disturb_no_one() {
     assert_eq!(server.handshaking(), 0, "handshakes left counted in");
     assert_eq!(server.active_clients(), 1, "slots left taken");
     assert!(http_get(server.addr(), "/healthz", "").contains("200 OK"));
+}
+
+#[test]
+fn the_action_frame_is_told_to_clients_and_a_bad_one_refused() {
+    let server = serve(ServeConfig {
+        action_frame: "reference".into(),
+        ..Default::default()
+    });
+    let client = Client::connect(&server.url(), None).unwrap();
+    let Value::Map(meta) = client.metadata() else {
+        panic!("metadata is not a map")
+    };
+    assert_eq!(
+        wire::get(meta, "action_frame"),
+        Some(&Value::from("reference"))
+    );
+    let space = wire::get(meta, "action_space")
+        .and_then(Value::as_str)
+        .unwrap();
+    assert!(space.contains("commanded reference"), "{space}");
+    let e = Server::bind(
+        "127.0.0.1:0",
+        policy(),
+        ServeConfig {
+            action_frame: "target".into(),
+            ..Default::default()
+        },
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("action_frame") && e.contains("target"), "{e}");
 }
