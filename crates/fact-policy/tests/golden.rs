@@ -2,17 +2,21 @@
 //! force method, on fixed seeds, the flow loss of a fixed batch, the norm of its gradient and the
 //! actions the cached sampler gives are compared with `tests/golden/values.json`, written by the
 //! code as it was when the file was last blessed. A change to the model's code that moves a loss
-//! or gradient norm by more than 1e-6 (relative to the value, or absolute below 1), or a sampled
-//! action by more than 3e-5, fails here; a change meant to move them is blessed again with
+//! by more than 1e-6 or a gradient norm by more than 3e-6 (relative to the value, or absolute
+//! below 1), or a sampled action by more than 3e-4, fails here; a change meant to move them is blessed again with
 //! `FACT_BLESS=1 cargo test --release --workspace --test golden` and says so in its commit.
 //! (The `pi05_base` preset, 300 M parameters, is left out: minutes per case on 2 cores.)
 //!
 //! The matmuls run gemm's AVX-512 kernels where the CPU has them and its AVX2 ones where not
-//! (chosen at run time), which sum in another order: losses and gradients agree to 3e-7, the
-//! actions after ten Euler steps to 8.5e-6 (measured on this file's cases, 2026-12-21). Hence the
-//! actions' wider tolerance, so that the file holds on both kinds of CPU: as committed it was
-//! recorded by the AVX2 kernels, so on an AVX-512 machine this test is also the check that
-//! both give the same numbers.
+//! (chosen at run time), with blockings sized to the CPU's caches, which sum in another order.
+//! Measured on this file's cases (2026-12-21): AVX-512 against AVX2 on one Intel machine, losses
+//! and gradients agree to 3e-7 and the actions after ten Euler steps to 8.5e-6; an AMD EPYC
+//! (AVX2 only, other caches) against the recorded file, losses to 7.5e-7, gradient norms to
+//! 1.2e-6 and actions to 1.5e-4. Hence the tolerances: 1e-6 on losses, 3e-6 on gradient norms,
+//! 3e-4 on actions, so that the file holds on every kind of CPU these machines have. A change
+//! to what the model computes moves them by far more: in the recorded file, every force
+//! method's actions differ from the plain policy's by at least 0.03 somewhere (the least,
+//! tiny pi0_adarms without the current reading).
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -161,8 +165,8 @@ fn losses_gradients_and_sampled_actions_are_the_recorded_ones() {
         };
         check("loss", &[got.loss], &[want.loss], 1e-6);
         check("per-sample loss", &got.per_sample, &want.per_sample, 1e-6);
-        check("gradient norm", &[got.grad_norm], &[want.grad_norm], 1e-6);
-        check("actions", &got.actions, &want.actions, 3e-5);
+        check("gradient norm", &[got.grad_norm], &[want.grad_norm], 3e-6);
+        check("actions", &got.actions, &want.actions, 3e-4);
     }
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }
