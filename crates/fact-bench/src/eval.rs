@@ -101,7 +101,7 @@ fn recorded_env_of(
         .meta
         .get("fact.train")
         .and_then(|t| serde_json::from_str(t).ok());
-    let Some(fact_train::SourceConfig::Lerobot { paths }) = trained.map(|t| t.source) else {
+    let Some(fact_train::SourceConfig::Lerobot { paths, .. }) = trained.map(|t| t.source) else {
         return Ok(None);
     };
     let Some(first) = paths.first() else {

@@ -249,7 +249,7 @@ fn load(dataset: &Dataset, env: &EnvConfig, every: usize) -> Result<(TaskId, Vec
         for f in ep.frames.clone().step_by(every) {
             let s = dataset.state(f);
             let mut images = Vec::new();
-            for cam in 0..fact_data::format::CAMERAS.len() {
+            for cam in 0..dataset.cameras() {
                 let what = format!("{root}: frame {f}, camera {cam}");
                 images.push(fact_data::decode_png(dataset.png(cam, f), &what)?);
             }
@@ -346,7 +346,7 @@ pub fn probe_localise(a: &ProbeConfig, policy: &PolicyConfig) -> Result<Localise
         if n < 2 {
             bail!("{root}: needs at least 2 episodes, has {n}");
         }
-        let [size, _] = dataset.image_shape();
+        let [size, _] = dataset.mapping().cameras[0].shape;
         if let Some(first) = loaded.first()
             && (size != first.size || env.workspace.size != first.env.workspace.size)
         {

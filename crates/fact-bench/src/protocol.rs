@@ -433,6 +433,7 @@ impl Protocol {
         c.policy = Some(p);
         c.source = SourceConfig::Lerobot {
             paths: datasets.iter().map(|d| d.display().to_string()).collect(),
+            features: Default::default(),
         };
         c.init = None;
         c.init_vision = encoder.map(|e| e.display().to_string());
@@ -455,6 +456,7 @@ impl Protocol {
         c.schedule = m.schedule;
         c.source = SourceConfig::Lerobot {
             paths: vec![dataset.display().to_string()],
+            features: Default::default(),
         };
         c.init = Some(base.display().to_string());
         c.validate()?;

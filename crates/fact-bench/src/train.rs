@@ -10,12 +10,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 /// Train `config` into the run folder `out` (continuing it with `resume`) with a progress
 /// bar labelled `label`; returns the finished trainer.
 pub fn run_training(
-    config: TrainConfig,
+    mut config: TrainConfig,
     out: &Path,
     kind: DeviceKind,
     resume: bool,
     label: &str,
 ) -> Result<Trainer> {
+    fact_train::fit_to_data(&mut config)?;
     let goals =
         |d: &fact_data::Dataset| crate::localise::recorded_goals(d).map_err(|e| format!("{e:#}"));
     let goals: Option<fact_train::GoalsOf<'_>> = config.localise.map(|_| &goals as _);

@@ -72,6 +72,10 @@ pub enum DatasetCommand {
     Inspect {
         /// The dataset folder.
         dir: PathBuf,
+        /// A training config whose source's `features` say which keys to read (default
+        /// fact's own names); its policy's image size is what the cameras are resized to.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// A PNG of one episode's end-effector deltas and force with the contact onset marked.
     Plot {
@@ -161,7 +165,7 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
 /// `fact dataset ...`.
 pub fn dataset(cmd: DatasetCommand) -> Result<ExitCode> {
     match cmd {
-        DatasetCommand::Inspect { dir } => inspect(&dir),
+        DatasetCommand::Inspect { dir, config } => inspect(&dir, config.as_deref()),
         DatasetCommand::Plot {
             dir,
             episode,
@@ -194,8 +198,24 @@ pub fn dataset(cmd: DatasetCommand) -> Result<ExitCode> {
     }
 }
 
-fn inspect(dir: &Path) -> Result<ExitCode> {
-    let ds = Dataset::open(dir)?;
+fn inspect(dir: &Path, config: Option<&Path>) -> Result<ExitCode> {
+    let (features, image_size) = match config {
+        Some(c) => {
+            let cfg = fact_train::TrainConfig::from_file(c)?;
+            let size = cfg.policy_config()?.vision.image_size;
+            match cfg.source {
+                fact_train::SourceConfig::Lerobot { features, .. } => (features, Some(size)),
+                fact_train::SourceConfig::Synthetic(_) => {
+                    bail!(
+                        "{}: its source is synthetic, not a LeRobot dataset",
+                        c.display()
+                    )
+                }
+            }
+        }
+        None => (Default::default(), None),
+    };
+    let ds = Dataset::open_with(dir, &features)?;
     let eps = ds.episodes();
     let lens: Vec<usize> = eps.iter().map(|e| e.frames.len()).collect();
     let fps = ds.fps();
@@ -205,12 +225,10 @@ fn inspect(dir: &Path) -> Result<ExitCode> {
         eps.len(),
         ds.len()
     );
-    println!(
-        "  images 2 x {:?}, state {}, action {}, wrench [27, 6]",
-        ds.image_shape(),
-        ds.state_dim(),
-        ds.action_dim()
-    );
+    println!("  what a policy reads:");
+    for line in ds.mapping().describe(image_size).lines() {
+        println!("    {line}");
+    }
     if let (Some(min), Some(max)) = (lens.iter().min(), lens.iter().max()) {
         let mean = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
         println!(
@@ -277,10 +295,15 @@ fn contact_sheet(dir: &Path, episode: usize, frames: usize, scale: usize) -> Res
     let picks: Vec<usize> = (0..frames.min(n))
         .map(|k| ep.frames.start + k * (n - 1) / (frames.min(n) - 1).max(1))
         .collect();
-    let cams = fact_data::format::CAMERAS.len();
-    let [h, w] = ds.image_shape();
-    let (ch, cw) = (h * scale, w * scale);
-    let height = cams * ch + (cams + 1) * GAP;
+    let shapes: Vec<[usize; 2]> = ds.mapping().cameras.iter().map(|c| c.shape).collect();
+    let cams = shapes.len();
+    let cw = shapes.iter().map(|s| s[1]).max().unwrap_or(0) * scale;
+    // Camera rows from the top, each as tall as its camera.
+    let mut row_y = vec![GAP];
+    for s in &shapes {
+        row_y.push(row_y.last().copied().unwrap_or(0) + s[0] * scale + GAP);
+    }
+    let height = row_y[cams];
     let width = picks.len() * cw + (picks.len() + 1) * GAP;
     let mut sheet = Image {
         height,
@@ -288,7 +311,7 @@ fn contact_sheet(dir: &Path, episode: usize, frames: usize, scale: usize) -> Res
         rgb: vec![255; height * width * 3],
     };
     for (col, &f) in picks.iter().enumerate() {
-        for cam in 0..cams {
+        for (cam, &[h, w]) in shapes.iter().enumerate() {
             let what = format!("{}: frame {f}, camera {cam}", dir.display());
             let img = fact_data::decode_png(ds.png(cam, f), &what)?;
             if (img.height, img.width) != (h, w) {
@@ -298,9 +321,9 @@ fn contact_sheet(dir: &Path, episode: usize, frames: usize, scale: usize) -> Res
                     img.width
                 );
             }
-            let (y0, x0) = (GAP + cam * (ch + GAP), GAP + col * (cw + GAP));
-            for y in 0..ch {
-                for x in 0..cw {
+            let (y0, x0) = (row_y[cam], GAP + col * (cw + GAP));
+            for y in 0..h * scale {
+                for x in 0..w * scale {
                     let src = 3 * ((y / scale) * w + x / scale);
                     let dst = 3 * ((y0 + y) * width + x0 + x);
                     sheet.rgb[dst..dst + 3].copy_from_slice(&img.rgb[src..src + 3]);

@@ -313,9 +313,17 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     // A finished dataset is not overwritten.
     let (ok, _, err) = fact(&["collect", "--task", "button", "--episodes", "2", "--out", d]);
     assert!(!ok && err.contains("finished dataset"), "{err}");
-    // Training reads it; the image size must match the policy's.
+    // Training reads it: its 32 x 32 images are resized to the policy's 64 x 64, which
+    // `fact dataset inspect --config` says before anything trains.
     let cfg = dir.path().join("train.toml");
     std::fs::write(&cfg, format!("preset = \"small\"\nsteps = 2\nbatch_size = 4\n[source]\nkind = \"lerobot\"\npaths = [{d:?}]\n")).unwrap();
+    let (ok, out, err) = fact(&["dataset", "inspect", d, "--config", cfg.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("observation.images.wrist (32 x 32), resized to 64 x 64")
+            && out.contains("observation.wrench as (27, 6) windows"),
+        "{out}"
+    );
     let (ok, _, err) = fact(&[
         "train",
         "--config",
@@ -323,10 +331,7 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
         "--out",
         dir.path().join("run").to_str().unwrap(),
     ]);
-    assert!(
-        !ok && err.contains("images [32, 32]") && err.contains(d),
-        "{err}"
-    );
+    assert!(ok, "{err}");
     // `fact probe force`: a plain policy's actions do not move when another episode's F/T is
     // put in; FACT's do (after a few steps its zero-initialised force paths are live).
     let moved = |force: &str| -> f64 {

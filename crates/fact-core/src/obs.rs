@@ -42,6 +42,68 @@ impl Image {
             rgb: vec![0; height * width * 3],
         }
     }
+
+    /// This image in a `size x size` square, as openpi's `resize_with_pad` makes a policy's
+    /// input: scaled to fit with its aspect ratio kept (PIL's bilinear filter: a triangle
+    /// widened by the scale factor when shrinking, so every source pixel counts), then centred
+    /// on black. A square image of that size is returned as it is.
+    pub fn resized_with_pad(&self, size: usize) -> Image {
+        if self.height == size && self.width == size {
+            return self.clone();
+        }
+        let ratio = (self.width as f64 / size as f64).max(self.height as f64 / size as f64);
+        let rw = ((self.width as f64 / ratio) as usize).clamp(1, size);
+        let rh = ((self.height as f64 / ratio) as usize).clamp(1, size);
+        let (cols, rows) = (filter_taps(self.width, rw), filter_taps(self.height, rh));
+        // Horizontal pass into (height, rw, 3) floats, then vertical into the padded square.
+        let mut mid = vec![0.0f32; self.height * rw * 3];
+        for y in 0..self.height {
+            for (x, (start, w)) in cols.iter().enumerate() {
+                for ch in 0..3 {
+                    let mut acc = 0.0;
+                    for (k, wk) in w.iter().enumerate() {
+                        acc += wk * self.rgb[(y * self.width + start + k) * 3 + ch] as f32;
+                    }
+                    mid[(y * rw + x) * 3 + ch] = acc;
+                }
+            }
+        }
+        let (top, left) = ((size - rh) / 2, (size - rw) / 2);
+        let mut out = Image::black(size, size);
+        for (y, (start, w)) in rows.iter().enumerate() {
+            for x in 0..rw {
+                for ch in 0..3 {
+                    let mut acc = 0.0;
+                    for (k, wk) in w.iter().enumerate() {
+                        acc += wk * mid[((start + k) * rw + x) * 3 + ch];
+                    }
+                    out.rgb[((top + y) * size + left + x) * 3 + ch] =
+                        acc.round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The bilinear filter's taps from `n_in` to `n_out` pixels along one axis, as PIL computes
+/// them: per output pixel the first input pixel and the normalised weights from it on.
+fn filter_taps(n_in: usize, n_out: usize) -> Vec<(usize, Vec<f32>)> {
+    let scale = n_in as f64 / n_out as f64;
+    let support = scale.max(1.0);
+    (0..n_out)
+        .map(|x| {
+            let centre = (x as f64 + 0.5) * scale;
+            let lo = ((centre - support).floor().max(0.0)) as usize;
+            let hi = ((centre + support).ceil() as usize).min(n_in);
+            let mut w: Vec<f64> = (lo..hi)
+                .map(|i| (1.0 - ((i as f64 + 0.5 - centre) / support).abs()).max(0.0))
+                .collect();
+            let total: f64 = w.iter().sum();
+            w.iter_mut().for_each(|v| *v /= total);
+            (lo, w.into_iter().map(|v| v as f32).collect())
+        })
+        .collect()
 }
 
 /// One F/T window: [`WINDOW_LEN`] samples of `[fx, fy, fz, tx, ty, tz]`, row-major `(27, 6)`.
@@ -181,6 +243,53 @@ impl ActionChunk {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn pattern(h: usize, w: usize, a: usize, b: usize, c: usize) -> Image {
+        let rgb = (0..h)
+            .flat_map(|y| {
+                (0..w)
+                    .flat_map(move |x| (0..3).map(move |ch| ((x * a + y * b + ch * c) % 256) as u8))
+            })
+            .collect();
+        Image::new(h, w, rgb).unwrap()
+    }
+
+    /// Against PIL 12's `Image.resize(BILINEAR)` into openpi's `resize_with_pad` layout (the
+    /// values printed by the script in the test's comment, within 1 for PIL's fixed-point
+    /// arithmetic): `np.array(Image.fromarray(a).resize((rw, rh), Image.BILINEAR))` centred on
+    /// zeros, `a[y, x, c] = (x * 37 + y * 11 + c * 50) % 256` of 6 x 10 into 4 x 4, and
+    /// `(x * 53 + y * 29 + c * 70) % 256` of 3 x 5 into 8 x 8.
+    #[test]
+    fn resizing_with_pad_matches_pil_bilinear_in_openpis_layout() {
+        let down: [u8; 48] = [
+            0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 51, 101, 151, 134, 172, 149, 166, 97, 79, 66, 104,
+            154, 78, 128, 175, 161, 180, 135, 136, 79, 98, 86, 131, 181, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+            0, 0, 0,
+        ];
+        let up_rows: [u8; 96] = [
+            0, 70, 140, 23, 93, 163, 56, 126, 196, 89, 159, 229, 123, 193, 183, 156, 226, 56, 189,
+            115, 73, 212, 26, 96, 18, 88, 158, 41, 111, 181, 74, 144, 204, 107, 177, 137, 141, 161,
+            91, 174, 94, 64, 207, 63, 91, 230, 44, 114, 40, 110, 180, 63, 133, 203, 96, 166, 220,
+            129, 199, 93, 163, 153, 47, 196, 26, 80, 175, 43, 113, 156, 66, 136, 58, 128, 198, 81,
+            151, 221, 114, 184, 238, 147, 217, 111, 181, 171, 65, 214, 44, 98, 103, 61, 131, 14,
+            84, 154,
+        ];
+        let mut up = vec![0u8; 8 * 8 * 3];
+        // Rows 2-5 of 8 hold the 8 x 4 resized image.
+        up[2 * 8 * 3..6 * 8 * 3].copy_from_slice(&up_rows);
+        for (img, size, want) in [
+            (pattern(6, 10, 37, 11, 50), 4, down.to_vec()),
+            (pattern(3, 5, 53, 29, 70), 8, up),
+        ] {
+            let got = img.resized_with_pad(size);
+            assert_eq!((got.height, got.width), (size, size));
+            for (i, (g, w)) in got.rgb.iter().zip(&want).enumerate() {
+                assert!(g.abs_diff(*w) <= 1, "{size}: byte {i}: {g} vs PIL {w}");
+            }
+        }
+        let same = pattern(4, 4, 3, 5, 7);
+        assert_eq!(same.resized_with_pad(4), same);
+    }
 
     #[test]
     fn push_window_shifts_the_history_by_one() {

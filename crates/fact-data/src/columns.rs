@@ -215,3 +215,36 @@ pub fn read_i64(batch: &RecordBatch, name: &str, path: &str) -> Result<Vec<i64>,
         .map(|v| v.values().to_vec())
         .ok_or_else(|| wrong(path, name, "int64", a.data_type()))
 }
+
+/// A float32 or float64 column as f64 values.
+pub fn read_f64(batch: &RecordBatch, name: &str, path: &str) -> Result<Vec<f64>, DataError> {
+    let a = column(batch, name, path)?;
+    if let Some(v) = a.as_any().downcast_ref::<arrow_array::Float64Array>() {
+        return Ok(v.values().to_vec());
+    }
+    a.as_any()
+        .downcast_ref::<Float32Array>()
+        .map(|v| v.values().iter().map(|&x| x as f64).collect())
+        .ok_or_else(|| wrong(path, name, "float32 or float64", a.data_type()))
+}
+
+/// An integer column of any width as i64 values.
+pub fn read_int(batch: &RecordBatch, name: &str, path: &str) -> Result<Vec<i64>, DataError> {
+    let a = column(batch, name, path)?;
+    arrow_cast_i64(a).ok_or_else(|| wrong(path, name, "an integer", a.data_type()))
+}
+
+fn arrow_cast_i64(a: &ArrayRef) -> Option<Vec<i64>> {
+    use arrow_array::{Int32Array, Int64Array, UInt32Array, UInt64Array};
+    let any = a.as_any();
+    if let Some(v) = any.downcast_ref::<Int64Array>() {
+        Some(v.values().to_vec())
+    } else if let Some(v) = any.downcast_ref::<Int32Array>() {
+        Some(v.values().iter().map(|&x| x as i64).collect())
+    } else if let Some(v) = any.downcast_ref::<UInt64Array>() {
+        Some(v.values().iter().map(|&x| x as i64).collect())
+    } else {
+        any.downcast_ref::<UInt32Array>()
+            .map(|v| v.values().iter().map(|&x| x as i64).collect())
+    }
+}

@@ -10,16 +10,19 @@
 
 mod columns;
 mod error;
+pub mod features;
 pub mod format;
 mod image;
 mod reader;
 mod source;
 pub mod stats;
+pub mod video;
 mod writer;
 
 pub use error::DataError;
+pub use features::{FeatureMap, Mapping, WrenchLayout};
 pub use image::{decode_png, encode_png};
-pub use reader::{Dataset, EpisodeInfo, read_simulator};
+pub use reader::{Dataset, EpisodeInfo, read_mapping, read_simulator};
 pub use source::LeRobotSource;
 pub use writer::{DatasetSpec, DatasetSummary, DatasetWriter, EpisodeRecord, Frame};
 

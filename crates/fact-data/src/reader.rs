@@ -17,7 +17,13 @@ use fact_core::{WINDOW_LEN, WRENCH_DIM, keys};
 use crate::DataError;
 use crate::columns;
 use crate::error::{io, pq};
-use crate::format::{self, CAMERAS, STAGING};
+use crate::features::{
+    Camera, FeatureMap, Mapping, WrenchLayout, default_cameras, resample_window,
+};
+use crate::format::{self, STAGING};
+
+/// The window of a frame of a dataset without F/T.
+static ZERO_WINDOW: [f32; WINDOW_LEN * WRENCH_DIM] = [0.0; WINDOW_LEN * WRENCH_DIM];
 
 /// One episode's metadata.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,11 +49,13 @@ pub struct Dataset {
     fps: f64,
     state_dim: usize,
     action_dim: usize,
-    image_shape: [usize; 2],
+    /// The keys read and their shapes.
+    mapping: Mapping,
     episodes: Vec<EpisodeInfo>,
     /// PNG bytes per camera, per frame.
     images: Vec<Vec<Vec<u8>>>,
     state: Vec<f32>,
+    /// One `(27, 6)` window per frame (empty without F/T).
     wrench: Vec<f32>,
     action: Vec<f32>,
     /// Episode position (into `episodes`) of each frame.
@@ -71,11 +79,6 @@ fn shape_of(f: &Value, path: &Path, key: &str, dtype: &[&str]) -> Result<Vec<usi
     let dt = f["dtype"]
         .as_str()
         .ok_or_else(|| bad("no `dtype`".into()))?;
-    if dt == "video" {
-        return Err(bad(
-            "stored as video; fact reads image features (PNG in parquet) only".into(),
-        ));
-    }
     if !dtype.contains(&dt) {
         return Err(bad(format!(
             "dtype {dt:?}, expected {}",
@@ -95,25 +98,15 @@ fn shape_of(f: &Value, path: &Path, key: &str, dtype: &[&str]) -> Result<Vec<usi
 }
 
 impl Dataset {
-    /// Opens and loads a dataset. Errors name the file and the feature.
+    /// Opens and loads a dataset with fact's own feature names. Errors name the file and the
+    /// feature.
     pub fn open(root: &Path) -> Result<Self, DataError> {
-        let info_path = format::info_file(root);
-        if !info_path.exists() {
-            let message = if root.join(STAGING).exists() {
-                "an unfinished collection (staged episodes, no meta/info.json): run `fact collect` again with the same arguments to finish it".to_string()
-            } else {
-                "not a LeRobot dataset: meta/info.json is missing".to_string()
-            };
-            return Err(DataError::Dataset {
-                path: root.display().to_string(),
-                message,
-            });
-        }
-        let text = std::fs::read_to_string(&info_path).map_err(io(&info_path))?;
-        let info: Value = serde_json::from_str(&text).map_err(|e| DataError::Json {
-            path: info_path.display().to_string(),
-            message: e.to_string(),
-        })?;
+        Self::open_with(root, &FeatureMap::default())
+    }
+
+    /// Opens and loads a dataset, reading the features `map` names.
+    pub fn open_with(root: &Path, map: &FeatureMap) -> Result<Self, DataError> {
+        let (info, info_path) = read_info(root)?;
         let jerr = |m: String| DataError::Json {
             path: info_path.display().to_string(),
             message: m,
@@ -135,97 +128,74 @@ impl Dataset {
         let fps = info["fps"]
             .as_f64()
             .ok_or_else(|| jerr("missing `fps`".into()))?;
-        let state = shape_of(
-            feature(&info, &info_path, keys::STATE)?,
-            &info_path,
-            keys::STATE,
-            &["float32", "float64"],
-        )?;
-        let action = shape_of(
-            feature(&info, &info_path, keys::ACTION)?,
-            &info_path,
-            keys::ACTION,
-            &["float32", "float64"],
-        )?;
-        let wrench = shape_of(
-            feature(&info, &info_path, keys::WRENCH)?,
-            &info_path,
-            keys::WRENCH,
-            &["float32", "float64"],
-        )?;
-        if wrench != format::WRENCH_SHAPE {
-            return Err(DataError::Feature {
-                path: info_path.display().to_string(),
-                feature: keys::WRENCH.into(),
-                message: format!("shape {wrench:?}, expected {:?}", format::WRENCH_SHAPE),
-            });
-        }
-        let mut image_shape = [0, 0];
-        for c in CAMERAS {
-            let s = shape_of(feature(&info, &info_path, c)?, &info_path, c, &["image"])?;
-            if s.len() != 3 || s[2] != 3 {
-                return Err(DataError::Feature {
-                    path: info_path.display().to_string(),
-                    feature: c.into(),
-                    message: format!("shape {s:?}, expected [height, width, 3]"),
-                });
-            }
-            image_shape = [s[0], s[1]];
-        }
-        let (state_dim, action_dim) = (
-            one_dim(&state, &info_path, keys::STATE)?,
-            one_dim(&action, &info_path, keys::ACTION)?,
-        );
+        let mapping = resolve(&info, &info_path, map, fps)?;
+        let (state_dim, action_dim) = (mapping.state.1, mapping.action.1);
         let tasks = read_tasks(&format::tasks_file(root))?;
         let mut ds = Dataset {
             root: root.to_path_buf(),
             fps,
             state_dim,
             action_dim,
-            image_shape,
             episodes: Vec::new(),
-            images: vec![Vec::new(); CAMERAS.len()],
+            images: vec![Vec::new(); mapping.cameras.len()],
             state: Vec::new(),
             wrench: Vec::new(),
             action: Vec::new(),
             frame_episode: Vec::new(),
+            mapping,
         };
+        let mut raw_wrench: Vec<f32> = Vec::new();
+        let mut timestamps: Vec<f64> = Vec::new();
         let mut episode_of_frame: Vec<i64> = Vec::new();
         let mut task_of_frame: Vec<i64> = Vec::new();
         for path in parquet_files(&root.join("data"))? {
             for batch in read_batches(&path)? {
                 let p = path.display().to_string();
-                for (c, cam) in CAMERAS.iter().enumerate() {
+                let m = &ds.mapping;
+                if m.cameras.iter().any(|c| c.video) {
+                    timestamps.extend(columns::read_f64(&batch, "timestamp", &p)?);
+                }
+                for (c, cam) in m.cameras.iter().enumerate().filter(|(_, c)| !c.video) {
                     ds.images[c].extend(columns::read_images(
-                        columns::column(&batch, cam, &p)?,
+                        columns::column(&batch, &cam.key, &p)?,
                         &p,
-                        cam,
+                        &cam.key,
                     )?);
                 }
+                let (state_key, action_key) = (m.state.0.as_str(), m.action.0.as_str());
                 let state = columns::read_vectors(
-                    columns::column(&batch, keys::STATE, &p)?,
+                    columns::column(&batch, state_key, &p)?,
                     state_dim,
                     &p,
-                    keys::STATE,
+                    state_key,
                 )?;
                 let action = columns::read_vectors(
-                    columns::column(&batch, keys::ACTION, &p)?,
+                    columns::column(&batch, action_key, &p)?,
                     action_dim,
                     &p,
-                    keys::ACTION,
+                    action_key,
                 )?;
-                let wrench = columns::read_matrices(
-                    columns::column(&batch, keys::WRENCH, &p)?,
-                    WINDOW_LEN,
-                    WRENCH_DIM,
-                    &p,
-                    keys::WRENCH,
-                )?;
+                let (wrench_key, wrench) = match (&m.wrench, m.wrench_layout) {
+                    (Some(k), WrenchLayout::Samples(n)) => {
+                        let col = columns::column(&batch, k, &p)?;
+                        let v = if m.wrench_rank == 1 {
+                            columns::read_vectors(col, WRENCH_DIM, &p, k)?
+                        } else {
+                            columns::read_matrices(col, n, WRENCH_DIM, &p, k)?
+                        };
+                        (k.as_str(), v)
+                    }
+                    _ => ("", Vec::new()),
+                };
+                let wrench_width = match m.wrench_layout {
+                    WrenchLayout::Samples(n) => n * WRENCH_DIM,
+                    WrenchLayout::Absent => 1,
+                };
                 // A NaN or infinity would train to an unloadable checkpoint.
                 for (name, values, width) in [
-                    (keys::STATE, &state, state_dim),
-                    (keys::ACTION, &action, action_dim),
-                    (keys::WRENCH, &wrench, WINDOW_LEN * WRENCH_DIM),
+                    (state_key, &state, state_dim),
+                    (action_key, &action, action_dim),
+                    (wrench_key, &wrench, wrench_width),
                 ] {
                     if let Some(k) = values.iter().position(|v| !v.is_finite()) {
                         let row = k / width.max(1);
@@ -251,7 +221,7 @@ impl Dataset {
                 }
                 ds.state.extend(state);
                 ds.action.extend(action);
-                ds.wrench.extend(wrench);
+                raw_wrench.extend(wrench);
                 let index = columns::read_i64(&batch, "index", &p)?;
                 let start = episode_of_frame.len() as i64;
                 if let Some(k) = index
@@ -314,6 +284,21 @@ impl Dataset {
                 ds.episodes.len()
             )));
         }
+        for c in 0..ds.mapping.cameras.len() {
+            if ds.mapping.cameras[c].video {
+                ds.images[c] = video_frames(
+                    root,
+                    &info,
+                    &ds.mapping.cameras[c],
+                    &ds.episodes,
+                    &timestamps,
+                )?;
+            }
+        }
+        ds.wrench = match ds.mapping.wrench_layout {
+            WrenchLayout::Samples(WINDOW_LEN) | WrenchLayout::Absent => raw_wrench,
+            WrenchLayout::Samples(k) => windows(&raw_wrench, k, &ds.episodes),
+        };
         Ok(ds)
     }
 
@@ -350,9 +335,17 @@ impl Dataset {
     pub fn action_dim(&self) -> usize {
         self.action_dim
     }
-    /// Image height and width.
-    pub fn image_shape(&self) -> [usize; 2] {
-        self.image_shape
+    /// The features read, with their shapes.
+    pub fn mapping(&self) -> &Mapping {
+        &self.mapping
+    }
+    /// Cameras.
+    pub fn cameras(&self) -> usize {
+        self.mapping.cameras.len()
+    }
+    /// Whether the dataset has F/T (without, every window reads zero).
+    pub fn has_wrench(&self) -> bool {
+        self.mapping.wrench_layout.present()
     }
     /// The episode (position in [`Dataset::episodes`]) of a frame.
     pub fn episode_of(&self, frame: usize) -> &EpisodeInfo {
@@ -370,15 +363,331 @@ impl Dataset {
     pub fn action(&self, frame: usize) -> &[f32] {
         &self.action[frame * self.action_dim..(frame + 1) * self.action_dim]
     }
-    /// F/T window of a frame, `(27, 6)`.
+    /// F/T window of a frame, `(27, 6)` (zeros in a dataset without F/T).
     pub fn wrench(&self, frame: usize) -> &[f32] {
         let n = WINDOW_LEN * WRENCH_DIM;
+        if self.wrench.is_empty() {
+            return &ZERO_WINDOW;
+        }
         &self.wrench[frame * n..(frame + 1) * n]
     }
     /// PNG bytes of camera `cam` at a frame.
     pub fn png(&self, cam: usize, frame: usize) -> &[u8] {
         &self.images[cam][frame]
     }
+}
+
+/// Every frame's `k` F/T samples as a window of 27 ([`resample_window`]), each episode's first
+/// frame starting from its own first sample.
+fn windows(raw: &[f32], k: usize, episodes: &[EpisodeInfo]) -> Vec<f32> {
+    let (per, n) = (k * WRENCH_DIM, WINDOW_LEN * WRENCH_DIM);
+    let mut out = vec![0.0; raw.len() / per * n];
+    for ep in episodes {
+        for f in ep.frames.clone() {
+            let prev = if f == ep.frames.start {
+                &raw[f * per..f * per + WRENCH_DIM]
+            } else {
+                &raw[f * per - WRENCH_DIM..f * per]
+            };
+            resample_window(
+                prev,
+                &raw[f * per..(f + 1) * per],
+                &mut out[f * n..(f + 1) * n],
+            );
+        }
+    }
+    out
+}
+
+/// LeRobot's default `tolerance_s`: how far a frame's timestamp may be from the decoded video
+/// frame that stands for it.
+pub const VIDEO_TOLERANCE_S: f64 = 1e-4;
+
+/// Where an episode's frames of one camera are: the video file and the time in it of the
+/// episode's first frame (`videos/KEY/chunk_index`, `file_index`, `from_timestamp` in
+/// `meta/episodes`).
+#[derive(Debug, Clone, PartialEq)]
+struct VideoSpan {
+    file: PathBuf,
+    from: f64,
+}
+
+/// Every frame of camera `cam` (stored as video) as PNG bytes, in frame order: each video
+/// file decoded once, each frame the decoded frame at the episode's `from_timestamp` plus the
+/// frame's `timestamp`, within [`VIDEO_TOLERANCE_S`], as LeRobot's loader picks it.
+fn video_frames(
+    root: &Path,
+    info: &Value,
+    cam: &Camera,
+    episodes: &[EpisodeInfo],
+    timestamps: &[f64],
+) -> Result<Vec<Vec<u8>>, DataError> {
+    let spans = read_video_spans(root, info, &cam.key)?;
+    // Queries per file: (time in the file, frame).
+    let mut by_file: std::collections::BTreeMap<PathBuf, Vec<(f64, usize)>> = Default::default();
+    for ep in episodes {
+        let span = spans.get(&ep.index).ok_or_else(|| DataError::Feature {
+            path: root
+                .join(format::META)
+                .join("episodes")
+                .display()
+                .to_string(),
+            feature: format!("videos/{}/from_timestamp", cam.key),
+            message: format!("episode {} has no video location", ep.index),
+        })?;
+        let q = by_file.entry(span.file.clone()).or_default();
+        q.extend(ep.frames.clone().map(|f| (span.from + timestamps[f], f)));
+    }
+    let mut out: Vec<Vec<u8>> = vec![Vec::new(); timestamps.len()];
+    for (file, mut queries) in by_file {
+        queries.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut found = vec![false; queries.len()];
+        let mut decoded: Vec<f64> = Vec::new();
+        crate::video::decode_mp4(&file, |frame| {
+            decoded.push(frame.time);
+            let lo = queries.partition_point(|q| q.0 <= frame.time - VIDEO_TOLERANCE_S);
+            let mut png: Option<Vec<u8>> = None;
+            for k in lo..queries.len() {
+                let (t, f) = queries[k];
+                if t >= frame.time + VIDEO_TOLERANCE_S {
+                    break;
+                }
+                if [frame.image.height, frame.image.width] != cam.shape {
+                    return Err(DataError::Feature {
+                        path: file.display().to_string(),
+                        feature: cam.key.clone(),
+                        message: format!(
+                            "frames are {} x {}, info.json says {:?}",
+                            frame.image.height, frame.image.width, cam.shape
+                        ),
+                    });
+                }
+                if png.is_none() {
+                    png = Some(crate::encode_png(&frame.image)?);
+                }
+                out[f] = png.clone().unwrap_or_default();
+                found[k] = true;
+            }
+            Ok(())
+        })?;
+        if let Some(k) = found.iter().position(|&x| !x) {
+            let (t, f) = queries[k];
+            let nearest = decoded
+                .iter()
+                .min_by(|a, b| (*a - t).abs().total_cmp(&(*b - t).abs()))
+                .copied();
+            let ep = episodes
+                .iter()
+                .find(|e| e.frames.contains(&f))
+                .map_or(0, |e| e.index);
+            return Err(DataError::Feature {
+                path: file.display().to_string(),
+                feature: cam.key.clone(),
+                message: format!(
+                    "episode {ep}, frame {f}: no video frame within {VIDEO_TOLERANCE_S} s of t = {t:.5} s \
+                     (the nearest of the file's {} frames is at {})",
+                    decoded.len(),
+                    nearest.map_or("none".to_string(), |n| format!("{n:.5} s"))
+                ),
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// The video file and start time of every episode of camera `key`.
+fn read_video_spans(
+    root: &Path,
+    info: &Value,
+    key: &str,
+) -> Result<std::collections::BTreeMap<usize, VideoSpan>, DataError> {
+    let info_path = format::info_file(root);
+    let template = info["video_path"].as_str().ok_or_else(|| DataError::Json {
+        path: info_path.display().to_string(),
+        message: format!("`{key}` is a video feature but `video_path` is missing"),
+    })?;
+    let dir = root.join(format::META).join("episodes");
+    let mut out = std::collections::BTreeMap::new();
+    for path in parquet_files(&dir)? {
+        for batch in read_batches(&path)? {
+            let p = path.display().to_string();
+            let idx = columns::read_int(&batch, "episode_index", &p)?;
+            let chunk = columns::read_int(&batch, &format!("videos/{key}/chunk_index"), &p)?;
+            let file = columns::read_int(&batch, &format!("videos/{key}/file_index"), &p)?;
+            let from = columns::read_f64(&batch, &format!("videos/{key}/from_timestamp"), &p)?;
+            for k in 0..idx.len() {
+                let rel = fill_template(template, key, chunk[k], file[k]).map_err(|m| {
+                    DataError::Json {
+                        path: info_path.display().to_string(),
+                        message: format!("video_path {template:?}: {m}"),
+                    }
+                })?;
+                out.insert(
+                    idx[k] as usize,
+                    VideoSpan {
+                        file: root.join(rel),
+                        from: from[k],
+                    },
+                );
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// LeRobot's `video_path` template (a Python format string such as
+/// `videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4`) filled in.
+fn fill_template(template: &str, key: &str, chunk: i64, file: i64) -> Result<String, String> {
+    let mut out = String::new();
+    let mut rest = template;
+    while let Some(open) = rest.find('{') {
+        out.push_str(&rest[..open]);
+        let close = rest[open..]
+            .find('}')
+            .ok_or_else(|| "an unclosed `{`".to_string())?
+            + open;
+        let field = &rest[open + 1..close];
+        let (name, spec) = field.split_once(':').unwrap_or((field, ""));
+        let value = match name {
+            "video_key" => key.to_string(),
+            "chunk_index" => chunk.to_string(),
+            "file_index" => file.to_string(),
+            other => return Err(format!("unknown field `{other}`")),
+        };
+        let width = match spec.strip_suffix('d') {
+            Some(w) if !w.is_empty() => w
+                .trim_start_matches('0')
+                .parse::<usize>()
+                .map_err(|_| format!("format `{spec}`"))?,
+            _ if spec.is_empty() => 0,
+            _ => return Err(format!("format `{spec}`")),
+        };
+        out.push_str(&format!("{value:0>width$}"));
+        rest = &rest[close + 1..];
+    }
+    out.push_str(rest);
+    Ok(out)
+}
+
+/// Resolves `map` against `info.json`: every named feature must exist with a usable dtype and
+/// shape.
+fn resolve(info: &Value, path: &Path, map: &FeatureMap, fps: f64) -> Result<Mapping, DataError> {
+    let bad = |key: &str, message: String| DataError::Feature {
+        path: path.display().to_string(),
+        feature: key.into(),
+        message,
+    };
+    let features = info["features"]
+        .as_object()
+        .ok_or_else(|| bad("features", "missing or not an object".into()))?;
+    let mut visual: Vec<String> = features
+        .iter()
+        .filter(|(_, f)| matches!(f["dtype"].as_str(), Some("image" | "video")))
+        .map(|(k, _)| k.clone())
+        .collect();
+    visual.sort();
+    let names = if map.cameras.is_empty() {
+        default_cameras(&visual)
+    } else {
+        map.cameras.clone()
+    };
+    if names.is_empty() {
+        return Err(bad(
+            "cameras",
+            "the dataset has no image or video features, and a policy needs at least one camera"
+                .into(),
+        ));
+    }
+    let mut cameras = Vec::new();
+    for c in &names {
+        let f = feature(info, path, c)?;
+        let s = shape_of(f, path, c, &["image", "video"])?;
+        if s.len() != 3 || s[2] != 3 || s[0] == 0 || s[1] == 0 {
+            return Err(bad(c, format!("shape {s:?}, expected [height, width, 3]")));
+        }
+        cameras.push(Camera {
+            key: c.clone(),
+            shape: [s[0], s[1]],
+            video: f["dtype"] == "video",
+        });
+    }
+    let vector = |key: &str| -> Result<(String, usize), DataError> {
+        let s = shape_of(
+            feature(info, path, key)?,
+            path,
+            key,
+            &["float32", "float64"],
+        )?;
+        Ok((key.to_string(), one_dim(&s, path, key)?))
+    };
+    let (state, action) = (vector(&map.state)?, vector(&map.action)?);
+    let wrench = match &map.wrench {
+        Some(k) => Some(k.clone()),
+        None => features
+            .contains_key(keys::WRENCH)
+            .then(|| keys::WRENCH.to_string()),
+    };
+    let (wrench_layout, wrench_rank) = match &wrench {
+        None => (WrenchLayout::Absent, 0),
+        Some(k) => {
+            let s = shape_of(feature(info, path, k)?, path, k, &["float32", "float64"])?;
+            match s.as_slice() {
+                [WRENCH_DIM] => (WrenchLayout::Samples(1), 1),
+                [n, WRENCH_DIM] if *n > 0 => (WrenchLayout::Samples(*n), 2),
+                _ => {
+                    return Err(bad(
+                        k,
+                        format!(
+                            "shape {s:?}: F/T must be ({WRENCH_DIM},) per frame or (k, {WRENCH_DIM}) \
+                             samples per frame (fx fy fz tx ty tz)"
+                        ),
+                    ));
+                }
+            }
+        }
+    };
+    Ok(Mapping {
+        cameras,
+        state,
+        action,
+        wrench,
+        wrench_layout,
+        wrench_rank,
+        fps,
+    })
+}
+
+/// `meta/info.json` of the dataset at `root`, and its path.
+fn read_info(root: &Path) -> Result<(Value, PathBuf), DataError> {
+    let info_path = format::info_file(root);
+    if !info_path.exists() {
+        let message = if root.join(STAGING).exists() {
+            "an unfinished collection (staged episodes, no meta/info.json): run `fact collect` again with the same arguments to finish it".to_string()
+        } else {
+            "not a LeRobot dataset: meta/info.json is missing".to_string()
+        };
+        return Err(DataError::Dataset {
+            path: root.display().to_string(),
+            message,
+        });
+    }
+    let text = std::fs::read_to_string(&info_path).map_err(io(&info_path))?;
+    let info: Value = serde_json::from_str(&text).map_err(|e| DataError::Json {
+        path: info_path.display().to_string(),
+        message: e.to_string(),
+    })?;
+    Ok((info, info_path))
+}
+
+/// The features `map` names in the dataset at `root`, resolved against its `meta/info.json`
+/// alone (the data files are not read).
+pub fn read_mapping(root: &Path, map: &FeatureMap) -> Result<Mapping, DataError> {
+    let (info, info_path) = read_info(root)?;
+    let fps = info["fps"].as_f64().ok_or_else(|| DataError::Json {
+        path: info_path.display().to_string(),
+        message: "missing `fps`".into(),
+    })?;
+    resolve(&info, &info_path, map, fps)
 }
 
 fn one_dim(shape: &[usize], path: &Path, key: &str) -> Result<usize, DataError> {
@@ -571,5 +880,30 @@ pub fn read_simulator(root: &Path) -> Result<Option<serde_json::Value>, DataErro
             }),
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(io(&p)(e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fill_template;
+
+    #[test]
+    fn video_path_templates_fill_as_python_formats_them() {
+        let t = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
+        assert_eq!(
+            fill_template(t, "observation.images.top", 0, 12).unwrap(),
+            "videos/observation.images.top/chunk-000/file-012.mp4"
+        );
+        assert_eq!(
+            fill_template("v/{file_index}.mp4", "k", 1, 7).unwrap(),
+            "v/7.mp4"
+        );
+        assert!(
+            fill_template("v/{episode}.mp4", "k", 0, 0)
+                .unwrap_err()
+                .contains("episode")
+        );
+        assert!(fill_template("v/{file_index:3x}.mp4", "k", 0, 0).is_err());
+        assert!(fill_template("v/{file_index", "k", 0, 0).is_err());
     }
 }

@@ -9,7 +9,6 @@ use fact_core::{
     ActionChunk, CoreError, ForceWindow, HISTORY_LEN, Observation, Sample, SampleSource,
 };
 
-use crate::format::CAMERAS;
 use crate::image::decode_png;
 use crate::reader::Dataset;
 
@@ -108,9 +107,10 @@ impl SampleSource for LeRobotSource {
         let history: Vec<ForceWindow> = (0..HISTORY_LEN)
             .map(|k| window((index + k).saturating_sub(HISTORY_LEN).max(start)))
             .collect();
-        let mut images = Vec::with_capacity(CAMERAS.len());
-        for (c, cam) in CAMERAS.iter().enumerate() {
-            let what = format!("{} frame {index} {cam}", d.root().display());
+        let cameras = &d.mapping().cameras;
+        let mut images = Vec::with_capacity(cameras.len());
+        for (c, cam) in cameras.iter().enumerate() {
+            let what = format!("{} frame {index} {}", d.root().display(), cam.key);
             images.push(
                 decode_png(d.png(c, index), &what).map_err(|e| CoreError::Source {
                     source_name: self.describe(),

@@ -57,6 +57,32 @@ impl FloatStats {
             .collect()
     }
 
+    /// The `stats.json` entry of a feature of `shape` (its dimensions row-major): every
+    /// statistic nested to that shape, `count` the number of rows (frames), as LeRobot's
+    /// `compute_stats` gives for a multi-dimensional feature.
+    pub fn to_json_shaped(&self, shape: &[usize]) -> Value {
+        fn nest(flat: &[Value], shape: &[usize]) -> Value {
+            match shape {
+                [] | [_] => Value::Array(flat.to_vec()),
+                [_, rest @ ..] => {
+                    let inner: usize = rest.iter().product();
+                    Value::Array(flat.chunks(inner.max(1)).map(|c| nest(c, rest)).collect())
+                }
+            }
+        }
+        let mut obj = self.to_json();
+        if let Value::Object(m) = &mut obj {
+            for (k, v) in m.iter_mut() {
+                if k != "count" {
+                    if let Value::Array(flat) = v {
+                        *v = nest(flat, shape);
+                    }
+                }
+            }
+        }
+        obj
+    }
+
     /// The `stats.json` entry.
     pub fn to_json(&self) -> Value {
         let m = self.moments();

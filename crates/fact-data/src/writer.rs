@@ -419,7 +419,13 @@ impl DatasetWriter {
         let schema = Arc::new(Schema::new(self.frame_fields()));
         let mut state_stats = FloatStats::new(self.spec.state_names.len());
         let mut action_stats = FloatStats::new(self.spec.action_names.len());
-        let mut wrench_stats = FloatStats::new(WRENCH_DIM);
+        // Per window sample and axis, counted per frame, as LeRobot counts a (27, 6) feature.
+        let mut wrench_stats = FloatStats::new(WINDOW_LEN * WRENCH_DIM);
+        // The index columns, which LeRobot's writer gives statistics too.
+        let mut index_stats: Vec<(&str, FloatStats)> = INDEX_COLUMNS
+            .iter()
+            .map(|&c| (c, FloatStats::new(1)))
+            .collect();
         let mut image_stats: Vec<ImageStats> = vec![ImageStats::default(); CAMERAS.len()];
         let mut ep_rows: Vec<EpisodeRow> = Vec::new();
         let (mut file_index, mut frames_total, mut file_bytes) = (0usize, 0usize, 0usize);
@@ -462,6 +468,18 @@ impl DatasetWriter {
             state_stats.add(&state);
             action_stats.add(&action);
             wrench_stats.add(&wrench);
+            let timestamps = columns::read_f64(&batch, "timestamp", &p)?;
+            let frame_index = columns::read_int(&batch, "frame_index", &p)?;
+            for (name, st) in index_stats.iter_mut() {
+                let v: Vec<f32> = match *name {
+                    "timestamp" => timestamps.iter().map(|&t| t as f32).collect(),
+                    "frame_index" => frame_index.iter().map(|&i| i as f32).collect(),
+                    "episode_index" => vec![e as f32; n],
+                    "index" => (frames_total..frames_total + n).map(|i| i as f32).collect(),
+                    _ => vec![task_index as f32; n],
+                };
+                st.add(&v);
+            }
             let mut png_bytes = 0;
             for (c, cam) in CAMERAS.iter().enumerate() {
                 for png in columns::read_images(columns::column(&batch, cam, &p)?, &p, cam)? {
@@ -547,7 +565,13 @@ impl DatasetWriter {
             stats.insert(c.to_string(), s.to_json());
         }
         stats.insert(keys::STATE.into(), state_stats.to_json());
-        stats.insert(keys::WRENCH.into(), wrench_stats.to_json());
+        stats.insert(
+            keys::WRENCH.into(),
+            wrench_stats.to_json_shaped(&format::WRENCH_SHAPE),
+        );
+        for (name, st) in &index_stats {
+            stats.insert(name.to_string(), st.to_json());
+        }
         stats.insert(keys::ACTION.into(), action_stats.to_json());
         let stats_path = format::stats_file(&self.root);
         atomic_write(
@@ -597,6 +621,15 @@ impl DatasetWriter {
 
 /// Per-episode `[mean, std, min, max]` per dimension and the count.
 type EpStats = (Vec<[f64; 4]>, usize);
+
+/// The index columns of every frame, whose statistics `stats.json` carries as LeRobot's does.
+const INDEX_COLUMNS: [&str; 5] = [
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
 
 fn stats_of(values: &[f32], dim: usize) -> EpStats {
     let mut s = FloatStats::new(dim);

@@ -77,10 +77,19 @@ fn a_dataset_round_trips() {
     let ds = Dataset::open(dir.path()).unwrap();
     assert_eq!(ds.len(), 15);
     assert_eq!(ds.episodes().len(), 3);
+    assert_eq!((ds.state_dim(), ds.action_dim(), ds.cameras()), (3, 2, 2));
+    let m = ds.mapping();
     assert_eq!(
-        (ds.state_dim(), ds.action_dim(), ds.image_shape()),
-        (3, 2, [8, 6])
+        m.cameras
+            .iter()
+            .map(|c| (c.key.as_str(), c.shape))
+            .collect::<Vec<_>>(),
+        [
+            ("observation.images.exterior", [8, 6]),
+            ("observation.images.wrist", [8, 6])
+        ]
     );
+    assert_eq!(m.wrench_layout, fact_data::WrenchLayout::Samples(27));
     let ep1 = &ds.episodes()[1];
     assert_eq!(ep1.frames, 5..8);
     assert_eq!(ep1.task, "push the button until it latches");
@@ -134,13 +143,30 @@ fn a_dataset_round_trips() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("meta/stats.json")).unwrap())
             .unwrap();
     assert_eq!(stats["observation.state"]["count"][0], 15);
-    assert_eq!(
-        stats["observation.wrench"]["mean"]
-            .as_array()
-            .unwrap()
-            .len(),
-        6
-    );
+    // The wrench's statistics per window sample and axis, counted per frame, as LeRobot
+    // counts a (27, 6) feature.
+    let w = &stats["observation.wrench"];
+    assert_eq!(w["count"][0], 15);
+    let mean = w["mean"].as_array().unwrap();
+    assert_eq!(mean.len(), 27);
+    assert!(mean.iter().all(|r| r.as_array().unwrap().len() == 6));
+    let (first, last) = (mean[0][0].as_f64().unwrap(), mean[26][5].as_f64().unwrap());
+    assert!((first - 17034.0 / 15.0).abs() < 1e-3, "{first}");
+    assert!((last - first - 0.161).abs() < 1e-3, "{first} {last}");
+    assert_eq!(w["q99"].as_array().unwrap().len(), 27);
+    // The index columns carry statistics too, as in LeRobot's stats.json.
+    for (col, max) in [
+        ("index", 14.0),
+        ("episode_index", 2.0),
+        ("frame_index", 6.0),
+        ("task_index", 1.0),
+    ] {
+        assert_eq!(stats[col]["count"][0], 15, "{col}");
+        assert_eq!(stats[col]["max"][0].as_f64(), Some(max), "{col}");
+        assert_eq!(stats[col]["min"][0].as_f64(), Some(0.0), "{col}");
+    }
+    let t = stats["timestamp"]["max"][0].as_f64().unwrap();
+    assert!((t - 6.0 / 15.0).abs() < 1e-6, "{t}");
     assert_eq!(
         stats["observation.images.exterior"]["mean"]
             .as_array()
@@ -324,9 +350,31 @@ fn bad_datasets_give_errors_naming_file_and_feature() {
     v["features"]
         .as_object_mut()
         .unwrap()
-        .remove("observation.wrench");
+        .remove("observation.state");
     std::fs::write(&info_path, v.to_string()).unwrap();
     let err = Dataset::open(dir.path()).unwrap_err().to_string();
+    assert!(
+        err.contains("observation.state") && err.contains("info.json"),
+        "{err}"
+    );
+    // Without its F/T feature the dataset reads as one without F/T (force-free methods only);
+    // a wrench named in the feature map must be there.
+    let mut v: serde_json::Value = serde_json::from_str(&info).unwrap();
+    v["features"]
+        .as_object_mut()
+        .unwrap()
+        .remove("observation.wrench");
+    std::fs::write(&info_path, v.to_string()).unwrap();
+    let ds = Dataset::open(dir.path()).unwrap();
+    assert!(!ds.has_wrench());
+    assert!(ds.wrench(0).iter().all(|&x| x == 0.0));
+    let named = fact_data::FeatureMap {
+        wrench: Some("observation.wrench".into()),
+        ..Default::default()
+    };
+    let err = Dataset::open_with(dir.path(), &named)
+        .unwrap_err()
+        .to_string();
     assert!(
         err.contains("observation.wrench") && err.contains("info.json"),
         "{err}"
@@ -340,13 +388,16 @@ fn bad_datasets_give_errors_naming_file_and_feature() {
         err.contains("observation.state") && err.contains("int64"),
         "{err}"
     );
-    // Video features are refused clearly.
+    // A video feature without its videos is refused clearly.
     let mut v: serde_json::Value = serde_json::from_str(&info).unwrap();
     v["features"]["observation.images.wrist"]["dtype"] = "video".into();
+    v["video_path"] = serde_json::Value::Null;
     std::fs::write(&info_path, v.to_string()).unwrap();
     let err = Dataset::open(dir.path()).unwrap_err().to_string();
     assert!(
-        err.contains("observation.images.wrist") && err.contains("video"),
+        err.contains("observation.images.wrist")
+            && err.contains("video_path")
+            && err.contains("info.json"),
         "{err}"
     );
     std::fs::write(&info_path, &info).unwrap();

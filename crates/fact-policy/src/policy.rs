@@ -17,17 +17,21 @@ use crate::model::PolicyModel;
 use crate::normalize::NormStats;
 use crate::tokenizer::Tokenizer;
 
-/// Resize an image to `size x size` (nearest neighbour) and map it to `(3, size, size)` floats
-/// in [-1, 1], appended to `out`.
+/// Map an image to `(3, size, size)` floats in [-1, 1], appended to `out`; an image of
+/// another size is first resized as openpi's `resize_with_pad` does
+/// ([`Image::resized_with_pad`]: bilinear, aspect ratio kept, padded with black), in
+/// training and serving alike.
 pub fn push_image(img: &Image, size: usize, out: &mut Vec<f32>) {
+    let resized;
+    let img = if img.height == size && img.width == size {
+        img
+    } else {
+        resized = img.resized_with_pad(size);
+        &resized
+    };
     for ch in 0..3 {
-        for y in 0..size {
-            let sy = (y * img.height) / size;
-            for x in 0..size {
-                let sx = (x * img.width) / size;
-                let v = img.rgb[(sy * img.width + sx) * 3 + ch];
-                out.push(v as f32 / 127.5 - 1.0);
-            }
+        for px in img.rgb.chunks_exact(3) {
+            out.push(px[ch] as f32 / 127.5 - 1.0);
         }
     }
 }

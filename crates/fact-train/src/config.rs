@@ -56,12 +56,17 @@ impl Default for OptimConfig {
 pub enum SourceConfig {
     /// Synthetic samples whose chunks are a known function of the observation.
     Synthetic(SyntheticConfig),
-    /// LeRobot v3.0 datasets with fact's features (from `fact collect`), one after the other:
+    /// LeRobot v3.0 datasets (from `fact collect`, or recorded elsewhere), one after the other:
     /// several tasks' datasets make the multi-task pretraining set. Relative paths are taken
     /// from the working directory.
     Lerobot {
         /// Dataset folders.
         paths: Vec<String>,
+        /// Which of the datasets' features are the cameras, state, action and F/T (default
+        /// fact's own names). The policy's state and action widths and its camera count follow
+        /// the data ([`crate::fit_to_data`]).
+        #[serde(default, skip_serializing_if = "fact_data::FeatureMap::is_default")]
+        features: fact_data::FeatureMap,
     },
 }
 

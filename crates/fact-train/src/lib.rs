@@ -37,13 +37,53 @@ pub fn build_source_with_goals(
     let policy = config.policy_config()?;
     Ok(match &config.source {
         SourceConfig::Synthetic(s) => Arc::new(SyntheticSource::new(s.clone(), &policy)),
-        SourceConfig::Lerobot { paths } => lerobot_source(paths, &policy, goals)?,
+        SourceConfig::Lerobot { paths, features } => {
+            lerobot_source(paths, features, &policy, goals)?
+        }
     })
+}
+
+/// The policy of `config` with its state and action widths and its camera count taken from
+/// its LeRobot datasets (their `meta/info.json`, read through the source's feature map), so a
+/// preset trains on a dataset of any widths; the config is returned unchanged for synthetic
+/// data and where the preset already fits. Call before training: the stored config then says
+/// what was trained.
+pub fn fit_to_data(config: &mut TrainConfig) -> Result<(), TrainError> {
+    let SourceConfig::Lerobot { paths, features } = &config.source else {
+        return Ok(());
+    };
+    let Some(first) = paths.first() else {
+        return Ok(());
+    };
+    let m = fact_data::read_mapping(std::path::Path::new(first), features).map_err(|e| {
+        TrainError::Config {
+            path: first.clone(),
+            message: e.to_string(),
+        }
+    })?;
+    let mut policy = config.policy_config()?;
+    let fitted = (m.state.1, m.action.1, m.cameras.len());
+    if (policy.state_dim, policy.action_dim, policy.vision.cameras) == fitted {
+        return Ok(());
+    }
+    tracing::info!(
+        "{first}: the policy takes state {}, action {} and {} cameras from the data (the preset has {}, {} and {})",
+        fitted.0,
+        fitted.1,
+        fitted.2,
+        policy.state_dim,
+        policy.action_dim,
+        policy.vision.cameras
+    );
+    (policy.state_dim, policy.action_dim, policy.vision.cameras) = fitted;
+    config.policy = Some(policy);
+    config.policy_config().map(|_| ())
 }
 
 /// Opens the datasets and checks them against the policy's shapes.
 fn lerobot_source(
     paths: &[String],
+    features: &fact_data::FeatureMap,
     policy: &fact_policy::PolicyConfig,
     goals: Option<GoalsOf<'_>>,
 ) -> Result<Arc<dyn SampleSource>, TrainError> {
@@ -55,23 +95,33 @@ fn lerobot_source(
     }
     let mut datasets = Vec::new();
     for p in paths {
-        let ds =
-            fact_data::Dataset::open(std::path::Path::new(p)).map_err(|e| TrainError::Config {
+        let ds = fact_data::Dataset::open_with(std::path::Path::new(p), features).map_err(|e| {
+            TrainError::Config {
                 path: p.clone(),
                 message: e.to_string(),
-            })?;
-        let want = (
-            policy.state_dim,
-            policy.action_dim,
-            [policy.vision.image_size, policy.vision.image_size],
-        );
-        let got = (ds.state_dim(), ds.action_dim(), ds.image_shape());
-        if want != got || policy.vision.cameras != fact_data::format::CAMERAS.len() {
+            }
+        })?;
+        let want = (policy.state_dim, policy.action_dim, policy.vision.cameras);
+        let got = (ds.state_dim(), ds.action_dim(), ds.cameras());
+        if want != got {
             return Err(TrainError::Config {
                 path: p.clone(),
                 message: format!(
-                    "the dataset has state {}, action {}, images {:?} x 2, the policy expects state {}, action {}, images {:?} x {}",
-                    got.0, got.1, got.2, want.0, want.1, want.2, policy.vision.cameras
+                    "the dataset has state {}, action {} and {} cameras, the policy expects state {}, action {} and {} cameras",
+                    got.0, got.1, got.2, want.0, want.1, want.2
+                ),
+            });
+        }
+        if policy.force.enabled() && !ds.has_wrench() {
+            return Err(TrainError::Config {
+                path: p.clone(),
+                message: format!(
+                    "the dataset has no F/T feature ({}), and the {} force method reads one: train a force-free method on it, or name its F/T feature in the source's `features.wrench`",
+                    features.wrench.as_deref().map_or_else(
+                        || format!("no `{}`", fact_core::keys::WRENCH),
+                        |k| format!("`{k}`")
+                    ),
+                    policy.force.label()
                 ),
             });
         }

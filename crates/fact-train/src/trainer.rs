@@ -742,7 +742,7 @@ impl Trainer {
 /// The first dataset's recorded simulator settings as JSON text (none for synthetic data, for
 /// datasets recorded elsewhere, or where the file cannot be read, which is logged).
 fn recorded_simulator(config: &TrainConfig) -> Option<String> {
-    let crate::SourceConfig::Lerobot { paths } = &config.source else {
+    let crate::SourceConfig::Lerobot { paths, .. } = &config.source else {
         return None;
     };
     match fact_data::read_simulator(Path::new(paths.first()?)) {

@@ -1,0 +1,139 @@
+#!/usr/bin/env python3
+"""Writes the LeRobot video fixture that fact's tests read
+(crates/fact-data/tests/fixtures/lerobot-video/), with LeRobot's own dataset writer.
+
+The dataset is what another robot's recording looks like: two cameras stored as AV1 video in
+MP4 (LeRobot's default encoder, libsvtav1, yuv420p), of two sizes, named as that robot names
+them; a 7-dimensional state `observation.joints`, a 4-dimensional `action`, and F/T as one (6,)
+reading per frame, `observation.ft`. Three episodes of 6, 5 and 7 frames at 10 fps, so the
+video files hold several episodes one after the other (from_timestamp > 0).
+
+Beside it, `lerobot-video-decoded/<camera>.rgb` holds every frame as LeRobot's own video decoder returns it
+(`decode_video_frames`, its pyav backend, at each frame's timestamp with its tolerance), so
+fact's decoder can be checked against LeRobot's pixel for pixel.
+
+Run it with the standalone `lerobot-dataset` package (LeRobot's dataset code, 0.4.4 on PyPI),
+which needs torch and torchvision:
+
+    python3 -m venv /tmp/lr && /tmp/lr/bin/pip install lerobot-dataset==0.4.4 torch torchvision
+    /tmp/lr/bin/python scripts/make_lerobot_video_fixture.py
+
+The output is committed; the tests need neither Python nor the network.
+"""
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+OUT = ROOT / "crates/fact-data/tests/fixtures/lerobot-video"
+FPS = 10
+LENS = [6, 5, 7]
+CAMERAS = {"observation.images.front": (36, 48), "observation.images.hand": (32, 32)}
+
+
+def picture(h, w, e, f, c):
+    """A smooth picture that moves with the frame: gradients plus a moving square, so AV1 at
+    LeRobot's settings keeps it close and a wrong frame is easy to tell."""
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.zeros((h, w, 3), np.uint8)
+    img[..., 0] = (x * 255 // max(w - 1, 1) + 20 * f) % 256
+    img[..., 1] = (y * 255 // max(h - 1, 1) + 40 * e) % 256
+    img[..., 2] = 60 + 30 * c
+    s = 4 + f % 3
+    y0, x0 = (2 + 2 * f) % (h - s), (3 + 3 * f + 5 * e) % (w - s)
+    img[y0 : y0 + s, x0 : x0 + s] = [250, 250, 20]
+    return img
+
+
+def decode_like_lerobot(path, timestamps, tolerance_s):
+    """LeRobot's `decode_video_frames_torchvision` with its pyav backend, written against PyAV
+    directly because the torchvision.io.VideoReader it calls is gone from current torchvision
+    (and torchcodec, LeRobot's other backend, needs FFmpeg's shared libraries installed): seek
+    to the key frame before the first timestamp, decode up to the last, take for each
+    timestamp the closest decoded frame, which must lie within tolerance_s; the frames as
+    VideoReader gave them, `frame.to_rgb().to_ndarray()`."""
+    import av
+
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        container.seek(int(min(timestamps) / stream.time_base), stream=stream, any_frame=False, backward=True)
+        loaded, loaded_ts = [], []
+        for frame in container.decode(stream):
+            t = float(frame.pts * stream.time_base)
+            loaded.append(frame.to_rgb().to_ndarray())
+            loaded_ts.append(t)
+            if t >= max(timestamps):
+                break
+    out = []
+    for q in timestamps:
+        d = [abs(q - t) for t in loaded_ts]
+        k = int(np.argmin(d))
+        assert d[k] < tolerance_s, (q, loaded_ts)
+        out.append(loaded[k])
+    return np.stack(out)
+
+
+def main():
+    from ledataset.datasets.lerobot_dataset import LeRobotDataset
+
+    if OUT.exists():
+        shutil.rmtree(OUT)
+    features = {
+        k: {"dtype": "video", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+        for k, (h, w) in CAMERAS.items()
+    }
+    features["observation.joints"] = {"dtype": "float32", "shape": (7,), "names": [f"j{i}" for i in range(7)]}
+    features["action"] = {"dtype": "float32", "shape": (4,), "names": ["dx", "dy", "dz", "grip"]}
+    features["observation.ft"] = {
+        "dtype": "float32",
+        "shape": (6,),
+        "names": ["fx", "fy", "fz", "tx", "ty", "tz"],
+    }
+    ds = LeRobotDataset.create(
+        repo_id="fact/lerobot-video-fixture", fps=FPS, features=features, root=OUT, use_videos=True
+    )
+    for e, n in enumerate(LENS):
+        for f in range(n):
+            v = e * 100 + f
+            frame = {k: picture(h, w, e, f, c) for c, (k, (h, w)) in enumerate(CAMERAS.items())}
+            frame["observation.joints"] = np.array([v * 0.01 + i for i in range(7)], np.float32)
+            frame["action"] = np.array([0.1 * i + 0.001 * v for i in range(4)], np.float32)
+            frame["observation.ft"] = np.array([v + 0.1 * c for c in range(6)], np.float32)
+            frame["task"] = "wipe the table" if e % 2 == 0 else "press the button"
+            ds.add_frame(frame)
+        ds.save_episode()
+    ds.finalize()
+
+    # Every frame as LeRobot decodes it, at the timestamps its loader asks for.
+    loaded = LeRobotDataset("fact/lerobot-video-fixture", root=OUT, video_backend="pyav")
+    out = {}
+    for k in CAMERAS:
+        frames = []
+        for e, n in enumerate(LENS):
+            ep = loaded.meta.episodes[e]
+            start = ep[f"videos/{k}/from_timestamp"]
+            path = loaded.root / loaded.meta.get_video_file_path(e, k)
+            ts = [start + f / FPS for f in range(n)]
+            frames.append(decode_like_lerobot(path, ts, loaded.tolerance_s))
+        out[k] = np.concatenate(frames)
+        # What was written, for the record: how far the AV1 round trip is from the source.
+        src = np.stack([picture(*CAMERAS[k], e, f, list(CAMERAS).index(k)) for e, n in enumerate(LENS) for f in range(n)])
+        d = np.abs(out[k].astype(int) - src.astype(int))
+        print(f"{k}: AV1 round trip, max |diff| {d.max()}, mean {d.mean():.2f}", file=sys.stderr)
+    dec = OUT.parent / "lerobot-video-decoded"
+    if dec.exists():
+        shutil.rmtree(dec)
+    dec.mkdir()
+    for k, v in out.items():
+        # Raw RGB, frames x height x width x 3, in the dataset's frame order.
+        (dec / f"{k}.rgb").write_bytes(np.ascontiguousarray(v).tobytes())
+    info = json.loads((OUT / "meta/info.json").read_text())
+    print(json.dumps(info["features"], indent=1)[:2000], file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
