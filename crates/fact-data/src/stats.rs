@@ -73,10 +73,10 @@ impl FloatStats {
         let mut obj = self.to_json();
         if let Value::Object(m) = &mut obj {
             for (k, v) in m.iter_mut() {
-                if k != "count" {
-                    if let Value::Array(flat) = v {
-                        *v = nest(flat, shape);
-                    }
+                if k != "count"
+                    && let Value::Array(flat) = v
+                {
+                    *v = nest(flat, shape);
                 }
             }
         }
