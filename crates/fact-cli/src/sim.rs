@@ -253,8 +253,13 @@ fn inspect(dir: &Path, config: Option<&Path>) -> Result<ExitCode> {
         };
         *labels.entry(l).or_default() += 1;
     }
+    let labelled = eps.iter().any(|e| e.success.is_some());
     for (t, (n, ok)) in &tasks {
-        println!("  task {t:?}: {n} episodes, {ok} successful");
+        if labelled {
+            println!("  task {t:?}: {n} episodes, {ok} successful");
+        } else {
+            println!("  task {t:?}: {n} episodes");
+        }
     }
     let outcome: Vec<String> = labels.iter().map(|(l, n)| format!("{l} {n}")).collect();
     println!("  outcomes: {}", outcome.join(", "));

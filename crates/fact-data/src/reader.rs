@@ -63,10 +63,21 @@ pub struct Dataset {
 }
 
 fn feature<'a>(info: &'a Value, path: &Path, key: &str) -> Result<&'a Value, DataError> {
-    info["features"].get(key).ok_or_else(|| DataError::Feature {
-        path: path.display().to_string(),
-        feature: key.to_string(),
-        message: "missing from `features`".into(),
+    info["features"].get(key).ok_or_else(|| {
+        let mut have: Vec<&str> = info["features"]
+            .as_object()
+            .map(|m| m.keys().map(String::as_str).collect())
+            .unwrap_or_default();
+        have.sort();
+        DataError::Feature {
+            path: path.display().to_string(),
+            feature: key.to_string(),
+            message: format!(
+                "missing from `features` (the dataset has {}); a training config names the \
+                 dataset's own keys in `[source.features]` (cameras, state, action, wrench)",
+                have.join(", ")
+            ),
+        }
     })
 }
 

@@ -235,10 +235,14 @@ fn a_per_frame_reading_under_foreign_names_becomes_ramped_windows() {
     write_fact_dataset(dir.path(), &[4, 3]);
     make_foreign(dir.path(), true);
 
-    // fact's own names are not there: the error names the file and the missing feature.
+    // fact's own names are not there: the error names the file and the missing feature, lists
+    // the dataset's and says where to map them.
     let err = Dataset::open(dir.path()).unwrap_err().to_string();
     assert!(
-        err.contains("info.json") && err.contains(keys::STATE),
+        err.contains("info.json")
+            && err.contains(keys::STATE)
+            && err.contains("observation.proprio")
+            && err.contains("[source.features]"),
         "{err}"
     );
 
