@@ -8,7 +8,8 @@
 //! (The `pi05_base` preset, 300 M parameters, is left out: minutes per case on 2 cores.)
 //!
 //! The matmuls run gemm's AVX-512 kernels where the CPU has them and its AVX2 ones where not
-//! (chosen at run time), with blockings sized to the CPU's caches, which sum in another order.
+//! (chosen at run time), and, we think, blockings sized to the CPU's caches (not traced), which
+//! sum in another order.
 //! Measured on this file's cases (2026-12-21): AVX-512 against AVX2 on one Intel machine, losses
 //! and gradients agree to 3e-7 and the actions after ten Euler steps to 8.5e-6; an AMD EPYC
 //! (AVX2 only, other caches) against the recorded file, losses to 7.5e-7, gradient norms to
