@@ -105,9 +105,7 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
             std::time::Duration::from_secs_f64(a.idle_timeout)
         },
         max_handshakes: a.max_handshakes.max(1),
-        action_frame: fact_bench::eval::action_frame_of(&a.checkpoint)?
-            .name()
-            .to_string(),
+        action_frame: fact_bench::eval::action_frame_of(&a.checkpoint)?,
         ..ServeConfig::default()
     };
     let addr = format!("{}:{}", a.host, a.port);

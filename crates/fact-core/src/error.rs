@@ -26,4 +26,7 @@ pub enum CoreError {
     /// An unknown task name.
     #[error("unknown task {0:?}; known tasks: plug, usb, button, erase, key")]
     UnknownTask(String),
+    /// An unknown action frame name.
+    #[error("control.action_frame: unknown action frame {0:?}; known: measured, reference")]
+    UnknownActionFrame(String),
 }

@@ -6,6 +6,7 @@
 
 mod actor;
 mod error;
+mod frame;
 mod fs;
 mod obs;
 mod sample;
@@ -14,6 +15,7 @@ mod task;
 
 pub use actor::{Actor, ActorError, call_seed};
 pub use error::CoreError;
+pub use frame::ActionFrame;
 pub use fs::{
     LockError, PidLock, atomic_write, machine_memory_bytes, process_running, remove_stale_temps,
 };

@@ -164,7 +164,7 @@ pub fn metadata(
     keys: &ObservationKeys,
     prompt: Option<&str>,
     max_message_bytes: usize,
-    action_frame: &str,
+    action_frame: fact_core::ActionFrame,
 ) -> Value {
     let shape = |dims: &[Option<usize>]| {
         Value::Array(
@@ -226,14 +226,14 @@ pub fn metadata(
                 "per 15 Hz step: dx dy dz (m) and d-alpha (axis-angle, rad) in the robot base \
                  frame, the translation relative to the {}, the rotation to the reference \
                  orientation, then gripper",
-                if action_frame == "reference" {
-                    "commanded reference (a delta of the target pose)"
-                } else {
-                    "measured pose"
+                match action_frame {
+                    fact_core::ActionFrame::Reference =>
+                        "commanded reference (a delta of the target pose)",
+                    fact_core::ActionFrame::Measured => "measured pose",
                 }
             )),
         ),
-        ("action_frame", text(action_frame)),
+        ("action_frame", text(action_frame.name())),
         ("observation", map(obs)),
         (
             "keys",

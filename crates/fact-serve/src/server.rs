@@ -50,10 +50,9 @@ pub struct ServeConfig {
     pub max_handshakes: usize,
     /// Time allowed for a client's whole HTTP request head, however slowly it arrives.
     pub handshake_timeout: Duration,
-    /// What the actions' translation is relative to, as in the policy's training data:
-    /// `measured` (the tool's measured pose) or `reference` (the controller's reference, a
-    /// delta of the commanded target). Told to clients in the metadata.
-    pub action_frame: String,
+    /// What the actions' translation is relative to, as in the policy's training data. Told
+    /// to clients in the metadata.
+    pub action_frame: fact_core::ActionFrame,
 }
 
 impl Default for ServeConfig {
@@ -68,7 +67,7 @@ impl Default for ServeConfig {
             idle_timeout: Duration::from_secs(60),
             max_handshakes: 64,
             handshake_timeout: Duration::from_secs(10),
-            action_frame: "measured".into(),
+            action_frame: fact_core::ActionFrame::Measured,
         }
     }
 }
@@ -112,15 +111,6 @@ impl Server {
                 message: format!("{} is too small (at least 1024)", config.max_message_bytes),
             });
         }
-        if !matches!(config.action_frame.as_str(), "measured" | "reference") {
-            return Err(ServeError::Config {
-                field: "action_frame".into(),
-                message: format!(
-                    "`{}` is neither `measured` nor `reference`",
-                    config.action_frame
-                ),
-            });
-        }
         if config.max_clients == 0 {
             return Err(ServeError::Config {
                 field: "max_clients".into(),
@@ -132,7 +122,7 @@ impl Server {
             &config.keys,
             config.prompt.as_deref(),
             config.max_message_bytes,
-            &config.action_frame,
+            config.action_frame,
         ));
         let listener =
             TcpListener::bind(addr).map_err(|e| ServeError::io(format!("binding {addr}"), e))?;

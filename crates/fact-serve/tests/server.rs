@@ -694,8 +694,9 @@ fn mutated_handshakes_are_answered_or_closed_and_disturb_no_one() {
 
 #[test]
 fn the_action_frame_is_told_to_clients_and_a_bad_one_refused() {
+    use fact_core::ActionFrame;
     let server = serve(ServeConfig {
-        action_frame: "reference".into(),
+        action_frame: ActionFrame::Reference,
         ..Default::default()
     });
     let client = Client::connect(&server.url(), None).unwrap();
@@ -710,16 +711,12 @@ fn the_action_frame_is_told_to_clients_and_a_bad_one_refused() {
         .and_then(Value::as_str)
         .unwrap();
     assert!(space.contains("commanded reference"), "{space}");
-    let e = Server::bind(
-        "127.0.0.1:0",
-        policy(),
-        ServeConfig {
-            action_frame: "target".into(),
-            ..Default::default()
-        },
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    // What a client reads back parses to the frame; a name that is no frame is refused where
+    // a string enters (the frame is typed from the checkpoint to the metadata).
+    let told = wire::get(meta, "action_frame")
+        .and_then(Value::as_str)
+        .unwrap();
+    assert_eq!(told.parse::<ActionFrame>().unwrap(), ActionFrame::Reference);
+    let e = "target".parse::<ActionFrame>().unwrap_err().to_string();
     assert!(e.contains("action_frame") && e.contains("target"), "{e}");
 }

@@ -7,5 +7,6 @@
 mod osc;
 mod trajectory;
 
-pub use osc::{ActionFrame, ControlConfig, Controller};
+pub use fact_core::ActionFrame;
+pub use osc::{ControlConfig, Controller};
 pub use trajectory::{Reference, Segment};
