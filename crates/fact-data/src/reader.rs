@@ -46,10 +46,7 @@ pub struct EpisodeInfo {
 #[derive(Debug, Clone)]
 pub struct Dataset {
     root: PathBuf,
-    fps: f64,
-    state_dim: usize,
-    action_dim: usize,
-    /// The keys read and their shapes.
+    /// The keys read and their shapes (the state and action widths and the fps among them).
     mapping: Mapping,
     episodes: Vec<EpisodeInfo>,
     /// PNG bytes per camera, per frame.
@@ -144,9 +141,6 @@ impl Dataset {
         let tasks = read_tasks(&format::tasks_file(root))?;
         let mut ds = Dataset {
             root: root.to_path_buf(),
-            fps,
-            state_dim,
-            action_dim,
             episodes: Vec::new(),
             images: vec![Vec::new(); mapping.cameras.len()],
             state: Vec::new(),
@@ -324,7 +318,7 @@ impl Dataset {
     }
     /// Frames per second.
     pub fn fps(&self) -> f64 {
-        self.fps
+        self.mapping.fps
     }
     /// Frames in all.
     pub fn len(&self) -> usize {
@@ -340,11 +334,11 @@ impl Dataset {
     }
     /// State dimension.
     pub fn state_dim(&self) -> usize {
-        self.state_dim
+        self.mapping.state.1
     }
     /// Action dimension.
     pub fn action_dim(&self) -> usize {
-        self.action_dim
+        self.mapping.action.1
     }
     /// The features read, with their shapes.
     pub fn mapping(&self) -> &Mapping {
@@ -368,11 +362,13 @@ impl Dataset {
     }
     /// State of a frame.
     pub fn state(&self, frame: usize) -> &[f32] {
-        &self.state[frame * self.state_dim..(frame + 1) * self.state_dim]
+        let n = self.state_dim();
+        &self.state[frame * n..(frame + 1) * n]
     }
     /// Action of a frame.
     pub fn action(&self, frame: usize) -> &[f32] {
-        &self.action[frame * self.action_dim..(frame + 1) * self.action_dim]
+        let n = self.action_dim();
+        &self.action[frame * n..(frame + 1) * n]
     }
     /// F/T window of a frame, `(27, 6)` (zeros in a dataset without F/T).
     pub fn wrench(&self, frame: usize) -> &[f32] {
