@@ -71,7 +71,7 @@ pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeReco
     })
 }
 
-fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
+pub(crate) fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
     DatasetSpec {
         recording: Some(serde_json::json!({ "task": task.name(), "seed": seed })),
         fps: fact_core::POLICY_HZ as u32,
@@ -113,63 +113,125 @@ pub fn collect_into(
     cfg: EnvConfig,
     quiet: bool,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
-    cfg.validate()?;
-    let writer = DatasetWriter::create(out, spec(&cfg, task, seed))?;
-    let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
-    let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
-    if !done.is_empty() && !quiet {
-        eprintln!(
-            "resuming: {} of {episodes} episodes already recorded in {}",
-            done.len(),
-            out.display()
-        );
-    }
-    let started = Instant::now();
-    let pb = if quiet {
-        ProgressBar::hidden()
-    } else {
-        bar(episodes as u64, &format!("collect {task}"))
+    let make: &Recorders = &|| Ok(Box::new(move |env: &mut Env, s| demonstrate(env, task, s)));
+    let run = Recording {
+        task,
+        episodes,
+        seed,
+        out,
+        workers,
+        spec: spec(&cfg, task, seed),
+        cfg,
+        quiet,
+        what: "collect",
     };
-    pb.set_position(done.len() as u64);
-    let next = AtomicUsize::new(0);
-    let failed: Mutex<Option<BenchError>> = Mutex::new(None);
-    std::thread::scope(|s| {
-        for _ in 0..workers.max(1) {
-            s.spawn(|| {
-                let mut env = match Env::new(task, cfg.clone()) {
-                    Ok(e) => e,
-                    Err(e) => {
-                        *failed.lock().expect("lock") = Some(e.into());
-                        return;
-                    }
-                };
-                loop {
-                    if failed.lock().expect("lock").is_some() {
-                        return;
-                    }
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(&i) = todo.get(k) else { return };
-                    let result = demonstrate(&mut env, task, seed + i as u64)
-                        .and_then(|ep| writer.stage(i, &ep).map_err(Into::into));
-                    match result {
-                        Ok(()) => pb.inc(1),
-                        Err(e) => {
-                            *failed.lock().expect("lock") = Some(BenchError::Context {
-                                context: format!("episode {i} (seed {})", seed + i as u64),
-                                cause: Box::new(e),
-                            });
-                            return;
-                        }
-                    }
-                }
-            });
+    run.record(make)
+}
+
+/// What records one episode of a worker's environment from its seed.
+pub(crate) type Recorder<'a> = Box<dyn FnMut(&mut Env, u64) -> Result<EpisodeRecord> + 'a>;
+/// What makes each worker's [`Recorder`].
+pub(crate) type Recorders<'a> = dyn Fn() -> Result<Recorder<'a>> + Sync + 'a;
+
+/// A resumable, parallel recording of episodes `seed..seed + episodes` into a dataset.
+pub(crate) struct Recording<'a> {
+    pub task: TaskId,
+    pub episodes: usize,
+    pub seed: u64,
+    pub out: &'a Path,
+    pub workers: usize,
+    pub spec: DatasetSpec,
+    pub cfg: EnvConfig,
+    pub quiet: bool,
+    /// The progress bar's verb.
+    pub what: &'a str,
+}
+
+impl Recording<'_> {
+    /// Records the episodes not yet staged, each worker with its own environment and
+    /// recorder from `make` (and a one-thread pool for any network it runs: workers are the
+    /// parallelism); returns the wall time and the outcomes.
+    pub(crate) fn record(self, make: &Recorders<'_>) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
+        let Recording {
+            task,
+            episodes,
+            seed,
+            out,
+            workers,
+            spec,
+            cfg,
+            quiet,
+            what,
+        } = self;
+        cfg.validate()?;
+        let writer = DatasetWriter::create(out, spec)?;
+        let done: std::collections::BTreeSet<usize> = writer.staged()?.into_iter().collect();
+        let todo: Vec<usize> = (0..episodes).filter(|i| !done.contains(i)).collect();
+        if !done.is_empty() && !quiet {
+            eprintln!(
+                "resuming: {} of {episodes} episodes already recorded in {}",
+                done.len(),
+                out.display()
+            );
         }
-    });
-    pb.finish_and_clear();
-    if let Some(e) = failed.into_inner().expect("lock") {
-        return Err(e);
+        let started = Instant::now();
+        let pb = if quiet {
+            ProgressBar::hidden()
+        } else {
+            bar(episodes as u64, &format!("{what} {task}"))
+        };
+        pb.set_position(done.len() as u64);
+        let next = AtomicUsize::new(0);
+        let failed: Mutex<Option<BenchError>> = Mutex::new(None);
+        let fail = |e: BenchError| {
+            let mut f = failed.lock().expect("lock");
+            if f.is_none() {
+                *f = Some(e);
+            }
+        };
+        std::thread::scope(|s| {
+            for _ in 0..workers.clamp(1, todo.len().max(1)) {
+                s.spawn(|| {
+                    let pool = match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
+                        Ok(p) => p,
+                        Err(e) => return fail(BenchError::Invalid(e.to_string())),
+                    };
+                    pool.install(|| {
+                        let (mut env, mut recorder) = match Env::new(task, cfg.clone())
+                            .map_err(BenchError::from)
+                            .and_then(|e| Ok((e, make()?)))
+                        {
+                            Ok(x) => x,
+                            Err(e) => return fail(e),
+                        };
+                        loop {
+                            if failed.lock().expect("lock").is_some() {
+                                return;
+                            }
+                            let k = next.fetch_add(1, Ordering::Relaxed);
+                            let Some(&i) = todo.get(k) else { return };
+                            let result = recorder(&mut env, seed + i as u64)
+                                .and_then(|ep| writer.stage(i, &ep).map_err(Into::into));
+                            match result {
+                                Ok(()) => pb.inc(1),
+                                Err(e) => {
+                                    return fail(BenchError::Context {
+                                        context: format!("episode {i} (seed {})", seed + i as u64),
+                                        cause: Box::new(e),
+                                    });
+                                }
+                            }
+                        }
+                    });
+                });
+            }
+        });
+        pb.finish_and_clear();
+        if let Some(e) = failed.into_inner().expect("lock") {
+            return Err(e);
+        }
+        writer.finalize()?;
+        let wall = started.elapsed().as_secs_f64();
+        Ok((wall, Dataset::open(out)?.episodes().to_vec()))
     }
-    writer.finalize()?;
-    let wall = started.elapsed().as_secs_f64();
-    Ok((wall, Dataset::open(out)?.episodes().to_vec()))
 }

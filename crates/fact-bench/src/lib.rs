@@ -3,6 +3,7 @@
 //! usable on its own:
 //!
 //! - [`collect`]: scripted demonstrations into a LeRobot v3.0 dataset ([`collect::collect_into`]);
+//! - [`dagger`]: a policy's rollouts labelled by the demonstrator ([`dagger::relabel_into`]);
 //! - [`localise`]: the objects' places of a recorded dataset, and the localisation probe that
 //!   also pretrains a policy's image encoder ([`localise::probe_localise`]);
 //! - [`train`]: training from a config with a progress bar ([`train::run_training`]);
@@ -25,6 +26,7 @@ macro_rules! bail {
 }
 
 pub mod collect;
+pub mod dagger;
 mod error;
 pub mod eval;
 pub mod force_probe;

@@ -4,8 +4,11 @@
 //! 1. `data/<task>`: scripted demonstrations (`fact collect`);
 //! 2. `base/<variant>`: the pretrained base, one per backbone variant, on every task's
 //!    demonstrations with the base config (the Beta schedule: the stand-in for pi0.5 / pi0);
-//! 3. `runs/<method>/<task>`: post-training from the base (LoRA or full), then
-//!    `runs/<method>/<task>/eval`: the rollouts and their summary;
+//! 3. `runs/<method>/<task>`: post-training from the base (LoRA or full); with `[dagger]`,
+//!    then for each round `r` the post-trained policy's rollouts labelled by the demonstrator
+//!    (`runs/<method>/<task>/dagger-<r>/data`) and a post-training from the base on the
+//!    demonstrations and every round's rollouts so far (`dagger-<r>`); then
+//!    `runs/<method>/<task>/eval`: the last policy's rollouts and their summary;
 //! 4. `report/`: the tables, CSV / JSON, plots (`fact report`).
 //!
 //! The work of step 3 is a list of (method, task) jobs in protocol order; `--only` keeps the
@@ -206,6 +209,9 @@ pub struct Protocol {
     pub base: TrainConfig,
     /// Post-training (its `schedule` and force method are set per method).
     pub post: TrainConfig,
+    /// DAgger rounds after each post-training (`[dagger]`; none by default). See [`Dagger`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub dagger: Option<Dagger>,
     /// The methods.
     #[serde(rename = "method")]
     pub methods: Vec<Method>,
@@ -235,6 +241,35 @@ pub struct VisionPretrain {
     /// Seed of the weights and the batches.
     #[serde(default)]
     pub seed: u64,
+}
+
+/// DAgger after post-training (Ross, Gordon and Bagnell, AISTATS 2011; [`crate::dagger`]):
+/// each method's post-trained policy drives `episodes` rollouts of its task, the demonstrator
+/// labels every state they visit, and the method is post-trained again from the base, with the
+/// post-training's config, on its demonstrations and those rollouts. Every method gets the same
+/// rounds, each on its own rollouts. The stand-in for the on-policy corrections a teleoperator
+/// gives a real robot's policy (HG-DAgger, Kelly et al., ICRA 2019): behaviour cloning alone
+/// never shows a policy the states its own mistakes lead to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Dagger {
+    /// Rounds (each: rollouts, then a post-training on everything so far).
+    #[serde(default = "default_rounds")]
+    pub rounds: usize,
+    /// Labelled rollouts per round.
+    pub episodes: usize,
+    /// Seed of round 1's rollout 0; round `r` starts at `seed + (r - 1) x episodes` (default
+    /// away from the demonstrations' and the evaluations' seeds).
+    #[serde(default = "default_dagger_seed")]
+    pub seed: u64,
+}
+
+fn default_rounds() -> usize {
+    1
+}
+
+fn default_dagger_seed() -> u64 {
+    crate::dagger::DAGGER_SEED
 }
 
 fn default_pretrain_steps() -> u64 {
@@ -290,6 +325,15 @@ impl Protocol {
             .validate()
             .context("workspace / timeout / image_size")?;
         self.post.validate().context("[post]")?;
+        if let Some(d) = &self.dagger
+            && (d.rounds == 0 || d.episodes == 0)
+        {
+            bail!(
+                "[dagger]: rounds ({}) and episodes ({}) must be at least 1",
+                d.rounds,
+                d.episodes
+            );
+        }
         let mut names = BTreeSet::new();
         for m in &self.methods {
             if !names.insert(m.name.as_str()) {
@@ -444,6 +488,16 @@ impl Protocol {
 
     /// The post-training config of a method on one task's dataset, from `base`.
     pub fn post_config(&self, m: &Method, dataset: &Path, base: &Path) -> Result<TrainConfig> {
+        self.post_config_on(m, &[dataset.to_path_buf()], base)
+    }
+
+    /// [`Protocol::post_config`] on several datasets (a DAgger round's).
+    pub fn post_config_on(
+        &self,
+        m: &Method,
+        datasets: &[PathBuf],
+        base: &Path,
+    ) -> Result<TrainConfig> {
         let mut c = self.post.clone();
         let mut p = c.policy_config()?.with_variant(m.variant);
         p.vision.image_size = self.image_size;
@@ -455,7 +509,7 @@ impl Protocol {
         c.policy = Some(p);
         c.schedule = m.schedule;
         c.source = SourceConfig::Lerobot {
-            paths: vec![dataset.display().to_string()],
+            paths: datasets.iter().map(|d| d.display().to_string()).collect(),
             features: Default::default(),
         };
         c.init = Some(base.display().to_string());
@@ -515,6 +569,11 @@ impl Layout {
     pub fn run(&self, method: &str, task: TaskId) -> PathBuf {
         self.0.join("runs").join(method).join(task.name())
     }
+    /// A job's DAgger round `round` (from 1): its post-training run; its labelled rollouts
+    /// are in `data` inside it.
+    pub fn dagger(&self, method: &str, task: TaskId, round: usize) -> PathBuf {
+        self.run(method, task).join(format!("dagger-{round}"))
+    }
     /// A job's evaluation.
     pub fn eval(&self, method: &str, task: TaskId) -> PathBuf {
         self.run(method, task).join("eval")
@@ -530,7 +589,15 @@ impl Layout {
 }
 
 /// The stages of a protocol, in the order they run.
-pub const STAGES: [&str; 5] = ["collection", "encoder", "base", "post-training", "rollouts"];
+pub const STAGES: [&str; 7] = [
+    "collection",
+    "encoder",
+    "base",
+    "post-training",
+    "dagger rollouts",
+    "dagger post-training",
+    "rollouts",
+];
 
 /// One stage's wall time in one invocation: a line of [`Layout::timings`]. A stage found done
 /// writes none; one killed midway writes none either (its time up to the kill is lost, the
@@ -598,9 +665,9 @@ pub fn breakdown(layout: &Layout) -> Result<String> {
         }
         let s: f64 = of.iter().map(|t| t.seconds).sum();
         total += s;
-        let _ = writeln!(out, "  {stage:<14} {:>9} ({} runs)", fmt(s), of.len());
+        let _ = writeln!(out, "  {stage:<20} {:>9} ({} runs)", fmt(s), of.len());
     }
-    let _ = writeln!(out, "  {:<14} {:>9}", "total", fmt(total));
+    let _ = writeln!(out, "  {:<20} {:>9}", "total", fmt(total));
     Ok(out)
 }
 
@@ -725,9 +792,12 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         let cached = eval_dir.join("summary.json").is_file();
         let what = format!("{} {}", m.name, j.task);
         let t = std::time::Instant::now();
-        let (ck, trained) = train_cached(cfg, &run_dir, opt.device, &format!("{tag} train"))?;
+        let (mut ck, trained) = train_cached(cfg, &run_dir, opt.device, &format!("{tag} train"))?;
         if trained {
             log_time(&layout, "post-training", &what, t)?;
+        }
+        if let Some(d) = &p.dagger {
+            ck = dagger_rounds(p, d, m, j.task, &layout, ck, &base, opt, &tag)?;
         }
         let spec = p.eval_spec(j.task);
         let t = std::time::Instant::now();
@@ -766,6 +836,62 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
         breakdown(&layout)?
     );
     Ok(mine)
+}
+
+/// A job's DAgger rounds from its post-trained checkpoint `ck`, each stage cached; returns the
+/// last round's checkpoint.
+#[allow(clippy::too_many_arguments)]
+fn dagger_rounds(
+    p: &Protocol,
+    d: &Dagger,
+    m: &Method,
+    task: TaskId,
+    layout: &Layout,
+    mut ck: PathBuf,
+    base: &Path,
+    opt: &RunOptions,
+    tag: &str,
+) -> Result<PathBuf> {
+    let what = format!("{} {task}", m.name);
+    let mut datasets = vec![layout.data(task)];
+    for r in 1..=d.rounds {
+        let dir = layout.dagger(&m.name, task, r);
+        let data = dir.join("data");
+        if !fact_data::format::info_file(&data).is_file() {
+            eprintln!("{tag} DAgger round {r}: {} labelled rollouts", d.episodes);
+            let t = std::time::Instant::now();
+            let relabel = crate::dagger::Relabelling {
+                checkpoint: &ck,
+                task,
+                episodes: d.episodes,
+                seed: d.seed + (r as u64 - 1) * d.episodes as u64,
+                execute: p.execute,
+                env: p.env(),
+                device: opt.device,
+            };
+            crate::dagger::relabel_into(&relabel, &data, opt.workers, false)?;
+            log_time(layout, "dagger rollouts", &format!("{what} round {r}"), t)?;
+        }
+        datasets.push(data);
+        let cfg = p.post_config_on(m, &datasets, base)?;
+        let t = std::time::Instant::now();
+        let (next, trained) = train_cached(
+            cfg,
+            &dir,
+            opt.device,
+            &format!("{tag} DAgger round {r} train"),
+        )?;
+        if trained {
+            log_time(
+                layout,
+                "dagger post-training",
+                &format!("{what} round {r}"),
+                t,
+            )?;
+        }
+        ck = next;
+    }
+    Ok(ck)
 }
 
 /// The localisation pretraining's encoder file, trained unless it is there (minutes: a kill

@@ -199,3 +199,77 @@ fn a_protocol_runs_every_stage_and_a_rerun_redoes_only_what_was_removed() {
         "{e}"
     );
 }
+
+#[test]
+fn a_dagger_round_records_the_policys_rollouts_and_post_trains_on_them_and_the_demonstrations() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bench");
+    let plain = protocol_text();
+    let text = plain.replacen("[[method]]", "[dagger]\nepisodes = 2\n\n[[method]]", 1);
+    let p = Protocol::from_toml(&text).unwrap();
+    assert_eq!(
+        p.dagger.as_ref().map(|d| (d.rounds, d.episodes)),
+        Some((1, 2))
+    );
+    let opt = RunOptions {
+        only: Vec::new(),
+        shard: (0, 1),
+        workers: 1,
+        device: fact_nn::DeviceKind::Flex,
+    };
+    fact_bench::protocol::run(&p, &text, &out, &opt).unwrap();
+    let layout = Layout(out.clone());
+    for m in ["pi05", "fact"] {
+        let round = layout.dagger(m, TaskId::Plug, 1);
+        // The post-trained policy's own rollouts, at the round's seeds, every frame labelled.
+        let data = fact_data::Dataset::open(&round.join("data")).unwrap();
+        assert_eq!(data.episodes().len(), 2);
+        let seeds: Vec<Option<u64>> = data.episodes().iter().map(|e| e.seed).collect();
+        assert_eq!(seeds, [Some(500_000), Some(500_001)]);
+        // The round's post-training read the demonstrations and the rollouts, from the base.
+        let ck = fact_policy::Checkpoint::read(&round.join("checkpoint.safetensors")).unwrap();
+        let cfg: fact_train::TrainConfig = serde_json::from_str(&ck.meta["fact.train"]).unwrap();
+        let fact_train::SourceConfig::Lerobot { paths, .. } = cfg.source else {
+            panic!("{:?}", cfg.source)
+        };
+        assert_eq!(
+            paths,
+            [
+                layout.data(TaskId::Plug).display().to_string(),
+                round.join("data").display().to_string()
+            ]
+        );
+        assert!(
+            cfg.init
+                .unwrap()
+                .ends_with("base/pi05/checkpoint.safetensors")
+        );
+        // What was evaluated is the round's policy (the spec beside the log names it).
+        let spec: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(fact_eval::rollout::spec_path(
+                &layout.eval(m, TaskId::Plug).join("rollouts.jsonl"),
+            ))
+            .unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            spec["evaluated"].as_str().unwrap(),
+            fact_bench::eval::checkpoint_identity(&round.join("checkpoint.safetensors")).unwrap()
+        );
+    }
+    let stages: Vec<String> = fact_bench::protocol::stage_times(&layout)
+        .unwrap()
+        .into_iter()
+        .map(|t| format!("{}: {}", t.stage, t.what))
+        .collect();
+    assert!(
+        stages.contains(&"dagger rollouts: fact plug round 1".to_string())
+            && stages.contains(&"dagger post-training: pi05 plug round 1".to_string()),
+        "{stages:?}"
+    );
+    // The rounds are part of the experiment: the plain protocol's bench is another one.
+    let e = fact_bench::protocol::run(&Protocol::from_toml(&plain).unwrap(), &plain, &out, &opt)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("different protocol"), "{e}");
+}

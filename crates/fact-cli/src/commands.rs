@@ -49,6 +49,9 @@ enum Command {
     },
     /// Record scripted demonstrations in simulation into a LeRobot v3.0 dataset.
     Collect(crate::sim::CollectArgs),
+    /// A policy's own rollouts with the demonstrator's actions for every state they visit
+    /// (DAgger's data step), into a LeRobot v3.0 dataset to train on beside the demonstrations.
+    Dagger(crate::sim::DaggerArgs),
     /// Inspect or plot a dataset.
     Dataset {
         #[command(subcommand)]
@@ -302,6 +305,7 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Collect(a) => crate::sim::collect(a),
+        Command::Dagger(a) => crate::sim::dagger(a),
         Command::Dataset { command } => crate::sim::dataset(command),
         Command::Eval(a) => crate::eval::eval(a),
         Command::Diagnose(a) => crate::eval::diagnose_cmd(a),

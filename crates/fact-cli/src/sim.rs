@@ -46,6 +46,95 @@ pub struct CollectArgs {
     action_frame: fact_sim::ActionFrame,
 }
 
+/// `fact dagger` settings.
+#[derive(Debug, Args)]
+pub struct DaggerArgs {
+    /// The policy that drives the rollouts.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Task: plug, usb, button, erase, key.
+    #[arg(long)]
+    task: String,
+    /// Rollouts to record.
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Seed of rollout 0; rollout i uses seed + i (default: away from the demonstrations' and
+    /// the evaluations' seeds).
+    #[arg(long, default_value_t = fact_bench::dagger::DAGGER_SEED)]
+    seed: u64,
+    /// Actions executed from each chunk before the policy is asked again.
+    #[arg(long, default_value_t = 8)]
+    execute: usize,
+    /// Episode time limit (s).
+    #[arg(long, default_value_t = 60.0)]
+    timeout: f64,
+    /// Output folder (a LeRobot v3.0 dataset); a killed run resumes when started again.
+    #[arg(long)]
+    out: PathBuf,
+    /// Parallel rollouts (default: one per core).
+    #[arg(long)]
+    workers: Option<usize>,
+    #[command(flatten)]
+    device: crate::args::DeviceArgs,
+}
+
+/// `fact dagger`.
+pub fn dagger(a: DaggerArgs) -> Result<ExitCode> {
+    let task: TaskId = a.task.parse()?;
+    if a.episodes == 0 {
+        bail!("--episodes must be at least 1");
+    }
+    let workers = a.workers.unwrap_or_else(default_workers);
+    let r = fact_bench::dagger::Relabelling {
+        checkpoint: &a.checkpoint,
+        task,
+        episodes: a.episodes,
+        seed: a.seed,
+        execute: a.execute,
+        env: fact_bench::eval::env_for(&a.checkpoint, a.timeout, None)?,
+        device: a.device.device,
+    };
+    let (wall, outcomes) = fact_bench::dagger::relabel_into(&r, &a.out, workers, false)?;
+    report_outcomes(&a.out, task, &outcomes, wall, workers, "the policy");
+    Ok(ExitCode::SUCCESS)
+}
+
+/// What a recording printed: episodes, frames, wall time, the successes of `who` and the
+/// failure labels.
+fn report_outcomes(
+    out: &Path,
+    task: TaskId,
+    outcomes: &[fact_data::EpisodeInfo],
+    wall: f64,
+    workers: usize,
+    who: &str,
+) {
+    let ok = outcomes.iter().filter(|e| e.success == Some(true)).count();
+    let frames: usize = outcomes.iter().map(|e| e.frames.len()).sum();
+    println!(
+        "{}: {} episodes, {} frames, in {:.1} s on {workers} workers",
+        out.display(),
+        outcomes.len(),
+        frames,
+        wall
+    );
+    println!(
+        "{task}: {who} succeeded in {ok}/{} ({:.1} %); mean episode {:.1} s",
+        outcomes.len(),
+        100.0 * ok as f64 / outcomes.len() as f64,
+        frames as f64 / outcomes.len() as f64 / fact_core::POLICY_HZ
+    );
+    let mut labels: std::collections::BTreeMap<&str, usize> = Default::default();
+    for o in outcomes {
+        if let Some(f) = &o.failure {
+            *labels.entry(f.as_str()).or_default() += 1;
+        }
+    }
+    for (l, n) in labels {
+        println!("  failed ({l}): {n}");
+    }
+}
+
 /// `X,Y` in metres to a workspace centred where the paper's is (none: the paper's).
 pub fn parse_workspace(text: Option<&str>) -> Result<fact_sim::Workspace> {
     let mut ws = fact_sim::Workspace::default();
@@ -135,30 +224,7 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
         },
         false,
     )?;
-    let ok = outcomes.iter().filter(|e| e.success == Some(true)).count();
-    let frames: usize = outcomes.iter().map(|e| e.frames.len()).sum();
-    println!(
-        "{}: {} episodes, {} frames, in {:.1} s on {workers} workers",
-        a.out.display(),
-        outcomes.len(),
-        frames,
-        wall
-    );
-    println!(
-        "{task}: demonstrator succeeded in {ok}/{} ({:.1} %); mean episode {:.1} s",
-        outcomes.len(),
-        100.0 * ok as f64 / outcomes.len() as f64,
-        frames as f64 / outcomes.len() as f64 / fact_core::POLICY_HZ
-    );
-    let mut labels: std::collections::BTreeMap<&str, usize> = Default::default();
-    for o in &outcomes {
-        if let Some(f) = &o.failure {
-            *labels.entry(f.as_str()).or_default() += 1;
-        }
-    }
-    for (l, n) in labels {
-        println!("  failed ({l}): {n}");
-    }
+    report_outcomes(&a.out, task, &outcomes, wall, workers, "the demonstrator");
     Ok(ExitCode::SUCCESS)
 }
 

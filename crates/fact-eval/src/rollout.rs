@@ -273,7 +273,25 @@ pub fn run_episode_traced(
     index: usize,
     seed: u64,
     execute: usize,
+    rows: Option<&mut Vec<StepRow>>,
+) -> Result<RolloutRecord, EvalError> {
+    run_episode_observed(env, actor, index, seed, execute, rows, None)
+}
+
+/// What sees each step of a rollout before it is taken: the environment, the observation the
+/// policy's action answers and that action (a relabelling demonstrator, DAgger).
+pub type StepHook<'a> = &'a mut dyn FnMut(&Env, &Observation, &[f32]) -> Result<(), EvalError>;
+
+/// [`run_episode_traced`], calling `hook` before every step with the observation and the
+/// action the policy takes on it.
+pub fn run_episode_observed(
+    env: &mut Env,
+    actor: &mut dyn Actor,
+    index: usize,
+    seed: u64,
+    execute: usize,
     mut rows: Option<&mut Vec<StepRow>>,
+    mut hook: Option<StepHook<'_>>,
 ) -> Result<RolloutRecord, EvalError> {
     if execute == 0 {
         return Err(EvalError::Config("execute must be at least 1".into()));
@@ -293,6 +311,9 @@ pub fn run_episode_traced(
         }
         for h in 0..execute.min(chunk.horizon) {
             let action = chunk.step(h);
+            if let Some(hook) = hook.as_deref_mut() {
+                hook(env, &obs, action)?;
+            }
             match env.step(action) {
                 Ok((o, st)) => {
                     obs = o;

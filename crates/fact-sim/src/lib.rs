@@ -18,7 +18,9 @@ pub mod sensors;
 pub mod tasks;
 
 pub use control::{ActionFrame, ControlConfig};
-pub use demonstrators::{Demonstrator, SLIP_SHARE, Slip, demonstrator_for, plain_demonstrator_for};
+pub use demonstrators::{
+    Demonstrator, SLIP_SHARE, Slip, demonstrator_for, plain_demonstrator_for, relabeller_for,
+};
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;
 pub use tasks::{FailureMode, Goal, Status, Task, Workspace};

@@ -66,14 +66,18 @@ pub struct ButtonDemonstrator {
     settle: u32,
     /// What the last step meant, where it executed a slip.
     intended: Option<[f32; 7]>,
+    /// Labelling another agent's rollout: the hover point counts as passed from below.
+    follow: bool,
 }
 
 impl ButtonDemonstrator {
     /// With a perception error `err` (m), releasing `reaction` after the click, with `slip`
     /// in the press if given.
-    pub(crate) fn new(err: V3, reaction: Reaction, slip: Option<Slip>) -> Self {
+    /// `follow`: as a labeller ([`relabeller_for`](super::relabeller_for)).
+    pub(crate) fn new(err: V3, reaction: Reaction, slip: Option<Slip>, follow: bool) -> Self {
         Self {
             err,
+            follow,
             phase: Phase::Approach,
             reaction,
             slip,
@@ -111,7 +115,9 @@ impl Demonstrator for ButtonDemonstrator {
         let f = push_force(obs, 6);
         self.intended = None;
         match self.phase {
-            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, entry),
+            Phase::Approach => {
+                approach_then(&mut self.phase, Phase::Descend, p, entry, self.follow)
+            }
             Phase::Descend => {
                 let press = Phase::Press {
                     offset: START_OFFSET,

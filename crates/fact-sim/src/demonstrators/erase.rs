@@ -25,14 +25,18 @@ enum Phase {
 pub struct EraseDemonstrator {
     err: V3,
     phase: Phase,
+    /// Labelling another agent's rollout: the hover point counts as passed from below.
+    follow: bool,
 }
 
 impl EraseDemonstrator {
-    /// With a perception error `err` (m).
-    pub fn new(err: V3) -> Self {
+    /// With a perception error `err` (m); `follow`: as a labeller
+    /// ([`relabeller_for`](super::relabeller_for)).
+    pub fn new(err: V3, follow: bool) -> Self {
         Self {
             err,
             phase: Phase::Approach,
+            follow,
         }
     }
 }
@@ -55,7 +59,9 @@ impl Demonstrator for EraseDemonstrator {
         );
         let f = push_force(obs, 6);
         match self.phase {
-            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, start),
+            Phase::Approach => {
+                approach_then(&mut self.phase, Phase::Descend, p, start, self.follow)
+            }
             Phase::Descend => {
                 let wipe = Phase::Wipe {
                     offset: 0.0005,

@@ -115,14 +115,24 @@ pub struct InsertDemonstrator {
     slide_steps: u32,
     /// What the last step meant, where it executed a slip.
     intended: Option<[f32; 7]>,
+    /// Labelling another agent's rollout: the hover point counts as passed from below.
+    follow: bool,
 }
 
 impl InsertDemonstrator {
     /// With a perception error `err` (m), releasing `reaction` after the seat is felt, with
     /// `slip` in the push if given.
-    pub(crate) fn new(err: V3, style: Style, reaction: Reaction, slip: Option<Slip>) -> Self {
+    /// `follow`: as a labeller ([`relabeller_for`](super::relabeller_for)).
+    pub(crate) fn new(
+        err: V3,
+        style: Style,
+        reaction: Reaction,
+        slip: Option<Slip>,
+        follow: bool,
+    ) -> Self {
         Self {
             err,
+            follow,
             style,
             phase: Phase::Approach,
             surface: None,
@@ -163,7 +173,9 @@ impl Demonstrator for InsertDemonstrator {
         let depth = entry[2] - p[2];
         self.intended = None;
         match self.phase {
-            Phase::Approach => approach_then(&mut self.phase, Phase::Descend, p, entry),
+            Phase::Approach => {
+                approach_then(&mut self.phase, Phase::Descend, p, entry, self.follow)
+            }
             Phase::Descend => {
                 // The descent's 0.4 mm steps press about 0.6 N on whatever stops them.
                 if f > CONTACT_FORCE {

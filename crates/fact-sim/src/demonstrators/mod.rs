@@ -40,35 +40,64 @@ pub trait Demonstrator: Send {
 /// The demonstrator of a task, its perception error drawn from `seed`, without slips: the
 /// force-reading reference that force-free agents are built on and measured against.
 pub fn plain_demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
-    build(task, seed, false)
+    build(task, seed, Mode::Plain)
 }
 
 /// The demonstrator that records datasets: [`plain_demonstrator_for`]'s, with a [`Slip`] in
 /// [`SLIP_SHARE`] of its key and button episodes (the same perception error and reaction time).
 pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
-    build(task, seed, true)
+    build(task, seed, Mode::Record)
 }
 
-fn build(task: TaskId, seed: u64, slips: bool) -> Box<dyn Demonstrator> {
+/// The demonstrator as a labeller of another agent's episode (DAgger: Ross, Gordon and
+/// Bagnell, "A Reduction of Imitation Learning and Structured Prediction to No-Regret Online
+/// Learning", AISTATS 2011): fed every observation of a rollout that a policy drives, it says
+/// what it would do there. It is [`plain_demonstrator_for`]'s (the same perception error drawn
+/// from `seed`), with two changes for states it did not bring about:
+/// - it reacts to a felt event at once: the recordings' reaction time
+///   ([`REACTION_STEPS`]) is a person's, and a label should say what is right on that step;
+/// - it takes the hover point as passed once the arm is within 1 mm of it horizontally and no
+///   more than 2 mm above it, wherever it came from (a policy may descend without hovering;
+///   the recording demonstrator always comes down onto the hover point from above).
+pub fn relabeller_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
+    build(task, seed, Mode::Label)
+}
+
+/// What a demonstrator is built for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Mode {
+    /// Recording datasets: with slips.
+    Record,
+    /// The force-reading reference: no slips.
+    Plain,
+    /// Labelling a policy's rollout: no slips, no reaction time, following the arm.
+    Label,
+}
+
+fn build(task: TaskId, seed: u64, mode: Mode) -> Box<dyn Demonstrator> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
     let err = perception_error(&mut rng);
-    let reaction = Reaction::new(rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1));
-    let slip = Slip::draw(&mut rng, task).filter(|_| slips);
+    let delay = rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1);
+    let reaction = Reaction::new(if mode == Mode::Label { 0 } else { delay });
+    let slip = Slip::draw(&mut rng, task).filter(|_| mode == Mode::Record);
+    let follow = mode == Mode::Label;
     match task {
         TaskId::Plug | TaskId::Usb => Box::new(insert::InsertDemonstrator::new(
             err,
             insert::Style::FrictionFit,
             reaction,
             None,
+            follow,
         )),
         TaskId::Key => Box::new(insert::InsertDemonstrator::new(
             err,
             insert::Style::ClickSeat,
             reaction,
             slip,
+            follow,
         )),
-        TaskId::Button => Box::new(button::ButtonDemonstrator::new(err, reaction, slip)),
-        TaskId::Erase => Box::new(erase::EraseDemonstrator::new(err)),
+        TaskId::Button => Box::new(button::ButtonDemonstrator::new(err, reaction, slip, follow)),
+        TaskId::Erase => Box::new(erase::EraseDemonstrator::new(err, follow)),
     }
 }
 
@@ -267,18 +296,20 @@ pub(crate) const MIN_STEP: f64 = 0.0006;
 const HOVER: f64 = 0.03;
 
 /// The approach to the hover point above `entry`: the step and whether it has been reached
-/// (within 1 mm horizontally and 2 mm vertically).
-pub(crate) fn approach(p: V3, entry: V3) -> ([f32; 7], bool) {
+/// (within 1 mm horizontally and 2 mm vertically; `follow`: or anywhere below it, within 1 mm
+/// horizontally).
+pub(crate) fn approach(p: V3, entry: V3, follow: bool) -> ([f32; 7], bool) {
     let above = [entry[0], entry[1], entry[2] + HOVER];
-    let arrived =
-        (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001 && (p[2] - above[2]).abs() < 0.002;
+    let dz = p[2] - above[2];
+    let level = if follow { dz < 0.002 } else { dz.abs() < 0.002 };
+    let arrived = (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001 && level;
     (action(toward(p, above, 0.12, 3.0)), arrived)
 }
 
 /// [`approach`] in a demonstrator's phase machine: the step, with `phase` set to `next` once
 /// the hover point is reached.
-pub(crate) fn approach_then<P>(phase: &mut P, next: P, p: V3, entry: V3) -> [f32; 7] {
-    let (a, arrived) = approach(p, entry);
+pub(crate) fn approach_then<P>(phase: &mut P, next: P, p: V3, entry: V3, follow: bool) -> [f32; 7] {
+    let (a, arrived) = approach(p, entry, follow);
     if arrived {
         *phase = next;
     }
@@ -327,6 +358,23 @@ mod tests {
         o.push_window(window(prev));
         o.push_window(window(now));
         o
+    }
+
+    #[test]
+    fn a_labeller_takes_the_hover_point_as_passed_from_below_and_a_recorder_does_not() {
+        let entry = [0.5, 0.0, 0.05];
+        let hover = entry[2] + HOVER;
+        // Half a millimetre off horizontally, at the hover height: both have arrived.
+        assert!(approach([0.5005, 0.0, hover], entry, false).1);
+        assert!(approach([0.5005, 0.0, hover], entry, true).1);
+        // 1 cm below it, where a policy that did not hover may be: only the labeller follows.
+        assert!(!approach([0.5005, 0.0, hover - 0.01], entry, false).1);
+        assert!(approach([0.5005, 0.0, hover - 0.01], entry, true).1);
+        // Still above it, or 2 mm off horizontally: neither.
+        for follow in [false, true] {
+            assert!(!approach([0.5005, 0.0, hover + 0.003], entry, follow).1);
+            assert!(!approach([0.502, 0.0, hover - 0.01], entry, follow).1);
+        }
     }
 
     #[test]
