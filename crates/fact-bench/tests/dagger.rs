@@ -1,7 +1,7 @@
 //! DAgger's data step: a policy's rollout recorded with the demonstrator's actions. The frames
 //! are the policy's own (its observations, its outcome), each labelled with what the
-//! demonstrator says for exactly that observation; a policy that pushes on through the key's
-//! click is told to let go.
+//! demonstrator says for exactly that observation; a policy that pushes on past the key's seat
+//! is told to let go at once.
 
 use std::sync::{Arc, Mutex};
 
@@ -52,6 +52,7 @@ fn a_rollout_is_recorded_with_the_demonstrators_actions_and_an_overpush_is_told_
     let seed = 3;
     env.reset(seed).unwrap();
     let goal = env.goal().unwrap().clone();
+    let goal_entry = goal.entry;
     let taken = Arc::new(Mutex::new(Vec::new()));
     let would_release = Arc::new(Mutex::new(None));
     let mut actor = PushesOn {
@@ -74,19 +75,36 @@ fn a_rollout_is_recorded_with_the_demonstrators_actions_and_an_overpush_is_told_
         .map(|f| [f.action[0], f.action[1], f.action[2]])
         .collect();
 
-    // The labeller is the same demonstrator (the same perception error) fed the same
-    // observations: until the push it says exactly what the actor did, frame by frame (a label
-    // shifted by one step would differ).
+    // Until the hover point the labeller steps towards the true one (it has no perception
+    // error), from the frame's own pose: the step's length depends on the distance, so a label
+    // taken from another frame's pose would be off.
+    let above = [goal_entry[0], goal_entry[1], goal_entry[2] + 0.03];
+    let mut approach = 0;
+    for (i, (f, l)) in ep.frames.iter().zip(&labels).enumerate() {
+        let p = [f.state[0] as f64, f.state[1] as f64, f.state[2] as f64];
+        if p[2] < above[2] + 0.002 {
+            break;
+        }
+        let d = [above[0] - p[0], above[1] - p[1], above[2] - p[2]];
+        let dist = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        let step = (0.12f64.min(3.0 * dist) / 15.0).max(0.0006).min(dist);
+        for k in 0..3 {
+            let want = d[k] * step / dist;
+            assert!(
+                (l[k] as f64 - want).abs() < 2e-6,
+                "frame {i} axis {k}: {} vs {want}",
+                l[k]
+            );
+        }
+        approach += 1;
+    }
+    assert!(approach > 10, "{approach} approach frames");
     let first_push = taken
         .iter()
         .position(|a| a[2] < -0.0009 && a[0] == 0.0 && a[1] == 0.0)
         .expect("the actor pushes");
-    assert!(first_push > 10, "{first_push}");
-    for (i, (l, t)) in labels.iter().zip(&taken).take(first_push).enumerate() {
-        assert_eq!(l[..], t[..3], "frame {i}");
-    }
 
-    // Once the click is felt the labeller lets go at once, while the actor pushes on: labels of
+    // Once the key is seated the labeller lets go at once, while the actor pushes on: labels of
     // no push (0) or a lift (+), never a push, on the frames where the actor pushed down.
     let overpushed: Vec<usize> = (0..taken.len())
         .filter(|&i| taken[i][2] < 0.0 && labels[i][2] >= 0.0 && i > first_push)
@@ -96,8 +114,8 @@ fn a_rollout_is_recorded_with_the_demonstrators_actions_and_an_overpush_is_told_
         "labels after the push began: {:?}",
         &labels[first_push..]
     );
-    // It lets go on the step that felt the click, before the recording demonstrator's reaction
-    // time has passed (1 to 8 steps).
+    // It lets go when the simulator says the key is seated, before the recording
+    // demonstrator, which feels the click and reacts a person's time later (1 to 8 steps).
     let from = overpushed[0];
     let would = would_release
         .lock()

@@ -411,6 +411,12 @@ impl Env {
         })
     }
 
+    /// Whether the running episode's goal has been reached, only the release left (ground
+    /// truth: [`Task::reached`](crate::Task::reached)).
+    pub fn reached(&self) -> Option<bool> {
+        self.ep.as_ref().map(|e| e.task.reached())
+    }
+
     /// The true (noise-free, untared) wrench at the sensor now.
     pub fn true_wrench(&self) -> Option<[f64; 6]> {
         self.ep.as_ref().map(|e| true_wrench(&e.data, &e.ids))

@@ -66,8 +66,11 @@ pub struct ButtonDemonstrator {
     settle: u32,
     /// What the last step meant, where it executed a slip.
     intended: Option<[f32; 7]>,
-    /// Labelling another agent's rollout: the hover point counts as passed from below.
+    /// Labelling another agent's rollout: the hover point counts as passed from below, and
+    /// the latch is what the simulator last said ([`Demonstrator::told`]).
     follow: bool,
+    /// What the simulator last said of the latch (a labeller only).
+    truth: bool,
 }
 
 impl ButtonDemonstrator {
@@ -78,6 +81,7 @@ impl ButtonDemonstrator {
         Self {
             err,
             follow,
+            truth: false,
             phase: Phase::Approach,
             reaction,
             slip,
@@ -103,6 +107,10 @@ impl Demonstrator for ButtonDemonstrator {
 
     fn intended(&self) -> Option<[f32; 7]> {
         self.intended
+    }
+
+    fn told(&mut self, reached: bool) {
+        self.truth = reached;
     }
 
     fn released(&self) -> bool {
@@ -135,10 +143,12 @@ impl Demonstrator for ButtonDemonstrator {
                 if !rebuilding {
                     self.settle = self.settle.saturating_sub(1);
                 }
-                if self
-                    .reaction
-                    .due(!settling && peak > 2.5 && click(obs, peak))
-                {
+                let latched = if self.follow {
+                    self.truth
+                } else {
+                    !settling && peak > 2.5 && click(obs, peak)
+                };
+                if self.reaction.due(latched) {
                     self.phase = Phase::Release { steps: 0 };
                     return action([0.0, 0.0, 0.002]);
                 }

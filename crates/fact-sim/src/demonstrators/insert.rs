@@ -115,8 +115,11 @@ pub struct InsertDemonstrator {
     slide_steps: u32,
     /// What the last step meant, where it executed a slip.
     intended: Option<[f32; 7]>,
-    /// Labelling another agent's rollout: the hover point counts as passed from below.
+    /// Labelling another agent's rollout: the hover point counts as passed from below, and
+    /// the seat is what the simulator last said ([`Demonstrator::told`]).
     follow: bool,
+    /// What the simulator last said of the seat (a labeller only).
+    truth: bool,
 }
 
 impl InsertDemonstrator {
@@ -133,6 +136,7 @@ impl InsertDemonstrator {
         Self {
             err,
             follow,
+            truth: false,
             style,
             phase: Phase::Approach,
             surface: None,
@@ -160,6 +164,10 @@ impl Demonstrator for InsertDemonstrator {
 
     fn intended(&self) -> Option<[f32; 7]> {
         self.intended
+    }
+
+    fn told(&mut self, reached: bool) {
+        self.truth = reached;
     }
 
     fn released(&self) -> bool {
@@ -287,6 +295,7 @@ impl Demonstrator for InsertDemonstrator {
                     self.sliding = self.sliding.max(held);
                 }
                 let seated = match self.style {
+                    _ if self.follow => self.truth,
                     Style::ClickSeat => {
                         !settling
                             && self.sliding > 0.0

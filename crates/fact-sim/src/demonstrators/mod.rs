@@ -35,6 +35,13 @@ pub trait Demonstrator: Send {
     fn intended(&self) -> Option<[f32; 7]> {
         None
     }
+    /// A labeller ([`relabeller_for`]) is told by the simulator, before each step, whether the
+    /// task's goal has been reached (the part seated, the button latched), and takes that for
+    /// the event it would otherwise have to feel. Under another agent's commands the F/T stream
+    /// shows falls the demonstrator's own smooth pushes never make (a policy's chunk
+    /// boundaries), which its click rule would read as the seat and let go too early. The
+    /// recording demonstrators ignore it.
+    fn told(&mut self, _reached: bool) {}
 }
 
 /// The demonstrator of a task, its perception error drawn from `seed`, without slips: the
@@ -52,13 +59,20 @@ pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
 /// The demonstrator as a labeller of another agent's episode (DAgger: Ross, Gordon and
 /// Bagnell, "A Reduction of Imitation Learning and Structured Prediction to No-Regret Online
 /// Learning", AISTATS 2011): fed every observation of a rollout that a policy drives, it says
-/// what it would do there. It is [`plain_demonstrator_for`]'s (the same perception error drawn
-/// from `seed`), with two changes for states it did not bring about:
+/// what it would do there. It is [`plain_demonstrator_for`]'s, with four changes for states it
+/// did not bring about:
+/// - it knows where the object is (no perception error): a policy that came down beside its
+///   own estimate, in the right place, would otherwise be told to go back up to the estimate's
+///   hover point, and one that is off is told the way to the object itself;
 /// - it reacts to a felt event at once: the recordings' reaction time
 ///   ([`REACTION_STEPS`]) is a person's, and a label should say what is right on that step;
-/// - it takes the hover point as passed once the arm is within 1 mm of it horizontally and no
-///   more than 2 mm above it, wherever it came from (a policy may descend without hovering;
-///   the recording demonstrator always comes down onto the hover point from above).
+/// - it takes the hover point as passed once the arm is within [`FOLLOW_RADIUS`] of it
+///   horizontally and no more than 2 mm above it, wherever it came from: a policy may descend
+///   without hovering, or be searching on the rim or already in the hole, where the descent's
+///   rules (contact, depth) take over; the recording demonstrator always comes down onto the
+///   hover point from above, within 1 mm;
+/// - the seat or the latch is what the simulator says ([`Demonstrator::told`]), not what its
+///   rule reads from the F/T window.
 pub fn relabeller_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
     build(task, seed, Mode::Label)
 }
@@ -76,7 +90,8 @@ enum Mode {
 
 fn build(task: TaskId, seed: u64, mode: Mode) -> Box<dyn Demonstrator> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6578_7065_7274);
-    let err = perception_error(&mut rng);
+    let drawn = perception_error(&mut rng);
+    let err = if mode == Mode::Label { [0.0; 3] } else { drawn };
     let delay = rng.random_range(REACTION_STEPS.0..=REACTION_STEPS.1);
     let reaction = Reaction::new(if mode == Mode::Label { 0 } else { delay });
     let slip = Slip::draw(&mut rng, task).filter(|_| mode == Mode::Record);
@@ -295,14 +310,23 @@ pub(crate) const MIN_STEP: f64 = 0.0006;
 /// Height above the entry point from which every demonstrator starts its descent (m).
 const HOVER: f64 = 0.03;
 
+/// How far from the hover point horizontally a labeller takes it as passed (m): the search's
+/// reach (its spiral's 4 mm, less the clearance), so an arm on the rim or in the hole is one
+/// the descent's rules take over.
+pub(crate) const FOLLOW_RADIUS: f64 = 0.003;
+
 /// The approach to the hover point above `entry`: the step and whether it has been reached
-/// (within 1 mm horizontally and 2 mm vertically; `follow`: or anywhere below it, within 1 mm
-/// horizontally).
+/// (within 1 mm horizontally and 2 mm vertically; `follow`: or anywhere below it, within
+/// [`FOLLOW_RADIUS`] horizontally).
 pub(crate) fn approach(p: V3, entry: V3, follow: bool) -> ([f32; 7], bool) {
     let above = [entry[0], entry[1], entry[2] + HOVER];
     let dz = p[2] - above[2];
-    let level = if follow { dz < 0.002 } else { dz.abs() < 0.002 };
-    let arrived = (p[0] - above[0]).hypot(p[1] - above[1]) < 0.001 && level;
+    let off = (p[0] - above[0]).hypot(p[1] - above[1]);
+    let arrived = if follow {
+        off < FOLLOW_RADIUS && dz < 0.002
+    } else {
+        off < 0.001 && dz.abs() < 0.002
+    };
     (action(toward(p, above, 0.12, 3.0)), arrived)
 }
 
@@ -367,13 +391,16 @@ mod tests {
         // Half a millimetre off horizontally, at the hover height: both have arrived.
         assert!(approach([0.5005, 0.0, hover], entry, false).1);
         assert!(approach([0.5005, 0.0, hover], entry, true).1);
-        // 1 cm below it, where a policy that did not hover may be: only the labeller follows.
+        // 1 cm below it, or 2.5 mm off on the rim, where a policy may be: only the labeller
+        // follows.
         assert!(!approach([0.5005, 0.0, hover - 0.01], entry, false).1);
         assert!(approach([0.5005, 0.0, hover - 0.01], entry, true).1);
-        // Still above it, or 2 mm off horizontally: neither.
+        assert!(!approach([0.5, 0.0025, entry[2]], entry, false).1);
+        assert!(approach([0.5, 0.0025, entry[2]], entry, true).1);
+        // Still above it, or 4 mm off horizontally: neither.
         for follow in [false, true] {
             assert!(!approach([0.5005, 0.0, hover + 0.003], entry, follow).1);
-            assert!(!approach([0.502, 0.0, hover - 0.01], entry, follow).1);
+            assert!(!approach([0.504, 0.0, hover - 0.01], entry, follow).1);
         }
     }
 

@@ -259,6 +259,10 @@ impl Task for Button {
         &self.goal
     }
 
+    fn reached(&self) -> bool {
+        self.latched
+    }
+
     fn progress(&self) -> f64 {
         if self.latched { 1.0 } else { 0.0 }
     }

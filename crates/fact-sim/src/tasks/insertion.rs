@@ -299,6 +299,10 @@ impl Task for Insertion {
         self.progress
     }
 
+    fn reached(&self) -> bool {
+        self.seated
+    }
+
     fn blur_sigma(&self) -> f64 {
         self.spec.blur
     }

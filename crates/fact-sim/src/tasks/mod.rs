@@ -168,6 +168,11 @@ pub trait Task: Send {
     fn goal(&self) -> &Goal;
     /// Task progress in [0, 1] (insertion depth, latch, share erased), for logs.
     fn progress(&self) -> f64;
+    /// Whether the goal has been reached and only the release is left (the part seated, the
+    /// button latched; never for erasing): what a labelling demonstrator is told.
+    fn reached(&self) -> bool {
+        false
+    }
     /// A colour override for a geom at a hit point (the mark's ink).
     fn shade(&self, _geom: usize, _point: V3) -> Option<[f32; 3]> {
         None
