@@ -289,15 +289,14 @@ impl Dataset {
                 ds.episodes.len()
             )));
         }
-        for c in 0..ds.mapping.cameras.len() {
-            if ds.mapping.cameras[c].video {
-                ds.images[c] = video_frames(
-                    root,
-                    &info,
-                    &ds.mapping.cameras[c],
-                    &ds.episodes,
-                    &timestamps,
-                )?;
+        let videos: Vec<usize> = (0..ds.mapping.cameras.len())
+            .filter(|&c| ds.mapping.cameras[c].video)
+            .collect();
+        if !videos.is_empty() {
+            let cams: Vec<&Camera> = videos.iter().map(|&c| &ds.mapping.cameras[c]).collect();
+            let frames = video_frames(root, &info, &cams, &ds.episodes, &timestamps)?;
+            for (c, f) in videos.into_iter().zip(frames) {
+                ds.images[c] = f;
             }
         }
         ds.wrench = match ds.mapping.wrench_layout {
@@ -419,85 +418,147 @@ struct VideoSpan {
     from: f64,
 }
 
-/// Every frame of camera `cam` (stored as video) as PNG bytes, in frame order: each video
-/// file decoded once, each frame the decoded frame at the episode's `from_timestamp` plus the
-/// frame's `timestamp`, within [`VIDEO_TOLERANCE_S`], as LeRobot's loader picks it.
+/// Every frame of each camera of `cams` (stored as video) as PNG bytes, in frame order: each
+/// video file decoded once, each frame the decoded frame at the episode's `from_timestamp`
+/// plus the frame's `timestamp`, within [`VIDEO_TOLERANCE_S`], as LeRobot's loader picks it.
+/// The (camera, file) pairs are decoded in parallel, one per core.
 fn video_frames(
     root: &Path,
     info: &Value,
-    cam: &Camera,
+    cams: &[&Camera],
     episodes: &[EpisodeInfo],
     timestamps: &[f64],
-) -> Result<Vec<Vec<u8>>, DataError> {
-    let spans = read_video_spans(root, info, &cam.key)?;
-    // Queries per file: (time in the file, frame).
-    let mut by_file: std::collections::BTreeMap<PathBuf, Vec<(f64, usize)>> = Default::default();
-    for ep in episodes {
-        let span = spans.get(&ep.index).ok_or_else(|| DataError::Feature {
-            path: root
-                .join(format::META)
-                .join("episodes")
-                .display()
-                .to_string(),
-            feature: format!("videos/{}/from_timestamp", cam.key),
-            message: format!("episode {} has no video location", ep.index),
-        })?;
-        let q = by_file.entry(span.file.clone()).or_default();
-        q.extend(ep.frames.clone().map(|f| (span.from + timestamps[f], f)));
+) -> Result<Vec<Vec<Vec<u8>>>, DataError> {
+    // One job per (camera, file): the queries (time in the file, frame) it answers.
+    let mut jobs: Vec<DecodeJob> = Vec::new();
+    for (c, cam) in cams.iter().enumerate() {
+        let spans = read_video_spans(root, info, &cam.key)?;
+        let mut by_file: std::collections::BTreeMap<PathBuf, Vec<(f64, usize)>> =
+            Default::default();
+        for ep in episodes {
+            let span = spans.get(&ep.index).ok_or_else(|| DataError::Feature {
+                path: root
+                    .join(format::META)
+                    .join("episodes")
+                    .display()
+                    .to_string(),
+                feature: format!("videos/{}/from_timestamp", cam.key),
+                message: format!("episode {} has no video location", ep.index),
+            })?;
+            let q = by_file.entry(span.file.clone()).or_default();
+            q.extend(ep.frames.clone().map(|f| (span.from + timestamps[f], f)));
+        }
+        jobs.extend(by_file.into_iter().map(|(file, queries)| DecodeJob {
+            cam: c,
+            file,
+            queries,
+        }));
     }
-    let mut out: Vec<Vec<u8>> = vec![Vec::new(); timestamps.len()];
-    for (file, mut queries) in by_file {
-        queries.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let mut found = vec![false; queries.len()];
-        let mut decoded: Vec<f64> = Vec::new();
-        crate::video::decode_mp4(&file, |frame| {
-            decoded.push(frame.time);
-            let lo = queries.partition_point(|q| q.0 <= frame.time - VIDEO_TOLERANCE_S);
-            let mut png: Option<Vec<u8>> = None;
-            for k in lo..queries.len() {
-                let (t, f) = queries[k];
-                if t >= frame.time + VIDEO_TOLERANCE_S {
-                    break;
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<(usize, Result<FramePngs, DataError>)>> = Default::default();
+    let workers = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(jobs.len());
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(job) = jobs.get(k) else {
+                        return;
+                    };
+                    let r = decode_queries(cams[job.cam], &job.file, job.queries.clone(), episodes);
+                    let failed = r.is_err();
+                    results.lock().expect("lock").push((k, r));
+                    if failed {
+                        // The first error (by job order) is reported; the others stop early.
+                        next.store(jobs.len(), std::sync::atomic::Ordering::Relaxed);
+                    }
                 }
-                if [frame.image.height, frame.image.width] != cam.shape {
-                    return Err(DataError::Feature {
-                        path: file.display().to_string(),
-                        feature: cam.key.clone(),
-                        message: format!(
-                            "frames are {} x {}, info.json says {:?}",
-                            frame.image.height, frame.image.width, cam.shape
-                        ),
-                    });
-                }
-                if png.is_none() {
-                    png = Some(crate::encode_png(&frame.image)?);
-                }
-                out[f] = png.clone().unwrap_or_default();
-                found[k] = true;
-            }
-            Ok(())
-        })?;
-        if let Some(k) = found.iter().position(|&x| !x) {
-            let (t, f) = queries[k];
-            let nearest = decoded
-                .iter()
-                .min_by(|a, b| (*a - t).abs().total_cmp(&(*b - t).abs()))
-                .copied();
-            let ep = episodes
-                .iter()
-                .find(|e| e.frames.contains(&f))
-                .map_or(0, |e| e.index);
-            return Err(DataError::Feature {
-                path: file.display().to_string(),
-                feature: cam.key.clone(),
-                message: format!(
-                    "episode {ep}, frame {f}: no video frame within {VIDEO_TOLERANCE_S} s of t = {t:.5} s \
-                     (the nearest of the file's {} frames is at {})",
-                    decoded.len(),
-                    nearest.map_or("none".to_string(), |n| format!("{n:.5} s"))
-                ),
             });
         }
+    });
+    let mut results = results.into_inner().expect("lock");
+    results.sort_by_key(|(k, _)| *k);
+    let mut out: Vec<Vec<Vec<u8>>> = vec![vec![Vec::new(); timestamps.len()]; cams.len()];
+    for (k, r) in results {
+        for (f, png) in r? {
+            out[jobs[k].cam][f] = png;
+        }
+    }
+    Ok(out)
+}
+
+/// One video file of one camera to decode: the (time in the file, frame) queries it answers.
+struct DecodeJob {
+    cam: usize,
+    file: PathBuf,
+    queries: Vec<(f64, usize)>,
+}
+
+/// Frames (by index) and their PNG bytes.
+type FramePngs = Vec<(usize, Vec<u8>)>;
+
+/// One video file of camera `cam` decoded, answering `queries` (time in the file, frame) with
+/// the frame's PNG bytes; a query with no decoded frame within tolerance is refused, naming the
+/// file, the episode, the frame, the time and the nearest frame.
+fn decode_queries(
+    cam: &Camera,
+    file: &Path,
+    mut queries: Vec<(f64, usize)>,
+    episodes: &[EpisodeInfo],
+) -> Result<FramePngs, DataError> {
+    queries.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut found = vec![false; queries.len()];
+    let mut decoded: Vec<f64> = Vec::new();
+    let mut out: FramePngs = Vec::with_capacity(queries.len());
+    crate::video::decode_mp4(file, |frame| {
+        decoded.push(frame.time);
+        let lo = queries.partition_point(|q| q.0 <= frame.time - VIDEO_TOLERANCE_S);
+        let mut png: Option<Vec<u8>> = None;
+        for k in lo..queries.len() {
+            let (t, f) = queries[k];
+            if t >= frame.time + VIDEO_TOLERANCE_S {
+                break;
+            }
+            if [frame.image.height, frame.image.width] != cam.shape {
+                return Err(DataError::Feature {
+                    path: file.display().to_string(),
+                    feature: cam.key.clone(),
+                    message: format!(
+                        "frames are {} x {}, info.json says {:?}",
+                        frame.image.height, frame.image.width, cam.shape
+                    ),
+                });
+            }
+            if png.is_none() {
+                png = Some(crate::encode_png(&frame.image)?);
+            }
+            out.push((f, png.clone().unwrap_or_default()));
+            found[k] = true;
+        }
+        Ok(())
+    })?;
+    if let Some(k) = found.iter().position(|&x| !x) {
+        let (t, f) = queries[k];
+        let nearest = decoded
+            .iter()
+            .min_by(|a, b| (*a - t).abs().total_cmp(&(*b - t).abs()))
+            .copied();
+        let ep = episodes
+            .iter()
+            .find(|e| e.frames.contains(&f))
+            .map_or(0, |e| e.index);
+        return Err(DataError::Feature {
+            path: file.display().to_string(),
+            feature: cam.key.clone(),
+            message: format!(
+                "episode {ep}, frame {f}: no video frame within {VIDEO_TOLERANCE_S} s of t = {t:.5} s \
+                 (the nearest of the file's {} frames is at {})",
+                decoded.len(),
+                nearest.map_or("none".to_string(), |n| format!("{n:.5} s"))
+            ),
+        });
     }
     Ok(out)
 }
