@@ -19,6 +19,13 @@ which needs torch and torchvision:
     /tmp/lr/bin/python scripts/make_lerobot_video_fixture.py
 
 The output is committed; the tests need neither Python nor the network.
+
+With `--bench DIR` it writes a larger dataset of the same kind to DIR instead, for
+`fact bench data` (two cameras of 480 x 640 at 30 fps, as LeRobot records by default, four
+episodes of 100 frames; no reference frames):
+
+    /tmp/lr/bin/python scripts/make_lerobot_video_fixture.py --bench /tmp/video-bench
+    cargo run --release -- bench data --dataset /tmp/video-bench --config T.toml
 """
 
 import json
@@ -80,6 +87,12 @@ def decode_like_lerobot(path, timestamps, tolerance_s):
 def main():
     from ledataset.datasets.lerobot_dataset import LeRobotDataset
 
+    global OUT, FPS, LENS, CAMERAS
+    bench = "--bench" in sys.argv
+    if bench:
+        OUT = Path(sys.argv[sys.argv.index("--bench") + 1]).resolve()
+        FPS, LENS = 30, [100] * 4
+        CAMERAS = {"observation.images.front": (480, 640), "observation.images.hand": (480, 640)}
     if OUT.exists():
         shutil.rmtree(OUT)
     features = {
@@ -107,6 +120,8 @@ def main():
             ds.add_frame(frame)
         ds.save_episode()
     ds.finalize()
+    if bench:
+        return
 
     # Every frame as LeRobot decodes it, at the timestamps its loader asks for.
     loaded = LeRobotDataset("fact/lerobot-video-fixture", root=OUT, video_backend="pyav")

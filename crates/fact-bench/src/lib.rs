@@ -4,6 +4,7 @@
 //!
 //! - [`collect`]: scripted demonstrations into a LeRobot v3.0 dataset ([`collect::collect_into`]);
 //! - [`dagger`]: a policy's rollouts labelled by the demonstrator ([`dagger::relabel_into`]);
+//! - [`data`]: a video dataset against the same dataset stored as PNG ([`data::bench_data`]);
 //! - [`localise`]: the objects' places of a recorded dataset, and the localisation probe that
 //!   also pretrains a policy's image encoder ([`localise::probe_localise`]);
 //! - [`train`]: training from a config with a progress bar ([`train::run_training`]);
@@ -27,6 +28,7 @@ macro_rules! bail {
 
 pub mod collect;
 pub mod dagger;
+pub mod data;
 mod error;
 pub mod eval;
 pub mod force_probe;

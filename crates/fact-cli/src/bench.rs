@@ -76,6 +76,80 @@ pub enum BenchCommand {
     /// Policy server latency over loopback, request to reply, p50 and p99 with 1 and with 8
     /// concurrent clients, against the model's own sampling time.
     Serve(crate::serve::BenchServeArgs),
+    /// A video dataset against the same dataset stored as PNG: frames decoded per second when
+    /// it opens, and training samples per second from each once open.
+    Data(BenchDataArgs),
+}
+
+/// `fact bench data` settings.
+#[derive(Debug, clap::Args)]
+pub struct BenchDataArgs {
+    /// A LeRobot v3.0 dataset with cameras stored as video.
+    #[arg(long)]
+    dataset: std::path::PathBuf,
+    /// A training config whose source's `features` say which keys to read (default fact's
+    /// own names).
+    #[arg(long)]
+    config: Option<std::path::PathBuf>,
+    /// Training samples read from each (one thread).
+    #[arg(long, default_value_t = 2000)]
+    samples: usize,
+    /// Actions per sample (the policy's horizon).
+    #[arg(long, default_value_t = 16)]
+    horizon: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn bench_data(a: &BenchDataArgs) -> Result<ExitCode> {
+    use anyhow::bail;
+    if a.samples == 0 || a.horizon == 0 {
+        bail!("--samples and --horizon must be at least 1");
+    }
+    let features = match &a.config {
+        Some(c) => match fact_train::TrainConfig::from_file(c)?.source {
+            fact_train::SourceConfig::Lerobot { features, .. } => features,
+            fact_train::SourceConfig::Synthetic(_) => {
+                bail!(
+                    "{}: its source is synthetic, not a LeRobot dataset",
+                    c.display()
+                )
+            }
+        },
+        None => Default::default(),
+    };
+    let scratch = std::env::temp_dir().join(format!("fact-bench-data-{}", std::process::id()));
+    let r = fact_bench::data::bench_data(&a.dataset, &features, &scratch, a.samples, a.horizon);
+    if r.is_err() && scratch.exists() {
+        let _ = std::fs::remove_dir_all(&scratch);
+    }
+    let r = r?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{}: {} frames, {} video cameras",
+        a.dataset.display(),
+        r.frames,
+        r.video_cameras
+    );
+    println!(
+        "  open, video: {:.2} s ({:.0} frames decoded per second, {} threads)",
+        r.video_open_s,
+        r.decoded_per_s,
+        std::thread::available_parallelism().map_or(1, |n| n.get())
+    );
+    println!("  open, PNG:   {:.2} s", r.png_open_s);
+    println!(
+        "  training samples per second, one thread, {} samples: video {:.0}, PNG {:.0} ({:+.1} %)",
+        r.samples,
+        r.video_samples_per_s,
+        r.png_samples_per_s,
+        100.0 * (r.video_samples_per_s / r.png_samples_per_s - 1.0)
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -106,6 +180,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Policy(a) => bench_policy(&a),
         BenchCommand::Sim(a) => crate::sim::bench_sim(a),
         BenchCommand::Serve(a) => crate::serve::bench_serve(a),
+        BenchCommand::Data(a) => bench_data(&a),
         BenchCommand::Necessity(a) => crate::necessity::run(a),
     }
 }

@@ -9,6 +9,7 @@
 //! `success`, `failure` and the simulator `seed`.
 
 mod columns;
+pub mod convert;
 mod error;
 pub mod features;
 pub mod format;

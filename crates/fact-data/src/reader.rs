@@ -770,7 +770,7 @@ fn one_dim(shape: &[usize], path: &Path, key: &str) -> Result<usize, DataError> 
 }
 
 /// The `.parquet` files under `dir` (chunk folders), sorted by path.
-fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
+pub(crate) fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
@@ -793,7 +793,7 @@ fn parquet_files(dir: &Path) -> Result<Vec<PathBuf>, DataError> {
     Ok(out)
 }
 
-fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
+pub(crate) fn read_batches(path: &Path) -> Result<Vec<RecordBatch>, DataError> {
     read_parquet(path).map(|(_, batches)| batches)
 }
 

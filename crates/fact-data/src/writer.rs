@@ -658,7 +658,7 @@ fn open_writer(path: &Path, schema: Arc<Schema>) -> Result<ArrowWriter<File>, Da
 }
 
 /// Writes record batches to a parquet file atomically.
-fn write_parquet(
+pub(crate) fn write_parquet(
     path: &Path,
     schema: Arc<Schema>,
     batches: &[RecordBatch],

@@ -166,3 +166,32 @@ fn copy_dir(from: &Path, to: &Path) {
         }
     }
 }
+
+#[test]
+fn a_video_dataset_rewritten_as_images_reads_the_same_frames_and_values() {
+    let ds = Dataset::open_with(&fixture(), &map()).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("png");
+    fact_data::convert::video_to_images(&ds, &out).unwrap();
+    assert!(!out.join("videos").exists());
+    let png = Dataset::open_with(&out, &map()).unwrap();
+    assert_eq!(png.len(), ds.len());
+    for (a, b) in png.mapping().cameras.iter().zip(&ds.mapping().cameras) {
+        assert_eq!((a.key.as_str(), a.shape), (b.key.as_str(), b.shape));
+        assert!(!a.video && b.video, "{} stays video", a.key);
+    }
+    for f in 0..ds.len() {
+        for c in 0..CAMERAS.len() {
+            assert_eq!(png.png(c, f), ds.png(c, f), "camera {c} frame {f}");
+        }
+        assert_eq!(png.state(f), ds.state(f));
+        assert_eq!(png.action(f), ds.action(f));
+        assert_eq!(png.wrench(f), ds.wrench(f));
+    }
+    assert_eq!(png.episodes(), ds.episodes());
+    // A second conversion into the same folder is refused, naming it.
+    let e = fact_data::convert::video_to_images(&ds, &out)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains(&out.display().to_string()), "{e}");
+}

@@ -1,0 +1,88 @@
+//! `fact bench data`: what a video dataset costs against the same dataset stored as PNG. The
+//! video is decoded once when the dataset opens (every file on its own thread) and its frames
+//! are kept as PNG in memory, so after that a training sample is read the same way from either:
+//! this measures both costs, on the dataset given.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use fact_core::SampleSource;
+use fact_data::{Dataset, FeatureMap, LeRobotSource};
+use serde::Serialize;
+
+use crate::Result;
+
+/// The figures of [`bench_data`].
+#[derive(Debug, Clone, Serialize)]
+pub struct DataBench {
+    /// Frames in the dataset.
+    pub frames: usize,
+    /// Cameras stored as video.
+    pub video_cameras: usize,
+    /// Opening the video dataset, decoding included (s).
+    pub video_open_s: f64,
+    /// Video frames decoded per second while opening (frames x video cameras / time).
+    pub decoded_per_s: f64,
+    /// Opening the same dataset stored as PNG (s).
+    pub png_open_s: f64,
+    /// Training samples read (one thread).
+    pub samples: usize,
+    /// Training samples per second from the video dataset, once open.
+    pub video_samples_per_s: f64,
+    /// Training samples per second from the PNG dataset.
+    pub png_samples_per_s: f64,
+}
+
+/// Opens the video dataset at `dir` (its features read through `map`), writes it as PNG into
+/// `scratch` (which must not exist; it is removed at the end), opens that, and reads `samples`
+/// training samples of `horizon` actions from each at the same pseudo-random indices, one
+/// thread.
+pub fn bench_data(
+    dir: &Path,
+    map: &FeatureMap,
+    scratch: &Path,
+    samples: usize,
+    horizon: usize,
+) -> Result<DataBench> {
+    let t = Instant::now();
+    let video = Dataset::open_with(dir, map)?;
+    let video_open_s = t.elapsed().as_secs_f64();
+    let video_cameras = video.mapping().cameras.iter().filter(|c| c.video).count();
+    if video_cameras == 0 {
+        bail!(
+            "{}: no camera is stored as video (dtype \"video\" in meta/info.json): nothing to compare",
+            dir.display()
+        );
+    }
+    let frames = video.len();
+    fact_data::convert::video_to_images(&video, scratch)?;
+    let t = Instant::now();
+    let png = Dataset::open_with(scratch, map);
+    let png_open_s = t.elapsed().as_secs_f64();
+    let png = png?;
+    let rate = |ds: Dataset| -> Result<f64> {
+        let source = LeRobotSource::new(vec![Arc::new(ds)], horizon);
+        let n = source.len();
+        // A fixed stride through the frames, coprime with most lengths: indices as scattered
+        // as a shuffled epoch's, the same for both datasets.
+        let t = Instant::now();
+        for k in 0..samples {
+            std::hint::black_box(source.get((k * 7919 + 13) % n)?);
+        }
+        Ok(samples as f64 / t.elapsed().as_secs_f64())
+    };
+    let video_samples_per_s = rate(video)?;
+    let png_samples_per_s = rate(png)?;
+    std::fs::remove_dir_all(scratch)?;
+    Ok(DataBench {
+        frames,
+        video_cameras,
+        video_open_s,
+        decoded_per_s: (frames * video_cameras) as f64 / video_open_s,
+        png_open_s,
+        samples,
+        video_samples_per_s,
+        png_samples_per_s,
+    })
+}
