@@ -316,17 +316,19 @@ const HOVER: f64 = 0.03;
 pub(crate) const FOLLOW_RADIUS: f64 = 0.003;
 
 /// The approach to the hover point above `entry`: the step and whether it has been reached
-/// (within 1 mm horizontally and 2 mm vertically; `follow`: or anywhere below it, within
-/// [`FOLLOW_RADIUS`] horizontally).
+/// (within 1 mm horizontally and 2 mm vertically). `follow` (a labeller): an arm below the
+/// hover point is not sent back up to it (no recording ever rises there, so such a label says
+/// something the demonstrations contradict) but moved level towards the entry's axis, and it
+/// has arrived once within [`FOLLOW_RADIUS`] of that axis.
 pub(crate) fn approach(p: V3, entry: V3, follow: bool) -> ([f32; 7], bool) {
     let above = [entry[0], entry[1], entry[2] + HOVER];
     let dz = p[2] - above[2];
     let off = (p[0] - above[0]).hypot(p[1] - above[1]);
-    let arrived = if follow {
-        off < FOLLOW_RADIUS && dz < 0.002
-    } else {
-        off < 0.001 && dz.abs() < 0.002
-    };
+    if follow && dz < 0.002 {
+        let level = [entry[0], entry[1], p[2]];
+        return (action(toward(p, level, 0.12, 3.0)), off < FOLLOW_RADIUS);
+    }
+    let arrived = off < 0.001 && dz.abs() < 0.002;
     (action(toward(p, above, 0.12, 3.0)), arrived)
 }
 
@@ -402,6 +404,13 @@ mod tests {
             assert!(!approach([0.5005, 0.0, hover + 0.003], entry, follow).1);
             assert!(!approach([0.504, 0.0, hover - 0.01], entry, follow).1);
         }
+        // 4 mm off and below the hover point: the recorder goes back up to it, the labeller
+        // moves level towards the entry's axis.
+        let low = [0.504, 0.0, hover - 0.01];
+        let (rec, _) = approach(low, entry, false);
+        let (lab, _) = approach(low, entry, true);
+        assert!(rec[2] > 0.0 && rec[0] < 0.0, "{rec:?}");
+        assert!(lab[2] == 0.0 && lab[0] < 0.0, "{lab:?}");
     }
 
     #[test]
