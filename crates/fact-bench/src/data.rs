@@ -1,7 +1,8 @@
 //! `fact bench data`: what a video dataset costs against the same dataset stored as PNG. The
 //! video is decoded once when the dataset opens (every file on its own thread) and its frames
-//! are kept as PNG in memory, so after that a training sample is read the same way from either:
-//! this measures both costs, on the dataset given.
+//! are kept as PNG in memory at the policy's image size, as training opens it (a PNG dataset's
+//! frames of another size are resized once when it opens, too). This measures both, on the
+//! dataset given.
 
 use std::path::Path;
 use std::sync::Arc;
@@ -20,11 +21,13 @@ pub struct DataBench {
     pub frames: usize,
     /// Cameras stored as video.
     pub video_cameras: usize,
-    /// Opening the video dataset, decoding included (s).
+    /// The policy's image side the video frames are kept at (pixels).
+    pub image_size: usize,
+    /// Opening the video dataset as training does, decoding and resizing included (s).
     pub video_open_s: f64,
     /// Video frames decoded per second while opening (frames x video cameras / time).
     pub decoded_per_s: f64,
-    /// Opening the same dataset stored as PNG (s).
+    /// Opening the same dataset stored as PNG as training does, resizing included (s).
     pub png_open_s: f64,
     /// Training samples read (one thread).
     pub samples: usize,
@@ -34,19 +37,20 @@ pub struct DataBench {
     pub png_samples_per_s: f64,
 }
 
-/// Opens the video dataset at `dir` (its features read through `map`), writes it as PNG into
-/// `scratch` (which must not exist; it is removed at the end), opens that, and reads `samples`
-/// training samples of `horizon` actions from each at the same pseudo-random indices, one
-/// thread.
+/// Opens the video dataset at `dir` (its features read through `map`) as training does, its
+/// frames kept at `image_size`; writes it as PNG at its own size into `scratch` (which must
+/// not exist; it is removed at the end) and opens that as training does; and reads `samples` training samples
+/// of `horizon` actions from each at the same pseudo-random indices, one thread.
 pub fn bench_data(
     dir: &Path,
     map: &FeatureMap,
     scratch: &Path,
+    image_size: usize,
     samples: usize,
     horizon: usize,
 ) -> Result<DataBench> {
     let t = Instant::now();
-    let video = Dataset::open_with(dir, map)?;
+    let video = Dataset::open_sized(dir, map, Some(image_size))?;
     let video_open_s = t.elapsed().as_secs_f64();
     let video_cameras = video.mapping().cameras.iter().filter(|c| c.video).count();
     if video_cameras == 0 {
@@ -56,9 +60,9 @@ pub fn bench_data(
         );
     }
     let frames = video.len();
-    fact_data::convert::video_to_images(&video, scratch)?;
+    fact_data::convert::video_to_images(&Dataset::open_with(dir, map)?, scratch)?;
     let t = Instant::now();
-    let png = Dataset::open_with(scratch, map);
+    let png = Dataset::open_sized(scratch, map, Some(image_size));
     let png_open_s = t.elapsed().as_secs_f64();
     let png = png?;
     let rate = |ds: Dataset| -> Result<f64> {
@@ -78,6 +82,7 @@ pub fn bench_data(
     Ok(DataBench {
         frames,
         video_cameras,
+        image_size,
         video_open_s,
         decoded_per_s: (frames * video_cameras) as f64 / video_open_s,
         png_open_s,

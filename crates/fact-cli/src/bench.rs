@@ -97,6 +97,10 @@ pub struct BenchDataArgs {
     /// Actions per sample (the policy's horizon).
     #[arg(long, default_value_t = 16)]
     horizon: usize,
+    /// The policy's image side that video frames are kept at (default: the config's policy,
+    /// else the small preset's 64).
+    #[arg(long)]
+    image_size: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -107,20 +111,26 @@ fn bench_data(a: &BenchDataArgs) -> Result<ExitCode> {
     if a.samples == 0 || a.horizon == 0 {
         bail!("--samples and --horizon must be at least 1");
     }
-    let features = match &a.config {
-        Some(c) => match fact_train::TrainConfig::from_file(c)?.source {
-            fact_train::SourceConfig::Lerobot { features, .. } => features,
-            fact_train::SourceConfig::Synthetic(_) => {
-                bail!(
-                    "{}: its source is synthetic, not a LeRobot dataset",
-                    c.display()
-                )
+    let (features, size) = match &a.config {
+        Some(c) => {
+            let cfg = fact_train::TrainConfig::from_file(c)?;
+            let size = cfg.policy_config()?.vision.image_size;
+            match cfg.source {
+                fact_train::SourceConfig::Lerobot { features, .. } => (features, size),
+                fact_train::SourceConfig::Synthetic(_) => {
+                    bail!(
+                        "{}: its source is synthetic, not a LeRobot dataset",
+                        c.display()
+                    )
+                }
             }
-        },
-        None => Default::default(),
+        }
+        None => (Default::default(), 64),
     };
+    let size = a.image_size.unwrap_or(size);
     let scratch = std::env::temp_dir().join(format!("fact-bench-data-{}", std::process::id()));
-    let r = fact_bench::data::bench_data(&a.dataset, &features, &scratch, a.samples, a.horizon);
+    let r =
+        fact_bench::data::bench_data(&a.dataset, &features, &scratch, size, a.samples, a.horizon);
     if r.is_err() && scratch.exists() {
         let _ = std::fs::remove_dir_all(&scratch);
     }
@@ -136,12 +146,17 @@ fn bench_data(a: &BenchDataArgs) -> Result<ExitCode> {
         r.video_cameras
     );
     println!(
-        "  open, video: {:.2} s ({:.0} frames decoded per second, {} threads)",
+        "  open, video: {:.2} s ({:.0} frames decoded per second, {} threads; kept at {} x {})",
         r.video_open_s,
         r.decoded_per_s,
-        std::thread::available_parallelism().map_or(1, |n| n.get())
+        std::thread::available_parallelism().map_or(1, |n| n.get()),
+        r.image_size,
+        r.image_size
     );
-    println!("  open, PNG:   {:.2} s", r.png_open_s);
+    println!(
+        "  open, PNG:   {:.2} s (kept at {} x {} as well)",
+        r.png_open_s, r.image_size, r.image_size
+    );
     println!(
         "  training samples per second, one thread, {} samples: video {:.0}, PNG {:.0} ({:+.1} %)",
         r.samples,

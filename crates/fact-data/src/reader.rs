@@ -114,6 +114,19 @@ impl Dataset {
 
     /// Opens and loads a dataset, reading the features `map` names.
     pub fn open_with(root: &Path, map: &FeatureMap) -> Result<Self, DataError> {
+        Self::open_sized(root, map, None)
+    }
+
+    /// [`Dataset::open_with`], keeping every camera's frames at `image_size` x `image_size`
+    /// (resized once as the policy would resize them, [`fact_core::Image::resized_with_pad`])
+    /// when given: a 480 x 640 camera frame is some hundreds of kilobytes as PNG, a policy's
+    /// 64 x 64 one a few, so a long video dataset fits in memory, and no sample is resized
+    /// again every epoch. Cameras already at that size are kept as stored.
+    pub fn open_sized(
+        root: &Path,
+        map: &FeatureMap,
+        image_size: Option<usize>,
+    ) -> Result<Self, DataError> {
         let (info, info_path) = read_info(root)?;
         let jerr = |m: String| DataError::Json {
             path: info_path.display().to_string(),
@@ -294,9 +307,18 @@ impl Dataset {
             .collect();
         if !videos.is_empty() {
             let cams: Vec<&Camera> = videos.iter().map(|&c| &ds.mapping.cameras[c]).collect();
-            let frames = video_frames(root, &info, &cams, &ds.episodes, &timestamps)?;
+            let frames = video_frames(root, &info, &cams, &ds.episodes, &timestamps, image_size)?;
             for (c, f) in videos.into_iter().zip(frames) {
                 ds.images[c] = f;
+            }
+        }
+        if let Some(s) = image_size {
+            for c in 0..ds.mapping.cameras.len() {
+                let cam = &ds.mapping.cameras[c];
+                if !cam.video && cam.shape != [s, s] {
+                    let what = format!("{} {}", root.display(), cam.key);
+                    ds.images[c] = resized_pngs(std::mem::take(&mut ds.images[c]), s, &what)?;
+                }
             }
         }
         ds.wrench = match ds.mapping.wrench_layout {
@@ -421,13 +443,15 @@ struct VideoSpan {
 /// Every frame of each camera of `cams` (stored as video) as PNG bytes, in frame order: each
 /// video file decoded once, each frame the decoded frame at the episode's `from_timestamp`
 /// plus the frame's `timestamp`, within [`VIDEO_TOLERANCE_S`], as LeRobot's loader picks it.
-/// The (camera, file) pairs are decoded in parallel, one per core.
+/// The (camera, file) pairs are decoded in parallel, one per core; frames are kept at
+/// `size` x `size` when given.
 fn video_frames(
     root: &Path,
     info: &Value,
     cams: &[&Camera],
     episodes: &[EpisodeInfo],
     timestamps: &[f64],
+    size: Option<usize>,
 ) -> Result<Vec<Vec<Vec<u8>>>, DataError> {
     // One job per (camera, file): the queries (time in the file, frame) it answers.
     let mut jobs: Vec<DecodeJob> = Vec::new();
@@ -467,7 +491,13 @@ fn video_frames(
                     let Some(job) = jobs.get(k) else {
                         return;
                     };
-                    let r = decode_queries(cams[job.cam], &job.file, job.queries.clone(), episodes);
+                    let r = decode_queries(
+                        cams[job.cam],
+                        &job.file,
+                        job.queries.clone(),
+                        episodes,
+                        size,
+                    );
                     let failed = r.is_err();
                     results.lock().expect("lock").push((k, r));
                     if failed {
@@ -500,13 +530,14 @@ struct DecodeJob {
 type FramePngs = Vec<(usize, Vec<u8>)>;
 
 /// One video file of camera `cam` decoded, answering `queries` (time in the file, frame) with
-/// the frame's PNG bytes; a query with no decoded frame within tolerance is refused, naming the
+/// the frame's PNG bytes (the frame resized to `size` x `size` when given); a query with no decoded frame within tolerance is refused, naming the
 /// file, the episode, the frame, the time and the nearest frame.
 fn decode_queries(
     cam: &Camera,
     file: &Path,
     mut queries: Vec<(f64, usize)>,
     episodes: &[EpisodeInfo],
+    size: Option<usize>,
 ) -> Result<FramePngs, DataError> {
     queries.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut found = vec![false; queries.len()];
@@ -532,7 +563,12 @@ fn decode_queries(
                 });
             }
             if png.is_none() {
-                png = Some(crate::encode_png(&frame.image)?);
+                png = Some(match size {
+                    Some(s) if [s, s] != cam.shape => {
+                        crate::encode_png(&frame.image.resized_with_pad(s))?
+                    }
+                    _ => crate::encode_png(&frame.image)?,
+                });
             }
             out.push((f, png.clone().unwrap_or_default()));
             found[k] = true;
@@ -559,6 +595,40 @@ fn decode_queries(
                 nearest.map_or("none".to_string(), |n| format!("{n:.5} s"))
             ),
         });
+    }
+    Ok(out)
+}
+
+/// PNG frames resized to `size` x `size` ([`fact_core::Image::resized_with_pad`]), on one
+/// thread per core; `what` names the camera in errors.
+fn resized_pngs(pngs: Vec<Vec<u8>>, size: usize, what: &str) -> Result<Vec<Vec<u8>>, DataError> {
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let chunk = pngs.len().div_ceil(workers).max(1);
+    let parts: Vec<Result<Vec<Vec<u8>>, DataError>> = std::thread::scope(|s| {
+        let handles: Vec<_> = pngs
+            .chunks(chunk)
+            .enumerate()
+            .map(|(k, part)| {
+                s.spawn(move || {
+                    part.iter()
+                        .enumerate()
+                        .map(|(i, png)| {
+                            let img =
+                                crate::decode_png(png, &format!("{what} frame {}", k * chunk + i))?;
+                            crate::encode_png(&img.resized_with_pad(size))
+                        })
+                        .collect()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a resizing thread panicked"))
+            .collect()
+    });
+    let mut out = Vec::with_capacity(pngs.len());
+    for p in parts {
+        out.extend(p?);
     }
     Ok(out)
 }

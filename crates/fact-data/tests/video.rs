@@ -195,3 +195,34 @@ fn a_video_dataset_rewritten_as_images_reads_the_same_frames_and_values() {
         .to_string();
     assert!(e.contains(&out.display().to_string()), "{e}");
 }
+
+#[test]
+fn video_frames_kept_at_the_policys_size_are_the_policys_own_resize_of_them() {
+    let full = Dataset::open_with(&fixture(), &map()).unwrap();
+    let sized = Dataset::open_sized(&fixture(), &map(), Some(24)).unwrap();
+    assert_eq!(sized.len(), full.len());
+    for f in 0..full.len() {
+        for c in 0..CAMERAS.len() {
+            let want = decode_png(full.png(c, f), "full")
+                .unwrap()
+                .resized_with_pad(24);
+            let got = decode_png(sized.png(c, f), "sized").unwrap();
+            assert_eq!((got.height, got.width), (24, 24));
+            assert_eq!(got, want, "camera {c} frame {f}");
+            // Kept smaller than the stored frames, which is the point.
+            assert!(
+                sized.png(c, f).len() < full.png(c, f).len(),
+                "camera {c} frame {f}"
+            );
+        }
+    }
+    // At the cameras' own size nothing changes.
+    let same = Dataset::open_sized(&fixture(), &map(), Some(32)).unwrap();
+    for f in 0..full.len() {
+        assert_eq!(
+            same.png(1, f),
+            full.png(1, f),
+            "the 32 x 32 camera, frame {f}"
+        );
+    }
+}

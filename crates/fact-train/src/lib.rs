@@ -95,12 +95,14 @@ fn lerobot_source(
     }
     let mut datasets = Vec::new();
     for p in paths {
-        let ds = fact_data::Dataset::open_with(std::path::Path::new(p), features).map_err(|e| {
-            TrainError::Config {
+        // Video frames are kept at the policy's size: resized once, not every epoch.
+        let size = Some(policy.vision.image_size);
+        let ds = fact_data::Dataset::open_sized(std::path::Path::new(p), features, size).map_err(
+            |e| TrainError::Config {
                 path: p.clone(),
                 message: e.to_string(),
-            }
-        })?;
+            },
+        )?;
         let want = (policy.state_dim, policy.action_dim, policy.vision.cameras);
         let got = (ds.state_dim(), ds.action_dim(), ds.cameras());
         if want != got {

@@ -327,13 +327,16 @@ fn a_preset_trains_and_samples_at_the_datasets_widths_with_and_without_ft() {
             &burn::tensor::Device::flex(),
         )
         .unwrap();
+        // The H x W camera is kept at the policy's size, resized once when the dataset opened.
         let s = source.get(5).unwrap();
+        let size = cfg.policy_config().unwrap().vision.image_size;
+        assert_ne!((H, W), (size, size));
         assert_eq!(
             (
                 s.observation.images[0].height,
                 s.observation.images[0].width
             ),
-            (H, W)
+            (size, size)
         );
         let chunk = policy.predict(&s.observation, 1).unwrap();
         assert_eq!(chunk.action_dim, ACTION);
@@ -370,14 +373,18 @@ fn lerobots_own_video_dataset_trains_fact_and_samples() {
         &burn::tensor::Device::flex(),
     )
     .unwrap();
+    // The video frames (36 x 48 and 32 x 32) are kept at the policy's size, resized once when
+    // the dataset opened.
     let s = source.get(7).unwrap();
+    let size = pc.vision.image_size;
+    assert_ne!(size, 32);
     assert_eq!(
         s.observation
             .images
             .iter()
             .map(|i| (i.height, i.width))
             .collect::<Vec<_>>(),
-        [(36, 48), (32, 32)]
+        [(size, size), (size, size)]
     );
     let chunk = policy.predict(&s.observation, 3).unwrap();
     assert_eq!(chunk.action_dim, 4);
