@@ -2,8 +2,9 @@
 //! (Ross, Gordon and Bagnell, "A Reduction of Imitation Learning and Structured Prediction to
 //! No-Regret Online Learning", AISTATS 2011). The policy drives every step; beside it the
 //! task's demonstrator ([`fact_sim::relabeller_for`]) is fed the same observations, and told
-//! by the simulator when the part is seated or the button latched, and says what it would do;
-//! that is what the dataset records as the action. Trained on its
+//! by the simulator whether the tip is in the hole (or on the cap) and whether the part is
+//! seated (the button latched), and says what it would do; that is what the dataset records as
+//! the action. Trained on its
 //! demonstrations and these, a policy learns what to do in the states its own mistakes lead
 //! to: pushing on past a click it could have felt, stopping short of a seat.
 
@@ -39,7 +40,7 @@ pub fn relabelled_episode(
         let goal = env
             .goal()
             .ok_or_else(|| EvalError::Actor("the episode has no goal".into()))?;
-        labeller.told(env.reached().unwrap_or(false));
+        labeller.told(env.truth().unwrap_or_default());
         let mut label = labeller.act(obs, goal);
         // In the dataset's action frame, as a recording converts it, from the same pose.
         env.from_measured(&mut label)?;

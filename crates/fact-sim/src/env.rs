@@ -417,6 +417,15 @@ impl Env {
         self.ep.as_ref().map(|e| e.task.reached())
     }
 
+    /// What a labelling demonstrator is told now ([`crate::Demonstrator::told`]): whether the
+    /// tool works the object and whether the goal has been reached (ground truth).
+    pub fn truth(&self) -> Option<crate::Truth> {
+        self.ep.as_ref().map(|e| crate::Truth {
+            engaged: e.task.engaged(),
+            reached: e.task.reached(),
+        })
+    }
+
     /// The true (noise-free, untared) wrench at the sensor now.
     pub fn true_wrench(&self) -> Option<[f64; 6]> {
         self.ep.as_ref().map(|e| true_wrench(&e.data, &e.ids))

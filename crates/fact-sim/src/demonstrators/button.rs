@@ -109,8 +109,8 @@ impl Demonstrator for ButtonDemonstrator {
         self.intended
     }
 
-    fn told(&mut self, reached: bool) {
-        self.truth = reached;
+    fn told(&mut self, truth: super::Truth) {
+        self.truth = truth.reached;
     }
 
     fn released(&self) -> bool {

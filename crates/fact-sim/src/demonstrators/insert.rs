@@ -29,6 +29,9 @@ const SETTLE_STEPS: u32 = 2;
 const PUSH_SPEED: f64 = 0.005;
 /// Largest commanded offset below the measured pose while pushing (m): about 15 N.
 const MAX_OFFSET: f64 = 0.01;
+/// The push force per metre of commanded offset the constants here assume (N/m: 1 mm, about
+/// 1.5 N), by which a labeller reads the offset that is pushing from the force it feels.
+const PUSH_STIFFNESS: f64 = 1500.0;
 /// A fall within the window of this share of the sliding force is the seat's click.
 const CLICK_SHARE: f64 = 0.2;
 /// How far above the fit's sliding friction a stalled push marks the seat (N).
@@ -166,8 +169,25 @@ impl Demonstrator for InsertDemonstrator {
         self.intended
     }
 
-    fn told(&mut self, reached: bool) {
-        self.truth = reached;
+    fn told(&mut self, truth: super::Truth) {
+        self.truth = truth.reached;
+        // In the hole before its own rules said so (the policy found the keyway): push from
+        // here. Out of it while pushing (slid out, or pressing beside it): search again.
+        match self.phase {
+            Phase::Approach | Phase::Descend | Phase::Search { .. } if truth.engaged => {
+                self.phase = Phase::Push {
+                    offset: START_OFFSET,
+                };
+            }
+            Phase::Push { .. } if !truth.engaged && !truth.reached => {
+                self.phase = Phase::Search {
+                    theta: 0.0,
+                    sink: 0,
+                };
+                self.pushes = 0;
+            }
+            _ => {}
+        }
     }
 
     fn released(&self) -> bool {
@@ -278,7 +298,15 @@ impl Demonstrator for InsertDemonstrator {
                 if f > FINE_FORCE {
                     change = change.min(FINE_STEP);
                 }
-                let offset = (offset + change).clamp(0.0003, MAX_OFFSET);
+                // A labeller pushes on from the push it feels, not from its own offset, which
+                // the policy it rides along never executed: its label is "a little harder" or
+                // "a little softer" than what is pushing now.
+                let from = if self.follow {
+                    f / PUSH_STIFFNESS
+                } else {
+                    offset
+                };
+                let offset = (from + change).clamp(0.0003, MAX_OFFSET);
                 self.phase = Phase::Push { offset };
                 let steady = self.pushes > 3
                     && self

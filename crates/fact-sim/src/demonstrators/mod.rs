@@ -36,12 +36,23 @@ pub trait Demonstrator: Send {
         None
     }
     /// A labeller ([`relabeller_for`]) is told by the simulator, before each step, whether the
-    /// task's goal has been reached (the part seated, the button latched), and takes that for
-    /// the event it would otherwise have to feel. Under another agent's commands the F/T stream
-    /// shows falls the demonstrator's own smooth pushes never make (a policy's chunk
-    /// boundaries), which its click rule would read as the seat and let go too early. The
-    /// recording demonstrators ignore it.
-    fn told(&mut self, _reached: bool) {}
+    /// tool works the object and whether the goal has been reached (the part seated, the
+    /// button latched), and takes those for what it would otherwise judge from the window and
+    /// the pose. Under another agent's commands the F/T stream shows falls the demonstrator's
+    /// own smooth pushes never make (a policy's chunk boundaries), which its click rule would
+    /// read as the seat; and a tip pressing a sprung lock down beside the keyway is as deep
+    /// below the entry as one in it, which its depth rule would read as entered. The recording
+    /// demonstrators ignore it.
+    fn told(&mut self, _truth: Truth) {}
+}
+
+/// Ground truth a labelling demonstrator is told ([`Demonstrator::told`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Truth {
+    /// The tool works the object now ([`crate::Task::engaged`]).
+    pub engaged: bool,
+    /// The goal has been reached ([`crate::Task::reached`]).
+    pub reached: bool,
 }
 
 /// The demonstrator of a task, its perception error drawn from `seed`, without slips: the
@@ -71,8 +82,8 @@ pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
 ///   without hovering, or be searching on the rim or already in the hole, where the descent's
 ///   rules (contact, depth) take over; the recording demonstrator always comes down onto the
 ///   hover point from above, within 1 mm;
-/// - the seat or the latch is what the simulator says ([`Demonstrator::told`]), not what its
-///   rule reads from the F/T window.
+/// - the seat or the latch, and whether the tip is in the hole, are what the simulator says
+///   ([`Demonstrator::told`]), not what its rules read from the F/T window and the depth.
 pub fn relabeller_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
     build(task, seed, Mode::Label)
 }

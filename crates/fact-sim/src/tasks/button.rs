@@ -67,6 +67,8 @@ pub struct Button {
     housing_geoms: Range<usize>,
     cap_geoms: Range<usize>,
     latched: bool,
+    /// The tool touches the cap now.
+    on_cap: bool,
     at_latch: f64,
     /// Cap travel when the latch caught (m).
     caught_at: f64,
@@ -104,6 +106,7 @@ impl Button {
             housing_geoms: 0..0,
             cap_geoms: 0..0,
             latched: false,
+            on_cap: false,
             at_latch: 0.0,
             caught_at: 0.0,
             touched: false,
@@ -222,6 +225,7 @@ impl Task for Button {
             self.touched = true;
         }
         let on_cap = contact.touches(&self.cap_geoms);
+        self.on_cap = on_cap;
         if on_cap {
             self.touched = true;
             self.touched_cap = true;
@@ -261,6 +265,10 @@ impl Task for Button {
 
     fn reached(&self) -> bool {
         self.latched
+    }
+
+    fn engaged(&self) -> bool {
+        self.on_cap
     }
 
     fn progress(&self) -> f64 {

@@ -70,6 +70,9 @@ pub struct Insertion {
     clamp_geoms: Range<usize>,
     touched: bool,
     entered: bool,
+    /// The tip is in the hole now (more than 2 mm below the plate's top, within 3 mm of the
+    /// axis).
+    inside: bool,
     seated: bool,
     release: Release,
     progress: f64,
@@ -128,6 +131,7 @@ impl Insertion {
             clamp_geoms: 0..0,
             touched: false,
             entered: false,
+            inside: false,
             seated: false,
             release: Release::new(RELEASED_FORCE, RELEASE_TIME),
             progress: 0.0,
@@ -251,7 +255,8 @@ impl Task for Insertion {
         } else {
             0.0
         };
-        if depth > 0.002 {
+        self.inside = depth > 0.002;
+        if self.inside {
             self.entered = true;
         }
         let q = data.qpos()[self.clamp_qpos];
@@ -301,6 +306,10 @@ impl Task for Insertion {
 
     fn reached(&self) -> bool {
         self.seated
+    }
+
+    fn engaged(&self) -> bool {
+        self.inside
     }
 
     fn blur_sigma(&self) -> f64 {

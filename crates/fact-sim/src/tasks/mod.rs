@@ -173,6 +173,12 @@ pub trait Task: Send {
     fn reached(&self) -> bool {
         false
     }
+    /// Whether the tool works the object now: the tip in the hole (insertion), on the cap
+    /// (button); never for erasing. What a labelling demonstrator is told, and where a DAgger
+    /// recording starts.
+    fn engaged(&self) -> bool {
+        false
+    }
     /// A colour override for a geom at a hit point (the mark's ink).
     fn shade(&self, _geom: usize, _point: V3) -> Option<[f32; 3]> {
         None
