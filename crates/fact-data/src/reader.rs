@@ -478,42 +478,19 @@ fn video_frames(
             queries,
         }));
     }
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: std::sync::Mutex<Vec<(usize, Result<FramePngs, DataError>)>> = Default::default();
-    let workers = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(jobs.len());
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| {
-                loop {
-                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(job) = jobs.get(k) else {
-                        return;
-                    };
-                    let r = decode_queries(
-                        cams[job.cam],
-                        &job.file,
-                        job.queries.clone(),
-                        episodes,
-                        size,
-                    );
-                    let failed = r.is_err();
-                    results.lock().expect("lock").push((k, r));
-                    if failed {
-                        // The first error (by job order) is reported; the others stop early.
-                        next.store(jobs.len(), std::sync::atomic::Ordering::Relaxed);
-                    }
-                }
-            });
-        }
-    });
-    let mut results = results.into_inner().expect("lock");
-    results.sort_by_key(|(k, _)| *k);
+    let results = par_map(&jobs, |job| {
+        decode_queries(
+            cams[job.cam],
+            &job.file,
+            job.queries.clone(),
+            episodes,
+            size,
+        )
+    })?;
     let mut out: Vec<Vec<Vec<u8>>> = vec![vec![Vec::new(); timestamps.len()]; cams.len()];
-    for (k, r) in results {
-        for (f, png) in r? {
-            out[jobs[k].cam][f] = png;
+    for (job, r) in jobs.iter().zip(results) {
+        for (f, png) in r {
+            out[job.cam][f] = png;
         }
     }
     Ok(out)
@@ -602,35 +579,44 @@ fn decode_queries(
 /// PNG frames resized to `size` x `size` ([`fact_core::Image::resized_with_pad`]), on one
 /// thread per core; `what` names the camera in errors.
 fn resized_pngs(pngs: Vec<Vec<u8>>, size: usize, what: &str) -> Result<Vec<Vec<u8>>, DataError> {
-    let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let chunk = pngs.len().div_ceil(workers).max(1);
-    let parts: Vec<Result<Vec<Vec<u8>>, DataError>> = std::thread::scope(|s| {
-        let handles: Vec<_> = pngs
-            .chunks(chunk)
-            .enumerate()
-            .map(|(k, part)| {
-                s.spawn(move || {
-                    part.iter()
-                        .enumerate()
-                        .map(|(i, png)| {
-                            let img =
-                                crate::decode_png(png, &format!("{what} frame {}", k * chunk + i))?;
-                            crate::encode_png(&img.resized_with_pad(size))
-                        })
-                        .collect()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| h.join().expect("a resizing thread panicked"))
-            .collect()
+    let frames: Vec<(usize, Vec<u8>)> = pngs.into_iter().enumerate().collect();
+    par_map(&frames, |(i, png)| {
+        let img = crate::decode_png(png, &format!("{what} frame {i}"))?;
+        crate::encode_png(&img.resized_with_pad(size))
+    })
+}
+
+/// `f` of every item, in order, on one thread per core taking items as they come; the first
+/// error by item order is returned (items after a failure are not started).
+fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    f: impl Fn(&T) -> Result<R, DataError> + Sync,
+) -> Result<Vec<R>, DataError> {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    let next = AtomicUsize::new(0);
+    let results: std::sync::Mutex<Vec<(usize, Result<R, DataError>)>> = Default::default();
+    let workers = std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(items.len());
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(item) = items.get(k) else { return };
+                    let r = f(item);
+                    let failed = r.is_err();
+                    results.lock().expect("lock").push((k, r));
+                    if failed {
+                        next.store(items.len(), Ordering::Relaxed);
+                    }
+                }
+            });
+        }
     });
-    let mut out = Vec::with_capacity(pngs.len());
-    for p in parts {
-        out.extend(p?);
-    }
-    Ok(out)
+    let mut results = results.into_inner().expect("lock");
+    results.sort_by_key(|(k, _)| *k);
+    results.into_iter().map(|(_, r)| r).collect()
 }
 
 /// The video file and start time of every episode of camera `key`.
