@@ -123,8 +123,8 @@ fn quantile(v: &[f64], q: f64) -> Option<f64> {
 }
 
 /// The agents tried on `task`: offsets around the demonstrations' median push force (0.7 to
-/// 1.3 times it), depths, heights and times at their 10 to 90 % quantiles, and force scales of 0.8 to
-/// 1.25 for the reconstruction.
+/// 1.3 times it), depths, heights and times at their 10 to 90 % quantiles, probing steps of 1 to
+/// 4 mm, and force scales of 0.8 to 1.25 for the reconstruction.
 pub fn sweep(task: TaskId, cal: &Calibration, stiffness: f64) -> Vec<AgentSpec> {
     let median_force = quantile(&cal.forces, 0.5).unwrap_or(5.0);
     let offset = |k: f64| k * median_force / stiffness;
@@ -158,6 +158,11 @@ pub fn sweep(task: TaskId, cal: &Calibration, stiffness: f64) -> Vec<AgentSpec> 
     for k in [0.85, 1.0, 1.15] {
         for on in [1.0, 3.0] {
             add(Family::Periodic, offset(k), on);
+        }
+    }
+    for k in [1.0, 1.3] {
+        for step in [0.001, 0.002, 0.003, 0.004] {
+            add(Family::Probe, offset(k), step);
         }
     }
     for scale in [0.8, 0.9, 1.0, 1.1, 1.25] {
@@ -367,8 +372,8 @@ mod tests {
         let of = |f: Family| specs.iter().filter(|s| s.family == f).count();
         assert_eq!(
             Family::ALL.map(of),
-            [10, 5, 5, 5, 6, 5],
-            "stall, depth, height, time, periodic, reconstruct"
+            [10, 5, 5, 5, 6, 8, 5],
+            "stall, depth, height, time, periodic, probe, reconstruct"
         );
         // Offsets around the median force (6.2 N at 1.5 kN/m: 4.13 mm).
         let stall: Vec<f64> = specs

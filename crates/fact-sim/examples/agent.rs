@@ -13,6 +13,7 @@ fn main() {
         "depth" => Family::Depth,
         "time" => Family::Time,
         "periodic" => Family::Periodic,
+        "probe" => Family::Probe,
         _ => Family::Reconstruct,
     };
     let offset: f64 = args[3].parse().expect("offset");
@@ -28,7 +29,7 @@ fn main() {
         task,
         EnvConfig {
             cameras: false,
-            timeout: 30.0,
+            timeout: 60.0,
             ..Default::default()
         },
     )

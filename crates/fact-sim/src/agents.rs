@@ -19,6 +19,10 @@
 //!   as a policy that learnt the demonstrations' absolute heights would use it);
 //! - [`Family::Time`]: for a fixed time;
 //! - [`Family::Periodic`]: memoryless, push for a while, release briefly, push again.
+//! - [`Family::Probe`]: push until the tool has advanced a short step (or stopped advancing),
+//!   let go for a moment, and push on from there: each let-go asks the task whether it is done,
+//!   so a task whose success window is longer than the step is solved without knowing where it
+//!   is (the strategy the learned force-free policies found on the key).
 //!
 //! On board erasing the families other than `Reconstruct` wipe as the demonstrator does with a
 //! constant offset instead of its force regulation (there is nothing to stop).
@@ -48,18 +52,21 @@ pub enum Family {
     Time,
     /// Push and release periodically, forever.
     Periodic,
+    /// Push by a short step of the pose, let go, repeat.
+    Probe,
     /// The demonstrator on a force reconstructed from commands and pose.
     Reconstruct,
 }
 
 impl Family {
     /// Every family, in table order.
-    pub const ALL: [Family; 6] = [
+    pub const ALL: [Family; 7] = [
         Family::Stall,
         Family::Depth,
         Family::Height,
         Family::Time,
         Family::Periodic,
+        Family::Probe,
         Family::Reconstruct,
     ];
 
@@ -71,6 +78,7 @@ impl Family {
             Family::Height => "fixed height",
             Family::Time => "fixed time",
             Family::Periodic => "periodic push",
+            Family::Probe => "probing push",
             Family::Reconstruct => "reconstructed force",
         }
     }
@@ -89,7 +97,7 @@ pub struct AgentSpec {
     /// Commanded push offset below the measured pose (m); unused by `Reconstruct`.
     pub offset: f64,
     /// The family's second parameter: steps without progress (`Stall`), depth below the surface
-    /// (m, `Depth`), height below the entry point (m, `Height`), push time (s, `Time`), push time per cycle (s, `Periodic`), or the scale of
+    /// (m, `Depth`), height below the entry point (m, `Height`), push time (s, `Time`), push time per cycle (s, `Periodic`), the advance per push (m, `Probe`), or the scale of
     /// the reconstructed force (`Reconstruct`).
     pub param: f64,
 }
@@ -104,6 +112,10 @@ impl AgentSpec {
             Family::Height => format!("{o}, {:.1} mm below the entry", self.param * 1e3),
             Family::Time => format!("{o}, for {:.1} s", self.param),
             Family::Periodic => format!("{o}, {:.1} s on, 0.5 s off", self.param),
+            Family::Probe => format!(
+                "{o}, {:.1} mm a push, {PROBE_OFF:.1} s off",
+                self.param * 1e3
+            ),
             Family::Reconstruct => format!("force scale {:.2}", self.param),
         }
     }
@@ -127,6 +139,10 @@ const RELEASE_STEPS: usize = 10;
 const STILL: f64 = 0.0002;
 /// Off time of a periodic push (s).
 const PERIODIC_OFF: f64 = 0.5;
+/// How long a probing push lets go (s): longer than the insertions' release test (0.3 s).
+const PROBE_OFF: f64 = 0.5;
+/// Still steps after which a probing push gives up its step and lets go.
+const PROBE_STILL: usize = 8;
 /// A push's offset grows by at most this much a step (m): about 0.2 N at the default
 /// stiffness, as slowly as the demonstrators' (a sudden offset of millimetres makes the
 /// compliant arm strike the part at two to three times the static force).
@@ -149,6 +165,8 @@ enum Phase {
     Release { steps: usize },
     /// A periodic push's pause since `start` (s).
     Pause { start: f64, surface: f64 },
+    /// A probing push letting go (holding where it is) since `start` (s).
+    LetGo { start: f64 },
 }
 
 /// A force-free agent (module docs).
@@ -303,6 +321,17 @@ impl ForceFree {
                         }
                         false
                     }
+                    Family::Probe => {
+                        let still = self.depths.len() > PROBE_STILL
+                            && self.depths[self.depths.len() - 1]
+                                - self.depths[self.depths.len() - 1 - PROBE_STILL]
+                                < STILL;
+                        if surface - p[2] >= self.spec.param || still {
+                            self.phase = Phase::LetGo { start: self.time };
+                            return [0.0; 7];
+                        }
+                        false
+                    }
                     Family::Reconstruct => false,
                 };
                 if stop {
@@ -330,6 +359,19 @@ impl ForceFree {
                     return push(-offset, demo, erase);
                 }
                 push(0.0005, demo, erase)
+            }
+            Phase::LetGo { start } => {
+                if self.time - start >= PROBE_OFF {
+                    let offset = START_OFFSET.min(self.spec.offset);
+                    self.phase = Phase::Push {
+                        start: self.time,
+                        surface: p[2],
+                        offset,
+                    };
+                    self.depths.clear();
+                    return push(-offset, demo, erase);
+                }
+                [0.0; 7]
             }
             Phase::Release { steps } => {
                 if steps == 0 {
