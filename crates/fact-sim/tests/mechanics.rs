@@ -1,6 +1,6 @@
 //! The force-critical mechanics: what the F/T stream shows and the pose does not (the key's
-//! seat click, the button's latch click), what breaks a part, the arm's joint friction and
-//! encoder noise, and the force-free agents' blindness.
+//! seat click, the button's latch click), what breaks a part, the key's one-stroke rule, the
+//! arm's joint friction and encoder noise, and the force-free agents' blindness.
 
 use fact_core::{Observation, TaskId, WINDOW_LEN, WRENCH_DIM};
 use fact_sim::agents::{AgentSpec, Family, ForceFree, blind};
@@ -126,6 +126,40 @@ fn push_agent_beside(task: TaskId, offset: f64, beside: f64) -> Status {
         if st.done() {
             return st;
         }
+    }
+}
+
+#[test]
+fn letting_go_part_way_jams_the_key_so_probing_never_succeeds() {
+    // Push 3 mm, let go for 0.5 s, push on from there: each let-go asks the lock whether the
+    // key is home. Before the key's one-stroke rule this agent, which never reads the sensor,
+    // solved 13 of 20 episodes of the necessity bench, these five among them; now its first
+    // let-go past the first tumbler jams the lock, long before the time runs out.
+    let task = TaskId::Key;
+    let spec = AgentSpec {
+        family: Family::Probe,
+        offset: 0.004,
+        param: 0.003,
+    };
+    for seed in [2_000_001, 2_000_002, 2_000_004, 2_000_005, 2_000_006] {
+        let mut e = env(task, ArmConfig::default());
+        let mut obs = e.reset(seed).unwrap();
+        let mut agent = ForceFree::new(task, spec, seed, e.config().control.stiffness_pos);
+        let mut deepest: f64 = 0.0;
+        let st = loop {
+            let goal = e.goal().unwrap().clone();
+            let (o, st) = e.step(&agent.act(&obs, &goal)).unwrap();
+            obs = o;
+            deepest = deepest.max(e.info().unwrap().progress);
+            if st.done() {
+                break st;
+            }
+        };
+        let t = e.info().unwrap().time;
+        assert_eq!(st, Status::Failed(FailureMode::Force), "seed {seed}");
+        assert!(t < 25.0, "seed {seed}: failed at {t} s, not by a jam");
+        // It was in the lock, past the plate (8 of the 14-28 mm to the seat).
+        assert!(deepest > 0.28, "seed {seed}: only {deepest} of the way in");
     }
 }
 

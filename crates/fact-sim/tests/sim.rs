@@ -276,15 +276,17 @@ fn a_slip_executes_a_lift_while_the_push_it_meant_is_recorded() {
                 continue;
             }
             found += 1;
-            // One contiguous slip of 3 to 13 steps: lifting, then still; what was meant is a
-            // push (down), never the lift.
+            // One contiguous slip, lifting, then still: 3 to 13 steps on the button, one of
+            // each on the key (its lock jams on a let-go of 0.3 s, so its slip is a dip in the
+            // push); what was meant is a push (down), never the lift.
             assert_eq!(
                 slip.last().unwrap() - slip[0] + 1,
                 slip.len(),
                 "{task} {seed}"
             );
+            let lengths = if task == TaskId::Key { 2..=2 } else { 3..=13 };
             assert!(
-                (3..=13).contains(&slip.len()),
+                lengths.contains(&slip.len()),
                 "{task} {seed}: {}",
                 slip.len()
             );

@@ -149,9 +149,10 @@ pub struct Slip {
     /// 2 mm short of the shallowest seat); the button's press slips after three times as many
     /// (6-42 of its 22-75 steps of rising force).
     pub after: u32,
-    /// Steps of lifting off (1.5-2 mm each).
+    /// Steps of lifting off (1.5-2 mm each): 1-3 on the button, 1 on the key.
     pub lift: u32,
-    /// Steps of holding still after the lift.
+    /// Steps of holding still after the lift: 2-10 on the button, 1 on the key (its lock jams
+    /// on a release of 0.3 s, so its slips are dips in the push).
     pub pause: u32,
 }
 
@@ -164,6 +165,18 @@ impl Slip {
             after: rng.random_range(2..=14),
             lift: rng.random_range(1..=3),
             pause: rng.random_range(2..=10),
+        };
+        // The lock jams on a release of 0.3 s before its seat (`InsertionSpec::jam_on_release`):
+        // the key's slips are a dip in the push (one step up, one still, then on), never a
+        // release.
+        let slip = if task == TaskId::Key {
+            Slip {
+                lift: 1,
+                pause: 1,
+                ..slip
+            }
+        } else {
+            slip
         };
         (happens && matches!(task, TaskId::Key | TaskId::Button)).then_some(slip)
     }

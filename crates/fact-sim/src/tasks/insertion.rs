@@ -48,6 +48,10 @@ pub struct InsertionSpec {
     pub break_force: f64,
     /// Whether success needs the push to stop after seating (key) rather than seating alone.
     pub release_to_succeed: bool,
+    /// Whether a release part-way jams the part (key): once the clamp has moved
+    /// [`JAM_TRAVEL`], letting go before the seat (the same release test as success's) fails
+    /// the rollout, so every release is final and the push must be one stroke.
+    pub jam_on_release: bool,
     /// Fixture colour.
     pub rgba: &'static str,
     /// Gaussian blur of the task's images (pixels).
@@ -75,6 +79,8 @@ pub struct Insertion {
     inside: bool,
     seated: bool,
     release: Release,
+    /// The release test before the seat, for parts that jam (`jam_on_release`).
+    early: Release,
     progress: f64,
     status: Status,
 }
@@ -94,6 +100,9 @@ pub const SEAT_STIFFNESS: f64 = 50_000.0;
 
 /// Seated once the clamp is within this distance of its hard stop (m).
 const SEAT_TOLERANCE: f64 = 0.0005;
+/// Clamp travel from which a release before the seat jams a part with `jam_on_release` (m):
+/// the blade has passed the first tumbler.
+pub const JAM_TRAVEL: f64 = 0.0005;
 /// Below this contact force the push counts as released (N).
 const RELEASED_FORCE: f64 = 1.0;
 /// How long the release must last (s).
@@ -134,6 +143,7 @@ impl Insertion {
             inside: false,
             seated: false,
             release: Release::new(RELEASED_FORCE, RELEASE_TIME),
+            early: Release::new(RELEASED_FORCE, RELEASE_TIME),
             progress: 0.0,
             status: Status::Running,
         }
@@ -274,6 +284,11 @@ impl Task for Insertion {
             .seat_click
             .is_some_and(|o| q >= self.spec.travel + o);
         if over || contact.sustained > self.spec.break_force {
+            self.status = Status::Failed(failure_label(self.touched, self.entered));
+            return;
+        }
+        // A part that jams fails on a release between its first tumbler and its seat.
+        if self.spec.jam_on_release && !self.seated && q >= JAM_TRAVEL && self.early.update(f, dt) {
             self.status = Status::Failed(failure_label(self.touched, self.entered));
             return;
         }

@@ -6,7 +6,12 @@
 //! breaks. The lock sits on a spring of hidden stiffness (1-10 kN/m), so the depth a push
 //! reaches says little about where the key is. Success is seated and no longer pushing: the push
 //! must stop at the click, neither undershooting nor overshooting (the paper's key task). Nothing
-//! in the pose marks the seat: the key moves through it as through the tumblers. Images are
+//! in the pose marks the seat: the key moves through it as through the tumblers. The push is one
+//! stroke: let go (under 1 N for 0.3 s, the same test as success's) between the first tumbler
+//! and the seat, and the tumblers' springs snap into the blade's cuts and jam the lock. Without
+//! that rule every let-go asked the lock whether the key was home, and an agent that never reads
+//! the sensor (push 3 mm, let go, repeat) solved 13 of 20 episodes; the learned force-free
+//! policies had found the same strategy (a median of 6-7 let-gos in their successes). Images are
 //! blurred with sigma = 2 px, as in the paper.
 
 use rand::Rng;
@@ -74,6 +79,7 @@ pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
         break_force: BREAK_FORCE,
         blur: 2.0,
         release_to_succeed: true,
+        jam_on_release: true,
         rgba: "0.35 0.35 0.38 1",
     };
     Insertion::new(spec, pos)

@@ -64,6 +64,7 @@ pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
         break_force,
         blur: 0.0,
         release_to_succeed: true,
+        jam_on_release: false,
         rgba: "0.92 0.92 0.9 1",
     };
     Insertion::new(spec, pos)

@@ -59,6 +59,7 @@ pub fn sample(rng: &mut ChaCha8Rng, ws: &super::Workspace) -> Insertion {
         break_force,
         blur: 0.0,
         release_to_succeed: true,
+        jam_on_release: false,
         rgba: "0.25 0.45 0.3 1",
     };
     Insertion::new(spec, pos)
