@@ -2,8 +2,6 @@
 //! stage), and the simulator settings a dataset or checkpoint records.
 
 use std::path::Path;
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use fact_core::{Observation, TaskId};
@@ -181,55 +179,25 @@ impl Recording<'_> {
             bar(episodes as u64, &format!("{what} {task}"))
         };
         pb.set_position(done.len() as u64);
-        let next = AtomicUsize::new(0);
-        let failed: Mutex<Option<BenchError>> = Mutex::new(None);
-        let fail = |e: BenchError| {
-            let mut f = failed.lock().expect("lock");
-            if f.is_none() {
-                *f = Some(e);
-            }
-        };
-        std::thread::scope(|s| {
-            for _ in 0..workers.clamp(1, todo.len().max(1)) {
-                s.spawn(|| {
-                    let pool = match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
-                        Ok(p) => p,
-                        Err(e) => return fail(BenchError::Invalid(e.to_string())),
-                    };
-                    pool.install(|| {
-                        let (mut env, mut recorder) = match Env::new(task, cfg.clone())
-                            .map_err(BenchError::from)
-                            .and_then(|e| Ok((e, make()?)))
-                        {
-                            Ok(x) => x,
-                            Err(e) => return fail(e),
-                        };
-                        loop {
-                            if failed.lock().expect("lock").is_some() {
-                                return;
-                            }
-                            let k = next.fetch_add(1, Ordering::Relaxed);
-                            let Some(&i) = todo.get(k) else { return };
-                            let result = recorder(&mut env, seed + i as u64)
-                                .and_then(|ep| writer.stage(i, &ep).map_err(Into::into));
-                            match result {
-                                Ok(()) => pb.inc(1),
-                                Err(e) => {
-                                    return fail(BenchError::Context {
-                                        context: format!("episode {i} (seed {})", seed + i as u64),
-                                        cause: Box::new(e),
-                                    });
-                                }
-                            }
-                        }
-                    });
-                });
-            }
-        });
+        let result = fact_eval::workers::for_each_item(
+            &todo,
+            workers,
+            || Ok((Env::new(task, cfg.clone())?, make()?)),
+            |(env, recorder), &i| {
+                let seed = seed + i as u64;
+                recorder(env, seed)
+                    .and_then(|ep| writer.stage(i, &ep).map_err(Into::into))
+                    .map_err(|e| BenchError::Context {
+                        context: format!("episode {i} (seed {seed})"),
+                        cause: Box::new(e),
+                    })?;
+                pb.inc(1);
+                Ok(())
+            },
+            BenchError::Invalid,
+        );
         pb.finish_and_clear();
-        if let Some(e) = failed.into_inner().expect("lock") {
-            return Err(e);
-        }
+        result?;
         writer.finalize()?;
         let wall = started.elapsed().as_secs_f64();
         Ok((wall, Dataset::open(out)?.episodes().to_vec()))

@@ -1,7 +1,8 @@
 //! The paper's evaluation (section 6): closed-loop rollouts of a policy in the simulator
 //! ([`rollout`]), their summary ([`summary`]), failure diagnosis from the force trace
 //! ([`diagnose`]), and the statistics of the paper's tables ([`stats`]: Wilson intervals and
-//! Fisher's exact test), and whether a task needs force at all ([`necessity`]).
+//! Fisher's exact test), and whether a task needs force at all ([`necessity`]); [`workers`] is
+//! the work queue that spreads independent rollouts over threads.
 
 pub mod diagnose;
 mod error;
@@ -9,6 +10,7 @@ pub mod necessity;
 pub mod rollout;
 pub mod stats;
 pub mod summary;
+pub mod workers;
 
 pub use diagnose::{Agreement, DiagnoseConfig, diagnose};
 pub use error::EvalError;

@@ -10,7 +10,6 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use fact_core::{Observation, POLICY_HZ, TaskId};
 use fact_sim::{Env, EnvConfig, SimError, Status};
@@ -611,71 +610,37 @@ pub fn evaluate(
         )),
         None => None,
     };
-    let next = AtomicUsize::new(0);
     let results: Mutex<Vec<RolloutRecord>> = Mutex::new(Vec::new());
-    let failed: Mutex<Option<EvalError>> = Mutex::new(None);
     let log_path: PathBuf = log.map(Path::to_path_buf).unwrap_or_default();
-    let workers = workers.clamp(1, todo.len().max(1));
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| {
-                let fail = |e: EvalError| {
-                    let mut f = failed.lock().expect("lock");
-                    if f.is_none() {
-                        *f = Some(e);
-                    }
-                };
-                // One thread per worker for the network too: workers are the parallelism.
-                let pool = match rayon::ThreadPoolBuilder::new().num_threads(1).build() {
-                    Ok(p) => p,
-                    Err(e) => return fail(EvalError::Actor(e.to_string())),
-                };
-                pool.install(|| {
-                    let (mut env, mut actor) = match Env::new(spec.task, spec.env.clone())
-                        .map_err(EvalError::from)
-                        .and_then(|e| Ok((e, with_force_input(make_actor()?, spec.force_input))))
-                    {
-                        Ok(x) => x,
-                        Err(e) => return fail(e),
-                    };
-                    loop {
-                        if failed.lock().expect("lock").is_some() {
-                            return;
-                        }
-                        let k = next.fetch_add(1, Ordering::Relaxed);
-                        let Some(&i) = todo.get(k) else { return };
-                        let seed = spec.seed + i as u64;
-                        match run_episode(&mut env, actor.as_mut(), i, seed, spec.execute) {
-                            Ok(r) => {
-                                if let Some(a) = &appender {
-                                    let line =
-                                        serde_json::to_string(&r).expect("serialisable") + "\n";
-                                    let mut f = a.lock().expect("lock");
-                                    if let Err(e) =
-                                        f.write_all(line.as_bytes()).and_then(|_| f.flush())
-                                    {
-                                        return fail(EvalError::io(&log_path, e));
-                                    }
-                                }
-                                on_done(&r);
-                                results.lock().expect("lock").push(r);
-                            }
-                            Err(e) => {
-                                return fail(EvalError::Rollout {
-                                    index: i,
-                                    seed,
-                                    message: e.to_string(),
-                                });
-                            }
-                        }
-                    }
-                });
-            });
-        }
-    });
-    if let Some(e) = failed.into_inner().expect("lock") {
-        return Err(e);
-    }
+    crate::workers::for_each_item(
+        &todo,
+        workers,
+        || {
+            let env = Env::new(spec.task, spec.env.clone())?;
+            Ok((env, with_force_input(make_actor()?, spec.force_input)))
+        },
+        |(env, actor), &i| {
+            let seed = spec.seed + i as u64;
+            let r = run_episode(env, actor.as_mut(), i, seed, spec.execute).map_err(|e| {
+                EvalError::Rollout {
+                    index: i,
+                    seed,
+                    message: e.to_string(),
+                }
+            })?;
+            if let Some(a) = &appender {
+                let line = serde_json::to_string(&r).expect("serialisable") + "\n";
+                let mut f = a.lock().expect("lock");
+                f.write_all(line.as_bytes())
+                    .and_then(|_| f.flush())
+                    .map_err(|e| EvalError::io(&log_path, e))?;
+            }
+            on_done(&r);
+            results.lock().expect("lock").push(r);
+            Ok(())
+        },
+        EvalError::Actor,
+    )?;
     for r in results.into_inner().expect("lock") {
         done.insert(r.index, r);
     }
