@@ -262,6 +262,18 @@ impl ForceFree {
         out
     }
 
+    /// Starts a push from the surface at `surface` (m); returns its first offset (m).
+    fn begin_push(&mut self, surface: f64) -> f64 {
+        let offset = START_OFFSET.min(self.spec.offset);
+        self.phase = Phase::Push {
+            start: self.time,
+            surface,
+            offset,
+        };
+        self.depths.clear();
+        offset
+    }
+
     fn step(&mut self, p: V3, demo: [f32; 7]) -> [f32; 7] {
         let push = |z: f64, base: [f32; 7], erase: bool| -> [f32; 7] {
             if erase {
@@ -284,13 +296,7 @@ impl ForceFree {
                 {
                     return demo;
                 }
-                let offset = START_OFFSET.min(self.spec.offset);
-                self.phase = Phase::Push {
-                    start: self.time,
-                    surface: p[2],
-                    offset,
-                };
-                self.depths.clear();
+                let offset = self.begin_push(p[2]);
                 push(-offset, demo, erase)
             }
             Phase::Push {
@@ -362,13 +368,7 @@ impl ForceFree {
             }
             Phase::LetGo { start } => {
                 if self.time - start >= PROBE_OFF {
-                    let offset = START_OFFSET.min(self.spec.offset);
-                    self.phase = Phase::Push {
-                        start: self.time,
-                        surface: p[2],
-                        offset,
-                    };
-                    self.depths.clear();
+                    let offset = self.begin_push(p[2]);
                     return push(-offset, demo, erase);
                 }
                 [0.0; 7]
