@@ -30,6 +30,6 @@ fn a_small_necessity_check_runs_every_agent() {
             .all(|&f| (3.0..15.0).contains(&f))
     );
     assert!(r.calibration.times.iter().all(|&t| t > 0.3));
-    assert_eq!(r.agents.len(), 36);
+    assert_eq!(r.agents.len(), 44);
     assert!(r.agents.iter().all(|a| a.counts.trials == 2));
 }
