@@ -179,7 +179,7 @@ impl Recording<'_> {
             bar(episodes as u64, &format!("{what} {task}"))
         };
         pb.set_position(done.len() as u64);
-        let result = fact_eval::workers::for_each_item(
+        let result = fact_core::work::for_each_item(
             &todo,
             workers,
             || Ok((Env::new(task, cfg.clone())?, make()?)),

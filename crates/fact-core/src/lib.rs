@@ -12,6 +12,7 @@ mod obs;
 mod sample;
 mod settings;
 mod task;
+pub mod work;
 
 pub use actor::{Actor, ActorError, call_seed};
 pub use error::CoreError;

@@ -478,15 +478,22 @@ fn video_frames(
             queries,
         }));
     }
-    let results = par_map(&jobs, |job| {
-        decode_queries(
-            cams[job.cam],
-            &job.file,
-            job.queries.clone(),
-            episodes,
-            size,
-        )
-    })?;
+    let results = fact_core::work::par_map(
+        &jobs,
+        |job| {
+            decode_queries(
+                cams[job.cam],
+                &job.file,
+                job.queries.clone(),
+                episodes,
+                size,
+            )
+        },
+        |message| DataError::Image {
+            what: "video decoding threads".into(),
+            message,
+        },
+    )?;
     let mut out: Vec<Vec<Vec<u8>>> = vec![vec![Vec::new(); timestamps.len()]; cams.len()];
     for (job, r) in jobs.iter().zip(results) {
         for (f, png) in r {
@@ -580,43 +587,17 @@ fn decode_queries(
 /// thread per core; `what` names the camera in errors.
 fn resized_pngs(pngs: Vec<Vec<u8>>, size: usize, what: &str) -> Result<Vec<Vec<u8>>, DataError> {
     let frames: Vec<(usize, Vec<u8>)> = pngs.into_iter().enumerate().collect();
-    par_map(&frames, |(i, png)| {
-        let img = crate::decode_png(png, &format!("{what} frame {i}"))?;
-        crate::encode_png(&img.resized_with_pad(size))
-    })
-}
-
-/// `f` of every item, in order, on one thread per core taking items as they come; the first
-/// error by item order is returned (items after a failure are not started).
-fn par_map<T: Sync, R: Send>(
-    items: &[T],
-    f: impl Fn(&T) -> Result<R, DataError> + Sync,
-) -> Result<Vec<R>, DataError> {
-    use std::sync::atomic::{AtomicUsize, Ordering};
-    let next = AtomicUsize::new(0);
-    let results: std::sync::Mutex<Vec<(usize, Result<R, DataError>)>> = Default::default();
-    let workers = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(items.len());
-    std::thread::scope(|s| {
-        for _ in 0..workers {
-            s.spawn(|| {
-                loop {
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(item) = items.get(k) else { return };
-                    let r = f(item);
-                    let failed = r.is_err();
-                    results.lock().expect("lock").push((k, r));
-                    if failed {
-                        next.store(items.len(), Ordering::Relaxed);
-                    }
-                }
-            });
-        }
-    });
-    let mut results = results.into_inner().expect("lock");
-    results.sort_by_key(|(k, _)| *k);
-    results.into_iter().map(|(_, r)| r).collect()
+    fact_core::work::par_map(
+        &frames,
+        |(i, png)| {
+            let img = crate::decode_png(png, &format!("{what} frame {i}"))?;
+            crate::encode_png(&img.resized_with_pad(size))
+        },
+        |message| DataError::Image {
+            what: format!("{what} resizing threads"),
+            message,
+        },
+    )
 }
 
 /// The video file and start time of every episode of camera `key`.

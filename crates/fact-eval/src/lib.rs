@@ -1,8 +1,7 @@
 //! The paper's evaluation (section 6): closed-loop rollouts of a policy in the simulator
 //! ([`rollout`]), their summary ([`summary`]), failure diagnosis from the force trace
 //! ([`diagnose`]), and the statistics of the paper's tables ([`stats`]: Wilson intervals and
-//! Fisher's exact test), and whether a task needs force at all ([`necessity`]); [`workers`] is
-//! the work queue that spreads independent rollouts over threads.
+//! Fisher's exact test), and whether a task needs force at all ([`necessity`]).
 
 pub mod diagnose;
 mod error;
@@ -10,7 +9,6 @@ pub mod necessity;
 pub mod rollout;
 pub mod stats;
 pub mod summary;
-pub mod workers;
 
 pub use diagnose::{Agreement, DiagnoseConfig, diagnose};
 pub use error::EvalError;

@@ -612,7 +612,7 @@ pub fn evaluate(
     };
     let results: Mutex<Vec<RolloutRecord>> = Mutex::new(Vec::new());
     let log_path: PathBuf = log.map(Path::to_path_buf).unwrap_or_default();
-    crate::workers::for_each_item(
+    fact_core::work::for_each_item(
         &todo,
         workers,
         || {
