@@ -541,6 +541,7 @@ impl Protocol {
             env: self.env(),
             evaluated: None,
             force_input: Default::default(),
+            smooth: 1.0,
         }
     }
 }

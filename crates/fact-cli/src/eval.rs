@@ -82,6 +82,12 @@ pub struct EvalArgs {
     /// what it reads?). A log is resumed only with the same setting.
     #[arg(long, default_value = "sensor")]
     pub force_input: String,
+    /// Smooth the executed translations: an exponential moving average with this weight on
+    /// each new action, across chunk boundaries too (in (0, 1); 1: none). Damps the policy's
+    /// own step-to-step jitter, which in the measured action frame is the push force's. A log is
+    /// resumed only with the same setting.
+    #[arg(long, default_value_t = 1.0)]
+    pub smooth: f32,
     #[command(flatten)]
     pub device: crate::args::DeviceArgs,
 }
@@ -151,6 +157,9 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     if a.episode.execute == 0 {
         bail!("--execute must be at least 1");
     }
+    if !(a.smooth > 0.0 && a.smooth <= 1.0) {
+        bail!("--smooth must be in (0, 1], got {}", a.smooth);
+    }
     let spec = EvalSpec {
         task,
         rollouts: a.rollouts,
@@ -159,6 +168,7 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         env: env_for(&a.checkpoint, a.episode.timeout, a.episode.workspace()?)?,
         evaluated: None,
         force_input: a.force_input.parse()?,
+        smooth: a.smooth,
     };
     let out = a.out.clone().unwrap_or_else(|| {
         a.checkpoint

@@ -164,6 +164,64 @@ impl Actor for ZeroForce {
     }
 }
 
+/// An actor whose translations are smoothed over the executed steps, an exponential moving
+/// average with weight `alpha` on each new action ([`EvalSpec::smooth`]): the policy's own
+/// step-to-step jitter, which in the measured frame is the push force's, is damped, across
+/// the chunk boundary too (the new chunk starts from the last action executed of the old one).
+struct Smoothed {
+    actor: Box<dyn Actor>,
+    alpha: f32,
+    execute: usize,
+    last: Option<[f32; 3]>,
+}
+
+impl Actor for Smoothed {
+    fn reset(&mut self) -> Result<(), fact_core::ActorError> {
+        self.last = None;
+        self.actor.reset()
+    }
+
+    fn act(
+        &mut self,
+        obs: &Observation,
+        seed: u64,
+    ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
+        let mut chunk = self.actor.act(obs, seed)?;
+        let dim = chunk.action_dim;
+        if dim < 3 {
+            return Ok(chunk);
+        }
+        let mut prev = self.last;
+        for h in 0..chunk.horizon {
+            let a = &mut chunk.data[h * dim..h * dim + 3];
+            if let Some(p) = prev {
+                for (v, q) in a.iter_mut().zip(p) {
+                    *v = self.alpha * *v + (1.0 - self.alpha) * q;
+                }
+            }
+            prev = Some([a[0], a[1], a[2]]);
+            if h + 1 == self.execute.min(chunk.horizon) {
+                self.last = prev;
+            }
+        }
+        Ok(chunk)
+    }
+}
+
+/// `actor` with the executed actions smoothed ([`Smoothed`]) when `alpha` is below 1.
+fn with_smoothing(actor: Box<dyn Actor>, alpha: f32, execute: usize) -> Box<dyn Actor> {
+    if alpha >= 1.0 {
+        actor
+    } else {
+        Box::new(Smoothed {
+            actor,
+            alpha,
+            execute,
+            last: None,
+        })
+    }
+}
+
 /// `actor` as the evaluation gives it the sensor: unchanged, or behind [`ZeroForce`].
 fn with_force_input(actor: Box<dyn Actor>, input: ForceInput) -> Box<dyn Actor> {
     match input {
@@ -193,6 +251,18 @@ pub struct EvalSpec {
     /// What the policy is given of the F/T sensor (the sensor by default).
     #[serde(default, skip_serializing_if = "ForceInput::is_sensor")]
     pub force_input: ForceInput,
+    /// Weight of each new action in an exponential moving average of the executed
+    /// translations, in (0, 1]; 1, the default, is none. Damps the policy's step-to-step jitter.
+    #[serde(default = "no_smoothing", skip_serializing_if = "is_no_smoothing")]
+    pub smooth: f32,
+}
+
+fn no_smoothing() -> f32 {
+    1.0
+}
+
+fn is_no_smoothing(alpha: &f32) -> bool {
+    *alpha == 1.0
 }
 
 /// Default first evaluation seed: far from the demonstrations' 0, 1, 2, ...
@@ -571,6 +641,12 @@ pub fn evaluate(
     if spec.execute == 0 {
         return Err(EvalError::Config("execute must be at least 1".into()));
     }
+    if !(spec.smooth > 0.0 && spec.smooth <= 1.0) {
+        return Err(EvalError::Config(format!(
+            "smooth must be in (0, 1], got {}",
+            spec.smooth
+        )));
+    }
     let mut done: BTreeMap<usize, RolloutRecord> = BTreeMap::new();
     // Rollouts of the log beyond `spec.rollouts`: kept in it, not returned.
     let mut beyond: Vec<RolloutRecord> = Vec::new();
@@ -617,7 +693,8 @@ pub fn evaluate(
         workers,
         || {
             let env = Env::new(spec.task, spec.env.clone())?;
-            Ok((env, with_force_input(make_actor()?, spec.force_input)))
+            let actor = with_force_input(make_actor()?, spec.force_input);
+            Ok((env, with_smoothing(actor, spec.smooth, spec.execute)))
         },
         |(env, actor), &i| {
             let seed = spec.seed + i as u64;
@@ -654,6 +731,54 @@ pub fn evaluate(
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    /// Chunks of 4 actions whose z alternates -2, -1 mm from one call to the next and within.
+    struct Jitter(f32);
+
+    impl Actor for Jitter {
+        fn reset(&mut self) -> Result<(), fact_core::ActorError> {
+            self.0 = 0.0;
+            Ok(())
+        }
+
+        fn act(
+            &mut self,
+            _obs: &Observation,
+            _seed: u64,
+        ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
+            self.0 += 1.0;
+            let mut data = vec![0.0f32; 4 * 7];
+            for h in 0..4 {
+                data[h * 7] = self.0;
+                data[h * 7 + 2] = if h % 2 == 0 { -2.0 } else { -1.0 };
+                data[h * 7 + 6] = 9.0;
+            }
+            Ok(fact_core::ActionChunk::new(4, 7, data).unwrap())
+        }
+    }
+
+    #[test]
+    fn smoothing_averages_the_executed_translations_across_chunks() {
+        let obs = Observation::blank(0, 8, 14, "");
+        let mut a = with_smoothing(Box::new(Jitter(0.0)), 0.5, 2);
+        let first = a.act(&obs, 0).unwrap();
+        let z: Vec<f32> = (0..4).map(|h| first.step(h)[2]).collect();
+        // The first action is the policy's own; then each is half the new one and half the last.
+        assert_eq!(z, vec![-2.0, -1.5, -1.75, -1.375]);
+        // The next chunk starts from the last action executed of this one (its second), not
+        // from its unexecuted tail; only the translation is averaged.
+        let second = a.act(&obs, 1).unwrap();
+        assert_eq!(second.step(0)[2], 0.5 * -2.0 + 0.5 * -1.5);
+        assert_eq!(second.step(0)[0], 0.5 * 2.0 + 0.5 * 1.0);
+        assert_eq!(second.step(0)[6], 9.0);
+        // A reset forgets the last action; a weight of 1 changes nothing.
+        a.reset().unwrap();
+        assert_eq!(a.act(&obs, 0).unwrap().step(0)[2], -2.0);
+        let mut plain = with_smoothing(Box::new(Jitter(0.0)), 1.0, 2);
+        assert_eq!(plain.act(&obs, 0).unwrap().step(1)[2], -1.0);
+    }
+
     #[test]
     fn records_round_trip_through_json_bit_for_bit() {
         // A resumed evaluation compares records read back from its log with fresh ones.

@@ -42,6 +42,7 @@ fn spec(rollouts: usize) -> EvalSpec {
         },
         evaluated: None,
         force_input: Default::default(),
+        smooth: 1.0,
     }
 }
 
@@ -255,6 +256,7 @@ fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
         let make = move || Ok(Box::new(Reads(s.clone())) as Box<dyn Actor>);
         let spec = EvalSpec {
             force_input: input,
+            smooth: 1.0,
             ..spec(2)
         };
         let r = evaluate(&spec, 1, &make, Some(log), &|_| {});
