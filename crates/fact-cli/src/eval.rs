@@ -79,7 +79,9 @@ pub struct EvalArgs {
     pub json: bool,
     /// What the policy is given of the F/T sensor: `sensor`, or `zero` (zeros in place of every
     /// window, as if the sensor were unplugged: does a force-aware policy's success rest on
-    /// what it reads?). A log is resumed only with the same setting.
+    /// what it reads?), `zero-history` or `zero-current` (zeros in place of the history
+    /// windows or of the current one only: which does it act on?). A log is resumed only with
+    /// the same setting.
     #[arg(long, default_value = "sensor")]
     pub force_input: String,
     /// Smooth the executed translations: an exponential moving average with this weight on
@@ -188,8 +190,17 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         ws.center[1],
         spec.env.timeout
     );
-    if spec.force_input == fact_eval::ForceInput::Zero {
-        eprintln!("the policy is given zeros in place of the F/T sensor's windows");
+    match spec.force_input {
+        fact_eval::ForceInput::Sensor => {}
+        fact_eval::ForceInput::Zero => {
+            eprintln!("the policy is given zeros in place of the F/T sensor's windows")
+        }
+        fact_eval::ForceInput::ZeroHistory => {
+            eprintln!("the policy is given zeros in place of the F/T history windows")
+        }
+        fact_eval::ForceInput::ZeroCurrent => {
+            eprintln!("the policy is given zeros in place of the current F/T window")
+        }
     }
     let started = std::time::Instant::now();
     let s = run_eval(

@@ -107,6 +107,10 @@ pub enum ForceInput {
     /// unplugged: a test-time ablation that tells whether a force-aware policy's success rests
     /// on what it reads. (The rollout's force trace and failure diagnosis still see the sensor.)
     Zero,
+    /// Zeros in place of the history windows only; the current window is the sensor's.
+    ZeroHistory,
+    /// Zeros in place of the current window only; the history windows are the sensor's.
+    ZeroCurrent,
 }
 
 impl ForceInput {
@@ -123,6 +127,8 @@ impl std::fmt::Display for ForceInput {
         f.write_str(match self {
             ForceInput::Sensor => "sensor",
             ForceInput::Zero => "zero",
+            ForceInput::ZeroHistory => "zero-history",
+            ForceInput::ZeroCurrent => "zero-current",
         })
     }
 }
@@ -134,19 +140,26 @@ impl std::str::FromStr for ForceInput {
         match name {
             "sensor" => Ok(ForceInput::Sensor),
             "zero" => Ok(ForceInput::Zero),
+            "zero-history" => Ok(ForceInput::ZeroHistory),
+            "zero-current" => Ok(ForceInput::ZeroCurrent),
             _ => Err(EvalError::Config(format!(
-                "unknown force input {name:?}: use sensor or zero"
+                "unknown force input {name:?}: use sensor, zero, zero-history or zero-current"
             ))),
         }
     }
 }
 
-/// An actor given zeros in place of the F/T windows ([`ForceInput::Zero`]).
-struct ZeroForce(Box<dyn Actor>);
+/// An actor given zeros in place of the F/T windows ([`ForceInput::Zero`]), of the current one
+/// or of the history's.
+struct ZeroForce {
+    actor: Box<dyn Actor>,
+    current: bool,
+    history: bool,
+}
 
 impl Actor for ZeroForce {
     fn reset(&mut self) -> Result<(), fact_core::ActorError> {
-        self.0.reset()
+        self.actor.reset()
     }
 
     fn act(
@@ -156,11 +169,15 @@ impl Actor for ZeroForce {
     ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
         // Once per policy call, not per control tick: a copy costs nothing beside the call.
         let mut seen = obs.clone();
-        seen.wrench.0.fill(0.0);
-        for w in &mut seen.history {
-            w.0.fill(0.0);
+        if self.current {
+            seen.wrench.0.fill(0.0);
         }
-        self.0.act(&seen, seed)
+        if self.history {
+            for w in &mut seen.history {
+                w.0.fill(0.0);
+            }
+        }
+        self.actor.act(&seen, seed)
     }
 }
 
@@ -226,7 +243,13 @@ fn with_smoothing(actor: Box<dyn Actor>, alpha: f32, execute: usize) -> Box<dyn 
 fn with_force_input(actor: Box<dyn Actor>, input: ForceInput) -> Box<dyn Actor> {
     match input {
         ForceInput::Sensor => actor,
-        ForceInput::Zero => Box::new(ZeroForce(actor)),
+        ForceInput::Zero | ForceInput::ZeroHistory | ForceInput::ZeroCurrent => {
+            Box::new(ZeroForce {
+                actor,
+                current: input != ForceInput::ZeroHistory,
+                history: input != ForceInput::ZeroCurrent,
+            })
+        }
     }
 }
 

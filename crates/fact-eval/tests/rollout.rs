@@ -232,26 +232,28 @@ fn a_log_of_another_policy_is_refused_and_an_unnamed_one_adopted() {
 fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
     use fact_eval::ForceInput;
     use std::sync::{Arc, Mutex};
-    /// [`Descend`], keeping the largest F/T value it was shown.
-    struct Reads(Arc<Mutex<f32>>);
+    /// [`Descend`], keeping the largest F/T value it was shown in the current window and in
+    /// the history.
+    struct Reads(Arc<Mutex<(f32, f32)>>);
     impl Actor for Reads {
         fn reset(&mut self) -> Result<(), ActorError> {
             Ok(())
         }
         fn act(&mut self, obs: &Observation, seed: u64) -> Result<ActionChunk, ActorError> {
-            let most = obs
-                .history
-                .iter()
-                .chain([&obs.wrench])
-                .flat_map(|w| w.0.iter())
-                .fold(0.0f32, |m, v| m.max(v.abs()));
+            let most = |w: &[&fact_core::ForceWindow]| {
+                w.iter()
+                    .flat_map(|w| w.0.iter())
+                    .fold(0.0f32, |m, v| m.max(v.abs()))
+            };
+            let history: Vec<&fact_core::ForceWindow> = obs.history.iter().collect();
             let mut seen = self.0.lock().unwrap();
-            *seen = seen.max(most);
+            seen.0 = seen.0.max(most(&[&obs.wrench]));
+            seen.1 = seen.1.max(most(&history));
             Descend.act(obs, seed)
         }
     }
     let run = |input: ForceInput, log: &std::path::Path| {
-        let seen = Arc::new(Mutex::new(0.0f32));
+        let seen = Arc::new(Mutex::new((0.0f32, 0.0f32)));
         let s = seen.clone();
         let make = move || Ok(Box::new(Reads(s.clone())) as Box<dyn Actor>);
         let spec = EvalSpec {
@@ -267,8 +269,11 @@ fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
     let (sensor, sensor_seen) = run(ForceInput::Sensor, &sensor_log);
     let (zero, zero_seen) = run(ForceInput::Zero, &zero_log);
     let (sensor, zero) = (sensor.unwrap(), zero.unwrap());
-    assert!(sensor_seen > 1.0, "{sensor_seen}");
-    assert_eq!(zero_seen, 0.0);
+    assert!(
+        sensor_seen.0 > 1.0 && sensor_seen.1 > 1.0,
+        "{sensor_seen:?}"
+    );
+    assert_eq!(zero_seen, (0.0, 0.0));
     // The same episodes (the actor ignores the force), and the traces still see the contact.
     assert_eq!(sensor, zero);
     assert!(zero[0].trace.magnitude().iter().any(|&f| f > 1.0));
@@ -280,6 +285,17 @@ fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
     assert!(err.contains("force_input"), "{err}");
     assert_eq!("zero".parse::<ForceInput>().unwrap(), ForceInput::Zero);
     assert!("none".parse::<ForceInput>().is_err());
+    // Half unplugged: the history only, or the current window only.
+    let (history_log, current_log) = (dir.path().join("h.jsonl"), dir.path().join("c.jsonl"));
+    let (r, seen) = run(ForceInput::ZeroHistory, &history_log);
+    assert_eq!(r.unwrap(), sensor);
+    assert!(seen.0 > 1.0 && seen.1 == 0.0, "zero-history: {seen:?}");
+    let (r, seen) = run(ForceInput::ZeroCurrent, &current_log);
+    assert_eq!(r.unwrap(), sensor);
+    assert!(seen.0 == 0.0 && seen.1 > 1.0, "zero-current: {seen:?}");
+    for input in [ForceInput::ZeroHistory, ForceInput::ZeroCurrent] {
+        assert_eq!(input.to_string().parse::<ForceInput>().unwrap(), input);
+    }
 }
 
 /// One process at a time per rollout log: a lock held by another live process refuses the
