@@ -85,7 +85,7 @@ pub struct EvalArgs {
     #[arg(long, default_value = "sensor")]
     pub force_input: String,
     /// Smooth the executed translations: an exponential moving average with this weight on
-    /// each new action, across chunk boundaries too (in (0, 1); 1: none). Damps the policy's
+    /// each new action, across chunk boundaries too (in (0, 1]; 1: none). Damps the policy's
     /// own step-to-step jitter, which in the measured action frame is the push force's. A log is
     /// resumed only with the same setting.
     #[arg(long, default_value_t = 1.0)]
@@ -159,9 +159,6 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
     if a.episode.execute == 0 {
         bail!("--execute must be at least 1");
     }
-    if !(a.smooth > 0.0 && a.smooth <= 1.0) {
-        bail!("--smooth must be in (0, 1], got {}", a.smooth);
-    }
     let spec = EvalSpec {
         task,
         rollouts: a.rollouts,
@@ -190,17 +187,8 @@ pub fn eval(a: EvalArgs) -> Result<ExitCode> {
         ws.center[1],
         spec.env.timeout
     );
-    match spec.force_input {
-        fact_eval::ForceInput::Sensor => {}
-        fact_eval::ForceInput::Zero => {
-            eprintln!("the policy is given zeros in place of the F/T sensor's windows")
-        }
-        fact_eval::ForceInput::ZeroHistory => {
-            eprintln!("the policy is given zeros in place of the F/T history windows")
-        }
-        fact_eval::ForceInput::ZeroCurrent => {
-            eprintln!("the policy is given zeros in place of the current F/T window")
-        }
+    if let Some(hidden) = spec.force_input.hidden() {
+        eprintln!("the policy is given zeros in place of {hidden}");
     }
     let started = std::time::Instant::now();
     let s = run_eval(

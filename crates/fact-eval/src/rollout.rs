@@ -119,6 +119,26 @@ impl ForceInput {
     pub fn is_sensor(&self) -> bool {
         *self == Self::Sensor
     }
+
+    /// Whether the policy is given zeros in place of the current window.
+    pub fn hides_current(&self) -> bool {
+        matches!(self, Self::Zero | Self::ZeroCurrent)
+    }
+
+    /// Whether the policy is given zeros in place of the history windows.
+    pub fn hides_history(&self) -> bool {
+        matches!(self, Self::Zero | Self::ZeroHistory)
+    }
+
+    /// What the policy is given zeros in place of, in words (none for the sensor).
+    pub fn hidden(&self) -> Option<&'static str> {
+        match self {
+            Self::Sensor => None,
+            Self::Zero => Some("the F/T sensor's windows"),
+            Self::ZeroHistory => Some("the F/T history windows"),
+            Self::ZeroCurrent => Some("the current F/T window"),
+        }
+    }
 }
 
 /// The setting's name, as on the command line: `sensor`, `zero`.
@@ -149,12 +169,10 @@ impl std::str::FromStr for ForceInput {
     }
 }
 
-/// An actor given zeros in place of the F/T windows ([`ForceInput::Zero`]), of the current one
-/// or of the history's.
+/// An actor given zeros in place of the F/T windows that `input` hides.
 struct ZeroForce {
     actor: Box<dyn Actor>,
-    current: bool,
-    history: bool,
+    input: ForceInput,
 }
 
 impl Actor for ZeroForce {
@@ -169,10 +187,10 @@ impl Actor for ZeroForce {
     ) -> Result<fact_core::ActionChunk, fact_core::ActorError> {
         // Once per policy call, not per control tick: a copy costs nothing beside the call.
         let mut seen = obs.clone();
-        if self.current {
+        if self.input.hides_current() {
             seen.wrench.0.fill(0.0);
         }
-        if self.history {
+        if self.input.hides_history() {
             for w in &mut seen.history {
                 w.0.fill(0.0);
             }
@@ -241,15 +259,10 @@ fn with_smoothing(actor: Box<dyn Actor>, alpha: f32, execute: usize) -> Box<dyn 
 
 /// `actor` as the evaluation gives it the sensor: unchanged, or behind [`ZeroForce`].
 fn with_force_input(actor: Box<dyn Actor>, input: ForceInput) -> Box<dyn Actor> {
-    match input {
-        ForceInput::Sensor => actor,
-        ForceInput::Zero | ForceInput::ZeroHistory | ForceInput::ZeroCurrent => {
-            Box::new(ZeroForce {
-                actor,
-                current: input != ForceInput::ZeroHistory,
-                history: input != ForceInput::ZeroCurrent,
-            })
-        }
+    if input.is_sensor() {
+        actor
+    } else {
+        Box::new(ZeroForce { actor, input })
     }
 }
 

@@ -298,6 +298,22 @@ fn a_zero_force_input_hides_the_sensor_from_the_actor_only() {
     }
 }
 
+/// A smoothing weight outside (0, 1] is refused, naming the setting, before any rollout runs.
+#[test]
+fn a_smoothing_weight_outside_its_range_is_refused() {
+    let make = || Ok(Box::new(Descend) as Box<dyn Actor>);
+    for bad in [0.0, -0.5, 1.5, f32::NAN] {
+        let spec = EvalSpec {
+            smooth: bad,
+            ..spec(1)
+        };
+        let err = evaluate(&spec, 1, &make, None, &|_| {})
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("smooth"), "{bad}: {err}");
+    }
+}
+
 /// One process at a time per rollout log: a lock held by another live process refuses the
 /// evaluation, naming it; one left by a killed process is taken over; none is left behind.
 #[test]
