@@ -130,3 +130,258 @@ pub fn probe_force(
             .collect(),
     })
 }
+
+/// The largest fall of the push force `fz` within one window (N): how far a sample lies below
+/// the highest sample before it. A seat's click, a slip or a let-go makes one; steady sliding
+/// does not.
+pub fn window_fall(window: &[f32]) -> f32 {
+    let mut high = f32::NEG_INFINITY;
+    let mut fall = 0.0f32;
+    for row in window.chunks_exact(fact_core::WRENCH_DIM) {
+        high = high.max(row[2]);
+        fall = fall.max(high - row[2]);
+    }
+    fall
+}
+
+/// One F/T input of the fall probe, over its frames: what the chunk's executed actions do.
+#[derive(Debug, Clone, Serialize)]
+pub struct FallVariant {
+    /// What was put in.
+    pub input: &'static str,
+    /// Mean push over the executed actions (mm below the measured pose).
+    pub push_mm: f64,
+    /// Share of frames whose executed actions let go (one pushing under 0.5 mm).
+    pub let_go: f64,
+}
+
+/// One kind of frame of the fall probe.
+#[derive(Debug, Clone, Serialize)]
+pub struct FallRow {
+    /// Where the fall is: "history" (within its newest windows), "current window", or
+    /// "nowhere" (none in the current window or the whole history; there a fall is put in).
+    pub fall_in: &'static str,
+    /// Frames of the dataset of this kind.
+    pub candidates: usize,
+    /// Frames probed.
+    pub frames: usize,
+    /// The demonstrator's chunks on those frames.
+    pub demonstrator: FallVariant,
+    /// The policy with the frame's own F/T, then with the fall taken out.
+    pub variants: Vec<FallVariant>,
+}
+
+/// What `fact probe force --fall` measures: whether a fall in the F/T stream (a click) changes
+/// what the policy does next, with the fall where it is and taken out.
+#[derive(Debug, Clone, Serialize)]
+pub struct FallProbe {
+    /// The fall that counts (N).
+    pub fall_n: f32,
+    /// How many of the newest history windows are searched.
+    pub within: usize,
+    /// Actions executed per chunk (the measured span).
+    pub execute: usize,
+    /// Falls in the history, in the current window, and nowhere.
+    pub rows: Vec<FallRow>,
+}
+
+/// Below this push an action counts as a let-go (mm).
+const LET_GO_MM: f64 = 0.5;
+
+fn executed(chunk: &[f32], action_dim: usize, execute: usize) -> (f64, bool) {
+    let steps: Vec<f64> = chunk
+        .chunks_exact(action_dim)
+        .take(execute)
+        .map(|a| -1e3 * a[2] as f64)
+        .collect();
+    let n = steps.len().max(1) as f64;
+    (
+        steps.iter().sum::<f64>() / n,
+        steps.iter().any(|&p| p < LET_GO_MM),
+    )
+}
+
+/// Probe `policy` on pushing frames of `dataset` (window mean `fz` over `contact` N) whose
+/// F/T holds a fall of at least `fall_n` N: in one of the newest `within` history windows
+/// (the current window steady, under half of it), or in the current window. Each frame's
+/// chunk is sampled with its own F/T and with the fall taken out: every falling history window
+/// (over half of `fall_n`) replaced by the current window, or the current window by the newest
+/// history window. Frames without a fall anywhere get one put in: their newest history window
+/// replaced by a falling window of another frame. Reported over the first `execute` actions,
+/// with the same noise per frame.
+#[allow(clippy::too_many_arguments)]
+pub fn probe_fall(
+    policy: &Policy,
+    dataset: Arc<Dataset>,
+    frames: usize,
+    contact: f32,
+    fall_n: f32,
+    within: usize,
+    execute: usize,
+    seed: u64,
+) -> Result<FallProbe> {
+    let c = policy.config();
+    let (horizon, action_dim) = (c.horizon, c.action_dim);
+    if execute == 0 || execute > horizon {
+        bail!("execute must be 1..={horizon} (the policy's horizon), got {execute}");
+    }
+    if within == 0 || within > fact_core::HISTORY_LEN {
+        bail!(
+            "within must be 1..={} (the history's windows), got {within}",
+            fact_core::HISTORY_LEN
+        );
+    }
+    let src = LeRobotSource::new(vec![dataset.clone()], horizon);
+    let half = fall_n / 2.0;
+    let (mut in_history, mut in_current, mut clean) = (Vec::new(), Vec::new(), Vec::new());
+    for f in 0..dataset.len() {
+        let w = dataset.wrench(f);
+        if fact_core::window_mean(w)[2] <= contact {
+            continue;
+        }
+        let s = src.get(f)?;
+        let h = &s.observation.history;
+        let fall = window_fall(w);
+        if fall >= fall_n {
+            in_current.push(f);
+        } else if fall < half
+            && h[h.len() - within..]
+                .iter()
+                .any(|x| window_fall(&x.0) >= fall_n)
+        {
+            in_history.push(f);
+        } else if fall < half && h.iter().all(|x| window_fall(&x.0) < half) {
+            clean.push(f);
+        }
+    }
+    if in_current.is_empty() {
+        bail!(
+            "{}: no pushing frame (window mean fz over {contact} N) has a fall of {fall_n} N in its window",
+            dataset.root().display()
+        );
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut rows = Vec::new();
+    let falls = in_current.clone();
+    for (fall_in, candidates) in [
+        ("history", in_history),
+        ("current window", in_current),
+        ("nowhere", clean),
+    ] {
+        let mut picked = candidates.clone();
+        // A seeded partial shuffle: the first `frames` are the probe's.
+        for i in 0..picked.len().min(frames) {
+            let j = rng.random_range(i..picked.len());
+            picked.swap(i, j);
+        }
+        picked.truncate(frames);
+        let (mut demo, mut own, mut out) = ([0.0f64; 2], [0.0f64; 2], [0.0f64; 2]);
+        for &f in &picked {
+            let s = src.get(f)?;
+            let (p, l) = executed(&s.actions.data, action_dim, execute);
+            demo[0] += p;
+            demo[1] += f64::from(u8::from(l));
+            let obs = s.observation;
+            let mut cleaned = obs.clone();
+            match fall_in {
+                "history" => {
+                    for w in cleaned.history.iter_mut() {
+                        if window_fall(&w.0) >= half {
+                            *w = obs.wrench.clone();
+                        }
+                    }
+                }
+                "current window" => {
+                    if let Some(last) = obs.history.last() {
+                        cleaned.wrench = last.clone();
+                    }
+                }
+                _ => {
+                    // The other way round: a fall put in, the newest history window replaced
+                    // by a falling window of another frame.
+                    let donor = falls[rng.random_range(0..falls.len())];
+                    if let Some(last) = cleaned.history.last_mut() {
+                        *last = fact_core::ForceWindow(dataset.wrench(donor).to_vec());
+                    }
+                }
+            }
+            for (acc, o) in [(&mut own, &obs), (&mut out, &cleaned)] {
+                policy.reset();
+                let a = policy.predict(o, seed ^ f as u64)?.data;
+                let (p, l) = executed(&a, action_dim, execute);
+                acc[0] += p;
+                acc[1] += f64::from(u8::from(l));
+            }
+        }
+        let n = picked.len().max(1) as f64;
+        let v = |input: &'static str, a: [f64; 2]| FallVariant {
+            input,
+            push_mm: a[0] / n,
+            let_go: a[1] / n,
+        };
+        rows.push(FallRow {
+            fall_in,
+            candidates: candidates.len(),
+            frames: picked.len(),
+            demonstrator: v("demonstrator", demo),
+            variants: vec![
+                v("own F/T", own),
+                v(
+                    if fall_in == "nowhere" {
+                        "a fall put in"
+                    } else {
+                        "fall taken out"
+                    },
+                    out,
+                ),
+            ],
+        });
+    }
+    Ok(FallProbe {
+        fall_n,
+        within,
+        execute,
+        rows,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn window(fz: &[f32]) -> Vec<f32> {
+        fz.iter()
+            .flat_map(|&z| [0.1, -0.2, z, 0.0, 0.0, 0.0])
+            .collect()
+    }
+
+    #[test]
+    fn a_window_falls_by_its_deepest_dip_below_an_earlier_sample() {
+        // Steady sliding and a rising push do not fall; a click does, by its depth.
+        assert_eq!(window_fall(&window(&[2.5; 27])), 0.0);
+        let rising: Vec<f32> = (0..27).map(|i| 1.0 + 0.1 * i as f32).collect();
+        assert_eq!(window_fall(&window(&rising)), 0.0);
+        let mut click = vec![2.6f32; 27];
+        click[12] = 1.8;
+        click[13] = 1.0;
+        click[14] = 1.7;
+        assert!((window_fall(&window(&click)) - 1.6).abs() < 1e-6);
+        // A let-go falls by all it had.
+        let release: Vec<f32> = (0..27).map(|i| (2.0 - 0.2 * i as f32).max(0.0)).collect();
+        assert!((window_fall(&window(&release)) - 2.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_executed_actions_say_how_hard_they_push_and_whether_they_let_go() {
+        // Actions of 7: dz is the third; a push is a negative dz.
+        let chunk = |dz: &[f32]| -> Vec<f32> {
+            dz.iter()
+                .flat_map(|&z| [0.0, 0.0, z, 0.0, 0.0, 0.0, 0.0])
+                .collect()
+        };
+        let (push, let_go) = executed(&chunk(&[-0.002, -0.002, -0.002, 0.0]), 7, 3);
+        assert!((push - 2.0).abs() < 1e-6 && !let_go);
+        let (push, let_go) = executed(&chunk(&[-0.002, -0.002, -0.0001, 0.0]), 7, 3);
+        assert!((push - 4.1 / 3.0).abs() < 1e-6 && let_go);
+    }
+}

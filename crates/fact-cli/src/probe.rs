@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fact_bench::force_probe::probe_force;
+use fact_bench::force_probe::{probe_fall, probe_force};
 use fact_data::Dataset;
 use fact_policy::load_policy;
 
@@ -33,6 +33,17 @@ pub struct ProbeForceArgs {
     /// Seed of the frame choice (the sampler's noise is the same for every variant).
     #[arg(long, default_value_t = 5)]
     pub seed: u64,
+    /// Probe falls instead (a click, a slip): pushing frames whose F/T holds a fall of at least
+    /// this push force (N) within one window, in a recent history window or in the current
+    /// one; the chunk sampled with the fall and with it taken out.
+    #[arg(long)]
+    pub fall: Option<f32>,
+    /// With `--fall`: how many of the newest history windows are searched.
+    #[arg(long, default_value_t = 8)]
+    pub within: usize,
+    /// With `--fall`: actions executed per chunk, the span measured.
+    #[arg(long, default_value_t = 8)]
+    pub execute: usize,
     /// Print JSON.
     #[arg(long)]
     pub json: bool,
@@ -49,6 +60,58 @@ pub fn probe(a: ProbeForceArgs) -> Result<ExitCode> {
     let policy = load_policy(&a.checkpoint, &device)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let dataset = Arc::new(Dataset::open(&a.dataset)?);
+    if let Some(fall) = a.fall {
+        if !(fall.is_finite() && fall > 0.0) {
+            bail!("--fall must be a positive force (N), got {fall}");
+        }
+        let p = probe_fall(
+            &policy, dataset, a.frames, a.contact, fall, a.within, a.execute, a.seed,
+        )?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&p)?);
+            return Ok(ExitCode::SUCCESS);
+        }
+        println!(
+            "{}: force {} on pushing frames of {} with a fall of at least {fall} N in one window",
+            a.checkpoint.display(),
+            policy.config().force.label(),
+            a.dataset.display()
+        );
+        println!(
+            "over the first {} actions: mean push (mm) and the share that let go (an action under 0.5 mm)",
+            p.execute
+        );
+        println!(
+            "{:<34} {:>7} {:<16} {:>9} {:>8}",
+            "fall in", "frames", "input", "push mm", "let go"
+        );
+        for r in &p.rows {
+            let place = if r.fall_in == "history" {
+                format!("history (newest {})", p.within)
+            } else {
+                r.fall_in.to_string()
+            };
+            let place = format!("{place}, {} of {}", r.frames, r.candidates);
+            for (k, v) in std::iter::once(&r.demonstrator)
+                .chain(&r.variants)
+                .enumerate()
+            {
+                println!(
+                    "{:<34} {:>7} {:<16} {:>9.3} {:>8.2}",
+                    if k == 0 { place.as_str() } else { "" },
+                    if k == 0 {
+                        r.frames.to_string()
+                    } else {
+                        String::new()
+                    },
+                    v.input,
+                    v.push_mm,
+                    v.let_go
+                );
+            }
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     let p = probe_force(&policy, dataset, a.frames, a.contact, a.seed)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&p)?);

@@ -368,6 +368,42 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
         assert_eq!(p["variants"][0]["input"], "own F/T");
         assert_eq!(p["variants"][0]["moved_mm"], 0.0);
         assert!(p["spread_mm"].as_f64().unwrap() > 0.0, "{out}");
+        // `--fall`: frames with a fall of the push force in the history, in the current window
+        // and nowhere; a plain policy does the same with the fall and without it.
+        let (ok, out, err) = fact(&[
+            "probe",
+            "force",
+            "--checkpoint",
+            ck.to_str().unwrap(),
+            "--dataset",
+            d,
+            "--frames",
+            "4",
+            "--contact",
+            "0.2",
+            "--fall",
+            "0.1",
+            "--execute",
+            "4",
+            "--json",
+        ]);
+        assert!(ok, "{err}");
+        let f: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let rows = f["rows"].as_array().unwrap();
+        let places: Vec<&str> = rows
+            .iter()
+            .map(|r| r["fall_in"].as_str().unwrap())
+            .collect();
+        assert_eq!(places, ["history", "current window", "nowhere"], "{out}");
+        assert!(rows[1]["frames"].as_u64().unwrap() > 0, "{out}");
+        if force.is_empty() {
+            for r in rows {
+                assert_eq!(
+                    r["variants"][0]["push_mm"], r["variants"][1]["push_mm"],
+                    "{out}"
+                );
+            }
+        }
         p["variants"][1]["moved_mm"].as_f64().unwrap()
     };
     assert_eq!(moved(""), 0.0);
