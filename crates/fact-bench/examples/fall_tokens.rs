@@ -1,0 +1,111 @@
+//! Does a FACT checkpoint's force encoder tell a click from steady sliding? The encoder's
+//! output for the current window (the TCN's 31st token, before the expert, and the delta-gamma)
+//! on 60 click-like frames (window mean fz over 1 N, a fall of at least 1 N within the window
+//! that stays over 0.5 N) and 60 steady ones (mean over 1.5 N, under 0.3 N of fall), as mean
+//! pairwise distances. Used in `reports/fall-probe/`:
+//!
+//! ```sh
+//! cargo run --release -p fact-bench --example fall_tokens -- CHECKPOINT DATASET
+//! ```
+
+use std::path::Path;
+use std::sync::Arc;
+
+use fact_bench::force_probe::window_fall;
+use fact_core::SampleSource;
+
+type Encoded = (Vec<f32>, Vec<f32>);
+
+fn dist(x: &[f32], y: &[f32]) -> f32 {
+    x.iter()
+        .zip(y)
+        .map(|(a, b)| (a - b) * (a - b))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// Mean distance over pairs of `a` and `b` (distinct pairs when `same`).
+fn mean_pair(a: &[Vec<f32>], b: &[Vec<f32>], same: bool) -> f32 {
+    let (mut t, mut n) = (0.0, 0usize);
+    for (i, x) in a.iter().enumerate() {
+        for (j, y) in b.iter().enumerate() {
+            if same && j <= i {
+                continue;
+            }
+            t += dist(x, y);
+            n += 1;
+        }
+    }
+    t / n.max(1) as f32
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let [_, checkpoint, dataset] = args.as_slice() else {
+        anyhow::bail!("usage: fall_tokens CHECKPOINT DATASET");
+    };
+    let device = fact_nn::device(fact_nn::DeviceKind::Flex, false);
+    let path = Path::new(checkpoint);
+    let mut ck = fact_policy::Checkpoint::read(path)?;
+    let (cfg, norm) = (ck.policy.clone(), ck.norm.clone());
+    let prefix = if ck.has_ema() { "ema." } else { "model." };
+    let model = ck.model(prefix, &device, path)?;
+    let ds = Arc::new(fact_data::Dataset::open(Path::new(dataset))?);
+    let src = fact_data::LeRobotSource::new(vec![ds.clone()], cfg.horizon);
+    let (mut click, mut steady) = (Vec::new(), Vec::new());
+    for f in 0..ds.len() {
+        let w = ds.wrench(f);
+        let mean = fact_core::window_mean(w)[2];
+        let low = w
+            .chunks_exact(fact_core::WRENCH_DIM)
+            .map(|r| r[2])
+            .fold(f32::INFINITY, f32::min);
+        let fall = window_fall(w);
+        if mean > 1.0 && fall >= 1.0 && low >= 0.5 && click.len() < 60 {
+            click.push(f);
+        }
+        if mean > 1.5 && fall < 0.3 && f % 7 == 0 && steady.len() < 60 {
+            steady.push(f);
+        }
+    }
+    let encode = |f: usize| -> anyhow::Result<Encoded> {
+        let o = src.get(f)?.observation;
+        let input = fact_policy::prepare_input(&cfg, &norm, &[&o], &[0], &device)?;
+        let c = model.conditioning(&input);
+        let (Some(tokens), Some(gamma)) = (c.extra_tokens, c.delta_gamma) else {
+            anyhow::bail!("{checkpoint}: not a FACT policy with a current token and delta-gamma");
+        };
+        let tokens = fact_nn::to_vec(tokens);
+        let d = cfg.expert.width;
+        Ok((tokens[tokens.len() - d..].to_vec(), fact_nn::to_vec(gamma)))
+    };
+    let c = click
+        .iter()
+        .map(|&f| encode(f))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let s = steady
+        .iter()
+        .map(|&f| encode(f))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    println!(
+        "{checkpoint}: {} click-like and {} steady frames",
+        c.len(),
+        s.len()
+    );
+    for (name, k) in [("current token", 0usize), ("delta-gamma", 1)] {
+        let pick = |v: &[Encoded]| -> Vec<Vec<f32>> {
+            v.iter()
+                .map(|e| if k == 0 { e.0.clone() } else { e.1.clone() })
+                .collect()
+        };
+        let (pc, ps) = (pick(&c), pick(&s));
+        let size = ps.iter().map(|x| dist(x, &vec![0.0; x.len()])).sum::<f32>() / ps.len() as f32;
+        println!(
+            "{name:<14} norm (steady) {size:>10.3}  steady-steady {:>10.3}  click-click {:>10.3}  click-steady {:>10.3}",
+            mean_pair(&ps, &ps, true),
+            mean_pair(&pc, &pc, true),
+            mean_pair(&pc, &ps, false)
+        );
+    }
+    Ok(())
+}
