@@ -2,7 +2,8 @@
 //! output for the current window (the TCN's 31st token, before the expert, and the delta-gamma)
 //! on 60 click-like frames (window mean fz over 1 N, a fall of at least 1 N within the window
 //! that stays over 0.5 N) and 60 steady ones (mean over 1.5 N, under 0.3 N of fall), as mean
-//! pairwise distances. Used in `reports/fall-probe/`:
+//! pairwise distances; and the same for that token's key and value in the first expert layer,
+//! where the actions' attention reads it. Used in `reports/fall-probe/`:
 //!
 //! ```sh
 //! cargo run --release -p fact-bench --example fall_tokens -- CHECKPOINT DATASET
@@ -14,7 +15,9 @@ use std::sync::Arc;
 use fact_bench::force_probe::window_fall;
 use fact_core::SampleSource;
 
-type Encoded = (Vec<f32>, Vec<f32>);
+/// The current window's token, the delta-gamma, and the token's key and value in the first
+/// expert layer (as the actions' attention reads them).
+type Encoded = [Vec<f32>; 4];
 
 fn dist(x: &[f32], y: &[f32]) -> f32 {
     x.iter()
@@ -75,9 +78,23 @@ fn main() -> anyhow::Result<()> {
         let (Some(tokens), Some(gamma)) = (c.extra_tokens, c.delta_gamma) else {
             anyhow::bail!("{checkpoint}: not a FACT policy with a current token and delta-gamma");
         };
-        let tokens = fact_nn::to_vec(tokens);
-        let d = cfg.expert.width;
-        Ok((tokens[tokens.len() - d..].to_vec(), fact_nn::to_vec(gamma)))
+        let n = tokens.dims()[1];
+        let token = tokens.narrow(1, n - 1, 1);
+        // The first expert layer's view of it: the context tokens' norm (its bias alone, plus
+        // the delta-gamma), then the key and value projections (LoRA included).
+        let layer = &model.expert.layers[0];
+        let (y, _) = layer
+            .pre_norm
+            .modulation(None, Some(&gamma))
+            .apply(token.clone());
+        let key = layer.attn.k.forward(y.clone());
+        let value = layer.attn.v.forward(y);
+        Ok([
+            fact_nn::to_vec(token),
+            fact_nn::to_vec(gamma),
+            fact_nn::to_vec(key),
+            fact_nn::to_vec(value),
+        ])
     };
     let c = click
         .iter()
@@ -92,12 +109,13 @@ fn main() -> anyhow::Result<()> {
         c.len(),
         s.len()
     );
-    for (name, k) in [("current token", 0usize), ("delta-gamma", 1)] {
-        let pick = |v: &[Encoded]| -> Vec<Vec<f32>> {
-            v.iter()
-                .map(|e| if k == 0 { e.0.clone() } else { e.1.clone() })
-                .collect()
-        };
+    for (name, k) in [
+        ("current token", 0usize),
+        ("delta-gamma", 1),
+        ("layer-0 key", 2),
+        ("layer-0 value", 3),
+    ] {
+        let pick = |v: &[Encoded]| -> Vec<Vec<f32>> { v.iter().map(|e| e[k].clone()).collect() };
         let (pc, ps) = (pick(&c), pick(&s));
         let size = ps.iter().map(|x| dist(x, &vec![0.0; x.len()])).sum::<f32>() / ps.len() as f32;
         println!(
