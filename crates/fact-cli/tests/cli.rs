@@ -352,31 +352,28 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
         ]);
         assert!(ok, "{err}");
         let ck = run.join("checkpoint.safetensors");
-        let (ok, out, err) = fact(&[
-            "probe",
-            "force",
-            "--checkpoint",
-            ck.to_str().unwrap(),
-            "--dataset",
-            d,
-            "--frames",
-            "6",
-            "--json",
-        ]);
-        assert!(ok, "{err}");
-        let p: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let probe = |extra: &[&str]| -> serde_json::Value {
+            let mut args = vec![
+                "probe",
+                "force",
+                "--checkpoint",
+                ck.to_str().unwrap(),
+                "--dataset",
+                d,
+                "--json",
+            ];
+            args.extend_from_slice(extra);
+            let (ok, out, err) = fact(&args);
+            assert!(ok, "{err}");
+            serde_json::from_str(&out).unwrap()
+        };
+        let p = probe(&["--frames", "6"]);
         assert_eq!(p["variants"][0]["input"], "own F/T");
         assert_eq!(p["variants"][0]["moved_mm"], 0.0);
-        assert!(p["spread_mm"].as_f64().unwrap() > 0.0, "{out}");
+        assert!(p["spread_mm"].as_f64().unwrap() > 0.0, "{p}");
         // `--fall`: frames with a fall of the push force in the history, in the current window
         // and nowhere; a plain policy does the same with the fall and without it.
-        let (ok, out, err) = fact(&[
-            "probe",
-            "force",
-            "--checkpoint",
-            ck.to_str().unwrap(),
-            "--dataset",
-            d,
+        let f = probe(&[
             "--frames",
             "4",
             "--contact",
@@ -385,10 +382,8 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
             "0.1",
             "--execute",
             "4",
-            "--json",
         ]);
-        assert!(ok, "{err}");
-        let f: serde_json::Value = serde_json::from_str(&out).unwrap();
+        let out = f.to_string();
         let rows = f["rows"].as_array().unwrap();
         let places: Vec<&str> = rows
             .iter()
