@@ -117,7 +117,11 @@ fn main() -> anyhow::Result<()> {
     ] {
         let pick = |v: &[Encoded]| -> Vec<Vec<f32>> { v.iter().map(|e| e[k].clone()).collect() };
         let (pc, ps) = (pick(&c), pick(&s));
-        let size = ps.iter().map(|x| dist(x, &vec![0.0; x.len()])).sum::<f32>() / ps.len() as f32;
+        let size = ps
+            .iter()
+            .map(|x| x.iter().map(|v| v * v).sum::<f32>().sqrt())
+            .sum::<f32>()
+            / ps.len() as f32;
         println!(
             "{name:<14} norm (steady) {size:>10.3}  steady-steady {:>10.3}  click-click {:>10.3}  click-steady {:>10.3}",
             mean_pair(&ps, &ps, true),

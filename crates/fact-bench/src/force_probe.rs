@@ -155,12 +155,35 @@ pub struct FallVariant {
     pub let_go: f64,
 }
 
+/// Where a frame of the fall probe has its fall.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum FallPlace {
+    /// In one of the newest history windows, the current window steady.
+    #[serde(rename = "history")]
+    History,
+    /// In the current window.
+    #[serde(rename = "current window")]
+    Current,
+    /// Nowhere in the current window or the whole history (there a fall is put in).
+    #[serde(rename = "nowhere")]
+    Nowhere,
+}
+
+impl FallPlace {
+    /// What the probe does to the frame's F/T.
+    pub fn change(self) -> &'static str {
+        match self {
+            Self::Nowhere => "a fall put in",
+            Self::History | Self::Current => "fall taken out",
+        }
+    }
+}
+
 /// One kind of frame of the fall probe.
 #[derive(Debug, Clone, Serialize)]
 pub struct FallRow {
-    /// Where the fall is: "history" (within its newest windows), "current window", or
-    /// "nowhere" (none in the current window or the whole history; there a fall is put in).
-    pub fall_in: &'static str,
+    /// Where the fall is.
+    pub fall_in: FallPlace,
     /// Frames of the dataset of this kind.
     pub candidates: usize,
     /// Frames probed.
@@ -233,24 +256,28 @@ pub fn probe_fall(
     }
     let src = LeRobotSource::new(vec![dataset.clone()], horizon);
     let half = fall_n / 2.0;
+    // Each window's fall once, from the dataset's F/T alone (no frame is decoded to choose).
+    let falls: Vec<f32> = (0..dataset.len())
+        .map(|f| window_fall(dataset.wrench(f)))
+        .collect();
     let (mut in_history, mut in_current, mut clean) = (Vec::new(), Vec::new(), Vec::new());
     for f in 0..dataset.len() {
-        let w = dataset.wrench(f);
-        if fact_core::window_mean(w)[2] <= contact {
+        if fact_core::window_mean(dataset.wrench(f))[2] <= contact {
             continue;
         }
-        let s = src.get(f)?;
-        let h = &s.observation.history;
-        let fall = window_fall(w);
+        let history: Vec<f32> = fact_data::history_frames(f, dataset.episode_of(f).frames.start)
+            .map(|h| falls[h])
+            .collect();
+        let fall = falls[f];
         if fall >= fall_n {
             in_current.push(f);
         } else if fall < half
-            && h[h.len() - within..]
+            && history[history.len() - within..]
                 .iter()
-                .any(|x| window_fall(&x.0) >= fall_n)
+                .any(|&x| x >= fall_n)
         {
             in_history.push(f);
-        } else if fall < half && h.iter().all(|x| window_fall(&x.0) < half) {
+        } else if fall < half && history.iter().all(|&x| x < half) {
             clean.push(f);
         }
     }
@@ -262,11 +289,10 @@ pub fn probe_fall(
     }
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut rows = Vec::new();
-    let falls = in_current.clone();
     for (fall_in, candidates) in [
-        ("history", in_history),
-        ("current window", in_current),
-        ("nowhere", clean),
+        (FallPlace::History, &in_history),
+        (FallPlace::Current, &in_current),
+        (FallPlace::Nowhere, &clean),
     ] {
         let mut picked = candidates.clone();
         // A seeded partial shuffle: the first `frames` are the probe's.
@@ -282,30 +308,30 @@ pub fn probe_fall(
             demo[0] += p;
             demo[1] += f64::from(u8::from(l));
             let obs = s.observation;
-            let mut cleaned = obs.clone();
+            let mut changed = obs.clone();
             match fall_in {
-                "history" => {
-                    for w in cleaned.history.iter_mut() {
+                FallPlace::History => {
+                    for w in changed.history.iter_mut() {
                         if window_fall(&w.0) >= half {
                             *w = obs.wrench.clone();
                         }
                     }
                 }
-                "current window" => {
+                FallPlace::Current => {
                     if let Some(last) = obs.history.last() {
-                        cleaned.wrench = last.clone();
+                        changed.wrench = last.clone();
                     }
                 }
-                _ => {
-                    // The other way round: a fall put in, the newest history window replaced
-                    // by a falling window of another frame.
-                    let donor = falls[rng.random_range(0..falls.len())];
-                    if let Some(last) = cleaned.history.last_mut() {
+                FallPlace::Nowhere => {
+                    // The other way round: the newest history window replaced by a falling
+                    // window of another frame.
+                    let donor = in_current[rng.random_range(0..in_current.len())];
+                    if let Some(last) = changed.history.last_mut() {
                         *last = fact_core::ForceWindow(dataset.wrench(donor).to_vec());
                     }
                 }
             }
-            for (acc, o) in [(&mut own, &obs), (&mut out, &cleaned)] {
+            for (acc, o) in [(&mut own, &obs), (&mut out, &changed)] {
                 policy.reset();
                 let a = policy.predict(o, seed ^ f as u64)?.data;
                 let (p, l) = executed(&a, action_dim, execute);
@@ -324,17 +350,7 @@ pub fn probe_fall(
             candidates: candidates.len(),
             frames: picked.len(),
             demonstrator: v("demonstrator", demo),
-            variants: vec![
-                v("own F/T", own),
-                v(
-                    if fall_in == "nowhere" {
-                        "a fall put in"
-                    } else {
-                        "fall taken out"
-                    },
-                    out,
-                ),
-            ],
+            variants: vec![v("own F/T", own), v(fall_in.change(), out)],
         });
     }
     Ok(FallProbe {

@@ -11,7 +11,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, Result, bail};
 use clap::Args;
-use fact_bench::force_probe::{probe_fall, probe_force};
+use fact_bench::force_probe::{FallPlace, FallProbe, ForceProbe, probe_fall, probe_force};
 use fact_data::Dataset;
 use fact_policy::load_policy;
 
@@ -56,71 +56,43 @@ pub fn probe(a: ProbeForceArgs) -> Result<ExitCode> {
     if a.frames == 0 {
         bail!("--frames must be at least 1");
     }
+    if let Some(fall) = a.fall
+        && !(fall.is_finite() && fall > 0.0)
+    {
+        bail!("--fall must be a positive force (N), got {fall}");
+    }
     let device = fact_nn::device(a.device.device, false);
     let policy = load_policy(&a.checkpoint, &device)
         .with_context(|| format!("loading {}", a.checkpoint.display()))?;
     let dataset = Arc::new(Dataset::open(&a.dataset)?);
-    if let Some(fall) = a.fall {
-        if !(fall.is_finite() && fall > 0.0) {
-            bail!("--fall must be a positive force (N), got {fall}");
-        }
-        let p = probe_fall(
-            &policy, dataset, a.frames, a.contact, fall, a.within, a.execute, a.seed,
-        )?;
-        if a.json {
-            println!("{}", serde_json::to_string_pretty(&p)?);
-            return Ok(ExitCode::SUCCESS);
-        }
-        println!(
-            "{}: force {} on pushing frames of {} with a fall of at least {fall} N in one window",
-            a.checkpoint.display(),
-            policy.config().force.label(),
-            a.dataset.display()
-        );
-        println!(
-            "over the first {} actions: mean push (mm) and the share that let go (an action under 0.5 mm)",
-            p.execute
-        );
-        println!(
-            "{:<34} {:>7} {:<16} {:>9} {:>8}",
-            "fall in", "frames", "input", "push mm", "let go"
-        );
-        for r in &p.rows {
-            let place = if r.fall_in == "history" {
-                format!("history (newest {})", p.within)
+    let label = policy.config().force.label();
+    match a.fall {
+        Some(fall) => {
+            let p = probe_fall(
+                &policy, dataset, a.frames, a.contact, fall, a.within, a.execute, a.seed,
+            )?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&p)?);
             } else {
-                r.fall_in.to_string()
-            };
-            let place = format!("{place}, {} of {}", r.frames, r.candidates);
-            for (k, v) in std::iter::once(&r.demonstrator)
-                .chain(&r.variants)
-                .enumerate()
-            {
-                println!(
-                    "{:<34} {:>7} {:<16} {:>9.3} {:>8.2}",
-                    if k == 0 { place.as_str() } else { "" },
-                    if k == 0 {
-                        r.frames.to_string()
-                    } else {
-                        String::new()
-                    },
-                    v.input,
-                    v.push_mm,
-                    v.let_go
-                );
+                print_fall(&a, &label, &p);
             }
         }
-        return Ok(ExitCode::SUCCESS);
+        None => {
+            let p = probe_force(&policy, dataset, a.frames, a.contact, a.seed)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&p)?);
+            } else {
+                print_force(&a, &label, &p);
+            }
+        }
     }
-    let p = probe_force(&policy, dataset, a.frames, a.contact, a.seed)?;
-    if a.json {
-        println!("{}", serde_json::to_string_pretty(&p)?);
-        return Ok(ExitCode::SUCCESS);
-    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn print_force(a: &ProbeForceArgs, label: &str, p: &ForceProbe) {
     println!(
-        "{}: force {} on {} of {} contact frames of {}",
+        "{}: force {label} on {} of {} contact frames of {}",
         a.checkpoint.display(),
-        policy.config().force.label(),
         p.frames,
         p.contact_frames,
         a.dataset.display()
@@ -136,5 +108,39 @@ pub fn probe(a: ProbeForceArgs) -> Result<ExitCode> {
     for v in &p.variants {
         println!("{:<24} {:>16.3} {:>20.3}", v.input, v.error_mm, v.moved_mm);
     }
-    Ok(ExitCode::SUCCESS)
+}
+
+fn print_fall(a: &ProbeForceArgs, label: &str, p: &FallProbe) {
+    println!(
+        "{}: force {label} on pushing frames of {} with a fall of at least {} N in one window",
+        a.checkpoint.display(),
+        a.dataset.display(),
+        p.fall_n
+    );
+    println!(
+        "over the first {} actions: mean push (mm) and the share that let go (an action under 0.5 mm)",
+        p.execute
+    );
+    println!(
+        "{:<34} {:<16} {:>9} {:>8}",
+        "fall in, frames probed of the kind", "input", "push mm", "let go"
+    );
+    for r in &p.rows {
+        let place = match r.fall_in {
+            FallPlace::History => format!("history (newest {})", p.within),
+            FallPlace::Current => "current window".to_string(),
+            FallPlace::Nowhere => "nowhere".to_string(),
+        };
+        let place = format!("{place}, {} of {}", r.frames, r.candidates);
+        for (k, v) in std::iter::once(&r.demonstrator)
+            .chain(&r.variants)
+            .enumerate()
+        {
+            let first = if k == 0 { place.as_str() } else { "" };
+            println!(
+                "{first:<34} {:<16} {:>9.3} {:>8.2}",
+                v.input, v.push_mm, v.let_go
+            );
+        }
+    }
 }

@@ -24,7 +24,7 @@ pub use error::DataError;
 pub use features::{FeatureMap, Mapping, WrenchLayout};
 pub use image::{decode_png, encode_png};
 pub use reader::{Dataset, EpisodeInfo, read_mapping, read_simulator};
-pub use source::LeRobotSource;
+pub use source::{LeRobotSource, history_frames};
 pub use writer::{DatasetSpec, DatasetSummary, DatasetWriter, EpisodeRecord, Frame};
 
 /// Writes a file atomically (fact-core's temp file + rename), naming the file on error.

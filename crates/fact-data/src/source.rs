@@ -12,6 +12,14 @@ use fact_core::{
 use crate::image::decode_png;
 use crate::reader::Dataset;
 
+/// The frames whose F/T windows make frame `index`'s history, oldest first: the
+/// [`HISTORY_LEN`] frames before it, the episode's first frame (`episode_start`) repeated before
+/// its start. One rule for the training samples and for anything that reads a history without
+/// building the sample (`fact probe force --fall`).
+pub fn history_frames(index: usize, episode_start: usize) -> impl Iterator<Item = usize> {
+    (0..HISTORY_LEN).map(move |k| (index + k).saturating_sub(HISTORY_LEN).max(episode_start))
+}
+
 /// A [`SampleSource`] over one or more loaded datasets (a multi-task pretraining set is the
 /// datasets of several tasks, one after the other).
 #[derive(Debug, Clone)]
@@ -104,9 +112,7 @@ impl SampleSource for LeRobotSource {
         });
         let start = ep.frames.start;
         let window = |f: usize| ForceWindow(d.wrench(f).to_vec());
-        let history: Vec<ForceWindow> = (0..HISTORY_LEN)
-            .map(|k| window((index + k).saturating_sub(HISTORY_LEN).max(start)))
-            .collect();
+        let history: Vec<ForceWindow> = history_frames(index, start).map(window).collect();
         let cameras = &d.mapping().cameras;
         let mut images = Vec::with_capacity(cameras.len());
         for (c, cam) in cameras.iter().enumerate() {
