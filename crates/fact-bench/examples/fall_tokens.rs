@@ -3,7 +3,11 @@
 //! on 60 click-like frames (window mean fz over 1 N, a fall of at least 1 N within the window
 //! that stays over 0.5 N) and 60 steady ones (mean over 1.5 N, under 0.3 N of fall), as mean
 //! pairwise distances; and the same for that token's key and value in the first expert layer,
-//! where the actions' attention reads it. Used in `reports/fall-probe/`:
+//! where the actions' attention reads it. When the checkpoint has FACT's force action head
+//! (`force_aux`), also what that head reads from the F/T alone: the mean push of the first 8
+//! actions on 300 frames with a click in the 8 newest history windows, as they are and with
+//! every falling window replaced by the current one, and on 300 frames with no fall in 30
+//! windows, beside the demonstrator's. Used in `reports/fall-probe/`:
 //!
 //! ```sh
 //! cargo run --release -p fact-bench --example fall_tokens -- CHECKPOINT DATASET
@@ -127,6 +131,88 @@ fn main() -> anyhow::Result<()> {
             mean_pair(&ps, &ps, true),
             mean_pair(&pc, &pc, true),
             mean_pair(&pc, &ps, false)
+        );
+    }
+    if model.force.as_ref().is_some_and(
+        |f| matches!(f, fact_policy::force::ForceModule::Fact(e) if e.predict.is_some()),
+    ) {
+        head_reads(&model, &cfg, &norm, &ds, &src, &device)?;
+    }
+    Ok(())
+}
+
+/// The mean push (mm) of the first 8 actions of `chunk` and whether one lets go.
+fn push(chunk: &[f32], action_dim: usize) -> (f64, bool) {
+    let s: Vec<f64> = chunk
+        .chunks_exact(action_dim)
+        .take(8)
+        .map(|x| -1e3 * f64::from(x[2]))
+        .collect();
+    (s.iter().sum::<f64>() / 8.0, s.iter().any(|&p| p < 0.5))
+}
+
+/// What FACT's force action head reads from the F/T alone, on click and no-fall frames.
+fn head_reads(
+    model: &fact_policy::PolicyModel,
+    cfg: &fact_policy::PolicyConfig,
+    norm: &fact_policy::NormStats,
+    ds: &fact_data::Dataset,
+    src: &fact_data::LeRobotSource,
+    device: &burn::tensor::Device,
+) -> anyhow::Result<()> {
+    let falls: Vec<f32> = (0..ds.len()).map(|f| window_fall(ds.wrench(f))).collect();
+    let head = |o: &fact_core::Observation| -> anyhow::Result<f64> {
+        let input = fact_policy::prepare_input(cfg, norm, &[o], &[0], device)?;
+        let Some(pred) = model.conditioning(&input).predicted_actions else {
+            anyhow::bail!("the checkpoint has no force action head");
+        };
+        let mut v = fact_nn::to_vec(pred);
+        norm.denormalize_actions(&mut v);
+        Ok(push(&v, cfg.action_dim).0)
+    };
+    // Per kind (no fall, click): frames, demonstrator, head, head without the click.
+    let mut acc = [[0.0f64; 4]; 2];
+    for f in (0..ds.len()).step_by(3) {
+        if fact_core::window_mean(ds.wrench(f))[2] <= 1.0 || falls[f] >= 0.5 {
+            continue;
+        }
+        let history: Vec<usize> =
+            fact_data::history_frames(f, ds.episode_of(f).frames.start).collect();
+        let click = history[history.len() - 8..]
+            .iter()
+            .any(|&h| falls[h] >= 1.0);
+        if !click && history.iter().any(|&h| falls[h] >= 0.5) {
+            continue;
+        }
+        let row = &mut acc[usize::from(click)];
+        if row[0] >= 300.0 {
+            continue;
+        }
+        let s = src.get(f)?;
+        let obs = s.observation;
+        let mut out = obs.clone();
+        for w in out.history.iter_mut() {
+            if window_fall(&w.0) >= 0.5 {
+                *w = obs.wrench.clone();
+            }
+        }
+        row[0] += 1.0;
+        row[1] += push(&s.actions.data, cfg.action_dim).0;
+        row[2] += head(&obs)?;
+        row[3] += head(&out)?;
+    }
+    println!("force action head, mean push of the first 8 actions (mm):");
+    for (k, name) in [
+        (1, "click in the 8 newest windows"),
+        (0, "no fall in 30 windows"),
+    ] {
+        let [n, demo, own, out] = acc[k];
+        let n = n.max(1.0);
+        println!(
+            "  {name:<30} {n:>4} frames  demonstrator {:>6.3}  head {:>6.3}  head, falls taken out {:>6.3}",
+            demo / n,
+            own / n,
+            out / n
         );
     }
     Ok(())

@@ -772,6 +772,7 @@ impl PolicyConfig {
             heads: self.attention.heads,
             head_dim: self.attention.head_dim,
             horizon: self.horizon,
+            action_dim: self.action_dim,
             prefix_len: self.prefix_len(),
         }
     }

@@ -14,7 +14,7 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::inference::InferenceWeights;
 pub use crate::inference::step_times;
 use crate::input::PolicyInput;
-use crate::model::PolicyModel;
+use crate::model::{Heads, PolicyModel};
 use crate::schedule::NoiseSchedule;
 
 /// One training batch for the flow loss, everything already normalised.
@@ -80,17 +80,17 @@ pub fn flow_loss(
     input: &PolicyInput,
     t: &FlowTargets,
 ) -> (Tensor<1>, Tensor<1>) {
-    let (loss, per_sample, _) = flow_loss_and_localise(model, input, t);
+    let (loss, per_sample, _) = flow_loss_and_heads(model, input, t);
     (loss, per_sample)
 }
 
-/// [`flow_loss`], and the localisation head's prediction `(batch, 3)` from the same forward
-/// pass when the model has the head ([`PolicyModel::forward_with_localise`]).
-pub fn flow_loss_and_localise(
+/// [`flow_loss`], and what the model's auxiliary heads read in the same forward pass
+/// ([`PolicyModel::forward_with_heads`]).
+pub fn flow_loss_and_heads(
     model: &PolicyModel,
     input: &PolicyInput,
     t: &FlowTargets,
-) -> (Tensor<1>, Tensor<1>, Option<Tensor<2>>) {
+) -> (Tensor<1>, Tensor<1>, Heads) {
     let c = &model.config;
     let (b, h, a) = (input.batch, c.horizon, c.action_dim);
     let device = input.state.device();
@@ -100,17 +100,25 @@ pub fn flow_loss_and_localise(
     let tau = Tensor::<1>::from_floats(t.tau.as_slice(), &device).reshape([b, 1, 1]);
     let noisy = eps.clone() * tau.clone() + a0.clone() * tau.neg().add_scalar(1.0);
     let target = eps - a0;
-    let (v, localised) = model.forward_with_localise(input, noisy, &t.tau);
-    let valid = Tensor::<2>::from_data(TensorData::new(t.valid.clone(), [b, h]), &device);
-    let counts: Vec<f32> = t
-        .valid
+    let (v, heads) = model.forward_with_heads(input, noisy, &t.tau);
+    let per_sample = chunk_error(v - target, &t.valid);
+    (per_sample.clone().mean(), per_sample, heads)
+}
+
+/// Per sample, the mean square of `diff` `(batch, horizon, action_dim)` over the valid chunk
+/// steps (`valid`: `batch * horizon` flags) and every action dimension, `(batch)`: the flow
+/// loss's per-sample measure, and that of the auxiliary heads that predict a chunk.
+pub fn chunk_error(diff: Tensor<3>, valid: &[f32]) -> Tensor<1> {
+    let [b, h, a] = diff.dims();
+    let device = diff.device();
+    let counts: Vec<f32> = valid
         .chunks(h)
         .map(|r| (r.iter().sum::<f32>() * a as f32).max(1.0))
         .collect();
     let counts = Tensor::<1>::from_floats(counts.as_slice(), &device);
-    let sq = (v - target).square().sum_dim(2).reshape([b, h]) * valid;
-    let per_sample = sq.sum_dim(1).reshape([b]) / counts;
-    (per_sample.clone().mean(), per_sample, localised)
+    let valid = Tensor::<2>::from_data(TensorData::new(valid.to_vec(), [b, h]), &device);
+    let sq = diff.square().sum_dim(2).reshape([b, h]) * valid;
+    sq.sum_dim(1).reshape([b]) / counts
 }
 
 /// Standard normal noise for `batch` chunks, from `rng`.

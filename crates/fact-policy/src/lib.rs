@@ -38,7 +38,7 @@ pub use force::{ForceConditioning, ForceConfig, ForceMethod};
 pub use inference::{InferenceWeights, SampleCache};
 pub use input::PolicyInput;
 pub use lora::LoraConfig;
-pub use model::PolicyModel;
+pub use model::{Heads, PolicyModel};
 pub use normalize::{NormConfig, NormMode, NormStats};
 pub use policy::{Policy, prepare_input, push_image};
 pub use schedule::NoiseSchedule;

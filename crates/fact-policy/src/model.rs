@@ -40,6 +40,16 @@ pub struct PolicyModel {
     pub localise: Option<Linear>,
 }
 
+/// What the auxiliary heads read from one training forward pass, beside the velocity.
+#[derive(Debug, Clone, Default)]
+pub struct Heads {
+    /// The localisation head's prediction `(batch, 3)` ([`PolicyConfig::localise_head`]).
+    pub localised: Option<Tensor<2>>,
+    /// The action chunk read from the force tokens alone `(batch, horizon * action_dim)`
+    /// ([`FactConfig::predict_actions`](crate::force::FactConfig::predict_actions)).
+    pub force_actions: Option<Tensor<2>>,
+}
+
 /// Biases of the cache pass and of the steps after it (see [`PolicyModel::cache_biases`]).
 pub(crate) struct CacheBiases {
     pub prefix: Tensor<4>,
@@ -163,18 +173,19 @@ impl PolicyModel {
     /// suffix, as in training. `noisy`: `(batch, horizon, action_dim)`; `tau`: `batch` times.
     /// Returns `(batch, horizon, action_dim)`.
     pub fn forward(&self, input: &PolicyInput, noisy: Tensor<3>, tau: &[f32]) -> Tensor<3> {
-        self.forward_with_localise(input, noisy, tau).0
+        self.forward_with_heads(input, noisy, tau).0
     }
 
-    /// [`PolicyModel::forward`], and the localisation head's prediction `(batch, 3)` when the
-    /// model has the head: read from the mean over the image tokens of the prefix's hidden
-    /// states as the last layer reads them (after every layer for ForceVLA).
-    pub fn forward_with_localise(
+    /// [`PolicyModel::forward`], and what the auxiliary heads the model has read
+    /// ([`Heads`]): the localisation head from the mean over the image tokens of the
+    /// prefix's hidden states as the last layer reads them (after every layer for ForceVLA),
+    /// FACT's action head from its force tokens.
+    pub fn forward_with_heads(
         &self,
         input: &PolicyInput,
         noisy: Tensor<3>,
         tau: &[f32],
-    ) -> (Tensor<3>, Option<Tensor<2>>) {
+    ) -> (Tensor<3>, Heads) {
         let c = &self.config;
         let device = noisy.device();
         let force = self.conditioning(input);
@@ -249,7 +260,11 @@ impl PolicyModel {
             )
         });
         let offset = self.action_offset(input, p);
-        (self.expert.head(c, s, cond, dg, offset.as_ref()), localised)
+        let heads = Heads {
+            localised,
+            force_actions: force.predicted_actions,
+        };
+        (self.expert.head(c, s, cond, dg, offset.as_ref()), heads)
     }
 
     /// Whether the force method reads the final prefix output (ForceVLA), so the last
@@ -342,6 +357,7 @@ impl PolicyModel {
                 extra_tokens,
                 delta_gamma: None,
                 extra_gates: None,
+                predicted_actions: None,
             },
             wrench: None,
         }

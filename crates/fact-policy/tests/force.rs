@@ -8,7 +8,7 @@ use fact_nn::params::{copy_matching, param_grads, param_info};
 use fact_nn::to_vec;
 use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
 use fact_policy::force::{
-    FactConfig, ForceVlaConfig, TaVlaConfig, window_in_contact, wrench_input,
+    FactConfig, ForceVlaConfig, TaVlaConfig, TcnPool, window_in_contact, wrench_input,
 };
 use fact_policy::{
     ForceConfig, ForceMethod, InferenceWeights, NormStats, PolicyConfig, PolicyModel, Variant,
@@ -236,8 +236,18 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
 
 #[test]
 fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows() {
+    for pool in [TcnPool::Last, TcnPool::Max] {
+        streaming_history_cache_with(pool);
+    }
+}
+
+fn streaming_history_cache_with(pool: TcnPool) {
     let device = Device::flex();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let f = FactConfig {
+        pool,
+        ..FactConfig::default()
+    };
+    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false);
     let build = || {
         let model = randomized(PolicyModel::new(&cfg, 1, &device), 8);
         fact_policy::Policy::new(model, norm(&cfg), device.clone())
@@ -265,7 +275,7 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
         cold.reset();
         let b = cold.predict(&obs, 9).unwrap();
         for (x, y) in a.data.iter().zip(&b.data) {
-            assert!((x - y).abs() < 1e-5, "step {step}: {x} vs {y}");
+            assert!((x - y).abs() < 1e-5, "{pool:?} step {step}: {x} vs {y}");
         }
     }
     warm.reset();
@@ -278,7 +288,13 @@ fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows()
 #[test]
 fn cached_sampling_matches_the_joint_network_for_every_force_method() {
     let device = Device::flex();
-    for method in methods() {
+    // FACT's options beside the defaults: max-pooled TCN steps, the action head.
+    let options = ForceMethod::Fact(FactConfig {
+        pool: TcnPool::Max,
+        predict_actions: true,
+        ..FactConfig::default()
+    });
+    for method in methods().into_iter().chain([options]) {
         let cfg = PolicyConfig::tiny().with_force(method.clone(), false);
         let m = randomized(PolicyModel::new(&cfg, 1, &device), 5);
         let obs = [observation(&cfg, -4.0, 7), observation(&cfg, 0.0, 8)];
@@ -668,4 +684,97 @@ fn every_force_method_name_reads_back_as_itself_and_others_are_refused_with_the_
         err.contains("\"pi1\"") && err.contains("pi0_adarms"),
         "{err}"
     );
+}
+
+#[test]
+fn the_force_action_head_reads_the_force_tokens_behind_the_gate_and_changes_no_action() {
+    let device = Device::flex().autodiff();
+    let fact = |predict_actions| {
+        PolicyConfig::tiny().with_force(
+            ForceMethod::Fact(FactConfig {
+                predict_actions,
+                ..FactConfig::default()
+            }),
+            false,
+        )
+    };
+    let (plain_cfg, cfg) = (fact(false), fact(true));
+    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
+    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+    assert_eq!(
+        unmatched,
+        ["force.Fact.predict.weight", "force.Fact.predict.bias"]
+    );
+    // Sample 0 reads 0.2 N (no contact), 1 and 2 differ only in how hard they push.
+    let obs = [
+        observation(&cfg, -0.2, 1),
+        observation(&cfg, -3.0, 2),
+        observation(&cfg, -6.0, 2),
+    ];
+    let refs: Vec<&Observation> = obs.iter().collect();
+    let input = prepare_input(&cfg, &norm(&cfg), &refs, &[0, 1, 2], &device).unwrap();
+    let (b, h, a) = (3, cfg.horizon, cfg.action_dim);
+    let noisy = Tensor::<3>::from_data(
+        TensorData::new(
+            (0..b * h * a)
+                .map(|i| (i as f32 * 0.3).cos())
+                .collect::<Vec<_>>(),
+            [b, h, a],
+        ),
+        &device,
+    );
+    let tau = [0.2, 0.5, 0.8];
+    let (v, heads) = m.forward_with_heads(&input, noisy.clone(), &tau);
+    let (want, none) = plain.forward_with_heads(&input, noisy.clone(), &tau);
+    assert_eq!(to_vec(v), to_vec(want), "the head changed the velocity");
+    assert!(none.force_actions.is_none());
+    let pred = heads.force_actions.expect("the head's chunk");
+    assert_eq!(pred.dims(), [b, h * a]);
+    let rows = to_vec(pred);
+    assert_ne!(
+        rows[h * a..2 * h * a],
+        rows[2 * h * a..],
+        "the push did not reach it"
+    );
+    // Like every encoder output, the head's input is gated: a non-contact sample's chunk
+    // trains the head but none of the encoder.
+    let grads_of = |row: usize| -> BTreeMap<String, Vec<f32>> {
+        let pred = m
+            .forward_with_heads(&input, noisy.clone(), &tau)
+            .1
+            .force_actions;
+        let mut g = pred.unwrap().narrow(0, row, 1).sum().backward();
+        param_info(&m)
+            .into_iter()
+            .zip(param_grads(&m, &mut g))
+            .filter(|(i, _)| i.name.starts_with("force.Fact.t"))
+            .map(|(i, g)| (i.name, g.unwrap_or_default()))
+            .collect()
+    };
+    let (free, touch) = (grads_of(0), grads_of(1));
+    assert!(!free.is_empty());
+    for (name, g) in &free {
+        assert!(
+            g.iter().all(|v| *v == 0.0),
+            "{name}: reached from no contact"
+        );
+        assert!(touch[name].iter().any(|v| *v != 0.0), "{name}: not reached");
+    }
+    // The head counts as FACT's, and it needs the history tokens it reads.
+    let counted: usize = PolicyModel::param_counts(&cfg)
+        .iter()
+        .filter(|(k, _)| *k == "force.fact.predict")
+        .map(|(_, n)| n)
+        .sum();
+    assert_eq!(counted, (FactConfig::default().tokens() * 16 + 1) * h * a);
+    let no_history = PolicyConfig::tiny().with_force(
+        ForceMethod::Fact(FactConfig {
+            predict_actions: true,
+            history: false,
+            ..FactConfig::default()
+        }),
+        false,
+    );
+    let err = no_history.validate().unwrap_err().to_string();
+    assert!(err.contains("predict_actions"), "{err}");
 }

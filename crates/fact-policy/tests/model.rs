@@ -602,11 +602,11 @@ fn the_localisation_head_adds_three_outputs_and_changes_nothing_else() {
         }
         let input = plain.fake_input(2, 0, &dev());
         let noisy = Tensor::<3>::ones([2, c.horizon, c.action_dim], &dev());
-        let (a, none) = plain.forward_with_localise(&input, noisy.clone(), &[0.3, 0.8]);
-        let (b, head) = with.forward_with_localise(&input, noisy, &[0.3, 0.8]);
-        assert!(none.is_none());
+        let (a, none) = plain.forward_with_heads(&input, noisy.clone(), &[0.3, 0.8]);
+        let (b, head) = with.forward_with_heads(&input, noisy, &[0.3, 0.8]);
+        assert!(none.localised.is_none());
         assert_eq!(to_vec(a), to_vec(b), "{variant:?}");
-        assert_eq!(head.expect("the head's output").dims(), [2, 3]);
+        assert_eq!(head.localised.expect("the head's output").dims(), [2, 3]);
         // Stored configs say so only when it is on (checkpoints store them as JSON).
         let json = serde_json::to_string(&plain_c).unwrap();
         assert!(!json.contains("localise_head"), "{json}");

@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use fact_policy::{LoraConfig, NoiseSchedule, PolicyConfig};
+use fact_policy::{ForceMethod, LoraConfig, NoiseSchedule, PolicyConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::TrainError;
@@ -138,6 +138,16 @@ pub struct TrainConfig {
     /// LoRA (the head would stay frozen). None (the default) trains the flow loss alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub localise: Option<f32>,
+    /// Force-token action prediction (not in the paper): the weight of a second loss beside
+    /// the flow loss, the mean squared error of a linear head that reads the normalised
+    /// action chunk from FACT's force tokens alone
+    /// ([`FactConfig::predict_actions`](fact_policy::force::FactConfig::predict_actions),
+    /// added to the policy). The flow loss leaves the TCN to find what in the F/T matters
+    /// (a key's click) from the few frames that show it, through the expert's attention; this
+    /// teaches it directly. FACT with history only. None (the default) trains the flow loss
+    /// alone, as the paper.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_aux: Option<f32>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -165,6 +175,7 @@ impl Default for TrainConfig {
             lora: None,
             image_shift: 0,
             localise: None,
+            force_aux: None,
         }
     }
 }
@@ -246,6 +257,13 @@ impl TrainConfig {
         };
         let mut p = p;
         p.localise_head |= self.localise.is_some();
+        // Without history there is no head to add; `validate` says so.
+        if self.force_aux.is_some()
+            && let ForceMethod::Fact(f) = &mut p.force.method
+            && f.history
+        {
+            f.predict_actions = true;
+        }
         p.validate()?;
         Ok(p)
     }
@@ -309,6 +327,18 @@ impl TrainConfig {
             if self.lora.is_some() {
                 return bad(format!(
                     "localise = {w} with lora: LoRA post-training freezes the localisation head; co-train the base"
+                ));
+            }
+        }
+        if let Some(w) = self.force_aux {
+            if !(w > 0.0 && w.is_finite()) {
+                return bad(format!("force_aux must be > 0 (a loss weight), got {w}"));
+            }
+            let history = matches!(&policy.force.method, ForceMethod::Fact(f) if f.history);
+            if !history {
+                return bad(format!(
+                    "force_aux = {w} with force method {}: the head reads FACT's history tokens; use [policy.force.method.fact] with history = true",
+                    policy.force.label()
                 ));
             }
         }

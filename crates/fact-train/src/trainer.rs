@@ -15,7 +15,7 @@ use fact_nn::params::{
     ParamInfo, TensorOut, copy_matching, freeze_except, param_grads, param_info, param_values,
     set_param_values, values_for,
 };
-use fact_policy::flow::{FlowTargets, flow_loss_and_localise};
+use fact_policy::flow::{FlowTargets, chunk_error, flow_loss_and_heads};
 use fact_policy::{
     Checkpoint, NormStats, PolicyConfig, PolicyModel, prepare_input, write_checkpoint,
 };
@@ -66,6 +66,25 @@ pub struct StepReport {
     /// (in units of [`LOCALISE_SCALE_M`]), before its weight.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub localise_loss: Option<f32>,
+    /// Force-token action prediction (`force_aux`): the batch's summed squared error of
+    /// FACT's action head against the normalised chunk, per valid chunk step and action
+    /// dimension (the flow loss's scale), before its weight.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_aux_loss: Option<f32>,
+}
+
+/// The summed (over the samples) mean squared error of `pred` `(batch, horizon *
+/// action_dim)` against the targets' normalised chunks over their valid steps.
+fn force_action_error(
+    pred: Tensor<2>,
+    t: &FlowTargets,
+    horizon: usize,
+    device: &Device,
+) -> Tensor<1> {
+    let [b, ha] = pred.dims();
+    let shape = [b, horizon, ha / horizon];
+    let actions = Tensor::<3>::from_data(TensorData::new(t.actions.clone(), shape), device);
+    chunk_error(pred.reshape(shape) - actions, &t.valid).sum()
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -79,7 +98,15 @@ struct TrainState {
 /// Batch flow loss, per-sample flow losses, per-parameter gradients (of the flow loss and,
 /// when co-training, the weighted localisation loss) and the localisation loss's sum over
 /// the samples divided by the batch size (0 without co-training).
-type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>, f32);
+/// Loss, per-sample losses, gradients, and the auxiliary losses before their weights.
+type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>, AuxLosses);
+
+/// The auxiliary losses of a batch (or a shard's share of it), before their weights.
+#[derive(Debug, Clone, Copy, Default)]
+struct AuxLosses {
+    localise: f32,
+    force_actions: f32,
+}
 
 /// Unit of the localisation head's outputs (m): offsets of up to a few tenths of a metre
 /// become numbers of order one.
@@ -387,32 +414,41 @@ impl Trainer {
     ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, seeds, &self.device)?;
-        let (_, per_sample, localised) = flow_loss_and_localise(model, &input, targets);
+        let (_, per_sample, heads) = flow_loss_and_heads(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
         let per = fact_nn::to_vec(per_sample.clone().detach());
         let value = fact_nn::to_vec(loss.clone().detach())[0];
-        let (total, aux) = match (self.config.localise, localised) {
-            (Some(weight), Some(pred)) if co_train => {
-                let goal: Vec<f32> = samples
-                    .iter()
-                    .flat_map(|s| {
-                        s.goal_offset
-                            .unwrap_or([f32::NAN; 3])
-                            .map(|v| v / LOCALISE_SCALE_M)
-                    })
-                    .collect();
-                let goal =
-                    Tensor::<2>::from_data(TensorData::new(goal, [samples.len(), 3]), &self.device);
-                let aux = (pred - goal)
-                    .square()
-                    .mean_dim(1)
-                    .sum()
-                    .div_scalar(full as f64);
-                let aux_value = fact_nn::to_vec(aux.clone().detach())[0];
-                (loss + aux.mul_scalar(f64::from(weight)), aux_value)
-            }
-            _ => (loss, 0.0),
-        };
+        let mut total = loss;
+        let mut aux = AuxLosses::default();
+        let scalar = |t: &Tensor<1>| fact_nn::to_vec(t.clone().detach())[0];
+        if let (Some(weight), Some(pred), true) = (self.config.localise, heads.localised, co_train)
+        {
+            let goal: Vec<f32> = samples
+                .iter()
+                .flat_map(|s| {
+                    s.goal_offset
+                        .unwrap_or([f32::NAN; 3])
+                        .map(|v| v / LOCALISE_SCALE_M)
+                })
+                .collect();
+            let goal =
+                Tensor::<2>::from_data(TensorData::new(goal, [samples.len(), 3]), &self.device);
+            let l = (pred - goal)
+                .square()
+                .mean_dim(1)
+                .sum()
+                .div_scalar(full as f64);
+            aux.localise = scalar(&l);
+            total = total + l.mul_scalar(f64::from(weight));
+        }
+        if let (Some(weight), Some(pred), true) =
+            (self.config.force_aux, heads.force_actions, co_train)
+        {
+            let l = force_action_error(pred, targets, self.policy.horizon, &self.device)
+                .div_scalar(full as f64);
+            aux.force_actions = scalar(&l);
+            total = total + l.mul_scalar(f64::from(weight));
+        }
         let mut grads = total.backward();
         let g = param_grads(model, &mut grads);
         Ok((value, per, g, aux))
@@ -458,13 +494,14 @@ impl Trainer {
             out
         });
         let mut loss = 0.0f32;
-        let mut aux = 0.0f32;
+        let mut aux = AuxLosses::default();
         let mut per_sample = Vec::with_capacity(b);
         let mut grads: Vec<Option<Vec<f32>>> = Vec::new();
         for r in results {
             let (l, p, g, a) = r?;
             loss += l;
-            aux += a;
+            aux.localise += a.localise;
+            aux.force_actions += a.force_actions;
             per_sample.extend(p);
             if grads.is_empty() {
                 grads = g;
@@ -515,8 +552,7 @@ impl Trainer {
         let refs: Vec<&Sample> = samples.iter().collect();
         // Per-sample seeds of force-to-noise.
         let seeds: Vec<u64> = (0..b).map(|_| self.rng.random::<u64>()).collect();
-        let (loss, per_sample, grads, localise_loss) =
-            self.batch_loss_and_grads(&refs, &seeds, &targets)?;
+        let (loss, per_sample, grads, aux) = self.batch_loss_and_grads(&refs, &seeds, &targets)?;
         if !loss.is_finite() {
             return Err(self.non_finite(format!("loss became {loss}")));
         }
@@ -581,7 +617,8 @@ impl Trainer {
             bin_loss,
             tau_share,
             grad_share,
-            localise_loss: self.config.localise.map(|_| localise_loss),
+            localise_loss: self.config.localise.map(|_| aux.localise),
+            force_aux_loss: self.config.force_aux.map(|_| aux.force_actions),
         };
         if self.step.is_multiple_of(self.config.log_every) || diag || self.step == self.config.steps
         {

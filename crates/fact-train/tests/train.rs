@@ -857,3 +857,76 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     let err = c.validate().unwrap_err().to_string();
     assert!(err.contains("localise") && err.contains("lora"), "{err}");
 }
+
+#[test]
+fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::FactConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(60);
+    cfg.policy =
+        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
+    cfg.force_aux = Some(1.0);
+    cfg.optim.lr = 3e-3;
+    cfg.optim.warmup_steps = 5;
+    let policy = cfg.policy_config().unwrap();
+    assert!(matches!(&policy.force.method, ForceMethod::Fact(f) if f.predict_actions));
+    let t = trained(&cfg, dir.path());
+    let m = read_metrics(&dir.path().join("metrics.jsonl")).unwrap();
+    let aux: Vec<f32> = m.iter().map(|r| r.force_aux_loss.unwrap()).collect();
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let (first, last) = (mean(&aux[..3]), mean(&aux[aux.len() - 3..]));
+    // The synthetic chunks are a function of the state, and the F/T of contact samples reads
+    // part of it (two of its values): the head learns to read part of the chunk from the
+    // force tokens.
+    assert!(last < 0.85 * first, "force action loss {aux:?}");
+    // The head is in the checkpoint, and the policy samples with it.
+    let loaded = load_policy(&t.checkpoint_path(), &burn::tensor::Device::flex()).unwrap();
+    assert!(
+        fact_nn::params::param_info(loaded.model())
+            .iter()
+            .any(|p| p.name == "force.Fact.predict.weight")
+    );
+    let o = build_source(&cfg).unwrap().get(2).unwrap().observation;
+    assert!(
+        loaded
+            .predict(&o, 0)
+            .unwrap()
+            .data
+            .iter()
+            .all(|v| v.is_finite())
+    );
+
+    // Without the setting no loss is reported and no head is built.
+    let plain = tempfile::tempdir().unwrap();
+    let mut p = cfg.clone();
+    p.force_aux = None;
+    p.steps = 5;
+    let r = trained(&p, plain.path());
+    assert!(matches!(&r.policy_config().force.method, ForceMethod::Fact(f) if !f.predict_actions));
+    let m = read_metrics(&plain.path().join("metrics.jsonl")).unwrap();
+    assert!(m.iter().all(|r| r.force_aux_loss.is_none()));
+
+    // A weight that is not positive, and a method without FACT's history, are refused.
+    for w in [0.0, -1.0, f32::NAN] {
+        let mut c = cfg.clone();
+        c.force_aux = Some(w);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(err.contains("force_aux must be > 0"), "{err}");
+    }
+    for method in [
+        ForceMethod::None,
+        ForceMethod::Fact(FactConfig {
+            history: false,
+            ..FactConfig::default()
+        }),
+    ] {
+        let mut c = cfg.clone();
+        c.policy = Some(PolicyConfig::tiny().with_force(method, false));
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("force_aux") && err.contains("history"),
+            "{err}"
+        );
+    }
+}

@@ -47,6 +47,36 @@ pub struct FactConfig {
     /// The current window also passes the TCN, as a 31st token after the history's 30 (the
     /// paper's appendix). Checkpoints written before this setting existed read as false.
     pub current_token: bool,
+    /// A linear head reads the action chunk from the force tokens alone (the history's and
+    /// the current window's, behind the contact gate like every encoder output), so that an auxiliary loss (`force_aux`
+    /// in a training config) can teach the TCN what in the F/T predicts the actions. Not in
+    /// the paper: its flow loss alone has to find, say, a key's click from the few frames
+    /// that hold one. The head feeds nothing else; false (the default) builds no head.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub predict_actions: bool,
+    /// How the TCN's steps over a window become its token: `last` (the paper: the last,
+    /// causal step) or `max` (each feature's largest value over the window's steps, so that a
+    /// detector firing on a few-millisecond click anywhere in the window reaches the token
+    /// alike; not in the paper).
+    #[serde(skip_serializing_if = "TcnPool::is_last")]
+    pub pool: TcnPool,
+}
+
+/// How a window's TCN steps become one token ([`FactConfig::pool`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TcnPool {
+    /// The last (causal) step: the paper's.
+    #[default]
+    Last,
+    /// Each feature's maximum over the window's steps.
+    Max,
+}
+
+impl TcnPool {
+    fn is_last(&self) -> bool {
+        *self == Self::Last
+    }
 }
 
 impl Default for FactConfig {
@@ -61,6 +91,8 @@ impl Default for FactConfig {
             tcn_blocks: 4,
             tcn_kernel: 3,
             current_token: true,
+            predict_actions: false,
+            pool: TcnPool::Last,
         }
     }
 }
@@ -122,6 +154,12 @@ impl MethodSpec for FactConfig {
     }
 
     fn validate(&self, _dims: &ForceDims) -> Result<(), (&'static str, String)> {
+        if self.predict_actions && !self.history {
+            return Err((
+                "force.predict_actions",
+                "the head reads the history tokens: predict_actions needs history = true".into(),
+            ));
+        }
         if self.tcn_blocks == 0 || self.tcn_hidden == 0 || self.tcn_kernel == 0 {
             return Err((
                 "force.tcn_*",
@@ -186,10 +224,16 @@ pub struct FactEncoder {
     /// `(layers, heads * head_dim)`: zero-initialised gates on the actions' attention to the
     /// history tokens.
     pub attn_gates: Option<Param<Tensor<2>>>,
+    /// The auxiliary head `(tokens * d_expert, horizon * action_dim)`
+    /// ([`FactConfig::predict_actions`]).
+    pub predict: Option<Linear>,
     /// Whether the contact gate is on.
     pub gate: bool,
     /// Whether the current window is a token too.
     pub current_token: bool,
+    /// How the TCN's steps are pooled.
+    #[module(skip)]
+    pub pool: TcnPool,
 }
 
 impl FactEncoder {
@@ -220,6 +264,15 @@ impl FactEncoder {
         } else {
             (None, None, None)
         };
+        // Drawn last, so that every other weight is the same with and without it.
+        let predict = (f.predict_actions && f.history).then(|| {
+            Linear::new(
+                init,
+                f.tokens() * c.d_expert,
+                c.horizon * c.action_dim,
+                true,
+            )
+        });
         Self {
             state1,
             state2,
@@ -227,8 +280,10 @@ impl FactEncoder {
             tcn,
             token,
             attn_gates,
+            predict,
             gate: f.gate,
             current_token: f.current_token && f.history,
+            pool: f.pool,
         }
     }
 
@@ -251,6 +306,12 @@ impl FactEncoder {
                     + Linear::count(f.tcn_hidden, c.d_expert, true)
                     + c.layers * c.heads * c.head_dim,
             ));
+            if f.predict_actions {
+                v.push((
+                    "force.fact.predict",
+                    Linear::count(f.tokens() * c.d_expert, c.horizon * c.action_dim, true),
+                ));
+            }
         }
         v
     }
@@ -270,11 +331,20 @@ impl FactEncoder {
         host: &[f32],
     ) -> Tensor<2> {
         let encode = |windows: Tensor<3>| -> Tensor<2> {
-            let last = match &input.cache {
-                Some(cache) => tcn.forward_last_prepared(cache.prepared_tcn(tcn), windows),
-                None => tcn.forward_last(windows),
+            let prepared = input.cache.as_ref().map(|c| c.prepared_tcn(tcn));
+            let pooled = match (self.pool, prepared) {
+                (TcnPool::Last, Some(p)) => tcn.forward_last_prepared(p, windows),
+                (TcnPool::Last, None) => tcn.forward_last(windows),
+                (TcnPool::Max, p) => {
+                    let steps = match p {
+                        Some(p) => tcn.forward_prepared(p, windows),
+                        None => tcn.forward(windows),
+                    };
+                    let [n, _, h] = steps.dims();
+                    steps.max_dim(1).reshape([n, h])
+                }
             };
-            tok.forward(last)
+            tok.forward(pooled)
         };
         let Some(cache) = &input.cache else {
             return encode(windows_dev.clone());
@@ -324,6 +394,7 @@ impl ForceEncoder for FactEncoder {
             }
             _ => None,
         };
+        let mut predicted_actions = None;
         let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
             (Some(tcn), Some(tok), Some(g)) => {
                 let mut tokens = self
@@ -336,8 +407,9 @@ impl ForceEncoder for FactEncoder {
                     tokens = Tensor::cat(vec![tokens, current], 1);
                 }
                 let n = tokens.dims()[1];
-                let tokens = contact_gate(tokens.reshape([b, n * c.d_expert]), mask)
-                    .reshape([b, n, c.d_expert]);
+                let flat = contact_gate(tokens.reshape([b, n * c.d_expert]), mask);
+                predicted_actions = self.predict.as_ref().map(|p| p.forward(flat.clone()));
+                let tokens = flat.reshape([b, n, c.d_expert]);
                 // The attention gates are encoder parameters too: gate them per sample.
                 let [layers, w] = g.dims();
                 let gates: Tensor<2> = g.val().reshape([1, layers * w]).expand([b, layers * w]);
@@ -350,6 +422,7 @@ impl ForceEncoder for FactEncoder {
             extra_tokens,
             delta_gamma,
             extra_gates,
+            predicted_actions,
         }
     }
 }

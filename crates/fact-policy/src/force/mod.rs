@@ -23,7 +23,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use serde::{Deserialize, Serialize};
 
-pub use fact::{FactConfig, FactEncoder};
+pub use fact::{FactConfig, FactEncoder, TcnPool};
 pub use forcevla::{ForceVlaConfig, ForceVlaEncoder};
 pub use tavla::{TaVlaConfig, TaVlaEncoder};
 
@@ -41,6 +41,10 @@ pub struct ForceConditioning {
     /// `(batch or 1, layers, heads * head_dim)`: per layer, the gate on the action tokens'
     /// attention to the extra tokens (ones when absent). Encoders zero-initialise it.
     pub extra_gates: Option<Tensor<3>>,
+    /// `(batch, horizon * action_dim)`: the action chunk (normalised) as a linear head reads
+    /// it from the force tokens alone, for the auxiliary loss (FACT's
+    /// [`FactConfig::predict_actions`]); None otherwise.
+    pub predicted_actions: Option<Tensor<2>>,
 }
 
 impl ForceConditioning {
@@ -368,6 +372,8 @@ pub struct ForceDims {
     pub head_dim: usize,
     /// Action chunk length.
     pub horizon: usize,
+    /// Action dimension.
+    pub action_dim: usize,
     /// Prefix tokens (images, text, pi0.5's state).
     pub prefix_len: usize,
 }
