@@ -66,9 +66,9 @@ pub struct StepReport {
     /// (in units of [`LOCALISE_SCALE_M`]), before its weight.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub localise_loss: Option<f32>,
-    /// Force-token action prediction (`force_aux`): the batch's summed squared error of
-    /// FACT's action head against the normalised chunk, per valid chunk step and action
-    /// dimension (the flow loss's scale), before its weight.
+    /// Force-token action prediction (`force_aux`): the batch's mean squared error of FACT's
+    /// action head against the normalised chunk, over valid chunk steps and action
+    /// dimensions (the flow loss's measure), before its weight.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux_loss: Option<f32>,
 }
@@ -96,9 +96,8 @@ struct TrainState {
 }
 
 /// Batch flow loss, per-sample flow losses, per-parameter gradients (of the flow loss and,
-/// when co-training, the weighted localisation loss) and the localisation loss's sum over
-/// the samples divided by the batch size (0 without co-training).
-/// Loss, per-sample losses, gradients, and the auxiliary losses before their weights.
+/// when configured, the weighted auxiliary losses) and the auxiliary losses before their
+/// weights, each summed over the samples and divided by the batch size (0 when off).
 type LossAndGrads = (f32, Vec<f32>, Vec<Option<Vec<f32>>>, AuxLosses);
 
 /// The auxiliary losses of a batch (or a shard's share of it), before their weights.
