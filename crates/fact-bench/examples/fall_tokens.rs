@@ -16,7 +16,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use fact_bench::force_probe::window_fall;
+use fact_bench::force_probe::{executed, fall_frames, take_out_history_falls, window_fall};
 use fact_core::SampleSource;
 
 /// The current window's token, the delta-gamma, and the token's key and value in the first
@@ -141,17 +141,9 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The mean push (mm) of the first 8 actions of `chunk` and whether one lets go.
-fn push(chunk: &[f32], action_dim: usize) -> (f64, bool) {
-    let s: Vec<f64> = chunk
-        .chunks_exact(action_dim)
-        .take(8)
-        .map(|x| -1e3 * f64::from(x[2]))
-        .collect();
-    (s.iter().sum::<f64>() / 8.0, s.iter().any(|&p| p < 0.5))
-}
-
-/// What FACT's force action head reads from the F/T alone, on click and no-fall frames.
+/// What FACT's force action head reads from the F/T alone: the fall probe's frames with a
+/// click (a fall of 1 N) in the 8 newest history windows and with no fall, every third of them
+/// up to 300, as they are and with the falls taken out.
 fn head_reads(
     model: &fact_policy::PolicyModel,
     cfg: &fact_policy::PolicyConfig,
@@ -160,53 +152,40 @@ fn head_reads(
     src: &fact_data::LeRobotSource,
     device: &burn::tensor::Device,
 ) -> anyhow::Result<()> {
-    let falls: Vec<f32> = (0..ds.len()).map(|f| window_fall(ds.wrench(f))).collect();
+    const FALL_N: f32 = 1.0;
+    let push = |chunk: &[f32]| executed(chunk, cfg.action_dim, 8).0;
     let head = |o: &fact_core::Observation| -> anyhow::Result<f64> {
         let input = fact_policy::prepare_input(cfg, norm, &[o], &[0], device)?;
-        let Some(pred) = model.conditioning(&input).predicted_actions else {
+        let force = model.conditioning(&input);
+        let Some(pred) = model
+            .force
+            .as_ref()
+            .and_then(|f| f.predicted_actions(&force))
+        else {
             anyhow::bail!("the checkpoint has no force action head");
         };
         let mut v = fact_nn::to_vec(pred);
         norm.denormalize_actions(&mut v);
-        Ok(push(&v, cfg.action_dim).0)
+        Ok(push(&v))
     };
-    // Per kind (no fall, click): frames, demonstrator, head, head without the click.
-    let mut acc = [[0.0f64; 4]; 2];
-    for f in (0..ds.len()).step_by(3) {
-        if fact_core::window_mean(ds.wrench(f))[2] <= 1.0 || falls[f] >= 0.5 {
-            continue;
-        }
-        let history: Vec<usize> =
-            fact_data::history_frames(f, ds.episode_of(f).frames.start).collect();
-        let click = history[history.len() - 8..]
-            .iter()
-            .any(|&h| falls[h] >= 1.0);
-        if !click && history.iter().any(|&h| falls[h] >= 0.5) {
-            continue;
-        }
-        let row = &mut acc[usize::from(click)];
-        if row[0] >= 300.0 {
-            continue;
-        }
-        let s = src.get(f)?;
-        let obs = s.observation;
-        let mut out = obs.clone();
-        for w in out.history.iter_mut() {
-            if window_fall(&w.0) >= 0.5 {
-                *w = obs.wrench.clone();
-            }
-        }
-        row[0] += 1.0;
-        row[1] += push(&s.actions.data, cfg.action_dim).0;
-        row[2] += head(&obs)?;
-        row[3] += head(&out)?;
-    }
+    let frames = fall_frames(ds, 1.0, FALL_N, 8)?;
     println!("force action head, mean push of the first 8 actions (mm):");
-    for (k, name) in [
-        (1, "click in the 8 newest windows"),
-        (0, "no fall in 30 windows"),
+    for (name, kind) in [
+        ("click in the 8 newest windows", &frames.history),
+        ("no fall in 30 windows", &frames.nowhere),
     ] {
-        let [n, demo, own, out] = acc[k];
+        // Frames, demonstrator, head, head with the falls taken out.
+        let mut acc = [0.0f64; 4];
+        for &f in kind.iter().filter(|&&f| f % 3 == 0).take(300) {
+            let s = src.get(f)?;
+            let mut out = s.observation.clone();
+            take_out_history_falls(&mut out, FALL_N);
+            acc[0] += 1.0;
+            acc[1] += push(&s.actions.data);
+            acc[2] += head(&s.observation)?;
+            acc[3] += head(&out)?;
+        }
+        let [n, demo, own, out] = acc;
         let n = n.max(1.0);
         println!(
             "  {name:<30} {n:>4} frames  demonstrator {:>6.3}  head {:>6.3}  head, falls taken out {:>6.3}",

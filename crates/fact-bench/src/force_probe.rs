@@ -211,7 +211,9 @@ pub struct FallProbe {
 /// Below this push an action counts as a let-go (mm).
 const LET_GO_MM: f64 = 0.5;
 
-fn executed(chunk: &[f32], action_dim: usize, execute: usize) -> (f64, bool) {
+/// The mean push (mm) of the first `execute` actions of `chunk` (rows of `action_dim`, the
+/// translation's z third), and whether one of them lets go (pushes under 0.5 mm).
+pub fn executed(chunk: &[f32], action_dim: usize, execute: usize) -> (f64, bool) {
     let steps: Vec<f64> = chunk
         .chunks_exact(action_dim)
         .take(execute)
@@ -222,6 +224,72 @@ fn executed(chunk: &[f32], action_dim: usize, execute: usize) -> (f64, bool) {
         steps.iter().sum::<f64>() / n,
         steps.iter().any(|&p| p < LET_GO_MM),
     )
+}
+
+/// A dataset's pushing frames by where their fall lies ([`fall_frames`]), ascending.
+#[derive(Debug, Clone, Default)]
+pub struct FallFrames {
+    /// A fall in one of the newest history windows, the current window steady.
+    pub history: Vec<usize>,
+    /// A fall in the current window.
+    pub current: Vec<usize>,
+    /// No fall of half the size in the current window or the whole history.
+    pub nowhere: Vec<usize>,
+}
+
+/// The pushing frames of `dataset` (window mean `fz` over `contact` N) with a fall of at
+/// least `fall_n` N in one of the newest `within` history windows (the current window under
+/// half of it), in the current window, or nowhere (no fall of half of it in 30 windows), chosen
+/// from the dataset's F/T alone (each window's fall once, the history as the training samples
+/// make it, [`fact_data::history_frames`]).
+pub fn fall_frames(
+    dataset: &Dataset,
+    contact: f32,
+    fall_n: f32,
+    within: usize,
+) -> Result<FallFrames> {
+    if within == 0 || within > fact_core::HISTORY_LEN {
+        bail!(
+            "within must be 1..={} (the history's windows), got {within}",
+            fact_core::HISTORY_LEN
+        );
+    }
+    let half = fall_n / 2.0;
+    let falls: Vec<f32> = (0..dataset.len())
+        .map(|f| window_fall(dataset.wrench(f)))
+        .collect();
+    let mut out = FallFrames::default();
+    for f in 0..dataset.len() {
+        if fact_core::window_mean(dataset.wrench(f))[2] <= contact {
+            continue;
+        }
+        let history: Vec<f32> = fact_data::history_frames(f, dataset.episode_of(f).frames.start)
+            .map(|h| falls[h])
+            .collect();
+        let fall = falls[f];
+        if fall >= fall_n {
+            out.current.push(f);
+        } else if fall < half
+            && history[history.len() - within..]
+                .iter()
+                .any(|&x| x >= fall_n)
+        {
+            out.history.push(f);
+        } else if fall < half && history.iter().all(|&x| x < half) {
+            out.nowhere.push(f);
+        }
+    }
+    Ok(out)
+}
+
+/// Take the falls of a fall of `fall_n` N out of `obs`'s history: every history window with a
+/// fall of over half of it replaced by the current window.
+pub fn take_out_history_falls(obs: &mut fact_core::Observation, fall_n: f32) {
+    for w in obs.history.iter_mut() {
+        if window_fall(&w.0) >= fall_n / 2.0 {
+            *w = obs.wrench.clone();
+        }
+    }
 }
 
 /// Probe `policy` on pushing frames of `dataset` (window mean `fz` over `contact` N) whose
@@ -248,39 +316,12 @@ pub fn probe_fall(
     if execute == 0 || execute > horizon {
         bail!("execute must be 1..={horizon} (the policy's horizon), got {execute}");
     }
-    if within == 0 || within > fact_core::HISTORY_LEN {
-        bail!(
-            "within must be 1..={} (the history's windows), got {within}",
-            fact_core::HISTORY_LEN
-        );
-    }
     let src = LeRobotSource::new(vec![dataset.clone()], horizon);
-    let half = fall_n / 2.0;
-    // Each window's fall once, from the dataset's F/T alone (no frame is decoded to choose).
-    let falls: Vec<f32> = (0..dataset.len())
-        .map(|f| window_fall(dataset.wrench(f)))
-        .collect();
-    let (mut in_history, mut in_current, mut clean) = (Vec::new(), Vec::new(), Vec::new());
-    for f in 0..dataset.len() {
-        if fact_core::window_mean(dataset.wrench(f))[2] <= contact {
-            continue;
-        }
-        let history: Vec<f32> = fact_data::history_frames(f, dataset.episode_of(f).frames.start)
-            .map(|h| falls[h])
-            .collect();
-        let fall = falls[f];
-        if fall >= fall_n {
-            in_current.push(f);
-        } else if fall < half
-            && history[history.len() - within..]
-                .iter()
-                .any(|&x| x >= fall_n)
-        {
-            in_history.push(f);
-        } else if fall < half && history.iter().all(|&x| x < half) {
-            clean.push(f);
-        }
-    }
+    let FallFrames {
+        history: in_history,
+        current: in_current,
+        nowhere: clean,
+    } = fall_frames(&dataset, contact, fall_n, within)?;
     if in_current.is_empty() {
         bail!(
             "{}: no pushing frame (window mean fz over {contact} N) has a fall of {fall_n} N in its window",
@@ -310,13 +351,7 @@ pub fn probe_fall(
             let obs = s.observation;
             let mut changed = obs.clone();
             match fall_in {
-                FallPlace::History => {
-                    for w in changed.history.iter_mut() {
-                        if window_fall(&w.0) >= half {
-                            *w = obs.wrench.clone();
-                        }
-                    }
-                }
+                FallPlace::History => take_out_history_falls(&mut changed, fall_n),
                 FallPlace::Current => {
                     if let Some(last) = obs.history.last() {
                         changed.wrench = last.clone();

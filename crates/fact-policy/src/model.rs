@@ -262,7 +262,10 @@ impl PolicyModel {
         let offset = self.action_offset(input, p);
         let heads = Heads {
             localised,
-            force_actions: force.predicted_actions,
+            force_actions: self
+                .force
+                .as_ref()
+                .and_then(|f| f.predicted_actions(&force)),
         };
         (self.expert.head(c, s, cond, dg, offset.as_ref()), heads)
     }
@@ -357,7 +360,6 @@ impl PolicyModel {
                 extra_tokens,
                 delta_gamma: None,
                 extra_gates: None,
-                predicted_actions: None,
             },
             wrench: None,
         }

@@ -48,10 +48,12 @@ pub struct FactConfig {
     /// paper's appendix). Checkpoints written before this setting existed read as false.
     pub current_token: bool,
     /// A linear head reads the action chunk from the force tokens alone (the history's and
-    /// the current window's, behind the contact gate like every encoder output), so that an auxiliary loss (`force_aux`
-    /// in a training config) can teach the TCN what in the F/T predicts the actions. Not in
-    /// the paper: its flow loss alone has to find, say, a key's click from the few frames
-    /// that hold one. The head feeds nothing else; false (the default) builds no head.
+    /// the current window's, behind the contact gate like every encoder output), so that an
+    /// auxiliary loss (`force_aux` in a training config) can teach the TCN what in the F/T
+    /// predicts the actions. Not in the paper: its flow loss alone has to find, say, a key's
+    /// click from the few frames that hold one. The head feeds nothing else and runs only in
+    /// training ([`ForceModule::predicted_actions`](super::ForceModule::predicted_actions));
+    /// false (the default) builds no head.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub predict_actions: bool,
     /// How the TCN's steps over a window become its token: `last` (the paper: the last,
@@ -381,6 +383,17 @@ impl FactEncoder {
     }
 }
 
+impl FactEncoder {
+    /// The force action head's chunk `(batch, horizon * action_dim)` from the encoder's
+    /// (gated) tokens `(batch, n, d_expert)`; None without the head.
+    pub fn predict_actions(&self, tokens: &Tensor<3>) -> Option<Tensor<2>> {
+        let [b, n, d] = tokens.dims();
+        self.predict
+            .as_ref()
+            .map(|p| p.forward(tokens.clone().reshape([b, n * d])))
+    }
+}
+
 impl ForceEncoder for FactEncoder {
     fn encode(&self, c: &ForceDims, input: &WrenchInput) -> ForceConditioning {
         let [b, _, _] = input.current.dims();
@@ -394,7 +407,6 @@ impl ForceEncoder for FactEncoder {
             }
             _ => None,
         };
-        let mut predicted_actions = None;
         let (extra_tokens, extra_gates) = match (&self.tcn, &self.token, &self.attn_gates) {
             (Some(tcn), Some(tok), Some(g)) => {
                 let mut tokens = self
@@ -407,9 +419,8 @@ impl ForceEncoder for FactEncoder {
                     tokens = Tensor::cat(vec![tokens, current], 1);
                 }
                 let n = tokens.dims()[1];
-                let flat = contact_gate(tokens.reshape([b, n * c.d_expert]), mask);
-                predicted_actions = self.predict.as_ref().map(|p| p.forward(flat.clone()));
-                let tokens = flat.reshape([b, n, c.d_expert]);
+                let tokens = contact_gate(tokens.reshape([b, n * c.d_expert]), mask)
+                    .reshape([b, n, c.d_expert]);
                 // The attention gates are encoder parameters too: gate them per sample.
                 let [layers, w] = g.dims();
                 let gates: Tensor<2> = g.val().reshape([1, layers * w]).expand([b, layers * w]);
@@ -422,7 +433,6 @@ impl ForceEncoder for FactEncoder {
             extra_tokens,
             delta_gamma,
             extra_gates,
-            predicted_actions,
         }
     }
 }

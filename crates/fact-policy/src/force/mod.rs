@@ -41,10 +41,6 @@ pub struct ForceConditioning {
     /// `(batch or 1, layers, heads * head_dim)`: per layer, the gate on the action tokens'
     /// attention to the extra tokens (ones when absent). Encoders zero-initialise it.
     pub extra_gates: Option<Tensor<3>>,
-    /// `(batch, horizon * action_dim)`: the action chunk (normalised) as a linear head reads
-    /// it from the force tokens alone, for the auxiliary loss (FACT's
-    /// [`FactConfig::predict_actions`]); None otherwise.
-    pub predicted_actions: Option<Tensor<2>>,
 }
 
 impl ForceConditioning {
@@ -460,6 +456,16 @@ impl ForceModule {
             Self::Fact(e) => e,
             Self::TaVla(e) => e,
             Self::ForceVla(e) => e,
+        }
+    }
+
+    /// The action chunk `(batch, horizon * action_dim)` (normalised) that FACT's force action
+    /// head ([`FactConfig::predict_actions`]) reads from the conditioning's force tokens; None
+    /// without the head. Training's auxiliary loss alone asks for it, so sampling never runs it.
+    pub fn predicted_actions(&self, force: &ForceConditioning) -> Option<Tensor<2>> {
+        match (self, &force.extra_tokens) {
+            (Self::Fact(e), Some(tokens)) => e.predict_actions(tokens),
+            _ => None,
         }
     }
 

@@ -123,7 +123,6 @@ impl ForceEncoder for TaVlaEncoder {
             extra_tokens: Some(token),
             delta_gamma: None,
             extra_gates: Some(self.attn_gates.val().unsqueeze()),
-            predicted_actions: None,
         }
     }
 }
