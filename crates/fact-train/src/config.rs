@@ -148,6 +148,19 @@ pub struct TrainConfig {
     /// alone, as the paper.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux: Option<f32>,
+    /// The action dimensions the force action loss (`force_aux`) is measured on, in the
+    /// dataset's order (fact's datasets: 0-2 the tool's x, y, z steps, so `[2]` is the push
+    /// axis of all five tasks); the head still predicts the whole chunk. Measured over every
+    /// dimension, the loss is mostly the approach's lateral steps, and an encoder trained on it
+    /// reads a key's click from its windows about a third as well as one trained on the
+    /// push axis alone (`reports/fall-probe/`). None (the default): every dimension.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_aux_dims: Option<Vec<usize>>,
+    /// The force action loss (`force_aux`) over the chunk's first this many actions only
+    /// (for example the 8 a rollout executes before it samples again); None (the default):
+    /// the whole horizon.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_aux_steps: Option<usize>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -176,6 +189,8 @@ impl Default for TrainConfig {
             image_shift: 0,
             localise: None,
             force_aux: None,
+            force_aux_dims: None,
+            force_aux_steps: None,
         }
     }
 }
@@ -340,6 +355,41 @@ impl TrainConfig {
                     "force_aux = {w} with force method {}: the head reads FACT's history tokens; use [policy.force.method.fact] with history = true",
                     policy.force.label()
                 ));
+            }
+        }
+        if let Some(k) = self.force_aux_steps {
+            if self.force_aux.is_none() {
+                return bad(format!(
+                    "force_aux_steps = {k} without force_aux: set the force action loss's weight too"
+                ));
+            }
+            if !(1..=policy.horizon).contains(&k) {
+                return bad(format!(
+                    "force_aux_steps must be 1..={} (the chunk's horizon), got {k}",
+                    policy.horizon
+                ));
+            }
+        }
+        if let Some(dims) = &self.force_aux_dims {
+            if self.force_aux.is_none() {
+                return bad(format!(
+                    "force_aux_dims = {dims:?} without force_aux: set the force action loss's weight too"
+                ));
+            }
+            let a = policy.action_dim;
+            let mut seen = vec![false; a];
+            if dims.is_empty() {
+                return bad("force_aux_dims is empty: name at least one action dimension".into());
+            }
+            for &d in dims {
+                if d >= a {
+                    return bad(format!(
+                        "force_aux_dims holds {d}, but the actions have {a} dimensions (0..{a})"
+                    ));
+                }
+                if std::mem::replace(&mut seen[d], true) {
+                    return bad(format!("force_aux_dims holds {d} twice"));
+                }
             }
         }
         if let Some(l) = &self.lora

@@ -68,23 +68,49 @@ pub struct StepReport {
     pub localise_loss: Option<f32>,
     /// Force-token action prediction (`force_aux`): the batch's mean squared error of FACT's
     /// action head against the normalised chunk, over valid chunk steps and action
-    /// dimensions (the flow loss's measure), before its weight.
+    /// dimensions (the flow loss's measure; only `force_aux_steps` and `force_aux_dims` where
+    /// set), before its weight.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux_loss: Option<f32>,
 }
 
 /// The summed (over the samples) mean squared error of `pred` `(batch, horizon *
-/// action_dim)` against the targets' normalised chunks over their valid steps.
+/// action_dim)` against the targets' normalised chunks over their valid steps among the
+/// first `steps` (None: all) and the action dimensions `dims` (None: all of them).
 fn force_action_error(
     pred: Tensor<2>,
     t: &FlowTargets,
     horizon: usize,
+    steps: Option<usize>,
+    dims: Option<&[usize]>,
     device: &Device,
 ) -> Tensor<1> {
     let [b, ha] = pred.dims();
-    let shape = [b, horizon, ha / horizon];
+    let a = ha / horizon;
+    let shape = [b, horizon, a];
     let actions = Tensor::<3>::from_data(TensorData::new(t.actions.clone(), shape), device);
-    chunk_error(pred.reshape(shape) - actions, &t.valid).sum()
+    let diff = pred.reshape(shape) - actions;
+    let diff = match dims {
+        // `chunk_error` averages over all `a` dimensions: the kept ones are scaled so that
+        // their squares average over `dims` alone.
+        Some(dims) => {
+            let scale = (a as f32 / dims.len() as f32).sqrt();
+            let mut mask = vec![0f32; a];
+            for &d in dims {
+                mask[d] = scale;
+            }
+            diff * Tensor::<1>::from_floats(mask.as_slice(), device).reshape([1, 1, a])
+        }
+        None => diff,
+    };
+    let first = steps.unwrap_or(horizon);
+    let valid: Vec<f32> = t
+        .valid
+        .iter()
+        .enumerate()
+        .map(|(k, &v)| if k % horizon < first { v } else { 0.0 })
+        .collect();
+    chunk_error(diff, &valid).sum()
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -443,8 +469,15 @@ impl Trainer {
         if let (Some(weight), Some(pred), true) =
             (self.config.force_aux, heads.force_actions, co_train)
         {
-            let l = force_action_error(pred, targets, self.policy.horizon, &self.device)
-                .div_scalar(full as f64);
+            let l = force_action_error(
+                pred,
+                targets,
+                self.policy.horizon,
+                self.config.force_aux_steps,
+                self.config.force_aux_dims.as_deref(),
+                &self.device,
+            )
+            .div_scalar(full as f64);
             aux.force_actions = scalar(&l);
             total = total + l.mul_scalar(f64::from(weight));
         }
@@ -971,4 +1004,55 @@ pub fn checkpoint_step(path: &Path) -> Result<Option<u64>, TrainError> {
         .get(META_STATE)
         .and_then(|s| serde_json::from_str::<TrainState>(s).ok())
         .map(|s| s.step))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_force_action_error_over_chosen_dimensions_is_their_mean_square() {
+        let device = fact_nn::device(fact_nn::DeviceKind::Flex, false);
+        // Two samples, horizon 2, 3 action dimensions; the second sample's last step is padding.
+        let actions: Vec<f32> = (0..12).map(|k| k as f32 * 0.1).collect();
+        let pred: Vec<f32> = (0..12).map(|k| (k * k % 7) as f32 * 0.3).collect();
+        let t = FlowTargets {
+            actions: actions.clone(),
+            valid: vec![1.0, 1.0, 1.0, 0.0],
+            noise: vec![0.0; 12],
+            tau: vec![0.5; 2],
+        };
+        let error_in = |steps: Option<usize>, dims: Option<&[usize]>| {
+            let p = Tensor::<2>::from_data(TensorData::new(pred.clone(), [2, 6]), &device);
+            fact_nn::to_vec(force_action_error(p, &t, 2, steps, dims, &device))[0]
+        };
+        let error = |dims: Option<&[usize]>| error_in(None, dims);
+        // By hand: per sample, the mean square over its valid steps and the chosen dimensions.
+        let by_hand_in = |first: usize, dims: &[usize]| {
+            let mut total = 0.0f32;
+            for (s, steps) in [(0usize, 2usize.min(first)), (1, 1)] {
+                let mut sq = 0.0;
+                for h in 0..steps {
+                    for &d in dims {
+                        let k = s * 6 + h * 3 + d;
+                        sq += (pred[k] - actions[k]).powi(2);
+                    }
+                }
+                total += sq / (steps * dims.len()) as f32;
+            }
+            total
+        };
+        let by_hand = |dims: &[usize]| by_hand_in(2, dims);
+        for dims in [&[2usize][..], &[0, 2], &[0, 1, 2]] {
+            let (got, want) = (error(Some(dims)), by_hand(dims));
+            assert!((got - want).abs() < 1e-5, "{dims:?}: {got} against {want}");
+        }
+        assert!((error(None) - by_hand(&[0, 1, 2])).abs() < 1e-5);
+        // Restricting to one dimension changes the value: the others are left out.
+        assert!((error(Some(&[2])) - error(None)).abs() > 1e-3);
+        // The first step alone: the first sample's second step is left out too.
+        let (got, want) = (error_in(Some(1), Some(&[0, 2])), by_hand_in(1, &[0, 2]));
+        assert!((got - want).abs() < 1e-5, "{got} against {want}");
+        assert!((got - error(Some(&[0, 2]))).abs() > 1e-3);
+    }
 }

@@ -929,4 +929,47 @@ fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
             "{err}"
         );
     }
+    // The loss's dimensions: only with its weight, at least one, each within the actions and
+    // named once.
+    let mut c = cfg.clone();
+    c.force_aux_dims = Some(vec![2]);
+    c.validate().unwrap();
+    let a = policy.action_dim;
+    for (dims, weight, want) in [
+        (vec![2], None, "without force_aux".to_string()),
+        (vec![], Some(1.0), "is empty".to_string()),
+        (
+            vec![0, a],
+            Some(1.0),
+            format!("holds {a}, but the actions have {a}"),
+        ),
+        (vec![1, 1], Some(1.0), "holds 1 twice".to_string()),
+    ] {
+        let mut c = cfg.clone();
+        c.force_aux = weight;
+        c.force_aux_dims = Some(dims);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("force_aux_dims") && err.contains(&want),
+            "{err}"
+        );
+    }
+    c.force_aux_steps = Some(policy.horizon);
+    c.force_aux_dims = None;
+    c.force_aux = Some(1.0);
+    c.validate().unwrap();
+    for (k, weight, want) in [
+        (4, None, "without force_aux"),
+        (0, Some(1.0), "must be 1..="),
+        (policy.horizon + 1, Some(1.0), "must be 1..="),
+    ] {
+        let mut c = cfg.clone();
+        c.force_aux = weight;
+        c.force_aux_steps = Some(k);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("force_aux_steps") && err.contains(want),
+            "{err}"
+        );
+    }
 }
