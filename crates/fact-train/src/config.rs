@@ -150,15 +150,15 @@ pub struct TrainConfig {
     pub force_aux: Option<f32>,
     /// The action dimensions the force action loss (`force_aux`) is measured on, in the
     /// dataset's order (fact's datasets: 0-2 the tool's x, y, z steps, so `[2]` is the push
-    /// axis of all five tasks); the head still predicts the whole chunk. Measured over every
-    /// dimension, the loss is mostly the approach's lateral steps, and an encoder trained on it
-    /// reads a key's click from its windows about a third as well as one trained on the
-    /// push axis alone (`reports/fall-probe/`). None (the default): every dimension.
+    /// axis of all five tasks); the head still predicts the whole chunk. None (the default):
+    /// every dimension.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux_dims: Option<Vec<usize>>,
     /// The force action loss (`force_aux`) over the chunk's first this many actions only
     /// (for example the 8 a rollout executes before it samples again); None (the default):
-    /// the whole horizon.
+    /// the whole horizon. FACT's encoder trained alone on the key's demonstrations reads the
+    /// click about twice as well from the first 8 steps' push as from all 16
+    /// (`reports/fall-probe/`, `click_encoder`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux_steps: Option<usize>,
 }
