@@ -161,6 +161,14 @@ pub struct TrainConfig {
     /// (`reports/fall-probe/`, `click_encoder`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub force_aux_steps: Option<usize>,
+    /// The first this many of `steps` train FACT's force encoder alone (not in the paper): the
+    /// force action loss of `force_aux` through the encoder and its head, with neither the
+    /// backbone nor the expert run, so the encoder reads the F/T before the flow loss asks
+    /// the expert to use it, as a localising image encoder is pretrained. The learning-rate
+    /// schedule (warm-up and decay) runs over these steps and then again over the rest.
+    /// Needs `force_aux`; None (the default): no pretraining.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_pretrain: Option<u64>,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -191,6 +199,7 @@ impl Default for TrainConfig {
             force_aux: None,
             force_aux_dims: None,
             force_aux_steps: None,
+            force_pretrain: None,
         }
     }
 }
@@ -354,6 +363,19 @@ impl TrainConfig {
                 return bad(format!(
                     "force_aux = {w} with force method {}: the head reads FACT's history tokens; use [policy.force.method.fact] with history = true",
                     policy.force.label()
+                ));
+            }
+        }
+        if let Some(n) = self.force_pretrain {
+            if self.force_aux.is_none() {
+                return bad(format!(
+                    "force_pretrain = {n} without force_aux: the pretraining trains the force action loss; set its weight"
+                ));
+            }
+            if n == 0 || n >= self.steps {
+                return bad(format!(
+                    "force_pretrain must be 1..{} (fewer than steps = {}), got {n}",
+                    self.steps, self.steps
                 ));
             }
         }

@@ -439,6 +439,9 @@ impl Trainer {
     ) -> Result<LossAndGrads, TrainError> {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, seeds, &self.device)?;
+        if self.pretraining() {
+            return Ok(self.force_pretrain_loss_and_grads(model, &input, targets, full));
+        }
         let (_, per_sample, heads) = flow_loss_and_heads(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
         let per = fact_nn::to_vec(per_sample.clone().detach());
@@ -484,6 +487,46 @@ impl Trainer {
         let mut grads = total.backward();
         let g = param_grads(model, &mut grads);
         Ok((value, per, g, aux))
+    }
+
+    /// Whether this step is one of the `force_pretrain` steps.
+    fn pretraining(&self) -> bool {
+        self.config.force_pretrain.is_some_and(|n| self.step < n)
+    }
+
+    /// A `force_pretrain` step: the force action loss alone, through the force encoder and
+    /// its head (the backbone and the expert do not run), as the loss; no per-sample flow
+    /// losses.
+    fn force_pretrain_loss_and_grads(
+        &self,
+        model: &PolicyModel,
+        input: &fact_policy::PolicyInput,
+        targets: &FlowTargets,
+        full: usize,
+    ) -> LossAndGrads {
+        let force = model.conditioning(input);
+        let pred = model
+            .force
+            .as_ref()
+            .and_then(|f| f.predicted_actions(&force))
+            .expect("validate: force_pretrain needs force_aux, which builds FACT's head");
+        let l = force_action_error(
+            pred,
+            targets,
+            self.policy.horizon,
+            self.config.force_aux_steps,
+            self.config.force_aux_dims.as_deref(),
+            &self.device,
+        )
+        .div_scalar(full as f64);
+        let value = fact_nn::to_vec(l.clone().detach())[0];
+        let mut grads = l.backward();
+        let g = param_grads(model, &mut grads);
+        let aux = AuxLosses {
+            localise: 0.0,
+            force_actions: value,
+        };
+        (value, Vec::new(), g, aux)
     }
 
     /// Loss and gradients of the whole batch, split into `workers` fixed contiguous shards
@@ -593,7 +636,9 @@ impl Trainer {
             .iter()
             .map(|t| ((t * TAU_BINS as f32) as usize).min(TAU_BINS - 1))
             .collect();
-        let diag = self.config.diag_every > 0 && self.step.is_multiple_of(self.config.diag_every);
+        let diag = self.config.diag_every > 0
+            && self.step.is_multiple_of(self.config.diag_every)
+            && !self.pretraining();
         let grad_share = if diag {
             Some(self.grad_shares(&refs, &seeds, &targets, &bins)?)
         } else {
@@ -623,7 +668,12 @@ impl Trainer {
         } else {
             1.0
         };
-        let lr = learning_rate(o, self.step, self.config.steps);
+        // The schedule runs over the pretraining steps, then again over the rest.
+        let lr = match self.config.force_pretrain {
+            Some(n) if self.step < n => learning_rate(o, self.step, n),
+            Some(n) => learning_rate(o, self.step - n, self.config.steps - n),
+            None => learning_rate(o, self.step, self.config.steps),
+        };
         self.adam
             .step(o, self.step + 1, lr, clip_scale, &mut self.params, &grads);
         if let (Some(ema), Some(decay)) = (self.ema.as_mut(), o.ema) {

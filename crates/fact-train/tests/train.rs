@@ -973,3 +973,74 @@ fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
         );
     }
 }
+
+#[test]
+fn force_pretraining_trains_the_force_encoder_alone_then_the_whole_model() {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::FactConfig;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(12);
+    cfg.policy =
+        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
+    cfg.force_aux = Some(1.0);
+    cfg.force_pretrain = Some(8);
+    cfg.optim.lr = 3e-3;
+    cfg.optim.warmup_steps = 2;
+    cfg.log_every = 1;
+    let mut t = fresh(&cfg, dir.path());
+    let model = fact_policy::PolicyModel::new(
+        &t.policy_config().clone(),
+        0,
+        &fact_nn::device(DeviceKind::Flex, true),
+    );
+    let force: Vec<bool> = fact_nn::params::param_info(&model)
+        .iter()
+        .map(|p| p.name.starts_with("force."))
+        .collect();
+    assert_eq!(force.len(), t.params().len());
+    let start = t.params().to_vec();
+    let moved =
+        |t: &Trainer| -> Vec<bool> { t.params().iter().zip(&start).map(|(a, b)| a != b).collect() };
+    for _ in 0..8 {
+        let r = t.train_step().unwrap();
+        // The reported loss is the force action loss; no flow losses per tau bin.
+        assert_eq!(Some(r.loss), r.force_aux_loss);
+        assert!(r.bin_loss.iter().all(Option::is_none));
+        assert!(r.grad_share.is_none());
+    }
+    // Only the force encoder and its head moved (the delta-gamma path has no part in the
+    // head's loss and stays as it was too).
+    let after = moved(&t);
+    for (k, (&m, &f)) in after.iter().zip(&force).enumerate() {
+        assert!(
+            !m || f,
+            "parameter {k} moved in pretraining but is not the force encoder's"
+        );
+    }
+    assert!(after.iter().any(|&m| m), "pretraining moved nothing");
+    // Then the flow loss trains the whole model.
+    let r = t.train_step().unwrap();
+    assert!(r.bin_loss.iter().any(Option::is_some));
+    assert!(r.force_aux_loss.is_some_and(|a| a != r.loss));
+    let moved_now = moved(&t);
+    assert!(
+        moved_now.iter().zip(&force).any(|(&m, &f)| m && !f),
+        "after pretraining the rest of the model trains"
+    );
+
+    // Refused: without force_aux, and as many pretraining steps as the run has.
+    for (n, weight, want) in [
+        (4, None, "without force_aux"),
+        (0, Some(1.0), "must be 1..12"),
+        (12, Some(1.0), "must be 1..12"),
+    ] {
+        let mut c = cfg.clone();
+        c.force_aux = weight;
+        c.force_pretrain = Some(n);
+        let err = c.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("force_pretrain") && err.contains(want),
+            "{err}"
+        );
+    }
+}
