@@ -472,21 +472,27 @@ impl Trainer {
         if let (Some(weight), Some(pred), true) =
             (self.config.force_aux, heads.force_actions, co_train)
         {
-            let l = force_action_error(
-                pred,
-                targets,
-                self.policy.horizon,
-                self.config.force_aux_steps,
-                self.config.force_aux_dims.as_deref(),
-                &self.device,
-            )
-            .div_scalar(full as f64);
+            let l = self.force_action_loss(pred, targets, full);
             aux.force_actions = scalar(&l);
             total = total + l.mul_scalar(f64::from(weight));
         }
         let mut grads = total.backward();
         let g = param_grads(model, &mut grads);
         Ok((value, per, g, aux))
+    }
+
+    /// The force action loss of a shard (the config's steps and dimensions), its sum over the
+    /// shard's samples divided by `full`, before its weight.
+    fn force_action_loss(&self, pred: Tensor<2>, targets: &FlowTargets, full: usize) -> Tensor<1> {
+        force_action_error(
+            pred,
+            targets,
+            self.policy.horizon,
+            self.config.force_aux_steps,
+            self.config.force_aux_dims.as_deref(),
+            &self.device,
+        )
+        .div_scalar(full as f64)
     }
 
     /// Whether this step is one of the `force_pretrain` steps.
@@ -510,15 +516,7 @@ impl Trainer {
             .as_ref()
             .and_then(|f| f.predicted_actions(&force))
             .expect("validate: force_pretrain needs force_aux, which builds FACT's head");
-        let l = force_action_error(
-            pred,
-            targets,
-            self.policy.horizon,
-            self.config.force_aux_steps,
-            self.config.force_aux_dims.as_deref(),
-            &self.device,
-        )
-        .div_scalar(full as f64);
+        let l = self.force_action_loss(pred, targets, full);
         let value = fact_nn::to_vec(l.clone().detach())[0];
         let mut grads = l.backward();
         let g = param_grads(model, &mut grads);
