@@ -440,7 +440,7 @@ impl Trainer {
         let obs: Vec<_> = samples.iter().map(|s| &s.observation).collect();
         let input = prepare_input(&self.policy, &self.norm, &obs, seeds, &self.device)?;
         if self.pretraining() {
-            return Ok(self.force_pretrain_loss_and_grads(model, &input, targets, full));
+            return self.force_pretrain_loss_and_grads(model, &input, targets, full);
         }
         let (_, per_sample, heads) = flow_loss_and_heads(model, &input, targets);
         let loss = per_sample.clone().sum().div_scalar(full as f64);
@@ -509,13 +509,17 @@ impl Trainer {
         input: &fact_policy::PolicyInput,
         targets: &FlowTargets,
         full: usize,
-    ) -> LossAndGrads {
+    ) -> Result<LossAndGrads, TrainError> {
         let force = model.conditioning(input);
+        // `validate` makes force_pretrain need force_aux, which builds the head.
         let pred = model
             .force
             .as_ref()
             .and_then(|f| f.predicted_actions(&force))
-            .expect("validate: force_pretrain needs force_aux, which builds FACT's head");
+            .ok_or_else(|| TrainError::Config {
+                path: "<trainer>".into(),
+                message: "force_pretrain: the policy has no force action head (force_aux with FACT's history builds one)".into(),
+            })?;
         let l = self.force_action_loss(pred, targets, full);
         let value = fact_nn::to_vec(l.clone().detach())[0];
         let mut grads = l.backward();
@@ -524,7 +528,7 @@ impl Trainer {
             localise: 0.0,
             force_actions: value,
         };
-        (value, Vec::new(), g, aux)
+        Ok((value, Vec::new(), g, aux))
     }
 
     /// Loss and gradients of the whole batch, split into `workers` fixed contiguous shards
