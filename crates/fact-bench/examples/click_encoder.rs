@@ -25,6 +25,7 @@ use burn::module::Module;
 use fact_bench::force_probe::{FallFrames, executed, fall_frames, window_fall};
 use fact_core::{WINDOW_LEN, WRENCH_DIM};
 use fact_nn::{CausalTcn, Init, Linear, Tensor, TensorData, params};
+use fact_policy::normalize::FeatureStats;
 use fact_train::config::OptimConfig;
 use fact_train::optim::{AdamState, learning_rate};
 use rand::{Rng, SeedableRng};
@@ -99,6 +100,12 @@ impl Inputs {
     }
 }
 
+/// The action `k` steps after frame `f`, the episode's last one past its end (as the
+/// policy's chunks are padded).
+fn ahead(ds: &fact_data::Dataset, f: usize, k: usize) -> &[f32] {
+    ds.action((f + k).min(ds.episode_of(f).frames.end - 1))
+}
+
 /// What the head is trained to predict.
 enum Target {
     /// The demonstrator's next 8 pushes (mm / [`PUSH_SCALE`]).
@@ -121,19 +128,18 @@ impl Target {
     }
 
     fn values(&self, ds: &fact_data::Dataset, f: usize, out: &mut Vec<f32>) {
-        let end = ds.episode_of(f).frames.end;
         match self {
-            Self::Pushes => out.extend(
-                (0..EXECUTE).map(|k| -1e3 * ds.action((f + k).min(end - 1))[2] / PUSH_SCALE),
-            ),
+            Self::Pushes => {
+                out.extend((0..EXECUTE).map(|k| -1e3 * ahead(ds, f, k)[2] / PUSH_SCALE))
+            }
             Self::Chunk { mean, std } => {
                 for k in 0..HORIZON {
-                    let a = ds.action((f + k).min(end - 1));
+                    let a = ahead(ds, f, k);
                     out.extend(a.iter().enumerate().map(|(d, v)| (v - mean[d]) / std[d]));
                 }
             }
             Self::ChunkZ { mean, std, steps } => {
-                out.extend((0..*steps).map(|k| (ds.action((f + k).min(end - 1))[2] - mean) / std))
+                out.extend((0..*steps).map(|k| (ahead(ds, f, k)[2] - mean) / std))
             }
         }
     }
@@ -175,20 +181,9 @@ fn main() -> anyhow::Result<()> {
     let target = match args.get(5).map(String::as_str) {
         None | Some("pushes") => Target::Pushes,
         Some(t @ ("chunk" | "z" | "z8")) => {
-            let n = ds.len() as f64;
-            let (mut mean, mut std) = (vec![0f32; action_dim], vec![0f32; action_dim]);
-            for d in 0..action_dim {
-                let m = (0..ds.len())
-                    .map(|f| f64::from(ds.action(f)[d]))
-                    .sum::<f64>()
-                    / n;
-                let v = (0..ds.len())
-                    .map(|f| (f64::from(ds.action(f)[d]) - m).powi(2))
-                    .sum::<f64>()
-                    / n;
-                mean[d] = m as f32;
-                std[d] = (v.sqrt() as f32).max(1e-6);
-            }
+            let rows: Vec<f32> = (0..ds.len()).flat_map(|f| ds.action(f).to_vec()).collect();
+            let FeatureStats { mean, std, .. } = FeatureStats::from_rows(&rows, action_dim);
+            let std: Vec<f32> = std.iter().map(|s| s.max(1e-6)).collect();
             if t != "chunk" {
                 Target::ChunkZ {
                     mean: mean[2],
@@ -208,31 +203,21 @@ fn main() -> anyhow::Result<()> {
         .collect();
     let train: Vec<usize> = pushing.iter().copied().filter(|&f| !held_out(f)).collect();
     // Per-channel statistics over every frame's window, as the policy's normaliser.
-    let mut probe = Inputs {
+    let mut inputs = Inputs {
         windows,
         channels,
         mean: [0.0; WRENCH_DIM + 1],
         std: [1.0; WRENCH_DIM + 1],
     };
-    let (mut sum, mut sq, mut count) = ([0f64; WRENCH_DIM + 1], [0f64; WRENCH_DIM + 1], 0f64);
-    let mut buf = Vec::new();
+    let mut rows = Vec::new();
     for f in 0..ds.len() {
-        buf.clear();
-        probe.window(ds.wrench(f), &mut buf);
-        for row in buf.chunks_exact(channels) {
-            for (c, v) in row.iter().enumerate() {
-                sum[c] += f64::from(*v);
-                sq[c] += f64::from(*v) * f64::from(*v);
-            }
-            count += 1.0;
-        }
+        inputs.window(ds.wrench(f), &mut rows);
     }
+    let stats = FeatureStats::from_rows(&rows, channels);
     for c in 0..channels {
-        let m = sum[c] / count;
-        probe.mean[c] = m as f32;
-        probe.std[c] = ((sq[c] / count - m * m).max(1e-12).sqrt() as f32).max(1e-3);
+        inputs.mean[c] = stats.mean[c];
+        inputs.std[c] = stats.std[c].max(1e-3);
     }
-    let inputs = probe;
     println!(
         "{dataset}: {} pushing frames, {} for training; {windows} windows of {channels} channels; {steps} steps",
         pushing.len(),
@@ -302,12 +287,9 @@ fn main() -> anyhow::Result<()> {
         let mut acc = [0.0f64; 3];
         for &f in &picked {
             let chunk: Vec<f32> = (0..EXECUTE)
-                .flat_map(|k| {
-                    ds.action((f + k).min(ds.episode_of(f).frames.end - 1))
-                        .to_vec()
-                })
+                .flat_map(|k| ahead(&ds, f, k).to_vec())
                 .collect();
-            acc[0] += executed(&chunk, ds.action_dim(), EXECUTE).0;
+            acc[0] += executed(&chunk, action_dim, EXECUTE).0;
             acc[1] += predict(f, None);
             acc[2] += predict(f, Some(1.0));
         }
