@@ -366,38 +366,42 @@ impl TrainConfig {
                 ));
             }
         }
-        if let Some(n) = self.force_pretrain {
-            if self.force_aux.is_none() {
+        // The settings of the force action loss need its weight.
+        if self.force_aux.is_none() {
+            let set = [
+                ("force_pretrain", self.force_pretrain.map(|n| n.to_string())),
+                (
+                    "force_aux_steps",
+                    self.force_aux_steps.map(|k| k.to_string()),
+                ),
+                (
+                    "force_aux_dims",
+                    self.force_aux_dims.as_ref().map(|d| format!("{d:?}")),
+                ),
+            ];
+            if let Some((name, value)) = set.iter().find_map(|(n, v)| v.as_ref().map(|v| (n, v))) {
                 return bad(format!(
-                    "force_pretrain = {n} without force_aux: the pretraining trains the force action loss; set its weight"
-                ));
-            }
-            if n == 0 || n >= self.steps {
-                return bad(format!(
-                    "force_pretrain must be 1..{} (fewer than steps = {}), got {n}",
-                    self.steps, self.steps
+                    "{name} = {value} without force_aux: it shapes the force action loss; set that loss's weight too"
                 ));
             }
         }
-        if let Some(k) = self.force_aux_steps {
-            if self.force_aux.is_none() {
-                return bad(format!(
-                    "force_aux_steps = {k} without force_aux: set the force action loss's weight too"
-                ));
-            }
-            if !(1..=policy.horizon).contains(&k) {
-                return bad(format!(
-                    "force_aux_steps must be 1..={} (the chunk's horizon), got {k}",
-                    policy.horizon
-                ));
-            }
+        if let Some(n) = self.force_pretrain
+            && (n == 0 || n >= self.steps)
+        {
+            return bad(format!(
+                "force_pretrain must be 1..{} (fewer than steps = {}), got {n}",
+                self.steps, self.steps
+            ));
+        }
+        if let Some(k) = self.force_aux_steps
+            && !(1..=policy.horizon).contains(&k)
+        {
+            return bad(format!(
+                "force_aux_steps must be 1..={} (the chunk's horizon), got {k}",
+                policy.horizon
+            ));
         }
         if let Some(dims) = &self.force_aux_dims {
-            if self.force_aux.is_none() {
-                return bad(format!(
-                    "force_aux_dims = {dims:?} without force_aux: set the force action loss's weight too"
-                ));
-            }
             let a = policy.action_dim;
             let mut seen = vec![false; a];
             if dims.is_empty() {
