@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use fact_core::{Sample, SampleSource};
 use fact_nn::DeviceKind;
 use fact_nn::params::{
@@ -89,26 +89,20 @@ fn force_action_error(
     let a = ha / horizon;
     let shape = [b, horizon, a];
     let actions = Tensor::<3>::from_data(TensorData::new(t.actions.clone(), shape), device);
-    let diff = pred.reshape(shape) - actions;
+    let first = steps.unwrap_or(horizon);
+    let diff = (pred.reshape(shape) - actions).narrow(1, 0, first);
     let diff = match dims {
-        // `chunk_error` averages over all `a` dimensions: the kept ones are scaled so that
-        // their squares average over `dims` alone.
         Some(dims) => {
-            let scale = (a as f32 / dims.len() as f32).sqrt();
-            let mut mask = vec![0f32; a];
-            for &d in dims {
-                mask[d] = scale;
-            }
-            diff * Tensor::<1>::from_floats(mask.as_slice(), device).reshape([1, 1, a])
+            let idx: Vec<i64> = dims.iter().map(|&d| d as i64).collect();
+            let idx = Tensor::<1, Int>::from_data(TensorData::new(idx, [dims.len()]), device);
+            diff.select(2, idx)
         }
         None => diff,
     };
-    let first = steps.unwrap_or(horizon);
     let valid: Vec<f32> = t
         .valid
-        .iter()
-        .enumerate()
-        .map(|(k, &v)| if k % horizon < first { v } else { 0.0 })
+        .chunks_exact(horizon)
+        .flat_map(|r| r[..first].iter().copied())
         .collect();
     chunk_error(diff, &valid).sum()
 }
