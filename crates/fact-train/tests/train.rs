@@ -858,17 +858,26 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     assert!(err.contains("localise") && err.contains("lora"), "{err}");
 }
 
+/// The tiny FACT policy with the force action loss at weight 1, trained at a learning rate of
+/// 3e-3 with `warmup` steps of warm-up.
+fn force_aux_config(steps: u64, warmup: u64) -> TrainConfig {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::FactConfig;
+    let mut cfg = tiny_config(steps);
+    cfg.policy =
+        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
+    cfg.force_aux = Some(1.0);
+    cfg.optim.lr = 3e-3;
+    cfg.optim.warmup_steps = warmup;
+    cfg
+}
+
 #[test]
 fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
     use fact_policy::ForceMethod;
     use fact_policy::force::FactConfig;
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = tiny_config(60);
-    cfg.policy =
-        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
-    cfg.force_aux = Some(1.0);
-    cfg.optim.lr = 3e-3;
-    cfg.optim.warmup_steps = 5;
+    let cfg = force_aux_config(60, 5);
     let policy = cfg.policy_config().unwrap();
     assert!(matches!(&policy.force.method, ForceMethod::Fact(f) if f.predict_actions));
     let t = trained(&cfg, dir.path());
@@ -976,16 +985,9 @@ fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
 
 #[test]
 fn force_pretraining_trains_the_force_encoder_alone_then_the_whole_model() {
-    use fact_policy::ForceMethod;
-    use fact_policy::force::FactConfig;
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = tiny_config(12);
-    cfg.policy =
-        Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
-    cfg.force_aux = Some(1.0);
+    let mut cfg = force_aux_config(12, 2);
     cfg.force_pretrain = Some(8);
-    cfg.optim.lr = 3e-3;
-    cfg.optim.warmup_steps = 2;
     cfg.log_every = 1;
     let mut t = fresh(&cfg, dir.path());
     let model = fact_policy::PolicyModel::new(
