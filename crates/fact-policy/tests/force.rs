@@ -8,7 +8,7 @@ use fact_nn::params::{copy_matching, param_grads, param_info};
 use fact_nn::to_vec;
 use fact_policy::flow::{FlowTargets, draw_noise, flow_loss, sample};
 use fact_policy::force::{
-    FactConfig, ForceVlaConfig, TaVlaConfig, TcnPool, window_in_contact, wrench_input,
+    FactConfig, ForceVlaConfig, MethodSpec, TaVlaConfig, TcnPool, window_in_contact, wrench_input,
 };
 use fact_policy::{
     ForceConfig, ForceMethod, InferenceWeights, NormStats, PolicyConfig, PolicyModel, Variant,
@@ -236,15 +236,20 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
 
 #[test]
 fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows() {
-    for pool in [TcnPool::Last, TcnPool::Max] {
-        streaming_history_cache_with(pool);
+    for (pool, fall_feature) in [
+        (TcnPool::Last, 0.0),
+        (TcnPool::Max, 0.0),
+        (TcnPool::Last, 2.0),
+    ] {
+        streaming_history_cache_with(pool, fall_feature);
     }
 }
 
-fn streaming_history_cache_with(pool: TcnPool) {
+fn streaming_history_cache_with(pool: TcnPool, fall_feature: f32) {
     let device = Device::flex();
     let f = FactConfig {
         pool,
+        fall_feature,
         ..FactConfig::default()
     };
     let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false);
@@ -288,10 +293,12 @@ fn streaming_history_cache_with(pool: TcnPool) {
 #[test]
 fn cached_sampling_matches_the_joint_network_for_every_force_method() {
     let device = Device::flex();
-    // FACT's options beside the defaults: max-pooled TCN steps, the action head.
+    // FACT's options beside the defaults: max-pooled TCN steps, the action head, the fall
+    // feature.
     let options = ForceMethod::Fact(FactConfig {
         pool: TcnPool::Max,
         predict_actions: true,
+        fall_feature: 2.0,
         ..FactConfig::default()
     });
     for method in methods().into_iter().chain([options]) {
@@ -684,6 +691,82 @@ fn every_force_method_name_reads_back_as_itself_and_others_are_refused_with_the_
         err.contains("\"pi1\"") && err.contains("pi0_adarms"),
         "{err}"
     );
+}
+
+/// `fall_feature = w` adds `w` times each window's largest fall of its normalised `fz` to every
+/// channel of that window's token, and nothing else: no new weights, the same tokens where a
+/// window does not fall, and the setting refused where it cannot apply.
+#[test]
+fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
+    let device = Device::flex();
+    let fact = |fall_feature| {
+        PolicyConfig::tiny().with_force(
+            ForceMethod::Fact(FactConfig {
+                fall_feature,
+                ..FactConfig::default()
+            }),
+            false,
+        )
+    };
+    let (plain_cfg, cfg) = (fact(0.0), fact(2.5));
+    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
+    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+    assert!(unmatched.is_empty(), "new weights: {unmatched:?}");
+    // A rising push (no fall but noise) with a click in one history window and in the
+    // current one: fz drops by 2 N for three samples and comes back.
+    let mut obs = observation(&cfg, -3.0, 4);
+    let click = |w: &mut ForceWindow, at: usize| {
+        for i in at..at + 3 {
+            w.0[i * WRENCH_DIM + 2] -= 2.0;
+        }
+    };
+    click(&mut obs.history[HISTORY_LEN - 3], 10);
+    click(&mut obs.wrench, 20);
+    let input = prepare_input(&cfg, &norm(&cfg), &[&obs], &[0], &device).unwrap();
+    let tokens = |m: &PolicyModel| to_vec(m.conditioning(&input).extra_tokens.unwrap());
+    let (with, without) = (tokens(&m), tokens(&plain));
+    // The expected falls, from the normalised windows the encoder reads, by brute force.
+    let w = input.wrench.as_ref().unwrap();
+    let windows: Vec<&[f32]> = w
+        .history_host
+        .chunks_exact(WINDOW_LEN * WRENCH_DIM)
+        .chain([w.current_host.as_slice()])
+        .collect();
+    let d = with.len() / windows.len();
+    assert_eq!(windows.len(), HISTORY_LEN + 1);
+    let mut falls = Vec::new();
+    for (k, win) in windows.iter().enumerate() {
+        let fz: Vec<f32> = win.iter().skip(2).step_by(WRENCH_DIM).copied().collect();
+        let fall = (0..fz.len())
+            .flat_map(|i| (i..fz.len()).map(move |j| (i, j)))
+            .map(|(i, j)| fz[i] - fz[j])
+            .fold(0.0f32, f32::max);
+        falls.push(fall);
+        for c in 0..d {
+            let got = with[k * d + c] - without[k * d + c];
+            assert!(
+                (got - 2.5 * fall).abs() < 1e-4,
+                "window {k} channel {c}: {got} against 2.5 x {fall}"
+            );
+        }
+    }
+    // The clicked windows fall far more than the noisy steady ones.
+    let steady = falls[..HISTORY_LEN - 3]
+        .iter()
+        .copied()
+        .fold(0.0f32, f32::max);
+    assert!(falls[HISTORY_LEN - 3] > 5.0 * steady, "{falls:?}");
+    assert!(falls[HISTORY_LEN] > 5.0 * steady, "{falls:?}");
+    // Refused where it cannot apply, naming the field.
+    for (fall_feature, history) in [(-1.0, true), (f32::NAN, true), (1.0, false)] {
+        let bad = FactConfig {
+            fall_feature,
+            history,
+            ..FactConfig::default()
+        };
+        let err = bad.validate(&cfg.force_dims()).unwrap_err();
+        assert_eq!(err.0, "force.fall_feature", "{fall_feature} {history}");
+    }
 }
 
 #[test]

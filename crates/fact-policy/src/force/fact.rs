@@ -62,6 +62,17 @@ pub struct FactConfig {
     /// alike; not in the paper).
     #[serde(skip_serializing_if = "TcnPool::is_last")]
     pub pool: TcnPool,
+    /// A hand-made click feature: each window's token gets this many times the window's
+    /// largest fall of `fz` (the fall below the running maximum of the window's normalised
+    /// `fz`) added to every channel, so that every fall points the same way in the expert.
+    /// Not in the paper: the TCN trained by the flow loss alone does not find the key's click
+    /// from a hundred demonstrations (`reports/fall-probe/`). 0 (the default) adds nothing.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fall_feature: f32,
+}
+
+fn is_zero(x: &f32) -> bool {
+    *x == 0.0
 }
 
 /// How a window's TCN steps become one token ([`FactConfig::pool`]).
@@ -95,6 +106,7 @@ impl Default for FactConfig {
             current_token: true,
             predict_actions: false,
             pool: TcnPool::Last,
+            fall_feature: 0.0,
         }
     }
 }
@@ -171,6 +183,18 @@ impl MethodSpec for FactConfig {
                 ),
             ));
         }
+        if !self.fall_feature.is_finite() || self.fall_feature < 0.0 {
+            return Err((
+                "force.fall_feature",
+                format!("must be a finite weight >= 0, got {}", self.fall_feature),
+            ));
+        }
+        if self.fall_feature > 0.0 && !self.history {
+            return Err((
+                "force.fall_feature",
+                "the feature is added to the history tokens: it needs history = true".into(),
+            ));
+        }
         if self.contact_threshold.is_nan() || self.contact_threshold < 0.0 {
             return Err((
                 "force.contact_threshold",
@@ -236,6 +260,9 @@ pub struct FactEncoder {
     /// How the TCN's steps are pooled.
     #[module(skip)]
     pub pool: TcnPool,
+    /// The weight of the hand-made fall feature ([`FactConfig::fall_feature`]).
+    #[module(skip)]
+    pub fall_feature: f32,
 }
 
 impl FactEncoder {
@@ -286,6 +313,7 @@ impl FactEncoder {
             gate: f.gate,
             current_token: f.current_token && f.history,
             pool: f.pool,
+            fall_feature: f.fall_feature,
         }
     }
 
@@ -319,6 +347,18 @@ impl FactEncoder {
     }
 }
 
+/// A window's largest fall of `fz` (channel 2) below its running maximum, in the window's
+/// units.
+fn fz_fall(window: &[f32]) -> f32 {
+    let mut peak = f32::NEG_INFINITY;
+    let mut fall = 0.0f32;
+    for sample in window.chunks_exact(WRENCH_DIM) {
+        peak = peak.max(sample[2]);
+        fall = fall.max(peak - sample[2]);
+    }
+    fall
+}
+
 impl FactEncoder {
     /// One token per window of `windows` (`(n, 27, 6)`, its host copy `host`), `(n, d_expert)`:
     /// the TCN's last (causal) step projected. With a [`WindowCache`](super::WindowCache) only
@@ -348,8 +388,20 @@ impl FactEncoder {
             };
             tok.forward(pooled)
         };
+        let with_falls = |t: Tensor<2>| -> Tensor<2> {
+            if self.fall_feature == 0.0 {
+                return t;
+            }
+            let falls: Vec<f32> = host
+                .chunks_exact(WINDOW_LEN * WRENCH_DIM)
+                .map(|w| self.fall_feature * fz_fall(w))
+                .collect();
+            let n = falls.len();
+            let device = t.device();
+            t + Tensor::<2>::from_data(burn::tensor::TensorData::new(falls, [n, 1]), &device)
+        };
         let Some(cache) = &input.cache else {
-            return encode(windows_dev.clone());
+            return with_falls(encode(windows_dev.clone()));
         };
         let w = WINDOW_LEN * WRENCH_DIM;
         let windows: Vec<&[f32]> = host.chunks_exact(w).collect();
@@ -376,10 +428,10 @@ impl FactEncoder {
         }
         let d = tokens[0].as_ref().map_or(0, Vec::len);
         let flat: Vec<f32> = tokens.into_iter().flatten().flatten().collect();
-        Tensor::from_data(
+        with_falls(Tensor::from_data(
             burn::tensor::TensorData::new(flat, [keys.len(), d]),
             &device,
-        )
+        ))
     }
 }
 
