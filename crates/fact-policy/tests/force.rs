@@ -31,6 +31,11 @@ fn methods() -> Vec<ForceMethod> {
     all[1..].to_vec()
 }
 
+/// The tiny policy with FACT as `f` sets it.
+fn tiny_fact(f: FactConfig) -> PolicyConfig {
+    PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false)
+}
+
 fn norm(c: &PolicyConfig) -> NormStats {
     NormStats::identity(c.state_dim, c.action_dim)
 }
@@ -123,7 +128,7 @@ fn force_grads(
 #[test]
 fn the_contact_gate_blocks_exactly_the_non_contact_gradients() {
     let device = Device::flex().autodiff();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let cfg = tiny_fact(FactConfig::default());
     let m = randomized(PolicyModel::new(&cfg, 1, &device), 3);
     // Sample 0 reads 0.2 N (no contact), sample 1 reads 6 N.
     let obs = vec![observation(&cfg, -0.2, 1), observation(&cfg, -6.0, 2)];
@@ -252,7 +257,7 @@ fn streaming_history_cache_with(pool: TcnPool, fall_feature: f32) {
         fall_feature,
         ..FactConfig::default()
     };
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false);
+    let cfg = tiny_fact(f);
     let build = || {
         let model = randomized(PolicyModel::new(&cfg, 1, &device), 8);
         fact_policy::Policy::new(model, norm(&cfg), device.clone())
@@ -341,7 +346,7 @@ fn a_click_that_keeps_the_window_mean_reaches_the_actions_only_through_the_curre
             current_token,
             ..FactConfig::default()
         };
-        let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false);
+        let cfg = tiny_fact(f);
         let model = randomized(PolicyModel::new(&cfg, 1, &device), 8);
         let policy = fact_policy::Policy::new(model, norm(&cfg), device.clone());
         let mut obs = observation(&cfg, -3.0, 1);
@@ -405,7 +410,7 @@ fn edited_checkpoint(
 #[test]
 fn a_format_1_checkpoint_reads_without_the_current_token() {
     use fact_policy::checkpoint::{Checkpoint, META_FORMAT};
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let cfg = tiny_fact(FactConfig::default());
     let dir = tempfile::tempdir().unwrap();
     // The same file as format 1 wrote it: no `current_token` in the config, format "1".
     let (new, old) = edited_checkpoint(&cfg, dir.path(), "old.safetensors", |_, meta| {
@@ -548,7 +553,7 @@ fn a_config_larger_than_its_weights_is_refused_before_allocating() {
 #[test]
 fn mutated_checkpoints_never_panic() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let cfg = tiny_fact(FactConfig::default());
     let (path, _) = edited_checkpoint(&cfg, dir.path(), "same.safetensors", |_, _| {});
     let base = std::fs::read(&path).unwrap();
     // Where the JSON header ends: mutations there hit the metadata and tensor table.
@@ -610,7 +615,7 @@ fn mutated_checkpoints_never_panic() {
 #[test]
 fn mutated_json_observations_never_panic() {
     let device = Device::flex();
-    let cfg = PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false);
+    let cfg = tiny_fact(FactConfig::default());
     let policy = fact_policy::Policy::new(
         randomized(PolicyModel::new(&cfg, 1, &device), 3),
         norm(&cfg),
@@ -700,13 +705,10 @@ fn every_force_method_name_reads_back_as_itself_and_others_are_refused_with_the_
 fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
     let device = Device::flex();
     let fact = |fall_feature| {
-        PolicyConfig::tiny().with_force(
-            ForceMethod::Fact(FactConfig {
-                fall_feature,
-                ..FactConfig::default()
-            }),
-            false,
-        )
+        tiny_fact(FactConfig {
+            fall_feature,
+            ..FactConfig::default()
+        })
     };
     let (plain_cfg, cfg) = (fact(0.0), fact(2.5));
     let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
@@ -773,13 +775,10 @@ fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
 fn the_force_action_head_reads_the_force_tokens_behind_the_gate_and_changes_no_action() {
     let device = Device::flex().autodiff();
     let fact = |predict_actions| {
-        PolicyConfig::tiny().with_force(
-            ForceMethod::Fact(FactConfig {
-                predict_actions,
-                ..FactConfig::default()
-            }),
-            false,
-        )
+        tiny_fact(FactConfig {
+            predict_actions,
+            ..FactConfig::default()
+        })
     };
     let (plain_cfg, cfg) = (fact(false), fact(true));
     let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
