@@ -135,13 +135,7 @@ pub fn probe_force(
 /// the highest sample before it. A seat's click, a slip or a let-go makes one; steady sliding
 /// does not.
 pub fn window_fall(window: &[f32]) -> f32 {
-    let mut high = f32::NEG_INFINITY;
-    let mut fall = 0.0f32;
-    for row in window.chunks_exact(fact_core::WRENCH_DIM) {
-        high = high.max(row[2]);
-        fall = fall.max(high - row[2]);
-    }
-    fall
+    fact_core::window_largest_fall(window, 2)
 }
 
 /// One F/T input of the fall probe, over its frames: what the chunk's executed actions do.

@@ -33,7 +33,7 @@ pub fn quantile_sorted(sorted: &[f32], q: f64) -> f64 {
     let t = pos - lo as f64;
     sorted[lo] as f64 * (1.0 - t) + sorted[hi] as f64 * t
 }
-pub use obs::{ActionChunk, ForceWindow, Image, Observation, window_mean};
+pub use obs::{ActionChunk, ForceWindow, Image, Observation, window_largest_fall, window_mean};
 pub use sample::{Batch, Sample, SampleSource};
 pub use task::TaskId;
 

@@ -166,6 +166,20 @@ pub fn window_mean(values: &[f32]) -> [f32; WRENCH_DIM] {
     m.map(|v| v / rows as f32)
 }
 
+/// The largest fall of component `axis` within a window given as rows of `WRENCH_DIM` values:
+/// how far a sample lies below the highest sample before it (0 for a steady or rising window).
+/// A seat's click, a slip or a let-go makes one in `fz`. [`ForceWindow::largest_fall`] is the
+/// same in f64, from a given starting peak.
+pub fn window_largest_fall(values: &[f32], axis: usize) -> f32 {
+    let mut peak = f32::NEG_INFINITY;
+    let mut fall = 0.0f32;
+    for row in values.chunks_exact(WRENCH_DIM) {
+        peak = peak.max(row[axis]);
+        fall = fall.max(peak - row[axis]);
+    }
+    fall
+}
+
 /// What the policy sees at one 15 Hz step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Observation {

@@ -858,6 +858,19 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     assert!(err.contains("localise") && err.contains("lora"), "{err}");
 }
 
+/// `cfg` changed by `change` fails validation with an error naming `field` and saying `want`.
+fn assert_refused(
+    cfg: &TrainConfig,
+    field: &str,
+    want: &str,
+    change: impl FnOnce(&mut TrainConfig),
+) {
+    let mut c = cfg.clone();
+    change(&mut c);
+    let err = c.validate().unwrap_err().to_string();
+    assert!(err.contains(field) && err.contains(want), "{err}");
+}
+
 /// The tiny FACT policy with the force action loss at weight 1, trained at a learning rate of
 /// 3e-3 with `warmup` steps of warm-up.
 fn force_aux_config(steps: u64, warmup: u64) -> TrainConfig {
@@ -954,14 +967,10 @@ fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
         ),
         (vec![1, 1], Some(1.0), "holds 1 twice".to_string()),
     ] {
-        let mut c = cfg.clone();
-        c.force_aux = weight;
-        c.force_aux_dims = Some(dims);
-        let err = c.validate().unwrap_err().to_string();
-        assert!(
-            err.contains("force_aux_dims") && err.contains(&want),
-            "{err}"
-        );
+        assert_refused(&cfg, "force_aux_dims", &want, |c| {
+            c.force_aux = weight;
+            c.force_aux_dims = Some(dims);
+        });
     }
     c.force_aux_steps = Some(policy.horizon);
     c.force_aux_dims = None;
@@ -972,14 +981,10 @@ fn force_token_action_prediction_trains_its_head_beside_the_flow_loss() {
         (0, Some(1.0), "must be 1..="),
         (policy.horizon + 1, Some(1.0), "must be 1..="),
     ] {
-        let mut c = cfg.clone();
-        c.force_aux = weight;
-        c.force_aux_steps = Some(k);
-        let err = c.validate().unwrap_err().to_string();
-        assert!(
-            err.contains("force_aux_steps") && err.contains(want),
-            "{err}"
-        );
+        assert_refused(&cfg, "force_aux_steps", want, |c| {
+            c.force_aux = weight;
+            c.force_aux_steps = Some(k);
+        });
     }
 }
 
@@ -1036,13 +1041,9 @@ fn force_pretraining_trains_the_force_encoder_alone_then_the_whole_model() {
         (0, Some(1.0), "must be 1..12"),
         (12, Some(1.0), "must be 1..12"),
     ] {
-        let mut c = cfg.clone();
-        c.force_aux = weight;
-        c.force_pretrain = Some(n);
-        let err = c.validate().unwrap_err().to_string();
-        assert!(
-            err.contains("force_pretrain") && err.contains(want),
-            "{err}"
-        );
+        assert_refused(&cfg, "force_pretrain", want, |c| {
+            c.force_aux = weight;
+            c.force_pretrain = Some(n);
+        });
     }
 }

@@ -347,18 +347,6 @@ impl FactEncoder {
     }
 }
 
-/// A window's largest fall of `fz` (channel 2) below its running maximum, in the window's
-/// units.
-fn fz_fall(window: &[f32]) -> f32 {
-    let mut peak = f32::NEG_INFINITY;
-    let mut fall = 0.0f32;
-    for sample in window.chunks_exact(WRENCH_DIM) {
-        peak = peak.max(sample[2]);
-        fall = fall.max(peak - sample[2]);
-    }
-    fall
-}
-
 impl FactEncoder {
     /// One token per window of `windows` (`(n, 27, 6)`, its host copy `host`), `(n, d_expert)`:
     /// the TCN's last (causal) step projected. With a [`WindowCache`](super::WindowCache) only
@@ -388,22 +376,22 @@ impl FactEncoder {
             };
             tok.forward(pooled)
         };
-        let with_falls = |t: Tensor<2>| -> Tensor<2> {
+        // The hand-made fall feature, on every channel of a window's token.
+        let fall = |w: &[f32]| self.fall_feature * fact_core::window_largest_fall(w, 2);
+        let w = WINDOW_LEN * WRENCH_DIM;
+        let Some(cache) = &input.cache else {
+            let t = encode(windows_dev.clone());
             if self.fall_feature == 0.0 {
                 return t;
             }
-            let falls: Vec<f32> = host
-                .chunks_exact(WINDOW_LEN * WRENCH_DIM)
-                .map(|w| self.fall_feature * fz_fall(w))
-                .collect();
+            let falls: Vec<f32> = host.chunks_exact(w).map(fall).collect();
             let n = falls.len();
             let device = t.device();
-            t + Tensor::<2>::from_data(burn::tensor::TensorData::new(falls, [n, 1]), &device)
+            return t + Tensor::<2>::from_data(
+                burn::tensor::TensorData::new(falls, [n, 1]),
+                &device,
+            );
         };
-        let Some(cache) = &input.cache else {
-            return with_falls(encode(windows_dev.clone()));
-        };
-        let w = WINDOW_LEN * WRENCH_DIM;
         let windows: Vec<&[f32]> = host.chunks_exact(w).collect();
         let keys: Vec<u64> = windows.iter().map(|v| super::WindowCache::key(v)).collect();
         let mut tokens: Vec<Option<Vec<f32>>> = keys.iter().map(|k| cache.get(*k)).collect();
@@ -421,17 +409,22 @@ impl FactEncoder {
             let fresh = fact_nn::to_vec(encode(batch));
             let d = fresh.len() / missing.len();
             for (j, &i) in missing.iter().enumerate() {
-                let t = fresh[j * d..(j + 1) * d].to_vec();
+                let mut t = fresh[j * d..(j + 1) * d].to_vec();
+                // Cached with the feature in, so a window seen before costs nothing more.
+                if self.fall_feature != 0.0 {
+                    let f = fall(windows[i]);
+                    t.iter_mut().for_each(|v| *v += f);
+                }
                 cache.insert(keys[i], t.clone());
                 tokens[i] = Some(t);
             }
         }
         let d = tokens[0].as_ref().map_or(0, Vec::len);
         let flat: Vec<f32> = tokens.into_iter().flatten().flatten().collect();
-        with_falls(Tensor::from_data(
+        Tensor::from_data(
             burn::tensor::TensorData::new(flat, [keys.len(), d]),
             &device,
-        ))
+        )
     }
 }
 
