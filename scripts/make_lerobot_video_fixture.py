@@ -18,6 +18,13 @@ which needs torch and torchvision:
     python3 -m venv /tmp/lr && /tmp/lr/bin/pip install lerobot-dataset==0.4.4 torch torchvision
     /tmp/lr/bin/python scripts/make_lerobot_video_fixture.py
 
+or with LeRobot itself (0.6.1 on PyPI, Python 3.12), into the second fixture beside it
+(`lerobot-video-0.6.1/`, its reference frames in `lerobot-video-0.6.1-decoded/`, decoded by
+LeRobot 0.6.1's own `decode_video_frames_pyav`):
+
+    python3.12 -m venv /tmp/lr6 && /tmp/lr6/bin/pip install "lerobot[dataset]==0.6.1"
+    /tmp/lr6/bin/python scripts/make_lerobot_video_fixture.py --out crates/fact-data/tests/fixtures/lerobot-video-0.6.1
+
 The output is committed; the tests need neither Python nor the network.
 
 With `--bench DIR` it writes a larger dataset of the same kind to DIR instead, for
@@ -84,10 +91,31 @@ def decode_like_lerobot(path, timestamps, tolerance_s):
     return np.stack(out)
 
 
+def lerobot_decoder():
+    """LeRobot's own PyAV decoder where the installed package has one (0.6), as uint8 frames
+    (height, width, 3); None for the standalone 0.4.4 package, whose decoder needs the
+    torchvision VideoReader that current torchvision lacks."""
+    try:
+        from lerobot.datasets.video_utils import decode_video_frames_pyav
+    except ImportError:
+        return None
+
+    def decode(path, timestamps, tolerance_s):
+        frames = decode_video_frames_pyav(path, timestamps, tolerance_s, return_uint8=True)
+        return frames.permute(0, 2, 3, 1).numpy()
+
+    return decode
+
+
 def main():
-    from ledataset.datasets.lerobot_dataset import LeRobotDataset
+    try:
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    except ImportError:
+        from ledataset.datasets.lerobot_dataset import LeRobotDataset
 
     global OUT, FPS, LENS, CAMERAS
+    if "--out" in sys.argv:
+        OUT = Path(sys.argv[sys.argv.index("--out") + 1]).resolve()
     bench = "--bench" in sys.argv
     if bench:
         OUT = Path(sys.argv[sys.argv.index("--bench") + 1]).resolve()
@@ -125,6 +153,7 @@ def main():
 
     # Every frame as LeRobot decodes it, at the timestamps its loader asks for.
     loaded = LeRobotDataset("fact/lerobot-video-fixture", root=OUT, video_backend="pyav")
+    decode = lerobot_decoder() or decode_like_lerobot
     out = {}
     for k in CAMERAS:
         frames = []
@@ -133,13 +162,13 @@ def main():
             start = ep[f"videos/{k}/from_timestamp"]
             path = loaded.root / loaded.meta.get_video_file_path(e, k)
             ts = [start + f / FPS for f in range(n)]
-            frames.append(decode_like_lerobot(path, ts, loaded.tolerance_s))
+            frames.append(decode(path, ts, loaded.tolerance_s))
         out[k] = np.concatenate(frames)
         # What was written, for the record: how far the AV1 round trip is from the source.
         src = np.stack([picture(*CAMERAS[k], e, f, list(CAMERAS).index(k)) for e, n in enumerate(LENS) for f in range(n)])
         d = np.abs(out[k].astype(int) - src.astype(int))
         print(f"{k}: AV1 round trip, max |diff| {d.max()}, mean {d.mean():.2f}", file=sys.stderr)
-    dec = OUT.parent / "lerobot-video-decoded"
+    dec = OUT.parent / f"{OUT.name}-decoded"
     if dec.exists():
         shutil.rmtree(dec)
     dec.mkdir()

@@ -1,7 +1,8 @@
-//! A dataset written by LeRobot's own writer (`scripts/make_lerobot_video_fixture.py`,
-//! `lerobot-dataset` 0.4.4): two cameras as AV1 video in MP4 of two sizes, several episodes
-//! per video file, its own feature names, a 7-wide state, a 4-wide action and one (6,) F/T
-//! reading per frame. Read as LeRobot reads it, frame for frame.
+//! Datasets written by LeRobot's own writer (`scripts/make_lerobot_video_fixture.py`), once by
+//! the standalone `lerobot-dataset` 0.4.4 and once by LeRobot 0.6.1: two cameras as AV1 video
+//! in MP4 of two sizes, several episodes per video file, its own feature names, a 7-wide
+//! state, a 4-wide action and one (6,) F/T reading per frame. Read as LeRobot reads it, frame
+//! for frame.
 
 use std::path::{Path, PathBuf};
 
@@ -14,8 +15,19 @@ const CAMERAS: [(&str, [usize; 2]); 2] = [
     ("observation.images.hand", [32, 32]),
 ];
 
+/// The fixtures, by the writer that made them: (folder under `tests/fixtures`, writer).
+const FIXTURES: [(&str, &str); 2] = [
+    ("lerobot-video", "lerobot-dataset 0.4.4"),
+    ("lerobot-video-0.6.1", "LeRobot 0.6.1"),
+];
+
+fn fixtures_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures")
+}
+
+/// The 0.4.4 fixture, for the tests that change a copy of it.
 fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot-video")
+    fixtures_dir().join(FIXTURES[0].0)
 }
 
 fn map() -> FeatureMap {
@@ -29,7 +41,14 @@ fn map() -> FeatureMap {
 
 #[test]
 fn lerobots_video_dataset_reads_with_its_own_names() {
-    let ds = Dataset::open_with(&fixture(), &map()).unwrap();
+    for (name, writer) in FIXTURES {
+        eprintln!("{name} (written by {writer})");
+        reads_with_its_own_names(&fixtures_dir().join(name));
+    }
+}
+
+fn reads_with_its_own_names(fixture: &Path) {
+    let ds = Dataset::open_with(fixture, &map()).unwrap();
     assert_eq!(ds.len(), LENS.iter().sum::<usize>());
     let m = ds.mapping();
     // No cameras named: every image or video feature, sorted by name.
@@ -67,9 +86,15 @@ fn lerobots_video_dataset_reads_with_its_own_names() {
 /// port), so the difference is the YUV to RGB conversion's fixed-point rounding alone.
 #[test]
 fn decoded_frames_match_lerobots_to_two_levels() {
-    let ds = Dataset::open_with(&fixture(), &map()).unwrap();
-    let decoded =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/lerobot-video-decoded");
+    for (name, writer) in FIXTURES {
+        eprintln!("{name} (written by {writer})");
+        let decoded = fixtures_dir().join(format!("{name}-decoded"));
+        match_lerobots_frames(&fixtures_dir().join(name), &decoded);
+    }
+}
+
+fn match_lerobots_frames(fixture: &Path, decoded: &Path) {
+    let ds = Dataset::open_with(fixture, &map()).unwrap();
     for (c, (key, [h, w])) in CAMERAS.iter().enumerate() {
         let want = std::fs::read(decoded.join(format!("{key}.rgb"))).unwrap();
         let n = h * w * 3;

@@ -347,20 +347,28 @@ fn a_preset_trains_and_samples_at_the_datasets_widths_with_and_without_ft() {
     }
 }
 
-/// The dataset LeRobot's own writer made (fact-data's video fixture: AV1 cameras of two sizes,
-/// a 7-wide state, a 4-wide action, one (6,) F/T reading per frame) trains FACT for a few
-/// steps and samples 4-wide actions.
+/// The datasets LeRobot's own writers made (fact-data's video fixtures, by `lerobot-dataset`
+/// 0.4.4 and by LeRobot 0.6.1: AV1 cameras of two sizes, a 7-wide state, a 4-wide action, one
+/// (6,) F/T reading per frame) train FACT for a few steps and sample 4-wide actions.
 #[test]
 fn lerobots_own_video_dataset_trains_fact_and_samples() {
-    let fixture =
-        Path::new(env!("CARGO_MANIFEST_DIR")).join("../fact-data/tests/fixtures/lerobot-video");
+    for name in ["lerobot-video", "lerobot-video-0.6.1"] {
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../fact-data/tests/fixtures")
+            .join(name);
+        eprintln!("{name}");
+        trains_fact_and_samples(&fixture);
+    }
+}
+
+fn trains_fact_and_samples(fixture: &Path) {
     let features = FeatureMap {
         cameras: Vec::new(),
         state: "observation.joints".into(),
         action: "action".into(),
         wrench: Some("observation.ft".into()),
     };
-    let mut cfg = config(&fixture, features, true, 4);
+    let mut cfg = config(fixture, features, true, 4);
     fit_to_data(&mut cfg).unwrap();
     let pc = cfg.policy_config().unwrap();
     assert_eq!((pc.state_dim, pc.action_dim, pc.vision.cameras), (7, 4, 2));
