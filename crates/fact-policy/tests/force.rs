@@ -241,20 +241,22 @@ fn added_parameters_match_the_built_encoders_and_the_papers_sizes() {
 
 #[test]
 fn streaming_history_cache_gives_the_same_actions_and_encodes_only_new_windows() {
-    for (pool, fall_feature) in [
-        (TcnPool::Last, 0.0),
-        (TcnPool::Max, 0.0),
-        (TcnPool::Last, 2.0),
+    for (pool, fall_feature, fall_gamma) in [
+        (TcnPool::Last, 0.0, 0.0),
+        (TcnPool::Max, 0.0, 0.0),
+        (TcnPool::Last, 2.0, 0.0),
+        (TcnPool::Last, 0.0, 2.0),
     ] {
-        streaming_history_cache_with(pool, fall_feature);
+        streaming_history_cache_with(pool, fall_feature, fall_gamma);
     }
 }
 
-fn streaming_history_cache_with(pool: TcnPool, fall_feature: f32) {
+fn streaming_history_cache_with(pool: TcnPool, fall_feature: f32, fall_gamma: f32) {
     let device = Device::flex();
     let f = FactConfig {
         pool,
         fall_feature,
+        fall_gamma,
         ..FactConfig::default()
     };
     let cfg = tiny_fact(f);
@@ -299,11 +301,12 @@ fn streaming_history_cache_with(pool: TcnPool, fall_feature: f32) {
 fn cached_sampling_matches_the_joint_network_for_every_force_method() {
     let device = Device::flex();
     // FACT's options beside the defaults: max-pooled TCN steps, the action head, the fall
-    // feature.
+    // feature, the click latch.
     let options = ForceMethod::Fact(FactConfig {
         pool: TcnPool::Max,
         predict_actions: true,
         fall_feature: 2.0,
+        fall_gamma: 2.0,
         ..FactConfig::default()
     });
     for method in methods().into_iter().chain([options]) {
@@ -768,6 +771,77 @@ fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
         };
         let err = bad.validate(&cfg.force_dims()).unwrap_err();
         assert_eq!(err.0, "force.fall_feature", "{fall_feature} {history}");
+    }
+}
+
+/// `fall_gamma = w` widens the contact-state MLP's first layer by one input, the click latch:
+/// a click anywhere in the history moves delta-gamma (and wherever it lies, by the same
+/// amount), where without the latch a history click leaves delta-gamma as it was; the setting
+/// is refused where it cannot apply.
+#[test]
+fn the_click_latch_brings_a_history_click_into_delta_gamma() {
+    let device = Device::flex();
+    let fact = |fall_gamma| {
+        tiny_fact(FactConfig {
+            fall_gamma,
+            ..FactConfig::default()
+        })
+    };
+    let (plain_cfg, cfg) = (fact(0.0), fact(2.0));
+    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
+    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+    assert_eq!(unmatched, ["force.Fact.state1.weight"]);
+    let m = randomized(m, 4);
+    // A rising push; one window with a 2 N click for three samples, as the oldest of the
+    // history or its third newest, or none.
+    let push = observation(&cfg, -3.0, 4);
+    let mut click = push.history[HISTORY_LEN - 3].clone();
+    for i in 10..13 {
+        click.0[i * WRENCH_DIM + 2] -= 2.0;
+    }
+    let clicked = |k: usize| {
+        let mut o = push.clone();
+        o.history[k] = click.clone();
+        o
+    };
+    let (old, new) = (clicked(0), clicked(HISTORY_LEN - 3));
+    let delta_gamma = |m: &PolicyModel, c: &PolicyConfig, o: &Observation| {
+        let input = prepare_input(c, &norm(c), &[o], &[0], &device).unwrap();
+        to_vec(m.conditioning(&input).delta_gamma.unwrap())
+    };
+    let gap = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    let (steady, at_old, at_new) = (
+        delta_gamma(&m, &cfg, &push),
+        delta_gamma(&m, &cfg, &old),
+        delta_gamma(&m, &cfg, &new),
+    );
+    assert!(
+        gap(&steady, &at_new) > 1e-3,
+        "the latch does not move delta-gamma"
+    );
+    assert!(
+        gap(&at_old, &at_new) < 1e-6,
+        "the latch depends on where the click lies"
+    );
+    assert_eq!(
+        delta_gamma(&plain, &plain_cfg, &push),
+        delta_gamma(&plain, &plain_cfg, &new),
+        "without the latch a history click reaches delta-gamma"
+    );
+    // Refused where it cannot apply, naming the field.
+    for (fall_gamma, current) in [(-1.0, true), (f32::INFINITY, true), (1.0, false)] {
+        let bad = FactConfig {
+            fall_gamma,
+            current,
+            ..FactConfig::default()
+        };
+        let err = bad.validate(&cfg.force_dims()).unwrap_err();
+        assert_eq!(err.0, "force.fall_gamma", "{fall_gamma} {current}");
     }
 }
 

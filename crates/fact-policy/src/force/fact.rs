@@ -69,6 +69,14 @@ pub struct FactConfig {
     /// from a hundred demonstrations (`reports/fall-probe/`). 0 (the default) adds nothing.
     #[serde(skip_serializing_if = "is_zero")]
     pub fall_feature: f32,
+    /// A hand-made click latch on the contact-state path: its MLP reads, beside the current
+    /// window's mean, this many times the largest fall of `fz` (as in
+    /// [`fall_feature`](Self::fall_feature)) over the current window and the 30 history
+    /// windows, so "a click in the last two seconds" reaches every adaptive norm's scale
+    /// through delta-gamma, without the history tokens' attention. Not in the paper. 0 (the
+    /// default) adds nothing and keeps the MLP's first layer `(6, hidden)`.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub fall_gamma: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -107,6 +115,7 @@ impl Default for FactConfig {
             predict_actions: false,
             pool: TcnPool::Last,
             fall_feature: 0.0,
+            fall_gamma: 0.0,
         }
     }
 }
@@ -120,6 +129,11 @@ impl FactConfig {
         } else {
             0
         }
+    }
+
+    /// Inputs of the contact-state MLP: the window's 6 means, and the click latch.
+    fn state_inputs(&self) -> usize {
+        WRENCH_DIM + usize::from(self.fall_gamma > 0.0)
     }
 
     fn hidden(&self, c: &ForceDims) -> usize {
@@ -195,6 +209,18 @@ impl MethodSpec for FactConfig {
                 "the feature is added to the history tokens: it needs history = true".into(),
             ));
         }
+        if !self.fall_gamma.is_finite() || self.fall_gamma < 0.0 {
+            return Err((
+                "force.fall_gamma",
+                format!("must be a finite weight >= 0, got {}", self.fall_gamma),
+            ));
+        }
+        if self.fall_gamma > 0.0 && !self.current {
+            return Err((
+                "force.fall_gamma",
+                "the latch is read by the contact-state MLP: it needs current = true".into(),
+            ));
+        }
         if self.contact_threshold.is_nan() || self.contact_threshold < 0.0 {
             return Err((
                 "force.contact_threshold",
@@ -209,7 +235,7 @@ impl MethodSpec for FactConfig {
         let de = u(dims.d_expert);
         let hidden = u(self.hidden(dims));
         let current = if self.current {
-            u(WRENCH_DIM) * hidden + hidden * hidden + hidden * de
+            u(self.state_inputs()) * hidden + hidden * hidden + hidden * de
         } else {
             0
         };
@@ -263,6 +289,9 @@ pub struct FactEncoder {
     /// The weight of the hand-made fall feature ([`FactConfig::fall_feature`]).
     #[module(skip)]
     pub fall_feature: f32,
+    /// The weight of the click latch ([`FactConfig::fall_gamma`]).
+    #[module(skip)]
+    pub fall_gamma: f32,
 }
 
 impl FactEncoder {
@@ -271,7 +300,7 @@ impl FactEncoder {
         let h = f.hidden(c);
         let (state1, state2, w_gamma) = if f.current {
             (
-                Some(Linear::new(init, WRENCH_DIM, h, true)),
+                Some(Linear::new(init, f.state_inputs(), h, true)),
                 Some(Linear::new(init, h, h, true)),
                 Some(Linear::zeros(init, h, c.d_expert, true)),
             )
@@ -314,6 +343,7 @@ impl FactEncoder {
             current_token: f.current_token && f.history,
             pool: f.pool,
             fall_feature: f.fall_feature,
+            fall_gamma: f.fall_gamma,
         }
     }
 
@@ -324,7 +354,7 @@ impl FactEncoder {
         if f.current {
             v.push((
                 "force.fact.current",
-                Linear::count(WRENCH_DIM, h, true)
+                Linear::count(f.state_inputs(), h, true)
                     + Linear::count(h, h, true)
                     + Linear::count(h, c.d_expert, true),
             ));
@@ -429,6 +459,24 @@ impl FactEncoder {
 }
 
 impl FactEncoder {
+    /// Per sample, `fall_gamma` times the largest fall of `fz` over its 30 history windows and
+    /// its current window ([`FactConfig::fall_gamma`]).
+    fn click_latch(&self, input: &WrenchInput, b: usize) -> Vec<f32> {
+        let w = WINDOW_LEN * WRENCH_DIM;
+        let fall = |v: &[f32]| fact_core::window_largest_fall(v, 2);
+        let history = input.history_host.chunks_exact(w * HISTORY_LEN);
+        let current = input.current_host.chunks_exact(w);
+        let latch: Vec<f32> = history
+            .zip(current)
+            .map(|(h, c)| {
+                let past = h.chunks_exact(w).map(fall).fold(0.0f32, f32::max);
+                self.fall_gamma * past.max(fall(c))
+            })
+            .collect();
+        debug_assert_eq!(latch.len(), b);
+        latch
+    }
+
     /// The force action head's chunk `(batch, horizon * action_dim)` from the encoder's
     /// (gated) tokens `(batch, n, d_expert)`; None without the head.
     pub fn predict_actions(&self, tokens: &Tensor<3>) -> Option<Tensor<2>> {
@@ -447,7 +495,16 @@ impl ForceEncoder for FactEncoder {
         let delta_gamma = match (&self.state1, &self.state2, &self.w_gamma) {
             (Some(l1), Some(l2), Some(wg)) => {
                 let mean: Tensor<2> = input.current.clone().mean_dim(1).reshape([b, WRENCH_DIM]);
-                let h = silu(l2.forward(silu(l1.forward(mean))));
+                let x = if self.fall_gamma == 0.0 {
+                    mean
+                } else {
+                    let latch = Tensor::<2>::from_data(
+                        burn::tensor::TensorData::new(self.click_latch(input, b), [b, 1]),
+                        &mean.device(),
+                    );
+                    Tensor::cat(vec![mean, latch], 1)
+                };
+                let h = silu(l2.forward(silu(l1.forward(x))));
                 Some(contact_gate(wg.forward(h), mask))
             }
             _ => None,
