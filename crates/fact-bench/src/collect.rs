@@ -77,6 +77,7 @@ pub(crate) fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
         simulator: Some(serde_json::json!({ "env": cfg })),
+        video: false,
     }
 }
 
@@ -100,6 +101,15 @@ pub fn default_workers() -> usize {
     std::thread::available_parallelism().map_or(2, |n| n.get())
 }
 
+/// How a collection writes: without a progress bar, and with the cameras as video.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct CollectOptions {
+    /// No progress bar or resume message.
+    pub quiet: bool,
+    /// The cameras as AV1 MP4 video ([`DatasetSpec::video`]) instead of PNG images.
+    pub video: bool,
+}
+
 /// Records `episodes` demonstrations into `out` with `workers` threads; resumes a staged run.
 /// Returns the wall time and the outcomes.
 pub fn collect_into(
@@ -109,7 +119,7 @@ pub fn collect_into(
     out: &Path,
     workers: usize,
     cfg: EnvConfig,
-    quiet: bool,
+    options: CollectOptions,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
     let make: &Recorders = &|| Ok(Box::new(move |env: &mut Env, s| demonstrate(env, task, s)));
     let run = Recording {
@@ -118,9 +128,12 @@ pub fn collect_into(
         seed,
         out,
         workers,
-        spec: spec(&cfg, task, seed),
+        spec: DatasetSpec {
+            video: options.video,
+            ..spec(&cfg, task, seed)
+        },
         cfg,
-        quiet,
+        quiet: options.quiet,
         what: "collect",
     };
     run.record(make)

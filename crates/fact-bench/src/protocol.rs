@@ -753,7 +753,7 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
                 &dir,
                 opt.workers,
                 p.env(),
-                false,
+                crate::collect::CollectOptions::default(),
             )?;
             log_time(&layout, "collection", task.name(), t)?;
         }

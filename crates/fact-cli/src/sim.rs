@@ -12,7 +12,7 @@ use fact_data::Dataset;
 use fact_sim::{Env, EnvConfig};
 use serde::Serialize;
 
-use fact_bench::collect::{collect_into, default_workers, demonstrate};
+use fact_bench::collect::{CollectOptions, collect_into, default_workers, demonstrate};
 use fact_bench::plot::{self, Panel, Series};
 
 /// Collection settings.
@@ -44,6 +44,10 @@ pub struct CollectArgs {
     /// pose) or `reference` (the controller's reference: a delta of the commanded target).
     #[arg(long, default_value_t = fact_sim::ActionFrame::Measured)]
     action_frame: fact_sim::ActionFrame,
+    /// Store the cameras as AV1 video in MP4, as LeRobot records by default (one file per
+    /// episode and camera), instead of PNG images in the data files.
+    #[arg(long)]
+    video: bool,
 }
 
 /// `fact dagger` settings.
@@ -222,7 +226,10 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
             },
             ..Default::default()
         },
-        false,
+        CollectOptions {
+            quiet: false,
+            video: a.video,
+        },
     )?;
     report_outcomes(&a.out, task, &outcomes, wall, workers, "the demonstrator");
     Ok(ExitCode::SUCCESS)
@@ -552,7 +559,10 @@ pub fn bench_sim(a: BenchSimArgs) -> Result<ExitCode> {
                 &dir,
                 a.workers,
                 EnvConfig::default(),
-                true,
+                CollectOptions {
+                    quiet: true,
+                    video: false,
+                },
             )?;
             let _ = std::fs::remove_dir_all(&dir);
             (

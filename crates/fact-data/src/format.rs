@@ -11,8 +11,10 @@ pub const CODEBASE_VERSION: &str = "v3.0";
 pub const CHUNKS_SIZE: usize = 1000;
 /// Data files roll over at about this size (MB).
 pub const DATA_FILES_SIZE_MB: usize = 100;
-/// Video files roll over at this size (MB); fact writes no videos.
+/// Video files roll over at this size (MB); fact writes one video file per episode and camera.
 pub const VIDEO_FILES_SIZE_MB: usize = 200;
+/// The video file path template.
+pub const VIDEO_PATH: &str = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 /// The data file path template.
 pub const DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 /// The robot.
@@ -25,6 +27,11 @@ pub const STAGING: &str = ".staging";
 /// `data/chunk-XXX/file-YYY.parquet`.
 pub fn data_file(root: &Path, chunk: usize, file: usize) -> PathBuf {
     root.join(format!("data/chunk-{chunk:03}/file-{file:03}.parquet"))
+}
+
+/// `videos/KEY/chunk-XXX/file-YYY.mp4`.
+pub fn video_file(root: &Path, key: &str, chunk: usize, file: usize) -> PathBuf {
+    root.join(format!("videos/{key}/chunk-{chunk:03}/file-{file:03}.mp4"))
 }
 
 /// `meta/episodes/chunk-XXX/file-YYY.parquet`.

@@ -18,6 +18,7 @@ mod reader;
 mod source;
 pub mod stats;
 pub mod video;
+pub mod video_write;
 mod writer;
 
 pub use error::DataError;

@@ -79,6 +79,10 @@ pub struct DatasetSpec {
     /// dataset.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recording: Option<serde_json::Value>,
+    /// Store the cameras as AV1 video in MP4 (LeRobot's default, `dtype: "video"`, one file
+    /// per episode and camera; [`crate::video_write`]) instead of PNG images in the data files.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub video: bool,
 }
 
 /// The episode metadata stored in a staged file.
@@ -195,6 +199,13 @@ impl DatasetWriter {
             .join(format!("episode-{index:06}.parquet"))
     }
 
+    /// A staged episode's video of camera `cam` (video datasets only).
+    fn staged_video(&self, index: usize, cam: &str) -> PathBuf {
+        self.root
+            .join(STAGING)
+            .join(format!("episode-{index:06}.{cam}.mp4"))
+    }
+
     /// Indices of the episodes already staged.
     pub fn staged(&self) -> Result<Vec<usize>, DataError> {
         let dir = self.root.join(STAGING);
@@ -276,15 +287,27 @@ impl DatasetWriter {
                 .collect(),
         };
         let mut cols: Vec<ArrayRef> = Vec::new();
-        let mut pngs: Vec<Vec<Vec<u8>>> = vec![Vec::new(); CAMERAS.len()];
-        for f in &ep.frames {
-            for (c, img) in f.images.iter().enumerate() {
-                pngs[c].push(encode_png(img)?);
+        if self.spec.video {
+            // The videos first: the staged parquet file marks the episode whole.
+            for (c, cam) in CAMERAS.iter().enumerate() {
+                let frames: Vec<Image> = ep.frames.iter().map(|f| f.images[c].clone()).collect();
+                crate::video_write::encode_mp4(
+                    &self.staged_video(index, cam),
+                    &frames,
+                    self.spec.fps,
+                )?;
             }
-        }
-        for p in &pngs {
-            let refs: Vec<&[u8]> = p.iter().map(Vec::as_slice).collect();
-            cols.push(columns::images(&refs));
+        } else {
+            let mut pngs: Vec<Vec<Vec<u8>>> = vec![Vec::new(); CAMERAS.len()];
+            for f in &ep.frames {
+                for (c, img) in f.images.iter().enumerate() {
+                    pngs[c].push(encode_png(img)?);
+                }
+            }
+            for p in &pngs {
+                let refs: Vec<&[u8]> = p.iter().map(Vec::as_slice).collect();
+                cols.push(columns::images(&refs));
+            }
         }
         let n = ep.frames.len();
         cols.push(columns::vectors(
@@ -314,15 +337,18 @@ impl DatasetWriter {
             (0..n).map(|i| i as f32 / fps),
         )));
         cols.push(Arc::new(Int64Array::from_iter_values(0..n as i64)));
-        let names = [
-            CAMERAS[0],
-            CAMERAS[1],
-            keys::STATE,
-            keys::WRENCH,
-            keys::ACTION,
-            "timestamp",
-            "frame_index",
-        ];
+        let cameras: &[&str] = if self.spec.video { &[] } else { &CAMERAS };
+        let names: Vec<&str> = cameras
+            .iter()
+            .copied()
+            .chain([
+                keys::STATE,
+                keys::WRENCH,
+                keys::ACTION,
+                "timestamp",
+                "frame_index",
+            ])
+            .collect();
         let all = self.frame_fields();
         let fields: Vec<Field> = names
             .iter()
@@ -350,8 +376,10 @@ impl DatasetWriter {
     /// The data file's columns, sorted by name: the order `info.json`'s `features` object has
     /// (serde_json keeps object keys sorted), which LeRobot's episode-subset loading requires
     /// the parquet columns to match.
+    /// A video dataset's data files hold no camera columns.
     fn frame_fields(&self) -> Vec<Field> {
-        let mut f: Vec<Field> = CAMERAS
+        let cameras: &[&str] = if self.spec.video { &[] } else { &CAMERAS };
+        let mut f: Vec<Field> = cameras
             .iter()
             .map(|c| Field::new(*c, image_type(), true))
             .collect();
@@ -379,7 +407,17 @@ impl DatasetWriter {
         let [h, w] = self.spec.image_size;
         let mut m = serde_json::Map::new();
         for c in CAMERAS {
-            m.insert(c.into(), json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]}));
+            let mut f = json!({"dtype": "image", "shape": [h, w, 3], "names": ["height", "width", "channels"]});
+            if self.spec.video {
+                // As LeRobot's writer describes its videos.
+                f["dtype"] = json!("video");
+                f["info"] = json!({
+                    "video.height": h, "video.width": w, "video.codec": "av1",
+                    "video.pix_fmt": "yuv420p", "video.is_depth_map": false,
+                    "video.fps": self.spec.fps, "video.channels": 3, "has_audio": false,
+                });
+            }
+            m.insert(c.into(), f);
         }
         m.insert(keys::STATE.into(), json!({"dtype": "float32", "shape": [self.spec.state_names.len()], "names": self.spec.state_names}));
         m.insert(
@@ -482,8 +520,24 @@ impl DatasetWriter {
             }
             let mut png_bytes = 0;
             for (c, cam) in CAMERAS.iter().enumerate() {
-                for png in columns::read_images(columns::column(&batch, cam, &p)?, &p, cam)? {
-                    png_bytes += png.len();
+                if self.spec.video {
+                    // Copied, not moved: a finalize killed half-way runs again from staging.
+                    let to = format::video_file(
+                        &self.root,
+                        cam,
+                        e / format::CHUNKS_SIZE,
+                        e % format::CHUNKS_SIZE,
+                    );
+                    let from = self.staged_video(e, cam);
+                    let bytes = std::fs::read(&from).map_err(io(&from))?;
+                    if let Some(dir) = to.parent() {
+                        std::fs::create_dir_all(dir).map_err(io(dir))?;
+                    }
+                    atomic_write(&to, &bytes)?;
+                } else {
+                    for png in columns::read_images(columns::column(&batch, cam, &p)?, &p, cam)? {
+                        png_bytes += png.len();
+                    }
                 }
                 let hist = meta.images.get(c).ok_or_else(|| DataError::Dataset {
                     path: p.clone(),
@@ -552,6 +606,7 @@ impl DatasetWriter {
                 failure: meta.failure,
                 seed: meta.seed,
                 stats: ep_stats,
+                video_seconds: self.spec.video.then(|| n as f64 / self.spec.fps as f64),
             });
             frames_total += n;
         }
@@ -592,7 +647,7 @@ impl DatasetWriter {
             "fps": self.spec.fps,
             "splits": {"train": format!("0:{}", ep_rows.len())},
             "data_path": format::DATA_PATH,
-            "video_path": null,
+            "video_path": if self.spec.video { json!(format::VIDEO_PATH) } else { Value::Null },
             "features": self.features_json(),
         });
         if let Some(sim) = &self.spec.simulator {
@@ -647,6 +702,9 @@ struct EpisodeRow {
     failure: Option<String>,
     seed: u64,
     stats: [(&'static str, EpStats); 3],
+    /// A video dataset's episode length in seconds (its videos, one file per episode, run
+    /// from 0 to this).
+    video_seconds: Option<f64>,
 }
 
 fn open_writer(path: &Path, schema: Arc<Schema>) -> Result<ArrowWriter<File>, DataError> {
@@ -764,6 +822,46 @@ fn write_episodes(root: &Path, rows: &[EpisodeRow]) -> Result<(), DataError> {
         )),
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
     ];
+    // Where each episode's videos lie: file `episode_index` of its camera, from its start.
+    if rows.iter().all(|r| r.video_seconds.is_some()) && !rows.is_empty() {
+        for cam in CAMERAS {
+            for (name, col) in [
+                (
+                    "chunk_index",
+                    i64s(&|r| (r.index / format::CHUNKS_SIZE) as i64),
+                ),
+                (
+                    "file_index",
+                    i64s(&|r| (r.index % format::CHUNKS_SIZE) as i64),
+                ),
+            ] {
+                fields.push(Field::new(
+                    format!("videos/{cam}/{name}"),
+                    DataType::Int64,
+                    true,
+                ));
+                cols.push(col);
+            }
+            for (name, f) in [
+                (
+                    "from_timestamp",
+                    (|_: &EpisodeRow| 0.0) as fn(&EpisodeRow) -> f64,
+                ),
+                ("to_timestamp", |r: &EpisodeRow| {
+                    r.video_seconds.unwrap_or(0.0)
+                }),
+            ] {
+                fields.push(Field::new(
+                    format!("videos/{cam}/{name}"),
+                    DataType::Float64,
+                    true,
+                ));
+                cols.push(Arc::new(arrow_array::Float64Array::from_iter_values(
+                    rows.iter().map(f),
+                )));
+            }
+        }
+    }
     // Flattened per-episode stats, `stats/{feature}/{stat}`.
     for (k, (feature, _)) in rows
         .first()

@@ -17,6 +17,7 @@ fn spec_with_simulator(simulator: Option<serde_json::Value>) -> DatasetSpec {
         action_names: (0..2).map(|i| format!("a{i}")).collect(),
         simulator,
         recording: None,
+        video: false,
     }
 }
 
@@ -281,6 +282,120 @@ fn a_killed_collection_resumes_and_the_bytes_are_reproducible() {
     assert!(
         msg.contains("image_size [8,6] (this collection: [4,4])"),
         "{msg}"
+    );
+}
+
+/// An episode whose pictures are smooth (gradients that move with the frame), which AV1 keeps
+/// close, with `episode`'s values.
+fn smooth_episode(e: usize, len: usize, [h, w]: [usize; 2]) -> EpisodeRecord {
+    let mut ep = episode(e, len);
+    for (f, frame) in ep.frames.iter_mut().enumerate() {
+        for (c, img) in frame.images.iter_mut().enumerate() {
+            let rgb = (0..h * w)
+                .flat_map(|i| {
+                    let (r, x) = (i / w, i % w);
+                    [
+                        (x * 200 / w + 6 * f) as u8,
+                        (r * 200 / h + 20 * e) as u8,
+                        (60 + 90 * c) as u8,
+                    ]
+                })
+                .collect();
+            *img = Image::new(h, w, rgb).unwrap();
+        }
+    }
+    ep
+}
+
+/// `video = true` stores the cameras as AV1 MP4 files, one per episode and camera, described
+/// as LeRobot describes its videos; the dataset reads back with the same values and frames
+/// within AV1's loss, resumes after a kill, and gives the same bytes again.
+#[test]
+fn a_video_dataset_round_trips_resumes_and_is_reproducible() {
+    let size = [16, 24];
+    let vspec = || DatasetSpec {
+        video: true,
+        image_size: size,
+        ..spec()
+    };
+    let lens = [4, 2, 3];
+    let write_video = |root: &Path, kill: bool| {
+        if kill {
+            let w = DatasetWriter::create(root, vspec()).unwrap();
+            w.stage(0, &smooth_episode(0, lens[0], size)).unwrap();
+            w.stage(1, &smooth_episode(1, lens[1], size)).unwrap();
+        }
+        let w = DatasetWriter::create(root, vspec()).unwrap();
+        assert_eq!(w.staged().unwrap().len(), if kill { 2 } else { 0 });
+        for (e, &n) in lens.iter().enumerate().skip(if kill { 2 } else { 0 }) {
+            w.stage(e, &smooth_episode(e, n, size)).unwrap();
+        }
+        w.finalize().unwrap();
+    };
+    let (a, b) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    write_video(a.path(), true);
+    write_video(b.path(), false);
+    let info: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(a.path().join("meta/info.json")).unwrap()).unwrap();
+    let cam = &info["features"]["observation.images.wrist"];
+    assert_eq!(cam["dtype"], "video");
+    assert_eq!(cam["info"]["video.codec"], "av1");
+    assert_eq!(cam["info"]["video.pix_fmt"], "yuv420p");
+    assert!(info["video_path"].as_str().unwrap().contains("{video_key}"));
+    let mut files = vec![
+        "meta/info.json".to_string(),
+        "meta/episodes/chunk-000/file-000.parquet".into(),
+        "data/chunk-000/file-000.parquet".into(),
+    ];
+    for cam in ["observation.images.exterior", "observation.images.wrist"] {
+        for e in 0..lens.len() {
+            files.push(format!("videos/{cam}/chunk-000/file-{e:03}.mp4"));
+        }
+    }
+    for f in &files {
+        assert_eq!(
+            std::fs::read(a.path().join(f)).unwrap(),
+            std::fs::read(b.path().join(f)).unwrap(),
+            "{f}"
+        );
+    }
+    let ds = Dataset::open(a.path()).unwrap();
+    assert!(
+        ds.mapping()
+            .cameras
+            .iter()
+            .all(|c| c.video && c.shape == size)
+    );
+    assert_eq!(
+        ds.episodes()
+            .iter()
+            .map(|e| e.frames.len())
+            .collect::<Vec<_>>(),
+        lens
+    );
+    let mut worst = 0.0f64;
+    for (e, ep) in ds.episodes().iter().enumerate() {
+        let rec = smooth_episode(e, ep.frames.len(), size);
+        for (f, frame) in ep.frames.clone().enumerate() {
+            assert_eq!(ds.state(frame), rec.frames[f].state.as_slice());
+            assert_eq!(ds.action(frame), rec.frames[f].action.as_slice());
+            assert_eq!(ds.wrench(frame), rec.frames[f].wrench.0.as_slice());
+            for c in 0..2 {
+                let got = fact_data::decode_png(ds.png(c, frame), "t").unwrap();
+                let want = &rec.frames[f].images[c];
+                let sum: u64 = got
+                    .rgb
+                    .iter()
+                    .zip(&want.rgb)
+                    .map(|(x, y)| u64::from(x.abs_diff(*y)))
+                    .sum();
+                worst = worst.max(sum as f64 / want.rgb.len() as f64);
+            }
+        }
+    }
+    assert!(
+        worst < 4.0,
+        "mean |decoded - recorded| up to {worst} levels a frame"
     );
 }
 

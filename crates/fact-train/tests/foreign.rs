@@ -32,6 +32,7 @@ fn write_fact_dataset(root: &Path, lens: &[usize]) {
         action_names: (0..ACTION).map(|i| format!("a{i}")).collect(),
         simulator: None,
         recording: None,
+        video: false,
     };
     let w = DatasetWriter::create(root, spec).unwrap();
     for (e, &len) in lens.iter().enumerate() {
