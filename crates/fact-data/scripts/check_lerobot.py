@@ -8,6 +8,9 @@ same class under `lerobot.datasets`) and with LeRobot 0.6.1 (Python 3.12:
 `python3.12 -m venv /tmp/lr6 && /tmp/lr6/bin/pip install "lerobot[dataset]==0.6.1"`). Not part
 of CI: torch alone is several GB.
 
+It also recomputes the numeric features' statistics with LeRobot's own `compute_episode_stats`
+and `aggregate_stats` and compares them with the dataset's `stats.json`.
+
 A dataset written with `fact collect --video` is read through LeRobot's video decoder. With
 `--against DIR` (the same collection written without `--video`: same task, episodes and
 seed) every 7th frame's cameras as LeRobot decodes them are compared with the PNG images, and
@@ -62,3 +65,33 @@ if "--against" in sys.argv:
         f"{np.mean(means):.2f} levels (worst frame {np.max(means):.2f}, worst pixel {worst:.0f}); "
         "other features equal"
     )
+
+# The numeric features' statistics as LeRobot's own `compute_episode_stats` and
+# `aggregate_stats` make them from the data files, against the dataset's `stats.json`: shapes
+# and counts equal, means and extremes within float rounding (quantiles are left out: LeRobot
+# estimates them from histograms, fact computes them exactly).
+try:
+    from ledataset.datasets.compute_stats import aggregate_stats, compute_episode_stats
+except ImportError:
+    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
+
+numeric = {
+    k: f
+    for k, f in ds.features.items()
+    if f["dtype"] not in ("video", "image", "string") and k in ds.meta.stats
+}
+table = ds.hf_dataset.with_format("numpy")
+per_episode = []
+for e in range(ds.num_episodes):
+    rows = table.filter(lambda r: r["episode_index"] == e)
+    per_episode.append(
+        compute_episode_stats({k: np.stack(rows[k]) for k in numeric}, numeric)
+    )
+theirs = aggregate_stats(per_episode)
+for k in numeric:
+    mine = ds.meta.stats[k]
+    for s in ("mean", "std", "min", "max", "count"):
+        a, b = np.asarray(mine[s]), np.asarray(theirs[k][s])
+        assert a.shape == b.shape, (k, s, a.shape, b.shape)
+        assert np.allclose(a, b, rtol=1e-4, atol=1e-4), (k, s, a, b)
+print(f"stats.json: {sorted(numeric)} as LeRobot's compute_episode_stats + aggregate_stats give them")

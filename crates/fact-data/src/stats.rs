@@ -57,29 +57,11 @@ impl FloatStats {
             .collect()
     }
 
-    /// The `stats.json` entry of a feature of `shape` (its dimensions row-major): every
-    /// statistic nested to that shape, `count` the number of rows (frames), as LeRobot's
-    /// `compute_stats` gives for a multi-dimensional feature.
-    pub fn to_json_shaped(&self, shape: &[usize]) -> Value {
-        fn nest(flat: &[Value], shape: &[usize]) -> Value {
-            match shape {
-                [] | [_] => Value::Array(flat.to_vec()),
-                [_, rest @ ..] => {
-                    let inner: usize = rest.iter().product();
-                    Value::Array(flat.chunks(inner.max(1)).map(|c| nest(c, rest)).collect())
-                }
-            }
-        }
+    /// The `stats.json` entry with `count` given: a feature of several rows per frame (a
+    /// (27, 6) F/T window) is counted in frames, as LeRobot counts it.
+    pub fn to_json_counted(&self, count: usize) -> Value {
         let mut obj = self.to_json();
-        if let Value::Object(m) = &mut obj {
-            for (k, v) in m.iter_mut() {
-                if k != "count"
-                    && let Value::Array(flat) = v
-                {
-                    *v = nest(flat, shape);
-                }
-            }
-        }
+        obj["count"] = json!([count]);
         obj
     }
 

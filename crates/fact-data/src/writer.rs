@@ -457,8 +457,10 @@ impl DatasetWriter {
         let schema = Arc::new(Schema::new(self.frame_fields()));
         let mut state_stats = FloatStats::new(self.spec.state_names.len());
         let mut action_stats = FloatStats::new(self.spec.action_names.len());
-        // Per window sample and axis, counted per frame, as LeRobot counts a (27, 6) feature.
-        let mut wrench_stats = FloatStats::new(WINDOW_LEN * WRENCH_DIM);
+        // Per axis over every sample of every window, counted per frame: LeRobot's
+        // `get_feature_stats` reduces a (27, 6) feature over all but its last axis (its
+        // running statistics take `batch.reshape(-1, batch.shape[-1])`) and counts its frames.
+        let mut wrench_stats = FloatStats::new(WRENCH_DIM);
         // The index columns, which LeRobot's writer gives statistics too.
         let mut index_stats: Vec<(&str, FloatStats)> = INDEX_COLUMNS
             .iter()
@@ -551,7 +553,7 @@ impl DatasetWriter {
                     keys::ACTION,
                     stats_of(&action, self.spec.action_names.len()),
                 ),
-                (keys::WRENCH, stats_of(&wrench, WRENCH_DIM)),
+                (keys::WRENCH, (stats_of(&wrench, WRENCH_DIM).0, n)),
             ];
             // Roll over to a new data file past the size limit.
             if writer.is_some() && file_bytes + png_bytes > format::DATA_FILES_SIZE_MB << 20 {
@@ -622,7 +624,7 @@ impl DatasetWriter {
         stats.insert(keys::STATE.into(), state_stats.to_json());
         stats.insert(
             keys::WRENCH.into(),
-            wrench_stats.to_json_shaped(&format::WRENCH_SHAPE),
+            wrench_stats.to_json_counted(frames_total),
         );
         for (name, st) in &index_stats {
             stats.insert(name.to_string(), st.to_json());

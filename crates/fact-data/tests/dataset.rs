@@ -144,17 +144,46 @@ fn a_dataset_round_trips() {
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("meta/stats.json")).unwrap())
             .unwrap();
     assert_eq!(stats["observation.state"]["count"][0], 15);
-    // The wrench's statistics per window sample and axis, counted per frame, as LeRobot
-    // counts a (27, 6) feature.
+    // The wrench's statistics per axis over every sample of every window, counted per frame,
+    // as LeRobot (0.4.4 and 0.6.1) reduces and counts a (27, 6) feature. Value k of a window
+    // is v + 0.001 k (k = 6 sample + axis), so axis a averages the frames' v, plus 0.078 (the
+    // mean sample, 13, times 0.006), plus 0.001 a.
     let w = &stats["observation.wrench"];
     assert_eq!(w["count"][0], 15);
-    let mean = w["mean"].as_array().unwrap();
-    assert_eq!(mean.len(), 27);
-    assert!(mean.iter().all(|r| r.as_array().unwrap().len() == 6));
-    let (first, last) = (mean[0][0].as_f64().unwrap(), mean[26][5].as_f64().unwrap());
-    assert!((first - 17034.0 / 15.0).abs() < 1e-3, "{first}");
-    assert!((last - first - 0.161).abs() < 1e-3, "{first} {last}");
-    assert_eq!(w["q99"].as_array().unwrap().len(), 27);
+    let mean: Vec<f64> = w["mean"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m.as_f64().unwrap())
+        .collect();
+    assert_eq!(mean.len(), 6);
+    for (a, m) in mean.iter().enumerate() {
+        let want = 17034.0 / 15.0 + 0.078 + 0.001 * a as f64;
+        assert!((m - want).abs() < 1e-3, "axis {a}: {m} against {want}");
+    }
+    assert_eq!(w["q99"].as_array().unwrap().len(), 6);
+    // So are the episodes' own statistics.
+    let f =
+        std::fs::File::open(dir.path().join("meta/episodes/chunk-000/file-000.parquet")).unwrap();
+    let b = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(f)
+        .unwrap()
+        .build()
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap();
+    let list = |name: &str| {
+        let c = b.column_by_name(name).unwrap();
+        let l = c.as_any().downcast_ref::<arrow_array::ListArray>().unwrap();
+        l.value(1)
+    };
+    let count = list("stats/observation.wrench/count");
+    let count = count
+        .as_any()
+        .downcast_ref::<arrow_array::Int64Array>()
+        .unwrap();
+    assert_eq!(count.value(0), 3, "episode 1 has 3 frames");
+    assert_eq!(list("stats/observation.wrench/mean").len(), 6);
     // The index columns carry statistics too, as in LeRobot's stats.json.
     for (col, max) in [
         ("index", 14.0),
