@@ -25,6 +25,8 @@ const SPEED: u8 = 10;
 /// The MP4 media timescale per second of video: `fps * TICKS` ticks a second, so every
 /// frame lasts `TICKS` ticks and lands on `frame / fps` seconds exactly.
 const TICKS: u32 = 1000;
+/// rav1e's smallest frame side.
+const MIN_SIDE: usize = 16;
 
 fn bad(path: &Path, message: impl Into<String>) -> DataError {
     DataError::Dataset {
@@ -46,6 +48,12 @@ pub fn mp4_bytes(frames: &[Image], fps: u32) -> Result<Vec<u8>, String> {
     let (h, w) = (first.height, first.width);
     if fps == 0 {
         return Err("fps must be at least 1".into());
+    }
+    if h < MIN_SIDE || w < MIN_SIDE {
+        return Err(format!(
+            "frames of {h}x{w}: the AV1 encoder (rav1e) takes frames of at least {MIN_SIDE}x{MIN_SIDE}; \
+             collect larger images or store them as PNG (without --video)"
+        ));
     }
     if let Some((i, f)) = frames
         .iter()
@@ -352,12 +360,18 @@ mod tests {
         Image::new(h, w, rgb).unwrap()
     }
 
-    #[test]
-    fn an_encoded_video_decodes_back_to_its_frames_at_their_times() {
-        let frames: Vec<Image> = (0..9).map(|f| picture(24, 32, f)).collect();
+    /// A frame of one colour.
+    fn flat(h: usize, w: usize, rgb: [u8; 3]) -> Image {
+        Image::new(h, w, rgb.repeat(h * w)).unwrap()
+    }
+
+    /// The frames of the MP4 file of `frames`, decoded by fact's reader, checked for their
+    /// count, times and size; the mean |decoded - written| per frame.
+    fn round_trip(frames: &[Image]) -> Vec<f64> {
+        let (h, w) = (frames[0].height, frames[0].width);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.mp4");
-        encode_mp4(&path, &frames, 15).unwrap();
+        encode_mp4(&path, frames, 15).unwrap();
         let mut got = Vec::new();
         crate::video::decode_mp4(&path, |f| {
             got.push(f);
@@ -365,22 +379,50 @@ mod tests {
         })
         .unwrap();
         assert_eq!(got.len(), frames.len());
-        for (i, (g, want)) in got.iter().zip(&frames).enumerate() {
-            assert!(
-                (g.time - i as f64 / 15.0).abs() < 1e-9,
-                "frame {i}: {}",
-                g.time
-            );
-            assert_eq!((g.image.height, g.image.width), (24, 32));
-            let d: Vec<u32> = g
-                .image
-                .rgb
-                .iter()
-                .zip(&want.rgb)
-                .map(|(a, b)| u32::from(a.abs_diff(*b)))
-                .collect();
-            let mean = d.iter().sum::<u32>() as f64 / d.len() as f64;
-            assert!(mean < 4.0, "frame {i}: mean |diff| {mean}");
+        got.iter()
+            .zip(frames)
+            .enumerate()
+            .map(|(i, (g, want))| {
+                assert!(
+                    (g.time - i as f64 / 15.0).abs() < 1e-9,
+                    "frame {i}: {}",
+                    g.time
+                );
+                assert_eq!((g.image.height, g.image.width), (h, w));
+                let sum: u64 = g
+                    .image
+                    .rgb
+                    .iter()
+                    .zip(&want.rgb)
+                    .map(|(a, b)| u64::from(a.abs_diff(*b)))
+                    .sum();
+                sum as f64 / want.rgb.len() as f64
+            })
+            .collect()
+    }
+
+    /// Flat colours keep their RGB to a level or so (the colour conversion both ways, at even
+    /// and odd sizes, where the last chroma column and row cover half as many pixels), and a
+    /// moving gradient, which AV1 compresses, to a few levels (LeRobot's own writer on its
+    /// 36 x 48 test pictures: a mean of 5.8).
+    #[test]
+    fn an_encoded_video_decodes_back_to_its_frames_at_their_times() {
+        for (h, w) in [(24, 32), (17, 21)] {
+            let colours = [
+                [200, 30, 40],
+                [20, 180, 90],
+                [60, 70, 220],
+                [128, 128, 128],
+                [250, 250, 10],
+            ];
+            let frames: Vec<Image> = colours.iter().map(|&c| flat(h, w, c)).collect();
+            for (c, m) in colours.iter().zip(round_trip(&frames)) {
+                assert!(m < 1.5, "{h}x{w} {c:?}: mean |diff| {m}");
+            }
+            let frames: Vec<Image> = (0..9).map(|f| picture(h, w, f)).collect();
+            for (i, m) in round_trip(&frames).into_iter().enumerate() {
+                assert!(m < 6.0, "{h}x{w} frame {i}: mean |diff| {m}");
+            }
         }
     }
 
@@ -396,9 +438,11 @@ mod tests {
     }
 
     #[test]
-    fn frames_of_two_sizes_are_refused() {
-        let err = mp4_bytes(&[picture(8, 8, 0), picture(8, 10, 0)], 10).unwrap_err();
+    fn frames_of_two_sizes_or_too_small_are_refused() {
+        let err = mp4_bytes(&[picture(16, 16, 0), picture(16, 18, 0)], 10).unwrap_err();
         assert!(err.contains("frame 1"), "{err}");
+        let err = mp4_bytes(&[picture(8, 16, 0)], 10).unwrap_err();
+        assert!(err.contains("at least 16x16"), "{err}");
         assert!(mp4_bytes(&[], 10).is_err());
     }
 }
