@@ -83,6 +83,23 @@ fn is_zero(x: &f32) -> bool {
     *x == 0.0
 }
 
+/// A hand-made feature's weight `w` (field `field`): finite and at least 0, and nonzero only
+/// where the path it feeds is on (`path_on`; `needs` says which).
+fn hand_made_weight(
+    field: &'static str,
+    w: f32,
+    path_on: bool,
+    needs: &str,
+) -> Result<(), (&'static str, String)> {
+    if !w.is_finite() || w < 0.0 {
+        return Err((field, format!("must be a finite weight >= 0, got {w}")));
+    }
+    if w > 0.0 && !path_on {
+        return Err((field, needs.into()));
+    }
+    Ok(())
+}
+
 /// How a window's TCN steps become one token ([`FactConfig::pool`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -197,30 +214,18 @@ impl MethodSpec for FactConfig {
                 ),
             ));
         }
-        if !self.fall_feature.is_finite() || self.fall_feature < 0.0 {
-            return Err((
-                "force.fall_feature",
-                format!("must be a finite weight >= 0, got {}", self.fall_feature),
-            ));
-        }
-        if self.fall_feature > 0.0 && !self.history {
-            return Err((
-                "force.fall_feature",
-                "the feature is added to the history tokens: it needs history = true".into(),
-            ));
-        }
-        if !self.fall_gamma.is_finite() || self.fall_gamma < 0.0 {
-            return Err((
-                "force.fall_gamma",
-                format!("must be a finite weight >= 0, got {}", self.fall_gamma),
-            ));
-        }
-        if self.fall_gamma > 0.0 && !self.current {
-            return Err((
-                "force.fall_gamma",
-                "the latch is read by the contact-state MLP: it needs current = true".into(),
-            ));
-        }
+        hand_made_weight(
+            "force.fall_feature",
+            self.fall_feature,
+            self.history,
+            "the feature is added to the history tokens: it needs history = true",
+        )?;
+        hand_made_weight(
+            "force.fall_gamma",
+            self.fall_gamma,
+            self.current,
+            "the latch is read by the contact-state MLP: it needs current = true",
+        )?;
         if self.contact_threshold.is_nan() || self.contact_threshold < 0.0 {
             return Err((
                 "force.contact_threshold",
