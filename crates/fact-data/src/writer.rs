@@ -375,8 +375,7 @@ impl DatasetWriter {
 
     /// The data file's columns, sorted by name: the order `info.json`'s `features` object has
     /// (serde_json keeps object keys sorted), which LeRobot's episode-subset loading requires
-    /// the parquet columns to match.
-    /// A video dataset's data files hold no camera columns.
+    /// the parquet columns to match. A video dataset's data files hold no camera columns.
     fn frame_fields(&self) -> Vec<Field> {
         let cameras: &[&str] = if self.spec.video { &[] } else { &CAMERAS };
         let mut f: Vec<Field> = cameras
