@@ -36,6 +36,22 @@ fn tiny_fact(f: FactConfig) -> PolicyConfig {
     PolicyConfig::tiny().with_force(ForceMethod::Fact(f), false)
 }
 
+/// The tiny FACT policy with FACT's defaults, its weights random (seed 3), and the one with
+/// `option`, given those weights wherever they match: `option`'s config, the two models and
+/// the second's parameters that had no match.
+fn default_and(
+    option: FactConfig,
+    device: &Device,
+) -> (PolicyConfig, PolicyModel, PolicyModel, Vec<String>) {
+    let plain = randomized(
+        PolicyModel::new(&tiny_fact(FactConfig::default()), 1, device),
+        3,
+    );
+    let cfg = tiny_fact(option);
+    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, device), &plain);
+    (cfg, plain, m, unmatched)
+}
+
 fn norm(c: &PolicyConfig) -> NormStats {
     NormStats::identity(c.state_dim, c.action_dim)
 }
@@ -707,15 +723,13 @@ fn every_force_method_name_reads_back_as_itself_and_others_are_refused_with_the_
 #[test]
 fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
     let device = Device::flex();
-    let fact = |fall_feature| {
-        tiny_fact(FactConfig {
-            fall_feature,
+    let (cfg, plain, m, unmatched) = default_and(
+        FactConfig {
+            fall_feature: 2.5,
             ..FactConfig::default()
-        })
-    };
-    let (plain_cfg, cfg) = (fact(0.0), fact(2.5));
-    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
-    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+        },
+        &device,
+    );
     assert!(unmatched.is_empty(), "new weights: {unmatched:?}");
     // A rising push (no fall but noise) with a click in one history window and in the
     // current one: fz drops by 2 N for three samples and comes back.
@@ -781,15 +795,14 @@ fn the_fall_feature_adds_each_windows_fz_fall_to_its_token() {
 #[test]
 fn the_click_latch_brings_a_history_click_into_delta_gamma() {
     let device = Device::flex();
-    let fact = |fall_gamma| {
-        tiny_fact(FactConfig {
-            fall_gamma,
+    let plain_cfg = tiny_fact(FactConfig::default());
+    let (cfg, plain, m, unmatched) = default_and(
+        FactConfig {
+            fall_gamma: 2.0,
             ..FactConfig::default()
-        })
-    };
-    let (plain_cfg, cfg) = (fact(0.0), fact(2.0));
-    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
-    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+        },
+        &device,
+    );
     assert_eq!(unmatched, ["force.Fact.state1.weight"]);
     let m = randomized(m, 4);
     // A rising push; one window with a 2 N click for three samples, as the oldest of the
@@ -848,15 +861,13 @@ fn the_click_latch_brings_a_history_click_into_delta_gamma() {
 #[test]
 fn the_force_action_head_reads_the_force_tokens_behind_the_gate_and_changes_no_action() {
     let device = Device::flex().autodiff();
-    let fact = |predict_actions| {
-        tiny_fact(FactConfig {
-            predict_actions,
+    let (cfg, plain, m, unmatched) = default_and(
+        FactConfig {
+            predict_actions: true,
             ..FactConfig::default()
-        })
-    };
-    let (plain_cfg, cfg) = (fact(false), fact(true));
-    let plain = randomized(PolicyModel::new(&plain_cfg, 1, &device), 3);
-    let (m, unmatched) = copy_matching(PolicyModel::new(&cfg, 1, &device), &plain);
+        },
+        &device,
+    );
     assert_eq!(
         unmatched,
         ["force.Fact.predict.weight", "force.Fact.predict.bias"]
