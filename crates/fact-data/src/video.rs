@@ -225,6 +225,22 @@ impl YuvMatrix {
         full: false,
     };
 
+    /// Y, U, V of one RGB triple (0-255 each), unrounded: the inverse of [`rgb`](Self::rgb)
+    /// before its truncation, for writing video ([`crate::video_write`]).
+    pub fn yuv(&self, [r, g, b]: [f32; 3]) -> [f32; 3] {
+        let (ys, cs, y0) = if self.full {
+            (1.0, 1.0, 0.0)
+        } else {
+            (219.0 / 255.0, 224.0 / 255.0, 16.0)
+        };
+        let luma = self.kr * r + (1.0 - self.kr - self.kb) * g + self.kb * b;
+        [
+            y0 + ys * luma,
+            128.0 + cs * (b - luma) / (2.0 * (1.0 - self.kb)),
+            128.0 + cs * (r - luma) / (2.0 * (1.0 - self.kr)),
+        ]
+    }
+
     /// RGB of one Y, U, V triple, truncated and clamped.
     #[inline]
     pub fn rgb(&self, y: u8, u: u8, v: u8) -> [u8; 3] {

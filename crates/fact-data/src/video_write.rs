@@ -17,6 +17,7 @@ use fact_core::Image;
 use rav1e::prelude::{ChromaSampling, Config, Context, EncoderConfig, EncoderStatus, Rational};
 
 use crate::DataError;
+use crate::video::YuvMatrix;
 
 /// The encoder's quantizer (0-255; rav1e's default is 100): near LeRobot's `crf = 30` of 63.
 const QUANTIZER: usize = 80;
@@ -37,13 +38,13 @@ fn bad(path: &Path, message: impl Into<String>) -> DataError {
 
 /// Encodes `frames` (all of one size) at `fps` as an AV1 MP4 file, written atomically to
 /// `path`. Frame `i` is presented at `i / fps` seconds.
-pub fn encode_mp4(path: &Path, frames: &[Image], fps: u32) -> Result<(), DataError> {
+pub fn encode_mp4(path: &Path, frames: &[&Image], fps: u32) -> Result<(), DataError> {
     let bytes = mp4_bytes(frames, fps).map_err(|m| bad(path, m))?;
     crate::atomic_write(path, &bytes)
 }
 
 /// The MP4 file of `frames`, in memory.
-pub fn mp4_bytes(frames: &[Image], fps: u32) -> Result<Vec<u8>, String> {
+pub fn mp4_bytes(frames: &[&Image], fps: u32) -> Result<Vec<u8>, String> {
     let first = frames.first().ok_or("a video needs at least one frame")?;
     let (h, w) = (first.height, first.width);
     if fps == 0 {
@@ -77,7 +78,7 @@ struct Sample {
 }
 
 /// The temporal units of `frames`, and the encoder's AV1 codec configuration record.
-fn encode_av1(frames: &[Image], fps: u32) -> Result<(Vec<Sample>, Vec<u8>), String> {
+fn encode_av1(frames: &[&Image], fps: u32) -> Result<(Vec<Sample>, Vec<u8>), String> {
     let (h, w) = (frames[0].height, frames[0].width);
     let enc = EncoderConfig {
         width: w,
@@ -97,18 +98,18 @@ fn encode_av1(frames: &[Image], fps: u32) -> Result<(Vec<Sample>, Vec<u8>), Stri
     let (cw, ch) = (w.div_ceil(2), h.div_ceil(2));
     let (mut y, mut u, mut v) = (vec![0u8; w * h], vec![0u8; cw * ch], vec![0u8; cw * ch]);
     let mut out = Vec::with_capacity(frames.len());
-    let take = |ctx: &mut Context<u8>, out: &mut Vec<Sample>| -> Result<bool, String> {
-        loop {
-            match ctx.receive_packet() {
-                Ok(p) => out.push(Sample {
-                    data: without_temporal_delimiters(&p.data)?,
-                    key: p.frame_type == rav1e::prelude::FrameType::KEY,
-                }),
-                Err(EncoderStatus::Encoded) => {}
-                Err(EncoderStatus::NeedMoreData) => return Ok(false),
-                Err(EncoderStatus::LimitReached) => return Ok(true),
-                Err(e) => return Err(format!("the AV1 encoder failed: {e}")),
-            }
+    // Takes every packet the encoder has ready: until it needs the next frame or, once
+    // flushed, until it is done (a flushed encoder asking for more would be its bug).
+    let take = |ctx: &mut Context<u8>, out: &mut Vec<Sample>, flushed: bool| loop {
+        match ctx.receive_packet() {
+            Ok(p) => out.push(Sample {
+                data: without_temporal_delimiters(&p.data)?,
+                key: p.frame_type == rav1e::prelude::FrameType::KEY,
+            }),
+            Err(EncoderStatus::Encoded) => {}
+            Err(EncoderStatus::NeedMoreData) if !flushed => return Ok(()),
+            Err(EncoderStatus::LimitReached) if flushed => return Ok(()),
+            Err(e) => return Err(format!("the AV1 encoder failed: {e}")),
         }
     };
     for img in frames {
@@ -119,10 +120,10 @@ fn encode_av1(frames: &[Image], fps: u32) -> Result<(Vec<Sample>, Vec<u8>), Stri
         f.planes[2].copy_from_raw_u8(&v, cw, 1);
         ctx.send_frame(f)
             .map_err(|e| format!("the AV1 encoder refused a frame: {e}"))?;
-        take(&mut ctx, &mut out)?;
+        take(&mut ctx, &mut out, false)?;
     }
     ctx.flush();
-    while !take(&mut ctx, &mut out)? {}
+    take(&mut ctx, &mut out, true)?;
     if out.len() != frames.len() {
         return Err(format!(
             "the AV1 encoder gave {} temporal units for {} frames",
@@ -133,8 +134,11 @@ fn encode_av1(frames: &[Image], fps: u32) -> Result<(Vec<Sample>, Vec<u8>), Stri
     Ok((out, config))
 }
 
-/// BT.601 limited range, rounded; chroma the mean of each 2 x 2 block (edge pixels repeated).
+/// BT.601 limited range ([`YuvMatrix::BT601`], the matrix the reader converts back with),
+/// rounded; chroma the mean of each 2 x 2 block (edge pixels repeated).
 pub fn to_yuv420(img: &Image, y: &mut [u8], u: &mut [u8], v: &mut [u8]) {
+    let m = YuvMatrix::BT601;
+    let level = |x: f32| x.round().clamp(0.0, 255.0) as u8;
     let (h, w) = (img.height, img.width);
     let cw = w.div_ceil(2);
     let px = |r: usize, c: usize| {
@@ -143,10 +147,7 @@ pub fn to_yuv420(img: &Image, y: &mut [u8], u: &mut [u8], v: &mut [u8]) {
     };
     for r in 0..h {
         for c in 0..w {
-            let [rr, gg, bb] = px(r, c);
-            y[r * w + c] = (16.0 + (65.481 * rr + 128.553 * gg + 24.966 * bb) / 255.0)
-                .round()
-                .clamp(0.0, 255.0) as u8;
+            y[r * w + c] = level(m.yuv(px(r, c))[0]);
         }
     }
     for r in 0..h.div_ceil(2) {
@@ -156,11 +157,9 @@ pub fn to_yuv420(img: &Image, y: &mut [u8], u: &mut [u8], v: &mut [u8]) {
                 let p = px(2 * r + dr, 2 * c + dc);
                 s.iter_mut().zip(p).for_each(|(a, b)| *a += b / 4.0);
             }
-            let [rr, gg, bb] = s;
-            let cb = 128.0 + (-37.797 * rr - 74.203 * gg + 112.0 * bb) / 255.0;
-            let cr = 128.0 + (112.0 * rr - 93.786 * gg - 18.214 * bb) / 255.0;
-            u[r * cw + c] = cb.round().clamp(0.0, 255.0) as u8;
-            v[r * cw + c] = cr.round().clamp(0.0, 255.0) as u8;
+            let [_, cb, cr] = m.yuv(s);
+            u[r * cw + c] = level(cb);
+            v[r * cw + c] = level(cr);
         }
     }
 }
@@ -371,7 +370,7 @@ mod tests {
         let (h, w) = (frames[0].height, frames[0].width);
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("v.mp4");
-        encode_mp4(&path, frames, 15).unwrap();
+        encode_mp4(&path, &frames.iter().collect::<Vec<_>>(), 15).unwrap();
         let mut got = Vec::new();
         crate::video::decode_mp4(&path, |f| {
             got.push(f);
@@ -439,9 +438,9 @@ mod tests {
 
     #[test]
     fn frames_of_two_sizes_or_too_small_are_refused() {
-        let err = mp4_bytes(&[picture(16, 16, 0), picture(16, 18, 0)], 10).unwrap_err();
+        let err = mp4_bytes(&[&picture(16, 16, 0), &picture(16, 18, 0)], 10).unwrap_err();
         assert!(err.contains("frame 1"), "{err}");
-        let err = mp4_bytes(&[picture(8, 16, 0)], 10).unwrap_err();
+        let err = mp4_bytes(&[&picture(8, 16, 0)], 10).unwrap_err();
         assert!(err.contains("at least 16x16"), "{err}");
         assert!(mp4_bytes(&[], 10).is_err());
     }

@@ -290,7 +290,7 @@ impl DatasetWriter {
         if self.spec.video {
             // The videos first: the staged parquet file marks the episode whole.
             for (c, cam) in CAMERAS.iter().enumerate() {
-                let frames: Vec<Image> = ep.frames.iter().map(|f| f.images[c].clone()).collect();
+                let frames: Vec<&Image> = ep.frames.iter().map(|f| &f.images[c]).collect();
                 crate::video_write::encode_mp4(
                     &self.staged_video(index, cam),
                     &frames,
