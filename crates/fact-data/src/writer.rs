@@ -337,8 +337,8 @@ impl DatasetWriter {
             (0..n).map(|i| i as f32 / fps),
         )));
         cols.push(Arc::new(Int64Array::from_iter_values(0..n as i64)));
-        let cameras: &[&str] = if self.spec.video { &[] } else { &CAMERAS };
-        let names: Vec<&str> = cameras
+        let names: Vec<&str> = self
+            .image_columns()
             .iter()
             .copied()
             .chain([
@@ -373,12 +373,17 @@ impl DatasetWriter {
         write_parquet(&path, schema, &[batch])
     }
 
+    /// The cameras stored as image columns of the data files: none in a video dataset.
+    fn image_columns(&self) -> &'static [&'static str] {
+        if self.spec.video { &[] } else { &CAMERAS }
+    }
+
     /// The data file's columns, sorted by name: the order `info.json`'s `features` object has
     /// (serde_json keeps object keys sorted), which LeRobot's episode-subset loading requires
     /// the parquet columns to match. A video dataset's data files hold no camera columns.
     fn frame_fields(&self) -> Vec<Field> {
-        let cameras: &[&str] = if self.spec.video { &[] } else { &CAMERAS };
-        let mut f: Vec<Field> = cameras
+        let mut f: Vec<Field> = self
+            .image_columns()
             .iter()
             .map(|c| Field::new(*c, image_type(), true))
             .collect();
@@ -607,14 +612,17 @@ impl DatasetWriter {
                 failure: meta.failure,
                 seed: meta.seed,
                 stats: ep_stats,
-                video_seconds: self.spec.video.then(|| n as f64 / self.spec.fps as f64),
             });
             frames_total += n;
         }
         if let Some((p, w)) = writer.take() {
             w.close().map_err(pq(&p))?;
         }
-        write_episodes(&self.root, &ep_rows)?;
+        write_episodes(
+            &self.root,
+            &ep_rows,
+            self.spec.video.then_some(self.spec.fps),
+        )?;
         write_tasks(&self.root, &task_order)?;
         let mut stats = serde_json::Map::new();
         for (c, s) in CAMERAS.iter().zip(&image_stats) {
@@ -703,9 +711,6 @@ struct EpisodeRow {
     failure: Option<String>,
     seed: u64,
     stats: [(&'static str, EpStats); 3],
-    /// A video dataset's episode length in seconds (its videos, one file per episode, run
-    /// from 0 to this).
-    video_seconds: Option<f64>,
 }
 
 fn open_writer(path: &Path, schema: Arc<Schema>) -> Result<ArrowWriter<File>, DataError> {
@@ -778,7 +783,13 @@ fn arrow_select_concat(
     RecordBatch::try_new(schema.clone(), cols).map_err(err)
 }
 
-fn write_episodes(root: &Path, rows: &[EpisodeRow]) -> Result<(), DataError> {
+/// `video_fps`: a video dataset's frame rate (each episode's videos are file `episode_index` of
+/// their camera, from 0 to its length in seconds).
+fn write_episodes(
+    root: &Path,
+    rows: &[EpisodeRow],
+    video_fps: Option<u32>,
+) -> Result<(), DataError> {
     let mut fields = vec![
         Field::new("episode_index", DataType::Int64, true),
         Field::new("tasks", DataType::List(columns::item(DataType::Utf8)), true),
@@ -824,7 +835,12 @@ fn write_episodes(root: &Path, rows: &[EpisodeRow]) -> Result<(), DataError> {
         Arc::new(UInt64Array::from_iter_values(rows.iter().map(|r| r.seed))),
     ];
     // Where each episode's videos lie: file `episode_index` of its camera, from its start.
-    if rows.iter().all(|r| r.video_seconds.is_some()) && !rows.is_empty() {
+    if let Some(fps) = video_fps {
+        let f64s = |f: &dyn Fn(&EpisodeRow) -> f64| -> ArrayRef {
+            Arc::new(arrow_array::Float64Array::from_iter_values(
+                rows.iter().map(f),
+            ))
+        };
         for cam in CAMERAS {
             for (name, col) in [
                 (
@@ -835,31 +851,12 @@ fn write_episodes(root: &Path, rows: &[EpisodeRow]) -> Result<(), DataError> {
                     "file_index",
                     i64s(&|r| (r.index % format::CHUNKS_SIZE) as i64),
                 ),
+                ("from_timestamp", f64s(&|_| 0.0)),
+                ("to_timestamp", f64s(&|r| r.length as f64 / f64::from(fps))),
             ] {
-                fields.push(Field::new(
-                    format!("videos/{cam}/{name}"),
-                    DataType::Int64,
-                    true,
-                ));
+                let kind = col.data_type().clone();
+                fields.push(Field::new(format!("videos/{cam}/{name}"), kind, true));
                 cols.push(col);
-            }
-            for (name, f) in [
-                (
-                    "from_timestamp",
-                    (|_: &EpisodeRow| 0.0) as fn(&EpisodeRow) -> f64,
-                ),
-                ("to_timestamp", |r: &EpisodeRow| {
-                    r.video_seconds.unwrap_or(0.0)
-                }),
-            ] {
-                fields.push(Field::new(
-                    format!("videos/{cam}/{name}"),
-                    DataType::Float64,
-                    true,
-                ));
-                cols.push(Arc::new(arrow_array::Float64Array::from_iter_values(
-                    rows.iter().map(f),
-                )));
             }
         }
     }
