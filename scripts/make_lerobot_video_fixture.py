@@ -25,6 +25,14 @@ LeRobot 0.6.1's own `decode_video_frames_pyav`):
     python3.12 -m venv /tmp/lr6 && /tmp/lr6/bin/pip install "lerobot[dataset]==0.6.1"
     /tmp/lr6/bin/python scripts/make_lerobot_video_fixture.py --out crates/fact-data/tests/fixtures/lerobot-video-0.6.1
 
+With `--vcodec h264 --gop 12` (LeRobot 0.6.1 only: its `RGBEncoderConfig`) the cameras are
+H.264 (libx264, yuv420p, crf 30) with a key frame every 12 frames, so x264 puts B-frames between
+them and the file's decode order differs from its presentation order; that is the H.264
+fixture (`lerobot-h264-0.6.1/`, its reference frames in `lerobot-h264-0.6.1-decoded/`):
+
+    /tmp/lr6/bin/python scripts/make_lerobot_video_fixture.py --vcodec h264 --gop 12 \
+        --out crates/fact-data/tests/fixtures/lerobot-h264-0.6.1
+
 The output is committed; the tests need neither Python nor the network.
 
 With `--bench DIR` it writes a larger dataset of the same kind to DIR instead, for
@@ -134,8 +142,15 @@ def main():
         "shape": (6,),
         "names": ["fx", "fy", "fz", "tx", "ty", "tz"],
     }
+    encoder = {}
+    if "--vcodec" in sys.argv:
+        from lerobot.configs.video import RGBEncoderConfig
+
+        gop = int(sys.argv[sys.argv.index("--gop") + 1]) if "--gop" in sys.argv else 2
+        vcodec = sys.argv[sys.argv.index("--vcodec") + 1]
+        encoder["rgb_encoder"] = RGBEncoderConfig(vcodec=vcodec, g=gop)
     ds = LeRobotDataset.create(
-        repo_id="fact/lerobot-video-fixture", fps=FPS, features=features, root=OUT, use_videos=True
+        repo_id="fact/lerobot-video-fixture", fps=FPS, features=features, root=OUT, use_videos=True, **encoder
     )
     for e, n in enumerate(LENS):
         for f in range(n):
@@ -167,7 +182,7 @@ def main():
         # What was written, for the record: how far the AV1 round trip is from the source.
         src = np.stack([picture(*CAMERAS[k], e, f, list(CAMERAS).index(k)) for e, n in enumerate(LENS) for f in range(n)])
         d = np.abs(out[k].astype(int) - src.astype(int))
-        print(f"{k}: AV1 round trip, max |diff| {d.max()}, mean {d.mean():.2f}", file=sys.stderr)
+        print(f"{k}: video round trip, max |diff| {d.max()}, mean {d.mean():.2f}", file=sys.stderr)
     dec = OUT.parent / f"{OUT.name}-decoded"
     if dec.exists():
         shutil.rmtree(dec)

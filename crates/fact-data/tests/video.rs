@@ -1,6 +1,6 @@
 //! Datasets written by LeRobot's own writer (`scripts/make_lerobot_video_fixture.py`), once by
-//! the standalone `lerobot-dataset` 0.4.4 and once by LeRobot 0.6.1: two cameras as AV1 video
-//! in MP4 of two sizes, several episodes per video file, its own feature names, a 7-wide
+//! the standalone `lerobot-dataset` 0.4.4 and twice by LeRobot 0.6.1 (AV1, its default, and
+//! H.264 with B-frames): two cameras as video in MP4 of two sizes, several episodes per video file, its own feature names, a 7-wide
 //! state, a 4-wide action and one (6,) F/T reading per frame. Read as LeRobot reads it, frame
 //! for frame.
 
@@ -16,9 +16,13 @@ const CAMERAS: [(&str, [usize; 2]); 2] = [
 ];
 
 /// The fixtures, by the writer that made them: (folder under `tests/fixtures`, writer).
-const FIXTURES: [(&str, &str); 2] = [
+const FIXTURES: [(&str, &str); 3] = [
     ("lerobot-video", "lerobot-dataset 0.4.4"),
     ("lerobot-video-0.6.1", "LeRobot 0.6.1"),
+    (
+        "lerobot-h264-0.6.1",
+        "LeRobot 0.6.1, H.264 (libx264, a key frame every 12)",
+    ),
 ];
 
 fn fixtures_dir() -> PathBuf {

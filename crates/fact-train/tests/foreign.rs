@@ -349,11 +349,11 @@ fn a_preset_trains_and_samples_at_the_datasets_widths_with_and_without_ft() {
 }
 
 /// The datasets LeRobot's own writers made (fact-data's video fixtures, by `lerobot-dataset`
-/// 0.4.4 and by LeRobot 0.6.1: AV1 cameras of two sizes, a 7-wide state, a 4-wide action, one
-/// (6,) F/T reading per frame) train FACT for a few steps and sample 4-wide actions.
+/// 0.4.4 and by LeRobot 0.6.1: AV1 or H.264 cameras of two sizes, a 7-wide state, a 4-wide
+/// action, one (6,) F/T reading per frame) train FACT for a few steps and sample 4-wide actions.
 #[test]
 fn lerobots_own_video_dataset_trains_fact_and_samples() {
-    for name in ["lerobot-video", "lerobot-video-0.6.1"] {
+    for name in ["lerobot-video", "lerobot-video-0.6.1", "lerobot-h264-0.6.1"] {
         let fixture = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../fact-data/tests/fixtures")
             .join(name);
