@@ -37,10 +37,14 @@ pub struct DataBench {
     pub png_samples_per_s: f64,
 }
 
+/// Rounds of the sample-rate comparison (video, then PNG, each round).
+const ROUNDS: usize = 5;
+
 /// Opens the video dataset at `dir` (its features read through `map`) as training does, its
 /// frames kept at `image_size`; writes it as PNG at its own size into `scratch` (which must
 /// not exist; it is removed at the end) and opens that as training does; and reads `samples` training samples
-/// of `horizon` actions from each at the same pseudo-random indices, one thread.
+/// of `horizon` actions from each at the same pseudo-random indices, one thread, in
+/// [`ROUNDS`] interleaved rounds (the median of each side).
 pub fn bench_data(
     dir: &Path,
     map: &FeatureMap,
@@ -65,8 +69,7 @@ pub fn bench_data(
     let png = Dataset::open_sized(scratch, map, Some(image_size));
     let png_open_s = t.elapsed().as_secs_f64();
     let png = png?;
-    let rate = |ds: Dataset| -> Result<f64> {
-        let source = LeRobotSource::new(vec![Arc::new(ds)], horizon);
+    let rate = |source: &LeRobotSource| -> Result<f64> {
         let n = source.len();
         // A fixed stride through the frames, coprime with most lengths: indices as scattered
         // as a shuffled epoch's, the same for both datasets.
@@ -76,8 +79,20 @@ pub fn bench_data(
         }
         Ok(samples as f64 / t.elapsed().as_secs_f64())
     };
-    let video_samples_per_s = rate(video)?;
-    let png_samples_per_s = rate(png)?;
+    let video = LeRobotSource::new(vec![Arc::new(video)], horizon);
+    let png = LeRobotSource::new(vec![Arc::new(png)], horizon);
+    // Interleaved rounds, the median of each: neither side gains from going first (caches,
+    // clock ramp-up), and one disturbed round does not decide the comparison.
+    let (mut v, mut p) = (Vec::new(), Vec::new());
+    for _ in 0..ROUNDS {
+        v.push(rate(&video)?);
+        p.push(rate(&png)?);
+    }
+    let median = |mut x: Vec<f64>| {
+        x.sort_by(f64::total_cmp);
+        x[x.len() / 2]
+    };
+    let (video_samples_per_s, png_samples_per_s) = (median(v), median(p));
     std::fs::remove_dir_all(scratch)?;
     Ok(DataBench {
         frames,

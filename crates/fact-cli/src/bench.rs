@@ -158,7 +158,7 @@ fn bench_data(a: &BenchDataArgs) -> Result<ExitCode> {
         r.png_open_s, r.image_size, r.image_size
     );
     println!(
-        "  training samples per second, one thread, {} samples: video {:.0}, PNG {:.0} ({:+.1} %)",
+        "  training samples per second, one thread, {} samples, median of 5 interleaved rounds: video {:.0}, PNG {:.0} ({:+.1} %)",
         r.samples,
         r.video_samples_per_s,
         r.png_samples_per_s,
