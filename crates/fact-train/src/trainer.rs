@@ -62,6 +62,12 @@ pub struct StepReport {
     /// On diagnostic steps: each bin's share of the gradient norm, `|g_k| / sum_j |g_j|`,
     /// where `g_k` is the gradient of the batch loss restricted to the samples of bin k.
     pub grad_share: Option<Vec<f32>>,
+    /// On diagnostic steps of a policy with a force path: the same shares with `g_k`
+    /// restricted to the force path's parameters (`force.*`: what learns to read the F/T),
+    /// so how much of what teaches the force conditioning each tau bin carries (all zero on a
+    /// step where no sample reached the force path).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub force_grad_share: Option<Vec<f32>>,
     /// Localisation co-training: the batch's mean squared error of the localisation head
     /// (in units of [`LOCALISE_SCALE_M`]), before its weight.
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -635,10 +641,11 @@ impl Trainer {
         let diag = self.config.diag_every > 0
             && self.step.is_multiple_of(self.config.diag_every)
             && !self.pretraining();
-        let grad_share = if diag {
-            Some(self.grad_shares(&refs, &seeds, &targets, &bins)?)
+        let (grad_share, force_grad_share) = if diag {
+            let (all, force) = self.grad_shares(&refs, &seeds, &targets, &bins)?;
+            (Some(all), force)
         } else {
-            None
+            (None, None)
         };
         let mut bin_loss = [0.0f32; TAU_BINS];
         let mut bin_n = [0usize; TAU_BINS];
@@ -695,6 +702,7 @@ impl Trainer {
             bin_loss,
             tau_share,
             grad_share,
+            force_grad_share,
             localise_loss: self.config.localise.map(|_| aux.localise),
             force_aux_loss: self.config.force_aux.map(|_| aux.force_actions),
         };
@@ -712,18 +720,25 @@ impl Trainer {
     }
 
     /// The paper's starvation diagnostic, measured: the gradient of the batch loss restricted
-    /// to each tau bin, and each bin's share of the summed norms.
+    /// to each tau bin, and each bin's share of the summed norms; and the same for the force
+    /// path's parameters alone, where the policy has one.
     fn grad_shares(
         &self,
         samples: &[&Sample],
         seeds: &[u64],
         targets: &FlowTargets,
         bins: &[usize],
-    ) -> Result<Vec<f32>, TrainError> {
+    ) -> Result<(Vec<f32>, Option<Vec<f32>>), TrainError> {
         let c = &self.policy;
         let b = samples.len();
+        let force: Vec<bool> = self
+            .info
+            .iter()
+            .map(|p| p.name.starts_with("force."))
+            .collect();
         let mut norms = [0.0f64; TAU_BINS];
-        for (k, norm) in norms.iter_mut().enumerate() {
+        let mut force_norms = [0.0f64; TAU_BINS];
+        for k in 0..TAU_BINS {
             let idx: Vec<usize> = (0..b).filter(|&i| bins[i] == k).collect();
             if idx.is_empty() {
                 continue;
@@ -731,15 +746,27 @@ impl Trainer {
             let sub: Vec<&Sample> = idx.iter().map(|&i| samples[i]).collect();
             let t = targets.subset(&idx, c.horizon, c.action_dim);
             let sub_seeds: Vec<u64> = idx.iter().map(|&i| seeds[i]).collect();
-            let (_, _, g, _) =
+            let (_, _, mut g, _) =
                 self.loss_and_grads(&self.models[0], &sub, &sub_seeds, &t, b, false)?;
-            *norm = global_norm(&g);
+            norms[k] = global_norm(&g);
+            for (grad, is_force) in g.iter_mut().zip(&force) {
+                if !is_force {
+                    *grad = None;
+                }
+            }
+            force_norms[k] = global_norm(&g);
         }
-        let total: f64 = norms.iter().sum();
-        Ok(norms
-            .iter()
-            .map(|n| (n / total.max(1e-30)) as f32)
-            .collect())
+        let shares = |norms: &[f64; TAU_BINS]| -> Vec<f32> {
+            let total: f64 = norms.iter().sum();
+            norms
+                .iter()
+                .map(|n| (n / total.max(1e-30)) as f32)
+                .collect()
+        };
+        // All zero where no sample of the batch reached the force path (the contact gate
+        // blocks non-contact samples; zero-initialised gates block the rest at first).
+        let has_force = force.iter().any(|&f| f);
+        Ok((shares(&norms), has_force.then(|| shares(&force_norms))))
     }
 
     fn append_metrics(&self, r: &StepReport) -> Result<(), TrainError> {

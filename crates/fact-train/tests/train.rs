@@ -69,6 +69,8 @@ fn training_lowers_the_loss_and_sampled_actions_follow_the_known_function() {
         .find_map(|r| r.grad_share.clone())
         .expect("a diagnostic step");
     assert!((d.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+    // A policy without a force path has no force shares.
+    assert!(m.iter().all(|r| r.force_grad_share.is_none()));
 
     // Sampled chunks against the known function on held-out observations. Tolerance: the
     // motion RMSE must be under 25 % of the motion values' own RMS spread, and the gripper
@@ -418,7 +420,21 @@ fn every_force_method_and_ablation_trains_and_its_loss_falls() {
             DeviceKind::Flex,
         )
         .unwrap();
-        let losses: Vec<f32> = (0..30).map(|_| t.train_step().unwrap().loss).collect();
+        let reports: Vec<_> = (0..30).map(|_| t.train_step().unwrap()).collect();
+        let losses: Vec<f32> = reports.iter().map(|r| r.loss).collect();
+        // Diagnostic steps (every 5th) split the force path's own gradient over the tau bins
+        // (all zero where no sample reached it), and once it trains they sum to one.
+        let mut shared = false;
+        for r in reports.iter().filter(|r| r.grad_share.is_some()) {
+            let f = r
+                .force_grad_share
+                .as_ref()
+                .unwrap_or_else(|| panic!("{method:?}: step {} has no force shares", r.step));
+            let sum = f.iter().sum::<f32>();
+            assert!(sum.abs() < 1e-6 || (sum - 1.0).abs() < 1e-4, "{f:?}");
+            shared |= (sum - 1.0).abs() < 1e-4;
+        }
+        assert!(shared, "{method:?}: no diagnostic step with force gradient");
         let first = losses[..5].iter().sum::<f32>() / 5.0;
         let last = losses[25..].iter().sum::<f32>() / 5.0;
         assert!(
