@@ -1063,3 +1063,28 @@ fn force_pretraining_trains_the_force_encoder_alone_then_the_whole_model() {
         });
     }
 }
+
+/// The gradient diagnostic only measures: a FACT run with it every 3 steps trains to the same
+/// losses, step for step, as the same run without it.
+#[test]
+fn the_gradient_diagnostic_does_not_change_training() {
+    use fact_policy::ForceMethod;
+    use fact_policy::force::FactConfig;
+    let losses = |diag_every: u64| -> Vec<f32> {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_config(12);
+        cfg.policy =
+            Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
+        cfg.batch_size = 8;
+        cfg.diag_every = diag_every;
+        let mut t = Trainer::new(
+            cfg.clone(),
+            build_source(&cfg).unwrap(),
+            dir.path(),
+            DeviceKind::Flex,
+        )
+        .unwrap();
+        (0..12).map(|_| t.train_step().unwrap().loss).collect()
+    };
+    assert_eq!(losses(3), losses(0));
+}
