@@ -100,9 +100,31 @@ pub fn flow_loss_and_heads(
     let tau = Tensor::<1>::from_floats(t.tau.as_slice(), &device).reshape([b, 1, 1]);
     let noisy = eps.clone() * tau.clone() + a0.clone() * tau.neg().add_scalar(1.0);
     let target = eps - a0;
+    let gated = tau_gated(model, input, &t.tau);
+    let input = gated.as_ref().unwrap_or(input);
     let (v, heads) = model.forward_with_heads(input, noisy, &t.tau);
     let per_sample = chunk_error(v - target, &t.valid);
     (per_sample.clone().mean(), per_sample, heads)
+}
+
+/// FACT's flow-time gate ([`crate::force::FactConfig::tau_gate`]): the batch with the contact
+/// flags of samples whose tau lies below the gate cleared, so the contact gate keeps their
+/// gradient out of the force path; None where there is no such gate.
+fn tau_gated(model: &PolicyModel, input: &PolicyInput, tau: &[f32]) -> Option<PolicyInput> {
+    let crate::ForceMethod::Fact(f) = &model.config.force.method else {
+        return None;
+    };
+    if f.tau_gate <= 0.0 || !f.gate {
+        return None;
+    }
+    let mut gated = input.clone();
+    let wrench = gated.wrench.as_mut()?;
+    for (c, t) in wrench.contact.iter_mut().zip(tau) {
+        if *t < f.tau_gate {
+            *c = 0.0;
+        }
+    }
+    Some(gated)
 }
 
 /// Per sample, the mean square of `diff` `(batch, horizon, action_dim)` over the valid chunk

@@ -117,6 +117,17 @@ fn force_grads(
     obs: &[Observation],
     which: usize,
 ) -> BTreeMap<String, Vec<f32>> {
+    force_grads_at(m, cfg, obs, which, None)
+}
+
+/// [`force_grads`] with the batch's flow times set to `tau` where given.
+fn force_grads_at(
+    m: &PolicyModel,
+    cfg: &PolicyConfig,
+    obs: &[Observation],
+    which: usize,
+    tau: Option<&[f32]>,
+) -> BTreeMap<String, Vec<f32>> {
     let device = Device::flex().autodiff();
     let refs: Vec<&Observation> = obs.iter().collect();
     let input = prepare_input(cfg, &norm(cfg), &refs, &[0, 1], &device).unwrap();
@@ -131,6 +142,10 @@ fn force_grads(
         &fact_policy::NoiseSchedule::Uniform,
         &mut rng,
     );
+    let mut t = t;
+    if let Some(tau) = tau {
+        t.tau = tau.to_vec();
+    }
     let (_, per) = flow_loss(m, &input, &t);
     let mut grads = per.narrow(0, which, 1).sum().backward();
     param_info(m)
@@ -175,6 +190,61 @@ fn the_contact_gate_blocks_exactly_the_non_contact_gradients() {
     let m = randomized(PolicyModel::new(&cfg, 1, &device), 3);
     let open = force_grads(&m, &cfg, &obs, 0);
     assert!(open.values().all(|g| g.iter().any(|v| *v != 0.0)));
+}
+
+/// The flow-time gate (`tau_gate`, not in the paper): a contact sample whose tau lies below
+/// it passes no gradient into the force path, one above it does; without the gate both do.
+#[test]
+fn the_tau_gate_blocks_the_force_gradient_of_small_flow_times_only() {
+    let device = Device::flex().autodiff();
+    let obs = vec![observation(&tiny_fact(FactConfig::default()), -6.0, 1), {
+        observation(&tiny_fact(FactConfig::default()), -6.0, 2)
+    }];
+    let tau = [0.1, 0.6];
+    for (gate, blocked) in [(0.3, true), (0.0, false)] {
+        let cfg = tiny_fact(FactConfig {
+            tau_gate: gate,
+            ..FactConfig::default()
+        });
+        let m = randomized(PolicyModel::new(&cfg, 1, &device), 3);
+        let low = force_grads_at(&m, &cfg, &obs, 0, Some(&tau));
+        let high = force_grads_at(&m, &cfg, &obs, 1, Some(&tau));
+        assert!(!low.is_empty());
+        for (name, g) in &low {
+            assert_eq!(
+                g.iter().all(|v| *v == 0.0),
+                blocked,
+                "tau_gate {gate}, {name}: tau 0.1"
+            );
+        }
+        for (name, g) in &high {
+            assert!(
+                g.iter().any(|v| *v != 0.0),
+                "tau_gate {gate}, {name}: tau 0.6"
+            );
+        }
+    }
+    // It needs the contact gate, and lies in [0, 1).
+    let bad = |f: FactConfig| {
+        PolicyConfig::tiny()
+            .with_force(ForceMethod::Fact(f), false)
+            .validate()
+    };
+    assert!(
+        bad(FactConfig {
+            tau_gate: 0.2,
+            gate: false,
+            ..FactConfig::default()
+        })
+        .is_err()
+    );
+    assert!(
+        bad(FactConfig {
+            tau_gate: 1.0,
+            ..FactConfig::default()
+        })
+        .is_err()
+    );
 }
 
 #[test]

@@ -77,6 +77,14 @@ pub struct FactConfig {
     /// default) adds nothing and keeps the MLP's first layer `(6, hidden)`.
     #[serde(skip_serializing_if = "is_zero")]
     pub fall_gamma: f32,
+    /// A flow-time gate on the force path's gradient, beside the contact gate: in training, a
+    /// sample whose flow time tau lies below this passes no gradient into the force modules
+    /// (their values still reach the expert). At small tau the noisy chunk already shows
+    /// which way the chunk goes, and three quarters of the force path's gradient under the
+    /// Logit-Normal schedule comes from tau < 0.2 (`reports/fall-probe/`). Not in the paper;
+    /// needs `gate = true`. 0 (the default) gates nothing.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub tau_gate: f32,
 }
 
 fn is_zero(x: &f32) -> bool {
@@ -133,6 +141,7 @@ impl Default for FactConfig {
             pool: TcnPool::Last,
             fall_feature: 0.0,
             fall_gamma: 0.0,
+            tau_gate: 0.0,
         }
     }
 }
@@ -226,6 +235,18 @@ impl MethodSpec for FactConfig {
             self.current,
             "the latch is read by the contact-state MLP: it needs current = true",
         )?;
+        if !(0.0..1.0).contains(&self.tau_gate) {
+            return Err((
+                "force.tau_gate",
+                format!("must be in [0, 1), got {}", self.tau_gate),
+            ));
+        }
+        if self.tau_gate > 0.0 && !self.gate {
+            return Err((
+                "force.tau_gate",
+                "the flow-time gate acts through the contact gate: it needs gate = true".into(),
+            ));
+        }
         if self.contact_threshold.is_nan() || self.contact_threshold < 0.0 {
             return Err((
                 "force.contact_threshold",
