@@ -316,13 +316,7 @@ fn data_parallel_shards_match_one_worker_to_rounding() {
         let dir = tempfile::tempdir().unwrap();
         let mut cfg = tiny_config(5);
         cfg.workers = workers;
-        let mut t = Trainer::new(
-            cfg.clone(),
-            build_source(&cfg).unwrap(),
-            dir.path(),
-            DeviceKind::Flex,
-        )
-        .unwrap();
+        let mut t = fresh(&cfg, dir.path());
         let losses: Vec<f32> = (0..5).map(|_| t.train_step().unwrap().loss).collect();
         (losses, t.params().to_vec())
     };
@@ -413,13 +407,7 @@ fn every_force_method_and_ablation_trains_and_its_loss_falls() {
         cfg.optim.lr = 3e-3;
         cfg.optim.warmup_steps = 5;
         cfg.log_every = 1;
-        let mut t = Trainer::new(
-            cfg.clone(),
-            build_source(&cfg).unwrap(),
-            dir.path(),
-            DeviceKind::Flex,
-        )
-        .unwrap();
+        let mut t = fresh(&cfg, dir.path());
         let reports: Vec<_> = (0..30).map(|_| t.train_step().unwrap()).collect();
         let losses: Vec<f32> = reports.iter().map(|r| r.loss).collect();
         // Diagnostic steps (every 5th) split the force path's own gradient over the tau bins
@@ -1077,13 +1065,7 @@ fn the_gradient_diagnostic_does_not_change_training() {
             Some(PolicyConfig::tiny().with_force(ForceMethod::Fact(FactConfig::default()), false));
         cfg.batch_size = 8;
         cfg.diag_every = diag_every;
-        let mut t = Trainer::new(
-            cfg.clone(),
-            build_source(&cfg).unwrap(),
-            dir.path(),
-            DeviceKind::Flex,
-        )
-        .unwrap();
+        let mut t = fresh(&cfg, dir.path());
         (0..12).map(|_| t.train_step().unwrap().loss).collect()
     };
     assert_eq!(losses(3), losses(0));
