@@ -107,20 +107,18 @@ pub fn flow_loss_and_heads(
     (per_sample.clone().mean(), per_sample, heads)
 }
 
-/// FACT's flow-time gate ([`crate::force::FactConfig::tau_gate`]): the batch with the contact
-/// flags of samples whose tau lies below the gate cleared, so the contact gate keeps their
-/// gradient out of the force path; None where there is no such gate.
+/// The force method's flow-time gate ([`crate::force::MethodSpec::tau_gate`]): the batch with
+/// the contact flags of samples whose tau lies below the gate cleared, so the contact gate
+/// keeps their gradient out of the force path; None where the method has no such gate.
 fn tau_gated(model: &PolicyModel, input: &PolicyInput, tau: &[f32]) -> Option<PolicyInput> {
-    let crate::ForceMethod::Fact(f) = &model.config.force.method else {
-        return None;
-    };
-    if f.tau_gate <= 0.0 || !f.gate {
+    let gate = model.config.force.method.spec()?.tau_gate();
+    if gate <= 0.0 {
         return None;
     }
     let mut gated = input.clone();
     let wrench = gated.wrench.as_mut()?;
     for (c, t) in wrench.contact.iter_mut().zip(tau) {
-        if *t < f.tau_gate {
+        if *t < gate {
             *c = 0.0;
         }
     }

@@ -203,6 +203,10 @@ impl MethodSpec for FactConfig {
         self.contact_threshold
     }
 
+    fn tau_gate(&self) -> f32 {
+        if self.gate { self.tau_gate } else { 0.0 }
+    }
+
     fn encodes_windows(&self) -> bool {
         self.history
     }

@@ -392,6 +392,11 @@ pub trait MethodSpec {
     fn contact_threshold(&self) -> f32 {
         0.5
     }
+    /// The flow time below which a training sample's gradient is kept out of its modules,
+    /// through its contact gate (FACT's `tau_gate`); 0: none.
+    fn tau_gate(&self) -> f32 {
+        0.0
+    }
     /// Whether it encodes the history windows one by one, so that a rollout can reuse them
     /// from call to call ([`WindowCache`]).
     fn encodes_windows(&self) -> bool {
