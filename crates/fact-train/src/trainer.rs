@@ -731,11 +731,7 @@ impl Trainer {
     ) -> Result<(Vec<f32>, Option<Vec<f32>>), TrainError> {
         let c = &self.policy;
         let b = samples.len();
-        let force: Vec<bool> = self
-            .info
-            .iter()
-            .map(|p| p.name.starts_with("force."))
-            .collect();
+        let force: Vec<bool> = self.info.iter().map(|p| is_force_param(&p.name)).collect();
         let mut norms = [0.0f64; TAU_BINS];
         let mut force_norms = [0.0f64; TAU_BINS];
         for k in 0..TAU_BINS {
@@ -911,7 +907,7 @@ fn from_base(
     // without one.
     if let Some(name) = unmatched
         .iter()
-        .find(|n| !n.starts_with("force.") && !n.starts_with("localise."))
+        .find(|n| !is_force_param(n) && !n.starts_with("localise."))
     {
         return Err(TrainError::Config {
             path: path.display().to_string(),
@@ -941,10 +937,15 @@ fn adapt(model: PolicyModel, config: &TrainConfig) -> PolicyModel {
     }
 }
 
+/// Whether a parameter belongs to the force path (the force method's modules).
+fn is_force_param(name: &str) -> bool {
+    name.starts_with("force.")
+}
+
 /// Freeze everything but LoRA adapters and force modules.
 fn freeze_base(model: PolicyModel) -> PolicyModel {
     freeze_except(model, &|name: &str| {
-        name.contains(".lora.") || name.starts_with("force.")
+        name.contains(".lora.") || is_force_param(name)
     })
 }
 
