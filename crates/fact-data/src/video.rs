@@ -10,8 +10,9 @@
 //! system library; no Rust H.264 decoder of the field decodes High profile with B-frames yet).
 //! Its colour description is read from the stream's SPS with [`h264_reader`].
 //!
-//! Frames are handed out in presentation order: H.264 with B-frames stores them in decode
-//! order, so decoded pictures pass through a reorder buffer keyed by their composition time.
+//! Frames are handed out in presentation order, each at its composition time: H.264 with
+//! B-frames stores them in decode order, and OpenH264 reorders them (its input time stamp,
+//! the sample's composition time, comes back with each picture).
 //!
 //! Colour: frames are converted to RGB as ffmpeg's swscale does by default for an untagged or
 //! BT.601 stream (limited range, BT.601 matrix; BT.709 and full range where the stream says
@@ -39,18 +40,14 @@ fn bad(path: &Path, message: impl Into<String>) -> DataError {
     }
 }
 
-/// How many decoded pictures may wait for an earlier one: H.264's largest decoded picture
-/// buffer (16 frames), so any conforming reordering is undone.
-const REORDER_DEPTH: usize = 16;
-
 /// A video decoder for one track: samples go in (in decode order, with their composition
-/// time), pictures come out (in whatever order the codec gives them).
+/// time), pictures come out in presentation order.
 trait FrameDecoder {
     /// Hands one sample (an access unit / temporal unit) to the decoder.
     fn send(&mut self, data: &[u8], timestamp: i64) -> Result<(), String>;
     /// The next decoded picture with its composition time, or None when it needs more data.
     fn picture(&mut self) -> Result<Option<(i64, Image)>, String>;
-    /// The stream has ended: pictures held back for reordering become available to `picture`.
+    /// The stream has ended: pictures the decoder holds back become available to `picture`.
     fn finish(&mut self) -> Result<(), String>;
 }
 
@@ -104,13 +101,7 @@ pub fn decode_mp4(
     };
     let timescale = track.timescale.max(1) as f64;
     let seconds = |ts: i64| ts as f64 / timescale;
-    // Pictures waiting for an earlier one, as (composition time, picture).
-    let mut held: Vec<(i64, Image)> = Vec::with_capacity(REORDER_DEPTH + 1);
-    let mut emit_earliest = |held: &mut Vec<(i64, Image)>| -> Result<(), DataError> {
-        let k = (0..held.len())
-            .min_by_key(|&k| held[k].0)
-            .expect("non-empty");
-        let (ts, image) = held.swap_remove(k);
+    let mut emit = |(ts, image): (i64, Image)| {
         on_frame(VideoFrame {
             time: seconds(ts),
             image,
@@ -135,18 +126,12 @@ pub fn decode_mp4(
             .picture()
             .map_err(|m| bad(path, format!("sample {}: {m}", s.id)))?
         {
-            held.push(picture);
-            if held.len() > REORDER_DEPTH {
-                emit_earliest(&mut held)?;
-            }
+            emit(picture)?;
         }
     }
     decoder.finish().map_err(|m| bad(path, m))?;
     while let Some(picture) = decoder.picture().map_err(|m| bad(path, m))? {
-        held.push(picture);
-    }
-    while !held.is_empty() {
-        emit_earliest(&mut held)?;
+        emit(picture)?;
     }
     Ok(())
 }
@@ -256,9 +241,8 @@ impl H264Decoder {
 impl FrameDecoder for H264Decoder {
     fn send(&mut self, data: &[u8], timestamp: i64) -> Result<(), String> {
         self.annex_b.clear();
-        if !self.parameter_sets.is_empty() {
-            self.annex_b.append(&mut self.parameter_sets);
-        }
+        // The sample entry's parameter sets, before the first sample only (emptied here).
+        self.annex_b.append(&mut self.parameter_sets);
         let mut rest = data;
         while !rest.is_empty() {
             if rest.len() < self.length_size {
