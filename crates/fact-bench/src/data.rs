@@ -38,7 +38,7 @@ pub struct DataBench {
 }
 
 /// Rounds of the sample-rate comparison (video, then PNG, each round).
-const ROUNDS: usize = 5;
+pub const ROUNDS: usize = 5;
 
 /// Opens the video dataset at `dir` (its features read through `map`) as training does, its
 /// frames kept at `image_size`; writes it as PNG at its own size into `scratch` (which must

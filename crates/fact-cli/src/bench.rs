@@ -158,8 +158,9 @@ fn bench_data(a: &BenchDataArgs) -> Result<ExitCode> {
         r.png_open_s, r.image_size, r.image_size
     );
     println!(
-        "  training samples per second, one thread, {} samples, median of 5 interleaved rounds: video {:.0}, PNG {:.0} ({:+.1} %)",
+        "  training samples per second, one thread, {} samples, median of {} interleaved rounds: video {:.0}, PNG {:.0} ({:+.1} %)",
         r.samples,
+        fact_bench::data::ROUNDS,
         r.video_samples_per_s,
         r.png_samples_per_s,
         100.0 * (r.video_samples_per_s / r.png_samples_per_s - 1.0)
