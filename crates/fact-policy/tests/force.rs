@@ -197,9 +197,9 @@ fn the_contact_gate_blocks_exactly_the_non_contact_gradients() {
 #[test]
 fn the_tau_gate_blocks_the_force_gradient_of_small_flow_times_only() {
     let device = Device::flex().autodiff();
-    let obs = vec![observation(&tiny_fact(FactConfig::default()), -6.0, 1), {
-        observation(&tiny_fact(FactConfig::default()), -6.0, 2)
-    }];
+    // Two contact samples (6 N each).
+    let base = tiny_fact(FactConfig::default());
+    let obs = vec![observation(&base, -6.0, 1), observation(&base, -6.0, 2)];
     let tau = [0.1, 0.6];
     for (gate, blocked) in [(0.3, true), (0.0, false)] {
         let cfg = tiny_fact(FactConfig {
