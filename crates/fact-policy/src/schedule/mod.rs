@@ -39,6 +39,76 @@ pub enum NoiseSchedule {
     },
     /// `tau ~ U(0, 1)`.
     Uniform,
+    /// A mixture of the Logit-Normal and a share of pi0.5's Beta draws ([`LnBeta`]).
+    LnBeta(LnBeta),
+}
+
+/// A mixture schedule, not in the paper: with probability `share` tau is drawn from pi0.5's
+/// Beta(alpha, beta) (scaled by 0.999 and offset by 0.001, as [`NoiseSchedule::pi05`]),
+/// otherwise from the Logit-Normal `sigmoid(s z - m)`. It keeps most of the Logit-Normal's mass
+/// near tau = 0 and gives back a share of the noisy times that Beta trains.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LnBeta {
+    /// Probability of a Beta draw, in [0, 1].
+    pub share: f64,
+    /// Location of the Logit-Normal part.
+    pub m: f64,
+    /// Scale of the Logit-Normal part.
+    pub s: f64,
+    /// First shape parameter of the Beta part.
+    #[serde(default = "default_alpha")]
+    pub alpha: f64,
+    /// Second shape parameter of the Beta part.
+    #[serde(default = "default_beta")]
+    pub beta: f64,
+}
+
+fn default_alpha() -> f64 {
+    1.5
+}
+fn default_beta() -> f64 {
+    1.0
+}
+
+impl LnBeta {
+    /// FACT's Logit-Normal (m = 1.5, s = 1) with `share` of pi0.5's Beta(1.5, 1) draws.
+    pub fn fact(share: f64) -> Self {
+        Self {
+            share,
+            m: 1.5,
+            s: 1.0,
+            alpha: default_alpha(),
+            beta: default_beta(),
+        }
+    }
+
+    /// The two parts, each with its weight: (1 - share, Logit-Normal), (share, Beta).
+    fn parts(&self) -> [(f64, NoiseSchedule); 2] {
+        [
+            (
+                1.0 - self.share,
+                NoiseSchedule::LogitNormal {
+                    m: self.m,
+                    s: self.s,
+                },
+            ),
+            (
+                self.share,
+                NoiseSchedule::Beta {
+                    alpha: self.alpha,
+                    beta: self.beta,
+                    scale: 0.999,
+                    offset: 0.001,
+                },
+            ),
+        ]
+    }
+
+    /// The parts' values of `f`, weighted: a density, a probability or a mean of the mixture.
+    fn mix(&self, f: impl Fn(&NoiseSchedule) -> f64) -> f64 {
+        self.parts().iter().map(|(w, p)| w * f(p)).sum()
+    }
 }
 
 fn default_scale() -> f64 {
@@ -78,7 +148,9 @@ impl NoiseSchedule {
         Self::LogitNormal { m: 1.5, s: 1.0 }
     }
 
-    /// Parse a short name: `beta`, `beta:A,B`, `ln`, `logit-normal`, `ln:M`, `ln:M,S`, `uniform`.
+    /// Parse a short name: `beta`, `beta:A,B`, `ln`, `logit-normal`, `ln:M`, `ln:M,S`, `uniform`,
+    /// `ln+beta:SHARE` (FACT's Logit-Normal with a share of pi0.5's Beta draws) or
+    /// `ln+beta:SHARE,M,S`.
     pub fn parse(text: &str) -> Result<Self, PolicyError> {
         let (name, args) = match text.split_once(':') {
             Some((n, a)) => (n, Some(a)),
@@ -114,11 +186,24 @@ impl NoiseSchedule {
                 }
             }
             ("uniform", None) => Self::Uniform,
+            ("ln+beta", Some(a)) => match nums(a)?.as_slice() {
+                [share] => Self::LnBeta(LnBeta::fact(*share)),
+                [share, m, s] => Self::LnBeta(LnBeta {
+                    m: *m,
+                    s: *s,
+                    ..LnBeta::fact(*share)
+                }),
+                _ => {
+                    return Err(bad(format!(
+                        "schedule {text:?}: ln+beta takes SHARE or SHARE,M,S"
+                    )));
+                }
+            },
             _ => {
                 return Err(PolicyError::UnknownName {
                     kind: "schedule",
                     name: text.to_string(),
-                    choices: "beta, beta:A,B, ln, ln:M, ln:M,S or uniform",
+                    choices: "beta, beta:A,B, ln, ln:M, ln:M,S, uniform, ln+beta:SHARE or ln+beta:SHARE,M,S",
                 });
             }
         };
@@ -157,6 +242,17 @@ impl NoiseSchedule {
                 }
             }
             Self::Uniform => {}
+            Self::LnBeta(mix) => {
+                if !(0.0..=1.0).contains(&mix.share) {
+                    return bad(format!(
+                        "schedule.share must be in [0, 1], got {}",
+                        mix.share
+                    ));
+                }
+                for (_, part) in mix.parts() {
+                    part.validate()?;
+                }
+            }
         }
         Ok(())
     }
@@ -167,6 +263,16 @@ impl NoiseSchedule {
             Self::Beta { alpha, beta, .. } => format!("Beta({alpha}, {beta})"),
             Self::LogitNormal { m, s } => format!("LN(m={m}, s={s})"),
             Self::Uniform => "Uniform(0, 1)".to_string(),
+            Self::LnBeta(mix) => {
+                let [(_, ln), (_, beta)] = mix.parts();
+                format!(
+                    "{} {} + {} {}",
+                    1.0 - mix.share,
+                    ln.label(),
+                    mix.share,
+                    beta.label()
+                )
+            }
         }
     }
 
@@ -188,6 +294,14 @@ impl NoiseSchedule {
                 sigmoid(s * z - m)
             }
             Self::Uniform => rng.random::<f64>(),
+            Self::LnBeta(mix) => {
+                let [(_, ln), (_, beta)] = mix.parts();
+                if rng.random::<f64>() < mix.share {
+                    beta.sample(rng)
+                } else {
+                    ln.sample(rng)
+                }
+            }
         }
     }
 
@@ -221,6 +335,7 @@ impl NoiseSchedule {
                     0.0
                 }
             }
+            Self::LnBeta(mix) => mix.mix(|p| p.pdf(x)),
         }
     }
 
@@ -252,6 +367,7 @@ impl NoiseSchedule {
                 }
             }
             Self::Uniform => x.clamp(0.0, 1.0),
+            Self::LnBeta(mix) => mix.mix(|p| p.cdf(x)),
         }
     }
 
@@ -281,6 +397,7 @@ impl NoiseSchedule {
                 acc * h / 3.0
             }
             Self::Uniform => 0.5,
+            Self::LnBeta(mix) => mix.mix(Self::mean),
         }
     }
 }
@@ -342,6 +459,7 @@ mod tests {
                 offset: 0.001,
             },
             NoiseSchedule::Uniform,
+            NoiseSchedule::LnBeta(LnBeta::fact(0.3)),
         ] {
             for x in [0.1, 0.2, 0.5, 0.9] {
                 let (p, mean) = monte_carlo(&s, n, x);
@@ -364,6 +482,7 @@ mod tests {
             NoiseSchedule::pi05(),
             NoiseSchedule::fact(),
             NoiseSchedule::Uniform,
+            NoiseSchedule::LnBeta(LnBeta::fact(0.3)),
         ] {
             // Midpoint rule from 0 to 0.6.
             let n = 200_000;
@@ -376,6 +495,21 @@ mod tests {
                 s.cdf(0.6)
             );
         }
+    }
+
+    #[test]
+    fn mixture_reads_from_a_config_table() {
+        let text = "kind = \"ln_beta\"\nshare = 0.3\nm = 1.5\ns = 1.0\n";
+        let s: NoiseSchedule = toml::from_str(text).unwrap();
+        assert_eq!(s, NoiseSchedule::LnBeta(LnBeta::fact(0.3)));
+        let back: NoiseSchedule = toml::from_str(&toml::to_string(&s).unwrap()).unwrap();
+        assert_eq!(back, s);
+        let err = toml::from_str::<NoiseSchedule>(
+            "kind = \"ln_beta\"\nshare = 0.3\nm = 1.5\ns = 1.0\nwidth = 2\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("width"), "{err}");
     }
 
     #[test]
@@ -411,6 +545,26 @@ mod tests {
                 .to_string()
                 .contains("gamma")
         );
+        let mix = NoiseSchedule::parse("ln+beta:0.3").unwrap();
+        assert_eq!(mix, NoiseSchedule::LnBeta(LnBeta::fact(0.3)));
+        // The mass below 0.2 is the parts' weighted: 0.7 * 54.5 % + 0.3 * 8.9 %.
+        let want = 0.7 * NoiseSchedule::fact().cdf(0.2) + 0.3 * NoiseSchedule::pi05().cdf(0.2);
+        assert!((mix.cdf(0.2) - want).abs() < 1e-12);
+        assert_eq!(
+            NoiseSchedule::parse("ln+beta:0.2,1,0.5").unwrap(),
+            NoiseSchedule::LnBeta(LnBeta {
+                m: 1.0,
+                s: 0.5,
+                ..LnBeta::fact(0.2)
+            })
+        );
+        assert!(
+            NoiseSchedule::parse("ln+beta:1.5")
+                .unwrap_err()
+                .to_string()
+                .contains("schedule.share must be in [0, 1], got 1.5")
+        );
+        assert!(NoiseSchedule::parse("ln+beta").is_err());
         assert_eq!(
             "ln:2".parse::<NoiseSchedule>().unwrap(),
             NoiseSchedule::LogitNormal { m: 2.0, s: 1.0 }
