@@ -33,6 +33,7 @@ SCHEDULES = {
     "Logit-Normal m = 0": cdf_ln(0.0),
     "uniform": lambda x: min(max(x, 0.0), 1.0),
     "Beta(1.5, 1) (pi0.5)": lambda x: min(max(x, 0.0), 1.0) ** 1.5,
+    "0.7 LN m = 1.5 + 0.3 Beta": lambda x: 0.7 * cdf_ln(1.5)(x) + 0.3 * min(max(x, 0.0), 1.0) ** 1.5,
 }
 
 
