@@ -156,8 +156,8 @@ enum ReportCommand {
 
 #[derive(Debug, Args)]
 struct ScheduleArgs {
-    /// Schedules to compare: beta, beta:A,B, ln, ln:M, ln:M,S, uniform (repeatable; default
-    /// beta, ln:1.5, uniform). Ratios are to the first.
+    /// Schedules to compare: beta, beta:A,B, ln, ln:M, ln:M,S, uniform, ln+beta:SHARE,
+    /// ln+beta:SHARE,M,S (repeatable; default beta, ln:1.5, uniform). Ratios are to the first.
     #[arg(short, long = "schedule")]
     schedules: Vec<String>,
     /// Threshold x of P(tau < x).
@@ -433,8 +433,15 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
     if a.json {
         println!("{}", serde_json::to_string_pretty(&rows)?);
     } else {
+        // The label column as wide as the longest label (a mixture's names both parts).
+        let width = rows
+            .iter()
+            .map(|r| r["label"].as_str().unwrap_or("").len())
+            .max()
+            .unwrap_or(0)
+            .max(22);
         println!(
-            "{:<22} {:>14} {:>16} {:>8} {:>9}",
+            "{:<width$} {:>14} {:>16} {:>8} {:>9}",
             "schedule",
             format!("P(tau<{}) exact", a.below),
             format!("sampled (n={})", a.samples),
@@ -443,7 +450,7 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
         );
         for r in &rows {
             println!(
-                "{:<22} {:>13.1}% {:>15.2}% {:>8.3} {:>8.1}x",
+                "{:<width$} {:>13.1}% {:>15.2}% {:>8.3} {:>8.1}x",
                 r["label"].as_str().unwrap_or(""),
                 r["p_below_exact"].as_f64().unwrap_or(f64::NAN) * 100.0,
                 r["p_below_sampled"].as_f64().unwrap_or(f64::NAN) * 100.0,
