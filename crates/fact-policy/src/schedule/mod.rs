@@ -64,6 +64,8 @@ pub struct LnBeta {
     pub beta: f64,
 }
 
+/// pi0.5's Beta shape parameters (the [`NoiseSchedule::pi05`] schedule, and a mixture's Beta
+/// part where a config leaves them out).
 fn default_alpha() -> f64 {
     1.5
 }
@@ -98,8 +100,8 @@ impl LnBeta {
                 NoiseSchedule::Beta {
                     alpha: self.alpha,
                     beta: self.beta,
-                    scale: 0.999,
-                    offset: 0.001,
+                    scale: default_scale(),
+                    offset: default_offset(),
                 },
             ),
         ]
@@ -136,10 +138,10 @@ impl NoiseSchedule {
     /// openpi's default: Beta(1.5, 1) * 0.999 + 0.001.
     pub fn pi05() -> Self {
         Self::Beta {
-            alpha: 1.5,
-            beta: 1.0,
-            scale: 0.999,
-            offset: 0.001,
+            alpha: default_alpha(),
+            beta: default_beta(),
+            scale: default_scale(),
+            offset: default_offset(),
         }
     }
 
@@ -172,8 +174,8 @@ impl NoiseSchedule {
                 [alpha, beta] => Self::Beta {
                     alpha: *alpha,
                     beta: *beta,
-                    scale: 0.999,
-                    offset: 0.001,
+                    scale: default_scale(),
+                    offset: default_offset(),
                 },
                 _ => return Err(bad(format!("schedule {text:?}: beta takes ALPHA,BETA"))),
             },
@@ -264,14 +266,8 @@ impl NoiseSchedule {
             Self::LogitNormal { m, s } => format!("LN(m={m}, s={s})"),
             Self::Uniform => "Uniform(0, 1)".to_string(),
             Self::LnBeta(mix) => {
-                let [(_, ln), (_, beta)] = mix.parts();
-                format!(
-                    "{} {} + {} {}",
-                    1.0 - mix.share,
-                    ln.label(),
-                    mix.share,
-                    beta.label()
-                )
+                let [(wl, ln), (wb, beta)] = mix.parts();
+                format!("{wl} {} + {wb} {}", ln.label(), beta.label())
             }
         }
     }
