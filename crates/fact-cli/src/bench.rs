@@ -56,6 +56,10 @@ pub struct BenchPolicyArgs {
     /// Training batch size.
     #[arg(long, default_value_t = 32)]
     batch: usize,
+    /// Data-parallel training workers (the batch split into this many shards, each on its
+    /// own thread; the trainer's default is 2).
+    #[arg(long)]
+    workers: Option<usize>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -371,6 +375,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                         samples: 1024,
                         seed: 0,
                     }),
+                    workers: a.workers.unwrap_or(TrainConfig::default().workers),
                     ..TrainConfig::default()
                 };
                 let source = fact_train::build_source(&cfg)?;
@@ -411,6 +416,7 @@ fn bench_policy(a: &BenchPolicyArgs) -> Result<ExitCode> {
                 "train_batch": batch,
                 "train_step_s": train_s,
                 "train_samples_per_s": samples_s,
+                "train_workers": a.workers.unwrap_or(TrainConfig::default().workers),
                 "threads_train": rayon::current_num_threads(),
             }));
             if let Some(Ok((r50, r99))) = rollout {

@@ -192,7 +192,11 @@ enum ModelCommand {
         /// `all` for the added-parameter table of every method.
         #[arg(long, default_value = "none")]
         force: String,
-        /// Print JSON.
+        /// Override the preset's layer count (as `fact bench policy --layers`).
+        #[arg(long)]
+        layers: Option<usize>,
+        /// Print JSON: the counts, the config they were computed from, and the multiply-adds
+        /// of one sampling call by part (what `bench/pytorch/replica.py` checks itself against).
         #[arg(long)]
         json: bool,
     },
@@ -281,9 +285,10 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
                     preset,
                     variant,
                     force,
+                    layers,
                     json,
                 },
-        } => model_info(&preset, variant.as_deref(), &force, json),
+        } => model_info(&preset, variant.as_deref(), &force, layers, json),
         Command::Pretrain(a) => train(a, true),
         Command::Train(a) => train(a, false),
         Command::Sample(a) => sample(a),
@@ -496,10 +501,20 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> Result<ExitCode> {
+fn model_info(
+    preset: &str,
+    variant: Option<&str>,
+    force: &str,
+    layers: Option<usize>,
+    json: bool,
+) -> Result<ExitCode> {
     let mut c = PolicyConfig::preset(preset)?;
     if let Some(v) = variant {
         c.variant = v.parse()?;
+    }
+    if let Some(l) = layers {
+        anyhow::ensure!(l > 0, "--layers: 0 layers, expected at least 1");
+        c.attention.layers = l;
     }
     if force == "all" {
         return added_params_table(&c, preset, json);
@@ -514,9 +529,14 @@ fn model_info(preset: &str, variant: Option<&str>, force: &str, json: bool) -> R
             .collect();
         println!(
             "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({"preset": preset, "variant": c.variant, "modules": m, "total": total})
-            )?
+            serde_json::to_string_pretty(&serde_json::json!({
+                "preset": preset,
+                "variant": c.variant,
+                "modules": m,
+                "total": total,
+                "sampling_macs": SamplingCost::of(&c),
+                "config": c,
+            }))?
         );
     } else {
         println!(

@@ -49,6 +49,35 @@ fn model_info_counts_pi05_base_without_allocating_it() {
     assert!((2_500_000_000..3_500_000_000).contains(&total), "{total}");
     let (ok, out, _) = fact(&["model", "info", "--preset", "small", "--variant", "pi0"]);
     assert!(ok && out.contains("expert.layers"), "{out}");
+    // What the PyTorch replica (bench/pytorch) builds itself from: the config, with the layer
+    // count overridden, and the sampling call's multiply-adds by part.
+    let args = ["model", "info", "--force", "fact", "--json"];
+    let (ok, out, err) = fact(&args);
+    assert!(ok, "{err}");
+    let four: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let (ok, out, err) = fact(&[&args[..], &["--layers", "2"]].concat());
+    assert!(ok, "{err}");
+    let two: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(four["config"]["attention"]["layers"], 4);
+    assert_eq!(two["config"]["attention"]["layers"], 2);
+    assert!(
+        four["config"]["force"]["method"]["fact"].is_object(),
+        "{four}"
+    );
+    let layers = |v: &serde_json::Value| v["modules"]["backbone.layers"].as_u64().unwrap();
+    assert_eq!(layers(&four), 2 * layers(&two));
+    for part in ["prefix", "context", "steps", "encoder"] {
+        let macs = |v: &serde_json::Value| v["sampling_macs"][part].as_u64().unwrap();
+        assert!(macs(&two) > 0, "{part}: {two}");
+        // The encoder runs once per call whatever the depth; every other part grows with it.
+        if part == "encoder" {
+            assert_eq!(macs(&four), macs(&two));
+        } else {
+            assert!(macs(&four) > macs(&two), "{part}");
+        }
+    }
+    let (ok, _, err) = fact(&["model", "info", "--layers", "0"]);
+    assert!(!ok && err.contains("--layers"), "{err}");
 }
 
 #[test]

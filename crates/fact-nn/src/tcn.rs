@@ -107,17 +107,6 @@ impl TcnBlock {
         self.forward_with(x, self.weights())
     }
 
-    /// The positions a convolution's outputs at `out` read (earlier than 0 is the padding).
-    fn reads(&self, out: &[usize]) -> Vec<usize> {
-        let mut v: Vec<usize> = out
-            .iter()
-            .flat_map(|&p| (0..self.kernel).filter_map(move |j| p.checked_sub(j * self.dilation)))
-            .collect();
-        v.sort_unstable();
-        v.dedup();
-        v
-    }
-
     /// The block's outputs at positions `plan.out` only, from its input `x` at positions
     /// `plan.input`, both time-major (`(plan.input.len(), n, c_in)` -> `(plan.out.len(), n,
     /// c_out)`): the same sums as [`TcnBlock::forward`] at those positions, without computing
@@ -167,6 +156,39 @@ struct BlockPlan {
     input: Vec<usize>,
     mid: Vec<usize>,
     out: Vec<usize>,
+}
+
+/// The positions a convolution's outputs at `out` read (earlier than 0 is the padding).
+fn reads(out: &[usize], kernel: usize, dilation: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = out
+        .iter()
+        .flat_map(|&p| (0..kernel).filter_map(move |j| p.checked_sub(j * dilation)))
+        .collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// Backwards from the last of `t` outputs: what each block (kernel `kernel`, dilation 2^i for
+/// block i of `blocks`) must read and compute, first block first.
+fn last_step_plans(kernel: usize, blocks: usize, t: usize) -> Vec<BlockPlan> {
+    let mut plans = Vec::with_capacity(blocks);
+    let mut out = vec![t - 1];
+    for i in (0..blocks).rev() {
+        let mid = reads(&out, kernel, 1 << i);
+        let mut input = reads(&mid, kernel, 1 << i);
+        input.extend_from_slice(&out);
+        input.sort_unstable();
+        input.dedup();
+        plans.push(BlockPlan {
+            input: input.clone(),
+            mid,
+            out,
+        });
+        out = input;
+    }
+    plans.reverse();
+    plans
 }
 
 /// For each `p - shift` (`p` in `want`), its row in `have`, or `have.len()` (the zero row)
@@ -245,6 +267,29 @@ impl CausalTcn {
             .sum()
     }
 
+    /// Multiply-adds of [`CausalTcn::forward_last`] on one `t`-step window: the convolution
+    /// steps its plan computes (the causal padding's taps included, as the kernel multiplies
+    /// them) and the skip projection where the width changes. [`CausalTcn::forward`] over the
+    /// whole window costs `t` convolution steps per layer instead.
+    pub fn last_step_macs(
+        c_in: usize,
+        hidden: usize,
+        blocks: usize,
+        kernel: usize,
+        t: usize,
+    ) -> u64 {
+        last_step_plans(kernel, blocks, t)
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let cin = if i == 0 { c_in } else { hidden };
+                let skip = if cin != hidden { cin * hidden } else { 0 };
+                (p.mid.len() * kernel * cin * hidden
+                    + p.out.len() * (kernel * hidden * hidden + skip)) as u64
+            })
+            .sum()
+    }
+
     /// `x`: `(n, t, c_in)` -> `(n, t, hidden)` (channels last); output step t depends on
     /// inputs 0..=t only.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
@@ -283,23 +328,14 @@ impl CausalTcn {
 
     fn last_with(&self, x: Tensor<3>, weights: Vec<BlockWeights>) -> Tensor<2> {
         let [n, t, _] = x.dims();
-        // Backwards from the last output: what each block must compute and read.
-        let mut plans = Vec::with_capacity(self.blocks.len());
-        let mut out = vec![t - 1];
-        for b in self.blocks.iter().rev() {
-            let mid = b.reads(&out);
-            let mut input = b.reads(&mid);
-            input.extend_from_slice(&out);
-            input.sort_unstable();
-            input.dedup();
-            plans.push(BlockPlan {
-                input: input.clone(),
-                mid,
-                out,
-            });
-            out = input;
-        }
-        plans.reverse();
+        let kernel = self.blocks.first().map_or(1, |b| b.kernel);
+        debug_assert!(
+            self.blocks
+                .iter()
+                .enumerate()
+                .all(|(i, b)| b.kernel == kernel && b.dilation == 1 << i)
+        );
+        let plans = last_step_plans(kernel, self.blocks.len(), t);
         // Time-major from here (see `forward_at`); the first block's input is the whole
         // window: keep the rows it reads.
         let x = select_steps(
@@ -314,5 +350,39 @@ impl CausalTcn {
             .fold(x, |h, ((b, w), plan)| b.forward_at(h, w, plan));
         let hidden = y.dims()[2];
         y.reshape([n, hidden])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_last_step_costs_what_its_plan_computes() {
+        // FACT's TCN: 4 blocks of kernel 3, dilations 1, 2, 4, 8, on 27-sample windows. At a
+        // constant width every convolution step costs 3 h^2: the first block's first
+        // convolution runs all 27 steps, the other seven 50 of their 189.
+        let h = 8;
+        assert_eq!(
+            CausalTcn::last_step_macs(h, h, 4, 3, 27),
+            (27 + 50) * 3 * (h * h) as u64
+        );
+        // The plans, block by block: the positions of FACT's last step.
+        let plans = last_step_plans(3, 4, 27);
+        let sizes: Vec<(usize, usize, usize)> = plans
+            .iter()
+            .map(|p| (p.input.len(), p.mid.len(), p.out.len()))
+            .collect();
+        assert_eq!(sizes, [(27, 27, 14), (14, 14, 7), (7, 7, 4), (4, 3, 1)]);
+        // A one-step window: every block computes its one step, as the whole-window pass.
+        let (c_in, k) = (6, 3);
+        let one: u64 = (0..4)
+            .map(|i| {
+                let cin = if i == 0 { c_in } else { h };
+                let skip = if cin != h { cin * h } else { 0 };
+                (k * cin * h + k * h * h + skip) as u64
+            })
+            .sum();
+        assert_eq!(CausalTcn::last_step_macs(c_in, h, 4, k, 1), one);
     }
 }

@@ -271,13 +271,24 @@ impl MethodSpec for FactConfig {
         };
         let history = if self.history {
             let (t, k, th) = (u(WINDOW_LEN), u(self.tcn_kernel), u(self.tcn_hidden));
-            let tcn: u64 = (0..self.tcn_blocks)
-                .map(|i| {
-                    let cin = if i == 0 { u(WRENCH_DIM) } else { th };
-                    let skip = if cin != th { cin * th } else { 0 };
-                    t * (k * cin * th + k * th * th + skip)
-                })
-                .sum();
+            let tcn: u64 = match self.pool {
+                // Only the last step's receptive field is computed.
+                TcnPool::Last => CausalTcn::last_step_macs(
+                    WRENCH_DIM,
+                    self.tcn_hidden,
+                    self.tcn_blocks,
+                    self.tcn_kernel,
+                    WINDOW_LEN,
+                ),
+                // Every step, for the maximum over them.
+                TcnPool::Max => (0..self.tcn_blocks)
+                    .map(|i| {
+                        let cin = if i == 0 { u(WRENCH_DIM) } else { th };
+                        let skip = if cin != th { cin * th } else { 0 };
+                        t * (k * cin * th + k * th * th + skip)
+                    })
+                    .sum(),
+            };
             // One new window per call (the current one, or the newest history window without
             // the current token), the others from the window cache; force-to-noise draws
             // fresh windows each call, so all of them run.
