@@ -1,4 +1,3 @@
-use burn::tensor::activation::softmax;
 use burn::tensor::{Device, Tensor, TensorData};
 
 /// Scaled dot-product attention with an additive bias.
@@ -8,13 +7,19 @@ use burn::tensor::{Device, Tensor, TensorData};
 /// Returns `(batch, heads, len_q, head_dim)`. Written from matmul and softmax so that it has
 /// exact gradients on every backend (checked by a finite-difference test).
 pub fn sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>) -> Tensor<4> {
-    let head_dim = q.dims()[3];
-    let scale = 1.0 / (head_dim as f64).sqrt();
-    let mut scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale);
-    if let Some(b) = bias {
-        scores = scores + b.clone();
-    }
-    softmax(scores, 3).matmul(v)
+    let [_, _, lq, head_dim] = q.dims();
+    let lk = k.dims()[2];
+    let scale = (1.0 / (head_dim as f64).sqrt()) as f32;
+    let scores = q.matmul(k.swap_dims(2, 3));
+    // Scale, mask and softmax in one fused kernel on the CPU.
+    let weights = match bias {
+        Some(b) => crate::attention_softmax(scores, b, scale),
+        None => {
+            let none = Tensor::<4>::zeros([1, 1, lq, lk], &scores.device());
+            crate::attention_softmax(scores, &none, scale)
+        }
+    };
+    weights.matmul(v)
 }
 
 /// The additive attention bias from a per-sample "may attend" table.

@@ -68,6 +68,20 @@ pub fn device(kind: DeviceKind, train: bool) -> Device {
     if train { d.autodiff() } else { d }
 }
 
+/// Whether `device` is the CPU backend's (with or without autodiff): where the fused kernels of
+/// [`crate::fused`] run.
+pub fn is_flex(device: &Device) -> bool {
+    #[cfg(feature = "cuda")]
+    {
+        *device == Device::flex() || *device == Device::flex().autodiff()
+    }
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = device;
+        true
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

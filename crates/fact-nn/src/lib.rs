@@ -7,6 +7,7 @@
 mod attention;
 mod device;
 mod error;
+mod fused;
 mod gate;
 mod init;
 mod linear;
@@ -19,8 +20,12 @@ mod time;
 pub use attention::{
     KvCache, LayerKv, attention_bias, fused_sdpa, merge_heads, repeat_kv, sdpa, split_heads,
 };
-pub use device::{DeviceKind, device};
+pub use device::{DeviceKind, device, is_flex};
 pub use error::NnError;
+pub use fused::{
+    attention_softmax, attention_softmax_composed, gated_gelu, gated_gelu_composed, rms_modulate,
+    rms_modulate_composed,
+};
 pub use gate::contact_gate;
 pub use init::Init;
 pub use linear::{Linear, Lora};

@@ -3,7 +3,7 @@ use burn::tensor::Tensor;
 
 use crate::{Init, Linear};
 
-const EPS: f64 = 1e-6;
+pub(crate) const EPS: f64 = 1e-6;
 
 /// `x / sqrt(mean(x^2) + 1e-6)` over the last axis. `x`: `(batch, len, d)`.
 pub fn rms_normalize(x: Tensor<3>) -> Tensor<3> {
@@ -69,12 +69,15 @@ pub struct Modulation {
 impl Modulation {
     /// `x`: `(batch, len, d)` -> `y` and the gate.
     pub fn apply(&self, x: Tensor<3>) -> (Tensor<3>, Option<Tensor<3>>) {
-        let y = rms_normalize(x) * self.scale.clone();
-        let y = match &self.shift {
-            Some(s) => y + s.clone(),
-            None => y,
-        };
-        (y, self.gate.clone())
+        // One fused kernel (norm, scale and shift) on the CPU; a plain norm's shift is zero.
+        let shift = self.shift.clone().unwrap_or_else(|| {
+            let d = x.dims()[2];
+            Tensor::zeros([1, 1, d], &x.device())
+        });
+        (
+            crate::rms_modulate(x, self.scale.clone(), shift),
+            self.gate.clone(),
+        )
     }
 }
 

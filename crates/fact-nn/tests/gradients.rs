@@ -5,7 +5,8 @@
 
 use fact_nn::{
     AdaRmsNorm, CausalTcn, Device, GatedMlp, Init, Linear, RmsNorm, Tensor, TensorData,
-    attention_bias, contact_gate, sdpa, to_vec,
+    attention_bias, attention_softmax, attention_softmax_composed, contact_gate, gated_gelu,
+    gated_gelu_composed, rms_modulate, rms_modulate_composed, sdpa, to_vec,
 };
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -341,3 +342,171 @@ trait Pipe: Sized {
     }
 }
 impl<T> Pipe for T {}
+
+#[test]
+fn fused_gated_gelu_gradients() {
+    // The fused kernel's hand-written backward against central differences, with inputs wide
+    // enough to reach both branches of the sigmoid and its flat tails.
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (b, l, m) = (2, 3, 5);
+    let x: Vec<f32> = (0..b * l * 2 * m)
+        .map(|_| rng.random_range(-4.0f32..4.0))
+        .collect();
+    check("gated_gelu", vec![x.clone()], 1e-2, 1e-2, &|t| {
+        project(gated_gelu(t[0].clone().reshape([b, l, 2 * m])), 8)
+    });
+    check("gated_gelu_composed", vec![x], 1e-2, 1e-2, &|t| {
+        project(gated_gelu_composed(t[0].clone().reshape([b, l, 2 * m])), 8)
+    });
+}
+
+#[test]
+fn fused_gated_gelu_is_the_composition() {
+    // The same function: the fused kernel's exponential is its own (correctly rounded where
+    // libm's may be half an ulp off),
+    // its derivative by another route; both equal to float rounding.
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let (b, l, m) = (3, 7, 16);
+    let x: Vec<f32> = (0..b * l * 2 * m)
+        .map(|_| rng.random_range(-6.0f32..6.0))
+        .collect();
+    let grads_of = |f: &dyn Fn(Tensor<3>) -> Tensor<3>| {
+        let t = Tensor::<3>::from_data(TensorData::new(x.clone(), [b, l, 2 * m]), &dev())
+            .require_grad();
+        let out = f(t.clone());
+        let value = to_vec(out.clone());
+        let g = project(out, 10).backward();
+        (value, to_vec(t.grad(&g).expect("a gradient")))
+    };
+    let (fused, d_fused) = grads_of(&|t| gated_gelu(t));
+    let (composed, d_composed) = grads_of(&|t| gated_gelu_composed(t));
+    for (what, f, c) in [("y", &fused, &composed), ("d x", &d_fused, &d_composed)] {
+        for (i, (a, c)) in f.iter().zip(c).enumerate() {
+            assert!(
+                (a - c).abs() <= 1e-6 * c.abs().max(1.0),
+                "{what}[{i}]: fused {a}, composed {c}"
+            );
+        }
+    }
+    // Without autodiff too (the sampler's path).
+    let plain = |f: &dyn Fn(Tensor<3>) -> Tensor<3>| {
+        to_vec(f(Tensor::<3>::from_data(
+            TensorData::new(x.clone(), [b, l, 2 * m]),
+            &Device::flex(),
+        )))
+    };
+    assert_eq!(plain(&|t| gated_gelu(t)), fused);
+    assert_eq!(plain(&|t| gated_gelu_composed(t)), composed);
+}
+
+#[test]
+fn fused_rms_modulate_gradients() {
+    // Scale and shift per sample and shared by the batch (the plain norms' and the context
+    // rows' case), against central differences.
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let (b, l, d) = (2, 3, 6);
+    for (sb, hb) in [(b, b), (1, 1), (b, 1)] {
+        let inputs = vec![
+            random(&mut rng, b * l * d),
+            random(&mut rng, sb * d),
+            random(&mut rng, hb * d),
+        ];
+        check(
+            &format!("rms_modulate {sb} {hb}"),
+            inputs,
+            1e-2,
+            1e-2,
+            &|t| {
+                let x = t[0].clone().reshape([b, l, d]);
+                let scale = t[1].clone().reshape([sb, 1, d]);
+                let shift = t[2].clone().reshape([hb, 1, d]);
+                project(rms_modulate(x, scale, shift), 12)
+            },
+        );
+    }
+}
+
+#[test]
+fn fused_rms_modulate_is_the_composition() {
+    let mut rng = ChaCha8Rng::seed_from_u64(13);
+    let (b, l, d) = (3, 5, 64);
+    for (sb, hb) in [(b, b), (1, 1), (1, b)] {
+        let (x, sc, sh) = (
+            random(&mut rng, b * l * d),
+            random(&mut rng, sb * d),
+            random(&mut rng, hb * d),
+        );
+        let run = |f: &dyn Fn(Tensor<3>, Tensor<3>, Tensor<3>) -> Tensor<3>| {
+            let t = |v: &Vec<f32>, s: [usize; 3]| {
+                Tensor::<3>::from_data(TensorData::new(v.clone(), s), &dev()).require_grad()
+            };
+            let (tx, ts, th) = (t(&x, [b, l, d]), t(&sc, [sb, 1, d]), t(&sh, [hb, 1, d]));
+            let out = f(tx.clone(), ts.clone(), th.clone());
+            let value = to_vec(out.clone());
+            let g = project(out, 14).backward();
+            let grads: Vec<Vec<f32>> = [&tx, &ts, &th]
+                .iter()
+                .map(|t| to_vec(t.grad(&g).expect("a gradient")))
+                .collect();
+            (value, grads)
+        };
+        let (fused, d_fused) = run(&|x, s, h| rms_modulate(x, s, h));
+        let (composed, d_composed) = run(&|x, s, h| rms_modulate_composed(x, s, h));
+        let close = |what: &str, a: &[f32], c: &[f32]| {
+            assert_eq!(a.len(), c.len(), "{what}");
+            for (i, (a, c)) in a.iter().zip(c).enumerate() {
+                assert!(
+                    (a - c).abs() <= 1e-5 * c.abs().max(1.0),
+                    "{what}[{i}] ({sb}, {hb}): fused {a}, composed {c}"
+                );
+            }
+        };
+        close("value", &fused, &composed);
+        for (k, (a, c)) in d_fused.iter().zip(&d_composed).enumerate() {
+            close(["d x", "d scale", "d shift"][k], a, c);
+        }
+    }
+}
+
+#[test]
+fn fused_attention_softmax_is_the_composition() {
+    // Masks shared by the batch and per sample, and none; against burn's softmax of the scaled,
+    // masked scores, values and gradients.
+    let mut rng = ChaCha8Rng::seed_from_u64(15);
+    let (b, h, q, k) = (2, 3, 5, 7);
+    let scores = random(&mut rng, b * h * q * k);
+    for per_batch in [false, true] {
+        let bb = if per_batch { b } else { 1 };
+        let allowed: Vec<bool> = (0..bb * q * k).map(|i| i % 3 != 1 || i % k == 0).collect();
+        let run = |f: &dyn Fn(Tensor<4>, &Tensor<4>) -> Tensor<4>| {
+            let t = Tensor::<4>::from_data(TensorData::new(scores.clone(), [b, h, q, k]), &dev())
+                .require_grad();
+            let bias = attention_bias(&allowed, bb, q, k, &dev());
+            let out = f(t.clone(), &bias);
+            let value = to_vec(out.clone());
+            let g = project(out, 16).backward();
+            (value, to_vec(t.grad(&g).expect("a gradient")))
+        };
+        let (fused, d_fused) = run(&|s, m| attention_softmax(s, m, 0.37));
+        let (composed, d_composed) = run(&|s, m| attention_softmax_composed(s, m, 0.37));
+        for (what, f, c) in [
+            ("y", &fused, &composed),
+            ("d scores", &d_fused, &d_composed),
+        ] {
+            for (i, (a, c)) in f.iter().zip(c).enumerate() {
+                assert!(
+                    (a - c).abs() <= 1e-6 * c.abs().max(1.0),
+                    "{what}[{i}] (per batch {per_batch}): fused {a}, composed {c}"
+                );
+            }
+        }
+        // Masked keys get no weight.
+        for (i, y) in fused.iter().enumerate() {
+            let (sample, row, key) = (i / (h * q * k), i / k % q, i % k);
+            let m = if per_batch { sample * q * k } else { 0 } + row * k + key;
+            if !allowed[m] {
+                assert!(*y < 1e-30, "masked weight {y} at {i}");
+            }
+        }
+    }
+}

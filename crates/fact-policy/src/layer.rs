@@ -23,7 +23,7 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{
-    GatedMlp, Init, LayerKv, Linear, RowModulation, fused_sdpa, gelu_tanh, merge_heads, repeat_kv,
+    GatedMlp, Init, LayerKv, Linear, RowModulation, fused_sdpa, gated_gelu, merge_heads, repeat_kv,
     sdpa, split_heads,
 };
 
@@ -124,15 +124,11 @@ impl LayerWeights {
         (q, k, v)
     }
 
-    /// Gemma's gated MLP, `down(gelu_tanh(gate x) * up x)`.
+    /// Gemma's gated MLP, `down(gelu_tanh(gate x) * up x)`, the activation one fused kernel on
+    /// the CPU.
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
         let gu = linear(x, self.gate_up.clone(), None);
-        let m = gu.dims()[2] / 2;
-        linear(
-            gelu_tanh(gu.clone().narrow(2, 0, m)) * gu.narrow(2, m, m),
-            self.down.clone(),
-            None,
-        )
+        linear(gated_gelu(gu), self.down.clone(), None)
     }
 }
 

@@ -164,9 +164,16 @@ fn losses_gradients_and_sampled_actions_are_the_recorded_ones() {
                 wrong.push(format!("{name}: {what}[{i}] is {x}, recorded {y}"));
             }
         };
-        check("loss", &[got.loss], &[want.loss], 1e-6);
-        check("per-sample loss", &got.per_sample, &want.per_sample, 1e-6);
-        check("gradient norm", &[got.grad_norm], &[want.grad_norm], 3e-6);
+        // The fused kernels (fact_nn::fused, 2026-12-25: gated GELU, RMS norm and modulation,
+        // attention softmax) compute the same functions by other routes: their exponential is
+        // correctly rounded where libm's is not always, and the gradients come from their own
+        // formulas (the RMS norm's the same with its sums in f64). Against the values recorded
+        // before them, 7 of the 90 cases leave 1e-6, all `small`: six gradient norms by up to
+        // 3.3e-6 and one per-sample loss by 1.4e-6 (`small pi0 forcevla`, whose random weights
+        // give losses of 1,500). Until then: 1e-6 throughout.
+        check("loss", &[got.loss], &[want.loss], 3e-6);
+        check("per-sample loss", &got.per_sample, &want.per_sample, 3e-6);
+        check("gradient norm", &[got.grad_norm], &[want.grad_norm], 1e-5);
         check("actions", &got.actions, &want.actions, 3e-4);
     }
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
