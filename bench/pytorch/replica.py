@@ -24,7 +24,8 @@ What it times, as `fact bench policy` does:
   clipping at 1, AdamW) at batch 32 on two threads.
 
 The TCN computes, as fact's does, only the steps its last output depends on (training and
-sampling), so both do the same arithmetic.
+sampling; `--tcn full` runs it over the whole window in training), so both do the same
+arithmetic.
 
 Usage (see bench/README.md):
     python bench/pytorch/replica.py --fact target/release/fact --methods none,fact,tavla,forcevla
@@ -240,7 +241,8 @@ class CausalTcn(nn.Module):
 
     def last_full(self, x):
         """The same output from convolutions over every step (`F.conv1d`, causal padding):
-        3.2x the multiply-adds of the pruned plan at FACT's sizes, in fewer, larger kernels."""
+        3.2x the multiply-adds of the pruned plan at FACT's sizes, in fewer, larger kernels
+        (`--tcn full`)."""
         k = self.kernel
         x = x.transpose(1, 2)
         for i, (c1, c2, skip) in enumerate(zip(self.convs1, self.convs2, self.skips)):
@@ -755,8 +757,8 @@ def main():
     ap.add_argument(
         "--tcn",
         choices=["full", "pruned"],
-        default="full",
-        help="FACT's TCN in training: convolutions over the whole window (faster in PyTorch) or fact's plan of the last step's receptive field (sampling always runs the plan, which the MAC check counts)",
+        default="pruned",
+        help="FACT's TCN in training: fact's plan of the last step's receptive field (the default; also the faster in PyTorch, 145 against 120 samples/s here) or convolutions over the whole window (sampling always runs the plan, which the MAC check counts)",
     )
     ap.add_argument("--check-only", action="store_true", help="check the counts against fact, time nothing")
     ap.add_argument("--json", action="store_true")
