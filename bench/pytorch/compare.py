@@ -15,20 +15,17 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def run_json(cmd: list[str]) -> list[dict]:
-    try:
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    except FileNotFoundError:
-        sys.exit(f"compare: {cmd[0]!r} not found (build fact with `cargo build --release`)")
-    except subprocess.CalledProcessError as e:
-        sys.exit(f"compare: `{' '.join(cmd)}` failed:\n{e.stderr.strip()}")
-    return json.loads(out)
+    # The replica's (its module imports torch, which this script runs beside anyway).
+    sys.path.insert(0, HERE)
+    from replica import run_json as run
+
+    return run(cmd, "compare")
 
 
 def main():

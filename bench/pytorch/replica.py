@@ -54,18 +54,23 @@ HISTORY_LEN = 30
 EPS = 1e-6
 
 
+def run_json(cmd: list[str], who: str = "replica"):
+    """The JSON a command prints; a missing binary or a failed command ends the run, naming it."""
+    try:
+        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+    except FileNotFoundError:
+        sys.exit(f"{who}: {cmd[0]!r} not found (build fact with `cargo build --release`)")
+    except subprocess.CalledProcessError as e:
+        sys.exit(f"{who}: `{' '.join(cmd)}` failed:\n{e.stderr.strip()}")
+    return json.loads(out)
+
+
 def fact_info(binary: str, preset: str, method: str, layers: int | None) -> dict:
     """`fact model info --json` for one preset and force method."""
     cmd = [binary, "model", "info", "--preset", preset, "--force", method, "--json"]
     if layers is not None:
         cmd += ["--layers", str(layers)]
-    try:
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    except FileNotFoundError:
-        sys.exit(f"replica: no fact binary at {binary!r}: build it with `cargo build --release`")
-    except subprocess.CalledProcessError as e:
-        sys.exit(f"replica: `{' '.join(cmd)}` failed: {e.stderr.strip()}")
-    return json.loads(out)
+    return run_json(cmd)
 
 
 # ----------------------------------------------------------------------------- building blocks

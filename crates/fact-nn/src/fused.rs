@@ -99,6 +99,19 @@ fn values(x: &FlexTensor) -> &[f32] {
     x.as_slice::<f32>().expect("a contiguous f32 tensor")
 }
 
+/// A backward kernel's result, of `x`'s shape: `kernel` on the values of `x` and of the output
+/// gradient `grad` (both made contiguous) and the length of `x`'s last axis.
+fn with_grad(
+    x: FlexTensor,
+    grad: FlexTensor,
+    kernel: impl FnOnce(&[f32], &[f32], usize) -> Vec<f32>,
+) -> FlexTensor {
+    let shape = x.layout().shape().to_vec();
+    let last = *shape.last().expect("a tensor with an axis");
+    let (x, grad) = (contiguous(x), contiguous(grad));
+    tensor(kernel(values(&x), values(&grad), last), shape)
+}
+
 /// A new f32 tensor of `shape` from `v`.
 fn tensor(v: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(v, shape))
@@ -336,11 +349,9 @@ impl FusedOps for Flex {
     }
 
     fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        let shape = x.layout().shape().to_vec();
-        let two_m = *shape.last().expect("a tensor with an axis");
-        let (x, grad) = (contiguous(x), contiguous(grad));
-        let out = gated_gelu_grad_rows(Simd::detect(), values(&x), values(&grad), two_m / 2);
-        tensor(out, shape)
+        with_grad(x, grad, |x, dy, two_m| {
+            gated_gelu_grad_rows(Simd::detect(), x, dy, two_m / 2)
+        })
     }
 
     fn attention_softmax(
@@ -386,11 +397,9 @@ impl FusedOps for Flex {
         grad: FloatTensor<Self>,
         scale: f32,
     ) -> FloatTensor<Self> {
-        let shape = y.layout().shape().to_vec();
-        let k = *shape.last().expect("an axis");
-        let (y, grad) = (contiguous(y), contiguous(grad));
-        let out = softmax_grad_rows(Simd::detect(), values(&y), values(&grad), scale, k);
-        tensor(out, shape)
+        with_grad(y, grad, |y, dy, k| {
+            softmax_grad_rows(Simd::detect(), y, dy, scale, k)
+        })
     }
 
     fn rms_modulate(
@@ -467,36 +476,48 @@ fn rms_modulate_kernel(x: &FlexTensor, scale: &FlexTensor, shift: &FlexTensor) -
     tensor(out, vec![b, l, d])
 }
 
-#[derive(Debug)]
-struct GatedGeluBackward;
+/// The backward of a one-input fused operation, and which of its tensors it keeps.
+#[derive(Debug, Clone, Copy)]
+enum UnaryBackward {
+    /// [`FusedOps::gated_gelu`]: keeps its input.
+    GatedGelu,
+    /// [`FusedOps::attention_softmax`]: keeps its output.
+    Softmax { scale: f32 },
+}
 
-impl<B: Backend + FusedOps> Backward<B, 1> for GatedGeluBackward {
+impl<B: Backend + FusedOps> Backward<B, 1> for UnaryBackward {
     type State = FloatTensor<B>;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [parent] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
         if let Some(parent) = parent {
-            grads.register::<B>(parent.id, B::gated_gelu_backward(ops.state, grad));
+            let g = match self {
+                Self::GatedGelu => B::gated_gelu_backward(ops.state, grad),
+                Self::Softmax { scale } => B::attention_softmax_backward(ops.state, grad, scale),
+            };
+            grads.register::<B>(parent.id, g);
         }
     }
 }
 
-#[derive(Debug)]
-struct SoftmaxBackward {
-    scale: f32,
-}
-
-impl<B: Backend + FusedOps> Backward<B, 1> for SoftmaxBackward {
-    type State = FloatTensor<B>;
-
-    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [parent] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        if let Some(parent) = parent {
-            let g = B::attention_softmax_backward(ops.state, grad, self.scale);
-            grads.register::<B>(parent.id, g);
+/// `forward` of the inner backend on `x`, recorded for [`UnaryBackward`] `op`.
+fn record_unary<B: Backend + FusedOps, C: CheckpointStrategy>(
+    op: UnaryBackward,
+    x: FloatTensor<Autodiff<B, C>>,
+    forward: impl FnOnce(FloatTensor<B>) -> FloatTensor<B>,
+) -> FloatTensor<Autodiff<B, C>> {
+    let (x, node) = x.into_parts();
+    match op.prepare::<C>([node]).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let out = forward(x.clone());
+            let state = match op {
+                UnaryBackward::GatedGelu => x,
+                UnaryBackward::Softmax { .. } => out.clone(),
+            };
+            prep.finish(state, out)
         }
+        OpsKind::UnTracked(prep) => prep.finish(forward(x)),
     }
 }
 
@@ -525,20 +546,11 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
         bias: FloatTensor<Self>,
         scale: f32,
     ) -> FloatTensor<Self> {
-        let (scores, node) = scores.into_parts();
         // The bias is a mask: no gradient reaches it.
         let bias = bias.into_primitive();
-        match (SoftmaxBackward { scale })
-            .prepare::<C>([node])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                let y = B::attention_softmax(scores, bias, scale);
-                prep.finish(y.clone(), y)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(B::attention_softmax(scores, bias, scale)),
-        }
+        record_unary::<B, C>(UnaryBackward::Softmax { scale }, scores, |s| {
+            B::attention_softmax(s, bias, scale)
+        })
     }
 
     fn attention_softmax_backward(
@@ -582,18 +594,7 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
     }
 
     fn gated_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        let (primitive, node) = x.into_parts();
-        match GatedGeluBackward
-            .prepare::<C>([node])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(prep) => {
-                let out = B::gated_gelu(primitive.clone());
-                prep.finish(primitive, out)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(B::gated_gelu(primitive)),
-        }
+        record_unary::<B, C>(UnaryBackward::GatedGelu, x, B::gated_gelu)
     }
 
     fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
