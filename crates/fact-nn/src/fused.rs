@@ -293,16 +293,16 @@ fn softmax_rows(
 ) -> Vec<f32> {
     let mut out = vec![0.0f32; s.len()];
     let run = simd_dispatch!(simd, fn(s: &[f32], b: &[f32], o: &mut [f32], scale: f32) {
-        let mut max = f32::NEG_INFINITY;
+        // Element-wise passes apart from the reductions, so that they vectorise (an f32 sum
+        // in order does not; it stays in order, as burn-flex's).
         for ((o, &s), &b) in o.iter_mut().zip(s).zip(b) {
             *o = s * scale + b;
-            max = max.max(*o);
         }
-        let mut sum = 0.0f32;
+        let max = o.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
         for o in o.iter_mut() {
             *o = exp_approx(*o - max);
-            sum += *o;
         }
+        let sum: f32 = o.iter().sum();
         let inv = 1.0 / sum;
         for o in o.iter_mut() {
             *o *= inv;
