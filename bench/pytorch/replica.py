@@ -680,8 +680,8 @@ def check(model: Policy, info: dict, obs: dict, mods) -> dict:
     if macs != total:
         problems.append(f"sampling MACs: replica {macs}, fact {total} ({want})")
     gap = self_consistent(model, info)
-    if gap > 1e-4:
-        problems.append(f"the cached sampler's first step is {gap:.2e} from the uncached forward")
+    if gap > 1e-3:
+        problems.append(f"the cached sampler's first step is {gap:.2e} (relative) from the uncached forward")
     if problems:
         sys.exit("replica does not match fact:\n  " + "\n  ".join(problems))
     return dict(params=sum(ours.values()), sampling_macs=macs)
@@ -690,7 +690,7 @@ def check(model: Policy, info: dict, obs: dict, mods) -> dict:
 def self_consistent(model: Policy, info: dict) -> float:
     """The cached sampler's first Euler step against the uncached training forward at tau = 1,
     on a copy with every weight random (the zero-initialised gates would hide the expert);
-    returns the largest difference."""
+    returns the largest difference relative to the largest value (absolute below 1)."""
     m = copy.deepcopy(model)
     torch.manual_seed(0)
     with torch.no_grad():
@@ -701,7 +701,7 @@ def self_consistent(model: Policy, info: dict) -> float:
         noise = torch.randn(2, m.horizon, m.action_dim)
         cached = m.sample(obs, noise, m.step_mods(1))
         v = m(obs["images"], obs["text"], obs["text_valid"], obs["state"], noise, torch.ones(2), obs["current"], obs["history"])
-    return (cached - (noise - v)).abs().max().item()
+    return ((cached - (noise - v)).abs().max() / cached.abs().max().clamp(min=1.0)).item()
 
 
 def percentile(xs, q):

@@ -670,7 +670,9 @@ impl PolicyConfig {
 
     /// openpi's widths (gemma 2B backbone, gemma 300M expert: 2048 / 1024, 18 layers,
     /// 8 heads of 256, one KV head, MLP 16384 / 4096, vocabulary 257152, horizon 50, action
-    /// dim 32). Only for parameter counts: not trained here.
+    /// dim 32) and PaliGemma's 256 tokens per image (a 16 x 16 grid). Only for counts and
+    /// timings: not trained here. The CNN stand-in halves its input four times, so its images
+    /// are 256 px for that grid (224 px, SigLIP's, would give a 14 x 14 map).
     pub fn pi05_base() -> Self {
         Self {
             variant: Variant::Pi05,
@@ -680,7 +682,7 @@ impl PolicyConfig {
             sample_steps: 10,
             vision: VisionConfig {
                 cameras: 2,
-                image_size: 224,
+                image_size: 256,
                 cnn_channels: vec![64, 128, 256, 512],
                 grid: 16,
                 ..VisionConfig::default()

@@ -133,8 +133,12 @@ fn parameter_counts_from_config_match_the_built_model() {
         }
     }
     // pi05_base is counted, never built: about 2.3 B in the backbone layers (gemma 2B's
-    // 18 x (2 x 2048 x 2304 + 3 x 2048 x 16384)) and about 0.3 B in the expert.
+    // 18 x (2 x 2048 x 2304 + 3 x 2048 x 16384)) and about 0.3 B in the expert. It is a valid
+    // config (`fact bench policy --preset pi05_base` times it), with PaliGemma's 256 tokens
+    // per image.
     let c = PolicyConfig::pi05_base();
+    c.validate().unwrap();
+    assert_eq!(c.vision.tokens(), 256);
     let counts: BTreeMap<_, _> = PolicyModel::param_counts(&c).into_iter().collect();
     assert_eq!(
         counts["backbone.layers"],
