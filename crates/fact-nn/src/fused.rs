@@ -21,8 +21,6 @@ pub trait FusedOps: Backend {
     /// Gemma's gated activation over the last axis of `x` `(.., 2 m)`:
     /// `gelu_tanh(x[.., :m]) * x[.., m:]`, `(.., m)`.
     fn gated_gelu(x: FloatTensor<Self>) -> FloatTensor<Self>;
-    /// The gradient of [`FusedOps::gated_gelu`] at `x` for the output gradient `grad`.
-    fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
     /// RMS normalisation over the last axis of `x` `(b, l, d)`, then `* scale + shift`, each
     /// `(1 or b, 1, d)`.
     fn rms_modulate(
@@ -30,14 +28,6 @@ pub trait FusedOps: Backend {
         scale: FloatTensor<Self>,
         shift: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
-    /// The gradients of [`FusedOps::rms_modulate`] for `x`, `scale` and `shift` (each of its
-    /// input's shape) for the output gradient `grad`.
-    fn rms_modulate_backward(
-        x: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
     /// Attention weights: `softmax(scores * scale + bias)` over the last axis, `scores`
     /// `(b, h, q, k)`, `bias` `(1 or b, 1, q, k)` (the same for every head; the gradient does
     /// not reach it: it is a mask).
@@ -46,6 +36,21 @@ pub trait FusedOps: Backend {
         bias: FloatTensor<Self>,
         scale: f32,
     ) -> FloatTensor<Self>;
+}
+
+/// The backward kernels of [`FusedOps`]: what the autodiff backend's recorded steps call on
+/// the backend it wraps (no autodiff of their own: nothing in fact differentiates twice).
+pub trait FusedGrads: Backend {
+    /// The gradient of [`FusedOps::gated_gelu`] at `x` for the output gradient `grad`.
+    fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self>;
+    /// The gradients of [`FusedOps::rms_modulate`] for `x`, `scale` and `shift` (each of its
+    /// input's shape) for the output gradient `grad`.
+    fn rms_modulate_backward(
+        x: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
     /// The gradient of [`FusedOps::attention_softmax`] for its scores, from its output `y` and
     /// the output gradient `grad`: `scale * y * (grad - sum(grad * y))`.
     fn attention_softmax_backward(
@@ -262,7 +267,7 @@ pub(crate) fn gated_gelu_rows(simd: Simd, v: &[f32], m: usize) -> Vec<f32> {
     out
 }
 
-/// [`FusedOps::gated_gelu_backward`]'s kernel, at the width `simd`.
+/// [`FusedGrads::gated_gelu_backward`]'s kernel, at the width `simd`.
 pub(crate) fn gated_gelu_grad_rows(simd: Simd, v: &[f32], dy: &[f32], m: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; v.len()];
     let run = simd_dispatch!(simd, fn(v: &[f32], dy: &[f32], out: &mut [f32], m: usize) {
@@ -315,7 +320,7 @@ fn softmax_rows(
     out
 }
 
-/// [`FusedOps::attention_softmax_backward`]'s kernel on rows of `k`, at the width `simd`.
+/// [`FusedGrads::attention_softmax_backward`]'s kernel on rows of `k`, at the width `simd`.
 fn softmax_grad_rows(simd: Simd, y: &[f32], dy: &[f32], scale: f32, k: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; y.len()];
     let run = simd_dispatch!(simd, fn(y: &[f32], dy: &[f32], o: &mut [f32], scale: f32) {
@@ -346,12 +351,6 @@ impl FusedOps for Flex {
         let out = gated_gelu_rows(Simd::detect(), values(&x), two_m / 2);
         *shape.last_mut().expect("an axis") = two_m / 2;
         tensor(out, shape)
-    }
-
-    fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        with_grad(x, grad, |x, dy, two_m| {
-            gated_gelu_grad_rows(Simd::detect(), x, dy, two_m / 2)
-        })
     }
 
     fn attention_softmax(
@@ -392,6 +391,22 @@ impl FusedOps for Flex {
         tensor(out, shape)
     }
 
+    fn rms_modulate(
+        x: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        rms_modulate_kernel(&contiguous(x), &contiguous(scale), &contiguous(shift))
+    }
+}
+
+impl FusedGrads for Flex {
+    fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
+        with_grad(x, grad, |x, dy, two_m| {
+            gated_gelu_grad_rows(Simd::detect(), x, dy, two_m / 2)
+        })
+    }
+
     fn attention_softmax_backward(
         y: FloatTensor<Self>,
         grad: FloatTensor<Self>,
@@ -400,14 +415,6 @@ impl FusedOps for Flex {
         with_grad(y, grad, |y, dy, k| {
             softmax_grad_rows(Simd::detect(), y, dy, scale, k)
         })
-    }
-
-    fn rms_modulate(
-        x: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
-        rms_modulate_kernel(&contiguous(x), &contiguous(scale), &contiguous(shift))
     }
 
     fn rms_modulate_backward(
@@ -485,7 +492,7 @@ enum UnaryBackward {
     Softmax { scale: f32 },
 }
 
-impl<B: Backend + FusedOps> Backward<B, 1> for UnaryBackward {
+impl<B: Backend + FusedGrads> Backward<B, 1> for UnaryBackward {
     type State = FloatTensor<B>;
 
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
@@ -502,7 +509,7 @@ impl<B: Backend + FusedOps> Backward<B, 1> for UnaryBackward {
 }
 
 /// `forward` of the inner backend on `x`, recorded for [`UnaryBackward`] `op`.
-fn record_unary<B: Backend + FusedOps, C: CheckpointStrategy>(
+fn record_unary<B: Backend + FusedOps + FusedGrads, C: CheckpointStrategy>(
     op: UnaryBackward,
     x: FloatTensor<Autodiff<B, C>>,
     forward: impl FnOnce(FloatTensor<B>) -> FloatTensor<B>,
@@ -524,7 +531,7 @@ fn record_unary<B: Backend + FusedOps, C: CheckpointStrategy>(
 #[derive(Debug)]
 struct RmsModulateBackward;
 
-impl<B: Backend + FusedOps> Backward<B, 3> for RmsModulateBackward {
+impl<B: Backend + FusedGrads> Backward<B, 3> for RmsModulateBackward {
     type State = (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>);
 
     fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
@@ -540,7 +547,7 @@ impl<B: Backend + FusedOps> Backward<B, 3> for RmsModulateBackward {
     }
 }
 
-impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
+impl<B: Backend + FusedOps + FusedGrads, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
     fn attention_softmax(
         scores: FloatTensor<Self>,
         bias: FloatTensor<Self>,
@@ -551,15 +558,6 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
         record_unary::<B, C>(UnaryBackward::Softmax { scale }, scores, |s| {
             B::attention_softmax(s, bias, scale)
         })
-    }
-
-    fn attention_softmax_backward(
-        y: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-        scale: f32,
-    ) -> FloatTensor<Self> {
-        let _ = (y, grad, scale);
-        unimplemented!("the attention softmax's backward is not differentiable again")
     }
 
     fn rms_modulate(
@@ -583,24 +581,8 @@ impl<B: Backend + FusedOps, C: CheckpointStrategy> FusedOps for Autodiff<B, C> {
         }
     }
 
-    fn rms_modulate_backward(
-        x: FloatTensor<Self>,
-        scale: FloatTensor<Self>,
-        shift: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-    ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let _ = (x, scale, shift, grad);
-        unimplemented!("the fused RMS norm's backward is not differentiable again")
-    }
-
     fn gated_gelu(x: FloatTensor<Self>) -> FloatTensor<Self> {
         record_unary::<B, C>(UnaryBackward::GatedGelu, x, B::gated_gelu)
-    }
-
-    fn gated_gelu_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>) -> FloatTensor<Self> {
-        // A second derivative is not needed anywhere in fact; the composed path has one.
-        let _ = (x, grad);
-        unimplemented!("the gated GELU's backward is not differentiable again")
     }
 }
 
