@@ -40,7 +40,7 @@ pub enum NnError {
         got: Vec<usize>,
     },
     /// A tensor has a dtype other than f32.
-    #[error("{path}: tensor {name:?} has dtype {dtype}, expected F32")]
+    #[error("{path}: tensor {name:?} has dtype {dtype}, expected F32, BF16 or F16")]
     Dtype {
         /// The file.
         path: String,

@@ -14,6 +14,7 @@ mod linear;
 mod mlp;
 mod norm;
 pub mod params;
+mod rope;
 mod tcn;
 mod time;
 
@@ -30,9 +31,10 @@ pub use gate::contact_gate;
 pub use init::Init;
 pub use linear::{Linear, Lora};
 pub use mlp::{GatedMlp, gelu_tanh};
-pub use norm::{AdaRmsNorm, Modulation, RmsNorm, RowModulation, rms_normalize};
+pub use norm::{AdaRmsNorm, LayerNorm, Modulation, RmsNorm, RowModulation, rms_normalize};
+pub use rope::Rope;
 pub use tcn::{CausalTcn, PreparedTcn, TcnBlock};
-pub use time::sincos_time_embedding;
+pub use time::{sincos_embedding, sincos_time_embedding};
 
 /// A tensor's values on the host as `f32`, in row-major order.
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {

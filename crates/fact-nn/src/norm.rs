@@ -188,3 +188,33 @@ impl AdaRmsNorm {
         }
     }
 }
+
+/// Layer normalisation with a learned scale and bias, `(x - mean) / sqrt(var + eps) * w + b`
+/// over the last axis, the variance biased (PyTorch's `nn.LayerNorm`; SigLIP's norms, eps
+/// 1e-6).
+#[derive(Module, Debug)]
+pub struct LayerNorm {
+    /// `(d)`, one at initialisation.
+    pub weight: Param<Tensor<1>>,
+    /// `(d)`, zero at initialisation.
+    pub bias: Param<Tensor<1>>,
+}
+
+impl LayerNorm {
+    /// A norm of width `d`.
+    pub fn new(init: &mut Init, d: usize) -> Self {
+        Self {
+            weight: init.constant([d], 1.0),
+            bias: init.zeros([d]),
+        }
+    }
+
+    /// `x`: `(batch, len, d)`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        let d = self.weight.shape().dims::<1>()[0];
+        let centred = x.clone() - x.mean_dim(2);
+        let var = (centred.clone() * centred.clone()).mean_dim(2);
+        let y = centred * var.add_scalar(EPS).powf_scalar(-0.5);
+        y * self.weight.val().reshape([1, 1, d]) + self.bias.val().reshape([1, 1, d])
+    }
+}

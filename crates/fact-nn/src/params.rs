@@ -181,6 +181,8 @@ pub struct TensorIn {
     pub shape: Vec<usize>,
     /// Values.
     pub values: Vec<f32>,
+    /// The dtype the file stored them in (`F32`, `BF16`, `F16`).
+    pub dtype: &'static str,
 }
 
 /// Write tensors and string metadata to `path` atomically (temp file, fsync, rename).
@@ -280,23 +282,40 @@ pub fn parse_safetensors(bytes: &[u8], p: &str) -> Result<(Tensors, Metadata), N
     })?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
-        if view.dtype() != Dtype::F32 {
-            return Err(NnError::Dtype {
-                path: p,
-                name,
-                dtype: format!("{:?}", view.dtype()),
-            });
-        }
-        let values = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
+        let data = view.data();
+        let dtype = match view.dtype() {
+            Dtype::BF16 => "BF16",
+            Dtype::F16 => "F16",
+            _ => "F32",
+        };
+        let values = match view.dtype() {
+            Dtype::F32 => data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            // bf16 is f32's upper half: exact.
+            Dtype::BF16 => data
+                .chunks_exact(2)
+                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+                .collect(),
+            Dtype::F16 => data
+                .chunks_exact(2)
+                .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            other => {
+                return Err(NnError::Dtype {
+                    path: p,
+                    name,
+                    dtype: format!("{other:?}"),
+                });
+            }
+        };
         out.insert(
             name,
             TensorIn {
                 shape: view.shape().to_vec(),
                 values,
+                dtype,
             },
         );
     }
@@ -306,6 +325,25 @@ pub fn parse_safetensors(bytes: &[u8], p: &str) -> Result<(Tensors, Metadata), N
         .map(|m| m.into_iter().collect())
         .unwrap_or_default();
     Ok((out, meta))
+}
+
+/// IEEE half precision to f32, exactly (subnormals, infinities and NaN included).
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = ((h >> 15) as u32) << 31;
+    let exp = ((h >> 10) & 0x1f) as u32;
+    let man = (h & 0x3ff) as u32;
+    let bits = match (exp, man) {
+        (0, 0) => sign,
+        // Subnormal: man * 2^-24.
+        (0, _) => {
+            let v = man as f32 * f32::powi(2.0, -24);
+            return if sign != 0 { -v } else { v };
+        }
+        (0x1f, 0) => sign | 0x7f80_0000,
+        (0x1f, _) => sign | 0x7fc0_0000 | (man << 13),
+        _ => sign | ((exp + 127 - 15) << 23) | (man << 13),
+    };
+    f32::from_bits(bits)
 }
 
 /// Take the module's parameters out of `tensors` under `prefix` (e.g. `"model."`), checking
@@ -426,5 +464,25 @@ mod tests {
         assert!(refused(&file("{not json", &[])).contains("crafted.safetensors"));
         let h = r#"{"t":{"dtype":"F64","shape":[1],"data_offsets":[0,8]}}"#;
         assert!(refused(&file(h, &[0; 8])).contains("F64"));
+    }
+
+    #[test]
+    fn half_precision_tensors_read_as_their_exact_f32_values() {
+        // bf16: 1.0, -2.5, 65280 (0x477f), the smallest normal's upper half.
+        let bf: [u16; 4] = [0x3f80, 0xc020, 0x477f, 0x0080];
+        let data: Vec<u8> = bf.iter().flat_map(|h| h.to_le_bytes()).collect();
+        let h = r#"{"t":{"dtype":"BF16","shape":[4],"data_offsets":[0,8]}}"#;
+        let (t, _) = parse_safetensors(&file(h, &data), "bf16").unwrap();
+        assert_eq!(t["t"].values, [1.0, -2.5, 65280.0, f32::MIN_POSITIVE]);
+        // f16: 1.0, -2.0, 65504 (largest), 2^-24 (smallest subnormal), -0, inf.
+        let f: [u16; 6] = [0x3c00, 0xc000, 0x7bff, 0x0001, 0x8000, 0x7c00];
+        let data: Vec<u8> = f.iter().flat_map(|h| h.to_le_bytes()).collect();
+        let h = r#"{"t":{"dtype":"F16","shape":[6],"data_offsets":[0,12]}}"#;
+        let (t, _) = parse_safetensors(&file(h, &data), "f16").unwrap();
+        let v = &t["t"].values;
+        assert_eq!(v[..4], [1.0, -2.0, 65504.0, f32::powi(2.0, -24)]);
+        assert!(v[4] == 0.0 && v[4].is_sign_negative());
+        assert_eq!(v[5], f32::INFINITY);
+        assert_eq!(f16_to_f32(0x7e00).to_bits() & 0x7fc0_0000, 0x7fc0_0000);
     }
 }

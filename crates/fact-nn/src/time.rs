@@ -4,8 +4,19 @@ use burn::tensor::{Device, Tensor, TensorData};
 /// `max_period` (4.0), `[sin(2 pi t / p), cos(2 pi t / p)]`.
 /// `tau`: `(batch)` values; returns `(batch, dim)`. `dim` must be even.
 pub fn sincos_time_embedding(tau: &[f32], dim: usize, device: &Device) -> Tensor<2> {
+    sincos_embedding(tau, dim, 4e-3, 4.0, device)
+}
+
+/// The same embedding with other periods (a checkpoint's `min_period` and `max_period`),
+/// computed in f64 as openpi does and rounded to f32.
+pub fn sincos_embedding(
+    tau: &[f32],
+    dim: usize,
+    min_p: f64,
+    max_p: f64,
+    device: &Device,
+) -> Tensor<2> {
     let half = dim / 2;
-    let (min_p, max_p) = (4e-3f64, 4.0f64);
     let mut out = Vec::with_capacity(tau.len() * dim);
     for &t in tau {
         let mut sin = Vec::with_capacity(half);

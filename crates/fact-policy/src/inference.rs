@@ -231,19 +231,21 @@ impl PolicyModel {
         for (l, el) in self.expert.layers.iter().enumerate() {
             let (pre, post) = w.backbone_norms[l].clone();
             let out = joint_layer(
-                c,
+                &c.attention,
                 LayerCall {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &w.backbone[l],
                         pre: RowModulation::all(pre),
                         post: RowModulation::all(post),
+                        rope: None,
                     }),
                     suffix: ctx.take().map(|s| Stream {
                         x: s,
                         weights: &w.expert[l],
                         pre: el.pre_norm.rows(n_ctx, 0, None, dg),
                         post: el.post_norm.rows(n_ctx, 0, None, dg),
+                        rope: None,
                     }),
                     past: None,
                     groups: &groups,
@@ -372,7 +374,7 @@ impl PolicyModel {
         for (l, kv) in cache.kv.layers.iter().enumerate() {
             let (pre, post) = &w.norms[l];
             let out = joint_layer(
-                c,
+                &c.attention,
                 LayerCall {
                     prefix: None,
                     suffix: Some(Stream {
@@ -380,6 +382,7 @@ impl PolicyModel {
                         weights: &w.expert[l],
                         pre: RowModulation::all(plan_modulation(pre, m.as_ref(), d, dg.as_ref())),
                         post: RowModulation::all(plan_modulation(post, m.as_ref(), d, dg.as_ref())),
+                        rope: None,
                     }),
                     past: Some(kv),
                     groups: &everything,

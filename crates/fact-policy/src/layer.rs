@@ -23,11 +23,11 @@ use burn::module::Module;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{
-    GatedMlp, Init, LayerKv, Linear, RowModulation, fused_sdpa, gated_gelu, merge_heads, repeat_kv,
-    sdpa, split_heads,
+    GatedMlp, Init, LayerKv, Linear, Rope, RowModulation, fused_sdpa, gated_gelu, merge_heads,
+    repeat_kv, sdpa, split_heads,
 };
 
-use crate::config::PolicyConfig;
+use crate::config::{AttentionConfig, PolicyConfig};
 
 /// Query, key and value projections plus the output projection of one stream.
 #[derive(Module, Debug)]
@@ -93,33 +93,26 @@ impl LayerWeights {
         }
     }
 
-    /// Queries `(b, heads, len, dh)`, and keys and values repeated to the query heads.
-    fn qkv(&self, x: Tensor<3>, c: &PolicyConfig) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
-        let (hq, hk) = (
-            c.attention.heads * c.attention.head_dim,
-            c.attention.kv_heads * c.attention.head_dim,
-        );
+    /// Queries `(b, heads, len, dh)`, and keys and values repeated to the query heads; with
+    /// `rope`, queries and keys rotated to their positions (before the keys are repeated).
+    fn qkv(
+        &self,
+        x: Tensor<3>,
+        a: &AttentionConfig,
+        rope: Option<&Rope>,
+    ) -> (Tensor<4>, Tensor<4>, Tensor<4>) {
+        let (hq, hk) = (a.heads * a.head_dim, a.kv_heads * a.head_dim);
         let y = linear(x, self.qkv.clone(), None);
-        let q = split_heads(
-            y.clone().narrow(2, 0, hq),
-            c.attention.heads,
-            c.attention.head_dim,
-        );
-        let k = repeat_kv(
-            split_heads(
-                y.clone().narrow(2, hq, hk),
-                c.attention.kv_heads,
-                c.attention.head_dim,
-            ),
-            c.attention.heads,
-        );
+        let mut q = split_heads(y.clone().narrow(2, 0, hq), a.heads, a.head_dim);
+        let mut k = split_heads(y.clone().narrow(2, hq, hk), a.kv_heads, a.head_dim);
+        if let Some(r) = rope {
+            q = r.apply(q);
+            k = r.apply(k);
+        }
+        let k = repeat_kv(k, a.heads);
         let v = repeat_kv(
-            split_heads(
-                y.narrow(2, hq + hk, hk),
-                c.attention.kv_heads,
-                c.attention.head_dim,
-            ),
-            c.attention.heads,
+            split_heads(y.narrow(2, hq + hk, hk), a.kv_heads, a.head_dim),
+            a.heads,
         );
         (q, k, v)
     }
@@ -142,6 +135,9 @@ pub struct Stream<'a> {
     pub pre: RowModulation,
     /// The pre-MLP norm.
     pub post: RowModulation,
+    /// Rotary position embedding of the stream's queries and keys (PaliGemma's Gemma layers;
+    /// fact's own models have learned positions instead and pass none).
+    pub rope: Option<&'a Rope>,
 }
 
 /// The extra (force) tokens the action tokens attend through their own softmax.
@@ -258,7 +254,7 @@ fn finish(s: Stream<'_>, att: Tensor<4>, gate_a: Option<Tensor<3>>) -> Tensor<3>
 /// One joint layer: each carried stream normed and projected with its own weights, one
 /// attention over all of them (after `past`), the action tokens' gated attention to the
 /// extras, then each stream's output projection and MLP.
-pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
+pub fn joint_layer(c: &AttentionConfig, call: LayerCall<'_>) -> LayerOut {
     let LayerCall {
         prefix,
         suffix,
@@ -271,7 +267,7 @@ pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
     } = call;
     let project = |s: &Stream<'_>| {
         let (h, gate) = s.pre.apply(s.x.clone());
-        let (q, k, v) = s.weights.qkv(h, c);
+        let (q, k, v) = s.weights.qkv(h, c, s.rope);
         (q, k, v, gate)
     };
     let p = prefix.as_ref().map(project);
@@ -338,9 +334,7 @@ pub fn joint_layer(c: &PolicyConfig, call: LayerCall<'_>) -> LayerOut {
             let v = match gates {
                 Some(g) => {
                     let gb = g.dims()[0];
-                    v * g
-                        .clone()
-                        .reshape([gb, c.attention.heads, 1, c.attention.head_dim])
+                    v * g.clone().reshape([gb, c.heads, 1, c.head_dim])
                 }
                 None => v,
             };

@@ -21,6 +21,7 @@ pub mod layer;
 pub mod lora;
 pub mod model;
 pub mod normalize;
+pub mod pi;
 pub mod policy;
 pub mod schedule;
 pub mod tokenizer;

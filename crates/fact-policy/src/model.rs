@@ -218,19 +218,21 @@ impl PolicyModel {
             let ws = LayerWeights::new(&el.attn, &el.mlp);
             let (pre, post) = self.backbone.layer_norms(l);
             let out = joint_layer(
-                c,
+                &c.attention,
                 LayerCall {
                     prefix: Some(Stream {
                         x: p.clone(),
                         weights: &wp,
                         pre: RowModulation::all(pre),
                         post: RowModulation::all(post),
+                        rope: None,
                     }),
                     suffix: Some(Stream {
                         x: s,
                         weights: &ws,
                         pre: el.pre_norm.rows(n_ctx, hz, cond, dg),
                         post: el.post_norm.rows(n_ctx, hz, cond, dg),
+                        rope: None,
                     }),
                     past: None,
                     groups: &everything,

@@ -1,0 +1,218 @@
+"""Reference outputs of LeRobot's own pi0.5 and pi0 at a tiny size, for fact's parity tests.
+
+Builds `lerobot.policies.pi05.PI05Policy` or `lerobot.policies.pi0.PI0Policy` (LeRobot 0.6.1, transformers 5.5.x, CPU, float32)
+with the Gemma 2B / 300M and SigLIP So400m configs shrunk to a few dozen channels, overwrites
+every parameter from a seeded generator (LeRobot's default init leaves the adaptive norms'
+dense layers at zero, which would leave time conditioning untested), runs it on fixed inputs,
+noise and flow time, and writes
+
+- OUT/model.safetensors and OUT/config.json: the checkpoint, as `PI05Policy.save_pretrained`
+  writes it (LeRobot's parameter names);
+- OUT/reference.safetensors: the inputs and the reference's intermediate and final outputs
+  (image tokens, prefix embeddings, layer 0's keys and values after the prefix pass, the
+  velocity at the first Euler step, the sampled actions, the per-element training loss);
+- OUT/reference.json: the sizes, the seeds and the versions that made them.
+
+Run (offline, a few seconds on a CPU):
+
+    python -m venv .venv-lerobot && .venv-lerobot/bin/pip install -r bench/lerobot/requirements.txt
+    .venv-lerobot/bin/python bench/lerobot/make_fixture.py pi05 crates/fact-policy/tests/fixtures/lerobot_pi05_tiny
+    .venv-lerobot/bin/python bench/lerobot/make_fixture.py pi0 crates/fact-policy/tests/fixtures/lerobot_pi0_tiny
+
+The Rust tests read the folder and need neither Python nor a network.
+"""
+
+import json
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+import transformers  # noqa: E402
+from safetensors.torch import save_file  # noqa: E402
+
+import lerobot  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.pi0 import modeling_pi0  # noqa: E402
+from lerobot.policies.pi0.configuration_pi0 import PI0Config  # noqa: E402
+from lerobot.policies.pi05 import modeling_pi05  # noqa: E402
+from lerobot.policies.pi05.configuration_pi05 import PI05Config  # noqa: E402
+
+VARIANTS = {
+    "pi05": (modeling_pi05, PI05Config, modeling_pi05.PI05Policy),
+    "pi0": (modeling_pi0, PI0Config, modeling_pi0.PI0Policy),
+}
+
+SEED = 20261225
+# The two Gemma towers: same depth, heads and head dim (their attention is joint); 8 heads,
+# because LeRobot's joint forward reshapes with a literal 8 * head_dim.
+PALIGEMMA = dict(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16)
+EXPERT = dict(width=48, depth=2, mlp_dim=96, num_heads=8, num_kv_heads=1, head_dim=16)
+# SigLIP: 72-wide heads as So400m/14 has (a loader reads the head count from the width).
+VISION = dict(hidden_size=144, intermediate_size=64, num_hidden_layers=2, num_attention_heads=2, patch_size=14)
+IMAGE = 56  # 4 x 4 patches of 14 px
+VOCAB = 300
+CHUNK = 10
+STEPS = 10
+BATCH = 2
+CAMERAS = ["observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb"]
+ACTION_DIM = 7
+PROMPT = 12  # token positions (some padded)
+
+
+def shrink(modeling):
+    """Substitute the tiny sizes in one modeling module (pi0 and pi0.5 each have their copy of
+    `get_gemma_config` and their own references to the model classes)."""
+    paligemma, expert = modeling.PaliGemmaForConditionalGenerationWithPiGemma, modeling.PiGemmaForCausalLM
+
+    def tiny_gemma_config(variant):
+        if variant == "gemma_2b":
+            return modeling.GemmaConfig(**PALIGEMMA)
+        if variant == "gemma_300m":
+            return modeling.GemmaConfig(**EXPERT)
+        raise ValueError(variant)
+
+    def tiny_paligemma(config):
+        """LeRobot sets the vision tower's So400m widths and the 257,152-token vocabulary
+        after building the config; shrink them before the model is made."""
+        vc = config.vision_config
+        for k, v in VISION.items():
+            setattr(vc, k, v)
+        vc.projection_dim = PALIGEMMA["width"]
+        config.text_config.vocab_size = VOCAB
+        config._vocab_size = VOCAB  # noqa: SLF001
+        config.image_token_index = VOCAB - 1
+        return paligemma(config=config)
+
+    def tiny_expert(config):
+        """The expert's unused language-model head would be 257,152 rows too."""
+        config.vocab_size = VOCAB
+        return expert(config=config)
+
+    modeling.get_gemma_config = tiny_gemma_config
+    modeling.PaliGemmaForConditionalGenerationWithPiGemma = tiny_paligemma
+    modeling.PiGemmaForCausalLM = tiny_expert
+
+
+def main(variant: str, out: Path):
+    modeling, config_class, policy_class = VARIANTS[variant]
+    shrink(modeling)
+    torch.manual_seed(SEED)
+
+    config = config_class(
+        # The config keeps the real variants' names (LeRobot accepts no others); the widths
+        # come from tiny_gemma_config, and a loader reads them from the tensors' shapes.
+        paligemma_variant="gemma_2b",
+        action_expert_variant="gemma_300m",
+        dtype="float32",
+        chunk_size=CHUNK,
+        n_action_steps=CHUNK,
+        num_inference_steps=STEPS,
+        image_resolution=(IMAGE, IMAGE),
+        tokenizer_max_length=PROMPT,
+        device="cpu",
+        input_features={
+            **{c: PolicyFeature(type=FeatureType.VISUAL, shape=(3, IMAGE, IMAGE)) for c in CAMERAS},
+            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(8,)),
+        },
+        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(ACTION_DIM,))},
+    )
+    policy = policy_class(config)
+    policy.eval()
+    model = policy.model
+
+    # Every parameter from one seeded generator, in the state dict's order.
+    g = torch.Generator().manual_seed(SEED)
+    with torch.no_grad():
+        for name, p in sorted(model.named_parameters()):
+            scale = 0.02 if "embed_tokens" in name else 1.0 / max(1, p.shape[-1]) ** 0.5
+            if p.ndim == 1:
+                scale = 0.1
+            p.copy_(torch.randn(p.shape, generator=g) * scale)
+
+    # Inputs: images in [-1, 1] at the model's resolution, the second camera absent in the
+    # second sample; a prompt padded differently per sample.
+    images = [torch.rand((BATCH, 3, IMAGE, IMAGE), generator=g) * 2 - 1 for _ in CAMERAS]
+    img_masks = [torch.ones(BATCH, dtype=torch.bool), torch.tensor([True, False])]
+    images[1][1] = -1.0  # LeRobot's padding for a missing camera
+    tokens = torch.randint(0, VOCAB - 1, (BATCH, PROMPT), generator=g)
+    lengths = [PROMPT, 7]
+    masks = torch.zeros(BATCH, PROMPT, dtype=torch.bool)
+    for b, n in enumerate(lengths):
+        masks[b, :n] = True
+        tokens[b, n:] = 0
+    noise = torch.randn((BATCH, CHUNK, config.max_action_dim), generator=g)
+    actions = torch.randn((BATCH, CHUNK, config.max_action_dim), generator=g)
+    time = torch.tensor([0.3, 0.85])
+    state = torch.randn((BATCH, config.max_state_dim), generator=g)
+    # pi0 takes the state as a suffix token; pi0.5 reads it from the prompt.
+    st = (state,) if variant == "pi0" else ()
+
+    out.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        image_tokens = [model.paligemma_with_expert.embed_image(im) for im in images]
+        prefix_embs, prefix_pad, prefix_att = model.embed_prefix(images, img_masks, tokens, masks)
+        # The prefix pass, as sample_actions runs it, for layer 0's cache.
+        att_2d = modeling.make_att_2d_masks(prefix_pad, prefix_att)
+        pos = torch.cumsum(prefix_pad, dim=1) - 1
+        _, past = model.paligemma_with_expert.forward(
+            attention_mask=modeling.prepare_attention_masks_4d(att_2d),
+            position_ids=pos,
+            past_key_values=None,
+            inputs_embeds=[prefix_embs, None],
+            use_cache=True,
+        )
+        k0, v0 = past.layers[0].keys, past.layers[0].values
+        v_first = model.denoise_step(*st, prefix_pad, past, noise, torch.ones(BATCH))
+        sampled = model.sample_actions(images, img_masks, tokens, masks, *st, noise=noise.clone())
+        loss = model.forward(images, img_masks, tokens, masks, *st, actions, noise, time)
+
+    tensors = {
+        "input.noise": noise,
+        "input.actions": actions,
+        "input.time": time,
+        "input.state": state,
+        "input.tokens": tokens.to(torch.float32),
+        "input.token_mask": masks.to(torch.float32),
+        "output.prefix_embs": prefix_embs,
+        "output.prefix_pad": prefix_pad.to(torch.float32),
+        "output.layer0_k": k0,
+        "output.layer0_v": v0,
+        "output.velocity_t1": v_first,
+        "output.actions": sampled,
+        "output.loss": loss,
+    }
+    for i, (im, m, t) in enumerate(zip(images, img_masks, image_tokens, strict=True)):
+        tensors[f"input.image{i}"] = im
+        tensors[f"input.image{i}_mask"] = m.to(torch.float32)
+        tensors[f"output.image{i}_tokens"] = t
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(out / "reference.safetensors"))
+    policy.save_pretrained(out)
+    meta = {
+        "what": f"LeRobot {policy_class.__name__} at a tiny size, random weights; see bench/lerobot/make_fixture.py",
+        "variant": variant,
+        "seed": SEED,
+        "lerobot": lerobot.__version__,
+        "transformers": transformers.__version__,
+        "torch": torch.__version__,
+        "paligemma": PALIGEMMA,
+        "expert": EXPERT,
+        "vision": VISION,
+        "image": IMAGE,
+        "vocab": VOCAB,
+        "chunk": CHUNK,
+        "steps": STEPS,
+        "cameras": CAMERAS,
+        "prompt_lengths": lengths,
+        "time": time.tolist(),
+    }
+    (out / "reference.json").write_text(json.dumps(meta, indent=2) + "\n")
+    print(f"wrote {out}: loss mean {loss.mean().item():.6f}, actions[0,0,:3] {sampled[0, 0, :3].tolist()}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 3 or sys.argv[1] not in VARIANTS:
+        sys.exit("usage: make_fixture.py pi05|pi0 OUT_DIR")
+    main(sys.argv[1], Path(sys.argv[2]))

@@ -1,0 +1,80 @@
+//! The real pi0.5 and pi0 architectures of openpi and LeRobot (`lerobot.policies.pi05`,
+//! `lerobot.policies.pi0`), loaded from their checkpoints: SigLIP image tokens projected into PaliGemma's Gemma width, Gemma token
+//! embeddings scaled by sqrt(width), then per layer one joint attention of the prefix (Gemma
+//! 2B weights) and the suffix (the Gemma 300M action expert's weights: in pi0.5 the action
+//! tokens, with adaptive RMSNorm on the flow time; in pi0 a state token and the action tokens
+//! mixed with the time embedding) with rotary positions, through the same [`crate::layer::joint_layer`] as fact's
+//! own models; flow matching with openpi's sign convention and a cached prefix.
+//!
+//! Sizes are read from the checkpoint's tensors ([`load`]), so the tiny models of the parity
+//! tests and `lerobot/pi05_base` load through one path.
+
+pub mod load;
+pub mod model;
+pub mod siglip;
+
+pub use load::{PiCheckpoint, PiLayout, load_pi};
+pub use model::{PiInput, PiModel};
+pub use siglip::{Siglip, SiglipConfig};
+
+use crate::config::AttentionConfig;
+
+/// A Gemma tower's widths (PaliGemma's 2B: 2048 wide, MLP 16,384; the 300M expert: 1024,
+/// 4096; both 18 layers of 8 query heads and one key/value head of 256).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GemmaWidths {
+    /// Hidden width.
+    pub width: usize,
+    /// MLP hidden width.
+    pub mlp: usize,
+}
+
+/// Which of Physical Intelligence's models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PiVariant {
+    /// pi0.5: the flow time conditions the expert's adaptive RMSNorms (scale, shift, gate)
+    /// through a time MLP; the state is written into the prompt by the pre-processor.
+    Pi05,
+    /// pi0: the state is a suffix token, and the time embedding is concatenated with each
+    /// action token and mixed by an MLP; the expert's norms are plain.
+    Pi0,
+}
+
+impl PiVariant {
+    /// LeRobot's name (`config.json`'s `type`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Pi05 => "pi05",
+            Self::Pi0 => "pi0",
+        }
+    }
+}
+
+/// A pi0 / pi0.5 model's sizes and flow settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PiConfig {
+    /// pi0.5 or pi0.
+    pub variant: PiVariant,
+    /// The image encoder.
+    pub vision: SiglipConfig,
+    /// PaliGemma's language model.
+    pub backbone: GemmaWidths,
+    /// The action expert.
+    pub expert: GemmaWidths,
+    /// Depth and heads, shared by both towers (their attention is joint).
+    pub attention: AttentionConfig,
+    /// Token vocabulary.
+    pub vocab: usize,
+    /// Padded action width (32).
+    pub action_dim: usize,
+    /// Padded state width (32; pi0's state token, none in pi0.5).
+    pub state_dim: Option<usize>,
+    /// Actions per chunk (50).
+    pub chunk: usize,
+    /// Euler steps (10).
+    pub steps: usize,
+    /// The time embedding's shortest and longest periods (4e-3 and 4).
+    pub periods: (f64, f64),
+    /// RoPE base (Gemma's 10,000).
+    pub rope_theta: f32,
+}

@@ -1,0 +1,453 @@
+//! pi0.5's and pi0's forward passes: the prefix embedding, the training loss at a given noise
+//! and time, the prefix's KV cache and the Euler sampler, as LeRobot's `PI05Pytorch` and
+//! `PI0Pytorch` compute them.
+
+use burn::module::{Module, Param};
+use burn::tensor::activation::silu;
+use burn::tensor::module::embedding;
+use burn::tensor::{Int, Tensor, TensorData};
+use fact_nn::{LayerKv, Linear, Rope, RowModulation, attention_bias, sincos_embedding};
+
+use super::{PiConfig, PiVariant, Siglip};
+use crate::backbone::BackboneLayer;
+use crate::expert::{ExpertLayer, ExpertNorm};
+use crate::inference::step_times;
+use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
+
+/// A batch as the model takes it (after LeRobot's pre-processor): images already at the
+/// model's resolution in [-1, 1], the tokenized prompt and its mask.
+#[derive(Debug, Clone)]
+pub struct PiInput {
+    /// Per camera `(batch, 3, s, s)`.
+    pub images: Vec<Tensor<4>>,
+    /// Per camera, per sample: whether the camera is present (an absent one's tokens are
+    /// masked out, as LeRobot pads a missing camera).
+    pub image_masks: Vec<Vec<bool>>,
+    /// `batch * prompt` token ids, sample-major.
+    pub tokens: Vec<i64>,
+    /// `batch * prompt`: which token positions are real.
+    pub token_mask: Vec<bool>,
+    /// pi0's state `(batch, state_dim)`, normalised and padded (none for pi0.5).
+    pub state: Option<Tensor<2>>,
+}
+
+impl PiInput {
+    /// Samples in the batch.
+    pub fn batch(&self) -> usize {
+        self.images.first().map_or(0, |i| i.dims()[0])
+    }
+
+    fn prompt(&self) -> usize {
+        self.tokens.len() / self.batch().max(1)
+    }
+}
+
+/// The prefix of a batch: its tokens and which are real.
+pub struct PiPrefix {
+    /// `(batch, len, width)`.
+    pub tokens: Tensor<3>,
+    /// `batch * len`, sample-major.
+    pub pad: Vec<bool>,
+}
+
+/// The prefix's keys and values per layer, what every Euler step attends.
+pub struct PiCache {
+    /// One per layer, `(batch, heads, prefix, head_dim)`.
+    pub layers: Vec<LayerKv>,
+    /// `batch * prefix`: which prefix positions are real.
+    pub pad: Vec<bool>,
+}
+
+/// pi0.5 or pi0 (LeRobot's parameter layout in [`super::load`]).
+#[derive(Module, Debug)]
+pub struct PiModel {
+    /// SigLIP.
+    pub vision: Siglip,
+    /// SigLIP width to Gemma width, with bias (PaliGemma's multi-modal projector).
+    pub projector: Linear,
+    /// `(vocab, width)`, Gemma's token embedding.
+    pub embed: Param<Tensor<2>>,
+    /// PaliGemma's Gemma layers.
+    pub backbone: Vec<BackboneLayer>,
+    /// The action expert's layers (adaptive norms in pi0.5, plain in pi0).
+    pub expert: Vec<ExpertLayer>,
+    /// The expert's final norm.
+    pub expert_norm: ExpertNorm,
+    /// Noisy action to expert width.
+    pub action_in: Linear,
+    /// Expert width to action (velocity).
+    pub action_out: Linear,
+    /// pi0.5's time MLP (`time_mlp_in`, width to width) or pi0's action-time MLP
+    /// (`action_time_mlp_in`, `[action, time]` to width): first layer.
+    pub time_in: Linear,
+    /// Its second.
+    pub time_out: Linear,
+    /// pi0's state to a suffix token.
+    pub state_proj: Option<Linear>,
+}
+
+/// The suffix of one flow time: its tokens (pi0's state token first), and the adaptive
+/// norms' condition (pi0.5).
+struct Suffix {
+    tokens: Tensor<3>,
+    cond: Option<Tensor<2>>,
+    /// Tokens before the actions (pi0's state: 1).
+    lead: usize,
+}
+
+/// The additive attention bias of queries over keys by openpi's block rule: a query sees a
+/// real key whose block is not after its own (`blocks`: per position, the same for every
+/// sample; `pad`: `batch * len` each). Rows of padded queries see nothing.
+fn block_bias(
+    pad_q: &[bool],
+    blocks_q: &[u8],
+    pad_k: &[bool],
+    blocks_k: &[u8],
+    batch: usize,
+    device: &burn::tensor::Device,
+) -> Tensor<4> {
+    let (lq, lk) = (blocks_q.len(), blocks_k.len());
+    let mut allowed = Vec::with_capacity(batch * lq * lk);
+    for b in 0..batch {
+        let (pq, pk) = (&pad_q[b * lq..(b + 1) * lq], &pad_k[b * lk..(b + 1) * lk]);
+        for q in 0..lq {
+            allowed.extend((0..lk).map(|k| pq[q] && pk[k] && blocks_k[k] <= blocks_q[q]));
+        }
+    }
+    attention_bias(&allowed, batch, lq, lk, device)
+}
+
+/// Per sample, each position's index among the real positions before it (`cumsum(pad) - 1`,
+/// openpi's position ids), offset by `start[b]`.
+fn positions(pad: &[bool], batch: usize, start: &[i64]) -> Vec<i64> {
+    let len = pad.len() / batch;
+    let mut out = Vec::with_capacity(pad.len());
+    for (b, row) in pad.chunks(len).enumerate() {
+        let mut n = start[b];
+        for &p in row {
+            n += i64::from(p);
+            out.push(n - 1);
+        }
+    }
+    out
+}
+
+impl PiModel {
+    /// Image tokens of one camera, `(batch, tokens, width)`: SigLIP then the projector.
+    pub fn image_tokens(&self, c: &PiConfig, image: Tensor<4>, fused: bool) -> Tensor<3> {
+        self.projector
+            .forward(self.vision.forward(&c.vision, image, fused))
+    }
+
+    /// Images then prompt tokens (embedded and scaled by sqrt(width), as Gemma does).
+    pub fn embed_prefix(&self, c: &PiConfig, input: &PiInput, fused: bool) -> PiPrefix {
+        let b = input.batch();
+        let n_img = c.vision.tokens();
+        let lt = input.prompt();
+        let mut parts = Vec::with_capacity(input.images.len() + 1);
+        for img in &input.images {
+            parts.push(self.image_tokens(c, img.clone(), fused));
+        }
+        let device = self.embed.device();
+        let ids: Tensor<2, Int> =
+            Tensor::from_data(TensorData::new(input.tokens.clone(), [b, lt]), &device);
+        let scale = (c.backbone.width as f64).sqrt() as f32;
+        parts.push(embedding(self.embed.val(), ids).mul_scalar(scale));
+        let tokens = Tensor::cat(parts, 1);
+        let len = input.images.len() * n_img + lt;
+        let mut pad = Vec::with_capacity(b * len);
+        for s in 0..b {
+            for m in &input.image_masks {
+                pad.extend(std::iter::repeat_n(m[s], n_img));
+            }
+            pad.extend_from_slice(&input.token_mask[s * lt..(s + 1) * lt]);
+        }
+        PiPrefix { tokens, pad }
+    }
+
+    /// The sin-cos embedding of flow times `tau`, `(batch, expert width)`.
+    fn time_embedding(&self, c: &PiConfig, tau: &[f32]) -> Tensor<2> {
+        sincos_embedding(
+            tau,
+            c.expert.width,
+            c.periods.0,
+            c.periods.1,
+            &self.embed.device(),
+        )
+    }
+
+    /// The suffix for noisy actions `x_t` at flow times `tau`: pi0.5's action tokens and
+    /// time condition `silu(out(silu(in(emb))))`; pi0's state token, then
+    /// `out(silu(in([action, emb])))` per action.
+    fn suffix(
+        &self,
+        c: &PiConfig,
+        state: Option<&Tensor<2>>,
+        x_t: Tensor<3>,
+        tau: &[f32],
+    ) -> Suffix {
+        let e = self.time_embedding(c, tau);
+        let a = self.action_in.forward(x_t);
+        match (c.variant, &self.state_proj, state) {
+            (PiVariant::Pi05, _, _) => Suffix {
+                tokens: a,
+                cond: Some(silu(self.time_out.forward(silu(self.time_in.forward(e))))),
+                lead: 0,
+            },
+            (PiVariant::Pi0, Some(proj), Some(state)) => {
+                let [b, h, d] = a.dims();
+                let e: Tensor<3> = e.reshape([b, 1, d]).expand([b, h, d]);
+                let mixed = self
+                    .time_out
+                    .forward(silu(self.time_in.forward(Tensor::cat(vec![a, e], 2))));
+                let st: Tensor<3> = proj.forward(state.clone()).reshape([b, 1, d]);
+                Suffix {
+                    tokens: Tensor::cat(vec![st, mixed], 1),
+                    cond: None,
+                    lead: 1,
+                }
+            }
+            (PiVariant::Pi0, _, _) => panic!("pi0 needs its state projection and a state input"),
+        }
+    }
+
+    /// Each expert layer's two norms for this suffix.
+    fn expert_norms(
+        layer: &ExpertLayer,
+        cond: Option<&Tensor<2>>,
+    ) -> (RowModulation, RowModulation) {
+        (
+            RowModulation::all(layer.pre_norm.modulation(cond, None)),
+            RowModulation::all(layer.post_norm.modulation(cond, None)),
+        )
+    }
+
+    /// The expert's output for the suffix `s`: its last `h` rows (the actions) through the
+    /// final norm and the action projection.
+    fn head(&self, s: Tensor<3>, h: usize, cond: Option<&Tensor<2>>) -> Tensor<3> {
+        let n = s.dims()[1];
+        let s = if n == h { s } else { s.narrow(1, n - h, h) };
+        let (y, _) = self.expert_norm.modulation(cond, None).apply(s);
+        self.action_out.forward(y)
+    }
+
+    /// Blocks of the suffix's positions (openpi's `att_masks` summed): pi0's state token 1,
+    /// the actions 2; pi0.5's actions 1. The prefix is block 0.
+    fn suffix_blocks(lead: usize, h: usize) -> Vec<u8> {
+        let act = if lead > 0 { 2 } else { 1 };
+        std::iter::repeat_n(1, lead)
+            .chain(std::iter::repeat_n(act, h))
+            .collect()
+    }
+
+    /// The velocity `(batch, chunk, action_dim)` and the per-element flow loss
+    /// `(u - v)^2`, `u = noise - actions`, at `x_tau = tau noise + (1 - tau) actions`; prefix
+    /// and action tokens in one pass (training).
+    pub fn loss(
+        &self,
+        c: &PiConfig,
+        input: &PiInput,
+        actions: Tensor<3>,
+        noise: Tensor<3>,
+        tau: &[f32],
+    ) -> (Tensor<3>, Tensor<3>) {
+        let device = self.embed.device();
+        let [b, h, _] = actions.dims();
+        let t: Tensor<3> =
+            Tensor::<1>::from_data(TensorData::new(tau.to_vec(), [b]), &device).reshape([b, 1, 1]);
+        let x_t = noise.clone() * t.clone() + actions.clone() * t.neg().add_scalar(1.0);
+        let u = noise - actions;
+        let prefix = self.embed_prefix(c, input, false);
+        let lp = prefix.pad.len() / b;
+        let suffix = self.suffix(c, input.state.as_ref(), x_t, tau);
+        let cond = suffix.cond;
+        let ls = suffix.lead + h;
+        let mut s = suffix.tokens;
+        let mut p = prefix.tokens;
+        let n = lp + ls;
+        let mut pad = Vec::with_capacity(b * n);
+        for row in prefix.pad.chunks(lp) {
+            pad.extend_from_slice(row);
+            pad.extend(std::iter::repeat_n(true, ls));
+        }
+        let blocks: Vec<u8> = std::iter::repeat_n(0, lp)
+            .chain(Self::suffix_blocks(suffix.lead, h))
+            .collect();
+        let bias = block_bias(&pad, &blocks, &pad, &blocks, b, &device);
+        let pos = positions(&pad, b, &vec![0; b]);
+        let (pp, ps): (Vec<i64>, Vec<i64>) = {
+            let mut pp = Vec::with_capacity(b * lp);
+            let mut ps = Vec::with_capacity(b * ls);
+            for row in pos.chunks(n) {
+                pp.extend_from_slice(&row[..lp]);
+                ps.extend_from_slice(&row[lp..]);
+            }
+            (pp, ps)
+        };
+        let a = &c.attention;
+        let rope_p = Rope::new(&pp, b, a.head_dim, c.rope_theta, &device);
+        let rope_s = Rope::new(&ps, b, a.head_dim, c.rope_theta, &device);
+        let groups = [AttnGroup::all(n, n, &bias)];
+        let layers = self.backbone.len();
+        for (l, (bl, el)) in self.backbone.iter().zip(&self.expert).enumerate() {
+            let wp = LayerWeights::new(&bl.attn, &bl.mlp);
+            let ws = LayerWeights::new(&el.attn, &el.mlp);
+            let (pre, post) = Self::expert_norms(el, cond.as_ref());
+            let out = joint_layer(
+                a,
+                LayerCall {
+                    prefix: Some(Stream {
+                        x: p.clone(),
+                        weights: &wp,
+                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
+                        post: RowModulation::all(bl.post_norm.modulation(None)),
+                        rope: Some(&rope_p),
+                    }),
+                    suffix: Some(Stream {
+                        x: s,
+                        weights: &ws,
+                        pre,
+                        post,
+                        rope: Some(&rope_s),
+                    }),
+                    past: None,
+                    groups: &groups,
+                    extras: Extras::None,
+                    actions: h,
+                    prefix_out: l + 1 < layers,
+                    fused: false,
+                },
+            );
+            s = out.suffix.expect("the suffix was carried");
+            if let Some(next) = out.prefix {
+                p = next;
+            }
+        }
+        let v = self.head(s, h, cond.as_ref());
+        let err = u - v.clone();
+        (v, err.clone() * err)
+    }
+
+    /// The prefix pass: every layer's keys and values of the prefix (rotated to their
+    /// positions), what the Euler steps attend.
+    pub fn prefix_cache(&self, c: &PiConfig, input: &PiInput) -> PiCache {
+        let device = self.embed.device();
+        let b = input.batch();
+        let prefix = self.embed_prefix(c, input, true);
+        let lp = prefix.pad.len() / b;
+        let blocks = vec![0; lp];
+        let bias = block_bias(&prefix.pad, &blocks, &prefix.pad, &blocks, b, &device);
+        let pos = positions(&prefix.pad, b, &vec![0; b]);
+        let a = &c.attention;
+        let rope = Rope::new(&pos, b, a.head_dim, c.rope_theta, &device);
+        let groups = [AttnGroup::all(lp, lp, &bias)];
+        let mut p = prefix.tokens;
+        let mut layers = Vec::with_capacity(self.backbone.len());
+        let n = self.backbone.len();
+        for (l, bl) in self.backbone.iter().enumerate() {
+            let w = LayerWeights::new(&bl.attn, &bl.mlp);
+            let out = joint_layer(
+                a,
+                LayerCall {
+                    prefix: Some(Stream {
+                        x: p.clone(),
+                        weights: &w,
+                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
+                        post: RowModulation::all(bl.post_norm.modulation(None)),
+                        rope: Some(&rope),
+                    }),
+                    suffix: None,
+                    past: None,
+                    groups: &groups,
+                    extras: Extras::None,
+                    actions: 0,
+                    prefix_out: l + 1 < n,
+                    fused: true,
+                },
+            );
+            layers.push(out.kv);
+            if let Some(next) = out.prefix {
+                p = next;
+            }
+        }
+        PiCache {
+            layers,
+            pad: prefix.pad,
+        }
+    }
+
+    /// The velocity `(batch, chunk, action_dim)` at `x_t` and flow time `tau` (one per
+    /// sample), the suffix attending the cached prefix.
+    pub fn velocity(
+        &self,
+        c: &PiConfig,
+        cache: &PiCache,
+        state: Option<&Tensor<2>>,
+        x_t: Tensor<3>,
+        tau: &[f32],
+    ) -> Tensor<3> {
+        let device = self.embed.device();
+        let [b, h, _] = x_t.dims();
+        let lp = cache.pad.len() / b;
+        let suffix = self.suffix(c, state, x_t, tau);
+        let ls = suffix.lead + h;
+        let blocks_s = Self::suffix_blocks(suffix.lead, h);
+        let blocks_k: Vec<u8> = std::iter::repeat_n(0, lp)
+            .chain(blocks_s.iter().copied())
+            .collect();
+        let mut pad_k = Vec::with_capacity(b * (lp + ls));
+        let mut start = Vec::with_capacity(b);
+        for row in cache.pad.chunks(lp) {
+            pad_k.extend_from_slice(row);
+            pad_k.extend(std::iter::repeat_n(true, ls));
+            start.push(row.iter().filter(|&&p| p).count() as i64);
+        }
+        let pad_q = vec![true; b * ls];
+        let bias = block_bias(&pad_q, &blocks_s, &pad_k, &blocks_k, b, &device);
+        let pos = positions(&pad_q, b, &start);
+        let a = &c.attention;
+        let rope = Rope::new(&pos, b, a.head_dim, c.rope_theta, &device);
+        let groups = [AttnGroup::all(ls, lp + ls, &bias)];
+        let cond = suffix.cond;
+        let mut s = suffix.tokens;
+        for (el, kv) in self.expert.iter().zip(&cache.layers) {
+            let w = LayerWeights::new(&el.attn, &el.mlp);
+            let (pre, post) = Self::expert_norms(el, cond.as_ref());
+            let out = joint_layer(
+                a,
+                LayerCall {
+                    prefix: None,
+                    suffix: Some(Stream {
+                        x: s,
+                        weights: &w,
+                        pre,
+                        post,
+                        rope: Some(&rope),
+                    }),
+                    past: Some(kv),
+                    groups: &groups,
+                    extras: Extras::None,
+                    actions: h,
+                    prefix_out: false,
+                    fused: true,
+                },
+            );
+            s = out.suffix.expect("the suffix was carried");
+        }
+        self.head(s, h, cond.as_ref())
+    }
+
+    /// Actions `(batch, chunk, action_dim)` from `noise` by `c.steps` Euler steps from
+    /// tau = 1 to 0, `x <- x + dt v` with `dt = -1 / steps`.
+    pub fn sample(&self, c: &PiConfig, input: &PiInput, noise: Tensor<3>) -> Tensor<3> {
+        let cache = self.prefix_cache(c, input);
+        let b = noise.dims()[0];
+        let dt = -1.0 / c.steps as f32;
+        let mut x = noise;
+        for t in step_times(c.steps) {
+            let v = self.velocity(c, &cache, input.state.as_ref(), x.clone(), &vec![t; b]);
+            x = x + v.mul_scalar(dt);
+        }
+        x
+    }
+}

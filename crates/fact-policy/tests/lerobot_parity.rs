@@ -1,0 +1,385 @@
+//! Parity with LeRobot's own pi0.5 and pi0 (`lerobot.policies.pi05`, `lerobot.policies.pi0`,
+//! LeRobot 0.6.1): tiny models with random weights, saved by LeRobot, and their outputs on
+//! fixed inputs, noise and time (`tests/fixtures/lerobot_{pi05,pi0}_tiny`, made by
+//! `bench/lerobot/make_fixture.py`). fact loads
+//! the folder with the loader that loads real checkpoints and must agree with every saved
+//! output.
+
+use std::path::{Path, PathBuf};
+
+use fact_nn::params::{Tensors, read_safetensors};
+use fact_nn::{DeviceKind, Tensor, TensorData, device, to_vec};
+use fact_policy::pi::{PiInput, PiLayout, PiVariant, load_pi};
+
+/// Largest deviation allowed, relative to max(1, |reference|).
+const TOL: f32 = 1e-4;
+
+fn fixture(v: PiVariant) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures")
+        .join(format!("lerobot_{}_tiny", v.name()))
+}
+
+fn reference(v: PiVariant) -> Tensors {
+    read_safetensors(&fixture(v).join("reference.safetensors"))
+        .expect("reference outputs")
+        .0
+}
+
+fn tensor<const D: usize>(r: &Tensors, name: &str, dev: &fact_nn::Device) -> Tensor<D> {
+    let t = &r[name];
+    let shape: [usize; D] = t.shape.clone().try_into().expect("rank");
+    Tensor::from_data(TensorData::new(t.values.clone(), shape), dev)
+}
+
+/// The worst deviation over the elements, relative to max(1, |reference|).
+fn worst(got: &[f32], want: &[f32]) -> f32 {
+    assert_eq!(got.len(), want.len());
+    got.iter()
+        .zip(want)
+        .map(|(g, w)| (g - w).abs() / w.abs().max(1.0))
+        .fold(0.0, f32::max)
+}
+
+fn check(what: &str, got: &[f32], want: &[f32]) {
+    let e = worst(got, want);
+    eprintln!("{what}: {e:e}");
+    assert!(
+        e <= TOL,
+        "{what}: deviates by {e:e} from LeRobot's (allowed {TOL:e})"
+    );
+}
+
+fn input(v: PiVariant, r: &Tensors, dev: &fact_nn::Device) -> PiInput {
+    let flags = |name: &str| r[name].values.iter().map(|&v| v != 0.0).collect::<Vec<_>>();
+    PiInput {
+        images: vec![
+            tensor(r, "input.image0", dev),
+            tensor(r, "input.image1", dev),
+        ],
+        image_masks: vec![flags("input.image0_mask"), flags("input.image1_mask")],
+        tokens: r["input.tokens"].values.iter().map(|&v| v as i64).collect(),
+        token_mask: flags("input.token_mask"),
+        state: (v == PiVariant::Pi0).then(|| tensor(r, "input.state", dev)),
+    }
+}
+
+fn loads_with_the_sizes_of_its_tensors(v: PiVariant) {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(&fixture(v), &dev).unwrap();
+    let c = &ck.config;
+    assert_eq!(c.variant, v);
+    assert_eq!(c.state_dim, (v == PiVariant::Pi0).then_some(32));
+    assert_eq!(
+        (c.vision.width, c.vision.heads, c.vision.layers),
+        (144, 2, 2)
+    );
+    assert_eq!(
+        (c.vision.patch, c.vision.image, c.vision.tokens()),
+        (14, 56, 16)
+    );
+    assert_eq!((c.backbone.width, c.backbone.mlp), (64, 128));
+    assert_eq!((c.expert.width, c.expert.mlp), (48, 96));
+    let a = &c.attention;
+    assert_eq!((a.layers, a.heads, a.kv_heads, a.head_dim), (2, 8, 1, 16));
+    assert_eq!((c.vocab, c.action_dim, c.chunk, c.steps), (300, 32, 10, 10));
+    assert_eq!(ck.dtype, "F32");
+    assert_eq!(ck.layout, PiLayout::LeRobot);
+}
+
+fn prefix_and_cache_match_the_reference(v: PiVariant) {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(&fixture(v), &dev).unwrap();
+    let (c, m) = (&ck.config, &ck.model);
+    let r = reference(v);
+    let inp = input(v, &r, &dev);
+    for i in 0..2 {
+        let got = m.image_tokens(c, inp.images[i].clone(), true);
+        check(
+            &format!("camera {i}'s image tokens"),
+            &to_vec(got),
+            &r[&format!("output.image{i}_tokens")].values,
+        );
+    }
+    let prefix = m.embed_prefix(c, &inp, true);
+    check(
+        "prefix embeddings",
+        &to_vec(prefix.tokens),
+        &r["output.prefix_embs"].values,
+    );
+    let want_pad: Vec<bool> = r["output.prefix_pad"]
+        .values
+        .iter()
+        .map(|&v| v != 0.0)
+        .collect();
+    assert_eq!(prefix.pad, want_pad);
+    let cache = m.prefix_cache(c, &inp);
+    // LeRobot caches the one key/value head; fact repeats it to the query heads.
+    let k = cache.layers[0].k.clone();
+    let [b, _, l, dh] = k.dims();
+    check(
+        "layer 0's keys",
+        &to_vec(k.narrow(1, 0, 1).reshape([b, 1, l, dh])),
+        &r["output.layer0_k"].values,
+    );
+    check(
+        "layer 0's values",
+        &to_vec(cache.layers[0].v.clone().narrow(1, 0, 1)),
+        &r["output.layer0_v"].values,
+    );
+    let noise = tensor(&r, "input.noise", &dev);
+    let vel = m.velocity(c, &cache, inp.state.as_ref(), noise, &[1.0, 1.0]);
+    check(
+        "velocity at tau = 1",
+        &to_vec(vel),
+        &r["output.velocity_t1"].values,
+    );
+}
+
+fn samples_and_trains_as_the_reference(v: PiVariant) {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(&fixture(v), &dev).unwrap();
+    let (c, m) = (&ck.config, &ck.model);
+    let r = reference(v);
+    let inp = input(v, &r, &dev);
+    let actions = m.sample(c, &inp, tensor(&r, "input.noise", &dev));
+    check(
+        "sampled actions",
+        &to_vec(actions),
+        &r["output.actions"].values,
+    );
+    let tau = r["input.time"].values.clone();
+    let (_, loss) = m.loss(
+        c,
+        &inp,
+        tensor(&r, "input.actions", &dev),
+        tensor(&r, "input.noise", &dev),
+        &tau,
+    );
+    check("training loss", &to_vec(loss), &r["output.loss"].values);
+}
+
+#[test]
+fn lerobot_pi05_loads_with_the_sizes_of_its_tensors() {
+    loads_with_the_sizes_of_its_tensors(PiVariant::Pi05);
+}
+
+#[test]
+fn lerobot_pi0_loads_with_the_sizes_of_its_tensors() {
+    loads_with_the_sizes_of_its_tensors(PiVariant::Pi0);
+}
+
+#[test]
+fn lerobot_pi05_prefix_and_cache_match_the_reference() {
+    prefix_and_cache_match_the_reference(PiVariant::Pi05);
+}
+
+#[test]
+fn lerobot_pi0_prefix_and_cache_match_the_reference() {
+    prefix_and_cache_match_the_reference(PiVariant::Pi0);
+}
+
+#[test]
+fn lerobot_pi05_samples_and_trains_as_the_reference() {
+    samples_and_trains_as_the_reference(PiVariant::Pi05);
+}
+
+#[test]
+fn lerobot_pi0_samples_and_trains_as_the_reference() {
+    samples_and_trains_as_the_reference(PiVariant::Pi0);
+}
+
+/// The fixture's tensors, renamed and filtered, written to a new checkpoint folder (with the
+/// fixture's config.json).
+fn rewritten(
+    v: PiVariant,
+    dir: &Path,
+    edit: impl Fn(&str, &fact_nn::params::TensorIn) -> Option<(String, Vec<usize>, Vec<f32>)>,
+) {
+    let (tensors, _) = read_safetensors(&fixture(v).join("model.safetensors")).unwrap();
+    let kept: Vec<(String, Vec<usize>, Vec<f32>)> =
+        tensors.iter().filter_map(|(k, t)| edit(k, t)).collect();
+    let out: Vec<fact_nn::params::TensorOut<'_>> = kept
+        .iter()
+        .map(|(name, shape, values)| fact_nn::params::TensorOut {
+            name: name.clone(),
+            shape: shape.clone(),
+            values,
+        })
+        .collect();
+    fact_nn::params::write_safetensors(&dir.join("model.safetensors"), &out, &Default::default())
+        .unwrap();
+    std::fs::copy(fixture(v).join("config.json"), dir.join("config.json")).unwrap();
+}
+
+fn sampled(dir: &Path, v: PiVariant) -> Vec<f32> {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(dir, &dev).unwrap();
+    let r = reference(v);
+    let inp = input(v, &r, &dev);
+    to_vec(
+        ck.model
+            .sample(&ck.config, &inp, tensor(&r, "input.noise", &dev)),
+    )
+}
+
+#[test]
+fn openpi_names_load_as_lerobot_names_do() {
+    // openpi's PyTorch conversion names the same tensors without LeRobot's `model.`.
+    for v in [PiVariant::Pi05, PiVariant::Pi0] {
+        let dir = tempfile::tempdir().unwrap();
+        rewritten(v, dir.path(), |k, t| {
+            Some((
+                k.strip_prefix("model.").unwrap().to_string(),
+                t.shape.clone(),
+                t.values.clone(),
+            ))
+        });
+        let dev = device(DeviceKind::Flex, false);
+        assert_eq!(load_pi(dir.path(), &dev).unwrap().layout, PiLayout::Openpi);
+        check(
+            "openpi-named checkpoint's actions",
+            &sampled(dir.path(), v),
+            &reference(v)["output.actions"].values,
+        );
+    }
+}
+
+fn refusal(dir: &Path) -> String {
+    let dev = device(DeviceKind::Flex, false);
+    match load_pi(dir, &dev) {
+        Ok(_) => panic!("an altered checkpoint loaded"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn a_missing_unexpected_or_misshaped_tensor_is_named() {
+    let v = PiVariant::Pi05;
+    let gone = "model.paligemma_with_expert.gemma_expert.model.layers.1.mlp.up_proj.weight";
+    let dir = tempfile::tempdir().unwrap();
+    rewritten(v, dir.path(), |k, t| {
+        (k != gone).then(|| (k.to_string(), t.shape.clone(), t.values.clone()))
+    });
+    let e = refusal(dir.path());
+    assert!(
+        e.contains("missing") && e.contains("layers.1.mlp.up_proj.weight"),
+        "{e}"
+    );
+    assert!(e.contains("model.safetensors"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    rewritten(v, dir.path(), |k, t| {
+        let shape = if k == gone {
+            vec![t.shape[0] + 1, t.shape[1]]
+        } else {
+            t.shape.clone()
+        };
+        let n: usize = shape.iter().product();
+        let mut values = t.values.clone();
+        values.resize(n, 0.0);
+        Some((k.to_string(), shape, values))
+    });
+    let e = refusal(dir.path());
+    assert!(
+        e.contains("up_proj.weight") && e.contains("[97, 48]"),
+        "{e}"
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    rewritten(v, dir.path(), |k, t| {
+        Some((k.to_string(), t.shape.clone(), t.values.clone()))
+    });
+    // One more tensor than the model has.
+    let (mut tensors, _) = read_safetensors(&dir.path().join("model.safetensors")).unwrap();
+    tensors.insert(
+        "model.paligemma_with_expert.gemma_expert.model.layers.0.extra.weight".into(),
+        fact_nn::params::TensorIn {
+            shape: vec![2],
+            values: vec![0.0; 2],
+            dtype: "F32",
+        },
+    );
+    let out: Vec<fact_nn::params::TensorOut<'_>> = tensors
+        .iter()
+        .map(|(k, t)| fact_nn::params::TensorOut {
+            name: k.clone(),
+            shape: t.shape.clone(),
+            values: &t.values,
+        })
+        .collect();
+    fact_nn::params::write_safetensors(
+        &dir.path().join("model.safetensors"),
+        &out,
+        &Default::default(),
+    )
+    .unwrap();
+    let e = refusal(dir.path());
+    assert!(
+        e.contains("does not belong")
+            && e.contains("model.paligemma_with_expert.gemma_expert.model.layers.0.extra.weight"),
+        "{e}"
+    );
+
+    // A config.json of another policy type.
+    let dir = tempfile::tempdir().unwrap();
+    rewritten(v, dir.path(), |k, t| {
+        Some((k.to_string(), t.shape.clone(), t.values.clone()))
+    });
+    let cfg = std::fs::read_to_string(dir.path().join("config.json"))
+        .unwrap()
+        .replace("\"type\": \"pi05\"", "\"type\": \"act\"");
+    std::fs::write(dir.path().join("config.json"), cfg).unwrap();
+    let e = refusal(dir.path());
+    assert!(
+        e.contains("config.json") && e.contains("type") && e.contains("act"),
+        "{e}"
+    );
+}
+
+/// A safetensors file of bf16 tensors (round to nearest even from f32).
+fn write_bf16(path: &Path, tensors: &Tensors) {
+    let mut header = serde_json::Map::new();
+    let mut data = Vec::new();
+    for (name, t) in tensors {
+        let start = data.len();
+        for &x in &t.values {
+            let b = x.to_bits();
+            let round = 0x7fff + ((b >> 16) & 1);
+            data.extend_from_slice(&(((b + round) >> 16) as u16).to_le_bytes());
+        }
+        header.insert(
+            name.clone(),
+            serde_json::json!({"dtype": "BF16", "shape": t.shape, "data_offsets": [start, data.len()]}),
+        );
+    }
+    let mut head = serde_json::to_vec(&serde_json::Value::Object(header)).unwrap();
+    while !head.len().is_multiple_of(8) {
+        head.push(b' ');
+    }
+    let mut bytes = (head.len() as u64).to_le_bytes().to_vec();
+    bytes.extend_from_slice(&head);
+    bytes.extend_from_slice(&data);
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn bf16_weights_load_and_sample_near_the_f32_reference() {
+    let v = PiVariant::Pi05;
+    let dir = tempfile::tempdir().unwrap();
+    let (tensors, _) = read_safetensors(&fixture(v).join("model.safetensors")).unwrap();
+    write_bf16(&dir.path().join("model.safetensors"), &tensors);
+    std::fs::copy(
+        fixture(v).join("config.json"),
+        dir.path().join("config.json"),
+    )
+    .unwrap();
+    let dev = device(DeviceKind::Flex, false);
+    assert_eq!(load_pi(dir.path(), &dev).unwrap().dtype, "BF16");
+    // bf16 keeps 8 bits of mantissa: the actions move, but stay near (10 Euler steps through
+    // two layers of random weights).
+    let got = sampled(dir.path(), v);
+    let e = worst(&got, &reference(v)["output.actions"].values);
+    eprintln!("bf16 actions deviate by {e:e}");
+    assert!(e > 1e-5 && e < 0.1, "bf16 actions deviate by {e}");
+}
