@@ -179,8 +179,13 @@ struct ScheduleArgs {
 
 #[derive(Debug, Subcommand)]
 enum ModelCommand {
-    /// Parameters per module, computed from the config (no weights are allocated).
+    /// Parameters per module, computed from the config (no weights are allocated), or what
+    /// a pi0 / pi0.5 checkpoint folder holds (`--checkpoint`).
     Info {
+        /// A LeRobot or openpi pi0 / pi0.5 checkpoint folder (`model.safetensors`,
+        /// `config.json`): print its variant, widths, parameters and dtype.
+        #[arg(long, conflicts_with_all = ["variant", "layers"])]
+        checkpoint: Option<PathBuf>,
         /// Preset: tiny, small, pi05_base.
         #[arg(long, default_value = "small")]
         preset: String,
@@ -282,6 +287,15 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         Command::Model {
             command:
                 ModelCommand::Info {
+                    checkpoint: Some(dir),
+                    json,
+                    ..
+                },
+        } => pi_checkpoint_info(&dir, json),
+        Command::Model {
+            command:
+                ModelCommand::Info {
+                    checkpoint: None,
                     preset,
                     variant,
                     force,
@@ -497,6 +511,107 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
             }],
         )?;
         eprintln!("wrote {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `fact model info --checkpoint DIR`: what a pi0 / pi0.5 checkpoint folder holds.
+fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
+    use burn::module::Module;
+    let dev = fact_nn::device(fact_nn::DeviceKind::Flex, false);
+    let ck = fact_policy::pi::load_pi(dir, &dev)?;
+    let (c, m) = (&ck.config, &ck.model);
+    let parts: Vec<(&str, usize)> = vec![
+        ("vision", m.vision.num_params() + m.projector.num_params()),
+        ("embedding", m.embed.num_params()),
+        (
+            "backbone.layers",
+            m.backbone.iter().map(|l| l.num_params()).sum(),
+        ),
+        (
+            "expert.layers",
+            m.expert.iter().map(|l| l.num_params()).sum(),
+        ),
+        (
+            "expert.head",
+            m.expert_norm.num_params()
+                + m.action_in.num_params()
+                + m.action_out.num_params()
+                + m.time_in.num_params()
+                + m.time_out.num_params()
+                + m.state_proj.as_ref().map_or(0, |s| s.num_params()),
+        ),
+    ];
+    let layout = format!("{:?}", ck.layout).to_lowercase();
+    if json {
+        let p: serde_json::Map<String, serde_json::Value> = parts
+            .iter()
+            .map(|(k, n)| (k.to_string(), (*n).into()))
+            .collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "checkpoint": dir.display().to_string(),
+                "variant": c.variant.name(),
+                "layout": layout,
+                "dtype": ck.dtype,
+                "params": ck.params,
+                "modules": p,
+                "vision": {"width": c.vision.width, "mlp": c.vision.mlp, "layers": c.vision.layers,
+                    "heads": c.vision.heads, "patch": c.vision.patch, "image": c.vision.image,
+                    "tokens": c.vision.tokens()},
+                "backbone": {"width": c.backbone.width, "mlp": c.backbone.mlp},
+                "expert": {"width": c.expert.width, "mlp": c.expert.mlp},
+                "attention": c.attention,
+                "vocab": c.vocab,
+                "action_dim": c.action_dim,
+                "state_dim": c.state_dim,
+                "chunk": c.chunk,
+                "steps": c.steps,
+            }))?
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
+    println!(
+        "{}: {} ({layout} names, {}), {} parameters",
+        dir.display(),
+        c.variant.name(),
+        ck.dtype,
+        group_digits(ck.params)
+    );
+    println!(
+        "SigLIP: width {}, MLP {}, {} layers, {} heads, {} px images in {} px patches ({} tokens each)",
+        c.vision.width,
+        c.vision.mlp,
+        c.vision.layers,
+        c.vision.heads,
+        c.vision.image,
+        c.vision.patch,
+        c.vision.tokens()
+    );
+    println!(
+        "Gemma: width {} (MLP {}), expert width {} (MLP {}), {} layers, {} query heads and {} key/value head of {}, vocabulary {}",
+        c.backbone.width,
+        c.backbone.mlp,
+        c.expert.width,
+        c.expert.mlp,
+        c.attention.layers,
+        c.attention.heads,
+        c.attention.kv_heads,
+        c.attention.head_dim,
+        group_digits(c.vocab)
+    );
+    println!(
+        "actions: chunk {} of width {}{}, {} Euler steps",
+        c.chunk,
+        c.action_dim,
+        c.state_dim
+            .map_or(String::new(), |d| format!(", state token of width {d}")),
+        c.steps
+    );
+    println!("{:<18} {:>15}", "module", "parameters");
+    for (k, n) in &parts {
+        println!("{k:<18} {:>15}", group_digits(*n));
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -81,6 +81,51 @@ fn model_info_counts_pi05_base_without_allocating_it() {
 }
 
 #[test]
+fn model_info_reads_a_lerobot_checkpoint_folder() {
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("../fact-policy/tests/fixtures");
+    let pi05 = fixtures.join("lerobot_pi05_tiny");
+    let (ok, out, err) = fact(&["model", "info", "--checkpoint", pi05.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("pi05 (lerobot names, F32), 506,064 parameters"),
+        "{out}"
+    );
+    assert!(
+        out.contains("8 query heads and 1 key/value head of 16"),
+        "{out}"
+    );
+    let pi0 = fixtures.join("lerobot_pi0_tiny");
+    let (ok, out, err) = fact(&[
+        "model",
+        "info",
+        "--checkpoint",
+        pi0.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["variant"], "pi0");
+    assert_eq!(v["state_dim"], 32);
+    // LeRobot's own count less the unused language-model heads and PaliGemma's final norm.
+    assert_eq!(v["params"], 474_912);
+    let parts: u64 = v["modules"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|n| n.as_u64().unwrap())
+        .sum();
+    assert_eq!(parts, 474_912);
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) = fact(&[
+        "model",
+        "info",
+        "--checkpoint",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("config.json"), "{err}");
+}
+
+#[test]
 fn train_plot_resume_and_sample_from_a_config() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("run.toml");

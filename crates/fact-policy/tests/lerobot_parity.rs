@@ -228,12 +228,14 @@ fn openpi_names_load_as_lerobot_names_do() {
     // openpi's PyTorch conversion names the same tensors without LeRobot's `model.`.
     for v in [PiVariant::Pi05, PiVariant::Pi0] {
         let dir = tempfile::tempdir().unwrap();
+        // And older pi0.5 conversions name its time MLP as pi0's.
         rewritten(v, dir.path(), |k, t| {
-            Some((
-                k.strip_prefix("model.").unwrap().to_string(),
-                t.shape.clone(),
-                t.values.clone(),
-            ))
+            let k = k.strip_prefix("model.").unwrap();
+            let k = match k.strip_prefix("time_mlp_") {
+                Some(rest) => format!("action_time_mlp_{rest}"),
+                None => k.to_string(),
+            };
+            Some((k, t.shape.clone(), t.values.clone()))
         });
         let dev = device(DeviceKind::Flex, false);
         assert_eq!(load_pi(dir.path(), &dev).unwrap().layout, PiLayout::Openpi);

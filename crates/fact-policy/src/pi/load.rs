@@ -289,7 +289,7 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
     } else {
         PiLayout::Openpi
     };
-    let tensors = raw
+    let mut tensors: BTreeMap<String, TensorIn> = raw
         .into_iter()
         .map(|(k, v)| {
             (
@@ -298,6 +298,19 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
             )
         })
         .collect();
+    // Older pi0.5 conversions name the time MLP as pi0's (LeRobot renames them on load too).
+    if !tensors.contains_key("state_proj.weight") {
+        for part in ["in", "out"] {
+            for p in ["weight", "bias"] {
+                let new = format!("time_mlp_{part}.{p}");
+                if !tensors.contains_key(&new)
+                    && let Some(t) = tensors.remove(&format!("action_time_mlp_{part}.{p}"))
+                {
+                    tensors.insert(new, t);
+                }
+            }
+        }
+    }
     let mut st = Store {
         path: file.display().to_string(),
         prefix: match layout {
