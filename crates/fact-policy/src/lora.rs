@@ -4,8 +4,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::backbone::BackboneLayer;
+use crate::expert::ExpertLayer;
 use crate::layer::AttnWeights;
 use crate::model::PolicyModel;
+use crate::pi::PiModel;
 use fact_nn::{GatedMlp, Init};
 
 /// LoRA settings.
@@ -61,21 +64,35 @@ fn merge_mlp(m: GatedMlp) -> GatedMlp {
     }
 }
 
+/// Apply `attn` and `mlp` to every layer's attention and MLP, backbone and expert alike.
+fn map_layers(
+    backbone: &mut [BackboneLayer],
+    expert: &mut [ExpertLayer],
+    mut attn: impl FnMut(AttnWeights) -> AttnWeights,
+    mut mlp: impl FnMut(GatedMlp) -> GatedMlp,
+) {
+    for layer in backbone {
+        replace(&mut layer.attn, &mut attn);
+        replace(&mut layer.mlp, &mut mlp);
+    }
+    for layer in expert {
+        replace(&mut layer.attn, &mut attn);
+        replace(&mut layer.mlp, &mut mlp);
+    }
+}
+
 impl PolicyModel {
-    /// Apply `attn` and `mlp` to every layer's attention and MLP, backbone and expert alike.
     fn map_projections(
         mut self,
-        mut attn: impl FnMut(AttnWeights) -> AttnWeights,
-        mut mlp: impl FnMut(GatedMlp) -> GatedMlp,
+        attn: impl FnMut(AttnWeights) -> AttnWeights,
+        mlp: impl FnMut(GatedMlp) -> GatedMlp,
     ) -> Self {
-        for layer in &mut self.backbone.layers {
-            replace(&mut layer.attn, &mut attn);
-            replace(&mut layer.mlp, &mut mlp);
-        }
-        for layer in &mut self.expert.layers {
-            replace(&mut layer.attn, &mut attn);
-            replace(&mut layer.mlp, &mut mlp);
-        }
+        map_layers(
+            &mut self.backbone.layers,
+            &mut self.expert.layers,
+            attn,
+            mlp,
+        );
         self
     }
 
@@ -101,6 +118,38 @@ impl PolicyModel {
         fact_nn::params::param_info(self)
             .iter()
             .any(|p| p.name.contains(".lora."))
+    }
+}
+
+impl PiModel {
+    /// Add LoRA adapters (drawn from `seed`) to every attention and MLP projection of
+    /// PaliGemma's Gemma and the action expert (SigLIP keeps its weights). B starts at zero,
+    /// so the model's output is unchanged.
+    pub fn with_lora(mut self, lora: &LoraConfig, seed: u64) -> Self {
+        let device = self.action_out.weight.device();
+        let init = std::cell::RefCell::new(Init::new(seed, &device));
+        map_layers(
+            &mut self.backbone,
+            &mut self.expert,
+            |a| adapt_attn(a, &mut init.borrow_mut(), lora),
+            |m| adapt_mlp(m, &mut init.borrow_mut(), lora),
+        );
+        self
+    }
+
+    /// Fold every LoRA adapter into its weight (for inference).
+    pub fn merge_lora(mut self) -> Self {
+        map_layers(&mut self.backbone, &mut self.expert, merge_attn, merge_mlp);
+        self
+    }
+
+    /// What the paper's post-training trains on this backbone: the LoRA adapters, the force
+    /// method's modules and the action projections (in and out); everything else frozen.
+    pub fn post_training_trainable(name: &str) -> bool {
+        name.contains(".lora.")
+            || name.starts_with("force.")
+            || name.starts_with("action_in.")
+            || name.starts_with("action_out.")
     }
 }
 

@@ -7,8 +7,11 @@
 
 use std::path::{Path, PathBuf};
 
+use fact_core::{HISTORY_LEN, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::params::{Tensors, read_safetensors};
 use fact_nn::{DeviceKind, Tensor, TensorData, device, to_vec};
+use fact_policy::ForceConfig;
+use fact_policy::force::{ForceModule, WrenchInput};
 use fact_policy::pi::{PiInput, PiLayout, PiVariant, load_pi};
 
 /// Largest deviation allowed, relative to max(1, |reference|).
@@ -61,6 +64,7 @@ fn input(v: PiVariant, r: &Tensors, dev: &fact_nn::Device) -> PiInput {
         tokens: r["input.tokens"].values.iter().map(|&v| v as i64).collect(),
         token_mask: flags("input.token_mask"),
         state: (v == PiVariant::Pi0).then(|| tensor(r, "input.state", dev)),
+        force: None,
     }
 }
 
@@ -384,4 +388,164 @@ fn bf16_weights_load_and_sample_near_the_f32_reference() {
     let e = worst(&got, &reference(v)["output.actions"].values);
     eprintln!("bf16 actions deviate by {e:e}");
     assert!(e > 1e-5 && e < 0.1, "bf16 actions deviate by {e}");
+}
+
+/// A batch's F/T input: seeded normalised windows, the first sample in contact.
+fn wrench(batch: usize, seed: u64, dev: &fact_nn::Device) -> WrenchInput {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let w = WINDOW_LEN * WRENCH_DIM;
+    let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-2.0..2.0)).collect() };
+    let current = draw(batch * w);
+    let history = draw(batch * HISTORY_LEN * w);
+    WrenchInput {
+        current: Tensor::from_data(
+            TensorData::new(current.clone(), [batch, WINDOW_LEN, WRENCH_DIM]),
+            dev,
+        ),
+        history: Tensor::from_data(
+            TensorData::new(
+                history.clone(),
+                [batch * HISTORY_LEN, WINDOW_LEN, WRENCH_DIM],
+            ),
+            dev,
+        ),
+        contact: (0..batch).map(|i| if i == 0 { 1.0 } else { 0.0 }).collect(),
+        history_host: history,
+        current_host: current,
+        cache: None,
+    }
+}
+
+fn methods() -> Vec<(&'static str, ForceConfig)> {
+    ["fact", "tavla"]
+        .iter()
+        .map(|name| {
+            (
+                *name,
+                ForceConfig {
+                    method: name.parse().unwrap(),
+                    noise: false,
+                },
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn a_force_model_made_from_a_loaded_base_samples_what_the_base_samples() {
+    let dev = device(DeviceKind::Flex, false);
+    for v in [PiVariant::Pi05, PiVariant::Pi0] {
+        let ck = load_pi(&fixture(v), &dev).unwrap();
+        let r = reference(v);
+        let base_in = input(v, &r, &dev);
+        let noise = || tensor::<3>(&r, "input.noise", &dev);
+        let base = to_vec(ck.model.sample(&ck.config, &base_in, noise()));
+        let (_, base_loss) = ck.model.loss(
+            &ck.config,
+            &base_in,
+            tensor(&r, "input.actions", &dev),
+            noise(),
+            &r["input.time"].values,
+        );
+        let base_loss = to_vec(base_loss);
+        let prefix_len = r["output.prefix_pad"].shape[1];
+        for (name, force) in methods() {
+            let ck = load_pi(&fixture(v), &dev).unwrap();
+            let model = ck
+                .model
+                .with_force(&ck.config, &force, prefix_len, 7)
+                .unwrap();
+            let mut inp = base_in.clone();
+            inp.force = Some(wrench(2, 3, &dev));
+            let cond = model.conditioning(&ck.config, &inp, prefix_len);
+            assert!(cond.extra_len() > 0, "{name}: no force tokens");
+            let got = to_vec(model.sample(&ck.config, &inp, noise()));
+            assert_eq!(got, base, "{} + {name}: sampled actions moved", v.name());
+            let (_, loss) = model.loss(
+                &ck.config,
+                &inp,
+                tensor(&r, "input.actions", &dev),
+                noise(),
+                &r["input.time"].values,
+            );
+            let e = worst(&to_vec(loss), &base_loss);
+            assert!(
+                e <= 1e-6,
+                "{} + {name}: training loss moved by {e:e}",
+                v.name()
+            );
+        }
+    }
+}
+
+#[test]
+fn the_force_path_reaches_the_actions_once_its_zero_weights_move() {
+    // The same model with its zero-initialised weights set: the actions must move, and
+    // follow the F/T input (the contact gate gates gradients only, not values).
+    let dev = device(DeviceKind::Flex, false);
+    let v = PiVariant::Pi05;
+    let r = reference(v);
+    let prefix_len = r["output.prefix_pad"].shape[1];
+    let ck = load_pi(&fixture(v), &dev).unwrap();
+    let base = to_vec(ck.model.sample(
+        &ck.config,
+        &input(v, &r, &dev),
+        tensor(&r, "input.noise", &dev),
+    ));
+    let force = &methods()[0].1;
+    let model = ck
+        .model
+        .with_force(&ck.config, force, prefix_len, 7)
+        .unwrap();
+    let Some(ForceModule::Fact(mut enc)) = model.force.clone() else {
+        panic!("a FACT encoder");
+    };
+    let bump = |p: burn::module::Param<Tensor<2>>| p.map(|t| t.ones_like().mul_scalar(0.05));
+    enc.attn_gates = enc.attn_gates.map(bump);
+    if let Some(wg) = enc.w_gamma.as_mut() {
+        wg.weight = bump(wg.weight.clone());
+    }
+    let model = fact_policy::pi::PiModel {
+        force: Some(ForceModule::Fact(enc)),
+        ..model
+    };
+    let run = |seed: u64| {
+        let mut inp = input(v, &r, &dev);
+        inp.force = Some(wrench(2, seed, &dev));
+        to_vec(model.sample(&ck.config, &inp, tensor(&r, "input.noise", &dev)))
+    };
+    let (a, b) = (run(3), run(4));
+    let moved = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f32::max)
+    };
+    assert!(
+        moved(&a, &base) > 1e-3,
+        "actions moved by {}",
+        moved(&a, &base)
+    );
+    assert!(
+        moved(&a, &b) > 1e-3,
+        "another F/T input moved them by {}",
+        moved(&a, &b)
+    );
+}
+
+#[test]
+fn forcevla_on_the_pi_backbone_is_refused_by_name() {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(&fixture(PiVariant::Pi05), &dev).unwrap();
+    let force = ForceConfig {
+        method: "forcevla".parse().unwrap(),
+        noise: false,
+    };
+    let e = ck
+        .model
+        .with_force(&ck.config, &force, 44, 7)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("force.method") && e.contains("ForceVLA"), "{e}");
 }

@@ -507,6 +507,7 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
             PiVariant::Pi05 => st.linear("time_mlp_out", ew, ew, true)?,
             PiVariant::Pi0 => st.linear("action_time_mlp_out", ew, ew, true)?,
         },
+        force: None,
         state_proj: match state_dim {
             Some(sd) => Some(st.linear("state_proj", sd, ew, true)?),
             None => None,

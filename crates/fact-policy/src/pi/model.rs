@@ -6,11 +6,15 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::silu;
 use burn::tensor::module::embedding;
 use burn::tensor::{Int, Tensor, TensorData};
-use fact_nn::{LayerKv, Linear, Rope, RowModulation, attention_bias, sincos_embedding};
+use fact_nn::{Init, LayerKv, Linear, Rope, RowModulation, attention_bias, sincos_embedding};
 
 use super::{PiConfig, PiVariant, Siglip};
+use crate::PolicyError;
 use crate::backbone::BackboneLayer;
 use crate::expert::{ExpertLayer, ExpertNorm};
+use crate::force::{
+    ForceConditioning, ForceConfig, ForceDims, ForceMethod, ForceModule, WrenchInput,
+};
 use crate::inference::step_times;
 use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
 
@@ -29,6 +33,8 @@ pub struct PiInput {
     pub token_mask: Vec<bool>,
     /// pi0's state `(batch, state_dim)`, normalised and padded (none for pi0.5).
     pub state: Option<Tensor<2>>,
+    /// The F/T input a force method reads (none: the plain policy's arithmetic).
+    pub force: Option<WrenchInput>,
 }
 
 impl PiInput {
@@ -50,12 +56,17 @@ pub struct PiPrefix {
     pub pad: Vec<bool>,
 }
 
-/// The prefix's keys and values per layer, what every Euler step attends.
+/// What every Euler step attends: the prefix's keys and values per layer, and the force
+/// method's (time-independent) part.
 pub struct PiCache {
     /// One per layer, `(batch, heads, prefix, head_dim)`.
     pub layers: Vec<LayerKv>,
     /// `batch * prefix`: which prefix positions are real.
     pub pad: Vec<bool>,
+    /// The force tokens' keys and gated values per layer (none without them).
+    pub extras: Vec<LayerKv>,
+    /// FACT's delta-gamma `(batch, expert width)`.
+    pub delta_gamma: Option<Tensor<2>>,
 }
 
 /// pi0.5 or pi0 (LeRobot's parameter layout in [`super::load`]).
@@ -84,6 +95,8 @@ pub struct PiModel {
     pub time_out: Linear,
     /// pi0's state to a suffix token.
     pub state_proj: Option<Linear>,
+    /// A force method on top ([`PiModel::with_force`]).
+    pub force: Option<ForceModule>,
 }
 
 /// The suffix of one flow time: its tokens (pi0's state token first), and the adaptive
@@ -95,9 +108,27 @@ struct Suffix {
     lead: usize,
 }
 
-/// The additive attention bias of queries over keys by openpi's block rule: a query sees a
-/// real key whose block is not after its own (`blocks`: per position, the same for every
-/// sample; `pad`: `batch * len` each). Rows of padded queries see nothing.
+/// Attention blocks (openpi's `att_masks` summed, with fact's force tokens between): a query
+/// sees a real key whose block is not after its own, except that the force tokens are seen
+/// only by each other (the action tokens reach them through the gated attention of
+/// [`crate::layer::Extras`]), so that adding them leaves every other token's arithmetic as it
+/// was.
+const PREFIX: u8 = 0;
+const EXTRA: u8 = 1;
+const STATE: u8 = 2;
+const ACTION: u8 = 3;
+
+/// The suffix's blocks: `extra` force tokens, `lead` state tokens (pi0), `h` actions.
+fn suffix_blocks(extra: usize, lead: usize, h: usize) -> Vec<u8> {
+    std::iter::repeat_n(EXTRA, extra)
+        .chain(std::iter::repeat_n(STATE, lead))
+        .chain(std::iter::repeat_n(ACTION, h))
+        .collect()
+}
+
+/// The additive attention bias of queries over keys by the block rule (`blocks`: per
+/// position, the same for every sample; `pad`: `batch * len` each). Rows of padded queries
+/// see nothing.
 fn block_bias(
     pad_q: &[bool],
     blocks_q: &[u8],
@@ -111,23 +142,41 @@ fn block_bias(
     for b in 0..batch {
         let (pq, pk) = (&pad_q[b * lq..(b + 1) * lq], &pad_k[b * lk..(b + 1) * lk]);
         for q in 0..lq {
-            allowed.extend((0..lk).map(|k| pq[q] && pk[k] && blocks_k[k] <= blocks_q[q]));
+            allowed.extend((0..lk).map(|k| {
+                let (bq, bk) = (blocks_q[q], blocks_k[k]);
+                pq[q] && pk[k] && bk <= bq && (bk != EXTRA || bq == EXTRA)
+            }));
         }
     }
     attention_bias(&allowed, batch, lq, lk, device)
 }
 
 /// Per sample, each position's index among the real positions before it (`cumsum(pad) - 1`,
-/// openpi's position ids), offset by `start[b]`.
-fn positions(pad: &[bool], batch: usize, start: &[i64]) -> Vec<i64> {
+/// openpi's position ids).
+fn positions(pad: &[bool], batch: usize) -> Vec<i64> {
     let len = pad.len() / batch;
     let mut out = Vec::with_capacity(pad.len());
-    for (b, row) in pad.chunks(len).enumerate() {
-        let mut n = start[b];
+    for row in pad.chunks(len) {
+        let mut n = 0i64;
         for &p in row {
             n += i64::from(p);
             out.push(n - 1);
         }
+    }
+    out
+}
+
+/// Positions of the suffix after a prefix with real-token flags `prefix_pad`: the force
+/// tokens at the prefix's end, `n, n + 1, ...` (`n` real prefix tokens), and the state and
+/// action tokens at `n, n + 1, ...` too, exactly where the model without force tokens has
+/// them (the force tokens' keys are read only through their own attention).
+fn suffix_positions(prefix_pad: &[bool], batch: usize, extra: usize, rest: usize) -> Vec<i64> {
+    let lp = prefix_pad.len() / batch;
+    let mut out = Vec::with_capacity(batch * (extra + rest));
+    for row in prefix_pad.chunks(lp) {
+        let n = row.iter().filter(|&&p| p).count() as i64;
+        out.extend((0..extra as i64).map(|j| n + j));
+        out.extend((0..rest as i64).map(|i| n + i));
     }
     out
 }
@@ -211,38 +260,60 @@ impl PiModel {
         }
     }
 
-    /// Each expert layer's two norms for this suffix.
+    /// The force method's conditioning of a batch (none without a method or an F/T input).
+    pub fn conditioning(
+        &self,
+        c: &PiConfig,
+        input: &PiInput,
+        prefix_len: usize,
+    ) -> ForceConditioning {
+        match (&self.force, &input.force) {
+            (Some(f), Some(w)) => f.encoder().encode(&force_dims(c, prefix_len), w),
+            _ => ForceConditioning::default(),
+        }
+    }
+
+    /// Each expert layer's two norms over a suffix whose first `n_ctx` rows are
+    /// time-independent context (the force tokens: the adaptive norm's bias alone, so the
+    /// sampler can cache them), FACT's delta-gamma added to every scale.
     fn expert_norms(
         layer: &ExpertLayer,
         cond: Option<&Tensor<2>>,
+        dg: Option<&Tensor<2>>,
+        n_ctx: usize,
     ) -> (RowModulation, RowModulation) {
-        (
-            RowModulation::all(layer.pre_norm.modulation(cond, None)),
-            RowModulation::all(layer.post_norm.modulation(cond, None)),
-        )
+        let rows = |n: &ExpertNorm| {
+            let rest = n.modulation(cond, dg);
+            if n_ctx == 0 {
+                RowModulation::all(rest)
+            } else {
+                RowModulation {
+                    lead: Some((n_ctx, n.modulation(None, dg))),
+                    rest,
+                }
+            }
+        };
+        (rows(&layer.pre_norm), rows(&layer.post_norm))
     }
 
     /// The expert's output for the suffix `s`: its last `h` rows (the actions) through the
-    /// final norm and the action projection.
-    fn head(&self, s: Tensor<3>, h: usize, cond: Option<&Tensor<2>>) -> Tensor<3> {
+    /// final norm (delta-gamma added to its scale) and the action projection.
+    fn head(
+        &self,
+        s: Tensor<3>,
+        h: usize,
+        cond: Option<&Tensor<2>>,
+        dg: Option<&Tensor<2>>,
+    ) -> Tensor<3> {
         let n = s.dims()[1];
         let s = if n == h { s } else { s.narrow(1, n - h, h) };
-        let (y, _) = self.expert_norm.modulation(cond, None).apply(s);
+        let (y, _) = self.expert_norm.modulation(cond, dg).apply(s);
         self.action_out.forward(y)
     }
 
-    /// Blocks of the suffix's positions (openpi's `att_masks` summed): pi0's state token 1,
-    /// the actions 2; pi0.5's actions 1. The prefix is block 0.
-    fn suffix_blocks(lead: usize, h: usize) -> Vec<u8> {
-        let act = if lead > 0 { 2 } else { 1 };
-        std::iter::repeat_n(1, lead)
-            .chain(std::iter::repeat_n(act, h))
-            .collect()
-    }
-
     /// The velocity `(batch, chunk, action_dim)` and the per-element flow loss
-    /// `(u - v)^2`, `u = noise - actions`, at `x_tau = tau noise + (1 - tau) actions`; prefix
-    /// and action tokens in one pass (training).
+    /// `(u - v)^2`, `u = noise - actions`, at `x_tau = tau noise + (1 - tau) actions`; prefix,
+    /// force tokens and the suffix in one pass (training).
     pub fn loss(
         &self,
         c: &PiConfig,
@@ -259,40 +330,49 @@ impl PiModel {
         let u = noise - actions;
         let prefix = self.embed_prefix(c, input, false);
         let lp = prefix.pad.len() / b;
+        let force = self.conditioning(c, input, lp);
+        let dg = force.delta_gamma.as_ref();
+        let extra = force.extra_len();
         let suffix = self.suffix(c, input.state.as_ref(), x_t, tau);
         let cond = suffix.cond;
-        let ls = suffix.lead + h;
-        let mut s = suffix.tokens;
+        let rest = suffix.lead + h;
+        let mut s = match &force.extra_tokens {
+            Some(x) => Tensor::cat(vec![x.clone(), suffix.tokens], 1),
+            None => suffix.tokens,
+        };
         let mut p = prefix.tokens;
+        let ls = extra + rest;
         let n = lp + ls;
         let mut pad = Vec::with_capacity(b * n);
         for row in prefix.pad.chunks(lp) {
             pad.extend_from_slice(row);
             pad.extend(std::iter::repeat_n(true, ls));
         }
-        let blocks: Vec<u8> = std::iter::repeat_n(0, lp)
-            .chain(Self::suffix_blocks(suffix.lead, h))
+        let blocks: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
+            .chain(suffix_blocks(extra, suffix.lead, h))
             .collect();
         let bias = block_bias(&pad, &blocks, &pad, &blocks, b, &device);
-        let pos = positions(&pad, b, &vec![0; b]);
-        let (pp, ps): (Vec<i64>, Vec<i64>) = {
-            let mut pp = Vec::with_capacity(b * lp);
-            let mut ps = Vec::with_capacity(b * ls);
-            for row in pos.chunks(n) {
-                pp.extend_from_slice(&row[..lp]);
-                ps.extend_from_slice(&row[lp..]);
-            }
-            (pp, ps)
-        };
         let a = &c.attention;
-        let rope_p = Rope::new(&pp, b, a.head_dim, c.rope_theta, &device);
-        let rope_s = Rope::new(&ps, b, a.head_dim, c.rope_theta, &device);
+        let rope_p = Rope::new(
+            &positions(&prefix.pad, b),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
+        let rope_s = Rope::new(
+            &suffix_positions(&prefix.pad, b, extra, rest),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
         let groups = [AttnGroup::all(n, n, &bias)];
         let layers = self.backbone.len();
         for (l, (bl, el)) in self.backbone.iter().zip(&self.expert).enumerate() {
             let wp = LayerWeights::new(&bl.attn, &bl.mlp);
             let ws = LayerWeights::new(&el.attn, &el.mlp);
-            let (pre, post) = Self::expert_norms(el, cond.as_ref());
+            let (pre, post) = Self::expert_norms(el, cond.as_ref(), dg, extra);
             let out = joint_layer(
                 a,
                 LayerCall {
@@ -312,7 +392,10 @@ impl PiModel {
                     }),
                     past: None,
                     groups: &groups,
-                    extras: Extras::None,
+                    extras: Extras::Leading {
+                        n: extra,
+                        gates: force.layer_gates(l),
+                    },
                     actions: h,
                     prefix_out: l + 1 < layers,
                     fused: false,
@@ -323,49 +406,117 @@ impl PiModel {
                 p = next;
             }
         }
-        let v = self.head(s, h, cond.as_ref());
+        let v = self.head(s, h, cond.as_ref(), dg);
         let err = u - v.clone();
         (v, err.clone() * err)
     }
 
-    /// The prefix pass: every layer's keys and values of the prefix (rotated to their
-    /// positions), what the Euler steps attend.
+    /// The cache pass: every layer's keys and values of the prefix (rotated to their
+    /// positions), and of the force tokens (their values gated), what the Euler steps attend;
+    /// the force tokens see the prefix and each other, as in training.
     pub fn prefix_cache(&self, c: &PiConfig, input: &PiInput) -> PiCache {
         let device = self.embed.device();
         let b = input.batch();
         let prefix = self.embed_prefix(c, input, true);
         let lp = prefix.pad.len() / b;
-        let blocks = vec![0; lp];
-        let bias = block_bias(&prefix.pad, &blocks, &prefix.pad, &blocks, b, &device);
-        let pos = positions(&prefix.pad, b, &vec![0; b]);
+        let force = self.conditioning(c, input, lp);
+        let dg = force.delta_gamma.clone();
+        let extra = force.extra_len();
         let a = &c.attention;
-        let rope = Rope::new(&pos, b, a.head_dim, c.rope_theta, &device);
-        let groups = [AttnGroup::all(lp, lp, &bias)];
+        let blocks = vec![PREFIX; lp];
+        let bias_p = block_bias(&prefix.pad, &blocks, &prefix.pad, &blocks, b, &device);
+        let rope_p = Rope::new(
+            &positions(&prefix.pad, b),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
+        // The force tokens over the prefix and themselves.
+        let blocks_e = vec![EXTRA; extra];
+        let blocks_k: Vec<u8> = blocks.iter().chain(&blocks_e).copied().collect();
+        let mut pad_k = Vec::with_capacity(b * (lp + extra));
+        for row in prefix.pad.chunks(lp) {
+            pad_k.extend_from_slice(row);
+            pad_k.extend(std::iter::repeat_n(true, extra));
+        }
+        let bias_e = block_bias(
+            &vec![true; b * extra],
+            &blocks_e,
+            &pad_k,
+            &blocks_k,
+            b,
+            &device,
+        );
+        let rope_e = Rope::new(
+            &suffix_positions(&prefix.pad, b, extra, 0),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
+        let mut groups = vec![AttnGroup {
+            queries: 0..lp,
+            keys: vec![(0, lp)],
+            bias: &bias_p,
+        }];
+        if extra > 0 {
+            groups.push(AttnGroup {
+                queries: lp..lp + extra,
+                keys: vec![(0, lp + extra)],
+                bias: &bias_e,
+            });
+        }
         let mut p = prefix.tokens;
+        let mut e = force.extra_tokens.clone();
         let mut layers = Vec::with_capacity(self.backbone.len());
+        let mut extras = Vec::new();
         let n = self.backbone.len();
-        for (l, bl) in self.backbone.iter().enumerate() {
-            let w = LayerWeights::new(&bl.attn, &bl.mlp);
+        for (l, (bl, el)) in self.backbone.iter().zip(&self.expert).enumerate() {
+            let wp = LayerWeights::new(&bl.attn, &bl.mlp);
+            let we = LayerWeights::new(&el.attn, &el.mlp);
+            let (pre, post) = Self::expert_norms(el, None, dg.as_ref(), 0);
             let out = joint_layer(
                 a,
                 LayerCall {
                     prefix: Some(Stream {
                         x: p.clone(),
-                        weights: &w,
+                        weights: &wp,
                         pre: RowModulation::all(bl.pre_norm.modulation(None)),
                         post: RowModulation::all(bl.post_norm.modulation(None)),
-                        rope: Some(&rope),
+                        rope: Some(&rope_p),
                     }),
-                    suffix: None,
+                    suffix: e.take().map(|x| Stream {
+                        x,
+                        weights: &we,
+                        pre,
+                        post,
+                        rope: Some(&rope_e),
+                    }),
                     past: None,
                     groups: &groups,
-                    extras: Extras::None,
+                    extras: Extras::Leading {
+                        n: extra,
+                        gates: force.layer_gates(l),
+                    },
                     actions: 0,
                     prefix_out: l + 1 < n,
                     fused: true,
                 },
             );
-            layers.push(out.kv);
+            e = out.suffix;
+            if let Some(x) = out.extras {
+                extras.push(x);
+            }
+            let LayerKv { k, v } = out.kv;
+            layers.push(if extra > 0 {
+                LayerKv {
+                    k: k.narrow(2, 0, lp),
+                    v: v.narrow(2, 0, lp),
+                }
+            } else {
+                LayerKv { k, v }
+            });
             if let Some(next) = out.prefix {
                 p = next;
             }
@@ -373,11 +524,14 @@ impl PiModel {
         PiCache {
             layers,
             pad: prefix.pad,
+            extras,
+            delta_gamma: dg,
         }
     }
 
     /// The velocity `(batch, chunk, action_dim)` at `x_t` and flow time `tau` (one per
-    /// sample), the suffix attending the cached prefix.
+    /// sample), the suffix attending the cached prefix (and the cached force tokens through
+    /// their gated attention).
     pub fn velocity(
         &self,
         c: &PiConfig,
@@ -391,28 +545,38 @@ impl PiModel {
         let lp = cache.pad.len() / b;
         let suffix = self.suffix(c, state, x_t, tau);
         let ls = suffix.lead + h;
-        let blocks_s = Self::suffix_blocks(suffix.lead, h);
-        let blocks_k: Vec<u8> = std::iter::repeat_n(0, lp)
+        let blocks_s = suffix_blocks(0, suffix.lead, h);
+        let blocks_k: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
             .chain(blocks_s.iter().copied())
             .collect();
         let mut pad_k = Vec::with_capacity(b * (lp + ls));
-        let mut start = Vec::with_capacity(b);
         for row in cache.pad.chunks(lp) {
             pad_k.extend_from_slice(row);
             pad_k.extend(std::iter::repeat_n(true, ls));
-            start.push(row.iter().filter(|&&p| p).count() as i64);
         }
-        let pad_q = vec![true; b * ls];
-        let bias = block_bias(&pad_q, &blocks_s, &pad_k, &blocks_k, b, &device);
-        let pos = positions(&pad_q, b, &start);
+        let bias = block_bias(
+            &vec![true; b * ls],
+            &blocks_s,
+            &pad_k,
+            &blocks_k,
+            b,
+            &device,
+        );
         let a = &c.attention;
-        let rope = Rope::new(&pos, b, a.head_dim, c.rope_theta, &device);
+        let rope = Rope::new(
+            &suffix_positions(&cache.pad, b, 0, ls),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
         let groups = [AttnGroup::all(ls, lp + ls, &bias)];
         let cond = suffix.cond;
+        let dg = cache.delta_gamma.as_ref();
         let mut s = suffix.tokens;
-        for (el, kv) in self.expert.iter().zip(&cache.layers) {
+        for (l, (el, kv)) in self.expert.iter().zip(&cache.layers).enumerate() {
             let w = LayerWeights::new(&el.attn, &el.mlp);
-            let (pre, post) = Self::expert_norms(el, cond.as_ref());
+            let (pre, post) = Self::expert_norms(el, cond.as_ref(), dg, 0);
             let out = joint_layer(
                 a,
                 LayerCall {
@@ -426,7 +590,7 @@ impl PiModel {
                     }),
                     past: Some(kv),
                     groups: &groups,
-                    extras: Extras::None,
+                    extras: cache.extras.get(l).map_or(Extras::None, Extras::Cached),
                     actions: h,
                     prefix_out: false,
                     fused: true,
@@ -434,7 +598,7 @@ impl PiModel {
             );
             s = out.suffix.expect("the suffix was carried");
         }
-        self.head(s, h, cond.as_ref())
+        self.head(s, h, cond.as_ref(), dg)
     }
 
     /// Actions `(batch, chunk, action_dim)` from `noise` by `c.steps` Euler steps from
@@ -449,5 +613,54 @@ impl PiModel {
             x = x + v.mul_scalar(dt);
         }
         x
+    }
+
+    /// The same model with a force method on top (FACT or TA-VLA), its modules drawn from
+    /// `seed` and zero-initialised where they meet the model (FACT's W_gamma, the attention
+    /// gates on the force tokens), so that the model samples exactly what it sampled without
+    /// them. `prefix_len` is the prefix length the method is built for (images and prompt).
+    pub fn with_force(
+        mut self,
+        c: &PiConfig,
+        force: &ForceConfig,
+        prefix_len: usize,
+        seed: u64,
+    ) -> Result<Self, PolicyError> {
+        let Some(spec) = force.method.spec() else {
+            self.force = None;
+            return Ok(self);
+        };
+        if matches!(force.method, ForceMethod::ForceVla(_)) {
+            return Err(PolicyError::Config {
+                field: "force.method".into(),
+                message: "ForceVLA reads the prefix's last hidden states through its LIMoE \
+                          block, which fact's pi0 / pi0.5 backbone does not give yet: use fact or \
+                          ta_vla"
+                    .into(),
+            });
+        }
+        let dims = force_dims(c, prefix_len);
+        spec.validate(&dims)
+            .map_err(|(field, message)| PolicyError::Config {
+                field: field.into(),
+                message,
+            })?;
+        let mut init = Init::new(seed, &self.embed.device());
+        self.force = ForceModule::new(&mut init, force, &dims);
+        Ok(self)
+    }
+}
+
+/// The sizes a force method is built against, for a prefix of `prefix_len` tokens.
+pub fn force_dims(c: &PiConfig, prefix_len: usize) -> ForceDims {
+    ForceDims {
+        d_backbone: c.backbone.width,
+        d_expert: c.expert.width,
+        layers: c.attention.layers,
+        heads: c.attention.heads,
+        head_dim: c.attention.head_dim,
+        horizon: c.chunk,
+        action_dim: c.action_dim,
+        prefix_len,
     }
 }
