@@ -83,6 +83,184 @@ pub enum BenchCommand {
     /// A video dataset against the same dataset stored as PNG: frames decoded per second when
     /// it opens, and training samples per second from each once open.
     Data(BenchDataArgs),
+    /// The real pi0 / pi0.5 (PaliGemma + Gemma expert) at `lerobot/pi05_base`'s shapes with
+    /// random weights: build time, sampling time per action chunk and peak memory.
+    Pi(BenchPiArgs),
+}
+
+/// `fact bench pi` settings.
+#[derive(Debug, clap::Args)]
+pub struct BenchPiArgs {
+    /// pi05 or pi0.
+    #[arg(long, default_value = "pi05")]
+    variant: String,
+    /// Gemma layers of both towers (the real models: 18).
+    #[arg(long, default_value_t = 18)]
+    layers: usize,
+    /// SigLIP layers (So400m: 27).
+    #[arg(long, default_value_t = 27)]
+    vision_layers: usize,
+    /// Vocabulary (PaliGemma's: 257,152; the embedding is 1 GB of it in f32).
+    #[arg(long, default_value_t = 257_152)]
+    vocab: usize,
+    /// Cameras (pi0.5's base has three image slots).
+    #[arg(long, default_value_t = 3)]
+    cameras: usize,
+    /// Prompt positions (LeRobot pads pi0.5's prompt to 200), of which `--prompt-real` real.
+    #[arg(long, default_value_t = 200)]
+    prompt: usize,
+    /// Real prompt tokens.
+    #[arg(long, default_value_t = 48)]
+    prompt_real: usize,
+    /// Action chunks sampled (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    chunks: usize,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// The process's peak resident memory (Linux `VmHWM`), in bytes; None elsewhere.
+fn peak_rss() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb * 1024)
+}
+
+fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
+    use burn::module::Module;
+    use fact_policy::pi::{PiConfig, PiInput, PiModel, PiVariant};
+    let variant = match a.variant.as_str() {
+        "pi05" => PiVariant::Pi05,
+        "pi0" => PiVariant::Pi0,
+        other => anyhow::bail!("--variant {other:?}: use pi05 or pi0"),
+    };
+    anyhow::ensure!(
+        a.layers > 0 && a.vision_layers > 0 && a.vocab > 1 && a.cameras > 0 && a.chunks > 0,
+        "--layers, --vision-layers, --cameras and --chunks must be at least 1, --vocab at least 2"
+    );
+    anyhow::ensure!(
+        a.prompt_real <= a.prompt,
+        "--prompt-real {} is more than --prompt {}",
+        a.prompt_real,
+        a.prompt
+    );
+    let mut c = PiConfig::base(variant);
+    c.attention.layers = a.layers;
+    c.vision.layers = a.vision_layers;
+    c.vocab = a.vocab;
+    let dev = fact_nn::device(DeviceKind::Flex, false);
+    let t0 = Instant::now();
+    let model = PiModel::random(&c, 0, &dev);
+    let params = model.num_params();
+    let build_s = t0.elapsed().as_secs_f64();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let s = c.vision.image;
+    let images = (0..a.cameras)
+        .map(|_| {
+            let v: Vec<f32> = (0..3 * s * s)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            burn::tensor::Tensor::from_data(burn::tensor::TensorData::new(v, [1, 3, s, s]), &dev)
+        })
+        .collect();
+    let input = PiInput {
+        images,
+        image_masks: vec![vec![true]; a.cameras],
+        tokens: (0..a.prompt)
+            .map(|i| {
+                if i < a.prompt_real {
+                    rng.random_range(0..c.vocab as i64)
+                } else {
+                    0
+                }
+            })
+            .collect(),
+        token_mask: (0..a.prompt).map(|i| i < a.prompt_real).collect(),
+        state: c.state_dim.map(|d| {
+            burn::tensor::Tensor::from_data(
+                burn::tensor::TensorData::new(vec![0.1f32; d], [1, d]),
+                &dev,
+            )
+        }),
+        force: None,
+    };
+    let noise = || {
+        let v: Vec<f32> = (0..c.chunk * c.action_dim)
+            .map(|i| ((i % 7) as f32 - 3.0) / 3.0)
+            .collect();
+        burn::tensor::Tensor::from_data(
+            burn::tensor::TensorData::new(v, [1, c.chunk, c.action_dim]),
+            &dev,
+        )
+    };
+    let bar = indicatif::ProgressBar::new(a.chunks as u64 + 1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{msg} {bar:30} {pos}/{len} chunks, {elapsed}")
+            .expect("template"),
+    );
+    bar.set_message("sampling (first: warm-up)");
+    let mut times = Vec::with_capacity(a.chunks);
+    let mut finite = true;
+    for i in 0..=a.chunks {
+        let t = Instant::now();
+        let out = fact_nn::to_vec(model.sample(&c, &input, noise()));
+        finite &= out.iter().all(|x| x.is_finite());
+        if i > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    anyhow::ensure!(finite, "the sampled actions are not finite");
+    times.sort_by(f64::total_cmp);
+    let p50 = times[times.len() / 2];
+    let prefix = a.cameras * c.vision.tokens() + a.prompt;
+    let peak = peak_rss();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    if a.json {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&serde_json::json!({
+                "variant": variant.name(),
+                "params": params,
+                "layers": a.layers,
+                "vision_layers": a.vision_layers,
+                "vocab": a.vocab,
+                "cameras": a.cameras,
+                "prefix_tokens": prefix,
+                "build_s": build_s,
+                "chunk_s_p50": p50,
+                "chunk_s": times,
+                "peak_rss_bytes": peak,
+                "threads": threads,
+            }))?
+        );
+    } else {
+        println!(
+            "{} at {} layers (SigLIP {}), {} parameters in f32, {} cameras + {} prompt positions = {} prefix tokens, {} Euler steps of {} actions",
+            variant.name(),
+            a.layers,
+            a.vision_layers,
+            crate::commands::group_digits(params),
+            a.cameras,
+            a.prompt,
+            prefix,
+            c.steps,
+            c.chunk
+        );
+        println!("built with random weights in {build_s:.1} s");
+        println!(
+            "sampling one chunk: p50 {p50:.2} s over {} chunks ({threads} threads)",
+            times.len()
+        );
+        match peak {
+            Some(b) => println!("peak resident memory {:.2} GB", b as f64 / 1e9),
+            None => println!("peak resident memory: not known on this system"),
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 /// `fact bench data` settings.
@@ -201,6 +379,7 @@ pub fn run(cmd: BenchCommand) -> Result<ExitCode> {
         BenchCommand::Sim(a) => crate::sim::bench_sim(a),
         BenchCommand::Serve(a) => crate::serve::bench_serve(a),
         BenchCommand::Data(a) => bench_data(&a),
+        BenchCommand::Pi(a) => bench_pi(&a),
         BenchCommand::Necessity(a) => crate::necessity::run(a),
     }
 }

@@ -126,6 +126,41 @@ fn model_info_reads_a_lerobot_checkpoint_folder() {
 }
 
 #[test]
+fn bench_pi_samples_the_real_architecture_at_reduced_depth() {
+    // Real widths (SigLIP So400m, Gemma 2B, the 300M expert), one layer each, a small
+    // vocabulary: what `fact bench pi` times at 18 layers, here in about a second.
+    let args = [
+        "bench",
+        "pi",
+        "--layers",
+        "1",
+        "--vision-layers",
+        "1",
+        "--vocab",
+        "64",
+        "--cameras",
+        "1",
+        "--prompt",
+        "8",
+        "--prompt-real",
+        "5",
+        "--chunks",
+        "1",
+        "--json",
+    ];
+    let (ok, out, err) = fact(&args);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(v["prefix_tokens"], 256 + 8);
+    assert!(v["chunk_s_p50"].as_f64().unwrap() > 0.0, "{v}");
+    // One SigLIP layer (15 M), one Gemma 2B layer (110 M) and one expert layer (24 M).
+    let params = v["params"].as_u64().unwrap();
+    assert!((150_000_000..165_000_000).contains(&params), "{params}");
+    let (ok, _, err) = fact(&["bench", "pi", "--variant", "pi1"]);
+    assert!(!ok && err.contains("pi1"), "{err}");
+}
+
+#[test]
 fn train_plot_resume_and_sample_from_a_config() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("run.toml");

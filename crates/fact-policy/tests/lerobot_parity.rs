@@ -549,3 +549,25 @@ fn forcevla_on_the_pi_backbone_is_refused_by_name() {
         .to_string();
     assert!(e.contains("force.method") && e.contains("ForceVLA"), "{e}");
 }
+
+#[test]
+fn a_random_model_has_the_loaded_models_structure() {
+    // `PiModel::random` (for timing at the real shapes) builds what the loader builds.
+    let dev = device(DeviceKind::Flex, false);
+    for v in [PiVariant::Pi05, PiVariant::Pi0] {
+        let ck = load_pi(&fixture(v), &dev).unwrap();
+        let random = fact_policy::pi::PiModel::random(&ck.config, 3, &dev);
+        let names = |m: &fact_policy::pi::PiModel| {
+            fact_nn::params::param_info(m)
+                .into_iter()
+                .map(|p| (p.name, p.shape))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(names(&random), names(&ck.model), "{}", v.name());
+    }
+    // And the real sizes are what LeRobot's pi0.5 base holds: 3.6 B parameters with its
+    // unused heads, 3.35 B without them.
+    let base = fact_policy::pi::PiConfig::base(PiVariant::Pi05);
+    assert_eq!(base.vision.tokens(), 256);
+    assert_eq!(base.attention.heads * base.attention.head_dim, 2048);
+}

@@ -78,3 +78,45 @@ pub struct PiConfig {
     /// RoPE base (Gemma's 10,000).
     pub rope_theta: f32,
 }
+
+impl PiConfig {
+    /// The sizes of `lerobot/pi05_base` (`Pi05`) or `lerobot/pi0_base` (`Pi0`): SigLIP
+    /// So400m/14 at 224 px, Gemma 2B, the Gemma 300M expert, chunks of 50 actions of 32.
+    pub fn base(variant: PiVariant) -> Self {
+        Self {
+            variant,
+            vision: SiglipConfig {
+                width: 1152,
+                mlp: 4304,
+                layers: 27,
+                heads: 16,
+                patch: 14,
+                image: 224,
+            },
+            backbone: GemmaWidths {
+                width: 2048,
+                mlp: 16_384,
+            },
+            expert: GemmaWidths {
+                width: 1024,
+                mlp: 4096,
+            },
+            attention: AttentionConfig {
+                layers: 18,
+                heads: 8,
+                kv_heads: 1,
+                head_dim: 256,
+            },
+            vocab: 257_152,
+            action_dim: 32,
+            state_dim: match variant {
+                PiVariant::Pi05 => None,
+                PiVariant::Pi0 => Some(32),
+            },
+            chunk: 50,
+            steps: 10,
+            periods: (4e-3, 4.0),
+            rope_theta: 10_000.0,
+        }
+    }
+}

@@ -664,3 +664,84 @@ pub fn force_dims(c: &PiConfig, prefix_len: usize) -> ForceDims {
         prefix_len,
     }
 }
+
+impl PiModel {
+    /// A model of sizes `c` with weights drawn from `seed` (PyTorch's default ranges; the
+    /// norms at their identity, the adaptive norms' dense layers at zero as LeRobot
+    /// initialises them): for timing and memory at the real shapes without a checkpoint.
+    pub fn random(c: &PiConfig, seed: u64, device: &burn::tensor::Device) -> Self {
+        use fact_nn::{AdaRmsNorm, GatedMlp, LayerNorm, RmsNorm};
+
+        use super::siglip::SiglipLayer;
+        use crate::layer::AttnWeights;
+        let mut init = Init::new(seed, device);
+        let v = c.vision;
+        let layers = (0..v.layers)
+            .map(|_| SiglipLayer {
+                norm1: LayerNorm::new(&mut init, v.width),
+                q: Linear::new(&mut init, v.width, v.width, true),
+                k: Linear::new(&mut init, v.width, v.width, true),
+                v: Linear::new(&mut init, v.width, v.width, true),
+                o: Linear::new(&mut init, v.width, v.width, true),
+                norm2: LayerNorm::new(&mut init, v.width),
+                fc1: Linear::new(&mut init, v.width, v.mlp, true),
+                fc2: Linear::new(&mut init, v.mlp, v.width, true),
+            })
+            .collect();
+        let bound = 1.0 / ((3 * v.patch * v.patch) as f32).sqrt();
+        let vision = Siglip {
+            patch_weight: init.uniform([v.width, 3, v.patch, v.patch], bound),
+            patch_bias: init.uniform([v.width], bound),
+            position: init.normal([v.tokens(), v.width], 0.02),
+            layers,
+            post_norm: LayerNorm::new(&mut init, v.width),
+        };
+        let a = &c.attention;
+        let (hq, hk) = (a.heads * a.head_dim, a.kv_heads * a.head_dim);
+        let attn = |init: &mut Init, d: usize| AttnWeights {
+            q: Linear::new(init, d, hq, false),
+            k: Linear::new(init, d, hk, false),
+            v: Linear::new(init, d, hk, false),
+            o: Linear::new(init, hq, d, false),
+        };
+        let (w, ew) = (c.backbone.width, c.expert.width);
+        let norm = |init: &mut Init| match c.variant {
+            PiVariant::Pi05 => ExpertNorm::Ada(AdaRmsNorm::new(init, ew, ew)),
+            PiVariant::Pi0 => ExpertNorm::Plain(RmsNorm::new(init, ew)),
+        };
+        let backbone = (0..a.layers)
+            .map(|_| BackboneLayer {
+                pre_norm: RmsNorm::new(&mut init, w),
+                attn: attn(&mut init, w),
+                post_norm: RmsNorm::new(&mut init, w),
+                mlp: GatedMlp::new(&mut init, w, c.backbone.mlp),
+            })
+            .collect();
+        let expert = (0..a.layers)
+            .map(|_| ExpertLayer {
+                pre_norm: norm(&mut init),
+                attn: attn(&mut init, ew),
+                post_norm: norm(&mut init),
+                mlp: GatedMlp::new(&mut init, ew, c.expert.mlp),
+            })
+            .collect();
+        let time_in = match c.variant {
+            PiVariant::Pi05 => ew,
+            PiVariant::Pi0 => 2 * ew,
+        };
+        Self {
+            projector: Linear::new(&mut init, v.width, w, true),
+            embed: init.normal([c.vocab, w], 0.02),
+            vision,
+            backbone,
+            expert,
+            expert_norm: norm(&mut init),
+            action_in: Linear::new(&mut init, c.action_dim, ew, true),
+            action_out: Linear::new(&mut init, ew, c.action_dim, true),
+            time_in: Linear::new(&mut init, time_in, ew, true),
+            time_out: Linear::new(&mut init, ew, ew, true),
+            state_proj: c.state_dim.map(|sd| Linear::new(&mut init, sd, ew, true)),
+            force: None,
+        }
+    }
+}
