@@ -11,7 +11,10 @@ noise and flow time, and writes
 - OUT/reference.safetensors: the inputs and the reference's intermediate and final outputs
   (image tokens, prefix embeddings, layer 0's keys and values after the prefix pass, the
   velocity at the first Euler step, the sampled actions, the per-element training loss);
-- OUT/reference.json: the sizes, the seeds and the versions that made them.
+- OUT/reference.json: the sizes, the seeds and the versions that made them;
+- for pi0.5, LeRobot's pre- and post-processor as it saves them (with made-up statistics and
+  a small tokenizer, OUT/tokenizer.json, in place of the hub's PaliGemma one) and
+  OUT/processor_reference.safetensors: what they make of two states and an action chunk.
 
 Run (offline, a few seconds on a CPU):
 
@@ -59,7 +62,7 @@ STEPS = 10
 BATCH = 2
 CAMERAS = ["observation.images.base_0_rgb", "observation.images.left_wrist_0_rgb"]
 ACTION_DIM = 7
-PROMPT = 12  # token positions (some padded)
+PROMPT = 48  # token positions (some padded)
 
 
 def shrink(modeling):
@@ -94,6 +97,110 @@ def shrink(modeling):
     modeling.get_gemma_config = tiny_gemma_config
     modeling.PaliGemmaForConditionalGenerationWithPiGemma = tiny_paligemma
     modeling.PiGemmaForCausalLM = tiny_expert
+
+
+def tiny_tokenizer(out: Path):
+    """A small Gemma-style tokenizer (SentencePiece-like BPE over "▁"-joined words, `<bos>`
+    added in front, `<pad>` = 0), written as `tokenizer.json`, in place of the hub's
+    PaliGemma one."""
+    from tokenizers import Tokenizer, decoders, models, normalizers, pre_tokenizers, processors, trainers
+    from transformers import PreTrainedTokenizerFast
+
+    tok = Tokenizer(models.BPE(unk_token="<unk>", byte_fallback=False))
+    tok.normalizer = normalizers.Replace(" ", "▁")
+    tok.pre_tokenizer = pre_tokenizers.Metaspace(replacement="▁", prepend_scheme="first", split=False)
+    tok.decoder = decoders.Metaspace(replacement="▁", prepend_scheme="first", split=False)
+    corpus = [
+        "Task: insert the key, State: 12 128 255 0 7 64;\nAction: ",
+        "Task: push the button, State: 1 2 3 4 5 6 7 8 9 10;\nAction: ",
+        "pick up the red block and place it in the bin",
+        "wipe the board with the eraser until the mark is gone",
+    ]
+    trainer = trainers.BpeTrainer(
+        vocab_size=VOCAB - 1, special_tokens=["<pad>", "<eos>", "<bos>", "<unk>"], show_progress=False
+    )
+    tok.train_from_iterator(corpus * 4, trainer)
+    bos = tok.token_to_id("<bos>")
+    tok.post_processor = processors.TemplateProcessing(single="<bos> $A", special_tokens=[("<bos>", bos)])
+    tok.save(str(out / "tokenizer.json"))
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok, bos_token="<bos>", eos_token="<eos>", pad_token="<pad>", unk_token="<unk>"
+    )
+
+
+def processor_fixture(modeling, config, out: Path):
+    """LeRobot's pi0.5 pre- and post-processor with the tiny tokenizer and made-up dataset
+    statistics, saved beside the checkpoint as LeRobot saves them, and what they make of two
+    observations (the prompt with the state discretised into 256 bins, its tokens and mask)
+    and of an action chunk (unnormalised)."""
+    from lerobot.policies.pi05 import processor_pi05
+
+    tokenizer = tiny_tokenizer(out)
+    step = processor_pi05.TokenizerProcessorStep
+
+    prompts = []
+
+    def with_tokenizer(**kwargs):
+        kwargs.pop("tokenizer_name", None)
+        inst = step(tokenizer=tokenizer, **kwargs)
+        tokenize = inst._tokenize_text
+
+        def recorded(text):
+            prompts.extend([text] if isinstance(text, str) else text)
+            return tokenize(text)
+
+        inst._tokenize_text = recorded
+        return inst
+
+    processor_pi05.TokenizerProcessorStep = with_tokenizer
+    g = torch.Generator().manual_seed(SEED + 1)
+    state_dim, action_dim = 8, ACTION_DIM
+    q01 = torch.randn(state_dim, generator=g)
+    stats = {
+        "observation.state": {
+            "q01": q01,
+            "q99": q01 + 1 + torch.rand(state_dim, generator=g),
+            "mean": torch.zeros(state_dim),
+            "std": torch.ones(state_dim),
+            "min": q01 - 1,
+            "max": q01 + 3,
+        },
+        "action": {
+            "q01": -torch.rand(action_dim, generator=g),
+            "q99": torch.rand(action_dim, generator=g) + 0.5,
+            "mean": torch.zeros(action_dim),
+            "std": torch.ones(action_dim),
+            "min": -torch.ones(action_dim) * 2,
+            "max": torch.ones(action_dim) * 2,
+        },
+    }
+    for cam in CAMERAS:
+        stats[cam] = {
+            k: torch.full((3, 1, 1), v) for k, v in {"mean": 0.5, "std": 0.25, "min": 0.0, "max": 1.0}.items()
+        }
+    pre, post = processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=stats)
+    pre.save_pretrained(out)
+    post.save_pretrained(out)
+    # States around the quantile range, some outside it (clipped into the first and last bins).
+    state = stats["observation.state"]["q01"] + torch.rand((BATCH, state_dim), generator=g) * 2.2 - 0.6
+    batch = {
+        "observation.state": state,
+        "task": ["insert the key", "push_the button\nnow "],
+        **{cam: torch.rand((BATCH, 3, IMAGE, IMAGE), generator=g) for cam in CAMERAS},
+    }
+    done = pre(batch)
+    chunk = torch.rand((BATCH, CHUNK, action_dim), generator=g) * 2 - 1
+    unnormalised = post(chunk)
+    tensors = {
+        "input.state": state,
+        "input.chunk": chunk,
+        "output.tokens": done["observation.language.tokens"].to(torch.float32),
+        "output.token_mask": done["observation.language.attention_mask"].to(torch.float32),
+        "output.state": done["observation.state"],
+        "output.chunk": unnormalised,
+    }
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(out / "processor_reference.safetensors"))
+    return {"tasks": batch["task"], "prompts": prompts, "max_length": PROMPT}
 
 
 def main(variant: str, out: Path):
@@ -138,7 +245,7 @@ def main(variant: str, out: Path):
     img_masks = [torch.ones(BATCH, dtype=torch.bool), torch.tensor([True, False])]
     images[1][1] = -1.0  # LeRobot's padding for a missing camera
     tokens = torch.randint(0, VOCAB - 1, (BATCH, PROMPT), generator=g)
-    lengths = [PROMPT, 7]
+    lengths = [PROMPT, 19]
     masks = torch.zeros(BATCH, PROMPT, dtype=torch.bool)
     for b, n in enumerate(lengths):
         masks[b, :n] = True
@@ -208,6 +315,8 @@ def main(variant: str, out: Path):
         "prompt_lengths": lengths,
         "time": time.tolist(),
     }
+    if variant == "pi05":
+        meta["processor"] = processor_fixture(modeling, config, out)
     (out / "reference.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"wrote {out}: loss mean {loss.mean().item():.6f}, actions[0,0,:3] {sampled[0, 0, :3].tolist()}")
 

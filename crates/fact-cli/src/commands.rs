@@ -543,6 +543,19 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
         ),
     ];
     let layout = format!("{:?}", ck.layout).to_lowercase();
+    // LeRobot's pre- and post-processor beside the weights (pi0.5's prompt, the statistics).
+    let processor = match c.variant {
+        fact_policy::pi::PiVariant::Pi05 => Some(fact_policy::pi::PiProcessor::load(dir)),
+        fact_policy::pi::PiVariant::Pi0 => None,
+    };
+    let processor_json = match &processor {
+        Some(Ok(p)) => {
+            serde_json::json!({"max_length": p.max_length, "state_dim": p.state.q01.len(),
+            "action_dim": p.action.q01.len()})
+        }
+        Some(Err(e)) => serde_json::json!({"error": e.to_string()}),
+        None => serde_json::Value::Null,
+    };
     if json {
         let p: serde_json::Map<String, serde_json::Value> = parts
             .iter()
@@ -568,6 +581,7 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
                 "state_dim": c.state_dim,
                 "chunk": c.chunk,
                 "steps": c.steps,
+                "processor": processor_json,
             }))?
         );
         return Ok(ExitCode::SUCCESS);
@@ -609,6 +623,16 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
             .map_or(String::new(), |d| format!(", state token of width {d}")),
         c.steps
     );
+    match &processor {
+        Some(Ok(p)) => println!(
+            "processor: prompts of {} positions, states of {} and actions of {} (LeRobot's quantile statistics), tokenizer.json",
+            p.max_length,
+            p.state.q01.len(),
+            p.action.q01.len()
+        ),
+        Some(Err(e)) => println!("processor: not usable ({e})"),
+        None => {}
+    }
     println!("{:<18} {:>15}", "module", "parameters");
     for (k, n) in &parts {
         println!("{k:<18} {:>15}", group_digits(*n));

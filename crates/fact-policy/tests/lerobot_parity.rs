@@ -571,3 +571,63 @@ fn a_random_model_has_the_loaded_models_structure() {
     assert_eq!(base.vision.tokens(), 256);
     assert_eq!(base.attention.heads * base.attention.head_dim, 2048);
 }
+
+#[test]
+fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
+    use fact_policy::pi::PiProcessor;
+    let dir = fixture(PiVariant::Pi05);
+    let p = PiProcessor::load(&dir).unwrap();
+    let meta: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("reference.json")).unwrap())
+            .unwrap();
+    let proc_meta = &meta["processor"];
+    assert_eq!(
+        p.max_length,
+        proc_meta["max_length"].as_u64().unwrap() as usize
+    );
+    let (r, _) = read_safetensors(&dir.join("processor_reference.safetensors")).unwrap();
+    let tasks: Vec<&str> = proc_meta["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap())
+        .collect();
+    let states = &r["input.state"].values;
+    let dims = p.state.q01.len();
+    // The normalised state, bit for bit (the same f32 operations in the same order).
+    let normalised: Vec<f32> = states
+        .chunks(dims)
+        .flat_map(|s| p.normalize_state(s).unwrap())
+        .collect();
+    assert_eq!(normalised, r["output.state"].values);
+    // The prompts LeRobot wrote (recorded as its tokenizer step received them), bins below -1
+    // and above 1 included.
+    for (i, want) in proc_meta["prompts"].as_array().unwrap().iter().enumerate() {
+        let got = PiProcessor::prompt(tasks[i], &normalised[i * dims..(i + 1) * dims]);
+        assert_eq!(got, want.as_str().unwrap());
+    }
+    let (ids, mask) = p.prompts(&tasks, states).unwrap();
+    let want_ids: Vec<i64> = r["output.tokens"]
+        .values
+        .iter()
+        .map(|&v| v as i64)
+        .collect();
+    let want_mask: Vec<bool> = r["output.token_mask"]
+        .values
+        .iter()
+        .map(|&v| v != 0.0)
+        .collect();
+    assert_eq!(ids, want_ids);
+    assert_eq!(mask, want_mask);
+    // Actions back in the dataset's units.
+    let chunk = &r["input.chunk"].values;
+    let n = p.action.q01.len();
+    let got = p.unnormalize_actions(chunk, n);
+    check("unnormalised actions", &got, &r["output.chunk"].values);
+    // A state of another width is refused by name.
+    let e = p
+        .prompts(&tasks[..1], &states[..dims - 1])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("state"), "{e}");
+}

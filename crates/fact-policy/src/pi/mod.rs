@@ -11,10 +11,12 @@
 
 pub mod load;
 pub mod model;
+pub mod processor;
 pub mod siglip;
 
 pub use load::{PiCheckpoint, PiLayout, load_pi};
 pub use model::{PiInput, PiModel};
+pub use processor::PiProcessor;
 pub use siglip::{Siglip, SiglipConfig};
 
 use crate::config::AttentionConfig;
