@@ -205,7 +205,7 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
     let mut finite = true;
     for i in 0..=a.chunks {
         let t = Instant::now();
-        let out = fact_nn::to_vec(model.sample(&c, &input, noise()));
+        let out = fact_nn::to_vec(model.sample(&c, &input, noise())?);
         finite &= out.iter().all(|x| x.is_finite());
         if i > 0 {
             times.push(t.elapsed().as_secs_f64());

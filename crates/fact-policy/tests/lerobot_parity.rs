@@ -117,7 +117,7 @@ fn prefix_and_cache_match_the_reference(v: PiVariant) {
         .map(|&v| v != 0.0)
         .collect();
     assert_eq!(prefix.pad, want_pad);
-    let cache = m.prefix_cache(c, &inp);
+    let cache = m.prefix_cache(c, &inp).unwrap();
     // LeRobot caches the one key/value head; fact repeats it to the query heads.
     let k = cache.layers[0].k.clone();
     let [b, _, l, dh] = k.dims();
@@ -132,7 +132,9 @@ fn prefix_and_cache_match_the_reference(v: PiVariant) {
         &r["output.layer0_v"].values,
     );
     let noise = tensor(&r, "input.noise", &dev);
-    let vel = m.velocity(c, &cache, inp.state.as_ref(), noise, &[1.0, 1.0]);
+    let vel = m
+        .velocity(c, &cache, inp.state.as_ref(), noise, &[1.0, 1.0])
+        .unwrap();
     check(
         "velocity at tau = 1",
         &to_vec(vel),
@@ -146,20 +148,22 @@ fn samples_and_trains_as_the_reference(v: PiVariant) {
     let (c, m) = (&ck.config, &ck.model);
     let r = reference(v);
     let inp = input(v, &r, &dev);
-    let actions = m.sample(c, &inp, tensor(&r, "input.noise", &dev));
+    let actions = m.sample(c, &inp, tensor(&r, "input.noise", &dev)).unwrap();
     check(
         "sampled actions",
         &to_vec(actions),
         &r["output.actions"].values,
     );
     let tau = r["input.time"].values.clone();
-    let (_, loss) = m.loss(
-        c,
-        &inp,
-        tensor(&r, "input.actions", &dev),
-        tensor(&r, "input.noise", &dev),
-        &tau,
-    );
+    let (_, loss) = m
+        .loss(
+            c,
+            &inp,
+            tensor(&r, "input.actions", &dev),
+            tensor(&r, "input.noise", &dev),
+            &tau,
+        )
+        .unwrap();
     check("training loss", &to_vec(loss), &r["output.loss"].values);
 }
 
@@ -223,7 +227,8 @@ fn sampled(dir: &Path, v: PiVariant) -> Vec<f32> {
     let inp = input(v, &r, &dev);
     to_vec(
         ck.model
-            .sample(&ck.config, &inp, tensor(&r, "input.noise", &dev)),
+            .sample(&ck.config, &inp, tensor(&r, "input.noise", &dev))
+            .unwrap(),
     )
 }
 
@@ -440,14 +445,17 @@ fn a_force_model_made_from_a_loaded_base_samples_what_the_base_samples() {
         let r = reference(v);
         let base_in = input(v, &r, &dev);
         let noise = || tensor::<3>(&r, "input.noise", &dev);
-        let base = to_vec(ck.model.sample(&ck.config, &base_in, noise()));
-        let (_, base_loss) = ck.model.loss(
-            &ck.config,
-            &base_in,
-            tensor(&r, "input.actions", &dev),
-            noise(),
-            &r["input.time"].values,
-        );
+        let base = to_vec(ck.model.sample(&ck.config, &base_in, noise()).unwrap());
+        let (_, base_loss) = ck
+            .model
+            .loss(
+                &ck.config,
+                &base_in,
+                tensor(&r, "input.actions", &dev),
+                noise(),
+                &r["input.time"].values,
+            )
+            .unwrap();
         let base_loss = to_vec(base_loss);
         let prefix_len = r["output.prefix_pad"].shape[1];
         for (name, force) in methods() {
@@ -460,15 +468,17 @@ fn a_force_model_made_from_a_loaded_base_samples_what_the_base_samples() {
             inp.force = Some(wrench(2, 3, &dev));
             let cond = model.conditioning(&ck.config, &inp, prefix_len);
             assert!(cond.extra_len() > 0, "{name}: no force tokens");
-            let got = to_vec(model.sample(&ck.config, &inp, noise()));
+            let got = to_vec(model.sample(&ck.config, &inp, noise()).unwrap());
             assert_eq!(got, base, "{} + {name}: sampled actions moved", v.name());
-            let (_, loss) = model.loss(
-                &ck.config,
-                &inp,
-                tensor(&r, "input.actions", &dev),
-                noise(),
-                &r["input.time"].values,
-            );
+            let (_, loss) = model
+                .loss(
+                    &ck.config,
+                    &inp,
+                    tensor(&r, "input.actions", &dev),
+                    noise(),
+                    &r["input.time"].values,
+                )
+                .unwrap();
             let e = worst(&to_vec(loss), &base_loss);
             assert!(
                 e <= 1e-6,
@@ -488,11 +498,15 @@ fn the_force_path_reaches_the_actions_once_its_zero_weights_move() {
     let r = reference(v);
     let prefix_len = r["output.prefix_pad"].shape[1];
     let ck = load_pi(&fixture(v), &dev).unwrap();
-    let base = to_vec(ck.model.sample(
-        &ck.config,
-        &input(v, &r, &dev),
-        tensor(&r, "input.noise", &dev),
-    ));
+    let base = to_vec(
+        ck.model
+            .sample(
+                &ck.config,
+                &input(v, &r, &dev),
+                tensor(&r, "input.noise", &dev),
+            )
+            .unwrap(),
+    );
     let force = &methods()[0].1;
     let model = ck
         .model
@@ -513,7 +527,11 @@ fn the_force_path_reaches_the_actions_once_its_zero_weights_move() {
     let run = |seed: u64| {
         let mut inp = input(v, &r, &dev);
         inp.force = Some(wrench(2, seed, &dev));
-        to_vec(model.sample(&ck.config, &inp, tensor(&r, "input.noise", &dev)))
+        to_vec(
+            model
+                .sample(&ck.config, &inp, tensor(&r, "input.noise", &dev))
+                .unwrap(),
+        )
     };
     let (a, b) = (run(3), run(4));
     let moved = |x: &[f32], y: &[f32]| {
@@ -630,4 +648,42 @@ fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("state"), "{e}");
+}
+
+#[test]
+fn a_batch_that_does_not_fit_the_model_is_refused_by_field() {
+    let dev = device(DeviceKind::Flex, false);
+    let refused = |v: PiVariant, edit: &dyn Fn(&mut PiInput), noise: Option<Tensor<3>>| {
+        let ck = load_pi(&fixture(v), &dev).unwrap();
+        let r = reference(v);
+        let mut inp = input(v, &r, &dev);
+        edit(&mut inp);
+        let noise = noise.unwrap_or_else(|| tensor(&r, "input.noise", &dev));
+        match ck.model.sample(&ck.config, &inp, noise) {
+            Ok(_) => panic!("a bad batch was sampled"),
+            Err(e) => e.to_string(),
+        }
+    };
+    let e = refused(
+        PiVariant::Pi05,
+        &|i| i.images[1] = i.images[1].clone().narrow(2, 0, 28),
+        None,
+    );
+    assert!(
+        e.contains("images[1]") && e.contains("[2, 3, 28, 56]"),
+        "{e}"
+    );
+    let e = refused(PiVariant::Pi05, &|i| i.tokens[3] = 300, None);
+    assert!(e.contains("tokens") && e.contains("300"), "{e}");
+    let e = refused(
+        PiVariant::Pi05,
+        &|i| i.token_mask.pop().map_or((), |_| ()),
+        None,
+    );
+    assert!(e.contains("tokens"), "{e}");
+    let e = refused(PiVariant::Pi0, &|i| i.state = None, None);
+    assert!(e.contains("state") && e.contains("pi0"), "{e}");
+    let wrong = Tensor::<3>::zeros([2, 9, 32], &dev);
+    let e = refused(PiVariant::Pi05, &|_| {}, Some(wrong));
+    assert!(e.contains("x_t") && e.contains("[2, 9, 32]"), "{e}");
 }

@@ -129,7 +129,9 @@ fn fact_post_training_on_a_loaded_pi05_base_lowers_the_loss() {
             ),
             &dev,
         );
-        let (_, l) = m.loss(&c, &input, actions(), noise, &r["input.time"].values);
+        let (_, l) = m
+            .loss(&c, &input, actions(), noise, &r["input.time"].values)
+            .unwrap();
         fact_nn::to_vec(l.mean())[0]
     };
     let before = eval(&model);
@@ -142,7 +144,7 @@ fn fact_post_training_on_a_loaded_pi05_base_lowers_the_loss() {
         let tau: Vec<f32> = (0..b).map(|_| rng.random_range(0.05..0.95)).collect();
         let noise =
             Tensor::<3>::from_data(TensorData::new(noise, [shape[0], shape[1], shape[2]]), &dev);
-        let (_, l) = model.loss(&c, &input, actions(), noise, &tau);
+        let (_, l) = model.loss(&c, &input, actions(), noise, &tau).unwrap();
         let loss = l.mean();
         losses.push(fact_nn::to_vec(loss.clone())[0]);
         let mut grads = loss.backward();

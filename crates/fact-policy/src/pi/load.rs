@@ -364,8 +364,17 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
         // Tied to the output head in some conversions (LeRobot copies it over too).
         UNUSED[0].to_string()
     };
-    let es = st.shape(&embed_name)?;
-    let (vocab, width) = (es[0], es.get(1).copied().unwrap_or(0));
+    let (vocab, width) = match st.shape(&embed_name)?[..] {
+        [v, w] => (v, w),
+        ref other => {
+            return Err(PolicyError::Weights(NnError::Shape {
+                path: st.path.clone(),
+                name: prefixed(&embed_name),
+                expected: vec![257_152, 2048],
+                got: other.to_vec(),
+            }));
+        }
+    };
     let layers = st.count(&format!("{LM}layers."), ".input_layernorm.weight");
     let head_dim = st.dim(&format!("{LM}layers.0.self_attn.k_proj.weight"), 0)?;
     let q_rows = st.dim(&format!("{LM}layers.0.self_attn.q_proj.weight"), 0)?;

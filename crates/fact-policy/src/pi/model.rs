@@ -43,6 +43,97 @@ impl PiInput {
         self.images.first().map_or(0, |i| i.dims()[0])
     }
 
+    /// Check the batch against the model's sizes; the error names the field and the value.
+    pub fn validate(&self, c: &PiConfig) -> Result<(), PolicyError> {
+        let bad = |field: &str, message: String| PolicyError::Observation {
+            field: field.into(),
+            message,
+        };
+        let b = self.batch();
+        if b == 0 {
+            return Err(bad("images", "no camera image, or an empty batch".into()));
+        }
+        let s = c.vision.image;
+        for (i, img) in self.images.iter().enumerate() {
+            if img.dims() != [b, 3, s, s] {
+                return Err(bad(
+                    &format!("images[{i}]"),
+                    format!(
+                        "shape {:?}, the model takes {:?} (RGB at its resolution, in [-1, 1])",
+                        img.dims(),
+                        [b, 3, s, s]
+                    ),
+                ));
+            }
+        }
+        if self.image_masks.len() != self.images.len()
+            || self.image_masks.iter().any(|m| m.len() != b)
+        {
+            return Err(bad(
+                "image_masks",
+                format!(
+                    "{} masks for {} cameras of {b} samples",
+                    self.image_masks.len(),
+                    self.images.len()
+                ),
+            ));
+        }
+        if self.tokens.is_empty()
+            || !self.tokens.len().is_multiple_of(b)
+            || self.token_mask.len() != self.tokens.len()
+        {
+            return Err(bad(
+                "tokens",
+                format!(
+                    "{} tokens and {} mask flags for {b} samples",
+                    self.tokens.len(),
+                    self.token_mask.len()
+                ),
+            ));
+        }
+        if let Some(t) = self
+            .tokens
+            .iter()
+            .find(|&&t| t < 0 || t as usize >= c.vocab)
+        {
+            return Err(bad(
+                "tokens",
+                format!("token id {t} outside the vocabulary of {}", c.vocab),
+            ));
+        }
+        match (c.variant, c.state_dim, &self.state) {
+            (PiVariant::Pi0, Some(d), Some(st)) if st.dims() == [b, d] => {}
+            (PiVariant::Pi0, d, st) => {
+                return Err(bad(
+                    "state",
+                    format!(
+                        "pi0 takes a state token of {d:?} values per sample, got {:?}",
+                        st.as_ref().map(|t| t.dims())
+                    ),
+                ));
+            }
+            (PiVariant::Pi05, _, Some(_)) => {
+                return Err(bad(
+                    "state",
+                    "pi0.5 reads the state from the prompt (the processor writes it there)".into(),
+                ));
+            }
+            (PiVariant::Pi05, _, None) => {}
+        }
+        if let Some(w) = &self.force
+            && (w.current.dims()[0] != b || w.contact.len() != b)
+        {
+            return Err(bad(
+                "force",
+                format!(
+                    "F/T input for {} samples, the batch has {b}",
+                    w.contact.len()
+                ),
+            ));
+        }
+        Ok(())
+    }
+
     fn prompt(&self) -> usize {
         self.tokens.len() / self.batch().max(1)
     }
@@ -234,15 +325,15 @@ impl PiModel {
         state: Option<&Tensor<2>>,
         x_t: Tensor<3>,
         tau: &[f32],
-    ) -> Suffix {
+    ) -> Result<Suffix, PolicyError> {
         let e = self.time_embedding(c, tau);
         let a = self.action_in.forward(x_t);
         match (c.variant, &self.state_proj, state) {
-            (PiVariant::Pi05, _, _) => Suffix {
+            (PiVariant::Pi05, _, _) => Ok(Suffix {
                 tokens: a,
                 cond: Some(silu(self.time_out.forward(silu(self.time_in.forward(e))))),
                 lead: 0,
-            },
+            }),
             (PiVariant::Pi0, Some(proj), Some(state)) => {
                 let [b, h, d] = a.dims();
                 let e: Tensor<3> = e.reshape([b, 1, d]).expand([b, h, d]);
@@ -250,13 +341,16 @@ impl PiModel {
                     .time_out
                     .forward(silu(self.time_in.forward(Tensor::cat(vec![a, e], 2))));
                 let st: Tensor<3> = proj.forward(state.clone()).reshape([b, 1, d]);
-                Suffix {
+                Ok(Suffix {
                     tokens: Tensor::cat(vec![st, mixed], 1),
                     cond: None,
                     lead: 1,
-                }
+                })
             }
-            (PiVariant::Pi0, _, _) => panic!("pi0 needs its state projection and a state input"),
+            (PiVariant::Pi0, _, _) => Err(PolicyError::Observation {
+                field: "state".into(),
+                message: "pi0 takes the state as a suffix token: none was given".into(),
+            }),
         }
     }
 
@@ -321,9 +415,18 @@ impl PiModel {
         actions: Tensor<3>,
         noise: Tensor<3>,
         tau: &[f32],
-    ) -> (Tensor<3>, Tensor<3>) {
+    ) -> Result<(Tensor<3>, Tensor<3>), PolicyError> {
+        input.validate(c)?;
         let device = self.embed.device();
         let [b, h, _] = actions.dims();
+        check_chunk(c, b, &actions.dims(), "actions")?;
+        check_chunk(c, b, &noise.dims(), "noise")?;
+        if tau.len() != b {
+            return Err(PolicyError::Observation {
+                field: "tau".into(),
+                message: format!("{} flow times for {b} samples", tau.len()),
+            });
+        }
         let t: Tensor<3> =
             Tensor::<1>::from_data(TensorData::new(tau.to_vec(), [b]), &device).reshape([b, 1, 1]);
         let x_t = noise.clone() * t.clone() + actions.clone() * t.neg().add_scalar(1.0);
@@ -333,7 +436,7 @@ impl PiModel {
         let force = self.conditioning(c, input, lp);
         let dg = force.delta_gamma.as_ref();
         let extra = force.extra_len();
-        let suffix = self.suffix(c, input.state.as_ref(), x_t, tau);
+        let suffix = self.suffix(c, input.state.as_ref(), x_t, tau)?;
         let cond = suffix.cond;
         let rest = suffix.lead + h;
         let mut s = match &force.extra_tokens {
@@ -408,13 +511,14 @@ impl PiModel {
         }
         let v = self.head(s, h, cond.as_ref(), dg);
         let err = u - v.clone();
-        (v, err.clone() * err)
+        Ok((v, err.clone() * err))
     }
 
     /// The cache pass: every layer's keys and values of the prefix (rotated to their
     /// positions), and of the force tokens (their values gated), what the Euler steps attend;
     /// the force tokens see the prefix and each other, as in training.
-    pub fn prefix_cache(&self, c: &PiConfig, input: &PiInput) -> PiCache {
+    pub fn prefix_cache(&self, c: &PiConfig, input: &PiInput) -> Result<PiCache, PolicyError> {
+        input.validate(c)?;
         let device = self.embed.device();
         let b = input.batch();
         let prefix = self.embed_prefix(c, input, true);
@@ -521,12 +625,12 @@ impl PiModel {
                 p = next;
             }
         }
-        PiCache {
+        Ok(PiCache {
             layers,
             pad: prefix.pad,
             extras,
             delta_gamma: dg,
-        }
+        })
     }
 
     /// The velocity `(batch, chunk, action_dim)` at `x_t` and flow time `tau` (one per
@@ -539,11 +643,22 @@ impl PiModel {
         state: Option<&Tensor<2>>,
         x_t: Tensor<3>,
         tau: &[f32],
-    ) -> Tensor<3> {
+    ) -> Result<Tensor<3>, PolicyError> {
         let device = self.embed.device();
         let [b, h, _] = x_t.dims();
+        check_chunk(c, b, &x_t.dims(), "x_t")?;
+        if b == 0 || !cache.pad.len().is_multiple_of(b) || tau.len() != b {
+            return Err(PolicyError::Observation {
+                field: "x_t".into(),
+                message: format!(
+                    "{b} samples against a cache of {} positions and {} flow times",
+                    cache.pad.len(),
+                    tau.len()
+                ),
+            });
+        }
         let lp = cache.pad.len() / b;
-        let suffix = self.suffix(c, state, x_t, tau);
+        let suffix = self.suffix(c, state, x_t, tau)?;
         let ls = suffix.lead + h;
         let blocks_s = suffix_blocks(0, suffix.lead, h);
         let blocks_k: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
@@ -598,21 +713,26 @@ impl PiModel {
             );
             s = out.suffix.expect("the suffix was carried");
         }
-        self.head(s, h, cond.as_ref(), dg)
+        Ok(self.head(s, h, cond.as_ref(), dg))
     }
 
     /// Actions `(batch, chunk, action_dim)` from `noise` by `c.steps` Euler steps from
     /// tau = 1 to 0, `x <- x + dt v` with `dt = -1 / steps`.
-    pub fn sample(&self, c: &PiConfig, input: &PiInput, noise: Tensor<3>) -> Tensor<3> {
-        let cache = self.prefix_cache(c, input);
+    pub fn sample(
+        &self,
+        c: &PiConfig,
+        input: &PiInput,
+        noise: Tensor<3>,
+    ) -> Result<Tensor<3>, PolicyError> {
+        let cache = self.prefix_cache(c, input)?;
         let b = noise.dims()[0];
         let dt = -1.0 / c.steps as f32;
         let mut x = noise;
         for t in step_times(c.steps) {
-            let v = self.velocity(c, &cache, input.state.as_ref(), x.clone(), &vec![t; b]);
+            let v = self.velocity(c, &cache, input.state.as_ref(), x.clone(), &vec![t; b])?;
             x = x + v.mul_scalar(dt);
         }
-        x
+        Ok(x)
     }
 
     /// The same model with a force method on top (FACT or TA-VLA), its modules drawn from
@@ -649,6 +769,20 @@ impl PiModel {
         self.force = ForceModule::new(&mut init, force, &dims);
         Ok(self)
     }
+}
+
+/// A chunk-shaped tensor `(batch, chunk, action_dim)` checked against the model.
+fn check_chunk(c: &PiConfig, b: usize, dims: &[usize; 3], field: &str) -> Result<(), PolicyError> {
+    if *dims != [b, c.chunk, c.action_dim] {
+        return Err(PolicyError::Observation {
+            field: field.into(),
+            message: format!(
+                "shape {dims:?}, the model takes {:?}",
+                [b, c.chunk, c.action_dim]
+            ),
+        });
+    }
+    Ok(())
 }
 
 /// The sizes a force method is built against, for a prefix of `prefix_len` tokens.

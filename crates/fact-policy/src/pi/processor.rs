@@ -29,25 +29,26 @@ pub struct Quantiles {
 impl Quantiles {
     /// `2 (x - q01) / (q99 - q01) - 1`, LeRobot's `QUANTILES` mode (`eps` in place of a zero
     /// range).
+    /// (The first `q01.len()` values of `x`.)
     pub fn normalize(&self, x: &[f32], eps: f32) -> Vec<f32> {
         x.iter()
-            .enumerate()
-            .map(|(j, &v)| {
-                let d = self.q99[j] - self.q01[j];
+            .zip(self.q01.iter().zip(&self.q99))
+            .map(|(&v, (&lo, &hi))| {
+                let d = hi - lo;
                 let d = if d == 0.0 { eps } else { d };
-                2.0 * (v - self.q01[j]) / d - 1.0
+                2.0 * (v - lo) / d - 1.0
             })
             .collect()
     }
 
     /// The inverse, `(y + 1) (q99 - q01) / 2 + q01`, on `dims`-wide rows of `y`.
     pub fn unnormalize(&self, y: &mut [f32], eps: f32) {
-        let n = self.q01.len();
+        let n = self.q01.len().max(1);
         for row in y.chunks_mut(n) {
-            for (j, v) in row.iter_mut().enumerate() {
-                let d = self.q99[j] - self.q01[j];
+            for (v, (&lo, &hi)) in row.iter_mut().zip(self.q01.iter().zip(&self.q99)) {
+                let d = hi - lo;
                 let d = if d == 0.0 { eps } else { d };
-                *v = (*v + 1.0) * d / 2.0 + self.q01[j];
+                *v = (*v + 1.0) * d / 2.0 + lo;
             }
         }
     }
