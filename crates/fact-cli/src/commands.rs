@@ -515,6 +515,14 @@ fn schedule(a: ScheduleArgs) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// Parameter counts by part as a JSON object.
+fn counts_json(parts: &[(&str, usize)]) -> serde_json::Map<String, serde_json::Value> {
+    parts
+        .iter()
+        .map(|(k, n)| (k.to_string(), (*n).into()))
+        .collect()
+}
+
 /// `fact model info --checkpoint DIR`: what a pi0 / pi0.5 checkpoint folder holds.
 fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
     use burn::module::Module;
@@ -557,10 +565,7 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
         None => serde_json::Value::Null,
     };
     if json {
-        let p: serde_json::Map<String, serde_json::Value> = parts
-            .iter()
-            .map(|(k, n)| (k.to_string(), (*n).into()))
-            .collect();
+        let p = counts_json(&parts);
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
@@ -662,10 +667,7 @@ fn model_info(
     let counts = PolicyModel::param_counts(&c);
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     if json {
-        let m: serde_json::Map<String, serde_json::Value> = counts
-            .iter()
-            .map(|(k, n)| (k.to_string(), (*n).into()))
-            .collect();
+        let m = counts_json(&counts);
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
@@ -716,11 +718,7 @@ fn added_params_table(base: &PolicyConfig, preset: &str, json: bool) -> Result<E
         let v: Vec<serde_json::Value> = rows
             .iter()
             .map(|(n, a, parts, macs)| {
-                let p: serde_json::Map<String, serde_json::Value> = parts
-                    .iter()
-                    .map(|(k, v)| (k.to_string(), (*v).into()))
-                    .collect();
-                serde_json::json!({"method": n, "added": a, "parts": p, "added_sampling_macs_share": macs})
+                serde_json::json!({"method": n, "added": a, "parts": counts_json(parts), "added_sampling_macs_share": macs})
             })
             .collect();
         println!(

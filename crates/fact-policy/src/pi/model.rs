@@ -242,6 +242,33 @@ fn block_bias(
     attention_bias(&allowed, batch, lq, lk, device)
 }
 
+/// The bias of suffix tokens of blocks `blocks_s` (all real) over the prefix (real where
+/// `prefix_pad` says) and themselves: what a cached pass of the suffix attends.
+fn suffix_bias(
+    prefix_pad: &[bool],
+    batch: usize,
+    blocks_s: &[u8],
+    device: &burn::tensor::Device,
+) -> Tensor<4> {
+    let (lp, ls) = (prefix_pad.len() / batch, blocks_s.len());
+    let blocks_k: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
+        .chain(blocks_s.iter().copied())
+        .collect();
+    let mut pad_k = Vec::with_capacity(batch * (lp + ls));
+    for row in prefix_pad.chunks(lp) {
+        pad_k.extend_from_slice(row);
+        pad_k.extend(std::iter::repeat_n(true, ls));
+    }
+    block_bias(
+        &vec![true; batch * ls],
+        blocks_s,
+        &pad_k,
+        &blocks_k,
+        batch,
+        device,
+    )
+}
+
 /// Per sample, each position's index among the real positions before it (`cumsum(pad) - 1`,
 /// openpi's position ids).
 fn positions(pad: &[bool], batch: usize) -> Vec<i64> {
@@ -537,21 +564,7 @@ impl PiModel {
             &device,
         );
         // The force tokens over the prefix and themselves.
-        let blocks_e = vec![EXTRA; extra];
-        let blocks_k: Vec<u8> = blocks.iter().chain(&blocks_e).copied().collect();
-        let mut pad_k = Vec::with_capacity(b * (lp + extra));
-        for row in prefix.pad.chunks(lp) {
-            pad_k.extend_from_slice(row);
-            pad_k.extend(std::iter::repeat_n(true, extra));
-        }
-        let bias_e = block_bias(
-            &vec![true; b * extra],
-            &blocks_e,
-            &pad_k,
-            &blocks_k,
-            b,
-            &device,
-        );
+        let bias_e = suffix_bias(&prefix.pad, b, &vec![EXTRA; extra], &device);
         let rope_e = Rope::new(
             &suffix_positions(&prefix.pad, b, extra, 0),
             b,
@@ -660,23 +673,7 @@ impl PiModel {
         let lp = cache.pad.len() / b;
         let suffix = self.suffix(c, state, x_t, tau)?;
         let ls = suffix.lead + h;
-        let blocks_s = suffix_blocks(0, suffix.lead, h);
-        let blocks_k: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
-            .chain(blocks_s.iter().copied())
-            .collect();
-        let mut pad_k = Vec::with_capacity(b * (lp + ls));
-        for row in cache.pad.chunks(lp) {
-            pad_k.extend_from_slice(row);
-            pad_k.extend(std::iter::repeat_n(true, ls));
-        }
-        let bias = block_bias(
-            &vec![true; b * ls],
-            &blocks_s,
-            &pad_k,
-            &blocks_k,
-            b,
-            &device,
-        );
+        let bias = suffix_bias(&cache.pad, b, &suffix_blocks(0, suffix.lead, h), &device);
         let a = &c.attention;
         let rope = Rope::new(
             &suffix_positions(&cache.pad, b, 0, ls),
