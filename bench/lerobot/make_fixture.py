@@ -191,7 +191,13 @@ def processor_fixture(modeling, config, out: Path):
     done = pre(batch)
     chunk = torch.rand((BATCH, CHUNK, action_dim), generator=g) * 2 - 1
     unnormalised = post(chunk)
+    # A camera frame of another size and aspect, as the policy prepares it: resized without
+    # distortion and padded to the model's resolution (openpi's resize_with_pad), then to [-1, 1].
+    frame = torch.rand((1, 3, 40, 64), generator=g)
+    prepared = modeling.resize_with_pad_torch(frame, IMAGE, IMAGE) * 2.0 - 1.0
     tensors = {
+        "input.frame": frame,
+        "output.frame": prepared,
         "input.state": state,
         "input.chunk": chunk,
         "output.tokens": done["observation.language.tokens"].to(torch.float32),

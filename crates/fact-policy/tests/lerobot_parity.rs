@@ -642,6 +642,10 @@ fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
     let n = p.action.q01.len();
     let got = p.unnormalize_actions(chunk, n);
     check("unnormalised actions", &got, &r["output.chunk"].values);
+    // A 40 x 64 frame resized and padded to the model's 56 x 56 as openpi's resize_with_pad.
+    let frame = fact_policy::pi::prepare_image(&r["input.frame"].values, 40, 64, 56).unwrap();
+    assert!(fact_policy::pi::prepare_image(&r["input.frame"].values, 40, 63, 56).is_err());
+    check("prepared camera frame", &frame, &r["output.frame"].values);
     // A state of another width is refused by name.
     let e = p
         .prompts(&tasks[..1], &states[..dims - 1])

@@ -17,6 +17,61 @@ use fact_nn::params::read_safetensors;
 
 use crate::PolicyError;
 
+/// A camera frame `(3, h, w)` in [0, 1], channel-major, as pi0 and pi0.5 take it: resized
+/// without distortion to fit `side` x `side` (bilinear, half-pixel centres, no antialiasing:
+/// PyTorch's `interpolate(mode="bilinear", align_corners=False)`), clipped to [0, 1], padded
+/// with black around it (centred, the odd pixel at the bottom and right: openpi's
+/// `resize_with_pad`), then mapped to [-1, 1] (SigLIP's range). Returns `3 * side * side`
+/// values; a frame whose length is not `3 h w`, or an empty one, is refused.
+pub fn prepare_image(
+    frame: &[f32],
+    h: usize,
+    w: usize,
+    side: usize,
+) -> Result<Vec<f32>, PolicyError> {
+    if h == 0 || w == 0 || side == 0 || frame.len() != 3 * h * w {
+        return Err(PolicyError::Observation {
+            field: "image".into(),
+            message: format!(
+                "{} values for a 3 x {h} x {w} frame (to {side} x {side})",
+                frame.len()
+            ),
+        });
+    }
+    let ratio = f64::max(w as f64 / side as f64, h as f64 / side as f64);
+    let (rh, rw) = (
+        ((h as f64 / ratio) as usize).max(1),
+        ((w as f64 / ratio) as usize).max(1),
+    );
+    // Source coordinates and weights per output row and column (PyTorch's
+    // `area_pixel_compute_source_index`, in f32).
+    let taps = |n_in: usize, n_out: usize| -> Vec<(usize, usize, f32)> {
+        let scale = n_in as f32 / n_out as f32;
+        (0..n_out)
+            .map(|o| {
+                let src = (scale * (o as f32 + 0.5) - 0.5).max(0.0);
+                let i0 = (src as usize).min(n_in - 1);
+                let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
+                (i0, i1, src - i0 as f32)
+            })
+            .collect()
+    };
+    let (ty, tx) = (taps(h, rh), taps(w, rw));
+    let (top, left) = ((side - rh) / 2, (side - rw) / 2);
+    let mut out = vec![-1.0f32; 3 * side * side];
+    for ch in 0..3 {
+        let plane = &frame[ch * h * w..(ch + 1) * h * w];
+        for (y, &(y0, y1, ly)) in ty.iter().enumerate() {
+            for (x, &(x0, x1, lx)) in tx.iter().enumerate() {
+                let v = (1.0 - ly) * ((1.0 - lx) * plane[y0 * w + x0] + lx * plane[y0 * w + x1])
+                    + ly * ((1.0 - lx) * plane[y1 * w + x0] + lx * plane[y1 * w + x1]);
+                out[ch * side * side + (top + y) * side + left + x] = v.clamp(0.0, 1.0) * 2.0 - 1.0;
+            }
+        }
+    }
+    Ok(out)
+}
+
 /// A feature's 1st and 99th percentiles.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Quantiles {
