@@ -128,6 +128,31 @@ fn peak_rss() -> Option<u64> {
     Some(kb * 1024)
 }
 
+/// The backend's f32 matrix-product rate on this machine, GFLOP/s: the best of three
+/// `(968 x 2048) (2048 x 32768)` products on all threads (Gemma 2B's gate and up projections,
+/// fused as fact runs them, over pi0.5's 968-token prefix), what a model's rate is a fraction
+/// of.
+fn matmul_peak(dev: &fact_nn::Device) -> f64 {
+    let (m, k, n) = (968, 2048, 32_768);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let mut draw = |r: usize, c: usize| {
+        let v: Vec<f32> = (0..r * c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(v, [r, c]), dev)
+    };
+    let x: burn::tensor::Tensor<3> = draw(m, k).reshape([1, m, k]);
+    let w = draw(k, n);
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let t = Instant::now();
+        // The product the model's projections run (`linear`), summed so that reading the
+        // result back costs one value, not 8 M.
+        let z = fact_nn::to_vec(burn::tensor::module::linear(x.clone(), w.clone(), None).sum());
+        std::hint::black_box(z);
+        best = best.min(t.elapsed().as_secs_f64());
+    }
+    2.0 * (m * k * n) as f64 / best / 1e9
+}
+
 fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
     use burn::module::Module;
     use fact_policy::pi::{PiConfig, PiInput, PiModel, PiVariant};
@@ -217,6 +242,9 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
     times.sort_by(f64::total_cmp);
     let p50 = times[times.len() / 2];
     let prefix = a.cameras * c.vision.tokens() + a.prompt;
+    let macs = c.sampling_macs(a.cameras, a.prompt);
+    let gflops = 2.0 * macs as f64 / p50 / 1e9;
+    let peak_gflops = matmul_peak(&dev);
     let peak = peak_rss();
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     if a.json {
@@ -232,6 +260,9 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
                 "prefix_tokens": prefix,
                 "build_s": build_s,
                 "chunk_s_p50": p50,
+                "sampling_gmac": macs as f64 / 1e9,
+                "gflops": gflops,
+                "matmul_peak_gflops": peak_gflops,
                 "chunk_s": times,
                 "peak_rss_bytes": peak,
                 "threads": threads,
@@ -252,8 +283,13 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
         );
         println!("built with random weights in {build_s:.1} s");
         println!(
-            "sampling one chunk: p50 {p50:.2} s over {} chunks ({threads} threads)",
-            times.len()
+            "sampling one chunk: p50 {p50:.2} s over {} chunks ({threads} threads): {:.0} GMAC (matrix products and attention), {gflops:.0} GFLOP/s",
+            times.len(),
+            macs as f64 / 1e9
+        );
+        println!(
+            "this backend's f32 matrix product (968 x 2048 by 2048 x 32768) here: {peak_gflops:.0} GFLOP/s; sampling runs at {:.0} % of it",
+            100.0 * gflops / peak_gflops
         );
         match peak {
             Some(b) => println!("peak resident memory {:.2} GB", b as f64 / 1e9),

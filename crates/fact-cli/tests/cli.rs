@@ -153,6 +153,12 @@ fn bench_pi_samples_the_real_architecture_at_reduced_depth() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["prefix_tokens"], 256 + 8);
     assert!(v["chunk_s_p50"].as_f64().unwrap() > 0.0, "{v}");
+    // One layer each: SigLIP (4.8 GMAC for its 256 tokens, patches and projector), the last,
+    // keys-and-values-only, prefix layer over 264 tokens (1.7), ten steps of the expert's 50
+    // action tokens (9.4).
+    let gmac = v["sampling_gmac"].as_f64().unwrap();
+    assert!((14.0..18.0).contains(&gmac), "{gmac}");
+    assert!(v["matmul_peak_gflops"].as_f64().unwrap() > 0.0, "{v}");
     // One SigLIP layer (15 M), one Gemma 2B layer (110 M) and one expert layer (24 M).
     let params = v["params"].as_u64().unwrap();
     assert!((150_000_000..165_000_000).contains(&params), "{params}");

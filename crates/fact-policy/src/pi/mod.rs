@@ -122,3 +122,41 @@ impl PiConfig {
         }
     }
 }
+
+impl PiConfig {
+    /// Multiply-adds of sampling one action chunk for a batch of one: SigLIP on `cameras`
+    /// images, the prefix pass of PaliGemma's Gemma over `prefix` positions (images and the
+    /// whole padded prompt, as the model runs them; the last layer only to its keys and
+    /// values), and `steps` Euler steps of the expert
+    /// over the chunk (pi0's state token included) attending the prefix. Matrix products and
+    /// attention only (norms, activations and the embedding lookup are not counted).
+    pub fn sampling_macs(&self, cameras: usize, prompt: usize) -> u64 {
+        let u = |x: usize| x as u64;
+        let v = &self.vision;
+        let t = u(v.tokens());
+        let vw = u(v.width);
+        let patch = t * vw * u(3 * v.patch * v.patch);
+        let vision_layer = t * (4 * vw * vw + 2 * vw * u(v.mlp)) + 2 * t * t * vw;
+        let vision =
+            u(cameras) * (patch + u(v.layers) * vision_layer + t * vw * u(self.backbone.width));
+        let a = &self.attention;
+        let (hq, hk) = (u(a.heads * a.head_dim), u(a.kv_heads * a.head_dim));
+        let p = u(cameras) * t + u(prompt);
+        let w = u(self.backbone.width);
+        let proj = |d: u64, mlp: u64| d * (hq + 2 * hk) + hq * d + 3 * d * mlp;
+        // The last layer's prefix gives only its keys and values (nothing reads its output).
+        let qkv = p * w * (hq + 2 * hk);
+        let prefix = u(a.layers) * (p * proj(w, u(self.backbone.mlp)) + 2 * p * p * hq)
+            - (p * proj(w, u(self.backbone.mlp)) - qkv);
+        let ew = u(self.expert.width);
+        let s = u(self.chunk) + u(usize::from(self.state_dim.is_some()));
+        let ada = match self.variant {
+            PiVariant::Pi05 => (2 * u(a.layers) + 1) * ew * 3 * ew + 2 * ew * ew,
+            PiVariant::Pi0 => u(self.chunk) * (2 * ew * ew + ew * ew),
+        };
+        let step = u(a.layers) * (s * proj(ew, u(self.expert.mlp)) + 2 * s * (p + s) * hq)
+            + ada
+            + u(self.chunk) * 2 * ew * u(self.action_dim);
+        vision + prefix + u(self.steps) * step
+    }
+}
