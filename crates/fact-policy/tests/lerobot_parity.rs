@@ -423,7 +423,7 @@ fn wrench(batch: usize, seed: u64, dev: &fact_nn::Device) -> WrenchInput {
 }
 
 fn methods() -> Vec<(&'static str, ForceConfig)> {
-    ["fact", "tavla"]
+    ["fact", "tavla", "forcevla"]
         .iter()
         .map(|name| {
             (
@@ -467,7 +467,12 @@ fn a_force_model_made_from_a_loaded_base_samples_what_the_base_samples() {
             let mut inp = base_in.clone();
             inp.force = Some(wrench(2, 3, &dev));
             let cond = model.conditioning(&ck.config, &inp, prefix_len);
-            assert!(cond.extra_len() > 0, "{name}: no force tokens");
+            // ForceVLA adds no tokens: it reads the prefix's last hidden states.
+            assert_eq!(
+                cond.extra_len() > 0,
+                name != "forcevla",
+                "{name}: force tokens"
+            );
             let got = to_vec(model.sample(&ck.config, &inp, noise()).unwrap());
             assert_eq!(got, base, "{} + {name}: sampled actions moved", v.name());
             let (_, loss) = model
@@ -550,10 +555,46 @@ fn the_force_path_reaches_the_actions_once_its_zero_weights_move() {
         "another F/T input moved them by {}",
         moved(&a, &b)
     );
+    // ForceVLA's offset, through its zero-initialised projection into the expert.
+    let ck = load_pi(&fixture(v), &dev).unwrap();
+    let vla = ForceConfig {
+        method: "forcevla".parse().unwrap(),
+        noise: false,
+    };
+    let model = ck
+        .model
+        .with_force(&ck.config, &vla, prefix_len, 7)
+        .unwrap();
+    let Some(ForceModule::ForceVla(mut enc)) = model.force.clone() else {
+        panic!("a ForceVLA encoder");
+    };
+    enc.to_expert.weight = bump(enc.to_expert.weight.clone());
+    let model = fact_policy::pi::PiModel {
+        force: Some(ForceModule::ForceVla(enc)),
+        ..model
+    };
+    let mut inp = input(v, &r, &dev);
+    inp.force = Some(wrench(2, 3, &dev));
+    let got = to_vec(
+        model
+            .sample(&ck.config, &inp, tensor(&r, "input.noise", &dev))
+            .unwrap(),
+    );
+    let moved_vla = got
+        .iter()
+        .zip(&base)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f32::max);
+    assert!(
+        moved_vla > 1e-3,
+        "ForceVLA moved the actions by {moved_vla}"
+    );
 }
 
 #[test]
-fn forcevla_on_the_pi_backbone_is_refused_by_name() {
+fn a_force_method_that_does_not_fit_the_prefix_is_refused_by_field() {
+    // ForceVLA reads its offsets for the chunk from the prefix's last hidden states: a prefix
+    // of 5 tokens (and its force token) is too short for a chunk of 10.
     let dev = device(DeviceKind::Flex, false);
     let ck = load_pi(&fixture(PiVariant::Pi05), &dev).unwrap();
     let force = ForceConfig {
@@ -562,10 +603,10 @@ fn forcevla_on_the_pi_backbone_is_refused_by_name() {
     };
     let e = ck
         .model
-        .with_force(&ck.config, &force, 44, 7)
+        .with_force(&ck.config, &force, 5, 7)
         .unwrap_err()
         .to_string();
-    assert!(e.contains("force.method") && e.contains("ForceVLA"), "{e}");
+    assert!(e.contains("force") && e.contains("6"), "{e}");
 }
 
 #[test]

@@ -12,9 +12,7 @@ use super::{PiConfig, PiVariant, Siglip};
 use crate::PolicyError;
 use crate::backbone::BackboneLayer;
 use crate::expert::{ExpertLayer, ExpertNorm};
-use crate::force::{
-    ForceConditioning, ForceConfig, ForceDims, ForceMethod, ForceModule, WrenchInput,
-};
+use crate::force::{ForceConditioning, ForceConfig, ForceDims, ForceModule, WrenchInput};
 use crate::inference::step_times;
 use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
 
@@ -158,6 +156,8 @@ pub struct PiCache {
     pub extras: Vec<LayerKv>,
     /// FACT's delta-gamma `(batch, expert width)`.
     pub delta_gamma: Option<Tensor<2>>,
+    /// ForceVLA's offset before the action projection `(batch, chunk, expert width)`.
+    pub offset: Option<Tensor<3>>,
 }
 
 /// pi0.5 or pi0 (LeRobot's parameter layout in [`super::load`]).
@@ -267,6 +267,22 @@ fn suffix_bias(
         batch,
         device,
     )
+}
+
+/// PaliGemma's stream `x` through layer `bl`: Gemma's plain norms, rotary positions.
+fn prefix_stream<'a>(
+    bl: &BackboneLayer,
+    x: Tensor<3>,
+    weights: &'a LayerWeights,
+    rope: &'a Rope,
+) -> Stream<'a> {
+    Stream {
+        x,
+        weights,
+        pre: RowModulation::all(bl.pre_norm.modulation(None)),
+        post: RowModulation::all(bl.post_norm.modulation(None)),
+        rope: Some(rope),
+    }
 }
 
 /// Per sample, each position's index among the real positions before it (`cumsum(pad) - 1`,
@@ -418,18 +434,38 @@ impl PiModel {
     }
 
     /// The expert's output for the suffix `s`: its last `h` rows (the actions) through the
-    /// final norm (delta-gamma added to its scale) and the action projection.
+    /// final norm (delta-gamma added to its scale), ForceVLA's offset added, and the action
+    /// projection.
     fn head(
         &self,
         s: Tensor<3>,
         h: usize,
         cond: Option<&Tensor<2>>,
         dg: Option<&Tensor<2>>,
+        offset: Option<&Tensor<3>>,
     ) -> Tensor<3> {
         let n = s.dims()[1];
         let s = if n == h { s } else { s.narrow(1, n - h, h) };
         let (y, _) = self.expert_norm.modulation(cond, dg).apply(s);
-        self.action_out.forward(y)
+        match offset {
+            Some(o) => self.action_out.forward(y + o.clone()),
+            None => self.action_out.forward(y),
+        }
+    }
+
+    /// Whether the force method reads PaliGemma's last hidden states (ForceVLA), so that the
+    /// last layer's prefix runs in full.
+    fn reads_prefix_output(&self) -> bool {
+        matches!(self.force, Some(ForceModule::ForceVla(_)))
+    }
+
+    /// ForceVLA's offset `(batch, chunk, expert width)` from the prefix's last hidden states.
+    fn action_offset(&self, c: &PiConfig, input: &PiInput, prefix: Tensor<3>) -> Option<Tensor<3>> {
+        let lp = prefix.dims()[1];
+        match (&self.force, &input.force) {
+            (Some(f), Some(w)) => f.encoder().action_offset(&force_dims(c, lp), prefix, w),
+            _ => None,
+        }
     }
 
     /// The velocity `(batch, chunk, action_dim)` and the per-element flow loss
@@ -506,13 +542,7 @@ impl PiModel {
             let out = joint_layer(
                 a,
                 LayerCall {
-                    prefix: Some(Stream {
-                        x: p.clone(),
-                        weights: &wp,
-                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
-                        post: RowModulation::all(bl.post_norm.modulation(None)),
-                        rope: Some(&rope_p),
-                    }),
+                    prefix: Some(prefix_stream(bl, p.clone(), &wp, &rope_p)),
                     suffix: Some(Stream {
                         x: s,
                         weights: &ws,
@@ -527,7 +557,7 @@ impl PiModel {
                         gates: force.layer_gates(l),
                     },
                     actions: h,
-                    prefix_out: l + 1 < layers,
+                    prefix_out: l + 1 < layers || self.reads_prefix_output(),
                     fused: false,
                 },
             );
@@ -536,7 +566,8 @@ impl PiModel {
                 p = next;
             }
         }
-        let v = self.head(s, h, cond.as_ref(), dg);
+        let offset = self.action_offset(c, input, p);
+        let v = self.head(s, h, cond.as_ref(), dg, offset.as_ref());
         let err = u - v.clone();
         Ok((v, err.clone() * err))
     }
@@ -596,13 +627,7 @@ impl PiModel {
             let out = joint_layer(
                 a,
                 LayerCall {
-                    prefix: Some(Stream {
-                        x: p.clone(),
-                        weights: &wp,
-                        pre: RowModulation::all(bl.pre_norm.modulation(None)),
-                        post: RowModulation::all(bl.post_norm.modulation(None)),
-                        rope: Some(&rope_p),
-                    }),
+                    prefix: Some(prefix_stream(bl, p.clone(), &wp, &rope_p)),
                     suffix: e.take().map(|x| Stream {
                         x,
                         weights: &we,
@@ -617,7 +642,7 @@ impl PiModel {
                         gates: force.layer_gates(l),
                     },
                     actions: 0,
-                    prefix_out: l + 1 < n,
+                    prefix_out: l + 1 < n || self.reads_prefix_output(),
                     fused: true,
                 },
             );
@@ -638,11 +663,13 @@ impl PiModel {
                 p = next;
             }
         }
+        let offset = self.action_offset(c, input, p);
         Ok(PiCache {
             layers,
             pad: prefix.pad,
             extras,
             delta_gamma: dg,
+            offset,
         })
     }
 
@@ -710,7 +737,7 @@ impl PiModel {
             );
             s = out.suffix.expect("the suffix was carried");
         }
-        Ok(self.head(s, h, cond.as_ref(), dg))
+        Ok(self.head(s, h, cond.as_ref(), dg, cache.offset.as_ref()))
     }
 
     /// Actions `(batch, chunk, action_dim)` from `noise` by `c.steps` Euler steps from
@@ -732,10 +759,10 @@ impl PiModel {
         Ok(x)
     }
 
-    /// The same model with a force method on top (FACT or TA-VLA), its modules drawn from
-    /// `seed` and zero-initialised where they meet the model (FACT's W_gamma, the attention
-    /// gates on the force tokens), so that the model samples exactly what it sampled without
-    /// them. `prefix_len` is the prefix length the method is built for (images and prompt).
+    /// The same model with a force method on top (FACT, TA-VLA or ForceVLA), its modules
+    /// drawn from `seed` and zero-initialised where they meet the model (FACT's W_gamma, the
+    /// attention gates on the force tokens, ForceVLA's projection into the expert), so that
+    /// the model samples exactly what it sampled without them. `prefix_len` is the prefix length the method is built for (images and prompt).
     pub fn with_force(
         mut self,
         c: &PiConfig,
@@ -747,15 +774,6 @@ impl PiModel {
             self.force = None;
             return Ok(self);
         };
-        if matches!(force.method, ForceMethod::ForceVla(_)) {
-            return Err(PolicyError::Config {
-                field: "force.method".into(),
-                message: "ForceVLA reads the prefix's last hidden states through its LIMoE \
-                          block, which fact's pi0 / pi0.5 backbone does not give yet: use fact or \
-                          ta_vla"
-                    .into(),
-            });
-        }
         let dims = force_dims(c, prefix_len);
         spec.validate(&dims)
             .map_err(|(field, message)| PolicyError::Config {
