@@ -128,15 +128,22 @@ def tiny_tokenizer(out: Path):
     )
 
 
-def processor_fixture(modeling, config, out: Path):
-    """LeRobot's pi0.5 pre- and post-processor with the tiny tokenizer and made-up dataset
+def processor_fixture(variant, config, out: Path):
+    """LeRobot's pre- and post-processor with the tiny tokenizer and made-up dataset
     statistics, saved beside the checkpoint as LeRobot saves them, and what they make of two
-    observations (the prompt with the state discretised into 256 bins, its tokens and mask)
-    and of an action chunk (unnormalised)."""
+    observations (pi0.5: the prompt with the state discretised into 256 bins; pi0: the task
+    with its newline; the tokens and mask, the normalised state) and of an action chunk
+    (unnormalised)."""
+    from lerobot.policies.pi0 import processor_pi0
     from lerobot.policies.pi05 import processor_pi05
 
+    processor, make = {
+        "pi05": (processor_pi05, processor_pi05.make_pi05_pre_post_processors),
+        "pi0": (processor_pi0, processor_pi0.make_pi0_pre_post_processors),
+    }[variant]
+    modeling = VARIANTS[variant][0]
     tokenizer = tiny_tokenizer(out)
-    step = processor_pi05.TokenizerProcessorStep
+    step = processor.TokenizerProcessorStep
 
     prompts = []
 
@@ -152,7 +159,7 @@ def processor_fixture(modeling, config, out: Path):
         inst._tokenize_text = recorded
         return inst
 
-    processor_pi05.TokenizerProcessorStep = with_tokenizer
+    processor.TokenizerProcessorStep = with_tokenizer
     g = torch.Generator().manual_seed(SEED + 1)
     state_dim, action_dim = 8, ACTION_DIM
     q01 = torch.randn(state_dim, generator=g)
@@ -178,7 +185,7 @@ def processor_fixture(modeling, config, out: Path):
         stats[cam] = {
             k: torch.full((3, 1, 1), v) for k, v in {"mean": 0.5, "std": 0.25, "min": 0.0, "max": 1.0}.items()
         }
-    pre, post = processor_pi05.make_pi05_pre_post_processors(config, dataset_stats=stats)
+    pre, post = make(config, dataset_stats=stats)
     pre.save_pretrained(out)
     post.save_pretrained(out)
     # States around the quantile range, some outside it (clipped into the first and last bins).
@@ -321,8 +328,7 @@ def main(variant: str, out: Path):
         "prompt_lengths": lengths,
         "time": time.tolist(),
     }
-    if variant == "pi05":
-        meta["processor"] = processor_fixture(modeling, config, out)
+    meta["processor"] = processor_fixture(variant, config, out)
     (out / "reference.json").write_text(json.dumps(meta, indent=2) + "\n")
     print(f"wrote {out}: loss mean {loss.mean().item():.6f}, actions[0,0,:3] {sampled[0, 0, :3].tolist()}")
 

@@ -551,18 +551,13 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
         ),
     ];
     let layout = format!("{:?}", ck.layout).to_lowercase();
-    // LeRobot's pre- and post-processor beside the weights (pi0.5's prompt, the statistics).
-    let processor = match c.variant {
-        fact_policy::pi::PiVariant::Pi05 => Some(fact_policy::pi::PiProcessor::load(dir)),
-        fact_policy::pi::PiVariant::Pi0 => None,
-    };
+    // LeRobot's pre- and post-processor beside the weights (the prompt, the statistics).
+    let processor = fact_policy::pi::PiProcessor::load(dir);
     let processor_json = match &processor {
-        Some(Ok(p)) => {
-            serde_json::json!({"max_length": p.max_length, "state_dim": p.state.q01.len(),
-            "action_dim": p.action.q01.len()})
-        }
-        Some(Err(e)) => serde_json::json!({"error": e.to_string()}),
-        None => serde_json::Value::Null,
+        Ok(p) => serde_json::json!({"max_length": p.max_length, "state_dim": p.state.dims(),
+            "action_dim": p.action.dims(), "state_norm": format!("{:?}", p.state.kind),
+            "action_norm": format!("{:?}", p.action.kind)}),
+        Err(e) => serde_json::json!({"error": e.to_string()}),
     };
     if json {
         let p = counts_json(&parts);
@@ -629,14 +624,15 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
         c.steps
     );
     match &processor {
-        Some(Ok(p)) => println!(
-            "processor: prompts of {} positions, states of {} and actions of {} (LeRobot's quantile statistics), tokenizer.json",
+        Ok(p) => println!(
+            "processor: prompts of {} positions, states of {} ({:?}) and actions of {} ({:?}), tokenizer.json",
             p.max_length,
-            p.state.q01.len(),
-            p.action.q01.len()
+            p.state.dims(),
+            p.state.kind,
+            p.action.dims(),
+            p.action.kind
         ),
-        Some(Err(e)) => println!("processor: not usable ({e})"),
-        None => {}
+        Err(e) => println!("processor: not usable ({e})"),
     }
     println!("{:<18} {:>15}", "module", "parameters");
     for (k, n) in &parts {

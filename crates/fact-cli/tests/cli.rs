@@ -94,6 +94,12 @@ fn model_info_reads_a_lerobot_checkpoint_folder() {
         out.contains("8 query heads and 1 key/value head of 16"),
         "{out}"
     );
+    assert!(
+        out.contains(
+            "processor: prompts of 48 positions, states of 8 (Quantiles) and actions of 7 (Quantiles)"
+        ),
+        "{out}"
+    );
     let pi0 = fixtures.join("lerobot_pi0_tiny");
     let (ok, out, err) = fact(&[
         "model",
@@ -106,6 +112,7 @@ fn model_info_reads_a_lerobot_checkpoint_folder() {
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(v["variant"], "pi0");
     assert_eq!(v["state_dim"], 32);
+    assert_eq!(v["processor"]["state_norm"], "MeanStd");
     // LeRobot's own count less the unused language-model heads and PaliGemma's final norm.
     assert_eq!(v["params"], 474_912);
     let parts: u64 = v["modules"]

@@ -633,9 +633,19 @@ fn a_random_model_has_the_loaded_models_structure() {
 
 #[test]
 fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
+    processor_matches_lerobot(PiVariant::Pi05);
+}
+
+#[test]
+fn lerobot_pi0_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
+    processor_matches_lerobot(PiVariant::Pi0);
+}
+
+fn processor_matches_lerobot(v: PiVariant) {
     use fact_policy::pi::PiProcessor;
-    let dir = fixture(PiVariant::Pi05);
+    let dir = fixture(v);
     let p = PiProcessor::load(&dir).unwrap();
+    assert_eq!(p.variant, v);
     let meta: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("reference.json")).unwrap())
             .unwrap();
@@ -652,7 +662,7 @@ fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
         .map(|t| t.as_str().unwrap())
         .collect();
     let states = &r["input.state"].values;
-    let dims = p.state.q01.len();
+    let dims = p.state.dims();
     // The normalised state, bit for bit (the same f32 operations in the same order).
     let normalised: Vec<f32> = states
         .chunks(dims)
@@ -662,7 +672,10 @@ fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
     // The prompts LeRobot wrote (recorded as its tokenizer step received them), bins below -1
     // and above 1 included.
     for (i, want) in proc_meta["prompts"].as_array().unwrap().iter().enumerate() {
-        let got = PiProcessor::prompt(tasks[i], &normalised[i * dims..(i + 1) * dims]);
+        let got = match v {
+            PiVariant::Pi05 => PiProcessor::prompt(tasks[i], &normalised[i * dims..(i + 1) * dims]),
+            PiVariant::Pi0 => PiProcessor::prompt_pi0(tasks[i]),
+        };
         assert_eq!(got, want.as_str().unwrap());
     }
     let (ids, mask) = p.prompts(&tasks, states).unwrap();
@@ -680,9 +693,12 @@ fn lerobot_pi05_processor_writes_and_tokenizes_the_prompt_as_lerobot_does() {
     assert_eq!(mask, want_mask);
     // Actions back in the dataset's units.
     let chunk = &r["input.chunk"].values;
-    let n = p.action.q01.len();
+    let n = p.action.dims();
     let got = p.unnormalize_actions(chunk, n);
     check("unnormalised actions", &got, &r["output.chunk"].values);
+    if v == PiVariant::Pi0 {
+        return;
+    }
     // A 40 x 64 frame resized and padded to the model's 56 x 56 as openpi's resize_with_pad.
     let frame = fact_policy::pi::prepare_image(&r["input.frame"].values, 40, 64, 56).unwrap();
     assert!(fact_policy::pi::prepare_image(&r["input.frame"].values, 40, 63, 56).is_err());

@@ -16,7 +16,7 @@ pub mod siglip;
 
 pub use load::{PiCheckpoint, PiLayout, load_pi};
 pub use model::{PiInput, PiModel};
-pub use processor::{PiProcessor, prepare_image};
+pub use processor::{FeatureNorm, NormKind, PiProcessor, prepare_image};
 pub use siglip::{Siglip, SiglipConfig};
 
 use crate::config::AttentionConfig;

@@ -1,10 +1,12 @@
-//! LeRobot's pi0.5 pre- and post-processor, read from the files LeRobot saves beside a
-//! checkpoint: the state normalised to [-1, 1] by its 1st and 99th percentiles, discretised
+//! LeRobot's pi0.5 and pi0 pre- and post-processors, read from the files LeRobot saves beside
+//! a checkpoint. pi0.5: the state normalised to [-1, 1] by its 1st and 99th percentiles, discretised
 //! into 256 bins and written into the prompt (`"Task: {task}, State: {bins};\nAction: "`, as
 //! openpi's `PaligemmaTokenizer` and LeRobot's `Pi05PrepareStateTokenizerProcessorStep` write
 //! it), the prompt tokenized with the PaliGemma tokenizer (`tokenizer.json` in the folder; the
 //! Hugging Face `tokenizers` crate) and padded on the right to `max_length`; actions
-//! unnormalised by their percentiles.
+//! unnormalised by their percentiles. pi0: the task ending in a newline is the prompt, the
+//! state (normalised by mean and std) its own token. Every normalisation mode of LeRobot's is
+//! read from the pipeline's `norm_map`.
 //!
 //! Files: `policy_preprocessor.json` (its `tokenizer_processor` step's `max_length`, its
 //! `normalizer_processor` step's `state_file`), `policy_postprocessor.json` (its
@@ -72,54 +74,115 @@ pub fn prepare_image(
     Ok(out)
 }
 
-/// A feature's 1st and 99th percentiles.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Quantiles {
-    /// Per dimension.
-    pub q01: Vec<f32>,
-    /// Per dimension.
-    pub q99: Vec<f32>,
+/// How LeRobot normalises a feature (`NormalizationMode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NormKind {
+    /// Unchanged.
+    Identity,
+    /// `(x - mean) / (std + eps)` (pi0's state and actions).
+    MeanStd,
+    /// `2 (x - min) / (max - min) - 1`.
+    MinMax,
+    /// `2 (x - q01) / (q99 - q01) - 1` (pi0.5's state and actions).
+    Quantiles,
+    /// The same with the 10th and 90th percentiles.
+    Quantile10,
 }
 
-impl Quantiles {
-    /// `2 (x - q01) / (q99 - q01) - 1`, LeRobot's `QUANTILES` mode (`eps` in place of a zero
-    /// range).
-    /// (The first `q01.len()` values of `x`.)
-    pub fn normalize(&self, x: &[f32], eps: f32) -> Vec<f32> {
-        x.iter()
-            .zip(self.q01.iter().zip(&self.q99))
-            .map(|(&v, (&lo, &hi))| {
-                let d = hi - lo;
-                let d = if d == 0.0 { eps } else { d };
-                2.0 * (v - lo) / d - 1.0
+impl NormKind {
+    fn parse(name: &str) -> Option<Self> {
+        Some(match name {
+            "IDENTITY" => Self::Identity,
+            "MEAN_STD" => Self::MeanStd,
+            "MIN_MAX" => Self::MinMax,
+            "QUANTILES" => Self::Quantiles,
+            "QUANTILE10" => Self::Quantile10,
+            _ => return None,
+        })
+    }
+
+    /// The statistics it reads, low then high.
+    fn stats(self) -> Option<(&'static str, &'static str)> {
+        match self {
+            Self::Identity => None,
+            Self::MeanStd => Some(("mean", "std")),
+            Self::MinMax => Some(("min", "max")),
+            Self::Quantiles => Some(("q01", "q99")),
+            Self::Quantile10 => Some(("q10", "q90")),
+        }
+    }
+}
+
+/// A feature's normalisation: its mode and the two statistics it reads (mean and std, min
+/// and max, or two percentiles), with LeRobot's arithmetic in LeRobot's order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FeatureNorm {
+    /// The mode.
+    pub kind: NormKind,
+    /// Mean, min or the lower percentile, per dimension.
+    pub lo: Vec<f32>,
+    /// Std, max or the upper percentile, per dimension.
+    pub hi: Vec<f32>,
+    /// LeRobot's epsilon.
+    pub eps: f32,
+}
+
+impl FeatureNorm {
+    /// Dimensions it has statistics for.
+    pub fn dims(&self) -> usize {
+        self.lo.len()
+    }
+
+    fn range(&self, j: usize) -> f32 {
+        let d = self.hi[j] - self.lo[j];
+        if d == 0.0 { self.eps } else { d }
+    }
+
+    /// `x` normalised (its first `dims()` values).
+    pub fn normalize(&self, x: &[f32]) -> Vec<f32> {
+        let n = x.len().min(self.dims());
+        (0..n)
+            .map(|j| {
+                let v = x[j];
+                match self.kind {
+                    NormKind::Identity => v,
+                    NormKind::MeanStd => (v - self.lo[j]) / (self.hi[j] + self.eps),
+                    NormKind::MinMax | NormKind::Quantiles | NormKind::Quantile10 => {
+                        2.0 * (v - self.lo[j]) / self.range(j) - 1.0
+                    }
+                }
             })
             .collect()
     }
 
-    /// The inverse, `(y + 1) (q99 - q01) / 2 + q01`, on `dims`-wide rows of `y`.
-    pub fn unnormalize(&self, y: &mut [f32], eps: f32) {
-        let n = self.q01.len().max(1);
-        for row in y.chunks_mut(n) {
-            for (v, (&lo, &hi)) in row.iter_mut().zip(self.q01.iter().zip(&self.q99)) {
-                let d = hi - lo;
-                let d = if d == 0.0 { eps } else { d };
-                *v = (*v + 1.0) * d / 2.0 + lo;
+    /// The inverse, in place, on `dims()`-wide rows of `y`.
+    pub fn unnormalize(&self, y: &mut [f32]) {
+        for row in y.chunks_mut(self.dims().max(1)) {
+            for (j, v) in row.iter_mut().enumerate().take(self.dims()) {
+                *v = match self.kind {
+                    NormKind::Identity => *v,
+                    NormKind::MeanStd => *v * self.hi[j] + self.lo[j],
+                    NormKind::MinMax => (*v + 1.0) / 2.0 * self.range(j) + self.lo[j],
+                    NormKind::Quantiles | NormKind::Quantile10 => {
+                        (*v + 1.0) * self.range(j) / 2.0 + self.lo[j]
+                    }
+                };
             }
         }
     }
 }
 
-/// The pi0.5 processor of a checkpoint folder.
+/// The pi0 / pi0.5 processor of a checkpoint folder.
 pub struct PiProcessor {
     tokenizer: tokenizers::Tokenizer,
-    /// Prompt positions (LeRobot's `tokenizer_max_length`, 200 for pi0.5).
+    /// Which model's prompt (pi0.5 writes the state into it, pi0 only the task).
+    pub variant: super::PiVariant,
+    /// Prompt positions (LeRobot's `tokenizer_max_length`: 200 for pi0.5, 48 for pi0).
     pub max_length: usize,
-    /// The state's percentiles.
-    pub state: Quantiles,
-    /// The actions' percentiles.
-    pub action: Quantiles,
-    /// LeRobot's normaliser epsilon.
-    pub eps: f32,
+    /// The state's normalisation.
+    pub state: FeatureNorm,
+    /// The actions'.
+    pub action: FeatureNorm,
     pad_id: u32,
 }
 
@@ -152,12 +215,42 @@ fn step<'a>(
         .ok_or_else(|| error(path, "steps", format!("no {name:?} step")))
 }
 
-fn quantiles(
+/// The normalisation of feature `key` (of type `kind`: `STATE`, `ACTION`) by a pipeline step:
+/// its mode from the step's `norm_map`, its statistics from the step's `state_file`.
+fn feature_norm(
     dir: &Path,
     pipeline: &Path,
     step_json: &serde_json::Value,
     key: &str,
-) -> Result<(Quantiles, f32), PolicyError> {
+    kind: &str,
+) -> Result<FeatureNorm, PolicyError> {
+    let cfg = step_json.get("config");
+    let eps = cfg
+        .and_then(|c| c.get("eps"))
+        .and_then(|e| e.as_f64())
+        .unwrap_or(1e-8) as f32;
+    let mode_name = cfg
+        .and_then(|c| c.get("norm_map"))
+        .and_then(|m| m.get(kind))
+        .and_then(|m| m.as_str())
+        .unwrap_or("IDENTITY");
+    let mode = NormKind::parse(mode_name).ok_or_else(|| {
+        error(
+            pipeline,
+            &format!("norm_map.{kind}"),
+            format!(
+                "{mode_name:?} is not one of IDENTITY, MEAN_STD, MIN_MAX, QUANTILES, QUANTILE10"
+            ),
+        )
+    })?;
+    let Some((lo_name, hi_name)) = mode.stats() else {
+        return Ok(FeatureNorm {
+            kind: mode,
+            lo: Vec::new(),
+            hi: Vec::new(),
+            eps,
+        });
+    };
     let file = step_json
         .get("state_file")
         .and_then(|f| f.as_str())
@@ -173,20 +266,20 @@ fn quantiles(
             })
         })
     };
-    let (q01, q99) = (get("q01")?, get("q99")?);
-    if q01.len() != q99.len() {
+    let (lo, hi) = (get(lo_name)?, get(hi_name)?);
+    if lo.len() != hi.len() {
         return Err(error(
             &path,
             key,
-            format!("q01 has {} values, q99 {}", q01.len(), q99.len()),
+            format!("{lo_name} has {} values, {hi_name} {}", lo.len(), hi.len()),
         ));
     }
-    let eps = step_json
-        .get("config")
-        .and_then(|c| c.get("eps"))
-        .and_then(|e| e.as_f64())
-        .unwrap_or(1e-8) as f32;
-    Ok((Quantiles { q01, q99 }, eps))
+    Ok(FeatureNorm {
+        kind: mode,
+        lo,
+        hi,
+        eps,
+    })
 }
 
 impl PiProcessor {
@@ -220,18 +313,32 @@ impl PiProcessor {
                 format!("{side:?}: fact pads prompts on the right, as pi0.5 does"),
             ));
         }
-        let (state, eps) = quantiles(
+        let state = feature_norm(
             dir,
             &pre_path,
             step(&pre, &pre_path, "normalizer_processor")?,
             "observation.state",
+            "STATE",
         )?;
-        let (action, _) = quantiles(
+        let action = feature_norm(
             dir,
             &post_path,
             step(&post, &post_path, "unnormalizer_processor")?,
             "action",
+            "ACTION",
         )?;
+        // pi0's pipeline has its newline step, pi0.5's its state-into-prompt step.
+        let variant = if step(
+            &pre,
+            &pre_path,
+            "pi05_prepare_state_tokenizer_processor_step",
+        )
+        .is_ok()
+        {
+            super::PiVariant::Pi05
+        } else {
+            super::PiVariant::Pi0
+        };
         let tok_path = dir.join("tokenizer.json");
         let tokenizer = tokenizers::Tokenizer::from_file(&tok_path).map_err(|e| {
             error(
@@ -245,12 +352,21 @@ impl PiProcessor {
             .ok_or_else(|| error(&tok_path, "<pad>", "the tokenizer has no <pad> token"))?;
         Ok(Self {
             tokenizer,
+            variant,
             max_length,
             state,
             action,
-            eps,
             pad_id,
         })
+    }
+
+    /// pi0's prompt: the task, ending in a newline (LeRobot's `Pi0NewLineProcessor`).
+    pub fn prompt_pi0(task: &str) -> String {
+        if task.ends_with('\n') {
+            task.to_string()
+        } else {
+            format!("{task}\n")
+        }
     }
 
     /// pi0.5's prompt for `task` and a state already normalised to [-1, 1]: each value in
@@ -300,26 +416,35 @@ impl PiProcessor {
 
     /// The state normalised as the pre-processor does.
     pub fn normalize_state(&self, state: &[f32]) -> Result<Vec<f32>, PolicyError> {
-        if state.len() != self.state.q01.len() {
+        if self.state.kind != NormKind::Identity && state.len() != self.state.dims() {
             return Err(PolicyError::Observation {
                 field: "state".into(),
                 message: format!(
                     "{} values, the checkpoint's statistics have {}",
                     state.len(),
-                    self.state.q01.len()
+                    self.state.dims()
                 ),
             });
         }
-        Ok(self.state.normalize(state, self.eps))
+        Ok(if self.state.kind == NormKind::Identity {
+            state.to_vec()
+        } else {
+            self.state.normalize(state)
+        })
     }
 
-    /// Prompt tokens and mask for a batch of tasks and raw states (`dims`-wide rows).
+    /// Prompt tokens and mask for a batch of tasks and raw states (`dims`-wide rows; pi0.5
+    /// writes them into the prompt, pi0 takes them as its state token and ignores them here).
     pub fn prompts(
         &self,
         tasks: &[&str],
         states: &[f32],
     ) -> Result<(Vec<i64>, Vec<bool>), PolicyError> {
-        let dims = self.state.q01.len();
+        if self.variant == super::PiVariant::Pi0 {
+            let prompts: Vec<String> = tasks.iter().map(|t| Self::prompt_pi0(t)).collect();
+            return self.tokenize(&prompts);
+        }
+        let dims = self.state.dims();
         if states.len() != tasks.len() * dims {
             return Err(PolicyError::Observation {
                 field: "state".into(),
@@ -331,7 +456,7 @@ impl PiProcessor {
             });
         }
         let mut prompts = Vec::with_capacity(tasks.len());
-        for (task, s) in tasks.iter().zip(states.chunks(dims)) {
+        for (task, s) in tasks.iter().zip(states.chunks(dims.max(1))) {
             prompts.push(Self::prompt(task, &self.normalize_state(s)?));
         }
         self.tokenize(&prompts)
@@ -340,12 +465,18 @@ impl PiProcessor {
     /// A chunk of the model's actions (`chunk * action_dim` padded rows) unnormalised into the
     /// dataset's units, each row cut to the dataset's action width.
     pub fn unnormalize_actions(&self, actions: &[f32], action_dim: usize) -> Vec<f32> {
-        let n = self.action.q01.len();
+        let n = if self.action.kind == NormKind::Identity {
+            action_dim
+        } else {
+            self.action.dims()
+        };
         let mut out: Vec<f32> = actions
-            .chunks(action_dim)
+            .chunks(action_dim.max(1))
             .flat_map(|row| row[..n.min(row.len())].iter().copied())
             .collect();
-        self.action.unnormalize(&mut out, self.eps);
+        if self.action.kind != NormKind::Identity {
+            self.action.unnormalize(&mut out);
+        }
         out
     }
 }
