@@ -31,6 +31,7 @@ fn template() -> &'static PathBuf {
             action_names: (0..2).map(|i| format!("a{i}")).collect(),
             simulator: None,
             recording: None,
+            video: false,
         };
         let w = DatasetWriter::create(&dir, spec).expect("template dataset");
         for e in 0..2 {

@@ -24,7 +24,10 @@ use crate::PolicyError;
 /// PyTorch's `interpolate(mode="bilinear", align_corners=False)`), clipped to [0, 1], padded
 /// with black around it (centred, the odd pixel at the bottom and right: openpi's
 /// `resize_with_pad`), then mapped to [-1, 1] (SigLIP's range). Returns `3 * side * side`
-/// values; a frame whose length is not `3 h w`, or an empty one, is refused.
+/// values; a frame whose length is not `3 h w`, or an empty one, is refused. This is the
+/// model-side resize of LeRobot's (and openpi's) PyTorch policies; a camera frame resized on
+/// the client with PIL's antialiasing filter, as openpi's JAX clients do, is
+/// `fact_core::Image::resized_with_pad`, which gives other values when shrinking.
 pub fn prepare_image(
     frame: &[f32],
     h: usize,
