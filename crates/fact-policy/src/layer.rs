@@ -20,11 +20,12 @@
 use std::ops::Range;
 
 use burn::module::Module;
+use burn::tensor::Device;
 use burn::tensor::Tensor;
 use burn::tensor::module::linear;
 use fact_nn::{
-    GatedMlp, Init, LayerKv, Linear, Rope, RowModulation, fused_sdpa, gated_gelu, merge_heads,
-    repeat_kv, sdpa, split_heads,
+    GatedMlp, Init, LayerKv, Linear, Rope, RowModulation, attention_bias, fused_sdpa, gated_gelu,
+    merge_heads, repeat_kv, sdpa, split_heads,
 };
 
 use crate::config::{AttentionConfig, PolicyConfig};
@@ -386,5 +387,79 @@ pub fn joint_layer(c: &AttentionConfig, call: LayerCall<'_>) -> LayerOut {
         suffix,
         kv,
         extras: extra_kv,
+    }
+}
+
+/// The attention blocks of the joint sequence (openpi's `att_masks` summed, with fact's extra
+/// tokens between): the prefix, the extra (force) tokens, pi0's state token, the actions.
+pub(crate) const PREFIX: u8 = 0;
+/// See [`PREFIX`].
+pub(crate) const EXTRA: u8 = 1;
+/// See [`PREFIX`].
+pub(crate) const STATE: u8 = 2;
+/// See [`PREFIX`].
+pub(crate) const ACTION: u8 = 3;
+
+/// The suffix's blocks: `extra` extra tokens, `state` state tokens (pi0: 1), `actions`.
+pub(crate) fn suffix_blocks(extra: usize, state: usize, actions: usize) -> Vec<u8> {
+    std::iter::repeat_n(EXTRA, extra)
+        .chain(std::iter::repeat_n(STATE, state))
+        .chain(std::iter::repeat_n(ACTION, actions))
+        .collect()
+}
+
+/// Which joint position may see which, for one batch: the block of every position and
+/// whether it is a real token, built once per forward or cache pass and read by each of its
+/// attention biases. A query sees a real key whose block is not after its own, except that
+/// extra tokens are seen only by each other (the action tokens reach them through the gated
+/// attention of [`Extras`]), so that adding them leaves every other token's arithmetic as it
+/// was. Fact's models and the real pi0 / pi0.5 ([`crate::pi`]) share it.
+pub(crate) struct Blocks {
+    batch: usize,
+    /// `prefix_len + suffix_len` block ids.
+    block: Vec<u8>,
+    /// `batch * (prefix_len + suffix_len)` flags, sample-major.
+    valid: Vec<bool>,
+}
+
+impl Blocks {
+    /// The prefix (real where `prefix_valid`, `batch * prefix_len` flags, says) followed by a
+    /// suffix of blocks `suffix`, all real.
+    pub(crate) fn new(batch: usize, prefix_valid: &[bool], suffix: &[u8]) -> Self {
+        let lp = prefix_valid.len() / batch.max(1);
+        let block: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
+            .chain(suffix.iter().copied())
+            .collect();
+        let mut valid = Vec::with_capacity(batch * block.len());
+        for row in prefix_valid.chunks(lp.max(1)).take(batch) {
+            valid.extend_from_slice(row);
+            valid.extend(std::iter::repeat_n(true, suffix.len()));
+        }
+        Self {
+            batch,
+            block,
+            valid,
+        }
+    }
+
+    /// Attention bias for queries `q_range` over the joint positions `keys`.
+    pub(crate) fn bias(
+        &self,
+        q_range: Range<usize>,
+        keys: &[usize],
+        device: &Device,
+    ) -> burn::tensor::Tensor<4> {
+        let (block, l) = (&self.block, self.block.len());
+        let lq = q_range.len();
+        let mut allowed = Vec::with_capacity(self.batch * lq * keys.len());
+        for s in 0..self.batch {
+            for i in q_range.clone() {
+                for &j in keys {
+                    let extra_key = block[j] == EXTRA && block[i] != EXTRA;
+                    allowed.push(self.valid[s * l + j] && block[j] <= block[i] && !extra_key);
+                }
+            }
+        }
+        attention_bias(&allowed, self.batch, lq, keys.len(), device)
     }
 }

@@ -15,14 +15,16 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use fact_nn::{Init, Linear, RowModulation, attention_bias};
+use fact_nn::{Init, Linear, RowModulation};
 
 use crate::backbone::{Backbone, Prefix};
 use crate::config::{BackboneKind, PolicyConfig};
 use crate::expert::Expert;
 use crate::force::{ForceConditioning, ForceModule};
 use crate::input::PolicyInput;
-use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
+use crate::layer::{
+    AttnGroup, Blocks, Extras, LayerCall, LayerWeights, Stream, joint_layer, suffix_blocks,
+};
 
 /// The policy network: backbone and action expert.
 #[derive(Module, Debug)]
@@ -58,37 +60,6 @@ pub(crate) struct CacheBiases {
     /// The action tokens over the cache and themselves, `(batch, 1, horizon, cache +
     /// horizon)`.
     pub actions: Tensor<4>,
-}
-
-/// Which joint position may see which, for one batch: the block of every position (prefix
-/// 0, extras 1, pi0 state 2, actions 3) and whether it is a real token, built once per
-/// forward or cache pass and read by each of its attention biases.
-struct Blocks {
-    batch: usize,
-    /// `prefix_len + suffix_len` block ids.
-    block: Vec<u8>,
-    /// `batch * (prefix_len + suffix_len)` flags, sample-major.
-    valid: Vec<bool>,
-}
-
-impl Blocks {
-    /// Attention bias for queries `q_range` over the joint positions `keys`.
-    fn bias(&self, q_range: std::ops::Range<usize>, keys: &[usize], device: &Device) -> Tensor<4> {
-        let (block, l) = (&self.block, self.block.len());
-        let lq = q_range.len();
-        let mut allowed = Vec::with_capacity(self.batch * lq * keys.len());
-        for s in 0..self.batch {
-            for i in q_range.clone() {
-                for &j in keys {
-                    // Extra tokens (block 1) are seen only by each other: the action tokens
-                    // reach them through the gated attention.
-                    let extra_key = block[j] == 1 && block[i] != 1;
-                    allowed.push(self.valid[s * l + j] && block[j] <= block[i] && !extra_key);
-                }
-            }
-        }
-        attention_bias(&allowed, self.batch, lq, keys.len(), device)
-    }
 }
 
 impl PolicyModel {
@@ -138,30 +109,12 @@ impl PolicyModel {
     /// The batch's [`Blocks`] with `extra` extra tokens.
     fn blocks(&self, input: &PolicyInput, extra: usize) -> Blocks {
         let c = &self.config;
-        let lp = c.prefix_len();
-        let ls = c.suffix_len(extra);
-        let mut block = vec![0u8; lp + ls];
-        for (i, b) in block.iter_mut().enumerate().skip(lp) {
-            let j = i - lp;
-            *b = if j < extra {
-                1
-            } else if !c.variant.state_in_prefix() && j == extra {
-                2
-            } else {
-                3
-            };
-        }
-        let prefix = self.backbone.mask(c, input);
-        let mut valid = Vec::with_capacity(input.batch * (lp + ls));
-        for s in 0..input.batch {
-            valid.extend_from_slice(&prefix[s * lp..(s + 1) * lp]);
-            valid.extend(std::iter::repeat_n(true, ls));
-        }
-        Blocks {
-            batch: input.batch,
-            block,
-            valid,
-        }
+        let state = usize::from(!c.variant.state_in_prefix());
+        Blocks::new(
+            input.batch,
+            &self.backbone.mask(c, input),
+            &suffix_blocks(extra, state, c.horizon),
+        )
     }
 
     /// Number of context tokens (extras and pi0's state) before the action tokens.

@@ -6,7 +6,7 @@ use burn::module::{Module, Param};
 use burn::tensor::activation::silu;
 use burn::tensor::module::embedding;
 use burn::tensor::{Int, Tensor, TensorData};
-use fact_nn::{Init, LayerKv, Linear, Rope, RowModulation, attention_bias, sincos_embedding};
+use fact_nn::{Init, LayerKv, Linear, Rope, RowModulation, sincos_embedding};
 
 use super::{PiConfig, PiVariant, Siglip};
 use crate::PolicyError;
@@ -14,7 +14,9 @@ use crate::backbone::BackboneLayer;
 use crate::expert::{ExpertLayer, ExpertNorm};
 use crate::force::{ForceConditioning, ForceConfig, ForceDims, ForceModule, WrenchInput};
 use crate::inference::step_times;
-use crate::layer::{AttnGroup, Extras, LayerCall, LayerWeights, Stream, joint_layer};
+use crate::layer::{
+    AttnGroup, Blocks, EXTRA, Extras, LayerCall, LayerWeights, Stream, joint_layer, suffix_blocks,
+};
 
 /// A batch as the model takes it (after LeRobot's pre-processor): images already at the
 /// model's resolution in [-1, 1], the tokenized prompt and its mask.
@@ -158,6 +160,10 @@ pub struct PiCache {
     pub delta_gamma: Option<Tensor<2>>,
     /// ForceVLA's offset before the action projection `(batch, chunk, expert width)`.
     pub offset: Option<Tensor<3>>,
+    /// What every step's suffix (pi0's state token, the actions) attends, and its rotary
+    /// positions: the same at each step, so built once here.
+    step_bias: Tensor<4>,
+    step_rope: Rope,
 }
 
 /// pi0.5 or pi0 (LeRobot's parameter layout in [`super::load`]).
@@ -197,76 +203,6 @@ struct Suffix {
     cond: Option<Tensor<2>>,
     /// Tokens before the actions (pi0's state: 1).
     lead: usize,
-}
-
-/// Attention blocks (openpi's `att_masks` summed, with fact's force tokens between): a query
-/// sees a real key whose block is not after its own, except that the force tokens are seen
-/// only by each other (the action tokens reach them through the gated attention of
-/// [`crate::layer::Extras`]), so that adding them leaves every other token's arithmetic as it
-/// was.
-const PREFIX: u8 = 0;
-const EXTRA: u8 = 1;
-const STATE: u8 = 2;
-const ACTION: u8 = 3;
-
-/// The suffix's blocks: `extra` force tokens, `lead` state tokens (pi0), `h` actions.
-fn suffix_blocks(extra: usize, lead: usize, h: usize) -> Vec<u8> {
-    std::iter::repeat_n(EXTRA, extra)
-        .chain(std::iter::repeat_n(STATE, lead))
-        .chain(std::iter::repeat_n(ACTION, h))
-        .collect()
-}
-
-/// The additive attention bias of queries over keys by the block rule (`blocks`: per
-/// position, the same for every sample; `pad`: `batch * len` each). Rows of padded queries
-/// see nothing.
-fn block_bias(
-    pad_q: &[bool],
-    blocks_q: &[u8],
-    pad_k: &[bool],
-    blocks_k: &[u8],
-    batch: usize,
-    device: &burn::tensor::Device,
-) -> Tensor<4> {
-    let (lq, lk) = (blocks_q.len(), blocks_k.len());
-    let mut allowed = Vec::with_capacity(batch * lq * lk);
-    for b in 0..batch {
-        let (pq, pk) = (&pad_q[b * lq..(b + 1) * lq], &pad_k[b * lk..(b + 1) * lk]);
-        for q in 0..lq {
-            allowed.extend((0..lk).map(|k| {
-                let (bq, bk) = (blocks_q[q], blocks_k[k]);
-                pq[q] && pk[k] && bk <= bq && (bk != EXTRA || bq == EXTRA)
-            }));
-        }
-    }
-    attention_bias(&allowed, batch, lq, lk, device)
-}
-
-/// The bias of suffix tokens of blocks `blocks_s` (all real) over the prefix (real where
-/// `prefix_pad` says) and themselves: what a cached pass of the suffix attends.
-fn suffix_bias(
-    prefix_pad: &[bool],
-    batch: usize,
-    blocks_s: &[u8],
-    device: &burn::tensor::Device,
-) -> Tensor<4> {
-    let (lp, ls) = (prefix_pad.len() / batch, blocks_s.len());
-    let blocks_k: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
-        .chain(blocks_s.iter().copied())
-        .collect();
-    let mut pad_k = Vec::with_capacity(batch * (lp + ls));
-    for row in prefix_pad.chunks(lp) {
-        pad_k.extend_from_slice(row);
-        pad_k.extend(std::iter::repeat_n(true, ls));
-    }
-    block_bias(
-        &vec![true; batch * ls],
-        blocks_s,
-        &pad_k,
-        &blocks_k,
-        batch,
-        device,
-    )
 }
 
 /// PaliGemma's stream `x` through layer `bl`: Gemma's plain norms, rotary positions.
@@ -507,17 +443,12 @@ impl PiModel {
             None => suffix.tokens,
         };
         let mut p = prefix.tokens;
-        let ls = extra + rest;
-        let n = lp + ls;
-        let mut pad = Vec::with_capacity(b * n);
-        for row in prefix.pad.chunks(lp) {
-            pad.extend_from_slice(row);
-            pad.extend(std::iter::repeat_n(true, ls));
-        }
-        let blocks: Vec<u8> = std::iter::repeat_n(PREFIX, lp)
-            .chain(suffix_blocks(extra, suffix.lead, h))
-            .collect();
-        let bias = block_bias(&pad, &blocks, &pad, &blocks, b, &device);
+        let n = lp + extra + rest;
+        let bias = Blocks::new(b, &prefix.pad, &suffix_blocks(extra, suffix.lead, h)).bias(
+            0..n,
+            &(0..n).collect::<Vec<_>>(),
+            &device,
+        );
         let a = &c.attention;
         let rope_p = Rope::new(
             &positions(&prefix.pad, b),
@@ -585,8 +516,11 @@ impl PiModel {
         let dg = force.delta_gamma.clone();
         let extra = force.extra_len();
         let a = &c.attention;
-        let blocks = vec![PREFIX; lp];
-        let bias_p = block_bias(&prefix.pad, &blocks, &prefix.pad, &blocks, b, &device);
+        // The prefix over itself; the force tokens over the prefix and themselves.
+        let keys: Vec<usize> = (0..lp + extra).collect();
+        let blocks = Blocks::new(b, &prefix.pad, &vec![EXTRA; extra]);
+        let bias_p = blocks.bias(0..lp, &keys[..lp], &device);
+        let bias_e = blocks.bias(lp..lp + extra, &keys, &device);
         let rope_p = Rope::new(
             &positions(&prefix.pad, b),
             b,
@@ -594,8 +528,6 @@ impl PiModel {
             c.rope_theta,
             &device,
         );
-        // The force tokens over the prefix and themselves.
-        let bias_e = suffix_bias(&prefix.pad, b, &vec![EXTRA; extra], &device);
         let rope_e = Rope::new(
             &suffix_positions(&prefix.pad, b, extra, 0),
             b,
@@ -664,12 +596,30 @@ impl PiModel {
             }
         }
         let offset = self.action_offset(c, input, p);
+        // Every step's suffix: pi0's state token and the actions, over the prefix and itself.
+        let lead = usize::from(c.variant == PiVariant::Pi0);
+        let ls = lead + c.chunk;
+        let step_keys: Vec<usize> = (0..lp + ls).collect();
+        let step_bias = Blocks::new(b, &prefix.pad, &suffix_blocks(0, lead, c.chunk)).bias(
+            lp..lp + ls,
+            &step_keys,
+            &device,
+        );
+        let step_rope = Rope::new(
+            &suffix_positions(&prefix.pad, b, 0, ls),
+            b,
+            a.head_dim,
+            c.rope_theta,
+            &device,
+        );
         Ok(PiCache {
             layers,
             pad: prefix.pad,
             extras,
             delta_gamma: dg,
             offset,
+            step_bias,
+            step_rope,
         })
     }
 
@@ -684,32 +634,23 @@ impl PiModel {
         x_t: Tensor<3>,
         tau: &[f32],
     ) -> Result<Tensor<3>, PolicyError> {
-        let device = self.embed.device();
         let [b, h, _] = x_t.dims();
         check_chunk(c, b, &x_t.dims(), "x_t")?;
-        if b == 0 || !cache.pad.len().is_multiple_of(b) || tau.len() != b {
+        if b != cache.step_bias.dims()[0] || tau.len() != b {
             return Err(PolicyError::Observation {
                 field: "x_t".into(),
                 message: format!(
-                    "{b} samples against a cache of {} positions and {} flow times",
-                    cache.pad.len(),
-                    tau.len()
+                    "{b} samples and {} flow times against a cache of {} samples",
+                    tau.len(),
+                    cache.step_bias.dims()[0]
                 ),
             });
         }
         let lp = cache.pad.len() / b;
         let suffix = self.suffix(c, state, x_t, tau)?;
         let ls = suffix.lead + h;
-        let bias = suffix_bias(&cache.pad, b, &suffix_blocks(0, suffix.lead, h), &device);
         let a = &c.attention;
-        let rope = Rope::new(
-            &suffix_positions(&cache.pad, b, 0, ls),
-            b,
-            a.head_dim,
-            c.rope_theta,
-            &device,
-        );
-        let groups = [AttnGroup::all(ls, lp + ls, &bias)];
+        let groups = [AttnGroup::all(ls, lp + ls, &cache.step_bias)];
         let cond = suffix.cond;
         let dg = cache.delta_gamma.as_ref();
         let mut s = suffix.tokens;
@@ -725,7 +666,7 @@ impl PiModel {
                         weights: &w,
                         pre,
                         post,
-                        rope: Some(&rope),
+                        rope: Some(&cache.step_rope),
                     }),
                     past: Some(kv),
                     groups: &groups,
