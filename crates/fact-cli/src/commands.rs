@@ -568,7 +568,7 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
                 "variant": c.variant.name(),
                 "layout": layout,
                 "dtype": ck.dtype,
-                "params": ck.params,
+                "params": m.num_params(),
                 "modules": p,
                 "vision": {"width": c.vision.width, "mlp": c.vision.mlp, "layers": c.vision.layers,
                     "heads": c.vision.heads, "patch": c.vision.patch, "image": c.vision.image,
@@ -591,7 +591,7 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
         dir.display(),
         c.variant.name(),
         ck.dtype,
-        group_digits(ck.params)
+        group_digits(m.num_params())
     );
     println!(
         "SigLIP: width {}, MLP {}, {} layers, {} heads, {} px images in {} px patches ({} tokens each)",

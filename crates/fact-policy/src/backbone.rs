@@ -133,7 +133,7 @@ impl Backbone {
         let layers = (0..c.attention.layers)
             .map(|_| BackboneLayer {
                 pre_norm: RmsNorm::new(init, d),
-                attn: AttnWeights::new(init, d, c),
+                attn: AttnWeights::new(init, d, &c.attention),
                 post_norm: RmsNorm::new(init, d),
                 mlp: GatedMlp::new(init, d, c.backbone.mlp),
             })
@@ -166,7 +166,8 @@ impl Backbone {
                 Linear::count(c_in, c.vision.keypoints, true) + Linear::count(2 + c_in, d, true)
             }
         };
-        let layer = 2 * d + AttnWeights::count(d, c) + GatedMlp::count(d, c.backbone.mlp);
+        let layer =
+            2 * d + AttnWeights::count(d, &c.attention) + GatedMlp::count(d, c.backbone.mlp);
         vec![
             (
                 "backbone.vision",

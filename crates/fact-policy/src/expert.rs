@@ -143,7 +143,7 @@ impl Expert {
         let layers = (0..c.attention.layers)
             .map(|_| ExpertLayer {
                 pre_norm: ExpertNorm::new(init, c),
-                attn: AttnWeights::new(init, d, c),
+                attn: AttnWeights::new(init, d, &c.attention),
                 post_norm: ExpertNorm::new(init, c),
                 mlp: GatedMlp::new(init, d, c.expert.mlp),
             })
@@ -165,8 +165,9 @@ impl Expert {
     pub fn counts(c: &PolicyConfig) -> Vec<(&'static str, usize)> {
         let d = c.expert.width;
         let t_in = if c.variant.adarms() { d } else { 2 * d };
-        let layer =
-            2 * ExpertNorm::count(c) + AttnWeights::count(d, c) + GatedMlp::count(d, c.expert.mlp);
+        let layer = 2 * ExpertNorm::count(c)
+            + AttnWeights::count(d, &c.attention)
+            + GatedMlp::count(d, c.expert.mlp);
         vec![
             (
                 "expert.embed",

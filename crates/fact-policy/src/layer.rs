@@ -28,7 +28,7 @@ use fact_nn::{
     merge_heads, repeat_kv, sdpa, split_heads,
 };
 
-use crate::config::{AttentionConfig, PolicyConfig};
+use crate::config::AttentionConfig;
 
 /// Query, key and value projections plus the output projection of one stream.
 #[derive(Module, Debug)]
@@ -45,19 +45,19 @@ pub struct AttnWeights {
 
 impl AttnWeights {
     /// Projections for a stream of width `d`.
-    pub fn new(init: &mut Init, d: usize, c: &PolicyConfig) -> Self {
+    pub fn new(init: &mut Init, d: usize, a: &AttentionConfig) -> Self {
+        let (hq, hk) = (a.heads * a.head_dim, a.kv_heads * a.head_dim);
         Self {
-            q: Linear::new(init, d, c.attention.heads * c.attention.head_dim, false),
-            k: Linear::new(init, d, c.attention.kv_heads * c.attention.head_dim, false),
-            v: Linear::new(init, d, c.attention.kv_heads * c.attention.head_dim, false),
-            o: Linear::new(init, c.attention.heads * c.attention.head_dim, d, false),
+            q: Linear::new(init, d, hq, false),
+            k: Linear::new(init, d, hk, false),
+            v: Linear::new(init, d, hk, false),
+            o: Linear::new(init, hq, d, false),
         }
     }
 
     /// Parameter count, without building it.
-    pub fn count(d: usize, c: &PolicyConfig) -> usize {
-        2 * d * c.attention.heads * c.attention.head_dim
-            + 2 * d * c.attention.kv_heads * c.attention.head_dim
+    pub fn count(d: usize, a: &AttentionConfig) -> usize {
+        2 * d * a.heads * a.head_dim + 2 * d * a.kv_heads * a.head_dim
     }
 }
 

@@ -11,7 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::module::{Module, Param};
+use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
 use fact_nn::params::{TensorIn, read_safetensors};
 use fact_nn::{AdaRmsNorm, GatedMlp, LayerNorm, Linear, NnError, RmsNorm};
@@ -58,8 +58,6 @@ pub struct PiCheckpoint {
     pub model: PiModel,
     /// The weights' dtype in the file (`F32`, `BF16`, `F16`).
     pub dtype: String,
-    /// Parameters loaded (the unused heads not counted).
-    pub params: usize,
     /// The naming the file used.
     pub layout: PiLayout,
 }
@@ -72,7 +70,6 @@ struct Store<'a> {
     prefix: &'static str,
     tensors: BTreeMap<String, TensorIn>,
     device: &'a Device,
-    params: usize,
 }
 
 impl Store<'_> {
@@ -103,7 +100,6 @@ impl Store<'_> {
                 got: t.shape,
             }));
         }
-        self.params += t.values.len();
         Ok(t.values)
     }
 
@@ -319,7 +315,6 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
         },
         tensors,
         device,
-        params: 0,
     };
     let file_prefix = st.prefix;
     let prefixed = |name: &str| format!("{file_prefix}{name}");
@@ -531,13 +526,10 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
             name: prefixed(name),
         }));
     }
-    let params = st.params;
-    debug_assert_eq!(params, model.num_params());
     Ok(PiCheckpoint {
         config,
         model,
         dtype,
-        params,
         layout,
     })
 }

@@ -787,13 +787,7 @@ impl PiModel {
             post_norm: LayerNorm::new(&mut init, v.width),
         };
         let a = &c.attention;
-        let (hq, hk) = (a.heads * a.head_dim, a.kv_heads * a.head_dim);
-        let attn = |init: &mut Init, d: usize| AttnWeights {
-            q: Linear::new(init, d, hq, false),
-            k: Linear::new(init, d, hk, false),
-            v: Linear::new(init, d, hk, false),
-            o: Linear::new(init, hq, d, false),
-        };
+        let attn = |init: &mut Init, d: usize| AttnWeights::new(init, d, a);
         let (w, ew) = (c.backbone.width, c.expert.width);
         let norm = |init: &mut Init| match c.variant {
             PiVariant::Pi05 => ExpertNorm::Ada(AdaRmsNorm::new(init, ew, ew)),
