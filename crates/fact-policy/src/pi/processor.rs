@@ -118,6 +118,9 @@ impl NormKind {
 
 /// A feature's normalisation: its mode and the two statistics it reads (mean and std, min
 /// and max, or two percentiles), with LeRobot's arithmetic in LeRobot's order.
+/// Deliberately not fact's own [`crate::NormStats`], whose scales have floors and whose
+/// constant dimensions are treated apart: a LeRobot checkpoint must see its inputs exactly as
+/// LeRobot made them in training.
 #[derive(Debug, Clone, PartialEq)]
 pub struct FeatureNorm {
     /// The mode.
