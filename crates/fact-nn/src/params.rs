@@ -137,6 +137,78 @@ pub fn set_param_values<M: Module>(module: M, values: &[Vec<f32>]) -> M {
     module.map(&mut m)
 }
 
+struct TrainableVisitor {
+    out: Vec<Vec<f32>>,
+}
+
+impl ModuleVisitor for TrainableVisitor {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if param.is_require_grad() {
+            self.out.push(crate::to_vec(param.val()));
+        }
+    }
+}
+
+/// The values of the trainable parameters only, in visiting order: what an optimiser keeps
+/// when most of a large model is frozen (LoRA post-training), without a host copy of the rest.
+pub fn trainable_values<M: Module>(module: &M) -> Vec<Vec<f32>> {
+    let mut v = TrainableVisitor { out: Vec::new() };
+    module.visit(&mut v);
+    v.out
+}
+
+struct TrainableGradVisitor<'a> {
+    grads: &'a mut Gradients,
+    out: Vec<Option<Vec<f32>>>,
+}
+
+impl ModuleVisitor for TrainableGradVisitor<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if param.is_require_grad() {
+            self.out
+                .push(param.val().grad_remove(self.grads).map(crate::to_vec));
+        }
+    }
+}
+
+/// The gradients of the trainable parameters (None where the loss did not reach one), in the
+/// order of [`trainable_values`].
+pub fn trainable_grads<M: Module>(module: &M, grads: &mut Gradients) -> Vec<Option<Vec<f32>>> {
+    let mut v = TrainableGradVisitor {
+        grads,
+        out: Vec::new(),
+    };
+    module.visit(&mut v);
+    v.out
+}
+
+struct SetTrainableMapper<'a> {
+    values: &'a [Vec<f32>],
+    index: usize,
+}
+
+impl ModuleMapper for SetTrainableMapper<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        if !param.is_require_grad() {
+            return param;
+        }
+        let values = &self.values[self.index];
+        self.index += 1;
+        param.map(|old| {
+            let shape = old.dims();
+            Tensor::<D>::from_data(TensorData::new(values.clone(), shape), &old.device())
+                .require_grad()
+        })
+    }
+}
+
+/// Replace the trainable parameters' values (in the order of [`trainable_values`]); frozen
+/// ones are left as they are.
+pub fn set_trainable_values<M: Module>(module: M, values: &[Vec<f32>]) -> M {
+    let mut m = SetTrainableMapper { values, index: 0 };
+    module.map(&mut m)
+}
+
 struct FreezeMapper<'a> {
     path: PathStack,
     keep_trainable: &'a dyn Fn(&str) -> bool,
@@ -197,50 +269,157 @@ pub fn write_safetensors(
 ) -> Result<(), NnError> {
     let mut order: Vec<&TensorOut<'_>> = tensors.iter().collect();
     order.sort_by(|a, b| a.name.cmp(&b.name));
-    let mut header = serde_json::Map::new();
-    if !metadata.is_empty() {
-        let m: serde_json::Map<String, serde_json::Value> = metadata
-            .iter()
-            .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
-            .collect();
-        header.insert("__metadata__".into(), serde_json::Value::Object(m));
-    }
-    let mut offset = 0usize;
+    let entries: Vec<(String, Vec<usize>)> = order
+        .iter()
+        .map(|t| (t.name.clone(), t.shape.clone()))
+        .collect();
+    let mut w = SafetensorsWriter::create(path, &entries, metadata)?;
     for t in &order {
-        let n: usize = t.shape.iter().product();
-        if n != t.values.len() {
+        w.put(&t.name, t.values)?;
+    }
+    w.finish()
+}
+
+/// A safetensors file written tensor by tensor, so a model larger than the memory left
+/// beside it can be saved: the header (every name and shape, in the order given) first, then
+/// each tensor's f32 values in that order, into a temporary file that [`Self::finish`] flushes
+/// to disk and renames into place. Dropped unfinished, the temporary file is removed and
+/// `path` is untouched.
+pub struct SafetensorsWriter {
+    path: std::path::PathBuf,
+    tmp: std::path::PathBuf,
+    file: Option<std::io::BufWriter<std::fs::File>>,
+    entries: Vec<(String, usize)>,
+    next: usize,
+}
+
+impl SafetensorsWriter {
+    /// Start `path` with these tensors (names, shapes) and string metadata.
+    pub fn create(
+        path: &Path,
+        entries: &[(String, Vec<usize>)],
+        metadata: &BTreeMap<String, String>,
+    ) -> Result<Self, NnError> {
+        use std::io::Write;
+        let io = |e| NnError::Io {
+            path: path.display().to_string(),
+            source: e,
+        };
+        let mut header = serde_json::Map::new();
+        if !metadata.is_empty() {
+            let m: serde_json::Map<String, serde_json::Value> = metadata
+                .iter()
+                .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
+                .collect();
+            header.insert("__metadata__".into(), serde_json::Value::Object(m));
+        }
+        let mut offset = 0usize;
+        for (name, shape) in entries {
+            if header.contains_key(name) {
+                return Err(NnError::Format {
+                    path: path.display().to_string(),
+                    message: format!("tensor {name} is named twice"),
+                });
+            }
+            let end = offset + 4 * shape.iter().product::<usize>();
+            header.insert(
+                name.clone(),
+                serde_json::json!({"dtype": "F32", "shape": shape, "data_offsets": [offset, end]}),
+            );
+            offset = end;
+        }
+        // serde_json's Map is ordered by key (no preserve_order feature), so the header is stable.
+        let mut head =
+            serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
+        while !head.len().is_multiple_of(8) {
+            head.push(b' ');
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        let tmp = path.with_extension(format!(
+            "{}.tmp{}",
+            path.extension().and_then(|e| e.to_str()).unwrap_or(""),
+            std::process::id()
+        ));
+        let mut file =
+            std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&tmp).map_err(io)?);
+        file.write_all(&(head.len() as u64).to_le_bytes())
+            .and_then(|()| file.write_all(&head))
+            .map_err(io)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            file: Some(file),
+            entries: entries
+                .iter()
+                .map(|(n, s)| (n.clone(), s.iter().product()))
+                .collect(),
+            next: 0,
+        })
+    }
+
+    fn io(&self, e: std::io::Error) -> NnError {
+        NnError::Io {
+            path: self.path.display().to_string(),
+            source: e,
+        }
+    }
+
+    /// The values of the next tensor, which must be `name` with its shape's count.
+    pub fn put(&mut self, name: &str, values: &[f32]) -> Result<(), NnError> {
+        use std::io::Write;
+        let format = |message: String| NnError::Format {
+            path: self.path.display().to_string(),
+            message,
+        };
+        let Some((want, n)) = self.entries.get(self.next) else {
+            return Err(format(format!("tensor {name} is not in the header")));
+        };
+        if want != name || *n != values.len() {
+            return Err(format(format!(
+                "tensor {name} ({} values) given where the header has {want} ({n} values)",
+                values.len()
+            )));
+        }
+        self.next += 1;
+        let file = self.file.as_mut().expect("open until finished");
+        let mut buf = [0u8; 4096];
+        for chunk in values.chunks(buf.len() / 4) {
+            for (b, v) in buf.chunks_exact_mut(4).zip(chunk) {
+                b.copy_from_slice(&v.to_le_bytes());
+            }
+            if let Err(e) = file.write_all(&buf[..4 * chunk.len()]) {
+                return Err(self.io(e));
+            }
+        }
+        Ok(())
+    }
+
+    /// Flush, sync and rename into place; every tensor of the header must have been put.
+    pub fn finish(mut self) -> Result<(), NnError> {
+        if let Some((name, _)) = self.entries.get(self.next) {
             return Err(NnError::Format {
-                path: path.display().to_string(),
-                message: format!(
-                    "tensor {}: {} values for shape {:?}",
-                    t.name,
-                    t.values.len(),
-                    t.shape
-                ),
+                path: self.path.display().to_string(),
+                message: format!("tensor {name} was never written"),
             });
         }
-        let end = offset + 4 * n;
-        header.insert(
-            t.name.clone(),
-            serde_json::json!({"dtype": "F32", "shape": t.shape, "data_offsets": [offset, end]}),
-        );
-        offset = end;
+        let file = self.file.take().expect("open until finished");
+        let done = file
+            .into_inner()
+            .map_err(|e| e.into_error())
+            .and_then(|f| f.sync_all())
+            .and_then(|()| std::fs::rename(&self.tmp, &self.path));
+        done.map_err(|e| self.io(e))
     }
-    // serde_json's Map is ordered by key (no preserve_order feature), so the header is stable.
-    let mut head =
-        serde_json::to_vec(&serde_json::Value::Object(header)).expect("header serialises");
-    while !head.len().is_multiple_of(8) {
-        head.push(b' ');
-    }
-    let mut out = Vec::with_capacity(8 + head.len() + offset);
-    out.extend_from_slice(&(head.len() as u64).to_le_bytes());
-    out.extend_from_slice(&head);
-    for t in &order {
-        for v in t.values {
-            out.extend_from_slice(&v.to_le_bytes());
+}
+
+impl Drop for SafetensorsWriter {
+    fn drop(&mut self) {
+        if self.file.take().is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
         }
     }
-    atomic_write(path, &out)
 }
 
 /// Write `bytes` to `path` through a temporary file in the same folder and a rename, so a
@@ -282,34 +461,7 @@ pub fn parse_safetensors(bytes: &[u8], p: &str) -> Result<(Tensors, Metadata), N
     })?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
-        let data = view.data();
-        let dtype = match view.dtype() {
-            Dtype::BF16 => "BF16",
-            Dtype::F16 => "F16",
-            _ => "F32",
-        };
-        let values = match view.dtype() {
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            // bf16 is f32's upper half: exact.
-            Dtype::BF16 => data
-                .chunks_exact(2)
-                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
-                .collect(),
-            Dtype::F16 => data
-                .chunks_exact(2)
-                .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
-                .collect(),
-            other => {
-                return Err(NnError::Dtype {
-                    path: p,
-                    name,
-                    dtype: format!("{other:?}"),
-                });
-            }
-        };
+        let (values, dtype) = decode(view.dtype(), view.data(), &p, &name)?;
         out.insert(
             name,
             TensorIn {
@@ -325,6 +477,117 @@ pub fn parse_safetensors(bytes: &[u8], p: &str) -> Result<(Tensors, Metadata), N
         .map(|m| m.into_iter().collect())
         .unwrap_or_default();
     Ok((out, meta))
+}
+
+/// A stored tensor's bytes as f32 values, and the dtype's name (F32, BF16 and F16; others are
+/// refused naming the tensor).
+fn decode(
+    dtype: Dtype,
+    data: &[u8],
+    path: &str,
+    name: &str,
+) -> Result<(Vec<f32>, &'static str), NnError> {
+    Ok(match dtype {
+        Dtype::F32 => (
+            data.chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            "F32",
+        ),
+        // bf16 is f32's upper half: exact.
+        Dtype::BF16 => (
+            data.chunks_exact(2)
+                .map(|c| f32::from_bits((u16::from_le_bytes([c[0], c[1]]) as u32) << 16))
+                .collect(),
+            "BF16",
+        ),
+        Dtype::F16 => (
+            data.chunks_exact(2)
+                .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            "F16",
+        ),
+        other => {
+            return Err(NnError::Dtype {
+                path: path.to_string(),
+                name: name.to_string(),
+                dtype: format!("{other:?}"),
+            });
+        }
+    })
+}
+
+/// The tensors of a safetensors file whose names `keep` accepts, read by seeking to each
+/// (the rest of the file is never read): a few tensors out of a checkpoint of many gigabytes.
+pub fn read_safetensors_named(
+    path: &Path,
+    keep: &dyn Fn(&str) -> bool,
+) -> Result<Tensors, NnError> {
+    use std::io::{Read, Seek, SeekFrom};
+    let p = path.display().to_string();
+    let io = |e| NnError::Io {
+        path: p.clone(),
+        source: e,
+    };
+    let format = |message: String| NnError::Format {
+        path: p.clone(),
+        message,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let total = f.metadata().map_err(io)?.len();
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len).map_err(io)?;
+    let n = u64::from_le_bytes(len);
+    if n > total.saturating_sub(8) || n > 100 << 20 {
+        return Err(format(format!("header of {n} bytes in a file of {total}")));
+    }
+    let mut head = vec![0u8; n as usize];
+    f.read_exact(&mut head).map_err(io)?;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&head).map_err(|e| format(format!("header: {e}")))?;
+    let mut out = BTreeMap::new();
+    for (name, entry) in header
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__" && keep(k))
+    {
+        let bad = || format(format!("tensor {name}: malformed header entry {entry}"));
+        let dtype: Dtype = serde_json::from_value(entry["dtype"].clone()).map_err(|_| bad())?;
+        let shape: Vec<usize> =
+            serde_json::from_value(entry["shape"].clone()).map_err(|_| bad())?;
+        let [start, end]: [u64; 2] =
+            serde_json::from_value(entry["data_offsets"].clone()).map_err(|_| bad())?;
+        let elems = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(bad)?;
+        let width: u64 = match dtype {
+            Dtype::F32 => 4,
+            Dtype::BF16 | Dtype::F16 => 2,
+            other => {
+                return Err(NnError::Dtype {
+                    path: p.clone(),
+                    name: name.clone(),
+                    dtype: format!("{other:?}"),
+                });
+            }
+        };
+        if end < start || end - start != elems as u64 * width || 8 + n + end > total {
+            return Err(bad());
+        }
+        let mut data = vec![0u8; (end - start) as usize];
+        f.seek(SeekFrom::Start(8 + n + start)).map_err(io)?;
+        f.read_exact(&mut data).map_err(io)?;
+        let (values, dtype) = decode(dtype, &data, &p, name)?;
+        out.insert(
+            name.clone(),
+            TensorIn {
+                shape,
+                values,
+                dtype,
+            },
+        );
+    }
+    Ok(out)
 }
 
 /// IEEE half precision to f32, exactly (subnormals, infinities and NaN included).

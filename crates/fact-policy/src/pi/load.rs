@@ -27,14 +27,15 @@ use crate::layer::AttnWeights;
 /// SigLIP So400m/14's head width: the head count is the width over it.
 pub const SIGLIP_HEAD_DIM: usize = 72;
 
-const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model.";
-const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
-const LM: &str = "paligemma_with_expert.paligemma.model.language_model.";
-const EXPERT: &str = "paligemma_with_expert.gemma_expert.model.";
+pub(super) const VISION: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model.";
+pub(super) const PROJECTOR: &str =
+    "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+pub(super) const LM: &str = "paligemma_with_expert.paligemma.model.language_model.";
+pub(super) const EXPERT: &str = "paligemma_with_expert.gemma_expert.model.";
 /// Tensors a checkpoint may hold that pi0.5's action sampling never reads: the language
 /// models' output heads and PaliGemma's final norm (the prefix's last hidden states feed
 /// nothing).
-const UNUSED: [&str; 3] = [
+pub(super) const UNUSED: [&str; 3] = [
     "paligemma_with_expert.paligemma.lm_head.weight",
     "paligemma_with_expert.gemma_expert.lm_head.weight",
     "paligemma_with_expert.paligemma.model.language_model.norm.weight",

@@ -11,12 +11,16 @@
 
 pub mod load;
 pub mod model;
+pub mod policy;
 pub mod processor;
+pub mod save;
 pub mod siglip;
 
 pub use load::{PiCheckpoint, PiLayout, load_pi};
 pub use model::{PiInput, PiModel};
+pub use policy::{FACT_JSON, FORCE_FILE, PiMeta, PiPolicy};
 pub use processor::{FeatureNorm, NormKind, PiProcessor, prepare_image};
+pub use save::save_pi_weights;
 pub use siglip::{Siglip, SiglipConfig};
 
 use crate::config::AttentionConfig;

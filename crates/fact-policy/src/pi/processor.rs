@@ -104,8 +104,8 @@ impl NormKind {
         })
     }
 
-    /// The statistics it reads, low then high.
-    fn stats(self) -> Option<(&'static str, &'static str)> {
+    /// The statistics it reads, low then high (`None` for identity).
+    pub fn stats(self) -> Option<(&'static str, &'static str)> {
         match self {
             Self::Identity => None,
             Self::MeanStd => Some(("mean", "std")),
@@ -179,6 +179,7 @@ impl FeatureNorm {
 }
 
 /// The pi0 / pi0.5 processor of a checkpoint folder.
+#[derive(Clone)]
 pub struct PiProcessor {
     tokenizer: tokenizers::Tokenizer,
     /// Which model's prompt (pi0.5 writes the state into it, pi0 only the task).
@@ -363,6 +364,40 @@ impl PiProcessor {
             state,
             action,
             pad_id,
+        })
+    }
+
+    /// The same processor with the state's and the actions' statistics taken from `stats`
+    /// (LeRobot's names: `observation.state.q01`, `action.mean`, ...), each feature keeping its
+    /// normalisation mode: what LeRobot does when it post-trains a checkpoint on a new dataset.
+    pub fn with_stats(
+        &self,
+        stats: &std::collections::BTreeMap<String, Vec<f32>>,
+    ) -> Result<Self, PolicyError> {
+        let renorm = |f: &FeatureNorm, key: &str| -> Result<FeatureNorm, PolicyError> {
+            let Some((lo, hi)) = f.kind.stats() else {
+                return Ok(f.clone());
+            };
+            let get = |q: &str| {
+                stats
+                    .get(&format!("{key}.{q}"))
+                    .cloned()
+                    .ok_or_else(|| PolicyError::Stats {
+                        field: format!("{key}.{q}"),
+                        message: "missing from the dataset's statistics".into(),
+                    })
+            };
+            Ok(FeatureNorm {
+                kind: f.kind,
+                lo: get(lo)?,
+                hi: get(hi)?,
+                eps: f.eps,
+            })
+        };
+        Ok(Self {
+            state: renorm(&self.state, "observation.state")?,
+            action: renorm(&self.action, "action")?,
+            ..self.clone()
         })
     }
 
