@@ -6,6 +6,7 @@ pub mod augment;
 pub mod config;
 mod error;
 pub mod optim;
+pub mod pi;
 pub mod synthetic;
 pub mod trainer;
 
@@ -80,13 +81,17 @@ pub fn fit_to_data(config: &mut TrainConfig) -> Result<(), TrainError> {
     config.policy_config().map(|_| ())
 }
 
-/// Opens the datasets and checks them against the policy's shapes.
-fn lerobot_source(
+/// Open LeRobot datasets `paths` through `features`, every camera kept at `image_size` when
+/// given, checked against the widths a policy expects (`want`: state, action, cameras) and,
+/// when it reads force (`force`: the method's label), for an F/T feature. Errors name the
+/// dataset and what does not fit.
+pub fn open_datasets(
     paths: &[String],
     features: &fact_data::FeatureMap,
-    policy: &fact_policy::PolicyConfig,
-    goals: Option<GoalsOf<'_>>,
-) -> Result<Arc<dyn SampleSource>, TrainError> {
+    image_size: Option<usize>,
+    want: Option<(usize, usize, usize)>,
+    force: Option<&str>,
+) -> Result<Vec<Arc<fact_data::Dataset>>, TrainError> {
     if paths.is_empty() {
         return Err(TrainError::Config {
             path: "source.paths".into(),
@@ -95,17 +100,15 @@ fn lerobot_source(
     }
     let mut datasets = Vec::new();
     for p in paths {
-        // Video frames are kept at the policy's size: resized once, not every epoch.
-        let size = Some(policy.vision.image_size);
-        let ds = fact_data::Dataset::open_sized(std::path::Path::new(p), features, size).map_err(
-            |e| TrainError::Config {
+        let ds = fact_data::Dataset::open_sized(std::path::Path::new(p), features, image_size)
+            .map_err(|e| TrainError::Config {
                 path: p.clone(),
                 message: e.to_string(),
-            },
-        )?;
-        let want = (policy.state_dim, policy.action_dim, policy.vision.cameras);
+            })?;
         let got = (ds.state_dim(), ds.action_dim(), ds.cameras());
-        if want != got {
+        if let Some(want) = want
+            && want != got
+        {
             return Err(TrainError::Config {
                 path: p.clone(),
                 message: format!(
@@ -114,21 +117,44 @@ fn lerobot_source(
                 ),
             });
         }
-        if policy.force.enabled() && !ds.has_wrench() {
+        if let Some(method) = force
+            && !ds.has_wrench()
+        {
             return Err(TrainError::Config {
                 path: p.clone(),
                 message: format!(
-                    "the dataset has no F/T feature ({}), and the {} force method reads one: train a force-free method on it, or name its F/T feature in the source's `features.wrench`",
+                    "the dataset has no F/T feature ({}), and the {method} force method reads one: train a force-free method on it, or name its F/T feature in the source's `features.wrench`",
                     features.wrench.as_deref().map_or_else(
                         || format!("no `{}`", fact_core::keys::WRENCH),
                         |k| format!("`{k}`")
                     ),
-                    policy.force.label()
                 ),
             });
         }
         datasets.push(Arc::new(ds));
     }
+    Ok(datasets)
+}
+
+/// Opens the datasets and checks them against the policy's shapes.
+fn lerobot_source(
+    paths: &[String],
+    features: &fact_data::FeatureMap,
+    policy: &fact_policy::PolicyConfig,
+    goals: Option<GoalsOf<'_>>,
+) -> Result<Arc<dyn SampleSource>, TrainError> {
+    // Video frames are kept at the policy's size: resized once, not every epoch.
+    let datasets = open_datasets(
+        paths,
+        features,
+        Some(policy.vision.image_size),
+        Some((policy.state_dim, policy.action_dim, policy.vision.cameras)),
+        policy
+            .force
+            .enabled()
+            .then(|| policy.force.label())
+            .as_deref(),
+    )?;
     let places = match goals {
         Some(goals) => Some(
             datasets

@@ -26,6 +26,16 @@ pub fn global_norm(grads: &[Option<Vec<f32>>]) -> f64 {
         .sqrt()
 }
 
+/// The factor that clips a gradient of global norm `norm` to `o.grad_clip` (1 when it is
+/// within it or clipping is off).
+pub fn clip_scale(o: &OptimConfig, norm: f64) -> f64 {
+    if o.grad_clip > 0.0 && norm > o.grad_clip {
+        o.grad_clip / (norm + 1e-6)
+    } else {
+        1.0
+    }
+}
+
 /// Moment buffers, one per parameter (empty until the parameter first gets a gradient).
 #[derive(Debug, Clone, Default)]
 pub struct AdamState {

@@ -80,6 +80,32 @@ pub struct StepReport {
     pub force_aux_loss: Option<f32>,
 }
 
+/// Each flow time's tau bin, `[k/10, (k+1)/10)`.
+pub(crate) fn tau_bins(tau: &[f32]) -> Vec<usize> {
+    tau.iter()
+        .map(|t| ((t * TAU_BINS as f32) as usize).min(TAU_BINS - 1))
+        .collect()
+}
+
+/// The mean loss of each tau bin's samples (None where empty) and each bin's share of the
+/// batch ([`StepReport::bin_loss`], [`StepReport::tau_share`]).
+pub(crate) fn bin_losses(bins: &[usize], per_sample: &[f32]) -> (Vec<Option<f32>>, Vec<f32>) {
+    let mut sum = [0.0f32; TAU_BINS];
+    let mut n = [0usize; TAU_BINS];
+    for (k, l) in bins.iter().zip(per_sample) {
+        sum[*k] += l;
+        n[*k] += 1;
+    }
+    let b = bins.len().max(1) as f32;
+    (
+        sum.iter()
+            .zip(&n)
+            .map(|(s, n)| (*n > 0).then(|| s / *n as f32))
+            .collect(),
+        n.iter().map(|n| *n as f32 / b).collect(),
+    )
+}
+
 /// The summed (over the samples) mean squared error of `pred` `(batch, horizon *
 /// action_dim)` against the targets' normalised chunks over their valid steps among the
 /// first `steps` (None: all) and the action dimensions `dims` (None: all of them).
@@ -218,7 +244,7 @@ impl Start {
     }
 }
 
-fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
+pub(crate) fn io_err(path: &Path) -> impl Fn(std::io::Error) -> TrainError + '_ {
     move |e| TrainError::Io {
         path: path.display().to_string(),
         source: e,
@@ -633,11 +659,7 @@ impl Trainer {
         if !loss.is_finite() {
             return Err(self.non_finite(format!("loss became {loss}")));
         }
-        let bins: Vec<usize> = targets
-            .tau
-            .iter()
-            .map(|t| ((t * TAU_BINS as f32) as usize).min(TAU_BINS - 1))
-            .collect();
+        let bins = tau_bins(&targets.tau);
         let diag = self.config.diag_every > 0
             && self.step.is_multiple_of(self.config.diag_every)
             && !self.pretraining();
@@ -647,18 +669,7 @@ impl Trainer {
         } else {
             (None, None)
         };
-        let mut bin_loss = [0.0f32; TAU_BINS];
-        let mut bin_n = [0usize; TAU_BINS];
-        for (k, l) in bins.iter().zip(&per_sample) {
-            bin_loss[*k] += l;
-            bin_n[*k] += 1;
-        }
-        let bin_loss = bin_loss
-            .iter()
-            .zip(&bin_n)
-            .map(|(s, n)| (*n > 0).then(|| s / *n as f32))
-            .collect();
-        let tau_share = bin_n.iter().map(|n| *n as f32 / b as f32).collect();
+        let (bin_loss, tau_share) = bin_losses(&bins, &per_sample);
 
         let grad_norm = global_norm(&grads);
         if !grad_norm.is_finite() {
@@ -666,11 +677,7 @@ impl Trainer {
             return Err(self.non_finite(format!("gradient norm became {grad_norm}")));
         }
         let o = &self.config.optim;
-        let clip_scale = if o.grad_clip > 0.0 && grad_norm > o.grad_clip {
-            o.grad_clip / (grad_norm + 1e-6)
-        } else {
-            1.0
-        };
+        let clip_scale = crate::optim::clip_scale(o, grad_norm);
         // The schedule runs over the pretraining steps, then again over the rest.
         let lr = match self.config.force_pretrain {
             Some(n) if self.step < n => learning_rate(o, self.step, n),

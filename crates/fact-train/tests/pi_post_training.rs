@@ -174,3 +174,173 @@ fn fact_post_training_on_a_loaded_pi05_base_lowers_the_loss() {
         .collect();
     assert_eq!(frozen_before, frozen_after);
 }
+
+/// A small LeRobot dataset of the tiny fixture's data shapes (two cameras, here 24 x 32;
+/// state 8; action 7; F/T windows), whose actions follow the state, written by fact's writer.
+fn write_dataset(root: &Path) {
+    use fact_core::{ForceWindow, Image};
+    use fact_data::{DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
+    let spec = DatasetSpec {
+        fps: 15,
+        image_size: [24, 32],
+        state_names: (0..8).map(|i| format!("s{i}")).collect(),
+        action_names: (0..7).map(|i| format!("a{i}")).collect(),
+        simulator: None,
+        recording: None,
+        video: false,
+    };
+    let w = DatasetWriter::create(root, spec).unwrap();
+    for e in 0..2 {
+        let frames = (0..14)
+            .map(|f| {
+                let x = (f as f32 / 13.0) * if e == 0 { 1.0 } else { -1.0 };
+                Frame {
+                    images: (0..2)
+                        .map(|c| {
+                            Image::new(
+                                24,
+                                32,
+                                (0..24 * 32 * 3)
+                                    .map(|k| ((k * 5 + 9 * f + 40 * c + 70 * e) % 256) as u8)
+                                    .collect(),
+                            )
+                            .unwrap()
+                        })
+                        .collect(),
+                    state: (0..8).map(|i| x * (i as f32 + 1.0) * 0.1).collect(),
+                    wrench: ForceWindow(
+                        (0..WINDOW_LEN * WRENCH_DIM)
+                            .map(|k| x * 3.0 + (k % 6) as f32 * 0.2)
+                            .collect(),
+                    ),
+                    action: (0..7).map(|i| x * 0.02 * (i as f32 - 3.0)).collect(),
+                }
+            })
+            .collect();
+        let ep = EpisodeRecord {
+            task: "insert the key".into(),
+            frames,
+            success: true,
+            failure: None,
+            seed: e,
+        };
+        w.stage(e as usize, &ep).unwrap();
+    }
+    w.finalize().unwrap();
+}
+
+fn pi_config(data: &Path, steps: u64) -> fact_train::TrainConfig {
+    let mut c = fact_train::TrainConfig::from_toml(&format!(
+        r#"
+steps = {steps}
+batch_size = 4
+seed = 3
+checkpoint_every = 5
+log_every = 1
+[policy.force.method.fact]
+[schedule]
+kind = "logit_normal"
+m = 1.5
+s = 1.0
+[optim]
+lr = 3e-3
+warmup_steps = 2
+[source]
+kind = "lerobot"
+paths = ["{}"]
+"#,
+        data.display()
+    ))
+    .unwrap();
+    c.lora = Some(LoraConfig {
+        rank: 4,
+        alpha: 8.0,
+    });
+    c
+}
+
+#[test]
+fn post_training_a_lerobot_pi05_folder_on_a_lerobot_dataset_learns_resumes_and_exports() {
+    use fact_policy::pi::PiPolicy;
+    use fact_train::pi::{PI_STATE_FILE, PiTrainer};
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    write_dataset(&data);
+    let kind = DeviceKind::Flex;
+
+    // One run of 30 steps straight.
+    let a = tmp.path().join("a");
+    let mut t = PiTrainer::new(pi_config(&data, 30), &fixture(), &a, kind, false).unwrap();
+    let mut losses = Vec::new();
+    t.run(&mut |r| losses.push(r.loss)).unwrap();
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let (first, last) = (mean(&losses[..8]), mean(&losses[22..]));
+    eprintln!("pi0.5 + FACT post-training loss {first} -> {last}");
+    assert!(last < 0.7 * first, "{losses:?}");
+    let policy_dir = t.export().unwrap();
+
+    // The same run killed after 12 steps (its last state at step 10) and resumed ends in the
+    // same bytes.
+    let b = tmp.path().join("b");
+    let mut t = PiTrainer::new(pi_config(&data, 30), &fixture(), &b, kind, false).unwrap();
+    for _ in 0..12 {
+        t.train_step().unwrap();
+    }
+    drop(t);
+    assert!(
+        PiTrainer::new(pi_config(&data, 30), &fixture(), &b, kind, false).is_err(),
+        "a folder with a run is not started over without --resume"
+    );
+    let mut t = PiTrainer::new(pi_config(&data, 30), &fixture(), &b, kind, true).unwrap();
+    assert_eq!(t.step(), 10);
+    t.run(&mut |_| {}).unwrap();
+    assert!(
+        std::fs::read(a.join(PI_STATE_FILE)).unwrap()
+            == std::fs::read(b.join(PI_STATE_FILE)).unwrap(),
+        "the resumed run's state differs from the straight run's"
+    );
+    let metrics = fact_train::read_metrics(&b.join(fact_train::trainer::METRICS_FILE)).unwrap();
+    assert_eq!(
+        metrics.iter().map(|r| r.step).collect::<Vec<_>>(),
+        (1..=30).collect::<Vec<_>>()
+    );
+
+    // The exported folder is a pi0.5 checkpoint folder with FACT on top: it loads and acts.
+    let dev = device(kind, false);
+    let p = PiPolicy::load(&policy_dir, &dev).unwrap();
+    assert!(p.meta().force.enabled());
+    assert_eq!((p.meta().state_dim, p.meta().action_dim), (8, 7));
+    let ds = fact_data::Dataset::open(&data).unwrap();
+    let src = fact_data::LeRobotSource::new(vec![std::sync::Arc::new(ds)], p.config().chunk);
+    let s = fact_core::SampleSource::get(&src, 5).unwrap();
+    let chunk = p.predict(&s.observation, 1).unwrap();
+    assert_eq!((chunk.horizon, chunk.action_dim), (p.config().chunk, 7));
+    assert!(chunk.data.iter().all(|x| x.is_finite()));
+    // LeRobot's names, and the processor's statistics are the dataset's.
+    let (base, _) =
+        fact_nn::params::read_safetensors(&fixture().join("model.safetensors")).unwrap();
+    let (got, _) =
+        fact_nn::params::read_safetensors(&policy_dir.join("model.safetensors")).unwrap();
+    assert_eq!(
+        base.keys().collect::<Vec<_>>(),
+        got.keys().collect::<Vec<_>>()
+    );
+    let changed = got
+        .iter()
+        .filter(|(k, v)| v.values != base[*k].values)
+        .count();
+    assert!(
+        changed > 0,
+        "the merged adapters and trained projections were saved"
+    );
+    let stats = p.processor().action.clone();
+    let actions: Vec<f32> = (0..fact_core::SampleSource::len(&src))
+        .map(|i| fact_core::SampleSource::get(&src, i).unwrap().actions.data[0])
+        .collect();
+    let lo = actions.iter().copied().fold(f32::INFINITY, f32::min);
+    assert!(
+        stats.lo[0] >= lo - 1e-6 && stats.lo[0] < 0.0,
+        "{:?}",
+        stats.lo
+    );
+}
