@@ -30,6 +30,14 @@ pub fn run_training(
     } else {
         Trainer::new(config, source, out, kind)?
     };
+    let bar = step_bar(steps, label, trainer.step());
+    trainer.run(&mut |r| show_step(&bar, r))?;
+    bar.finish_and_clear();
+    Ok(trainer)
+}
+
+/// The progress bar of a training run of `steps` steps, at `done`.
+fn step_bar(steps: u64, label: &str, done: u64) -> ProgressBar {
     let bar = ProgressBar::new(steps);
     bar.set_style(
         ProgressStyle::with_template(
@@ -38,11 +46,34 @@ pub fn run_training(
         .expect("valid template"),
     );
     bar.set_prefix(label.to_string());
-    bar.set_position(trainer.step());
-    trainer.run(&mut |r| {
-        bar.set_position(r.step);
-        bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
-    })?;
+    bar.set_position(done);
+    bar
+}
+
+fn show_step(bar: &ProgressBar, r: &fact_train::StepReport) {
+    bar.set_position(r.step);
+    bar.set_message(format!("loss {:.4}  {:.2} steps/s", r.loss, r.steps_per_s));
+}
+
+/// Post-train the pi0.5 / pi0 checkpoint folder `init` on the config's LeRobot datasets
+/// ([`fact_train::pi::PiTrainer`]), the run in `out` (resumed from its state with `resume`),
+/// the policy exported to `<out>/policy/` at the end; returns that folder.
+pub fn run_pi_training(
+    config: TrainConfig,
+    init: &Path,
+    out: &Path,
+    kind: DeviceKind,
+    resume: bool,
+    label: &str,
+) -> Result<std::path::PathBuf> {
+    let steps = config.steps;
+    let mut trainer = fact_train::pi::PiTrainer::new(config, init, out, kind, resume)?;
+    tracing::info!("training data: {}", trainer.source().describe());
+    if resume {
+        tracing::info!("resumed {} at step {}", out.display(), trainer.step());
+    }
+    let bar = step_bar(steps, label, trainer.step());
+    trainer.run(&mut |r| show_step(&bar, r))?;
     bar.finish_and_clear();
-    Ok(trainer)
+    Ok(trainer.export()?)
 }

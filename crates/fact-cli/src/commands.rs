@@ -230,7 +230,10 @@ struct TrainArgs {
     /// Draw the loss curves to <out>/metrics.png at the end.
     #[arg(long)]
     plot: bool,
-    /// Start from this base checkpoint (matching weights copied, base statistics kept).
+    /// Start from this base checkpoint (matching weights copied, base statistics kept), or
+    /// post-train a pi0.5 / pi0 checkpoint folder (LeRobot's layout: `model.safetensors`,
+    /// `config.json`, its processor files and `tokenizer.json`) on the config's LeRobot
+    /// datasets, with --lora; the result goes to <out>/policy/.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Start the image encoder from this file (`fact probe localise --save-encoder`), the rest
@@ -559,12 +562,27 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
             "action_norm": format!("{:?}", p.action.kind)}),
         Err(e) => serde_json::json!({"error": e.to_string()}),
     };
+    // fact's own part of a folder it post-trained: the cameras and the force method.
+    let meta_path = dir.join(fact_policy::pi::FACT_JSON);
+    let meta: Option<fact_policy::pi::PiMeta> = if meta_path.exists() {
+        let text = std::fs::read_to_string(&meta_path)
+            .with_context(|| format!("reading {}", meta_path.display()))?;
+        Some(
+            serde_json::from_str(&text)
+                .with_context(|| format!("{}: not fact's description", meta_path.display()))?,
+        )
+    } else {
+        None
+    };
     if json {
         let p = counts_json(&parts);
         println!(
             "{}",
             serde_json::to_string_pretty(&serde_json::json!({
                 "checkpoint": dir.display().to_string(),
+                "fact": meta.as_ref().map(|m| serde_json::json!({"cameras": m.cameras,
+                    "state_dim": m.state_dim, "action_dim": m.action_dim,
+                    "force": m.force.label()})),
                 "variant": c.variant.name(),
                 "layout": layout,
                 "dtype": ck.dtype,
@@ -633,6 +651,20 @@ fn pi_checkpoint_info(dir: &Path, json: bool) -> Result<ExitCode> {
             p.action.kind
         ),
         Err(e) => println!("processor: not usable ({e})"),
+    }
+    if let Some(m) = &meta {
+        println!(
+            "post-trained by fact: cameras {}, state {}, actions {}, force {}{}",
+            m.cameras.join(", "),
+            m.state_dim,
+            m.action_dim,
+            m.force.label(),
+            if m.force.enabled() {
+                format!(" ({})", fact_policy::pi::FORCE_FILE)
+            } else {
+                String::new()
+            }
+        );
     }
     println!("{:<18} {:>15}", "module", "parameters");
     for (k, n) in &parts {
@@ -811,6 +843,45 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         )
     });
     let kind = a.device.device;
+    if let Some(init) = config.init.clone().map(PathBuf::from)
+        && fact_train::pi::is_pi_checkpoint(&init)
+    {
+        if pretrain {
+            bail!(
+                "{}: a pi0.5 / pi0 checkpoint is a pretrained base already; post-train it with `fact train --init`",
+                init.display()
+            );
+        }
+        if a.overwrite {
+            for name in [
+                fact_train::pi::PI_STATE_FILE,
+                fact_train::trainer::METRICS_FILE,
+            ] {
+                let p = out.join(name);
+                if p.exists() {
+                    std::fs::remove_file(&p)
+                        .with_context(|| format!("removing {}", p.display()))?;
+                }
+            }
+        }
+        let policy =
+            fact_bench::train::run_pi_training(config, &init, &out, kind, a.resume, "train")?;
+        println!(
+            "policy:     {} (serve it with `fact serve --checkpoint {}`)",
+            policy.display(),
+            policy.display()
+        );
+        println!(
+            "metrics:    {}",
+            out.join(fact_train::trainer::METRICS_FILE).display()
+        );
+        if a.plot {
+            let png = out.join("metrics.png");
+            plot_metrics(&out, &png)?;
+            println!("plot:       {}", png.display());
+        }
+        return Ok(ExitCode::SUCCESS);
+    }
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }

@@ -11,15 +11,18 @@ use clap::Args;
 use fact_core::{Actor, ForceWindow, HISTORY_LEN, Image, Observation, TaskId};
 use fact_eval::run_episode_traced;
 use fact_nn::DeviceKind;
+use fact_policy::pi::PiPolicy;
 use fact_policy::{NormStats, Policy, PolicyConfig, PolicyModel, load_policy};
 use fact_serve::runner::{self, Cameras, ForceSensor, Outcome, Robot, RunnerConfig, Spread};
-use fact_serve::{Client, ObservationKeys, ServeConfig, ServeError, Server};
+use fact_serve::{Client, ObservationKeys, ServeConfig, ServeError, ServedPolicy, Server};
 use fact_sim::{Env, EnvConfig, SimError, Status};
 
 /// `fact serve` settings.
 #[derive(Debug, Args)]
 pub struct ServeArgs {
-    /// Policy checkpoint.
+    /// Policy checkpoint: fact's `checkpoint.safetensors`, or a pi0.5 / pi0 checkpoint folder
+    /// (LeRobot's layout, e.g. `lerobot/pi05_base` downloaded, or the `policy/` folder of
+    /// `fact train --init <folder>`).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Interface to listen on.
@@ -31,7 +34,9 @@ pub struct ServeArgs {
     /// Require `Authorization: Api-Key <KEY>` on connect.
     #[arg(long)]
     pub api_key: Option<String>,
-    /// Image keys in the model's camera order (repeat or comma-separate).
+    /// Image keys in the model's camera order (repeat or comma-separate); default
+    /// `observation/image,observation/wrist_image`, for a pi0.5 / pi0 folder its camera
+    /// features' names.
     #[arg(long, value_delimiter = ',')]
     pub image_key: Vec<String>,
     /// State key.
@@ -76,8 +81,18 @@ fn load(checkpoint: &std::path::Path, device: DeviceKind) -> Result<Policy> {
 
 /// `fact serve`.
 pub fn serve(a: ServeArgs) -> Result<ExitCode> {
-    let policy = load(&a.checkpoint, a.device.device)?;
-    let c = policy.config().clone();
+    // A pi0.5 / pi0 checkpoint folder (LeRobot's, or one fact post-trained), or fact's own file.
+    let pi = fact_train::pi::is_pi_checkpoint(&a.checkpoint);
+    let (policy, cameras): (Box<dyn ServedPolicy>, Option<Vec<String>>) = if pi {
+        let device = fact_nn::device(a.device.device, false);
+        let p = PiPolicy::load(&a.checkpoint, &device)
+            .with_context(|| format!("loading {}", a.checkpoint.display()))?;
+        let cameras = p.meta().cameras.clone();
+        (Box::new(p), Some(cameras))
+    } else {
+        (Box::new(load(&a.checkpoint, a.device.device)?), None)
+    };
+    let spec = policy.spec();
     let mut keys = ObservationKeys {
         state: a.state_key,
         wrench: a.wrench_key,
@@ -87,6 +102,9 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
     };
     if !a.image_key.is_empty() {
         keys.images = a.image_key;
+    } else if let Some(cameras) = cameras {
+        // A LeRobot checkpoint's cameras by their feature names (`observation.images.base_0_rgb`).
+        keys.images = cameras;
     }
     let config = ServeConfig {
         keys,
@@ -105,7 +123,11 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
             std::time::Duration::from_secs_f64(a.idle_timeout)
         },
         max_handshakes: a.max_handshakes.max(1),
-        action_frame: fact_bench::eval::action_frame_of(&a.checkpoint)?,
+        action_frame: if pi {
+            fact_core::ActionFrame::Measured
+        } else {
+            fact_bench::eval::action_frame_of(&a.checkpoint)?
+        },
         ..ServeConfig::default()
     };
     let addr = format!("{}:{}", a.host, a.port);
@@ -113,9 +135,9 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
     eprintln!(
         "serving {} ({} force, horizon {}, {} actions) on ws://{} (health: http://{}/healthz){}",
         a.checkpoint.display(),
-        c.force.label(),
-        c.horizon,
-        c.action_dim,
+        spec.force,
+        spec.horizon,
+        spec.action_dim,
         server.local_addr(),
         server.local_addr(),
         if config.api_key.is_some() {

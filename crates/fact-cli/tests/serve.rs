@@ -175,3 +175,76 @@ fn a_remote_episode_ends_as_the_in_process_one_and_the_runner_drives_the_sim() {
     let (ok, _, err) = fact(&["run", "--server", "ws://127.0.0.1:1", "--task", "button"]);
     assert!(!ok && err.contains("ws://127.0.0.1:1"), "{err}");
 }
+
+/// The README's path for the real pi0.5: post-train a LeRobot checkpoint folder (the tiny
+/// parity fixture standing in for `lerobot/pi05_base`) with FACT and LoRA on a LeRobot
+/// dataset, read back what was written, serve it and drive an episode with it.
+#[test]
+fn train_post_trains_a_lerobot_pi05_folder_and_writes_a_servable_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let d = data.to_str().unwrap();
+    let (ok, _, err) = fact(&["collect", "--task", "key", "--episodes", "2", "--out", d]);
+    assert!(ok, "{err}");
+    let config = tmp.path().join("post.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "steps = 4\nbatch_size = 2\nlog_every = 1\n[policy.force.method.fact]\n\
+             [schedule]\nkind = \"logit_normal\"\nm = 1.5\ns = 1.0\n\
+             [source]\nkind = \"lerobot\"\npaths = [\"{d}\"]\n"
+        ),
+    )
+    .unwrap();
+    let base = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fact-policy/tests/fixtures/lerobot_pi05_tiny");
+    let run = tmp.path().join("run");
+    let args = [
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--init",
+        base.to_str().unwrap(),
+        "--out",
+        run.to_str().unwrap(),
+    ];
+    let (ok, _, err) = fact(&args);
+    assert!(!ok && err.contains("--lora"), "LoRA is asked for: {err}");
+    let (ok, out, err) = fact(&[&args[..], &["--lora", "4"]].concat());
+    assert!(ok, "{err}");
+    assert!(out.contains("fact serve --checkpoint"), "{out}");
+    let policy = run.join("policy");
+    let (ok, out, err) = fact(&["model", "info", "--checkpoint", policy.to_str().unwrap()]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains(
+            "post-trained by fact: cameras observation.images.exterior, observation.images.wrist, \
+             state 14, actions 7, force fact"
+        ),
+        "{out}"
+    );
+    assert!(out.contains("states of 14 (Quantiles)"), "{out}");
+    // A second run in the same folder is refused without --resume or --overwrite.
+    let (ok, _, err) = fact(&[&args[..], &["--lora", "4"]].concat());
+    assert!(!ok && err.contains("--resume"), "{err}");
+
+    // Served, it drives a simulated episode over the websocket (the cameras rendered at the
+    // training data's 64 px; the model resizes them to its own).
+    let (_server, addr) = serve(policy.to_str().unwrap());
+    let url = format!("ws://{addr}");
+    let (ok, out, err) = fact(&[
+        "run",
+        "--server",
+        &url,
+        "--task",
+        "key",
+        "--timeout",
+        "1",
+        "--image-size",
+        "64",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert!(v["calls"].as_u64().unwrap() >= 1, "{v}");
+}

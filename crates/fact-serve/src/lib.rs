@@ -21,4 +21,4 @@ pub use client::{Client, ServerInfo};
 pub use error::ServeError;
 pub use protocol::{ModelSpec, ObservationKeys, Session, Timing};
 #[cfg(feature = "server")]
-pub use server::{ServeConfig, Server, ServerHandle};
+pub use server::{ServeConfig, ServedPolicy, Server, ServerHandle};

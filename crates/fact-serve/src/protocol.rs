@@ -127,6 +127,9 @@ pub struct ModelSpec {
     pub uses_force: bool,
     /// The force method's name.
     pub force: String,
+    /// What the actions are, for the metadata's `action_space` (none: fact's simulated
+    /// Franka's 15 Hz pose steps and gripper).
+    pub actions: Option<String>,
 }
 
 impl ModelSpec {
@@ -140,6 +143,7 @@ impl ModelSpec {
             action_dim: 7,
             uses_force: true,
             force: "fact".into(),
+            actions: None,
         }
     }
 
@@ -154,6 +158,7 @@ impl ModelSpec {
             action_dim: c.action_dim,
             uses_force: c.force.enabled(),
             force: c.force.label(),
+            actions: None,
         }
     }
 }
@@ -222,16 +227,18 @@ pub fn metadata(
         ("action_dim", Value::from(spec.action_dim as u64)),
         (
             "action_space",
-            text(&format!(
-                "per 15 Hz step: dx dy dz (m) and d-alpha (axis-angle, rad) in the robot base \
-                 frame, the translation relative to the {}, the rotation to the reference \
-                 orientation, then gripper",
-                match action_frame {
-                    fact_core::ActionFrame::Reference =>
-                        "commanded reference (a delta of the target pose)",
-                    fact_core::ActionFrame::Measured => "measured pose",
-                }
-            )),
+            text(&spec.actions.clone().unwrap_or_else(|| {
+                format!(
+                    "per 15 Hz step: dx dy dz (m) and d-alpha (axis-angle, rad) in the robot \
+                     base frame, the translation relative to the {}, the rotation to the \
+                     reference orientation, then gripper",
+                    match action_frame {
+                        fact_core::ActionFrame::Reference =>
+                            "commanded reference (a delta of the target pose)",
+                        fact_core::ActionFrame::Measured => "measured pose",
+                    }
+                )
+            })),
         ),
         ("action_frame", text(action_frame.name())),
         ("observation", map(obs)),
@@ -550,6 +557,7 @@ mod tests {
             action_dim: 7,
             uses_force: true,
             force: "fact".into(),
+            actions: None,
         }
     }
 

@@ -14,7 +14,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
+use fact_core::{ActionChunk, Observation};
 use fact_policy::Policy;
+use fact_policy::pi::PiPolicy;
 use tungstenite::handshake::server::{ErrorResponse, Request, Response};
 use tungstenite::http::StatusCode;
 use tungstenite::protocol::WebSocketConfig;
@@ -72,11 +74,80 @@ impl Default for ServeConfig {
     }
 }
 
+/// What the server serves: fact's own policies and the real pi0.5 / pi0 alike.
+pub trait ServedPolicy: Send + Sync {
+    /// The shapes a request must fit.
+    fn spec(&self) -> ModelSpec;
+    /// A handle for one client on the same weights, with its own per-episode state.
+    fn fork(&self) -> Box<dyn ServedPolicy>;
+    /// A new episode starts (forget the client's per-episode state).
+    fn reset(&self);
+    /// One action chunk for `obs`, the sampler's noise from `seed`.
+    fn predict(&self, obs: &Observation, seed: u64) -> Result<ActionChunk, ServeError>;
+}
+
+impl ServedPolicy for Box<dyn ServedPolicy> {
+    fn spec(&self) -> ModelSpec {
+        (**self).spec()
+    }
+    fn fork(&self) -> Box<dyn ServedPolicy> {
+        (**self).fork()
+    }
+    fn reset(&self) {
+        (**self).reset();
+    }
+    fn predict(&self, obs: &Observation, seed: u64) -> Result<ActionChunk, ServeError> {
+        (**self).predict(obs, seed)
+    }
+}
+
+impl ServedPolicy for Policy {
+    fn spec(&self) -> ModelSpec {
+        ModelSpec::of(self.config())
+    }
+    fn fork(&self) -> Box<dyn ServedPolicy> {
+        Box::new(Policy::fork(self))
+    }
+    fn reset(&self) {
+        Policy::reset(self);
+    }
+    fn predict(&self, obs: &Observation, seed: u64) -> Result<ActionChunk, ServeError> {
+        Ok(Policy::predict(self, obs, seed)?)
+    }
+}
+
+impl ServedPolicy for PiPolicy {
+    fn spec(&self) -> ModelSpec {
+        let m = self.meta();
+        ModelSpec {
+            cameras: m.cameras.len(),
+            image_size: self.config().vision.image,
+            state_dim: m.state_dim,
+            horizon: self.config().chunk,
+            action_dim: m.action_dim,
+            uses_force: m.force.enabled(),
+            force: m.force.label(),
+            actions: Some(format!(
+                "the training dataset's `action` feature ({} values per step, in its units: \
+                 LeRobot's post-processor applied)",
+                m.action_dim
+            )),
+        }
+    }
+    fn fork(&self) -> Box<dyn ServedPolicy> {
+        Box::new(self.clone())
+    }
+    fn reset(&self) {}
+    fn predict(&self, obs: &Observation, seed: u64) -> Result<ActionChunk, ServeError> {
+        Ok(PiPolicy::predict(self, obs, seed)?)
+    }
+}
+
 /// Longest HTTP request head read.
 const MAX_HEAD: usize = 16 << 10;
 
 struct Shared {
-    policy: Policy,
+    policy: Box<dyn ServedPolicy>,
     spec: ModelSpec,
     config: ServeConfig,
     metadata: Vec<u8>,
@@ -102,8 +173,12 @@ pub struct ServerHandle {
 
 impl Server {
     /// Bind `addr` (e.g. `0.0.0.0:8000`, or port 0 for any free port) to serve `policy`.
-    pub fn bind(addr: &str, policy: Policy, config: ServeConfig) -> Result<Server, ServeError> {
-        let spec = ModelSpec::of(policy.config());
+    pub fn bind(
+        addr: &str,
+        policy: impl ServedPolicy + 'static,
+        config: ServeConfig,
+    ) -> Result<Server, ServeError> {
+        let spec = policy.spec();
         config.keys.validate(spec.cameras)?;
         if config.max_message_bytes < 1024 {
             return Err(ServeError::Config {
@@ -129,7 +204,7 @@ impl Server {
         Ok(Server {
             listener,
             shared: Arc::new(Shared {
-                policy,
+                policy: Box::new(policy),
                 spec,
                 config,
                 metadata,

@@ -91,3 +91,88 @@ fn the_pypi_openpi_client_drives_the_server_unchanged() {
     };
     assert_eq!(remote, local.predict(&obs, 7).unwrap().data);
 }
+
+/// The real pi0.5 (the tiny LeRobot checkpoint of fact-policy's parity tests) with FACT on
+/// top, its force weights moved off zero so the F/T stream matters, served to the same
+/// unchanged client: the first chunk equals the in-process policy's.
+#[test]
+fn the_pypi_openpi_client_drives_a_served_pi05_with_fact() {
+    use fact_nn::params::{param_values, set_param_values};
+    use fact_policy::ForceConfig;
+    use fact_policy::pi::{PiPolicy, PiProcessor, load_pi, policy::prefix_len};
+    let python = venv();
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../fact-policy/tests/fixtures/lerobot_pi05_tiny");
+    let dev = fact_nn::device(fact_nn::DeviceKind::Flex, false);
+    let ck = load_pi(&dir, &dev).unwrap();
+    let processor = PiProcessor::load(&dir).unwrap();
+    let mut meta = PiPolicy::load(&dir, &dev).unwrap().meta().clone();
+    meta.force = ForceConfig {
+        method: "fact".parse().unwrap(),
+        noise: false,
+    };
+    let n = prefix_len(&ck.config, meta.cameras.len(), &processor);
+    let mut model = ck.model.with_force(&ck.config, &meta.force, n, 3).unwrap();
+    let force = model.force.take().unwrap();
+    let moved: Vec<Vec<f32>> = param_values(&force)
+        .into_iter()
+        .enumerate()
+        .map(|(i, v)| {
+            v.into_iter()
+                .enumerate()
+                .map(|(k, x)| x + 0.1 * (((i * 31 + k * 7) % 13) as f32 / 6.0 - 1.0))
+                .collect()
+        })
+        .collect();
+    model.force = Some(set_param_values(force, &moved));
+    let local = PiPolicy::new(ck.config, model, processor, meta, &dir, &dev).unwrap();
+    let server = Server::bind(
+        "127.0.0.1:0",
+        local.clone(),
+        ServeConfig {
+            api_key: Some("k3y".into()),
+            keys: fact_serve::ObservationKeys {
+                images: local.meta().cameras.clone(),
+                ..Default::default()
+            },
+            ..Default::default()
+        },
+    )
+    .unwrap()
+    .spawn();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/check.py");
+    let out = Command::new(&python)
+        .arg(&script)
+        .arg(server.url())
+        .arg("k3y")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "check.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let reply: serde_json::Value =
+        serde_json::from_slice(out.stdout.trim_ascii()).expect("check.py prints JSON");
+    let remote: Vec<f32> = reply["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| {
+            row.as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+        })
+        .collect();
+    let obs = Observation {
+        images: vec![Image::black(224, 224); 2],
+        state: vec![0.0; 8],
+        wrench: ForceWindow::zeros(),
+        history: vec![ForceWindow::zeros(); HISTORY_LEN],
+        instruction: "insert the plug".into(),
+    };
+    assert_eq!(remote, local.predict(&obs, 7).unwrap().data);
+    assert_eq!(remote.len(), local.config().chunk * 7);
+}
