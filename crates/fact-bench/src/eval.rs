@@ -15,35 +15,78 @@ use crate::{Context, Result};
 
 /// What a rollout log records it evaluated: the checkpoint's content hash
 /// (`checkpoint sha256:<hex>`), so a log is never resumed against a retrained checkpoint.
+/// A pi0.5 / pi0 checkpoint folder is hashed over its weights, its force module and
+/// `fact.json`, in that order.
 pub fn checkpoint_identity(checkpoint: &Path) -> Result<String> {
     use sha2::Digest;
     use std::io::Read;
-    let mut f = std::fs::File::open(checkpoint)
-        .with_context(|| format!("reading {}", checkpoint.display()))?;
+    let files: Vec<std::path::PathBuf> = if fact_train::pi::is_pi_checkpoint(checkpoint) {
+        [
+            "model.safetensors",
+            fact_policy::pi::FORCE_FILE,
+            fact_policy::pi::FACT_JSON,
+        ]
+        .iter()
+        .map(|f| checkpoint.join(f))
+        .filter(|p| p.exists())
+        .collect()
+    } else {
+        vec![checkpoint.to_path_buf()]
+    };
     let mut h = sha2::Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f
-            .read(&mut buf)
-            .with_context(|| format!("reading {}", checkpoint.display()))?;
-        if n == 0 {
-            break;
+    for file in &files {
+        let mut f =
+            std::fs::File::open(file).with_context(|| format!("reading {}", file.display()))?;
+        loop {
+            let n = f
+                .read(&mut buf)
+                .with_context(|| format!("reading {}", file.display()))?;
+            if n == 0 {
+                break;
+            }
+            h.update(&buf[..n]);
         }
-        h.update(&buf[..n]);
     }
     let hex: String = h.finalize().iter().map(|b| format!("{b:02x}")).collect();
     Ok(format!("checkpoint sha256:{hex}"))
 }
 
-/// An in-process policy per worker, from a checkpoint.
+/// An in-process policy per worker, from a checkpoint: fact's file or a pi0.5 / pi0 folder.
 pub fn policy_actor(
     checkpoint: &Path,
     device: DeviceKind,
-) -> Result<Box<dyn Actor>, fact_eval::EvalError> {
+) -> Result<Box<dyn Actor + Send>, fact_eval::EvalError> {
     let device = fact_nn::device(device, false);
-    let p = load_policy(checkpoint, &device)
-        .map_err(|e| fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display())))?;
-    Ok(Box::new(p))
+    let err = |e: fact_policy::PolicyError| {
+        fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display()))
+    };
+    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+        return Ok(Box::new(
+            fact_policy::pi::PiPolicy::load(checkpoint, &device).map_err(err)?,
+        ));
+    }
+    Ok(Box::new(load_policy(checkpoint, &device).map_err(err)?))
+}
+
+/// The simulator settings a pi0.5 / pi0 folder fact post-trained records (its `fact.json`'s
+/// `notes.simulator`, from the training data's `meta/simulator.json`); none for other folders.
+fn pi_recorded_env(folder: &Path) -> Result<Option<EnvConfig>> {
+    let path = folder.join(fact_policy::pi::FACT_JSON);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text =
+        std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let meta: fact_policy::pi::PiMeta = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not fact's description", path.display()))?;
+    match meta.notes.get("simulator") {
+        Some(v) if !v.is_null() => Ok(Some(crate::collect::env_of(
+            v,
+            &format!("{}: notes.simulator", path.display()),
+        )?)),
+        _ => Ok(None),
+    }
 }
 
 /// The environment for a checkpoint: images at the policy's size; objects placed over
@@ -52,6 +95,22 @@ pub fn policy_actor(
 /// are looked up through their first dataset's folder. Where neither is found the paper's area
 /// is used, and a warning says so.
 pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) -> Result<EnvConfig> {
+    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+        // Cameras rendered as in the training data (the model resizes them to its own size).
+        let recorded = pi_recorded_env(checkpoint)?;
+        if recorded.is_none() {
+            tracing::warn!(
+                "{}: no record of simulated training data: the paper's workspace, 64 px cameras",
+                checkpoint.display()
+            );
+        }
+        let recorded = recorded.unwrap_or_default();
+        return Ok(EnvConfig {
+            timeout,
+            workspace: workspace.unwrap_or(recorded.workspace),
+            ..recorded
+        });
+    }
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
     let recorded = recorded_env_of(&ck, checkpoint, workspace.is_none())?;
     let workspace = workspace
@@ -74,6 +133,11 @@ pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) ->
 /// What the checkpoint's actions are relative to: the frame of its training data (the
 /// measured pose where that is not recorded: every dataset before the reference frame was).
 pub fn action_frame_of(checkpoint: &Path) -> Result<fact_sim::ActionFrame> {
+    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+        return Ok(pi_recorded_env(checkpoint)?
+            .map(|e| e.control.action_frame)
+            .unwrap_or_default());
+    }
     let ck = fact_policy::Checkpoint::read(checkpoint)?;
     Ok(recorded_env_of(&ck, checkpoint, false)?
         .map(|e| e.control.action_frame)
@@ -149,7 +213,7 @@ pub fn run_eval(
     let records = fact_eval::evaluate(
         spec,
         workers,
-        &|| policy_actor(checkpoint, device),
+        &|| policy_actor(checkpoint, device).map(|a| a as Box<dyn Actor>),
         Some(&log),
         &|r| {
             use std::sync::atomic::Ordering::Relaxed;

@@ -123,11 +123,7 @@ pub fn serve(a: ServeArgs) -> Result<ExitCode> {
             std::time::Duration::from_secs_f64(a.idle_timeout)
         },
         max_handshakes: a.max_handshakes.max(1),
-        action_frame: if pi {
-            fact_core::ActionFrame::Measured
-        } else {
-            fact_bench::eval::action_frame_of(&a.checkpoint)?
-        },
+        action_frame: fact_bench::eval::action_frame_of(&a.checkpoint)?,
         ..ServeConfig::default()
     };
     let addr = format!("{}:{}", a.host, a.port);
@@ -245,7 +241,8 @@ pub fn run(a: RunArgs) -> Result<ExitCode> {
             }
             (None, Some(ck)) => {
                 let env = fact_bench::eval::env_for(ck, a.episode.timeout, workspace)?;
-                (Box::new(load(ck, a.device.device)?), env.image_size, env)
+                let actor = fact_bench::eval::policy_actor(ck, a.device.device)?;
+                (actor, env.image_size, env)
             }
             _ => bail!("give --server ws://HOST:PORT or --checkpoint FILE"),
         };

@@ -247,4 +247,36 @@ fn train_post_trains_a_lerobot_pi05_folder_and_writes_a_servable_one() {
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert!(v["calls"].as_u64().unwrap() >= 1, "{v}");
+    // In process, the same episode ends as it did through the server.
+    let (ok, local, err) = fact(&[
+        "run",
+        "--checkpoint",
+        policy.to_str().unwrap(),
+        "--task",
+        "key",
+        "--timeout",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let l: serde_json::Value = serde_json::from_str(&local).unwrap();
+    assert_eq!(l, v, "in-process and served episodes differ");
+    let out_dir = tmp.path().join("eval");
+    let (ok, out, err) = fact(&[
+        "eval",
+        "--checkpoint",
+        policy.to_str().unwrap(),
+        "--task",
+        "key",
+        "--rollouts",
+        "2",
+        "--timeout",
+        "1",
+        "--out",
+        out_dir.to_str().unwrap(),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let s: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(s["rollouts"], 2, "{s}");
 }

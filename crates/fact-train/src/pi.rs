@@ -15,7 +15,8 @@
 //! A run folder holds `train_state.safetensors` (the trained values, Adam's moments, the
 //! step: a killed run resumes bit for bit), `metrics.jsonl` and, at the end, `policy/`: a
 //! LeRobot checkpoint folder with fact's force files ([`fact_policy::pi::PiPolicy::save`]),
-//! what `fact serve --checkpoint` serves.
+//! what `fact serve --checkpoint` serves and `fact eval --checkpoint` evaluates (its
+//! `fact.json` records the simulator settings of simulated training data).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -71,6 +72,9 @@ pub struct PiTrainer {
     /// The dataset's statistics in LeRobot's names, for the saved processor.
     stats: BTreeMap<String, Vec<f32>>,
     source: Arc<dyn SampleSource>,
+    /// The first dataset's simulator settings (`meta/simulator.json`), for an evaluation to
+    /// place objects as in training.
+    simulator: Option<serde_json::Value>,
     names: Vec<String>,
     params: Vec<Vec<f32>>,
     adam: AdamState,
@@ -158,6 +162,9 @@ impl PiTrainer {
             force.enabled().then(|| force.label()).as_deref(),
         )?;
         let first = &datasets[0];
+        let simulator = first
+            .simulator()
+            .map_err(|e| bad(&paths[0], e.to_string()))?;
         let (state_dim, action_dim) = (first.state_dim(), first.action_dim());
         for (d, p) in datasets.iter().zip(paths) {
             if (d.state_dim(), d.action_dim(), d.cameras())
@@ -258,6 +265,7 @@ impl PiTrainer {
             wrench_norm,
             stats,
             source,
+            simulator,
             names,
             params,
             step: 0,
@@ -571,6 +579,7 @@ impl PiTrainer {
             "schedule": self.config.schedule.label(),
             "lora": self.config.lora,
             "train": self.config,
+            "simulator": self.simulator,
         });
         self.policy()?
             .save(&out, Some(&self.stats), notes)
