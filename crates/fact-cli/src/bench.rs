@@ -3,7 +3,7 @@
 use std::process::ExitCode;
 use std::time::Instant;
 
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Subcommand;
 use fact_core::{ForceWindow, SampleSource, WINDOW_LEN, WRENCH_DIM};
 use fact_nn::DeviceKind;
@@ -115,6 +115,16 @@ pub struct BenchPiArgs {
     /// Action chunks sampled (after one warm-up).
     #[arg(long, default_value_t = 3)]
     chunks: usize,
+    /// Write the random model to this folder as a LeRobot checkpoint (`model.safetensors` in
+    /// LeRobot's names, f32, and a `config.json`) and stop: what `--load` reads back (13.4 GB
+    /// at the real shapes).
+    #[arg(long, conflicts_with = "load")]
+    save: Option<std::path::PathBuf>,
+    /// Load the model from this checkpoint folder (as `fact train --init` and `fact serve`
+    /// do) instead of building it: the load time, then sampling and the peak memory with
+    /// the loader's included. The other size options are then the folder's.
+    #[arg(long)]
+    load: Option<std::path::PathBuf>,
     /// Print JSON.
     #[arg(long)]
     json: bool,
@@ -177,9 +187,40 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
     c.vocab = a.vocab;
     let dev = fact_nn::device(DeviceKind::Flex, false);
     let t0 = Instant::now();
-    let model = PiModel::random(&c, 0, &dev);
+    let model = match &a.load {
+        Some(dir) => {
+            let ck = fact_policy::pi::load_pi(dir, &dev)
+                .with_context(|| format!("loading {}", dir.display()))?;
+            c = ck.config;
+            ck.model
+        }
+        None => PiModel::random(&c, 0, &dev),
+    };
     let params = model.num_params();
     let build_s = t0.elapsed().as_secs_f64();
+    if let Some(dir) = &a.save {
+        let t = Instant::now();
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let weights = dir.join("model.safetensors");
+        fact_policy::pi::save_pi_weights(&weights, None, &c, &model)?;
+        let config = serde_json::json!({"type": variant.name(), "chunk_size": c.chunk,
+            "num_inference_steps": c.steps, "min_period": c.periods.0, "max_period": c.periods.1});
+        fact_core::atomic_write(
+            &dir.join("config.json"),
+            serde_json::to_string_pretty(&config)?.as_bytes(),
+        )
+        .with_context(|| format!("writing {}", dir.display()))?;
+        let bytes = std::fs::metadata(&weights).map(|m| m.len()).unwrap_or(0);
+        println!(
+            "built {} parameters in {build_s:.1} s; wrote {} ({:.2} GB) in {:.1} s; peak resident memory {}",
+            crate::commands::group_digits(params),
+            weights.display(),
+            bytes as f64 / 1e9,
+            t.elapsed().as_secs_f64(),
+            peak_rss().map_or("not known".into(), |b| format!("{:.2} GB", b as f64 / 1e9))
+        );
+        return Ok(ExitCode::SUCCESS);
+    }
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let s = c.vision.image;
     let images = (0..a.cameras)
@@ -259,6 +300,7 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
                 "cameras": a.cameras,
                 "prefix_tokens": prefix,
                 "build_s": build_s,
+                "loaded": a.load.as_ref().map(|d| d.display().to_string()),
                 "chunk_s_p50": p50,
                 "sampling_gmac": macs as f64 / 1e9,
                 "gflops": gflops,
@@ -281,7 +323,10 @@ fn bench_pi(a: &BenchPiArgs) -> Result<ExitCode> {
             c.steps,
             c.chunk
         );
-        println!("built with random weights in {build_s:.1} s");
+        match &a.load {
+            Some(dir) => println!("loaded from {} in {build_s:.1} s", dir.display()),
+            None => println!("built with random weights in {build_s:.1} s"),
+        }
         println!(
             "sampling one chunk: p50 {p50:.2} s over {} chunks ({threads} threads): {:.0} GMAC (matrix products and attention), {gflops:.0} GFLOP/s",
             times.len(),

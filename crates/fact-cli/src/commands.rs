@@ -871,29 +871,25 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
             policy.display(),
             policy.display()
         );
-        println!(
-            "metrics:    {}",
-            out.join(fact_train::trainer::METRICS_FILE).display()
-        );
-        if a.plot {
-            let png = out.join("metrics.png");
-            plot_metrics(&out, &png)?;
-            println!("plot:       {}", png.display());
-        }
-        return Ok(ExitCode::SUCCESS);
+        return report_run(&out, a.plot);
     }
     if a.overwrite {
         fact_train::remove_run(&out)?;
     }
     let trainer = fact_bench::train::run_training(config, &out, kind, a.resume, "train")?;
     println!("checkpoint: {}", trainer.checkpoint_path().display());
+    report_run(&out, a.plot)
+}
+
+/// Say where a run's metrics are, and draw them to `<out>/metrics.png` with `plot`.
+fn report_run(out: &Path, plot: bool) -> Result<ExitCode> {
     println!(
         "metrics:    {}",
         out.join(fact_train::trainer::METRICS_FILE).display()
     );
-    if a.plot {
+    if plot {
         let png = out.join("metrics.png");
-        plot_metrics(&out, &png)?;
+        plot_metrics(out, &png)?;
         println!("plot:       {}", png.display());
     }
     Ok(ExitCode::SUCCESS)

@@ -523,71 +523,177 @@ pub fn read_safetensors_named(
     path: &Path,
     keep: &dyn Fn(&str) -> bool,
 ) -> Result<Tensors, NnError> {
-    use std::io::{Read, Seek, SeekFrom};
-    let p = path.display().to_string();
-    let io = |e| NnError::Io {
-        path: p.clone(),
-        source: e,
-    };
-    let format = |message: String| NnError::Format {
-        path: p.clone(),
-        message,
-    };
-    let mut f = std::fs::File::open(path).map_err(io)?;
-    let total = f.metadata().map_err(io)?.len();
-    let mut len = [0u8; 8];
-    f.read_exact(&mut len).map_err(io)?;
-    let n = u64::from_le_bytes(len);
-    if n > total.saturating_sub(8) || n > 100 << 20 {
-        return Err(format(format!("header of {n} bytes in a file of {total}")));
-    }
-    let mut head = vec![0u8; n as usize];
-    f.read_exact(&mut head).map_err(io)?;
-    let header: serde_json::Map<String, serde_json::Value> =
-        serde_json::from_slice(&head).map_err(|e| format(format!("header: {e}")))?;
+    let mut lazy = LazySafetensors::open(path)?;
+    let names: Vec<String> = lazy.names().filter(|n| keep(n)).cloned().collect();
     let mut out = BTreeMap::new();
-    for (name, entry) in header
-        .iter()
-        .filter(|(k, _)| *k != "__metadata__" && keep(k))
-    {
-        let bad = || format(format!("tensor {name}: malformed header entry {entry}"));
-        let dtype: Dtype = serde_json::from_value(entry["dtype"].clone()).map_err(|_| bad())?;
-        let shape: Vec<usize> =
-            serde_json::from_value(entry["shape"].clone()).map_err(|_| bad())?;
-        let [start, end]: [u64; 2] =
-            serde_json::from_value(entry["data_offsets"].clone()).map_err(|_| bad())?;
-        let elems = shape
-            .iter()
-            .try_fold(1usize, |a, &d| a.checked_mul(d))
-            .ok_or_else(bad)?;
-        let width: u64 = match dtype {
-            Dtype::F32 => 4,
-            Dtype::BF16 | Dtype::F16 => 2,
-            other => {
-                return Err(NnError::Dtype {
-                    path: p.clone(),
-                    name: name.clone(),
-                    dtype: format!("{other:?}"),
-                });
-            }
-        };
-        if end < start || end - start != elems as u64 * width || 8 + n + end > total {
-            return Err(bad());
+    for name in names {
+        if let Some(t) = lazy.take(&name)? {
+            out.insert(name, t);
         }
-        let mut data = vec![0u8; (end - start) as usize];
-        f.seek(SeekFrom::Start(8 + n + start)).map_err(io)?;
-        f.read_exact(&mut data).map_err(io)?;
-        let (values, dtype) = decode(dtype, &data, &p, name)?;
-        out.insert(
-            name.clone(),
-            TensorIn {
-                shape,
-                values,
-                dtype,
-            },
-        );
     }
     Ok(out)
+}
+
+/// Where one tensor lies in a safetensors file.
+#[derive(Debug, Clone)]
+struct LazyEntry {
+    shape: Vec<usize>,
+    dtype: Dtype,
+    /// Byte range from the start of the data section.
+    start: u64,
+    end: u64,
+}
+
+/// A safetensors file read tensor by tensor: the header at [`Self::open`], each tensor's bytes
+/// only when it is taken, so a model is built from a checkpoint of many gigabytes with one
+/// tensor in memory beside it (not the whole file, and not the whole file decoded).
+#[derive(Debug)]
+pub struct LazySafetensors {
+    path: String,
+    file: std::fs::File,
+    data_start: u64,
+    entries: BTreeMap<String, LazyEntry>,
+}
+
+impl LazySafetensors {
+    /// Read the header of `path` and check every entry against the file's size.
+    pub fn open(path: &Path) -> Result<Self, NnError> {
+        use std::io::Read;
+        let p = path.display().to_string();
+        let io = |e| NnError::Io {
+            path: p.clone(),
+            source: e,
+        };
+        let format = |message: String| NnError::Format {
+            path: p.clone(),
+            message,
+        };
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let total = file.metadata().map_err(io)?.len();
+        let mut len = [0u8; 8];
+        file.read_exact(&mut len)
+            .map_err(|e| format(format!("no safetensors header: {e}")))?;
+        let n = u64::from_le_bytes(len);
+        if n > total.saturating_sub(8) || n > 100 << 20 {
+            return Err(format(format!("header of {n} bytes in a file of {total}")));
+        }
+        let mut head = vec![0u8; n as usize];
+        file.read_exact(&mut head).map_err(io)?;
+        let header: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_slice(&head).map_err(|e| format(format!("header: {e}")))?;
+        let data = total - 8 - n;
+        let mut entries = BTreeMap::new();
+        for (name, entry) in header.iter().filter(|(k, _)| *k != "__metadata__") {
+            let bad = || format(format!("tensor {name}: malformed header entry {entry}"));
+            let dtype: Dtype = serde_json::from_value(entry["dtype"].clone()).map_err(|_| bad())?;
+            let shape: Vec<usize> =
+                serde_json::from_value(entry["shape"].clone()).map_err(|_| bad())?;
+            let [start, end]: [u64; 2] =
+                serde_json::from_value(entry["data_offsets"].clone()).map_err(|_| bad())?;
+            let elems = shape
+                .iter()
+                .try_fold(1u64, |a, &d| a.checked_mul(d as u64))
+                .ok_or_else(bad)?;
+            let width: u64 = match dtype {
+                Dtype::F32 => 4,
+                Dtype::BF16 | Dtype::F16 => 2,
+                other => {
+                    return Err(NnError::Dtype {
+                        path: p.clone(),
+                        name: name.clone(),
+                        dtype: format!("{other:?}"),
+                    });
+                }
+            };
+            if end < start || Some(end - start) != elems.checked_mul(width) || end > data {
+                return Err(bad());
+            }
+            entries.insert(
+                name.clone(),
+                LazyEntry {
+                    shape,
+                    dtype,
+                    start,
+                    end,
+                },
+            );
+        }
+        Ok(Self {
+            path: p,
+            file,
+            data_start: 8 + n,
+            entries,
+        })
+    }
+
+    /// The names of the tensors not yet taken, sorted.
+    pub fn names(&self) -> impl Iterator<Item = &String> {
+        self.entries.keys()
+    }
+
+    /// Whether tensor `name` is there (and not yet taken).
+    pub fn contains(&self, name: &str) -> bool {
+        self.entries.contains_key(name)
+    }
+
+    /// Tensor `name`'s shape.
+    pub fn shape(&self, name: &str) -> Option<&[usize]> {
+        self.entries.get(name).map(|e| e.shape.as_slice())
+    }
+
+    /// The stored dtypes (`F32`, `BF16`, `F16`) of the tensors not yet taken.
+    pub fn dtypes(&self) -> std::collections::BTreeSet<&'static str> {
+        self.entries
+            .values()
+            .map(|e| match e.dtype {
+                Dtype::BF16 => "BF16",
+                Dtype::F16 => "F16",
+                _ => "F32",
+            })
+            .collect()
+    }
+
+    /// Call tensor `from` `to` from now on (false when there is no `from`, or a `to` already).
+    pub fn rename(&mut self, from: &str, to: String) -> bool {
+        if self.entries.contains_key(&to) {
+            return false;
+        }
+        match self.entries.remove(from) {
+            Some(e) => {
+                self.entries.insert(to, e);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Forget tensor `name` without reading it; whether it was there.
+    pub fn remove(&mut self, name: &str) -> bool {
+        self.entries.remove(name).is_some()
+    }
+
+    /// Read and decode tensor `name` (none when it is not there); it is then no longer listed.
+    pub fn take(&mut self, name: &str) -> Result<Option<TensorIn>, NnError> {
+        use std::io::{Read, Seek, SeekFrom};
+        let Some(e) = self.entries.remove(name) else {
+            return Ok(None);
+        };
+        let io = |err| NnError::Io {
+            path: self.path.clone(),
+            source: err,
+        };
+        let mut data = vec![0u8; (e.end - e.start) as usize];
+        self.file
+            .seek(SeekFrom::Start(self.data_start + e.start))
+            .map_err(io)?;
+        self.file.read_exact(&mut data).map_err(io)?;
+        let (values, dtype) = decode(e.dtype, &data, &self.path, name)?;
+        Ok(Some(TensorIn {
+            shape: e.shape,
+            values,
+            dtype,
+        }))
+    }
 }
 
 /// IEEE half precision to f32, exactly (subnormals, infinities and NaN included).
@@ -747,5 +853,112 @@ mod tests {
         assert!(v[4] == 0.0 && v[4].is_sign_negative());
         assert_eq!(v[5], f32::INFINITY);
         assert_eq!(f16_to_f32(0x7e00).to_bits() & 0x7fc0_0000, 0x7fc0_0000);
+    }
+
+    fn lazy_refused(bytes: &[u8]) -> String {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("crafted.safetensors");
+        std::fs::write(&path, bytes).unwrap();
+        match LazySafetensors::open(&path) {
+            Ok(_) => panic!("a crafted file was opened"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn a_lazily_read_file_gives_what_the_whole_read_gives_and_refuses_crafted_headers() {
+        let bf: [u16; 2] = [0x3f80, 0xc020];
+        let mut data: Vec<u8> = [3.5f32, -1.0, 0.25]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        data.extend(bf.iter().flat_map(|h| h.to_le_bytes()));
+        let h = r#"{"__metadata__":{"k":"v"},"a":{"dtype":"F32","shape":[3],"data_offsets":[0,12]},"model.b":{"dtype":"BF16","shape":[1,2],"data_offsets":[12,16]}}"#;
+        let bytes = file(h, &data);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.safetensors");
+        std::fs::write(&path, &bytes).unwrap();
+        let (whole, _) = parse_safetensors(&bytes, "t").unwrap();
+        let mut lazy = LazySafetensors::open(&path).unwrap();
+        assert_eq!(lazy.names().collect::<Vec<_>>(), ["a", "model.b"]);
+        assert_eq!(
+            lazy.dtypes().into_iter().collect::<Vec<_>>(),
+            ["BF16", "F32"]
+        );
+        assert_eq!(lazy.shape("model.b"), Some(&[1usize, 2][..]));
+        assert!(lazy.rename("model.b", "b".into()));
+        assert!(
+            !lazy.rename("a", "b".into()),
+            "no rename onto an existing name"
+        );
+        let b = lazy.take("b").unwrap().unwrap();
+        assert_eq!(
+            (b.values, b.shape),
+            (whole["model.b"].values.clone(), vec![1, 2])
+        );
+        assert!(lazy.take("b").unwrap().is_none(), "a tensor is taken once");
+        assert_eq!(lazy.take("a").unwrap().unwrap().values, whole["a"].values);
+        assert_eq!(lazy.names().count(), 0);
+        let named = read_safetensors_named(&path, &|n| n == "a").unwrap();
+        assert_eq!(named.keys().collect::<Vec<_>>(), ["a"]);
+
+        let good = file(
+            r#"{"t":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+            &[0; 8],
+        );
+        for claim in [u64::MAX, good.len() as u64, 1 << 40] {
+            let mut b = good.clone();
+            b[..8].copy_from_slice(&claim.to_le_bytes());
+            assert!(lazy_refused(&b).contains("crafted.safetensors"));
+        }
+        for shape in [
+            "[4294967296,4294967296,16]",
+            "[3]",
+            "[18446744073709551615]",
+        ] {
+            let h = format!(r#"{{"t":{{"dtype":"F32","shape":{shape},"data_offsets":[0,8]}}}}"#);
+            assert!(lazy_refused(&file(&h, &[0; 8])).contains("crafted.safetensors"));
+        }
+        for offsets in ["[0,16]", "[8,0]", "[0,18446744073709551615]"] {
+            let h = format!(r#"{{"t":{{"dtype":"F32","shape":[2],"data_offsets":{offsets}}}}}"#);
+            assert!(lazy_refused(&file(&h, &[0; 8])).contains("crafted.safetensors"));
+        }
+        assert!(lazy_refused(&file("{not json", &[])).contains("crafted.safetensors"));
+        let h = r#"{"t":{"dtype":"F64","shape":[1],"data_offsets":[0,8]}}"#;
+        assert!(lazy_refused(&file(h, &[0; 8])).contains("F64"));
+    }
+
+    #[test]
+    fn the_streaming_writer_checks_its_order_and_leaves_nothing_half_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("w.safetensors");
+        let entries = vec![("x".to_string(), vec![2]), ("y".to_string(), vec![1, 3])];
+        let meta = BTreeMap::from([("m".to_string(), "1".to_string())]);
+        let mut w = SafetensorsWriter::create(&path, &entries, &meta).unwrap();
+        assert!(w.put("y", &[1.0, 2.0, 3.0]).is_err(), "out of order");
+        assert!(w.put("x", &[1.0]).is_err(), "wrong count");
+        w.put("x", &[1.0, 2.0]).unwrap();
+        assert!(w.finish().is_err(), "y was never written");
+        assert!(!path.exists());
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            0,
+            "no temporary file left"
+        );
+        let mut w = SafetensorsWriter::create(&path, &entries, &meta).unwrap();
+        w.put("x", &[1.0, 2.0]).unwrap();
+        w.put("y", &[3.0, 4.0, 5.0]).unwrap();
+        w.finish().unwrap();
+        let (t, m) = read_safetensors(&path).unwrap();
+        assert_eq!(t["y"].values, [3.0, 4.0, 5.0]);
+        assert_eq!(
+            (t["y"].shape.clone(), m["m"].clone()),
+            (vec![1, 3], "1".to_string())
+        );
+        assert!(
+            SafetensorsWriter::create(&path, &[entries[0].clone(), entries[0].clone()], &meta)
+                .is_err(),
+            "a name twice"
+        );
     }
 }

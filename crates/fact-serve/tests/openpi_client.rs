@@ -40,6 +40,37 @@ fn venv() -> PathBuf {
     python
 }
 
+/// Run `tests/openpi/check.py` against the server at `url` (API key `k3y`); the actions of
+/// its first request.
+fn check(python: &Path, url: &str) -> Vec<f32> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/check.py");
+    let out = Command::new(python)
+        .arg(&script)
+        .arg(url)
+        .arg("k3y")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "check.py failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let reply: serde_json::Value =
+        serde_json::from_slice(out.stdout.trim_ascii()).expect("check.py prints JSON");
+    reply["actions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .flat_map(|row| {
+            row.as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap() as f32)
+        })
+        .collect()
+}
+
 #[test]
 fn the_pypi_openpi_client_drives_the_server_unchanged() {
     let python = venv();
@@ -54,32 +85,7 @@ fn the_pypi_openpi_client_drives_the_server_unchanged() {
     )
     .unwrap()
     .spawn();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/check.py");
-    let out = Command::new(&python)
-        .arg(&script)
-        .arg(server.url())
-        .arg("k3y")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "check.py failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let reply: serde_json::Value =
-        serde_json::from_slice(out.stdout.trim_ascii()).expect("check.py prints JSON");
-    let remote: Vec<f32> = reply["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|row| {
-            row.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap() as f32)
-        })
-        .collect();
+    let remote = check(&python, &server.url());
     // The same observation in-process: black 224 x 224 images, zero state and force.
     let c = local.config();
     let obs = Observation {
@@ -140,32 +146,7 @@ fn the_pypi_openpi_client_drives_a_served_pi05_with_fact() {
     )
     .unwrap()
     .spawn();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/check.py");
-    let out = Command::new(&python)
-        .arg(&script)
-        .arg(server.url())
-        .arg("k3y")
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "check.py failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let reply: serde_json::Value =
-        serde_json::from_slice(out.stdout.trim_ascii()).expect("check.py prints JSON");
-    let remote: Vec<f32> = reply["actions"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|row| {
-            row.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap() as f32)
-        })
-        .collect();
+    let remote = check(&python, &server.url());
     let obs = Observation {
         images: vec![Image::black(224, 224); 2],
         state: vec![0.0; 8],

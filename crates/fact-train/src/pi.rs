@@ -522,7 +522,7 @@ impl PiTrainer {
         };
         let last = self.step == self.config.steps;
         if last || (self.config.log_every > 0 && self.step.is_multiple_of(self.config.log_every)) {
-            self.log(&report)?;
+            crate::trainer::append_metrics(&self.dir, &report)?;
             self.last_log = Instant::now();
             self.last_log_step = self.step;
         }
@@ -533,18 +533,6 @@ impl PiTrainer {
             self.save_state()?;
         }
         Ok(report)
-    }
-
-    fn log(&self, r: &StepReport) -> Result<(), TrainError> {
-        use std::io::Write;
-        let path = self.dir.join(METRICS_FILE);
-        let mut f = std::fs::OpenOptions::new()
-            .append(true)
-            .create(true)
-            .open(&path)
-            .map_err(io_err(&path))?;
-        let line = serde_json::to_string(r).expect("a report serialises");
-        writeln!(f, "{line}").map_err(io_err(&path))
     }
 
     /// Train until the config's steps, calling `observe` after every step.

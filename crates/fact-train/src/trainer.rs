@@ -773,14 +773,7 @@ impl Trainer {
     }
 
     fn append_metrics(&self, r: &StepReport) -> Result<(), TrainError> {
-        let path = self.dir.join(METRICS_FILE);
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(io_err(&path))?;
-        let line = serde_json::to_string(r).expect("report serialises");
-        writeln!(f, "{line}").map_err(io_err(&path))
+        append_metrics(&self.dir, r)
     }
 
     /// Run until `config.steps`, calling `observe` after every step.
@@ -1045,6 +1038,18 @@ pub fn compute_stats(
         &samples,
         policy.normalization.clone(),
     ))
+}
+
+/// Append one line to the metrics file of run folder `dir`.
+pub(crate) fn append_metrics(dir: &Path, r: &StepReport) -> Result<(), TrainError> {
+    let path = dir.join(METRICS_FILE);
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&path)
+        .map_err(io_err(&path))?;
+    let line = serde_json::to_string(r).expect("report serialises");
+    writeln!(f, "{line}").map_err(io_err(&path))
 }
 
 /// Read every line of a metrics file.

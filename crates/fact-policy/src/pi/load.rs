@@ -8,12 +8,11 @@
 //! both of pi0.5's Gemma variants have) and its query heads from the query projection. The
 //! chunk length, the Euler steps and the time embedding's periods come from `config.json`.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::module::Param;
 use burn::tensor::{Device, Tensor, TensorData};
-use fact_nn::params::{TensorIn, read_safetensors};
+use fact_nn::params::LazySafetensors;
 use fact_nn::{AdaRmsNorm, GatedMlp, LayerNorm, Linear, NnError, RmsNorm};
 
 use super::siglip::{SiglipConfig, SiglipLayer};
@@ -69,7 +68,8 @@ struct Store<'a> {
     /// What the file's names have before the model's (`model.` in LeRobot's layout), for
     /// errors that name the tensor as the file does.
     prefix: &'static str,
-    tensors: BTreeMap<String, TensorIn>,
+    /// The file, each tensor read only when the model takes it.
+    tensors: LazySafetensors,
     device: &'a Device,
 }
 
@@ -83,24 +83,22 @@ impl Store<'_> {
 
     fn shape(&self, name: &str) -> Result<Vec<usize>, PolicyError> {
         self.tensors
-            .get(name)
-            .map(|t| t.shape.clone())
+            .shape(name)
+            .map(<[usize]>::to_vec)
             .ok_or_else(|| self.missing(name))
     }
 
     fn take(&mut self, name: &str, shape: &[usize]) -> Result<Vec<f32>, PolicyError> {
-        let t = self
-            .tensors
-            .remove(name)
-            .ok_or_else(|| self.missing(name))?;
-        if t.shape != shape {
+        let got = self.shape(name)?;
+        if got != shape {
             return Err(PolicyError::Weights(NnError::Shape {
                 path: self.path.clone(),
                 name: format!("{}{name}", self.prefix),
                 expected: shape.to_vec(),
-                got: t.shape,
+                got,
             }));
         }
+        let t = self.tensors.take(name)?.ok_or_else(|| self.missing(name))?;
         Ok(t.values)
     }
 
@@ -150,7 +148,7 @@ impl Store<'_> {
     /// How many `{prefix}{i}{suffix}` tensors there are, i = 0, 1, ...
     fn count(&self, prefix: &str, suffix: &str) -> usize {
         (0..)
-            .take_while(|i| self.tensors.contains_key(&format!("{prefix}{i}{suffix}")))
+            .take_while(|i| self.tensors.contains(&format!("{prefix}{i}{suffix}")))
             .count()
     }
 
@@ -276,35 +274,29 @@ fn flow_settings(path: &Path) -> Result<Settings, PolicyError> {
 pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError> {
     let settings = flow_settings(&dir.join("config.json"))?;
     let file = dir.join("model.safetensors");
-    let (raw, _) = read_safetensors(&file)?;
+    let mut tensors = LazySafetensors::open(&file)?;
     // The dtypes in the file, e.g. "BF16" or "BF16 + F32" (LeRobot keeps SigLIP and the norms
     // in f32 when it trains in bf16).
-    let dtypes: std::collections::BTreeSet<&str> = raw.values().map(|t| t.dtype).collect();
-    let dtype = dtypes.into_iter().collect::<Vec<_>>().join(" + ");
-    let layout = if raw.keys().any(|k| k.starts_with("model.")) {
+    let dtype = tensors.dtypes().into_iter().collect::<Vec<_>>().join(" + ");
+    let names: Vec<String> = tensors.names().cloned().collect();
+    let layout = if names.iter().any(|k| k.starts_with("model.")) {
         PiLayout::LeRobot
     } else {
         PiLayout::Openpi
     };
-    let mut tensors: BTreeMap<String, TensorIn> = raw
-        .into_iter()
-        .map(|(k, v)| {
-            (
-                k.strip_prefix("model.").map_or(k.clone(), str::to_string),
-                v,
-            )
-        })
-        .collect();
+    for k in &names {
+        if let Some(short) = k.strip_prefix("model.") {
+            tensors.rename(k, short.to_string());
+        }
+    }
     // Older pi0.5 conversions name the time MLP as pi0's (LeRobot renames them on load too).
-    if !tensors.contains_key("state_proj.weight") {
+    if !tensors.contains("state_proj.weight") {
         for part in ["in", "out"] {
             for p in ["weight", "bias"] {
-                let new = format!("time_mlp_{part}.{p}");
-                if !tensors.contains_key(&new)
-                    && let Some(t) = tensors.remove(&format!("action_time_mlp_{part}.{p}"))
-                {
-                    tensors.insert(new, t);
-                }
+                tensors.rename(
+                    &format!("action_time_mlp_{part}.{p}"),
+                    format!("time_mlp_{part}.{p}"),
+                );
             }
         }
     }
@@ -354,7 +346,7 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
         patch,
         image: side * patch,
     };
-    let embed_name = if st.tensors.contains_key(&format!("{LM}embed_tokens.weight")) {
+    let embed_name = if st.tensors.contains(&format!("{LM}embed_tokens.weight")) {
         format!("{LM}embed_tokens.weight")
     } else {
         // Tied to the output head in some conversions (LeRobot copies it over too).
@@ -390,7 +382,7 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
     // pi0 has a state projection and plain expert norms; pi0.5 neither.
     let variant = settings
         .variant
-        .unwrap_or(if st.tensors.contains_key("state_proj.weight") {
+        .unwrap_or(if st.tensors.contains("state_proj.weight") {
             PiVariant::Pi0
         } else {
             PiVariant::Pi05
@@ -521,7 +513,7 @@ pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError>
     for u in UNUSED {
         st.tensors.remove(u);
     }
-    if let Some(name) = st.tensors.keys().next() {
+    if let Some(name) = st.tensors.names().next() {
         return Err(PolicyError::Weights(NnError::Unexpected {
             path: st.path.clone(),
             name: prefixed(name),

@@ -392,7 +392,7 @@ impl PiPolicy {
         let force = plain.force.take();
         super::save::save_pi_weights(
             &out.join("model.safetensors"),
-            &self.source.join("model.safetensors"),
+            Some(&self.source.join("model.safetensors")),
             &self.config,
             &plain,
         )?;

@@ -187,17 +187,20 @@ fn walk(c: &PiConfig, m: &PiModel, sink: &mut dyn Sink) -> Result<(), PolicyErro
 
 /// Write `model`'s weights (LoRA merged, no force module: those go in their own file) to
 /// `path` in LeRobot's layout, with the tensors it never reads copied from `base`, the
-/// `model.safetensors` it was loaded from (absent there, they are left out, as openpi's
-/// conversions leave them).
+/// `model.safetensors` it was loaded from (absent there, or with no base, they are left out,
+/// as openpi's conversions leave them).
 pub fn save_pi_weights(
     path: &Path,
-    base: &Path,
+    base: Option<&Path>,
     c: &PiConfig,
     model: &PiModel,
 ) -> Result<(), PolicyError> {
-    let unused = read_safetensors_named(base, &|n| {
-        UNUSED.contains(&n) || UNUSED.iter().any(|u| n.strip_prefix("model.") == Some(*u))
-    })?;
+    let unused = match base {
+        Some(base) => read_safetensors_named(base, &|n| {
+            UNUSED.contains(&n) || UNUSED.iter().any(|u| n.strip_prefix("model.") == Some(*u))
+        })?,
+        None => Default::default(),
+    };
     let unused: Vec<(String, fact_nn::params::TensorIn)> = unused
         .into_iter()
         .map(|(k, v)| {
