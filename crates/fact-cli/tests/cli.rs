@@ -171,6 +171,36 @@ fn bench_pi_samples_the_real_architecture_at_reduced_depth() {
     assert!((150_000_000..165_000_000).contains(&params), "{params}");
     let (ok, _, err) = fact(&["bench", "pi", "--variant", "pi1"]);
     assert!(!ok && err.contains("pi1"), "{err}");
+    // Written as a LeRobot folder and loaded back, the same model samples the same figures.
+    let dir = tempfile::tempdir().unwrap();
+    let folder = dir.path().join("pi05");
+    let save = [
+        &args[..args.len() - 1],
+        &["--save", folder.to_str().unwrap()],
+    ]
+    .concat();
+    let (ok, out, err) = fact(&save);
+    assert!(ok && out.contains("model.safetensors"), "{out}{err}");
+    let (ok, out, err) = fact(&[
+        "bench",
+        "pi",
+        "--load",
+        folder.to_str().unwrap(),
+        "--cameras",
+        "1",
+        "--prompt",
+        "8",
+        "--prompt-real",
+        "5",
+        "--chunks",
+        "1",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let w: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(w["params"], v["params"]);
+    assert_eq!(w["sampling_gmac"], v["sampling_gmac"]);
+    assert!(w["loaded"].as_str().is_some(), "{w}");
 }
 
 #[test]
