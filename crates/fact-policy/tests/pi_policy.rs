@@ -166,3 +166,27 @@ fn an_observation_that_does_not_fit_is_refused_by_field() {
     o.images[1].rgb.pop();
     assert!(field(o).starts_with("images[1] (sample 0)"));
 }
+
+#[test]
+fn a_checkpoint_with_relative_actions_is_refused_naming_the_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = fixture(PiVariant::Pi05);
+    for e in std::fs::read_dir(&src).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let pre = dir.path().join("policy_preprocessor.json");
+    let text = std::fs::read_to_string(&pre).unwrap();
+    let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+    for s in json["steps"].as_array_mut().unwrap() {
+        if s["registry_name"] == "relative_actions_processor" {
+            s["config"]["enabled"] = serde_json::Value::Bool(true);
+        }
+    }
+    std::fs::write(&pre, serde_json::to_string(&json).unwrap()).unwrap();
+    let e = PiProcessor::load(dir.path()).err().expect("refused").to_string();
+    assert!(
+        e.contains("policy_preprocessor.json") && e.contains("relative_actions_processor.enabled"),
+        "{e}"
+    );
+}

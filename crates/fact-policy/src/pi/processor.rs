@@ -296,6 +296,26 @@ impl PiProcessor {
         let pre = read_json(&pre_path)?;
         let post_path = dir.join("policy_postprocessor.json");
         let post = read_json(&post_path)?;
+        // Steps fact does not carry out must be off: actions relative to the state would come
+        // out of the model as deltas and be read as absolute.
+        for (json, path, name) in [
+            (&pre, &pre_path, "relative_actions_processor"),
+            (&post, &post_path, "absolute_actions_processor"),
+        ] {
+            if let Ok(s) = step(json, path, name)
+                && s.get("config")
+                    .and_then(|c| c.get("enabled"))
+                    .and_then(|e| e.as_bool())
+                    .unwrap_or(false)
+            {
+                return Err(error(
+                    path,
+                    &format!("{name}.enabled"),
+                    "true: fact does not convert relative actions (LeRobot's use_relative_actions); \
+                     post-train with absolute actions",
+                ));
+            }
+        }
         let tok_step = step(&pre, &pre_path, "tokenizer_processor")?;
         let cfg = tok_step.get("config");
         let max_length = cfg
