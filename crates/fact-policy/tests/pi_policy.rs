@@ -184,7 +184,10 @@ fn a_checkpoint_with_relative_actions_is_refused_naming_the_step() {
         }
     }
     std::fs::write(&pre, serde_json::to_string(&json).unwrap()).unwrap();
-    let e = PiProcessor::load(dir.path()).err().expect("refused").to_string();
+    let e = PiProcessor::load(dir.path())
+        .err()
+        .expect("refused")
+        .to_string();
     assert!(
         e.contains("policy_preprocessor.json") && e.contains("relative_actions_processor.enabled"),
         "{e}"
