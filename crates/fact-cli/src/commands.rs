@@ -244,6 +244,10 @@ struct TrainArgs {
     /// modules trained.
     #[arg(long)]
     lora: Option<usize>,
+    /// With --lora on a pi0.5 / pi0 folder: adapters on SigLIP's projections too (the
+    /// config's `[lora] vision = true`).
+    #[arg(long, requires = "lora")]
+    lora_vision: bool,
 }
 
 #[derive(Debug, Args)]
@@ -819,6 +823,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
         config.lora = Some(fact_policy::LoraConfig {
             rank: r,
             alpha: 2.0 * r as f32,
+            vision: a.lora_vision || config.lora.as_ref().is_some_and(|l| l.vision),
         });
     }
     config.validate()?;

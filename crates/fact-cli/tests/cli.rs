@@ -750,3 +750,20 @@ fn every_command_that_runs_a_policy_takes_the_same_device_flag() {
         assert!(ok && help.contains("--device <DEVICE>"), "{args:?}: {help}");
     }
 }
+
+#[test]
+fn vision_lora_is_refused_for_facts_own_encoder() {
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/synthetic-tiny.toml");
+    let dir = tempfile::tempdir().unwrap();
+    let (ok, _, err) = fact(&[
+        "train",
+        "--config",
+        config.to_str().unwrap(),
+        "--lora",
+        "4",
+        "--lora-vision",
+        "--out",
+        dir.path().join("run").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("lora.vision"), "{err}");
+}

@@ -19,6 +19,12 @@ pub struct LoraConfig {
     pub rank: usize,
     /// Scale numerator: the update is `(alpha / r) A B`.
     pub alpha: f32,
+    /// Adapters on the image encoder's projections too: SigLIP's attention (q, k, v, out) and
+    /// MLP (fc1, fc2) in every layer, for a pi0.5 / pi0 checkpoint (fact's CNN encoder has no
+    /// such projections). Off by default, as in the paper, which adapts the language model
+    /// and the expert.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub vision: bool,
 }
 
 impl Default for LoraConfig {
@@ -26,6 +32,7 @@ impl Default for LoraConfig {
         Self {
             rank: 8,
             alpha: 16.0,
+            vision: false,
         }
     }
 }
@@ -123,8 +130,8 @@ impl PolicyModel {
 
 impl PiModel {
     /// Add LoRA adapters (drawn from `seed`) to every attention and MLP projection of
-    /// PaliGemma's Gemma and the action expert (SigLIP keeps its weights). B starts at zero,
-    /// so the model's output is unchanged.
+    /// PaliGemma's Gemma and the action expert, and with `lora.vision` of SigLIP too (else it
+    /// keeps its weights). B starts at zero, so the model's output is unchanged.
     pub fn with_lora(mut self, lora: &LoraConfig, seed: u64) -> Self {
         let device = self.action_out.weight.device();
         let init = std::cell::RefCell::new(Init::new(seed, &device));
@@ -134,12 +141,18 @@ impl PiModel {
             |a| adapt_attn(a, &mut init.borrow_mut(), lora),
             |m| adapt_mlp(m, &mut init.borrow_mut(), lora),
         );
+        if lora.vision {
+            let mut adapt =
+                |l: fact_nn::Linear| l.with_lora(&mut init.borrow_mut(), lora.rank, lora.alpha);
+            map_siglip(&mut self.vision.layers, &mut adapt);
+        }
         self
     }
 
     /// Fold every LoRA adapter into its weight (for inference).
     pub fn merge_lora(mut self) -> Self {
         map_layers(&mut self.backbone, &mut self.expert, merge_attn, merge_mlp);
+        map_siglip(&mut self.vision.layers, &mut fact_nn::Linear::merge_lora);
         self
     }
 
@@ -150,6 +163,20 @@ impl PiModel {
             || name.starts_with("force.")
             || name.starts_with("action_in.")
             || name.starts_with("action_out.")
+    }
+}
+
+/// Apply `f` to every projection of every SigLIP layer (q, k, v, out, fc1, fc2).
+fn map_siglip(
+    layers: &mut [crate::pi::siglip::SiglipLayer],
+    f: &mut impl FnMut(fact_nn::Linear) -> fact_nn::Linear,
+) {
+    for l in layers {
+        for p in [
+            &mut l.q, &mut l.k, &mut l.v, &mut l.o, &mut l.fc1, &mut l.fc2,
+        ] {
+            replace(p, f);
+        }
     }
 }
 

@@ -282,6 +282,7 @@ fn lora_starts_as_the_base_and_merged_equals_unmerged() {
     let lora = fact_policy::LoraConfig {
         rank: 4,
         alpha: 8.0,
+        ..Default::default()
     };
     let adapted = base.with_lora(&lora, 3);
     assert!(adapted.has_lora());
@@ -321,6 +322,7 @@ fn the_cached_sampler_of_an_unmerged_lora_model_is_the_merged_models() {
         let lora = fact_policy::LoraConfig {
             rank: 4,
             alpha: 8.0,
+            ..Default::default()
         };
         let adapted = randomized(&c, 31).with_lora(&lora, 3);
         let adapted = random_adapters(adapted, 0.3, 32);

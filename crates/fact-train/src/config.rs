@@ -301,6 +301,16 @@ impl TrainConfig {
             })
         };
         let policy = self.policy_config()?;
+        if self.lora.as_ref().is_some_and(|l| l.vision)
+            && !self
+                .init
+                .as_deref()
+                .is_some_and(|i| crate::pi::is_pi_checkpoint(Path::new(i)))
+        {
+            return bad(
+                "lora.vision adapts SigLIP's projections of a pi0.5 / pi0 checkpoint folder given as init; fact's own CNN encoder has none".into(),
+            );
+        }
         // Sizes come from the file: what training would hold (weights, gradients, two Adam
         // moments, EMA, one replica per further worker) must fit in the machine, or the
         // process would abort allocating it.

@@ -76,6 +76,7 @@ fn fact_post_training_on_a_loaded_pi05_base_lowers_the_loss() {
             &LoraConfig {
                 rank: 4,
                 alpha: 8.0,
+                ..Default::default()
             },
             6,
         );
@@ -255,6 +256,7 @@ paths = ["{}"]
     c.lora = Some(LoraConfig {
         rank: 4,
         alpha: 8.0,
+        ..Default::default()
     });
     c
 }
@@ -343,4 +345,78 @@ fn post_training_a_lerobot_pi05_folder_on_a_lerobot_dataset_learns_resumes_and_e
         "{:?}",
         stats.lo
     );
+}
+
+#[test]
+fn vision_lora_adapts_siglip_starts_as_the_base_and_merges_into_it() {
+    let dev = device(DeviceKind::Flex, false);
+    let ck = load_pi(&fixture(), &dev).unwrap();
+    let c = ck.config.clone();
+    let (r, _) =
+        fact_nn::params::read_safetensors(&fixture().join("reference.safetensors")).unwrap();
+    let t = |name: &str| -> Tensor<4> {
+        let s: [usize; 4] = r[name].shape.clone().try_into().unwrap();
+        Tensor::from_data(TensorData::new(r[name].values.clone(), s), &dev)
+    };
+    let flags = |name: &str| r[name].values.iter().map(|&v| v != 0.0).collect::<Vec<_>>();
+    let input = PiInput {
+        images: vec![t("input.image0"), t("input.image1")],
+        image_masks: vec![flags("input.image0_mask"), flags("input.image1_mask")],
+        tokens: r["input.tokens"].values.iter().map(|&v| v as i64).collect(),
+        token_mask: flags("input.token_mask"),
+        state: None,
+        force: None,
+    };
+    let noise = || {
+        let s: [usize; 3] = r["input.noise"].shape.clone().try_into().unwrap();
+        Tensor::<3>::from_data(TensorData::new(r["input.noise"].values.clone(), s), &dev)
+    };
+    let base = fact_nn::to_vec(ck.model.sample(&c, &input, noise()).unwrap());
+    let lora = LoraConfig {
+        rank: 2,
+        alpha: 4.0,
+        vision: true,
+    };
+    let adapted = ck.model.with_lora(&lora, 9);
+    let names: Vec<String> = param_info(&adapted).into_iter().map(|p| p.name).collect();
+    for want in ["vision.layers.0.q.lora.b", "vision.layers.1.fc2.lora.a"] {
+        assert!(names.iter().any(|n| n == want), "{want} in {names:?}");
+    }
+    assert_eq!(
+        fact_nn::to_vec(adapted.sample(&c, &input, noise()).unwrap()),
+        base,
+        "B at zero: the base's actions"
+    );
+    // Move every adapter (B included): the merged model samples what the adapted one does.
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let info = param_info(&adapted);
+    let moved: Vec<Vec<f32>> = param_values(&adapted)
+        .into_iter()
+        .zip(&info)
+        .map(|(v, i)| {
+            if i.name.contains(".lora.") {
+                v.into_iter()
+                    .map(|x| x + rng.random_range(-0.1..0.1))
+                    .collect()
+            } else {
+                v
+            }
+        })
+        .collect();
+    let adapted = set_param_values(adapted, &moved);
+    let unmerged = fact_nn::to_vec(adapted.sample(&c, &input, noise()).unwrap());
+    assert_ne!(unmerged, base, "the vision adapters change the actions");
+    let merged = adapted.merge_lora();
+    assert!(
+        !fact_nn::params::param_info(&merged)
+            .iter()
+            .any(|p| p.name.contains(".lora."))
+    );
+    let merged = fact_nn::to_vec(merged.sample(&c, &input, noise()).unwrap());
+    let worst = merged
+        .iter()
+        .zip(&unmerged)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "merged and unmerged differ by {worst}");
 }

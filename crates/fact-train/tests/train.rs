@@ -472,6 +472,7 @@ fn pretrain_then_lora_post_training_trains_only_adapters_and_force_modules() {
     post.lora = Some(fact_policy::LoraConfig {
         rank: 2,
         alpha: 4.0,
+        ..Default::default()
     });
     post.schedule = fact_policy::NoiseSchedule::fact();
     post.optim.warmup_steps = 1;
@@ -857,6 +858,7 @@ fn localisation_co_training_learns_the_offset_and_the_policy_samples_as_before()
     c.lora = Some(fact_policy::LoraConfig {
         rank: 2,
         alpha: 4.0,
+        ..Default::default()
     });
     let err = c.validate().unwrap_err().to_string();
     assert!(err.contains("localise") && err.contains("lora"), "{err}");
