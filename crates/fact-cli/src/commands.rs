@@ -252,7 +252,7 @@ struct TrainArgs {
 
 #[derive(Debug, Args)]
 struct SampleArgs {
-    /// Checkpoint file.
+    /// Checkpoint file, or a pi0.5 / pi0 checkpoint folder.
     #[arg(long)]
     checkpoint: PathBuf,
     /// Observation as JSON (the `Observation` type).
@@ -264,6 +264,10 @@ struct SampleArgs {
     /// Sampler noise seed.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// A pi0.5 / pi0 folder: the sampler's initial noise from this JSON file (an array of
+    /// chunk x 32 numbers), in place of the seed's (to compare with LeRobot given the same).
+    #[arg(long, conflicts_with = "seed")]
+    noise: Option<PathBuf>,
     /// Also write the observation used to this JSON file.
     #[arg(long)]
     save_observation: Option<PathBuf>,
@@ -956,6 +960,13 @@ fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
 
 fn sample(a: SampleArgs) -> Result<ExitCode> {
     let device = fact_nn::device(a.device.device, false);
+    if fact_train::pi::is_pi_checkpoint(&a.checkpoint) {
+        return sample_pi(&a, &device);
+    }
+    anyhow::ensure!(
+        a.noise.is_none(),
+        "--noise is for a pi0.5 / pi0 checkpoint folder"
+    );
     let policy = load_policy(&a.checkpoint, &device)?;
     let obs: Observation = match (&a.observation, a.synthetic) {
         (Some(p), _) => {
@@ -992,6 +1003,41 @@ fn sample(a: SampleArgs) -> Result<ExitCode> {
     } else {
         println!(
             "action chunk: {} steps x {} values (dx dy dz [m], rx ry rz [rad], gripper)",
+            chunk.horizon, chunk.action_dim
+        );
+        for h in 0..chunk.horizon {
+            let row: Vec<String> = chunk.step(h).iter().map(|v| format!("{v:+.5}")).collect();
+            println!("{h:>3}  {}", row.join(" "));
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `fact sample` of a pi0.5 / pi0 checkpoint folder: one chunk for a saved observation, in
+/// the dataset's units.
+fn sample_pi(a: &SampleArgs, device: &fact_nn::Device) -> Result<ExitCode> {
+    let policy = fact_policy::pi::PiPolicy::load(&a.checkpoint, device)
+        .with_context(|| format!("loading {}", a.checkpoint.display()))?;
+    let Some(p) = &a.observation else {
+        bail!("a pi0.5 / pi0 folder samples a saved observation: give --observation FILE.json");
+    };
+    let read =
+        |p: &Path| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()));
+    let obs: Observation = serde_json::from_str(&read(p)?)
+        .with_context(|| format!("{}: not an observation", p.display()))?;
+    let chunk = match &a.noise {
+        Some(n) => {
+            let noise: Vec<f32> = serde_json::from_str(&read(n)?)
+                .with_context(|| format!("{}: not a JSON array of numbers", n.display()))?;
+            policy.predict_with_noise(&obs, &noise)?
+        }
+        None => policy.predict(&obs, a.seed)?,
+    };
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&chunk)?);
+    } else {
+        println!(
+            "action chunk: {} steps x {} values (the dataset's action feature, its units)",
             chunk.horizon, chunk.action_dim
         );
         for h in 0..chunk.horizon {

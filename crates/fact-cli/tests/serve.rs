@@ -279,4 +279,45 @@ fn train_post_trains_a_lerobot_pi05_folder_and_writes_a_servable_one() {
     assert!(ok, "{err}");
     let s: serde_json::Value = serde_json::from_str(&out).unwrap();
     assert_eq!(s["rollouts"], 2, "{s}");
+
+    // One chunk for a saved observation, from a given initial noise (what
+    // bench/lerobot/check_export.py hands LeRobot too): the same twice, a wrong length named.
+    let obs = fact_core::Observation {
+        images: vec![fact_core::Image::black(48, 80); 2],
+        state: vec![0.1; 14],
+        wrench: fact_core::ForceWindow::zeros(),
+        history: vec![fact_core::ForceWindow::zeros(); fact_core::HISTORY_LEN],
+        instruction: "insert the key".into(),
+    };
+    let obs_path = tmp.path().join("obs.json");
+    std::fs::write(&obs_path, serde_json::to_string(&obs).unwrap()).unwrap();
+    let noise_path = tmp.path().join("noise.json");
+    let noise: Vec<f32> = (0..10 * 32)
+        .map(|i| ((i % 11) as f32 - 5.0) / 5.0)
+        .collect();
+    std::fs::write(&noise_path, serde_json::to_string(&noise).unwrap()).unwrap();
+    let sample = [
+        "sample",
+        "--checkpoint",
+        policy.to_str().unwrap(),
+        "--observation",
+        obs_path.to_str().unwrap(),
+        "--noise",
+        noise_path.to_str().unwrap(),
+        "--json",
+    ];
+    let (ok, first, err) = fact(&sample);
+    assert!(ok, "{err}");
+    let chunk: serde_json::Value = serde_json::from_str(&first).unwrap();
+    assert_eq!(
+        (chunk["horizon"].as_u64(), chunk["action_dim"].as_u64()),
+        (Some(10), Some(7))
+    );
+    assert_eq!(fact(&sample).1, first);
+    std::fs::write(&noise_path, "[0.5, 1.0]").unwrap();
+    let (ok, _, err) = fact(&sample);
+    assert!(
+        !ok && err.contains("noise") && err.contains("10 x 32"),
+        "{err}"
+    );
 }

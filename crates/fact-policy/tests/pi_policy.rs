@@ -78,6 +78,21 @@ fn saves_exactly_lerobots_tensors(v: PiVariant) {
         assert_eq!(w.shape, got[k].shape, "{k}");
         assert_eq!(w.values, got[k].values, "{k}");
     }
+    // The data in name order, as PyTorch's safetensors writes it (LeRobot keeps the later of
+    // two tied tensors in file order).
+    let bytes = std::fs::read(dir.path().join("model.safetensors")).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let mut by_offset: Vec<(u64, &String)> = header
+        .iter()
+        .map(|(k, v)| (v["data_offsets"][0].as_u64().unwrap(), k))
+        .collect();
+    by_offset.sort();
+    let names: Vec<&String> = by_offset.iter().map(|(_, k)| *k).collect();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(names, sorted);
     let back = PiPolicy::load(dir.path(), &dev).unwrap();
     assert_eq!(back.meta().cameras, p.meta().cameras);
     assert_eq!(chunk(&back, 7), a.data);

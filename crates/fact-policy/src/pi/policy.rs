@@ -341,14 +341,50 @@ impl PiPolicy {
     ) -> Result<Vec<ActionChunk>, PolicyError> {
         let input = self.prepare(observations, seed)?;
         let c = &self.config;
-        let b = observations.len();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let noise = crate::flow::draw_noise(&mut rng, b, c.chunk, c.action_dim);
+        let noise = crate::flow::draw_noise(&mut rng, observations.len(), c.chunk, c.action_dim);
+        self.sample_chunks(&input, noise)
+    }
+
+    /// One action chunk for `observation` from the given initial noise (`chunk x action_dim`
+    /// values, the model's padded width, row-major), in place of a seeded draw: for comparing
+    /// with another implementation given the same noise (LeRobot's `predict_action_chunk`
+    /// takes it as `noise`). Force-to-noise, if the model uses it, draws from seed 0.
+    pub fn predict_with_noise(
+        &self,
+        observation: &Observation,
+        noise: &[f32],
+    ) -> Result<ActionChunk, PolicyError> {
+        let c = &self.config;
+        if noise.len() != c.chunk * c.action_dim {
+            return Err(PolicyError::Observation {
+                field: "noise".into(),
+                message: format!(
+                    "{} values, the model's chunk is {} x {}",
+                    noise.len(),
+                    c.chunk,
+                    c.action_dim
+                ),
+            });
+        }
+        let input = self.prepare(&[observation], 0)?;
+        Ok(self.sample_chunks(&input, noise.to_vec())?.remove(0))
+    }
+
+    /// Sample from `noise` (one chunk per sample of `input`) and return the chunks cut to the
+    /// dataset's action width, in its units.
+    fn sample_chunks(
+        &self,
+        input: &PiInput,
+        noise: Vec<f32>,
+    ) -> Result<Vec<ActionChunk>, PolicyError> {
+        let c = &self.config;
+        let b = input.batch();
         let noise = Tensor::<3>::from_data(
             TensorData::new(noise, [b, c.chunk, c.action_dim]),
             &self.device,
         );
-        let out = fact_nn::to_vec(self.model.sample(c, &input, noise)?);
+        let out = fact_nn::to_vec(self.model.sample(c, input, noise)?);
         let ad = self.meta.action_dim;
         let mut rows: Vec<f32> = out
             .chunks(c.action_dim)

@@ -19,57 +19,44 @@ use crate::PolicyError;
 use crate::expert::ExpertNorm;
 use crate::layer::AttnWeights;
 
+/// A tensor to write: its LeRobot name, shape, and how to compute its values (when it is
+/// written, one at a time).
+type Pending<'a> = (String, Vec<usize>, Box<dyn Fn() -> Vec<f32> + 'a>);
+
 /// Where the walk over the model's tensors sends each one.
-trait Sink {
+trait Sink<'a> {
     /// Tensor `name` of `shape`; `values` computes its values (LeRobot's layout) when needed.
     fn tensor(
         &mut self,
         name: String,
         shape: Vec<usize>,
-        values: &dyn Fn() -> Vec<f32>,
+        values: Box<dyn Fn() -> Vec<f32> + 'a>,
     ) -> Result<(), PolicyError>;
 }
 
-/// The first pass: names and shapes, for the file's header.
-struct Header(Vec<(String, Vec<usize>)>);
-
-impl Sink for Header {
+impl<'a> Sink<'a> for Vec<Pending<'a>> {
     fn tensor(
         &mut self,
         name: String,
         shape: Vec<usize>,
-        _: &dyn Fn() -> Vec<f32>,
+        values: Box<dyn Fn() -> Vec<f32> + 'a>,
     ) -> Result<(), PolicyError> {
-        self.0.push((name, shape));
+        self.push((name, shape, values));
         Ok(())
     }
 }
 
-/// The second pass: the values, in the header's order.
-struct Values(SafetensorsWriter);
-
-impl Sink for Values {
-    fn tensor(
-        &mut self,
-        name: String,
-        _: Vec<usize>,
-        values: &dyn Fn() -> Vec<f32>,
-    ) -> Result<(), PolicyError> {
-        Ok(self.0.put(&name, &values())?)
-    }
-}
-
-fn param<const D: usize>(
-    sink: &mut dyn Sink,
+fn param<'a, const D: usize>(
+    sink: &mut dyn Sink<'a>,
     name: String,
-    p: &Param<Tensor<D>>,
+    p: &'a Param<Tensor<D>>,
 ) -> Result<(), PolicyError> {
     let shape = p.val().dims().to_vec();
-    sink.tensor(name, shape, &|| to_vec(p.val()))
+    sink.tensor(name, shape, Box::new(|| to_vec(p.val())))
 }
 
 /// fact's `(in, out)` [`Linear`] as PyTorch's `nn.Linear` (`weight` `(out, in)`, `bias`).
-fn linear(sink: &mut dyn Sink, name: &str, l: &Linear) -> Result<(), PolicyError> {
+fn linear<'a>(sink: &mut dyn Sink<'a>, name: &str, l: &'a Linear) -> Result<(), PolicyError> {
     if l.lora.is_some() {
         return Err(PolicyError::Config {
             field: name.to_string(),
@@ -77,41 +64,61 @@ fn linear(sink: &mut dyn Sink, name: &str, l: &Linear) -> Result<(), PolicyError
         });
     }
     let [d_in, d_out] = l.weight.val().dims();
-    sink.tensor(format!("{name}.weight"), vec![d_out, d_in], &|| {
-        let w = to_vec(l.weight.val());
-        let mut t = vec![0.0; w.len()];
-        for i in 0..d_in {
-            for o in 0..d_out {
-                t[o * d_in + i] = w[i * d_out + o];
+    sink.tensor(
+        format!("{name}.weight"),
+        vec![d_out, d_in],
+        Box::new(move || {
+            let w = to_vec(l.weight.val());
+            let mut t = vec![0.0; w.len()];
+            for i in 0..d_in {
+                for o in 0..d_out {
+                    t[o * d_in + i] = w[i * d_out + o];
+                }
             }
-        }
-        t
-    })?;
+            t
+        }),
+    )?;
     if let Some(b) = &l.bias {
         param(sink, format!("{name}.bias"), b)?;
     }
     Ok(())
 }
 
-fn layer_norm(sink: &mut dyn Sink, name: &str, n: &LayerNorm) -> Result<(), PolicyError> {
+fn layer_norm<'a>(
+    sink: &mut dyn Sink<'a>,
+    name: &str,
+    n: &'a LayerNorm,
+) -> Result<(), PolicyError> {
     param(sink, format!("{name}.weight"), &n.weight)?;
     param(sink, format!("{name}.bias"), &n.bias)
 }
 
-fn attention(sink: &mut dyn Sink, name: &str, a: &AttnWeights) -> Result<(), PolicyError> {
+fn attention<'a>(
+    sink: &mut dyn Sink<'a>,
+    name: &str,
+    a: &'a AttnWeights,
+) -> Result<(), PolicyError> {
     linear(sink, &format!("{name}.q_proj"), &a.q)?;
     linear(sink, &format!("{name}.k_proj"), &a.k)?;
     linear(sink, &format!("{name}.v_proj"), &a.v)?;
     linear(sink, &format!("{name}.o_proj"), &a.o)
 }
 
-fn mlp(sink: &mut dyn Sink, name: &str, m: &fact_nn::GatedMlp) -> Result<(), PolicyError> {
+fn mlp<'a>(
+    sink: &mut dyn Sink<'a>,
+    name: &str,
+    m: &'a fact_nn::GatedMlp,
+) -> Result<(), PolicyError> {
     linear(sink, &format!("{name}.gate_proj"), &m.gate)?;
     linear(sink, &format!("{name}.up_proj"), &m.up)?;
     linear(sink, &format!("{name}.down_proj"), &m.down)
 }
 
-fn expert_norm(sink: &mut dyn Sink, name: &str, n: &ExpertNorm) -> Result<(), PolicyError> {
+fn expert_norm<'a>(
+    sink: &mut dyn Sink<'a>,
+    name: &str,
+    n: &'a ExpertNorm,
+) -> Result<(), PolicyError> {
     match n {
         ExpertNorm::Ada(a) => linear(sink, &format!("{name}.dense"), &a.modulation),
         ExpertNorm::Plain(p) => param(sink, format!("{name}.weight"), &p.weight),
@@ -119,7 +126,7 @@ fn expert_norm(sink: &mut dyn Sink, name: &str, n: &ExpertNorm) -> Result<(), Po
 }
 
 /// Every tensor the model holds, in LeRobot's names without the leading `model.`.
-fn walk(c: &PiConfig, m: &PiModel, sink: &mut dyn Sink) -> Result<(), PolicyError> {
+fn walk<'a>(c: &PiConfig, m: &'a PiModel, sink: &mut dyn Sink<'a>) -> Result<(), PolicyError> {
     let v = &m.vision;
     param(
         sink,
@@ -210,32 +217,25 @@ pub fn save_pi_weights(
             )
         })
         .collect();
-    let mut header = Header(Vec::new());
-    walk(c, model, &mut header)?;
-    header
-        .0
-        .extend(unused.iter().map(|(k, v)| (k.clone(), v.shape.clone())));
-    let entries: Vec<(String, Vec<usize>)> = header
-        .0
-        .into_iter()
-        .map(|(k, s)| (format!("model.{k}"), s))
-        .collect();
-    let writer = SafetensorsWriter::create(path, &entries, &Default::default())?;
-    struct Prefixed(Values);
-    impl Sink for Prefixed {
-        fn tensor(
-            &mut self,
-            name: String,
-            shape: Vec<usize>,
-            values: &dyn Fn() -> Vec<f32>,
-        ) -> Result<(), PolicyError> {
-            self.0.tensor(format!("model.{name}"), shape, values)
-        }
-    }
-    let mut sink = Prefixed(Values(writer));
-    walk(c, model, &mut sink)?;
+    let mut pending: Vec<Pending<'_>> = Vec::new();
+    walk(c, model, &mut pending)?;
     for (k, v) in &unused {
-        sink.tensor(k.clone(), v.shape.clone(), &|| v.values.clone())?;
+        pending.tensor(k.clone(), v.shape.clone(), Box::new(|| v.values.clone()))?;
     }
-    Ok(sink.0.0.finish()?)
+    // In name order, as LeRobot's (PyTorch's safetensors) files are: LeRobot loads tied
+    // tensors (PaliGemma's embedding and output head) in the file's order, so where a file's
+    // two differ the order decides which one it keeps.
+    for p in &mut pending {
+        p.0 = format!("model.{}", p.0);
+    }
+    pending.sort_by(|a, b| a.0.cmp(&b.0));
+    let entries: Vec<(String, Vec<usize>)> = pending
+        .iter()
+        .map(|(k, s, _)| (k.clone(), s.clone()))
+        .collect();
+    let mut writer = SafetensorsWriter::create(path, &entries, &Default::default())?;
+    for (name, _, values) in &pending {
+        writer.put(name, &values())?;
+    }
+    Ok(writer.finish()?)
 }
