@@ -70,10 +70,16 @@ pub fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     x.swap_dims(1, 2).reshape([b, l, h * dh])
 }
 
-/// burn's fused attention kernel, for the inference path (the training path uses
-/// [`sdpa`], whose gradients are finite-difference tested; the cache-equivalence test checks
-/// that both agree).
+/// Attention for the inference path: on the CPU backend the composition of [`sdpa`] (two
+/// matrix products around fact's fused, vectorised softmax kernel), which measured faster
+/// than burn's fused CPU kernel, whose scalar `expf` showed in the sampling profile (9.7 % of
+/// a FACT sampling run in its loop, 4.2 % in `expf`); on other devices burn's fused kernel.
+/// The training path uses [`sdpa`] too, its gradients finite-difference tested; the
+/// cache-equivalence tests check that training and cached sampling agree.
 pub fn fused_sdpa(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, bias: Option<&Tensor<4>>) -> Tensor<4> {
+    if crate::is_flex(&q.device()) {
+        return sdpa(q, k, v, bias);
+    }
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
     burn::tensor::module::attention(

@@ -178,7 +178,8 @@ pub struct LayerCall<'a> {
     pub actions: usize,
     /// Whether the prefix's output is needed (the last layer's feeds nothing but ForceVLA).
     pub prefix_out: bool,
-    /// burn's fused attention kernel (sampling) or the differentiable [`sdpa`] (training).
+    /// [`fused_sdpa`] (sampling: the fastest kernel of the device) or the differentiable
+    /// [`sdpa`] (training).
     pub fused: bool,
 }
 

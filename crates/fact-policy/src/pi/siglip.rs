@@ -72,7 +72,7 @@ pub struct Siglip {
 
 impl Siglip {
     /// `images` `(batch, 3, s, s)` in [-1, 1] -> `(batch, tokens, width)`. `fused` picks
-    /// burn's attention kernel (inference) over the differentiable one (training).
+    /// [`fused_sdpa`] (inference) over the differentiable [`sdpa`] (training).
     pub fn forward(&self, c: &SiglipConfig, images: Tensor<4>, fused: bool) -> Tensor<3> {
         let [b, _, _, _] = images.dims();
         let p = c.patch;
