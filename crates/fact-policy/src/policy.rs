@@ -208,9 +208,7 @@ impl Policy {
         observations: &[&Observation],
         seed: u64,
     ) -> Result<PolicyInput, PolicyError> {
-        let seeds: Vec<u64> = (0..observations.len() as u64)
-            .map(|i| seed ^ (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
-            .collect();
+        let seeds = crate::force::noise_seeds(seed, observations.len());
         let mut input = prepare_input(
             &self.model.config,
             &self.norm,

@@ -285,6 +285,14 @@ pub fn window_in_contact(window: &[f32], threshold: f32) -> bool {
         .any(|f| (f[0] * f[0] + f[1] * f[1] + f[2] * f[2]).sqrt() > threshold)
 }
 
+/// The force-to-noise seeds of a batch of `n` observations sampled with `seed`, one per
+/// observation (what [`wrench_input`] takes), the same for every policy type.
+pub fn noise_seeds(seed: u64, n: usize) -> Vec<u64> {
+    (0..n as u64)
+        .map(|i| seed ^ (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
+        .collect()
+}
+
 /// Build the F/T input of `observations`: normalised with `norm`, or, when `config.noise`,
 /// replaced by N(0, 1) noise drawn per observation from `noise_seeds[i]` (per sample, so a
 /// batch split into shards draws the same noise). Errors name the observation and field.

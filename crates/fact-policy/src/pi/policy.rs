@@ -630,9 +630,7 @@ pub fn prepare(
         _ => None,
     };
     let force = if meta.force.enabled() {
-        let seeds: Vec<u64> = (0..b as u64)
-            .map(|i| seed ^ (i + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15))
-            .collect();
+        let seeds = crate::force::noise_seeds(seed, b);
         let threshold = ForceModule::threshold(&meta.force);
         Some(wrench_input(
             &meta.force,
