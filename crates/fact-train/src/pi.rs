@@ -233,9 +233,7 @@ impl PiTrainer {
             wrench,
             notes: serde_json::Value::Null,
         };
-        let mut wrench_norm = NormStats::identity(state_dim, action_dim);
-        wrench_norm.config.wrench = meta.wrench_mode;
-        wrench_norm.wrench = meta.wrench.clone();
+        let wrench_norm = meta.wrench_norm();
         let n = prefix_len(&c, meta.cameras.len(), &processor);
         let model = ck
             .model

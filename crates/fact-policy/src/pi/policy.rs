@@ -153,15 +153,18 @@ fn declared_features(dir: &Path) -> Result<(Vec<String>, usize, usize), PolicyEr
     Ok((cameras, state, action))
 }
 
-/// The F/T normalisation of `meta` as fact's force methods read it.
-fn wrench_norm(meta: &PiMeta) -> NormStats {
-    let mut n = NormStats::identity(meta.state_dim, meta.action_dim);
-    n.config = NormConfig {
-        wrench: meta.wrench_mode,
-        ..n.config
-    };
-    n.wrench = meta.wrench.clone();
-    n
+impl PiMeta {
+    /// The F/T normalisation as fact's force methods read it (state and actions identity:
+    /// LeRobot's processor normalises those).
+    pub fn wrench_norm(&self) -> NormStats {
+        let mut n = NormStats::identity(self.state_dim, self.action_dim);
+        n.config = NormConfig {
+            wrench: self.wrench_mode,
+            ..n.config
+        };
+        n.wrench = self.wrench.clone();
+        n
+    }
 }
 
 impl PiPolicy {
@@ -274,7 +277,7 @@ impl PiPolicy {
                 ),
             ));
         }
-        let wrench_norm = wrench_norm(&meta);
+        let wrench_norm = meta.wrench_norm();
         Ok(Self {
             config,
             model: model.merge_lora(),
