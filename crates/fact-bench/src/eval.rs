@@ -20,7 +20,7 @@ use crate::{Context, Result};
 pub fn checkpoint_identity(checkpoint: &Path) -> Result<String> {
     use sha2::Digest;
     use std::io::Read;
-    let files: Vec<std::path::PathBuf> = if fact_train::pi::is_pi_checkpoint(checkpoint) {
+    let files: Vec<std::path::PathBuf> = if fact_policy::pi::is_pi_checkpoint(checkpoint) {
         [
             "model.safetensors",
             fact_policy::pi::FORCE_FILE,
@@ -61,7 +61,7 @@ pub fn policy_actor(
     let err = |e: fact_policy::PolicyError| {
         fact_eval::EvalError::Actor(format!("{}: {e}", checkpoint.display()))
     };
-    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+    if fact_policy::pi::is_pi_checkpoint(checkpoint) {
         return Ok(Box::new(
             fact_policy::pi::PiPolicy::load(checkpoint, &device).map_err(err)?,
         ));
@@ -95,7 +95,7 @@ fn pi_recorded_env(folder: &Path) -> Result<Option<EnvConfig>> {
 /// are looked up through their first dataset's folder. Where neither is found the paper's area
 /// is used, and a warning says so.
 pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) -> Result<EnvConfig> {
-    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+    if fact_policy::pi::is_pi_checkpoint(checkpoint) {
         // Cameras rendered as in the training data (the model resizes them to its own size).
         let recorded = pi_recorded_env(checkpoint)?;
         if recorded.is_none() {
@@ -133,7 +133,7 @@ pub fn env_for(checkpoint: &Path, timeout: f64, workspace: Option<Workspace>) ->
 /// What the checkpoint's actions are relative to: the frame of its training data (the
 /// measured pose where that is not recorded: every dataset before the reference frame was).
 pub fn action_frame_of(checkpoint: &Path) -> Result<fact_sim::ActionFrame> {
-    if fact_train::pi::is_pi_checkpoint(checkpoint) {
+    if fact_policy::pi::is_pi_checkpoint(checkpoint) {
         return Ok(pi_recorded_env(checkpoint)?
             .map(|e| e.control.action_frame)
             .unwrap_or_default());

@@ -853,7 +853,7 @@ fn train(a: TrainArgs, pretrain: bool) -> Result<ExitCode> {
     });
     let kind = a.device.device;
     if let Some(init) = config.init.clone().map(PathBuf::from)
-        && fact_train::pi::is_pi_checkpoint(&init)
+        && fact_policy::pi::is_pi_checkpoint(&init)
     {
         if pretrain {
             bail!(
@@ -960,7 +960,7 @@ fn plot_metrics(run: &Path, out: &Path) -> Result<()> {
 
 fn sample(a: SampleArgs) -> Result<ExitCode> {
     let device = fact_nn::device(a.device.device, false);
-    if fact_train::pi::is_pi_checkpoint(&a.checkpoint) {
+    if fact_policy::pi::is_pi_checkpoint(&a.checkpoint) {
         return sample_pi(&a, &device);
     }
     anyhow::ensure!(

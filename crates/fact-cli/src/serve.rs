@@ -82,7 +82,7 @@ fn load(checkpoint: &std::path::Path, device: DeviceKind) -> Result<Policy> {
 /// `fact serve`.
 pub fn serve(a: ServeArgs) -> Result<ExitCode> {
     // A pi0.5 / pi0 checkpoint folder (LeRobot's, or one fact post-trained), or fact's own file.
-    let pi = fact_train::pi::is_pi_checkpoint(&a.checkpoint);
+    let pi = fact_policy::pi::is_pi_checkpoint(&a.checkpoint);
     let (policy, cameras): (Box<dyn ServedPolicy>, Option<Vec<String>>) = if pi {
         let device = fact_nn::device(a.device.device, false);
         let p = PiPolicy::load(&a.checkpoint, &device)

@@ -305,7 +305,7 @@ impl TrainConfig {
             && !self
                 .init
                 .as_deref()
-                .is_some_and(|i| crate::pi::is_pi_checkpoint(Path::new(i)))
+                .is_some_and(|i| fact_policy::pi::is_pi_checkpoint(Path::new(i)))
         {
             return bad(
                 "lora.vision adapts SigLIP's projections of a pi0.5 / pi0 checkpoint folder given as init; fact's own CNN encoder has none".into(),

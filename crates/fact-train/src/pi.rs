@@ -53,12 +53,6 @@ const META_INIT: &str = "fact.init";
 /// Salt of the per-step random streams.
 const RNG_SALT: u64 = 0x5049_5452_4149_4e31;
 
-/// Whether `dir` is a pi0.5 / pi0 checkpoint folder (`config.json` and `model.safetensors`),
-/// which `fact train --init` post-trains with this module, not fact's own trainer.
-pub fn is_pi_checkpoint(dir: &Path) -> bool {
-    dir.is_dir() && dir.join("config.json").is_file() && dir.join("model.safetensors").is_file()
-}
-
 /// A post-training run of a pi0.5 / pi0 checkpoint.
 pub struct PiTrainer {
     config: TrainConfig,

@@ -269,6 +269,13 @@ fn flow_settings(path: &Path) -> Result<Settings, PolicyError> {
     })
 }
 
+/// Whether `dir` is a pi0.5 / pi0 checkpoint folder as [`load_pi`] reads one
+/// (`config.json` and `model.safetensors`), not fact's own checkpoint file: what `fact train
+/// --init`, `fact serve`, `fact eval` and `fact run` tell the two apart by.
+pub fn is_pi_checkpoint(dir: &Path) -> bool {
+    dir.is_dir() && dir.join("config.json").is_file() && dir.join("model.safetensors").is_file()
+}
+
 /// Load the pi0.5 or pi0 checkpoint in folder `dir` onto `device`. Errors name the file and the
 /// first missing, unexpected or mis-shaped tensor.
 pub fn load_pi(dir: &Path, device: &Device) -> Result<PiCheckpoint, PolicyError> {

@@ -16,7 +16,7 @@ pub mod processor;
 pub mod save;
 pub mod siglip;
 
-pub use load::{PiCheckpoint, PiLayout, load_pi};
+pub use load::{PiCheckpoint, PiLayout, is_pi_checkpoint, load_pi};
 pub use model::{PiInput, PiModel};
 pub use policy::{FACT_JSON, FORCE_FILE, PiMeta, PiPolicy};
 pub use processor::{FeatureNorm, NormKind, PiProcessor, prepare_image};
