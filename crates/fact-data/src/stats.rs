@@ -65,28 +65,43 @@ impl FloatStats {
         obj
     }
 
-    /// The `stats.json` entry.
-    pub fn to_json(&self) -> Value {
+    /// Per dimension, each statistic LeRobot records but the count, by its name: mean, std,
+    /// min, max, then the quantiles of [`QUANTILES`].
+    pub fn named(&self) -> Vec<(&'static str, Vec<f64>)> {
         let m = self.moments();
         let col = |k: usize| -> Vec<f64> { m.iter().map(|r| r[k]).collect() };
-        let mut obj = json!({
-            "mean": col(0),
-            "std": col(1),
-            "min": col(2),
-            "max": col(3),
-            "count": [self.count()],
-        });
+        let mut out = vec![
+            ("mean", col(0)),
+            ("std", col(1)),
+            ("min", col(2)),
+            ("max", col(3)),
+        ];
+        let sorted: Vec<Vec<f32>> = self
+            .dims
+            .iter()
+            .map(|v| {
+                let mut s = v.clone();
+                s.sort_by(f32::total_cmp);
+                s
+            })
+            .collect();
         for (name, q) in QUANTILES {
-            let qs: Vec<f64> = self
-                .dims
-                .iter()
-                .map(|v| {
-                    let mut s = v.clone();
-                    s.sort_by(f32::total_cmp);
-                    fact_core::quantile_sorted(&s, q)
-                })
-                .collect();
-            obj[name] = json!(qs);
+            out.push((
+                name,
+                sorted
+                    .iter()
+                    .map(|s| fact_core::quantile_sorted(s, q))
+                    .collect(),
+            ));
+        }
+        out
+    }
+
+    /// The `stats.json` entry.
+    pub fn to_json(&self) -> Value {
+        let mut obj = json!({ "count": [self.count()] });
+        for (name, v) in self.named() {
+            obj[name] = json!(v);
         }
         obj
     }

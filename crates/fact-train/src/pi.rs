@@ -90,17 +90,11 @@ fn bad(path: &str, message: impl Into<String>) -> TrainError {
 fn lerobot_stats(key: &str, values: &[f32], dim: usize, out: &mut BTreeMap<String, Vec<f32>>) {
     let mut s = fact_data::stats::FloatStats::new(dim);
     s.add(values);
-    if let serde_json::Value::Object(m) = s.to_json() {
-        for (name, v) in m {
-            if name == "count" {
-                continue;
-            }
-            let vals = v
-                .as_array()
-                .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(0.0) as f32).collect())
-                .unwrap_or_default();
-            out.insert(format!("{key}.{name}"), vals);
-        }
+    for (name, v) in s.named() {
+        out.insert(
+            format!("{key}.{name}"),
+            v.into_iter().map(|x| x as f32).collect(),
+        );
     }
 }
 
