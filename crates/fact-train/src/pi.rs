@@ -369,6 +369,21 @@ impl PiTrainer {
         Ok(())
     }
 
+    /// The error of a non-finite `what` at `step`, naming the last good state file (none
+    /// before the first is written: a non-finite value is never written).
+    fn non_finite(&self, step: u64, what: String) -> TrainError {
+        let path = self.dir.join(PI_STATE_FILE);
+        TrainError::NonFinite {
+            step,
+            what,
+            checkpoint: if path.exists() {
+                path.display().to_string()
+            } else {
+                "none written yet".into()
+            },
+        }
+    }
+
     /// Write the resumable state atomically.
     pub fn save_state(&self) -> Result<(), TrainError> {
         let mut t = Vec::with_capacity(3 * self.names.len());
@@ -379,11 +394,7 @@ impl PiTrainer {
                 ("adam.v", &self.adam.v[i]),
             ] {
                 if let Some(x) = v.iter().find(|x| !x.is_finite()) {
-                    return Err(TrainError::NonFinite {
-                        step: self.step,
-                        what: format!("{kind} {name} became {x}"),
-                        checkpoint: self.dir.join(PI_STATE_FILE).display().to_string(),
-                    });
+                    return Err(self.non_finite(self.step, format!("{kind} {name} became {x}")));
                 }
                 t.push(TensorOut {
                     name: format!("{kind}.{name}"),
@@ -463,21 +474,13 @@ impl PiTrainer {
         let loss = per_sample.mean();
         let loss_value = per_host.iter().sum::<f32>() / b as f32;
         if !loss_value.is_finite() {
-            return Err(TrainError::NonFinite {
-                step: self.step + 1,
-                what: format!("loss became {loss_value}"),
-                checkpoint: self.dir.join(PI_STATE_FILE).display().to_string(),
-            });
+            return Err(self.non_finite(self.step + 1, format!("loss became {loss_value}")));
         }
         let mut grads = loss.backward();
         let g = trainable_grads(&self.model, &mut grads);
         let grad_norm = global_norm(&g);
         if !grad_norm.is_finite() {
-            return Err(TrainError::NonFinite {
-                step: self.step + 1,
-                what: format!("gradient norm became {grad_norm}"),
-                checkpoint: self.dir.join(PI_STATE_FILE).display().to_string(),
-            });
+            return Err(self.non_finite(self.step + 1, format!("gradient norm became {grad_norm}")));
         }
         let o = &self.config.optim;
         let lr = learning_rate(o, self.step, self.config.steps);
