@@ -13,7 +13,15 @@ use fact_serve::{ServeConfig, Server};
 
 mod common;
 
+/// The environment's python. The tests of this file run in parallel threads: the first to
+/// arrive builds the environment while the others wait (two builders at once would each remove
+/// and refill the other's half-made folder).
 fn venv() -> PathBuf {
+    static VENV: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    VENV.get_or_init(make_venv).clone()
+}
+
+fn make_venv() -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("openpi-venv");
     let python = dir.join("bin/python");
     let ready = python.exists()
@@ -30,8 +38,15 @@ fn venv() -> PathBuf {
             .expect("python3 must be installed to run the openpi-client test");
         assert!(made.success(), "python3 -m venv {} failed", dir.display());
         let req = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/openpi/requirements.txt");
-        let pip = Command::new(dir.join("bin/pip"))
-            .args(["install", "--quiet", "--disable-pip-version-check", "-r"])
+        let pip = Command::new(&python)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+                "-r",
+            ])
             .arg(&req)
             .status()
             .expect("running pip");
