@@ -12,7 +12,9 @@ use crate::{Context, Result};
 use fact_core::TaskId;
 use fact_eval::diagnose::CLASSES;
 use fact_eval::rollout::read_log;
-use fact_eval::{RolloutRecord, Summary, fisher_one_sided, fisher_two_sided};
+use fact_eval::{
+    RolloutRecord, Summary, fisher_one_sided, fisher_power, fisher_two_sided, rollouts_for_power,
+};
 use fact_policy::NoiseSchedule;
 use serde_json::json;
 
@@ -46,7 +48,14 @@ struct Cell {
     n: u32,
     p_one: Option<f64>,
     p_two: Option<f64>,
+    /// Where the method measured above its baseline: the power of the one-sided test at the
+    /// measured rates and rollouts, and the rollouts per arm that 80 % power would take (none
+    /// within 5,000).
+    power: Option<(f64, Option<u32>)>,
 }
+
+/// The level the report's power figures are for.
+const POWER_ALPHA: f64 = 0.05;
 
 fn cells(p: &Protocol, t: &Table, r: &Results) -> Vec<(String, Vec<Option<Cell>>, Option<f64>)> {
     let tasks = p.table_tasks(t);
@@ -63,6 +72,13 @@ fn cells(p: &Protocol, t: &Table, r: &Results) -> Vec<(String, Vec<Option<Cell>>
                         n: s.rollouts,
                         p_one: base.map(|b| fisher_one_sided(s.counts(), b.counts())),
                         p_two: base.map(|b| fisher_two_sided(s.counts(), b.counts())),
+                        power: base.filter(|b| s.rate > b.rate).map(|b| {
+                            (
+                                fisher_power(s.rate, s.rollouts, b.rate, b.rollouts, POWER_ALPHA),
+                                rollouts_for_power(s.rate, b.rate, 0.8, POWER_ALPHA, 5_000)
+                                    .map(|(n, _)| n),
+                            )
+                        }),
                     })
                 })
                 .collect();
@@ -192,8 +208,40 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
             " In brackets: the paper's success rate for the same cell (its real-robot experiment).",
         );
     }
+    s.push_str(&power_paragraph(p, t, r, n));
     s.push_str("\n\n");
     s
+}
+
+/// The power line under a table: for every cell above its baseline, how often a rerun with
+/// new evaluation seeds would reach p < .05 if the measured rates were the true ones, and the
+/// rollouts 80 % would take; so that one significant draw is not read as a sure effect (nor a
+/// miss as none). Empty when no cell is above its baseline.
+fn power_paragraph(p: &Protocol, t: &Table, r: &Results, n: u32) -> String {
+    let tasks = p.table_tasks(t);
+    let mut parts = Vec::new();
+    for (m, row, _) in cells(p, t, r) {
+        for (task, c) in tasks.iter().zip(row) {
+            if let Some((power, need)) = c.and_then(|c| c.power) {
+                let need = match need {
+                    Some(k) => format!(", 80 % at {k} each"),
+                    None => ", 80 % beyond 5,000 each".into(),
+                };
+                parts.push(format!(
+                    "{} on {task}: {:.0} %{need}",
+                    row_label(p, t, &m),
+                    100.0 * power
+                ));
+            }
+        }
+    }
+    if parts.is_empty() {
+        return String::new();
+    }
+    format!(
+        "\n\nPower, where a method measured above its baseline (the probability that the same comparison, rerun with {n} rollouts each from new evaluation seeds, gives one-sided p < .05 if the rates measured here are the true ones; exact, over the binomial outcomes; `fact report power` computes it for any rates): {}.",
+        parts.join("; ")
+    )
 }
 
 fn table_csv(p: &Protocol, t: &Table, r: &Results) -> String {
@@ -407,7 +455,7 @@ fn tables_section(cx: &Cx<'_>, md: &mut String) -> Result<Vec<serde_json::Value>
                     .map(|(i, (task, c))| {
                         let paper = t.paper.get(&m).map(|v| v[i] / 100.0);
                         match c {
-                            Some(c) => json!({"task": task, "rate": c.rate, "rollouts": c.n, "p_one_sided": c.p_one, "p_two_sided": c.p_two, "paper_rate": paper}),
+                            Some(c) => json!({"task": task, "rate": c.rate, "rollouts": c.n, "p_one_sided": c.p_one, "p_two_sided": c.p_two, "power": c.power.map(|w| w.0), "rollouts_for_power_80": c.power.and_then(|w| w.1), "paper_rate": paper}),
                             None => json!({"task": task, "rate": null, "paper_rate": paper}),
                         }
                     })

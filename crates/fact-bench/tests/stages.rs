@@ -6,7 +6,10 @@ use std::path::Path;
 
 use fact_bench::protocol::{Layout, Protocol, RunOptions};
 use fact_core::TaskId;
-use fact_eval::{DiagnoseConfig, ForceTrace, RolloutRecord, Summary, fisher_one_sided};
+use fact_eval::{
+    DiagnoseConfig, ForceTrace, RolloutRecord, Summary, fisher_one_sided, fisher_power,
+    rollouts_for_power,
+};
 
 /// Two methods on one task, a table comparing them; the training sizes of the smoke protocol.
 fn protocol_text() -> String {
@@ -85,6 +88,12 @@ fn a_report_from_fixed_summaries_states_their_rates_and_fishers_p() {
     );
     assert!(md.contains(&row), "no row {row:?} in\n{md}");
     assert!(md.contains("| pi0.5 | 0.0 | -- | 0.0 |"), "{md}");
+    // Under the table: how often a rerun of 2 rollouts each would reach p < .05 at these rates
+    // (2 of 2 against 0 of 2 has p = 1/6: never), and the rollouts 80 % would take.
+    assert_eq!(fisher_power(1.0, 2, 0.0, 2, 0.05), 0.0);
+    let (need, _) = rollouts_for_power(1.0, 0.0, 0.8, 0.05, 5_000).unwrap();
+    let power = format!("FACT on plug: 0 %, 80 % at {need} each.");
+    assert!(md.contains(&power), "no {power:?} in\n{md}");
     assert!(
         md.contains("2 of 2 (method, task) evaluations finished"),
         "{md}"

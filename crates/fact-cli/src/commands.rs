@@ -152,6 +152,72 @@ enum ReportCommand {
         /// The shard folders.
         shards: Vec<PathBuf>,
     },
+    /// The exact power of the one-sided Fisher test between two success rates: how often
+    /// a comparison of that many rollouts each reaches p < alpha, and how many rollouts it
+    /// would take to reach a target power. Plan a check with it before running it.
+    Power(PowerArgs),
+}
+
+#[derive(Debug, Args)]
+struct PowerArgs {
+    /// The method's success rate and the baseline's, in [0, 1] (e.g. `0.525,0.30`).
+    #[arg(long, value_delimiter = ',', required = true)]
+    rates: Vec<f64>,
+    /// Rollouts per arm (repeatable or comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "40,80,160")]
+    rollouts: Vec<u32>,
+    /// Level of the test.
+    #[arg(long, default_value_t = 0.05)]
+    alpha: f64,
+    /// Power for the rollouts-needed line.
+    #[arg(long, default_value_t = 0.8)]
+    target: f64,
+}
+
+fn report_power(a: &PowerArgs) -> Result<()> {
+    let [pm, pb] = a.rates[..] else {
+        bail!(
+            "--rates takes two rates, METHOD,BASELINE; got {:?}",
+            a.rates
+        );
+    };
+    for (name, v) in [("--rates", pm), ("--rates", pb), ("--target", a.target)] {
+        if !(0.0..=1.0).contains(&v) {
+            bail!("{name}: {v} is not in [0, 1]");
+        }
+    }
+    if !(a.alpha > 0.0 && a.alpha < 1.0) {
+        bail!("--alpha: {} is not in (0, 1)", a.alpha);
+    }
+    if let Some(n) = a.rollouts.iter().find(|&&n| n == 0 || n > 20_000) {
+        bail!("--rollouts: {n} is not in 1..=20000");
+    }
+    println!(
+        "one-sided Fisher at alpha = {}, method {:.1} % against baseline {:.1} %",
+        a.alpha,
+        100.0 * pm,
+        100.0 * pb
+    );
+    for &n in &a.rollouts {
+        let p = fact_eval::fisher_power(pm, n, pb, n, a.alpha);
+        println!(
+            "  {n} rollouts each: p < {} with probability {p:.3}",
+            a.alpha
+        );
+    }
+    const MAX: u32 = 5_000;
+    match fact_eval::rollouts_for_power(pm, pb, a.target, a.alpha, MAX) {
+        Some((n, p)) => println!(
+            "  power {} needs about {n} rollouts each ({p:.3})",
+            a.target
+        ),
+        None if pm <= pb => println!(
+            "  power {} is never reached: the method's rate is not above the baseline's",
+            a.target
+        ),
+        None => println!("  power {} needs more than {MAX} rollouts each", a.target),
+    }
+    Ok(())
 }
 
 #[derive(Debug, Args)]
@@ -327,11 +393,16 @@ pub fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Bench(a) => bench(a),
         Command::Report { command } => {
-            let md = match command {
-                ReportCommand::Render { dir } => fact_bench::report::render(&dir)?,
-                ReportCommand::Merge { out, shards } => fact_bench::report::merge(&out, &shards)?,
-            };
-            println!("report: {}", md.display());
+            match command {
+                ReportCommand::Render { dir } => {
+                    println!("report: {}", fact_bench::report::render(&dir)?.display())
+                }
+                ReportCommand::Merge { out, shards } => println!(
+                    "report: {}",
+                    fact_bench::report::merge(&out, &shards)?.display()
+                ),
+                ReportCommand::Power(a) => report_power(&a)?,
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Collect(a) => crate::sim::collect(a),

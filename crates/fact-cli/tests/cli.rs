@@ -292,6 +292,39 @@ fn train_plot_resume_and_sample_from_a_config() {
 }
 
 #[test]
+fn report_power_gives_the_exact_power_and_the_rollouts_needed() {
+    // The fall probe's pooled rates (31 % against 17 %): a third of 40-rollout comparisons
+    // reach p < .05.
+    let (ok, out, err) = fact(&[
+        "report",
+        "power",
+        "--rates",
+        "0.309,0.172",
+        "--rollouts",
+        "40",
+    ]);
+    assert!(ok, "{err}");
+    assert!(
+        out.contains("40 rollouts each: p < 0.05 with probability 0.331"),
+        "{out}"
+    );
+    assert!(out.contains("power 0.8 needs about"), "{out}");
+    let (ok, out, _) = fact(&["report", "power", "--rates", "0.2,0.3"]);
+    assert!(ok && out.contains("never reached"), "{out}");
+    for (args, named) in [
+        (&["--rates", "1.2,0.3"][..], "1.2"),
+        (&["--rates", "0.5"][..], "two rates"),
+        (&["--rates", "0.5,0.3", "--rollouts", "0"][..], "--rollouts"),
+        (&["--rates", "0.5,0.3", "--alpha", "0"][..], "--alpha"),
+    ] {
+        let mut a = vec!["report", "power"];
+        a.extend_from_slice(args);
+        let (ok, _, err) = fact(&a);
+        assert!(!ok && err.contains(named), "{args:?}: {err}");
+    }
+}
+
+#[test]
 fn bad_input_fails_cleanly_naming_the_problem() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("bad.toml");

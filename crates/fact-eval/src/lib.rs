@@ -16,5 +16,7 @@ pub use rollout::{
     Actor, EVAL_SEED, EvalSpec, ForceInput, ForceTrace, RolloutRecord, STEP_CSV_HEADER, StepRow,
     evaluate, run_episode, run_episode_traced,
 };
-pub use stats::{Counts, Z95, fisher_one_sided, fisher_two_sided, wilson};
+pub use stats::{
+    Counts, Z95, fisher_one_sided, fisher_power, fisher_two_sided, rollouts_for_power, wilson,
+};
 pub use summary::Summary;

@@ -96,6 +96,121 @@ pub fn fisher_two_sided(method: Counts, baseline: Counts) -> f64 {
         .min(1.0)
 }
 
+/// `ln k!` for `k` in `0..=n`, one table for many binomial coefficients.
+struct LnFactorials(Vec<f64>);
+
+impl LnFactorials {
+    fn new(n: u32) -> Self {
+        let mut t = Vec::with_capacity(n as usize + 1);
+        let mut acc = 0.0;
+        t.push(0.0);
+        for k in 1..=n {
+            acc += (k as f64).ln();
+            t.push(acc);
+        }
+        Self(t)
+    }
+
+    fn choose(&self, n: u32, k: u32) -> f64 {
+        self.0[n as usize] - self.0[k as usize] - self.0[(n - k) as usize]
+    }
+
+    /// The Binomial(`n`, `p`) probabilities of 0..=n successes.
+    fn binomial(&self, n: u32, p: f64) -> Vec<f64> {
+        (0..=n)
+            .map(|k| {
+                if p <= 0.0 {
+                    f64::from(u8::from(k == 0))
+                } else if p >= 1.0 {
+                    f64::from(u8::from(k == n))
+                } else {
+                    (self.choose(n, k) + k as f64 * p.ln() + (n - k) as f64 * (-p).ln_1p()).exp()
+                }
+            })
+            .collect()
+    }
+}
+
+/// The exact power of the one-sided Fisher test ([`fisher_one_sided`]) at level `alpha`: the
+/// probability that `n_method` rollouts of a method succeeding at rate `p_method`, against
+/// `n_baseline` rollouts of a baseline at `p_baseline`, give p < `alpha`. Summed over every
+/// pair of outcomes, not simulated. It says how often a rerun with other evaluation seeds
+/// would show a difference of that size: a comparison at a power of a third shows it once in
+/// three reruns, so one significant run at that power is partly luck. Rates outside [0, 1]
+/// are clamped.
+pub fn fisher_power(
+    p_method: f64,
+    n_method: u32,
+    p_baseline: f64,
+    n_baseline: u32,
+    alpha: f64,
+) -> f64 {
+    let (n1, n2) = (n_method, n_baseline);
+    let lf = LnFactorials::new(n1 + n2);
+    let fa = lf.binomial(n1, p_method.clamp(0.0, 1.0));
+    let fb = lf.binomial(n2, p_baseline.clamp(0.0, 1.0));
+    let mut power = 0.0;
+    // For each total of successes k the test's p falls as the method's share x grows, so the
+    // rejection region is x >= the first x whose upper tail is below alpha.
+    for k in 0..=n1 + n2 {
+        let lo = k.saturating_sub(n2);
+        let hi = k.min(n1);
+        let denom = lf.choose(n1 + n2, k);
+        let mut tail = 0.0;
+        let mut first = None;
+        for x in (lo..=hi).rev() {
+            tail += (lf.choose(n1, x) + lf.choose(n2, k - x) - denom).exp();
+            if tail < alpha {
+                first = Some(x);
+            } else {
+                break;
+            }
+        }
+        if let Some(first) = first {
+            power += (first..=hi)
+                .map(|x| fa[x as usize] * fb[(k - x) as usize])
+                .sum::<f64>();
+        }
+    }
+    power.min(1.0)
+}
+
+/// The fewest rollouts per arm (up to `max`) at which [`fisher_power`] reaches `target`, with
+/// that power; `None` if `max` rollouts do not reach it (equal rates never do). The power of a
+/// discrete test is not monotone in the rollouts (it can dip by a point or two from one count
+/// to the next), so this is found by doubling and then bisection: a count at which the target
+/// is reached, within a few rollouts of the first.
+pub fn rollouts_for_power(
+    p_method: f64,
+    p_baseline: f64,
+    target: f64,
+    alpha: f64,
+    max: u32,
+) -> Option<(u32, f64)> {
+    if p_method <= p_baseline && target > alpha {
+        // A method no better than its baseline rejects at most at the test's level.
+        return None;
+    }
+    let power = |n: u32| fisher_power(p_method, n, p_baseline, n, alpha);
+    let mut hi = 1u32;
+    while power(hi) < target {
+        if hi >= max {
+            return None;
+        }
+        hi = (hi * 2).min(max);
+    }
+    let mut lo = hi / 2;
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if power(mid) >= target {
+            hi = mid;
+        } else {
+            lo = mid;
+        }
+    }
+    Some((hi, power(hi)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -165,5 +280,58 @@ mod tests {
         assert!((hi - 0.0876216).abs() < 1e-7, "{hi}");
         let (lo, hi) = wilson(Counts::new(40, 40), Z95);
         assert!((lo - 0.9123784).abs() < 1e-7 && hi == 1.0, "{lo}");
+    }
+
+    #[test]
+    fn fisher_power_against_brute_force_and_known_values() {
+        // Brute force: every pair of outcomes, its probability, and the test's own p.
+        let brute = |pa: f64, na: u32, pb: f64, nb: u32| {
+            let lf = LnFactorials::new(na + nb);
+            let (fa, fb) = (lf.binomial(na, pa), lf.binomial(nb, pb));
+            let mut s = 0.0;
+            for a in 0..=na {
+                for b in 0..=nb {
+                    if fisher_one_sided(Counts::new(a, na), Counts::new(b, nb)) < 0.05 {
+                        s += fa[a as usize] * fb[b as usize];
+                    }
+                }
+            }
+            s
+        };
+        for (pa, na, pb, nb) in [
+            (0.525, 40, 0.3, 40),
+            (0.309, 40, 0.172, 40),
+            (0.6, 12, 0.2, 9),
+            (0.3, 20, 0.3, 20),
+            (1.0, 5, 0.0, 5),
+        ] {
+            let p = fisher_power(pa, na, pb, nb, 0.05);
+            let want = brute(pa, na, pb, nb);
+            assert!(
+                (p - want).abs() < 1e-12,
+                "{pa} {na} {pb} {nb}: {p} vs {want}"
+            );
+        }
+        // Values the fall probe's report quoted from its own Python (rollouts.py power).
+        assert!((fisher_power(0.309, 40, 0.172, 40, 0.05) - 0.33).abs() < 0.005);
+        assert!((fisher_power(0.525, 40, 0.30, 40, 0.05) - 0.56).abs() < 0.005);
+        // Equal rates reject at most at the test's level (the exact test is conservative);
+        // 5 of 5 against 0 of 5 always rejects (p = 1/252).
+        assert!(fisher_power(0.3, 40, 0.3, 40, 0.05) < 0.05);
+        assert!((fisher_power(1.0, 5, 0.0, 5, 0.05) - 1.0).abs() < 1e-12);
+        // More rollouts, more power, for a real difference.
+        assert!(fisher_power(0.5, 160, 0.3, 160, 0.05) > fisher_power(0.5, 40, 0.3, 40, 0.05));
+    }
+
+    #[test]
+    fn rollouts_for_power_reaches_its_target() {
+        let (n, p) = rollouts_for_power(0.5, 0.3, 0.8, 0.05, 10_000).unwrap();
+        assert!(p >= 0.8, "{n} {p}");
+        assert!(
+            fisher_power(0.5, n - 3, 0.3, n - 3, 0.05) < 0.8,
+            "{n} is not near the first"
+        );
+        assert_eq!(rollouts_for_power(0.3, 0.3, 0.8, 0.05, 500), None);
+        assert_eq!(rollouts_for_power(0.2, 0.3, 0.8, 0.05, 500), None);
     }
 }
