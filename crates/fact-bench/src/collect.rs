@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use fact_core::{Observation, TaskId};
 use fact_data::{Dataset, DatasetSpec, DatasetWriter, EpisodeRecord, Frame};
-use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, demonstrator_for};
+use fact_sim::{ACTION_DIM, Env, EnvConfig, Status, demonstrator_aiming};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::{BenchError, Context, Result};
@@ -31,9 +31,9 @@ pub fn bar(len: u64, what: &str) -> ProgressBar {
 }
 
 /// Runs one demonstration; returns the record and the wall time.
-pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeRecord> {
+pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64, far_aim: f64) -> Result<EpisodeRecord> {
     let mut obs: Observation = env.reset(seed)?;
-    let mut demonstrator = demonstrator_for(task, seed);
+    let mut demonstrator = demonstrator_aiming(task, seed, far_aim);
     let mut frames = Vec::new();
     let status = loop {
         let goal = env.goal().context("episode running")?.clone();
@@ -69,14 +69,24 @@ pub fn demonstrate(env: &mut Env, task: TaskId, seed: u64) -> Result<EpisodeReco
     })
 }
 
-pub(crate) fn spec(cfg: &EnvConfig, task: TaskId, seed: u64) -> DatasetSpec {
+/// The dataset spec of a simulated recording. A demonstrator aiming from afar (`far_aim` > 0,
+/// m) is recorded beside the simulator's settings (`meta/simulator.json`'s `demonstrator`) and
+/// in what the collection is, so a resume with another aim is refused; without it both are
+/// as they always were.
+pub(crate) fn spec(cfg: &EnvConfig, task: TaskId, seed: u64, far_aim: f64) -> DatasetSpec {
+    let mut recording = serde_json::json!({ "task": task.name(), "seed": seed });
+    let mut simulator = serde_json::json!({ "env": cfg });
+    if far_aim > 0.0 {
+        recording["far_aim"] = far_aim.into();
+        simulator["demonstrator"] = serde_json::json!({ "far_aim": far_aim });
+    }
     DatasetSpec {
-        recording: Some(serde_json::json!({ "task": task.name(), "seed": seed })),
+        recording: Some(recording),
         fps: fact_core::POLICY_HZ as u32,
         image_size: [cfg.image_size, cfg.image_size],
         state_names: STATE_NAMES.iter().map(|s| s.to_string()).collect(),
         action_names: ACTION_NAMES.iter().map(|s| s.to_string()).collect(),
-        simulator: Some(serde_json::json!({ "env": cfg })),
+        simulator: Some(simulator),
         video: false,
     }
 }
@@ -102,12 +112,15 @@ pub fn default_workers() -> usize {
 }
 
 /// How a collection writes: without a progress bar, and with the cameras as video.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct CollectOptions {
     /// No progress bar or resume message.
     pub quiet: bool,
     /// The cameras as AV1 MP4 video ([`DatasetSpec::video`]) instead of PNG images.
     pub video: bool,
+    /// The demonstrators' aim error from afar (m per horizontal axis, corrected as they close
+    /// in; [`fact_sim::FarAim`]); 0: none.
+    pub far_aim: f64,
 }
 
 /// Records `episodes` demonstrations into `out` with `workers` threads; resumes a staged run.
@@ -121,7 +134,12 @@ pub fn collect_into(
     cfg: EnvConfig,
     options: CollectOptions,
 ) -> Result<(f64, Vec<fact_data::EpisodeInfo>)> {
-    let make: &Recorders = &|| Ok(Box::new(move |env: &mut Env, s| demonstrate(env, task, s)));
+    let far_aim = options.far_aim;
+    let make: &Recorders = &|| {
+        Ok(Box::new(move |env: &mut Env, s| {
+            demonstrate(env, task, s, far_aim)
+        }))
+    };
     let run = Recording {
         task,
         episodes,
@@ -130,7 +148,7 @@ pub fn collect_into(
         workers,
         spec: DatasetSpec {
             video: options.video,
-            ..spec(&cfg, task, seed)
+            ..spec(&cfg, task, seed, far_aim)
         },
         cfg,
         quiet: options.quiet,

@@ -93,7 +93,7 @@ pub fn relabel_into(
     if r.execute == 0 {
         bail!("execute must be at least 1");
     }
-    let mut spec = spec(&r.env, r.task, r.seed);
+    let mut spec = spec(&r.env, r.task, r.seed, 0.0);
     spec.recording = Some(serde_json::json!({
         "task": r.task.name(),
         "seed": r.seed,

@@ -159,6 +159,10 @@ impl Table {
     }
 }
 
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
+}
+
 /// A whole protocol file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -175,6 +179,11 @@ pub struct Protocol {
     /// Seed of demonstration 0.
     #[serde(default)]
     pub demo_seed: u64,
+    /// The demonstrators' aim error from afar (m, standard deviation per horizontal axis):
+    /// they fly towards a place this far off and correct as they close in
+    /// ([`fact_sim::FarAim`]); 0 (the default): straight flights.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub demo_far_aim: f64,
     /// Square image size of data and policy.
     #[serde(default = "default_image")]
     pub image_size: usize,
@@ -319,6 +328,9 @@ impl Protocol {
     pub fn validate(&self) -> Result<()> {
         if self.tasks.is_empty() || self.demos == 0 || self.rollouts == 0 || self.execute == 0 {
             bail!("tasks, demos, rollouts and execute must be non-empty / at least 1");
+        }
+        if !(0.0..=0.05).contains(&self.demo_far_aim) {
+            bail!("demo_far_aim: {} m is not in [0, 0.05]", self.demo_far_aim);
         }
         self.base.validate().context("[base]")?;
         self.env()
@@ -753,7 +765,10 @@ pub fn run(p: &Protocol, text: &str, out: &Path, opt: &RunOptions) -> Result<Vec
                 &dir,
                 opt.workers,
                 p.env(),
-                crate::collect::CollectOptions::default(),
+                crate::collect::CollectOptions {
+                    far_aim: p.demo_far_aim,
+                    ..Default::default()
+                },
             )?;
             log_time(&layout, "collection", task.name(), t)?;
         }
@@ -968,6 +983,35 @@ mod tests {
         assert_ne!(text, QUICKSTART, "the quickstart sets its timeout");
         let err = format!("{:#}", Protocol::from_toml(&text).unwrap_err());
         assert!(err.contains("timeout") && err.contains("finite"), "{err}");
+    }
+
+    #[test]
+    fn the_demonstrators_aim_from_afar_is_read_checked_and_left_out_when_off() {
+        let q = QUICKSTART;
+        let p = Protocol::from_toml(q).unwrap();
+        assert_eq!(p.demo_far_aim, 0.0);
+        let with = |v: &str| {
+            q.replacen(
+                "demos = 100\n",
+                &format!("demos = 100\ndemo_far_aim = {v}\n"),
+                1,
+            )
+        };
+        assert_ne!(with("0.008"), q, "the quickstart has 100 demonstrations");
+        assert_eq!(
+            Protocol::from_toml(&with("0.008")).unwrap().demo_far_aim,
+            0.008
+        );
+        for bad in ["-0.001", "0.2", "nan"] {
+            let err = format!("{:#}", Protocol::from_toml(&with(bad)).unwrap_err());
+            assert!(
+                err.contains("demo_far_aim") || err.contains("finite"),
+                "{bad}: {err}"
+            );
+        }
+        // Off, it is not written back: the protocols recorded before it serialise as they did.
+        let text = toml::to_string(&p).unwrap();
+        assert!(!text.contains("demo_far_aim"), "{text}");
     }
 
     #[test]

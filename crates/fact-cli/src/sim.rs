@@ -48,6 +48,20 @@ pub struct CollectArgs {
     /// episode and camera), instead of PNG images in the data files.
     #[arg(long)]
     video: bool,
+    /// The demonstrators' aim error from afar (mm, standard deviation per horizontal axis):
+    /// they fly towards a place this far off the object and correct as they close in, all
+    /// of it gone within 5 mm, as a person aiming from a distance does (0: straight flights
+    /// to the place perceived within 1-2 mm).
+    #[arg(long, default_value_t = 0.0)]
+    far_aim: f64,
+}
+
+/// `--far-aim` (mm) in metres, refused unless finite and in [0, 50].
+fn far_aim_m(mm: f64) -> Result<f64> {
+    if !(0.0..=50.0).contains(&mm) {
+        bail!("--far-aim: {mm} mm is not in [0, 50]");
+    }
+    Ok(mm / 1000.0)
 }
 
 /// `fact dagger` settings.
@@ -229,6 +243,7 @@ pub fn collect(a: CollectArgs) -> Result<ExitCode> {
         CollectOptions {
             quiet: false,
             video: a.video,
+            far_aim: far_aim_m(a.far_aim)?,
         },
     )?;
     report_outcomes(&a.out, task, &outcomes, wall, workers, "the demonstrator");
@@ -526,7 +541,7 @@ fn real_time_factor(task: TaskId, cameras: bool, seconds: f64) -> Result<f64> {
     let (mut sim, mut wall, mut seed) = (0.0, 0.0, 1000u64);
     while sim < seconds {
         let t = Instant::now();
-        let _ = demonstrate(&mut env, task, seed)?;
+        let _ = demonstrate(&mut env, task, seed, 0.0)?;
         wall += t.elapsed().as_secs_f64();
         sim += env.info().map_or(0.0, |i| i.time);
         seed += 1;
@@ -561,7 +576,7 @@ pub fn bench_sim(a: BenchSimArgs) -> Result<ExitCode> {
                 EnvConfig::default(),
                 CollectOptions {
                     quiet: true,
-                    video: false,
+                    ..Default::default()
                 },
             )?;
             let _ = std::fs::remove_dir_all(&dir);

@@ -351,6 +351,26 @@ fn bad_input_fails_cleanly_naming_the_problem() {
     assert!(!ok && err.contains("junk.safetensors"), "{err}");
     let (ok, _, err) = fact(&["train", "--config", "/nonexistent/x.toml"]);
     assert!(!ok && err.contains("/nonexistent/x.toml"), "{err}");
+    let data = dir.path().join("d");
+    let (ok, _, err) = fact(&[
+        "collect",
+        "--task",
+        "button",
+        "--episodes",
+        "1",
+        "--far-aim",
+        "80",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("--far-aim") && err.contains("80"),
+        "{err}"
+    );
+    assert!(
+        !data.exists(),
+        "nothing is written for a refused collection"
+    );
 }
 
 #[test]
@@ -702,6 +722,32 @@ fn collect_inspect_plot_and_train_on_a_dataset() {
     assert!(err.contains("objects over 4 x 0 cm"), "{err}");
     // Over an area, the evaluation maps where each object stood.
     assert!(is_png(&dir.path().join("eval/localisation.png")));
+}
+
+#[test]
+fn a_collection_aiming_from_afar_records_its_aim() {
+    let dir = tempfile::tempdir().unwrap();
+    for (aim, want) in [("8", Some(0.008)), ("0", None)] {
+        let ds = dir.path().join(format!("button-{aim}"));
+        let (ok, out, err) = fact(&[
+            "collect",
+            "--task",
+            "button",
+            "--episodes",
+            "1",
+            "--image-size",
+            "16",
+            "--far-aim",
+            aim,
+            "--out",
+            ds.to_str().unwrap(),
+        ]);
+        assert!(ok && out.contains("1/1"), "{out}\n{err}");
+        let sim: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(ds.join("meta/simulator.json")).unwrap())
+                .unwrap();
+        assert_eq!(sim["demonstrator"]["far_aim"].as_f64(), want, "{sim}");
+    }
 }
 
 #[test]

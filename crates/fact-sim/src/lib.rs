@@ -19,7 +19,8 @@ pub mod tasks;
 
 pub use control::{ActionFrame, ControlConfig};
 pub use demonstrators::{
-    Demonstrator, SLIP_SHARE, Slip, Truth, demonstrator_for, plain_demonstrator_for, relabeller_for,
+    Demonstrator, FarAim, SLIP_SHARE, Slip, Truth, demonstrator_aiming, demonstrator_for,
+    far_share, plain_demonstrator_for, relabeller_for,
 };
 pub use env::{ACTION_DIM, Env, EnvConfig, EpisodeInfo, STATE_DIM};
 pub use error::SimError;

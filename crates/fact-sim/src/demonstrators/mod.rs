@@ -67,6 +67,100 @@ pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
     build(task, seed, Mode::Record)
 }
 
+/// [`demonstrator_for`]'s, perceiving the object from afar displaced by an error of
+/// `far_aim` (m, standard deviation per horizontal axis) that shrinks as it closes in
+/// ([`FarAim`]); 0 is [`demonstrator_for`]'s exactly. Its other draws (perception error near
+/// the object, reaction time, slip) are the same for the same seed.
+pub fn demonstrator_aiming(task: TaskId, seed: u64, far_aim: f64) -> Box<dyn Demonstrator> {
+    let inner = build(task, seed, Mode::Record);
+    if far_aim <= 0.0 {
+        return inner;
+    }
+    Box::new(FarAim::new(inner, seed, far_aim))
+}
+
+/// A recording demonstrator that sees the object from afar where it is not: a person aiming
+/// from a distance misjudges the target by centimetres and corrects the aim as the arm closes
+/// in, where the demonstrators otherwise fly straight at the place they perceive within 1-2
+/// mm from the start. A policy localises the same way (the localisation probe: a median 8 mm
+/// off in an episode's first frame, under 1 mm near the object), and from straight flights it
+/// never sees a correction; these flights show one in every episode. The inner demonstrator
+/// is handed the goal shifted horizontally by `far` times [`far_share`] of the arm's
+/// horizontal distance from the true entry point, so the shift is gone before the hover point
+/// (within 5 mm) and everything after it is the inner demonstrator's own.
+pub struct FarAim {
+    inner: Box<dyn Demonstrator>,
+    /// The error from afar (m, horizontal).
+    far: V3,
+}
+
+impl FarAim {
+    /// Wrap `inner`, the error drawn from `seed` (a stream of its own: the inner
+    /// demonstrator's draws are unchanged) with `sigma` (m) per horizontal axis, clipped at
+    /// 3 `sigma`.
+    pub fn new(inner: Box<dyn Demonstrator>, seed: u64, sigma: f64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6661_725f_6169_6d00);
+        let h = Normal::new(0.0, sigma.max(0.0)).expect("a finite sigma");
+        let e = [h.sample(&mut rng), h.sample(&mut rng), 0.0];
+        let n = norm(e);
+        let far = if n > 3.0 * sigma {
+            scale(e, 3.0 * sigma / n)
+        } else {
+            e
+        };
+        Self { inner, far }
+    }
+
+    /// The error from afar (m).
+    pub fn far(&self) -> V3 {
+        self.far
+    }
+}
+
+/// How much of the error from afar a demonstrator still has at horizontal distance `d` (m)
+/// from the true entry point: all of it beyond 30 mm, none within 5 mm, linear between (the
+/// localisation probe: a median 4.7 mm off at over 20 mm, 8 mm in an episode's first frame).
+pub fn far_share(d: f64) -> f64 {
+    ((d - 0.005) / 0.025).clamp(0.0, 1.0)
+}
+
+impl Demonstrator for FarAim {
+    fn act(&mut self, obs: &Observation, goal: &Goal) -> [f32; 7] {
+        let p = tcp(obs);
+        let d = (p[0] - goal.entry[0]).hypot(p[1] - goal.entry[1]);
+        let k = far_share(d);
+        if k == 0.0 {
+            return self.inner.act(obs, goal);
+        }
+        let shift = scale(self.far, k);
+        let shifted = Goal {
+            entry: crate::math::add(goal.entry, shift),
+            path: goal
+                .path
+                .iter()
+                .map(|&q| crate::math::add(q, shift))
+                .collect(),
+        };
+        self.inner.act(obs, &shifted)
+    }
+
+    fn pushing(&self) -> bool {
+        self.inner.pushing()
+    }
+
+    fn released(&self) -> bool {
+        self.inner.released()
+    }
+
+    fn intended(&self) -> Option<[f32; 7]> {
+        self.inner.intended()
+    }
+
+    fn told(&mut self, truth: Truth) {
+        self.inner.told(truth)
+    }
+}
+
 /// The demonstrator as a labeller of another agent's episode (DAgger: Ross, Gordon and
 /// Bagnell, "A Reduction of Imitation Learning and Structured Prediction to No-Regret Online
 /// Learning", AISTATS 2011): fed every observation of a rollout that a policy drives, it says
