@@ -225,7 +225,7 @@ fn power_paragraph(p: &Protocol, t: &Table, r: &Results, n: u32) -> String {
             if let Some((power, need)) = c.and_then(|c| c.power) {
                 let need = match need {
                     Some(k) => format!(", 80 % at {k} each"),
-                    None => ", 80 % beyond 5,000 each".into(),
+                    None => ", 80 % beyond 5000 each".into(),
                 };
                 parts.push(format!(
                     "{} on {task}: {:.0} %{need}",
