@@ -109,5 +109,16 @@ fn no_aim_error_is_the_recording_demonstrator() {
         7,
         demonstrator_aiming(TaskId::Button, 7, 0.0),
     );
-    assert_eq!((a, sa), (b, sb));
+    assert_eq!((&a, sa), (&b, sb));
+    // Nor does an aim that is not a finite positive length.
+    for bad in [f64::NAN, f64::INFINITY, -0.01] {
+        let far = FarAim::new(demonstrator_for(TaskId::Button, 7), 7, bad).far();
+        assert_eq!(far, [0.0; 3], "{bad}");
+        let (c, _, sc) = fly(
+            TaskId::Button,
+            7,
+            demonstrator_aiming(TaskId::Button, 7, bad),
+        );
+        assert_eq!((&a, sa), (&c, sc), "{bad}");
+    }
 }

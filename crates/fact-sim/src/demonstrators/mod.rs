@@ -69,11 +69,12 @@ pub fn demonstrator_for(task: TaskId, seed: u64) -> Box<dyn Demonstrator> {
 
 /// [`demonstrator_for`]'s, perceiving the object from afar displaced by an error of
 /// `far_aim` (m, standard deviation per horizontal axis) that shrinks as it closes in
-/// ([`FarAim`]); 0 is [`demonstrator_for`]'s exactly. Its other draws (perception error near
-/// the object, reaction time, slip) are the same for the same seed.
+/// ([`FarAim`]); 0 (or anything not finite and positive) is [`demonstrator_for`]'s exactly.
+/// Its other draws (perception error near the object, reaction time, slip) are the same for
+/// the same seed.
 pub fn demonstrator_aiming(task: TaskId, seed: u64, far_aim: f64) -> Box<dyn Demonstrator> {
     let inner = build(task, seed, Mode::Record);
-    if far_aim <= 0.0 {
+    if !(far_aim.is_finite() && far_aim > 0.0) {
         return inner;
     }
     Box::new(FarAim::new(inner, seed, far_aim))
@@ -97,10 +98,15 @@ pub struct FarAim {
 impl FarAim {
     /// Wrap `inner`, the error drawn from `seed` (a stream of its own: the inner
     /// demonstrator's draws are unchanged) with `sigma` (m) per horizontal axis, clipped at
-    /// 3 `sigma`.
+    /// 3 `sigma` (a `sigma` not finite and positive draws no error).
     pub fn new(inner: Box<dyn Demonstrator>, seed: u64, sigma: f64) -> Self {
+        let sigma = if sigma.is_finite() {
+            sigma.max(0.0)
+        } else {
+            0.0
+        };
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x6661_725f_6169_6d00);
-        let h = Normal::new(0.0, sigma.max(0.0)).expect("a finite sigma");
+        let h = Normal::new(0.0, sigma).expect("a finite, non-negative sigma");
         let e = [h.sample(&mut rng), h.sample(&mut rng), 0.0];
         let n = norm(e);
         let far = if n > 3.0 * sigma {
