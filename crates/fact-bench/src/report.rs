@@ -57,7 +57,7 @@ struct Cell {
 /// The level the report's power figures are for.
 const POWER_ALPHA: f64 = 0.05;
 
-fn cells(p: &Protocol, t: &Table, r: &Results) -> Vec<(String, Vec<Option<Cell>>, Option<f64>)> {
+fn cells(p: &Protocol, t: &Table, r: &Results) -> Rows {
     let tasks = p.table_tasks(t);
     t.methods
         .iter()
@@ -125,9 +125,12 @@ fn row_label(p: &Protocol, t: &Table, m: &str) -> String {
 }
 
 /// A table as Markdown.
-fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
+/// A table's cells as [`cells`] gives them, computed once per table and shared by its
+/// Markdown and its JSON (each cell's power takes a search over rollout counts).
+type Rows = Vec<(String, Vec<Option<Cell>>, Option<f64>)>;
+
+fn table_markdown(p: &Protocol, t: &Table, rows: &Rows) -> String {
     let tasks = p.table_tasks(t);
-    let rows = cells(p, t, r);
     let with_p = t.methods.iter().any(|m| t.baseline_of(m).is_some());
     let mut s = format!("### {}: {}\n\n", t.name, t.title);
     let mut head = String::from("| Method |");
@@ -147,7 +150,7 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
     s.push_str(&rule);
     s.push('\n');
     let has_paper = !t.paper.is_empty();
-    for (m, row, all) in &rows {
+    for (m, row, all) in rows {
         let _ = write!(s, "| {} |", row_label(p, t, m));
         let paper = t.paper.get(m);
         let bracket = |i: Option<usize>| -> String {
@@ -208,7 +211,7 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
             " In brackets: the paper's success rate for the same cell (its real-robot experiment).",
         );
     }
-    s.push_str(&power_paragraph(p, t, r, n));
+    s.push_str(&power_paragraph(p, t, rows, n));
     s.push_str("\n\n");
     s
 }
@@ -217,19 +220,19 @@ fn table_markdown(p: &Protocol, t: &Table, r: &Results) -> String {
 /// new evaluation seeds would reach p < .05 if the measured rates were the true ones, and the
 /// rollouts 80 % would take; so that one significant draw is not read as a sure effect (nor a
 /// miss as none). Empty when no cell is above its baseline.
-fn power_paragraph(p: &Protocol, t: &Table, r: &Results, n: u32) -> String {
+fn power_paragraph(p: &Protocol, t: &Table, rows: &Rows, n: u32) -> String {
     let tasks = p.table_tasks(t);
     let mut parts = Vec::new();
-    for (m, row, _) in cells(p, t, r) {
+    for (m, row, _) in rows {
         for (task, c) in tasks.iter().zip(row) {
-            if let Some((power, need)) = c.and_then(|c| c.power) {
+            if let Some((power, need)) = c.as_ref().and_then(|c| c.power) {
                 let need = match need {
                     Some(k) => format!(", 80 % at {k} each"),
                     None => ", 80 % beyond 5000 each".into(),
                 };
                 parts.push(format!(
                     "{} on {task}: {:.0} %{need}",
-                    row_label(p, t, &m),
+                    row_label(p, t, m),
                     100.0 * power
                 ));
             }
@@ -442,9 +445,10 @@ fn tables_section(cx: &Cx<'_>, md: &mut String) -> Result<Vec<serde_json::Value>
     let (p, r) = (cx.p, cx.r);
     let mut tables_json = Vec::new();
     for t in &p.tables {
-        md.push_str(&table_markdown(p, t, r));
+        let table_rows = cells(p, t, r);
+        md.push_str(&table_markdown(p, t, &table_rows));
         cx.write(&format!("tables/{}.csv", t.name), &table_csv(p, t, r))?;
-        let rows: Vec<serde_json::Value> = cells(p, t, r)
+        let rows: Vec<serde_json::Value> = table_rows
             .into_iter()
             .map(|(m, row, all)| {
                 let cells: Vec<serde_json::Value> = p

@@ -54,25 +54,15 @@ pub fn wilson(c: Counts, z: f64) -> (f64, f64) {
     ((centre - half).max(0.0), (centre + half).min(1.0))
 }
 
-fn ln_factorial(n: u32) -> f64 {
-    (2..=n).map(|k| (k as f64).ln()).sum()
-}
-
-fn ln_choose(n: u32, k: u32) -> f64 {
-    ln_factorial(n) - ln_factorial(k) - ln_factorial(n - k)
-}
-
 /// The hypergeometric table: for the method's successes `x`, the probability of the table with
 /// the observed margins, over the support of `x`.
 fn tables(method: Counts, baseline: Counts) -> (u32, Vec<f64>) {
     let (n1, n2) = (method.trials, baseline.trials);
+    let lf = LnFactorials::new(n1 + n2);
     let k = method.successes + baseline.successes;
     let lo = k.saturating_sub(n2);
     let hi = k.min(n1);
-    let denom = ln_choose(n1 + n2, k);
-    let probs = (lo..=hi)
-        .map(|x| (ln_choose(n1, x) + ln_choose(n2, k - x) - denom).exp())
-        .collect();
+    let probs = (lo..=hi).map(|x| lf.hypergeometric(n1, n2, k, x)).collect();
     (lo, probs)
 }
 
@@ -115,6 +105,12 @@ impl LnFactorials {
         self.0[n as usize] - self.0[k as usize] - self.0[(n - k) as usize]
     }
 
+    /// The probability that `x` of `k` successes fall in the first group, `n1` and `n2` trials
+    /// (the hypergeometric law behind Fisher's test).
+    fn hypergeometric(&self, n1: u32, n2: u32, k: u32, x: u32) -> f64 {
+        (self.choose(n1, x) + self.choose(n2, k - x) - self.choose(n1 + n2, k)).exp()
+    }
+
     /// The Binomial(`n`, `p`) probabilities of 0..=n successes.
     fn binomial(&self, n: u32, p: f64) -> Vec<f64> {
         (0..=n)
@@ -155,11 +151,10 @@ pub fn fisher_power(
     for k in 0..=n1 + n2 {
         let lo = k.saturating_sub(n2);
         let hi = k.min(n1);
-        let denom = lf.choose(n1 + n2, k);
         let mut tail = 0.0;
         let mut first = None;
         for x in (lo..=hi).rev() {
-            tail += (lf.choose(n1, x) + lf.choose(n2, k - x) - denom).exp();
+            tail += lf.hypergeometric(n1, n2, k, x);
             if tail < alpha {
                 first = Some(x);
             } else {
